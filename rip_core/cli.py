@@ -7,6 +7,7 @@ saying what to fix.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 
@@ -216,7 +217,22 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_eval_offline)
+
+    # Commands that live beside what they run. Each module keeps its top level free of
+    # heavy imports and defines ``register(sub)`` adding its sub-parsers; ``app.cli``
+    # is the one place the CLI reaches into the web package (serve, replay).
+    for module in _PLUGINS:
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as e:
+            if e.name and module.startswith(e.name):
+                continue  # not written yet / not installed
+            raise
+        mod.register(sub)
     return p
+
+
+_PLUGINS = ("rip_core.bench.cli", "rip_core.adarip_cli", "app.cli")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -10,6 +10,14 @@ Agent protocol (duck-typed):
   ``control(world) -> (acceleration, steering)`` for direct drivers, or
   ``plan(observation) -> PlanResult | np.ndarray [T, 2]`` for planners
   (``agent.kind`` is ``"direct"`` or ``"planner"``).
+
+A third kind, ``"switching"`` (AdaRIP, the dashboard's takeover), plans at every
+decision like a planner and then says who drives until the next decision:
+``agent.follow_plan`` True -> the Tracker drives ``result.plan``; False ->
+``agent.control(world)`` drives directly (an expert: the autopilot or a person).
+``agent.driver`` (str) names who drove each step in the records. Any agent may
+define ``observe_step(episode, record)``, called after every control step (AdaRIP
+uses it to collect the driven futures of queried steps as labels).
 """
 
 from __future__ import annotations
@@ -99,6 +107,16 @@ class Episode:
         kind = getattr(self.agent, "kind", "direct")
         if kind == "direct":
             acc, steer = self.agent.control(w)
+        elif kind == "switching":
+            if decision:
+                plan_out = self.agent.plan(self._obs)
+                if self.agent.follow_plan:
+                    plan = getattr(plan_out, "plan", plan_out)
+                    self.tracker.set_plan(np.asarray(plan, dtype=float), w.ego.position, w.ego.heading, w.t)
+            if self.agent.follow_plan:
+                acc, steer = self.tracker.control(w.ego, w.t)
+            else:
+                acc, steer = self.agent.control(w)
         else:
             if decision:
                 plan_out = self.agent.plan(self._obs)
@@ -117,12 +135,14 @@ class Episode:
             float(acc),
             float(steer),
             float(ego.s),
-            getattr(self.agent, "name", type(self.agent).__name__),
+            str(getattr(self.agent, "driver", None) or getattr(self.agent, "name", type(self.agent).__name__)),
             [i.kind for i in info.new_infractions],
             plan_out,
         )
         self.records.append(rec)
         self.step_index += 1
+        if hasattr(self.agent, "observe_step"):
+            self.agent.observe_step(self, rec)
         return rec
 
     def run(self, max_steps: int | None = None) -> dict:
