@@ -438,3 +438,59 @@ def test_unknown_name_message_lists_valid_names():
         aggregate(np.zeros((2, 2)), "nope")
     with pytest.raises(ValueError):
         parse_operator(3)
+
+
+# ----------------------------------------------------------------------------- route goal likelihood
+
+from rip_core.plan.aggregate import goal_term, polyline_distance, route_loglik  # noqa: E402
+
+
+def test_polyline_distance_known_values():
+    poly = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, -10.0]])  # straight, then a right turn
+    pts = np.array([[5.0, 2.0], [12.0, -5.0], [-3.0, 4.0], [10.0, -10.0]])
+    np.testing.assert_allclose(polyline_distance(pts, poly), [2.0, 2.0, 5.0, 0.0], atol=1e-9)
+    t = polyline_distance(torch.from_numpy(pts), torch.from_numpy(poly))
+    np.testing.assert_allclose(t.numpy(), [2.0, 2.0, 5.0, 0.0], atol=1e-5)
+
+
+def test_route_likelihood_punishes_cutting_the_corner():
+    # the route goes 12 m ahead, then turns right; both plans end on the route at the same point
+    goals = np.array([[6.0, 0.0], [12.0, 0.0], [12.0, -6.0], [12.0, -12.0]])
+    T = 8
+    follow = np.concatenate([np.stack([np.linspace(1.5, 12, 7), np.zeros(7)], 1), [[12.0, -6.0]]])  # along, then down
+    cut = np.stack([np.linspace(1.5, 12, T), np.linspace(-0.75, -6.0, T)], 1)  # diagonal across the inside
+    plans = np.stack([follow, cut])[None]  # [1, 2, T, 2]
+    s = route_loglik(plans, goals[None], epsilon=1.0, reach=None)[0]
+    assert s[0] > s[1] + 5.0  # several steps 2-3 m off the route cost the cut plan
+    # the end-point (points) likelihood cannot tell them apart
+    from rip_core.plan.aggregate import goal_loglik
+
+    p = goal_loglik(plans, goals[None], 1.0)[0]
+    assert abs(p[0] - p[1]) < 1e-9
+
+
+def test_route_reach_rewards_progress_along_the_route():
+    goals = np.array([[8.0, 0.0], [16.0, 0.0], [24.0, 0.0], [32.0, 0.0]])
+    xs = [np.stack([np.linspace(v / 8, v * 4, 8), np.zeros(8)], 1) for v in (1.0, 4.0, 7.0)]  # 1, 4, 7 m/s
+    plans = np.stack(xs)
+    no_reach = route_loglik(plans, goals, 1.0, reach=None)
+    np.testing.assert_allclose(no_reach, no_reach[0])  # all on the route: no preference
+    with_reach = route_loglik(plans, goals, 1.0, reach=8.0)
+    assert with_reach[2] > with_reach[1] > with_reach[0]
+
+
+def test_route_likelihood_torch_matches_numpy_and_has_gradients():
+    rng = np.random.default_rng(0)
+    plans = rng.normal(size=(3, 5, 8, 2)) * 3
+    goals = rng.normal(size=(3, 4, 2)) * 10
+    ref = route_loglik(plans, goals, 1.5)
+    pt = torch.from_numpy(plans).requires_grad_()
+    got = route_loglik(pt, torch.from_numpy(goals), 1.5)
+    np.testing.assert_allclose(got.detach().numpy(), ref, rtol=1e-6, atol=1e-6)
+    got.sum().backward()
+    assert torch.isfinite(pt.grad).all() and pt.grad.abs().sum() > 0
+    np.testing.assert_array_equal(route_loglik(plans[0], np.zeros((0, 2)), 1.0), np.zeros(5))
+    with pytest.raises(ValueError, match="goal likelihood"):
+        goal_term(plans, goals, 1.0, kind="nope")
+    with pytest.raises(ValueError, match="epsilon"):
+        route_loglik(plans, goals, 0.0)

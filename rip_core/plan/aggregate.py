@@ -393,6 +393,108 @@ def goal_loglik(plans: Any, goals: Any, epsilon: float, weights: Any = None) -> 
     return _logsumexp(log_n + log_w, axis=-1)
 
 
+def polyline_distance(points: Any, polyline: Any) -> Any:
+    """Distance of each point to a polyline: ``points [..., P, 2]``, ``polyline [..., V, 2]``
+    (V >= 1 vertices; leading dims broadcast) -> ``[..., P]`` metres (numpy or torch,
+    differentiable almost everywhere for torch)."""
+    t = _is_torch(points) or _is_torch(polyline)
+    like = points if _is_torch(points) else (polyline if t else None)
+    points = _as_array(points, like)
+    polyline = _as_array(polyline, points)
+    a = polyline[..., :-1, :]  # [..., S, 2] segment starts
+    b = polyline[..., 1:, :]
+    if a.shape[-2] == 0:  # one vertex: distance to a point
+        d = points - polyline[..., :1, :]
+        d2 = (d * d).sum(-1)
+    else:
+        ab = b - a  # [..., S, 2]
+        ab2 = (ab * ab).sum(-1)  # [..., S]
+        ap = points[..., :, None, :] - a[..., None, :, :]  # [..., P, S, 2]
+        if t:
+            h = ((ap * ab[..., None, :, :]).sum(-1) / ab2.clamp_min(1e-9)[..., None, :]).clamp(0.0, 1.0)
+        else:
+            h = np.clip((ap * ab[..., None, :, :]).sum(-1) / np.maximum(ab2, 1e-9)[..., None, :], 0.0, 1.0)
+        e = ap - h[..., None] * ab[..., None, :, :]  # [..., P, S, 2]
+        d2s = (e * e).sum(-1)  # [..., P, S]
+        d2 = d2s.min(-1).values if t else d2s.min(-1)
+    if t:
+        import torch
+
+        return torch.sqrt(d2 + 1e-12)
+    return np.sqrt(d2)
+
+
+def route_loglik(plans: Any, goals: Any, epsilon: float, reach: float | None = 8.0) -> Any:
+    """Route goal likelihood log p(G|y): every plan position near the route, the end
+    drawn toward the furthest goal.
+
+    DIM's line-segment goal likelihood (Rhinehart et al., ICLR 2020) extended from the
+    final position to the whole plan: the route polyline R runs from the ego (the origin
+    of the ego frame) through the G next route goals g_1..g_G, and
+
+        log p(G|y) = sum_t log N(d(y_t, R); 0, eps^2)  +  log N(y_T; g_G, reach^2 I)  (+ const)
+
+    with d the distance to the polyline. The first term keeps every step on the route
+    (a plan that cuts a corner pays for each step off it, not only for its end point)
+    without tying the plan's length to the goal spacing; the second, a wide Gaussian
+    around the furthest goal (the paper's final-position goal with tolerance ``reach``),
+    gives progress: measured on Town, maximising the imitation prior alone settles on
+    slow plans (mean speed 1.6-3.5 m/s against the autopilot's ~7), with reach 8 m the
+    planner drives at 5-6 m/s and still stops for traffic. ``reach=None`` or 0 drops it.
+
+    Args:
+        plans: ``[..., N, T, 2]`` ego-frame positions (m).
+        goals: ``[..., G, 2]`` route goals (ego frame); ``None``/G=0: zeros ``[..., N]``.
+        epsilon: tolerance eps > 0 (m) of the route corridor.
+        reach: tolerance (m) of the pull toward the furthest goal.
+    Returns: ``[..., N]`` (numpy or torch, differentiable for torch).
+    """
+    if not _is_torch(epsilon):
+        epsilon = float(epsilon)
+        if not (epsilon > 0.0 and math.isfinite(epsilon)):
+            raise ValueError(f"epsilon must be a finite number > 0, got {epsilon}")
+    like = next((a for a in (plans, goals) if _is_torch(a)), None)
+    plans = _as_array(plans, like)
+    if plans.ndim < 3 or plans.shape[-1] != 2:
+        raise ValueError(f"plans must have shape [..., N, T, 2], got {tuple(plans.shape)}")
+    t = _is_torch(plans)
+    if goals is None or np.shape(goals)[-2] == 0:
+        z = plans[..., 0, 0]
+        return z * 0 if t else np.zeros(z.shape, dtype=plans.dtype)
+    goals = _as_array(goals, plans)
+    origin = goals[..., :1, :] * 0  # [..., 1, 2] the ego
+    if t:
+        import torch
+
+        poly = torch.cat([origin, goals], -2)  # [..., G+1, 2]
+    else:
+        poly = np.concatenate([origin, goals], -2)
+    shape = plans.shape  # [..., N, T, 2]
+    flat = plans.reshape(*shape[:-3], shape[-3] * shape[-2], 2)  # [..., N*T, 2]
+    d = polyline_distance(flat, poly).reshape(*shape[:-1])  # [..., N, T]
+    log_eps = epsilon.log() if _is_torch(epsilon) else math.log(epsilon)
+    log_n = -0.5 * d * d / (epsilon * epsilon) - 0.5 * math.log(2.0 * math.pi) - log_eps
+    out = log_n.sum(-1)
+    if reach is not None and reach > 0:
+        far = goals[..., -1:, :]  # [..., 1, 2]
+        dT = plans[..., -1, :] - far  # [..., N, 2]
+        out = out - 0.5 * (dT * dT).sum(-1) / (reach * reach)
+    return out
+
+
+GOAL_LIKELIHOODS = ("route", "points")
+
+
+def goal_term(plans: Any, goals: Any, epsilon: float, kind: str = "route", reach: float | None = 8.0) -> Any:
+    """log p(G|y) of the chosen kind: ``route`` (``route_loglik``, the default for driving)
+    or ``points`` (``goal_loglik``: the final position near one of the route goals)."""
+    if kind == "route":
+        return route_loglik(plans, goals, epsilon, reach)
+    if kind == "points":
+        return goal_loglik(plans, goals, epsilon)
+    raise ValueError(f"unknown goal likelihood {kind!r}; valid: {', '.join(GOAL_LIKELIHOODS)}")
+
+
 # ----------------------------------------------------------------------------- objective
 
 

@@ -40,7 +40,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from .aggregate import Operator, goal_loglik, parse_operator
+from .aggregate import GOAL_LIKELIHOODS, Operator, goal_term, parse_operator
 
 Tensor = torch.Tensor
 
@@ -162,11 +162,11 @@ def _goals_tensor(goals: Any, like: Tensor) -> Tensor | None:
     return g.reshape(-1, 2)
 
 
-def _objective(op: Operator, ll: Tensor, y: Tensor, goals: Tensor | None, epsilon: float, goal_weight: float) -> Tensor:
+def _objective(op: Operator, ll: Tensor, y: Tensor, goals: Tensor | None, epsilon: float, goal_weight: float, goal: str = "route", reach: float | None = 8.0) -> Tensor:
     """s(y) = ⊕_k log q_k(y|x) + w_G log p(G|y), Eq. (generic-objective).  -> ``[N]``."""
     s = op(ll)
     if goals is not None and goals.shape[0] > 0 and goal_weight != 0.0:
-        s = s + goal_weight * goal_loglik(y, goals, epsilon)
+        s = s + goal_weight * goal_term(y, goals, epsilon, goal, reach)
     return s
 
 
@@ -198,6 +198,8 @@ class Planner:
     def __init__(self, seed: int = 0, goal_weight: float = 1.0) -> None:
         self.seed = int(seed)
         self.goal_weight = float(goal_weight)
+        self.goal = "route"  # log p(G|y): "route" (aggregate.route_loglik) or "points" (goal_loglik)
+        self.reach = 8.0  # route: tolerance (m) of the pull toward the furthest goal
         self.generator = torch.Generator().manual_seed(self.seed)
 
     def reset(self, seed: int | None = None) -> None:
@@ -251,7 +253,7 @@ class Planner:
         with torch.no_grad():
             ll = _prior(model, ctx, y)
             g = _goals_tensor(goals, y)
-            return ll, _objective(op, ll, y, g, epsilon, self.goal_weight)
+            return ll, _objective(op, ll, y, g, epsilon, self.goal_weight, self.goal, self.reach)
 
 
 # ----------------------------------------------------------------------------- 1. gradient
@@ -334,7 +336,7 @@ class GradientPlanner(Planner):
                 last = i == steps
                 with torch.set_grad_enabled(not last):
                     ll = _prior(model, ctx, y)  # [K, N], one batched forward
-                    s = _objective(op, ll, y, g, epsilon, self.goal_weight)  # [N]
+                    s = _objective(op, ll, y, g, epsilon, self.goal_weight, self.goal, self.reach)  # [N]
                 sd = _nan_to_neginf(s.detach())
                 if best_ll is None:
                     best_ll = ll.detach().clone()
@@ -613,12 +615,25 @@ _PLANNERS: dict[str, Callable[..., Planner]] = {
 
 def make_planner(planner: "str | Planner" = "gradient", **kwargs: Any) -> Planner:
     """``"gradient" | "sample" | "library" | "hybrid"`` (+ constructor kwargs) -> planner;
-    a ``Planner`` passes through. ``library=`` for library/hybrid is an array or ``.npz`` path."""
+    a ``Planner`` passes through. ``library=`` for library/hybrid is an array or ``.npz`` path;
+    ``goal=`` picks the goal likelihood (``"route"``, default, or ``"points"``), ``reach=``
+    the route likelihood's pull toward the furthest goal (m, default 8)."""
+    goal = kwargs.pop("goal", None)
+    reach = kwargs.pop("reach", None)
+    if reach is not None and not (float(reach) >= 0):
+        raise ValueError(f"reach must be >= 0, got {reach}")
+    if goal is not None and goal not in GOAL_LIKELIHOODS:
+        raise ValueError(f"unknown goal likelihood {goal!r}; valid: {', '.join(GOAL_LIKELIHOODS)}")
     if isinstance(planner, Planner):
-        if kwargs:
+        if kwargs or goal is not None or reach is not None:
             raise ValueError("planner instance given: configure it directly, not with kwargs")
         return planner
     key = str(planner).strip().lower()
     if key not in _PLANNERS:
         raise ValueError(f"unknown planner {planner!r}; valid planners: {', '.join(PLANNER_NAMES)}")
-    return _PLANNERS[key](**kwargs)
+    out = _PLANNERS[key](**kwargs)
+    if goal is not None:
+        out.goal = goal
+    if reach is not None:
+        out.reach = float(reach)
+    return out
