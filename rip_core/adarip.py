@@ -1,0 +1,808 @@
+"""Adaptive Robust Imitative Planning (AdaRIP; Filos et al., ICML 2020, Sec. 5, Algorithm 2).
+
+Reads top to bottom:
+
+1. Experts             who drives when RIP is unsure: ``AutopilotExpert`` (scripted, the
+                       benchmark's and tests' expert) and ``PersonExpert`` (a person at the
+                       dashboard; answers arrive over time from another thread).
+2. ``AdaRIPConfig``    the query threshold tau, the hand-back hysteresis, when to update,
+                       the fine-tune sizes.
+3. ``AdaRIPAgent``     the loop (an Episode agent of kind ``"switching"``). At every decision:
+
+                         y* <- RIP plan                                  # Eq. (generic-objective)
+                         u(y*) = Var_k log q_k(y*|x)                     # Eq. (var)
+                         if RIP drives and u(y*) > tau: query the expert  # Alg. 2, "Query expert at x"
+                         expert drives; (x, y_expert) -> buffer B         # Alg. 2, B <- B U (x, y*)
+                         update the posterior on B                        # Alg. 2, few-shot adaptation
+
+                       Hand-back (hysteresis): the expert keeps the wheel until u(y*) has
+                       stayed below ``tau_exit`` (< tau) for ``min_handback_s`` of simulated
+                       time, so control does not flicker around tau.
+4. ``finetune``        the update: a few-shot fine-tune of EVERY member in one batched pass
+                       over K (the stacked ensemble), on B mixed with replay from the original
+                       demonstrations, member k on its own bootstrap of both (Alg. 1 line 3
+                       again: keeps the ensemble diverse, and replay limits forgetting).
+                       It fine-tunes a deep copy: the model the agent was built with (the
+                       shipped file, a model the dashboard shares) is never modified.
+5. Calibration         ``tau_for_query_rate`` ((1 - alpha) quantile of in-distribution u) and
+                       ``tau_for_miss_rate`` (a target share of infractions not preceded by
+                       u > tau within 4 s, the paper's detection-score window), pure numpy.
+
+Labels. A demonstration is one decision step x the expert drove, with y = the T ego-frame
+positions actually driven after it (``Episode.driven_plans``' rule, computed incrementally
+here) once the horizon has been driven. ``AdaRIPConfig.label_rule="expert"`` keeps only
+decisions whose whole horizon the expert drove; the default ``"driven"`` keeps every
+expert-driven decision (after a hand-back the tail of the horizon is RIP's, confident by
+then).
+
+Drivers per step (``StepRecord.driver``): ``"rip"``, the expert's name (``"autopilot"``,
+``"person"``), or ``"fallback"``: the expert was asked but has not answered (a person who
+has not touched the controls yet); the car then brakes gently along its route and the
+session is expected to pause (``agent.waiting``). Fallback steps are never labels.
+Model versions: ``agent.model_version`` (0 = as loaded, +1 per update) and the per-decision
+log ``agent.decisions`` (step, t, u, driver, model_version, ...) say what drove each step.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+from .errors import RipError
+
+__all__ = [
+    "AdaRIPError",
+    "Expert",
+    "AutopilotExpert",
+    "PersonExpert",
+    "PersonConfig",
+    "AdaRIPConfig",
+    "AdaRIPAgent",
+    "DEFAULT_TAU",
+    "FinetuneResult",
+    "finetune",
+    "driven_label",
+    "tau_for_query_rate",
+    "tau_for_miss_rate",
+    "infraction_scores",
+    "miss_rate",
+    "query_rate",
+]
+
+#: Query threshold on u(y*) for the shipped ensemble (rip_core/assets/ensemble.pt) with the
+#: default gradient planner and the wcm operator. How it was obtained (see the module of
+#: ``rip_core.adarip_cli`` and benchmarks/adaptation/README.md):
+#:   rip calibrate --method quantile --alpha 0.05 --scenes 400 --seed 0
+#: = the 0.95 quantile of u(y*) of RIP-WCM's chosen plans on 400 Town validation scenes
+#: (data/town val split), i.e. an expected query rate of 5 % in distribution.
+DEFAULT_TAU = 1.0
+
+
+class AdaRIPError(RipError, ValueError):
+    """Bad AdaRIP input (a config value, an expert input, an update with nothing to learn).
+    A ``ValueError`` too, so callers that catch ValueError (``set_input``'s contract) do."""
+
+
+# ---------------------------------------------------------------------------------------
+# 1. Experts
+# ---------------------------------------------------------------------------------------
+
+
+@runtime_checkable
+class Expert(Protocol):
+    """Who AdaRIP asks for a demonstration.
+
+    ``control(world)`` returns ``(acceleration m/s2, steering rad)``, or None while the
+    expert has not answered yet (a person). ``begin()`` (optional) is called when a query
+    or a takeover starts; ``answered`` says whether the expert has given an answer since.
+    """
+
+    name: str
+
+    def reset(self, world) -> None: ...
+
+    def control(self, world) -> "tuple[float, float] | None": ...
+
+
+class AutopilotExpert:
+    """The scripted expert: the privileged ``rip_core.world.expert.Autopilot``; always answers."""
+
+    name = "autopilot"
+    answered = True
+
+    def __init__(self, config=None) -> None:
+        from .world.expert import Autopilot
+
+        self.autopilot = Autopilot(config)
+
+    def reset(self, world) -> None:
+        self.autopilot.reset(world)
+
+    def begin(self) -> None:
+        """Nothing to do: the autopilot answers at once."""
+
+    def control(self, world) -> tuple[float, float]:
+        return self.autopilot.control(world)
+
+
+@dataclass
+class PersonConfig:
+    """How a person's (throttle, steer) in [-1, 1]^2 maps to the car (the ranges the
+    Autopilot's commands are clipped to: ``EgoVehicle.ACC_RANGE``, ``MAX_STEERING``)."""
+
+    acc_max: float = 3.0  # m/s2 at throttle +1
+    brake_max: float = 6.0  # m/s2 of braking at throttle -1
+    steer_max: float = math.pi / 4  # rad at steer +-1 (positive steers right: the world's y points down)
+
+
+class PersonExpert:
+    """A person driving: the web server's thread calls ``set_input`` as keys/pads move;
+    the episode's thread calls ``control``. Thread-safe.
+
+    ``answered`` is False from ``begin()`` (a query or takeover starting) until the first
+    ``set_input``; until then ``control`` returns None (AdaRIP falls back to braking and
+    reports ``waiting``). After that the latest input is held until the next one.
+    """
+
+    name = "person"
+
+    def __init__(self, config: PersonConfig | None = None) -> None:
+        self.cfg = config or PersonConfig()
+        self._lock = threading.Lock()
+        self._input: tuple[float, float] | None = None
+        self._answered = False
+        self.inputs = 0  # set_input calls accepted, ever
+
+    @staticmethod
+    def _check(name: str, v: Any) -> float:
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            raise AdaRIPError(f"{name} must be a number in [-1, 1], got {v!r}") from None
+        if not math.isfinite(f) or not -1.0 <= f <= 1.0:
+            raise AdaRIPError(f"{name} must be a finite number in [-1, 1], got {v!r}")
+        return f
+
+    def set_input(self, throttle: float, steer: float) -> None:
+        """``throttle`` in [-1, 1] (negative = brake), ``steer`` in [-1, 1] (positive =
+        right). Raises ``AdaRIPError`` (a ``ValueError``-like user error) on NaN/inf or out
+        of range; the previous input is then kept."""
+        t = self._check("throttle", throttle)
+        s = self._check("steer", steer)
+        with self._lock:
+            self._input = (t, s)
+            self._answered = True
+            self.inputs += 1
+
+    @property
+    def answered(self) -> bool:
+        with self._lock:
+            return self._answered
+
+    def begin(self) -> None:
+        """A query/takeover starts: wait for a fresh answer (the old input is dropped)."""
+        with self._lock:
+            self._answered = False
+            self._input = None
+
+    def reset(self, world=None) -> None:
+        self.begin()
+
+    def control(self, world=None) -> "tuple[float, float] | None":
+        with self._lock:
+            inp = self._input if self._answered else None
+        if inp is None:
+            return None
+        t, s = inp
+        acc = t * self.cfg.acc_max if t >= 0 else t * self.cfg.brake_max
+        return float(acc), float(s * self.cfg.steer_max)
+
+
+# ---------------------------------------------------------------------------------------
+# 2. Config
+# ---------------------------------------------------------------------------------------
+
+QUERY_MODES = ("off", "autopilot", "human")
+LABEL_RULES = ("driven", "expert")
+
+
+@dataclass
+class AdaRIPConfig:
+    """One AdaRIP run.
+
+    Attributes:
+        tau: query threshold on u(y*) (``DEFAULT_TAU``: calibrated on the shipped model).
+        tau_exit: hand-back threshold (< tau); None = tau / 2.
+        min_handback_s: u must stay below tau_exit this long (simulated s) before RIP
+            gets the wheel back.
+        min_query_s: a query lasts at least this long (simulated s), whatever u does.
+        query: "off" (never ask; take_over still works), "autopilot" or "human" (the
+            expert may take time to answer: ``waiting``).
+        update: when to fine-tune: "query" (after each query's labels are in), an int n
+            (every n queries), "episode" (``end_episode``), "manual" (``update()`` only).
+        label_rule: "driven" (every expert-driven decision, y = what was driven) or
+            "expert" (only decisions whose whole horizon the expert drove).
+        steps: optimiser steps per update (each step: one batch per member, all K at once).
+        batch_size: samples per member per step.
+        lr: AdamW learning rate of the fine-tune.
+        weight_decay: AdamW decoupled weight decay (the shipped model's training value).
+        replay_ratio: share of every member's batch drawn from the replay demonstrations
+            (0 = buffer only; ignored without replay data).
+        replay_pool: at most this many replay samples are kept in memory (a seeded subset).
+        plan_noise: std (m) of the plan-noise augmentation (the shipped model's training value).
+        grad_clip: per-member gradient norm clip (None: off).
+        fallback_decel: m/s2 of braking while a person has not answered.
+        seed: seeds bootstraps, batches and the plan noise of every update.
+    """
+
+    tau: float = DEFAULT_TAU
+    tau_exit: float | None = None
+    min_handback_s: float = 1.0
+    min_query_s: float = 0.0
+    query: str = "autopilot"
+    update: "str | int" = "episode"
+    label_rule: str = "driven"
+    steps: int = 60
+    batch_size: int = 32
+    lr: float = 3e-4
+    weight_decay: float = 1e-6
+    replay_ratio: float = 0.5
+    replay_pool: int = 2048
+    plan_noise: float = 0.1
+    grad_clip: float | None = None
+    fallback_decel: float = 3.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.tau) and self.tau >= 0):
+            raise AdaRIPError(f"tau must be a finite number >= 0, got {self.tau}")
+        if self.tau_exit is None:
+            self.tau_exit = self.tau / 2.0
+        if not (math.isfinite(self.tau_exit) and 0 <= self.tau_exit <= self.tau):
+            raise AdaRIPError(f"tau_exit must be in [0, tau={self.tau}], got {self.tau_exit}")
+        if self.min_handback_s < 0 or self.min_query_s < 0:
+            raise AdaRIPError("min_handback_s and min_query_s must be >= 0")
+        if self.query not in QUERY_MODES:
+            raise AdaRIPError(f"query must be one of {', '.join(QUERY_MODES)}; got {self.query!r}")
+        if isinstance(self.update, bool) or not (self.update in ("query", "episode", "manual") or (isinstance(self.update, int) and self.update >= 1)):
+            raise AdaRIPError(f"update must be 'query', 'episode', 'manual' or an int n >= 1; got {self.update!r}")
+        if self.label_rule not in LABEL_RULES:
+            raise AdaRIPError(f"label_rule must be one of {', '.join(LABEL_RULES)}; got {self.label_rule!r}")
+        if self.weight_decay < 0 or self.plan_noise < 0 or self.fallback_decel < 0:
+            raise AdaRIPError("weight_decay, plan_noise and fallback_decel must be >= 0")
+        if self.steps < 1 or self.batch_size < 1 or self.replay_pool < 1:
+            raise AdaRIPError("steps, batch_size and replay_pool must be >= 1")
+        if not self.lr > 0:
+            raise AdaRIPError(f"lr must be > 0, got {self.lr}")
+        if not 0.0 <= self.replay_ratio < 1.0:
+            raise AdaRIPError(f"replay_ratio must be in [0, 1), got {self.replay_ratio}")
+
+    @property
+    def every_n_queries(self) -> int | None:
+        if self.update == "query":
+            return 1
+        return self.update if isinstance(self.update, int) else None
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+# ---------------------------------------------------------------------------------------
+# 3. The loop
+# ---------------------------------------------------------------------------------------
+
+
+def driven_label(episode, decision_step: int) -> np.ndarray | None:
+    """The T ego-frame positions driven after control step ``decision_step`` (a decision
+    step of ``episode``) -> ``[T, 2]`` float32, or None while the horizon is not driven yet.
+    Same rule as ``Episode.driven_plans`` (its label y), for one decision."""
+    from .world.observe import world_to_ego
+
+    w, cfg = episode.world, episode.cfg
+    dt = 1.0 / w.config.sim_hz
+    spacing = cfg.horizon_s / cfg.plan_steps
+    offsets = np.round(np.arange(1, cfg.plan_steps + 1) * spacing / dt).astype(int)  # [T]
+    recs = episode.records
+    if decision_step + offsets[-1] > len(recs):
+        return None
+    if decision_step == 0:
+        p0, h0 = episode._start  # the pose before the first step
+    else:
+        p0, h0 = np.asarray(recs[decision_step - 1].position), recs[decision_step - 1].heading
+    pos = np.array([recs[decision_step + o - 1].position for o in offsets])  # [T, 2] world
+    return world_to_ego(pos, np.asarray(p0, dtype=float), float(h0)).astype(np.float32)
+
+
+@dataclass
+class _Pending:
+    step: int  # control step of the decision
+    obs: Any  # its Observation
+    segment: int  # query/takeover id
+
+
+class AdaRIPAgent:
+    """AdaRIP around a ``RIPAgent`` (an Episode agent of kind ``"switching"``).
+
+    Args:
+        rip_agent: a ``rip_core.plan.agent.RIPAgent`` with a stacked ensemble. Its model is
+            deep-copied here; updates replace ``rip_agent.model`` by new copies (the model
+            object it came with, e.g. the shipped checkpoint's, is never modified).
+        expert: an ``Expert``; None: ``AutopilotExpert`` for query "autopilot"/"off",
+            ``PersonExpert`` for "human".
+        config: ``AdaRIPConfig``.
+        replay: ``Demonstrations`` of the original training data for replay (None: none).
+
+    State a dashboard reads: ``driver``, ``follow_plan``, ``waiting``, ``model_version``,
+    ``counters``, ``buffer``, ``last_result``, ``decisions``, ``versions``.
+    """
+
+    kind = "switching"
+
+    def __init__(self, rip_agent, expert: Expert | None = None, config: AdaRIPConfig | None = None, replay=None) -> None:
+        self.cfg = config or AdaRIPConfig()
+        if not hasattr(rip_agent, "plan") or not hasattr(rip_agent, "model"):
+            raise AdaRIPError("rip_agent must be a RIPAgent (plan(obs) -> PlanResult, .model)")
+        self.rip = rip_agent
+        self.base_model = rip_agent.model  # as loaded; never modified
+        self.rip.model = copy.deepcopy(rip_agent.model)
+        if hasattr(self.rip.model, "eval"):
+            self.rip.model.eval()
+        if expert is None:
+            expert = PersonExpert() if self.cfg.query == "human" else AutopilotExpert()
+        self.expert = expert
+        self.name = f"adarip-{getattr(rip_agent, 'name', 'rip')}"
+        self.replay = replay
+        self._replay_tensors = None
+        self._lock = threading.RLock()
+        self.buffer: list[tuple[Any, np.ndarray]] = []  # (Observation, plan [T, 2])
+        self.model_version = 0
+        self.versions: list[dict[str, Any]] = [{"version": 0, "buffer_size": 0, "what": "as loaded"}]
+        self.decisions: list[dict[str, Any]] = []  # one per decision (this episode)
+        self.counters: dict[str, Any] = {k: 0 for k in ("queries", "takeovers", "expert_steps", "fallback_steps", "steps", "decisions", "updates", "labels", "episodes")}
+        self.counters.update(intervention_rate=0.0, buffer_size=0)
+        self.last_result = None
+        self._completed_since_update = 0  # queries completed (labels in) since the last update
+        self._new_since_update = False  # demonstrations added since the last update
+        self._reset_state()
+
+    # -- episode -----------------------------------------------------------------------
+    def _reset_state(self) -> None:
+        self.driver = "rip"
+        self._mode = "rip"  # "rip" | "query" | "takeover"
+        self._segment = 0  # id of the current/last query or takeover (0 = none yet)
+        self._segment_start_t = 0.0
+        self._below_since: float | None = None
+        self._handback_requested = False
+        self._pending: list[_Pending] = []
+        self._open_segments: set[int] = set()  # ended segments whose labels are not all in
+        self._last_obs = None
+
+    def reset(self, world=None) -> None:
+        """A new episode (``Episode.reset`` calls this): RIP drives; unfinished labels of the
+        last episode are dropped (their futures were never driven)."""
+        with self._lock:
+            self._reset_state()
+            self.decisions = []
+            if hasattr(self.rip, "reset"):
+                self.rip.reset(world)
+            if self.expert is not None:
+                self.expert.reset(world)
+
+    @property
+    def follow_plan(self) -> bool:
+        """True: the Tracker drives RIP's plan; False: ``control(world)`` drives (expert)."""
+        return self._mode == "rip"
+
+    @property
+    def waiting(self) -> bool:
+        """The expert was asked (or took over) and has not answered yet: a session must pause."""
+        return self._mode != "rip" and self.expert is not None and not bool(getattr(self.expert, "answered", True))
+
+    @property
+    def intervening(self) -> bool:
+        """A query or takeover is on (the expert has the wheel, or is being waited for)."""
+        return self._mode != "rip"
+
+    # -- decisions ---------------------------------------------------------------------
+    def _start_segment(self, mode: str, t: float) -> None:
+        self._segment += 1
+        self._mode = mode
+        self._segment_start_t = t
+        self._below_since = None
+        self.counters["queries" if mode == "query" else "takeovers"] += 1
+        if hasattr(self.expert, "begin"):
+            self.expert.begin()
+
+    def _end_segment(self) -> None:
+        self._mode = "rip"
+        self._below_since = None
+        self._handback_requested = False
+        self._open_segments.add(self._segment)
+        self._settle_segments()
+
+    def plan(self, obs):
+        """Plan with RIP (so u is known every decision), then apply the query rule and the
+        hand-back hysteresis. Returns RIP's ``PlanResult``."""
+        with self._lock:
+            res = self.rip.plan(obs)
+            u = float(res.u)
+            t = float(getattr(obs, "t", 0.0))
+            cfg = self.cfg
+            if self._mode == "rip":
+                if cfg.query != "off" and u > cfg.tau:  # Alg. 2: u(y*) > tau -> query the expert at x
+                    self._start_segment("query", t)
+            elif self._mode == "takeover":
+                if self._handback_requested:
+                    self._end_segment()
+            else:  # a query: hysteresis
+                if u < cfg.tau_exit:
+                    if self._below_since is None:
+                        self._below_since = t
+                    if t - self._below_since >= cfg.min_handback_s - 1e-9 and t - self._segment_start_t >= cfg.min_query_s - 1e-9:
+                        self._end_segment()
+                else:
+                    self._below_since = None
+            self._last_obs = obs
+            self.driver = self._current_driver()
+            self.last_result = res
+            self.decisions.append(
+                {"t": t, "u": u, "driver": self.driver, "mode": self._mode, "segment": self._segment if self._mode != "rip" else 0, "model_version": self.model_version, "waiting": self.waiting}
+            )
+            return res
+
+    def _current_driver(self) -> str:
+        if self._mode == "rip":
+            return "rip"
+        return "fallback" if self.waiting else str(self.expert.name)
+
+    def control(self, world) -> tuple[float, float]:
+        """The expert's command (the Episode calls this while ``follow_plan`` is False);
+        while a person has not answered: brake gently along the route (``fallback``)."""
+        with self._lock:
+            out = self.expert.control(world) if self.expert is not None else None
+            if out is None:
+                self.driver = "fallback"
+                from .world.traffic import RouteDriver
+
+                return -float(self.cfg.fallback_decel), RouteDriver.steering(world.ego)
+            self.driver = str(self.expert.name)
+            return float(out[0]), float(out[1])
+
+    def take_over(self) -> None:
+        """The expert (a person) drives from the next control step, whatever u says, until
+        ``hand_back()``. Counted in ``counters['takeovers']``; its labels go into the buffer."""
+        with self._lock:
+            if self.expert is None:
+                raise AdaRIPError("take_over needs an expert")
+            if self._mode == "takeover":
+                return
+            t = float(getattr(self._last_obs, "t", 0.0))
+            if self._mode == "query":  # the person takes over a running query: same segment
+                self._mode = "takeover"
+                self.counters["takeovers"] += 1
+            else:
+                self._start_segment("takeover", t)
+            self._handback_requested = False
+            self.driver = self._current_driver()
+
+    def hand_back(self) -> None:
+        """End a takeover (or a query) at the next decision: RIP plans and drives again."""
+        with self._lock:
+            if self._mode == "rip":
+                return
+            if self._mode == "query":
+                self._mode = "takeover"  # so the next decision ends it regardless of u
+            self._handback_requested = True
+
+    # -- labels ------------------------------------------------------------------------
+    def observe_step(self, episode, record) -> None:
+        """After every control step: count who drove, queue expert-driven decisions, and
+        turn queued decisions into demonstrations once their horizon has been driven."""
+        with self._lock:
+            c = self.counters
+            c["steps"] += 1
+            if record.driver != "rip":
+                c["expert_steps"] += 1
+                if record.driver == "fallback":
+                    c["fallback_steps"] += 1
+            c["intervention_rate"] = c["expert_steps"] / c["steps"]
+            if record.decision:
+                c["decisions"] += 1
+                if self.decisions:
+                    self.decisions[-1]["step"] = record.step
+                if self.expert is not None and record.driver == self.expert.name and self._last_obs is not None:
+                    self._pending.append(_Pending(record.step, self._last_obs, self._segment))
+            if self._pending:
+                self._collect_labels(episode)
+            self._settle_segments()
+
+    def _collect_labels(self, episode) -> None:
+        keep: list[_Pending] = []
+        for p in self._pending:
+            y = driven_label(episode, p.step)
+            if y is None:
+                keep.append(p)
+                continue
+            if self.cfg.label_rule == "expert":
+                span = episode.records[p.step : p.step + self._horizon_steps(episode)]
+                if any(r.driver != self.expert.name for r in span):
+                    continue
+            self.add_demonstration(p.obs, y)
+        self._pending = keep
+
+    @staticmethod
+    def _horizon_steps(episode) -> int:
+        return int(round(episode.cfg.horizon_s * episode.world.config.sim_hz))
+
+    def add_demonstration(self, obs, plan) -> None:
+        """Put (x, y) into the buffer B: ``obs`` an Observation, ``plan [T, 2]`` ego frame."""
+        y = np.asarray(plan, dtype=np.float32)
+        T = getattr(getattr(self.rip.model, "config", None), "horizon", None)
+        if y.ndim != 2 or y.shape[1] != 2 or (T is not None and y.shape[0] != T) or not np.isfinite(y).all():
+            raise AdaRIPError(f"a demonstration plan must be finite [T, 2] (T = {T or 'the model horizon'}); got shape {y.shape}")
+        if not hasattr(obs, "raster") or not hasattr(obs, "ego"):
+            raise AdaRIPError("a demonstration needs an Observation (raster, ego) as x")
+        with self._lock:
+            self.buffer.append((obs, y))
+            self.counters["labels"] += 1
+            self.counters["buffer_size"] = len(self.buffer)
+            self._new_since_update = True
+
+    def _settle_segments(self) -> None:
+        """Ended segments whose labels are all in count as completed (for update='query'/n)."""
+        if not self._open_segments:
+            return
+        waiting = {p.segment for p in self._pending}
+        done = [s for s in self._open_segments if s not in waiting]
+        for s in done:
+            self._open_segments.discard(s)
+            self._completed_since_update += 1
+        n = self.cfg.every_n_queries
+        if done and n is not None and self._completed_since_update >= n and self._new_since_update:
+            self.update()
+
+    def end_episode(self) -> int:
+        """The episode is over: unfinished labels are dropped, open queries count as ended,
+        and the update runs when ``config.update == "episode"`` (or a query/n update is due).
+        Returns the model version."""
+        with self._lock:
+            self._pending = []
+            if self._mode != "rip":
+                self._open_segments.add(self._segment)
+            self._mode = "rip"
+            self.driver = "rip"
+            self.counters["episodes"] += 1
+            self._settle_segments()
+            if self.cfg.update == "episode" and self._new_since_update and self.buffer:
+                self.update()
+            return self.model_version
+
+    # -- the posterior update ----------------------------------------------------------
+    def buffer_demonstrations(self, n: int | None = None):
+        """The buffer (first ``n`` samples) as a ``Demonstrations``-like object."""
+        from types import SimpleNamespace
+
+        items = self.buffer[: n if n is not None else len(self.buffer)]
+        if not items:
+            raise AdaRIPError("the buffer is empty: no demonstrations to learn from yet")
+        return SimpleNamespace(
+            raster=np.stack([np.asarray(o.raster, np.float32) for o, _ in items]),  # [n, C, H, W]
+            ego=np.stack([np.asarray(o.ego, np.float32) for o, _ in items]),  # [n, E] raw
+            command=np.array([int(getattr(o, "command", 0)) for o, _ in items], dtype=np.int64),  # [n]
+            y=np.stack([y for _, y in items]),  # [n, T, 2]
+        )
+
+    def _replay(self):
+        if self.replay is None or len(self.replay.y) == 0:
+            return None
+        if self._replay_tensors is None:
+            from .learn.train import _to_tensors
+
+            n = len(self.replay.y)
+            idx = None
+            if n > self.cfg.replay_pool:
+                rng = np.random.default_rng([int(self.cfg.seed), 31337])
+                idx = np.sort(rng.choice(n, size=self.cfg.replay_pool, replace=False))
+            self._replay_tensors = _to_tensors(self.replay, _normaliser(self.rip.ego_norm), idx)
+        return self._replay_tensors
+
+    def update(self, n: int | None = None) -> int:
+        """Fine-tune every member on the buffer (its first ``n`` samples; default all) plus
+        replay, on a copy of the current model; the RIP agent then plans with the new
+        ensemble. Returns the new model version id. Raises ``AdaRIPError`` if the buffer
+        is empty."""
+        with self._lock:
+            demos = self.buffer_demonstrations(n)
+            current = self.rip.model
+            version = self.model_version + 1
+        res = finetune(current, self.rip.ego_norm, demos, self._replay(), self.cfg, seed=int(self.cfg.seed) * 1009 + version)
+        with self._lock:
+            self.rip.model = res.model
+            self.model_version = version
+            self.counters["updates"] += 1
+            self._completed_since_update = 0
+            self._new_since_update = False
+            self.versions.append({"version": version, "buffer_size": len(demos.y), **res.info})
+            return version
+
+    def save(self, path) -> "Any":
+        """Write the current (adapted) ensemble as a ripdash checkpoint (``load_model`` reads it)."""
+        from .learn.train import save_checkpoint
+
+        norm = self.rip.ego_norm
+        if not hasattr(norm, "to_dict"):
+            raise AdaRIPError("the RIP agent has no EgoNormaliser to store with the checkpoint")
+        meta = {"normalisation": norm.to_dict(), "adarip": {"config": self.cfg.to_dict(), "model_version": self.model_version, "versions": self.versions, "counters": dict(self.counters)}}
+        return save_checkpoint(path, self.rip.model, meta)
+
+
+def _normaliser(ego_norm):
+    """The agent's ego normalisation as a callable on numpy ``[N, E]``."""
+    if ego_norm is None:
+        return lambda e: np.asarray(e, np.float32)
+    if callable(ego_norm):
+        return ego_norm
+    mean, std = ego_norm
+    return lambda e: (np.asarray(e, np.float32) - np.asarray(mean, np.float32)) / np.asarray(std, np.float32)
+
+
+# ---------------------------------------------------------------------------------------
+# 4. The update: batched few-shot fine-tune of every member
+# ---------------------------------------------------------------------------------------
+
+
+@dataclass
+class FinetuneResult:
+    model: Any  # the fine-tuned copy (eval mode)
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def finetune(model, ego_norm, buffer, replay_tensors, config: AdaRIPConfig, seed: int = 0, num_threads: int | None = None) -> FinetuneResult:
+    """Few-shot fine-tune of all K members of a stacked ensemble, on a deep copy.
+
+    ``buffer``: Demonstrations-like (``raster [n,C,H,W]``, raw ``ego [n,E]``, ``y [n,T,2]``);
+    ``replay_tensors``: ``TensorData`` of replay samples (already normalised) or None.
+    Member k trains on its own bootstrap of B and its own bootstrap of the replay pool
+    (Alg. 1 line 3); every step draws ``batch_size`` samples per member, ``replay_ratio``
+    of them from its replay bootstrap, and takes one AdamW step on the sum of the K losses
+    (one batched forward/backward; Eq. mle per member). Deterministic given ``seed``.
+    """
+    import torch
+
+    from .learn.models import bootstrap_indices
+    from .learn.train import TensorData, _to_tensors, _train_loss
+
+    t0 = time.perf_counter()
+    if type(model).__name__ != "EnsembleImitativeModel":
+        raise AdaRIPError(f"AdaRIP fine-tunes a stacked ensemble (EnsembleImitativeModel); got a {type(model).__name__}")
+    new = copy.deepcopy(model)
+    K = int(new.num_members)
+    buf = _to_tensors(buffer, _normaliser(ego_norm), None)
+    nB = len(buf)
+    nR = len(replay_tensors) if replay_tensors is not None and config.replay_ratio > 0 else 0
+    if nR:
+        data = TensorData(
+            raster=torch.cat([buf.raster, replay_tensors.raster]),
+            ego=torch.cat([buf.ego, replay_tensors.ego]),
+            command=torch.cat([buf.command, replay_tensors.command]),
+            y=torch.cat([buf.y, replay_tensors.y]),
+        )
+    else:
+        data = buf
+    b = int(config.batch_size)
+    bR = int(round(b * config.replay_ratio)) if nR else 0
+    bB = b - bR
+    rows_B = torch.from_numpy(bootstrap_indices(nB, K, seed))  # [K, nB]: D_k^B ~boot B
+    rows_R = torch.from_numpy(bootstrap_indices(nR, K, seed + 1)) + nB if nR else None  # [K, nR]: D_k^R ~boot replay
+    wd, noise = float(config.weight_decay), float(config.plan_noise)
+    gen = torch.Generator().manual_seed(int(seed) * 7919 + 17)
+    old_threads = torch.get_num_threads()
+    if num_threads:
+        torch.set_num_threads(int(num_threads))
+    losses_first = losses_last = None
+    try:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(seed))
+            new.train()
+            params = [p for p in new.parameters() if p.requires_grad]
+            opt = torch.optim.AdamW(params, lr=config.lr, weight_decay=wd)
+            for step in range(int(config.steps)):
+                jB = torch.randint(0, nB, (K, bB), generator=gen)
+                idx = torch.gather(rows_B, 1, jB)  # [K, bB]
+                if bR:
+                    jR = torch.randint(0, nR, (K, bR), generator=gen)
+                    idx = torch.cat([idx, torch.gather(rows_R, 1, jR)], 1)  # [K, b]
+                losses = _train_loss("ensemble", new, data, idx, noise, gen)  # [K], Eq. mle per member
+                opt.zero_grad(set_to_none=True)
+                losses.sum().backward()  # members are independent: one backward for all K
+                if config.grad_clip is not None:
+                    from .learn.train import _clip_per_member
+
+                    _clip_per_member(params, float(config.grad_clip), True)
+                opt.step()
+                lv = [float(v) for v in losses.detach()]
+                if step == 0:
+                    losses_first = lv
+                losses_last = lv
+    finally:
+        torch.set_num_threads(old_threads)
+        new.eval()
+    info = {
+        "n_buffer": nB,
+        "n_replay": nR,
+        "steps": int(config.steps),
+        "batch": [bB, bR],
+        "lr": float(config.lr),
+        "seed": int(seed),
+        "loss_first": losses_first,
+        "loss_last": losses_last,
+        "seconds": round(time.perf_counter() - t0, 3),
+    }
+    return FinetuneResult(new, info)
+
+
+# ---------------------------------------------------------------------------------------
+# 5. Calibrating tau
+# ---------------------------------------------------------------------------------------
+
+
+def tau_for_query_rate(u, alpha: float) -> float:
+    """tau = the (1 - alpha) quantile of in-distribution u (``np.quantile``, linear), so a
+    share ``alpha`` of in-distribution decisions has u > tau (the expected query rate)."""
+    u = np.asarray(u, dtype=np.float64).ravel()
+    if u.size == 0 or not np.isfinite(u).all():
+        raise AdaRIPError("need at least one finite u value to calibrate tau")
+    if not 0.0 <= alpha <= 1.0:
+        raise AdaRIPError(f"alpha (target query rate) must be in [0, 1], got {alpha}")
+    return float(np.quantile(u, 1.0 - alpha))
+
+
+def infraction_scores(t, u, infraction_times, window_s: float = 4.0) -> np.ndarray:
+    """For each infraction at time t_i: max u over the decisions in [t_i - window_s, t_i]
+    (the paper's 4 s detection window) -> ``[I]``; -inf if no decision fell in the window.
+    ``t [D]``, ``u [D]``: one episode's decision times and u(y*)."""
+    t = np.asarray(t, dtype=np.float64)
+    u = np.asarray(u, dtype=np.float64)
+    if t.shape != u.shape:
+        raise AdaRIPError(f"t and u must have the same shape, got {t.shape} and {u.shape}")
+    out = []
+    for ti in np.asarray(infraction_times, dtype=np.float64).ravel():
+        m = (t >= ti - window_s) & (t <= ti)
+        out.append(float(u[m].max()) if m.any() else -np.inf)
+    return np.array(out, dtype=np.float64)
+
+
+def miss_rate(scores, tau: float) -> float:
+    """Share of infractions NOT preceded by u > tau (false negatives); NaN if none."""
+    s = np.asarray(scores, dtype=np.float64).ravel()
+    return float(np.mean(~(s > tau))) if s.size else float("nan")
+
+
+def query_rate(u, tau: float) -> float:
+    """Share of decisions with u > tau (they would query the expert); NaN if none."""
+    u = np.asarray(u, dtype=np.float64).ravel()
+    return float(np.mean(u > tau)) if u.size else float("nan")
+
+
+def tau_for_miss_rate(scores, target: float) -> float:
+    """The largest tau whose miss rate on ``scores`` (``infraction_scores``) is <= ``target``:
+    with s sorted and m = floor(target * I) allowed misses, tau is just below s_(m+1) (the
+    next float down), so s_(1..m) are missed and the rest are detected (u > tau). With
+    target >= 1 every infraction may be missed: tau = max(s)."""
+    s = np.sort(np.asarray(scores, dtype=np.float64).ravel())
+    if s.size == 0:
+        raise AdaRIPError("no infractions to calibrate on: drive more (or harder) validation episodes")
+    if not 0.0 <= target <= 1.0:
+        raise AdaRIPError(f"target miss rate must be in [0, 1], got {target}")
+    m = int(math.floor(target * s.size + 1e-9))
+    if m >= s.size:
+        return float(s[-1])
+    if not np.isfinite(s[m]):
+        raise AdaRIPError("an infraction with no decision in its window cannot be detected at this target miss rate")
+    return float(np.nextafter(s[m], -np.inf))

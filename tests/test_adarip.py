@@ -1,0 +1,286 @@
+"""AdaRIP (rip_core/adarip.py): expert queries gated by u(y*), hand-back hysteresis, labels,
+the batched few-shot update, tau calibration and the `rip calibrate` / `rip adapt` commands.
+
+Real components throughout: the shipped ensemble (copied before fine-tuning), the simulator,
+the autopilot. The one stand-in is a scripted RIP agent for the hysteresis test, which is
+pure logic on a sequence of u values.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from rip_core.adarip import (
+    AdaRIPAgent,
+    AdaRIPConfig,
+    AdaRIPError,
+    AutopilotExpert,
+    PersonExpert,
+    driven_label,
+    infraction_scores,
+    miss_rate,
+    query_rate,
+    tau_for_miss_rate,
+    tau_for_query_rate,
+)
+from rip_core.plan.agent import PlanResult
+
+
+@pytest.fixture(scope="module")
+def loaded():
+    torch.set_num_threads(1)
+    from rip_core.learn.train import load_model
+
+    return load_model()
+
+
+def state(model) -> dict:
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+
+# ----------------------------------------------------------------------------- experts
+
+
+def test_person_expert_rejects_bad_input_and_maps_the_rest():
+    p = PersonExpert()
+    p.begin()
+    assert not p.answered and p.control(None) is None  # no answer yet
+    for bad in [(math.nan, 0.0), (0.0, math.inf), (1.5, 0.0), (0.0, -1.01), ("fast", 0.0), (None, 0.0)]:
+        with pytest.raises(ValueError, match="throttle|steer"):
+            p.set_input(*bad)
+    assert not p.answered  # rejected input does not count as an answer
+    p.set_input(1.0, -1.0)
+    assert p.answered
+    acc, steer = p.control(None)
+    assert acc == pytest.approx(3.0) and steer == pytest.approx(-math.pi / 4)  # the EgoVehicle's ranges
+    p.set_input(-1.0, 0.5)
+    acc, steer = p.control(None)
+    assert acc == pytest.approx(-6.0) and steer == pytest.approx(math.pi / 8)
+    with pytest.raises(ValueError):
+        p.set_input(0.2, math.nan)
+    assert p.control(None) == (acc, steer)  # a bad input keeps the previous one
+    p.begin()  # a new query waits for a fresh answer
+    assert not p.answered and p.control(None) is None
+    # answers arrive from another thread (the web server)
+    th = threading.Thread(target=lambda: [p.set_input(0.1 * (i % 10), 0.0) for i in range(200)])
+    th.start()
+    th.join()
+    assert p.answered and p.inputs == 202
+
+
+# ----------------------------------------------------------------------------- calibration
+
+
+def test_tau_calibration_on_hand_made_scores():
+    u = np.arange(1, 101, dtype=float)  # 1..100
+    assert tau_for_query_rate(u, 0.05) == pytest.approx(np.quantile(u, 0.95)) == pytest.approx(95.05)
+    assert query_rate(u, tau_for_query_rate(u, 0.05)) == pytest.approx(0.05)
+    assert query_rate(u, tau_for_query_rate(u, 0.2)) == pytest.approx(0.2)
+    # infractions at t = 10 and 30; u ramps before the first, is flat before the second
+    t = np.arange(0, 40, 0.5)
+    uu = np.full_like(t, 0.1)
+    uu[(t > 7) & (t <= 10)] = 5.0
+    uu[t == 25.0] = 9.0  # 5 s before the second infraction: outside the 4 s window
+    s = infraction_scores(t, uu, [10.0, 30.0])
+    assert s.tolist() == [5.0, pytest.approx(0.1)]
+    scores = np.array([3.0, 1.0, 2.0, 5.0, 4.0, 6.0, 8.0, 7.0, 10.0, 9.0])
+    tau = tau_for_miss_rate(scores, 0.2)  # 2 of 10 may be missed: the two lowest
+    assert 2.0 <= tau < 3.0 and miss_rate(scores, tau) == pytest.approx(0.2)
+    assert miss_rate(scores, tau_for_miss_rate(scores, 0.0)) == 0.0 and tau_for_miss_rate(scores, 0.0) < 1.0
+    assert miss_rate(scores, tau_for_miss_rate(scores, 0.55)) == pytest.approx(0.5)
+    assert tau_for_miss_rate(scores, 1.0) == 10.0
+    with pytest.raises(AdaRIPError):
+        tau_for_miss_rate([], 0.1)
+    with pytest.raises(AdaRIPError):
+        tau_for_query_rate(u, 1.5)
+
+
+# ----------------------------------------------------------------------------- hysteresis
+
+
+class ScriptedRIP:
+    """Returns PlanResults whose u follows a script (the rest of the record is a dummy plan)."""
+
+    kind = "planner"
+    name = "scripted"
+    model = None
+    ego_norm = None
+
+    def __init__(self, us):
+        self.us = list(us)
+        self.i = 0
+
+    def reset(self, world=None):
+        self.i = 0
+
+    def plan(self, obs):
+        u = self.us[self.i]
+        self.i += 1
+        plan = np.zeros((8, 2), np.float32)
+        return PlanResult(plan[None], np.zeros((5, 1), np.float32), np.zeros(1, np.float32), 0, plan, float(u), np.zeros(5, np.float32))
+
+
+def drive_script(us, config, dt=0.2):
+    agent = AdaRIPAgent(ScriptedRIP(us), expert=AutopilotExpert(), config=config)
+    drivers = [agent.plan(SimpleNamespace(t=i * dt)) and agent.driver for i in range(len(us))]
+    return agent, drivers
+
+
+def test_hand_back_only_after_u_stays_below_tau_exit_for_the_hold_time():
+    cfg = AdaRIPConfig(tau=1.0, tau_exit=0.5, min_handback_s=1.0, update="manual")
+    # decisions every 0.2 s: RIP, RIP, spike (query), then u flickers around tau_exit, then stays low
+    us = [0.1, 0.2, 2.0, 0.4, 0.6, 0.3, 0.3, 0.8, 0.9, 0.4, 0.3, 0.2, 0.2, 0.3, 0.1, 0.1, 0.1, 0.1]
+    agent, drivers = drive_script(us, cfg)
+    assert drivers[:2] == ["rip", "rip"] and drivers[2] == "autopilot"
+    # below tau_exit from decision 9 (t=1.8) on: hand-back at t >= 2.8, decision 14; never earlier
+    assert drivers[3:14] == ["autopilot"] * 11, drivers
+    assert drivers[14:] == ["rip"] * 4
+    assert agent.counters["queries"] == 1  # one query despite the flicker (0.6, 0.8, 0.9 < tau)
+    assert [d["driver"] for d in agent.decisions] == drivers
+    # tau_exit defaults to tau / 2; a u between tau_exit and tau neither queries nor hands back
+    assert AdaRIPConfig(tau=2.0).tau_exit == 1.0
+    agent, drivers = drive_script([0.9, 1.1, 0.9, 0.9, 0.9, 0.9, 0.9, 0.9], AdaRIPConfig(tau=1.0, min_handback_s=0.4))
+    assert drivers == ["rip"] + ["autopilot"] * 7
+    # query off: never asks
+    agent, drivers = drive_script([5.0] * 5, AdaRIPConfig(tau=1.0, query="off"))
+    assert drivers == ["rip"] * 5 and agent.counters["queries"] == 0
+
+
+def test_manual_takeover_and_person_waiting():
+    cfg = AdaRIPConfig(tau=1.0, query="human", update="manual")
+    person = PersonExpert()
+    agent = AdaRIPAgent(ScriptedRIP([0.1, 0.1, 0.1, 3.0, 3.0]), expert=person, config=cfg)
+    agent.plan(SimpleNamespace(t=0.0))
+    assert agent.driver == "rip" and agent.follow_plan and not agent.waiting
+    agent.take_over()  # the person grabs the wheel: effective at once, u ignored
+    assert not agent.follow_plan and agent.waiting and agent.driver == "fallback"
+    agent.plan(SimpleNamespace(t=0.2))
+    assert agent.driver == "fallback"
+    person.set_input(0.5, 0.0)
+    assert not agent.waiting
+    agent.plan(SimpleNamespace(t=0.4))
+    assert agent.driver == "person"
+    agent.hand_back()  # effective at the next decision (the Tracker needs a fresh plan)
+    assert not agent.follow_plan
+    agent.plan(SimpleNamespace(t=0.6))  # u = 3, but the hand-back decision is RIP's
+    assert agent.driver == "rip" and agent.follow_plan
+    agent.plan(SimpleNamespace(t=0.8))  # u = 3 again: now RIP asks the person (query mode human)
+    assert agent.waiting and agent.driver == "fallback" and not agent.follow_plan
+    assert agent.counters["takeovers"] == 1 and agent.counters["queries"] == 1
+
+
+# ----------------------------------------------------------------------------- closed loop
+
+
+def test_closed_loop_queries_autopilot_and_collects_its_driving(loaded):
+    from rip_core.episode import Episode, EpisodeConfig
+    from rip_core.plan.agent import make_agent
+    from rip_core.world.control import Tracker
+
+    before = state(loaded.model)
+    agent = AdaRIPAgent(make_agent("rip-wcm", loaded, seed=0), config=AdaRIPConfig(tau=0.05, min_handback_s=0.6, update="query", steps=5))
+    ep = Episode("Roundabouts1-v0", agent, seed=11, tracker=Tracker(), config=EpisodeConfig(record_observations=True))
+    ep.run(max_steps=120)  # 12 s
+    drivers = [r.driver for r in ep.records]
+    assert "autopilot" in drivers and "rip" in drivers
+    c = agent.counters
+    assert c["queries"] >= 1 and c["steps"] == 120 and c["expert_steps"] == drivers.count("autopilot")
+    assert c["intervention_rate"] == pytest.approx(drivers.count("autopilot") / 120)
+    # every query starts at a decision whose u exceeded tau, while RIP was driving
+    log = agent.decisions
+    for prev, d in zip(log, log[1:]):
+        if prev["driver"] == "rip" and d["driver"] == "autopilot":
+            assert d["u"] > 0.05
+    # the buffer holds the autopilot's decisions with the futures actually driven
+    assert len(agent.buffer) >= 5 and c["buffer_size"] == len(agent.buffer)
+    keep, y = ep.driven_plans()
+    by_step = {ep.decision_steps[d]: y[j] for j, d in enumerate(keep)}
+    expert_steps = [r.step for r in ep.records if r.decision and r.driver == "autopilot"]
+    for (obs, plan), step in zip(agent.buffer, expert_steps):
+        np.testing.assert_allclose(plan, by_step[step], atol=1e-5)
+        np.testing.assert_allclose(driven_label(ep, step), plan, atol=1e-6)
+    # update="query": each finished query's labels triggered an update -> new versions,
+    # recorded per decision; the model the agent was built with is untouched
+    assert c["updates"] >= 1 and agent.model_version == c["updates"] and agent.rip.model is not loaded.model
+    versions = [d["model_version"] for d in log]
+    assert versions == sorted(versions) and versions[0] == 0 and versions[-1] >= 1
+    for k, v in state(loaded.model).items():
+        assert torch.equal(v, before[k]), k
+
+
+# ----------------------------------------------------------------------------- adaptation
+
+
+def test_adaptation_lowers_ood_u_and_keeps_town_nll(loaded, tmp_path):
+    """Fine-tune a copy of the shipped ensemble on one OOD autopilot episode (+ Town replay):
+    u of the expert's plans on a HELD-OUT episode of that task drops, Town validation NLL
+    does not rise by more than 0.5 nats per plan."""
+    from rip_core.learn.data import collect, load_demonstrations
+    from rip_core.learn.train import _to_tensors, evaluate
+    from rip_core.plan.agent import make_agent
+
+    task = "ripdash/AbnormalTurns4-v0"
+    collect(tmp_path / "ood", episodes=2, seed=7, tasks=(task,), val_fraction=0.5, progress=False)
+    collect(tmp_path / "town", episodes=3, seed=7, tasks=("ripdash/Town-v0",), val_fraction=0.34, progress=False)
+    ood_tr, ood_va = load_demonstrations(tmp_path / "ood", "train"), load_demonstrations(tmp_path / "ood", "val")
+    town_tr, town_va = load_demonstrations(tmp_path / "town", "train"), load_demonstrations(tmp_path / "town", "val")
+    assert len(ood_tr) > 20 and len(ood_va) > 20 and len(town_va) > 50
+
+    def expert_u(model, d) -> np.ndarray:
+        td = _to_tensors(d, loaded.normaliser, None)
+        with torch.no_grad():
+            ll = model.log_prob(td.raster, td.ego, td.y.unsqueeze(1))[..., 0]  # [K, N]
+        return ll.double().var(0, unbiased=False).numpy()  # Eq. (var) per sample
+
+    def town_nll(model) -> float:
+        return float(np.mean(evaluate("ensemble", model, _to_tensors(town_va, loaded.normaliser, None))))
+
+    agent = AdaRIPAgent(make_agent("rip-wcm", loaded), config=AdaRIPConfig(update="manual", steps=60, replay_ratio=0.5, seed=0), replay=town_tr)
+    for i in range(len(ood_tr)):
+        agent.add_demonstration(ood_tr.observation(i), ood_tr.y[i])
+    assert agent.update() == 1 and agent.model_version == 1
+    base, adapted = agent.base_model, agent.rip.model
+    u0, u1 = np.median(expert_u(base, ood_va)), np.median(expert_u(adapted, ood_va))
+    assert u1 < 0.5 * u0, f"held-out OOD median u {u0:.3f} -> {u1:.3f}"  # measured 0.368 -> 0.015
+    n0, n1 = town_nll(base), town_nll(adapted)
+    assert n1 <= n0 + TOWN_NLL_BOUND, f"Town val NLL {n0:.3f} -> {n1:.3f}"  # measured 4.515 -> 4.451
+    # the members stay distinct (own bootstraps): u on Town is not collapsed to zero
+    assert np.median(expert_u(adapted, town_va)) > 1e-4
+    # same seed, same data -> the same weights
+    again = AdaRIPAgent(make_agent("rip-wcm", loaded), config=AdaRIPConfig(update="manual", steps=60, replay_ratio=0.5, seed=0), replay=town_tr)
+    for i in range(len(ood_tr)):
+        again.add_demonstration(ood_tr.observation(i), ood_tr.y[i])
+    again.update()
+    for k, v in state(adapted).items():
+        assert torch.equal(v, again.rip.model.state_dict()[k]), k
+    # a checkpoint of the adapted model loads and scores like it
+    from rip_core.learn.train import load_model
+
+    path = agent.save(tmp_path / "adapted.pt")
+    back = load_model(path)
+    np.testing.assert_allclose(expert_u(back.model, ood_va), expert_u(adapted, ood_va), rtol=1e-4, atol=1e-6)
+
+
+TOWN_NLL_BOUND = 0.5  # nats per plan; the shipped model's Town val NLL is ~4.5-5.4
+
+
+def test_update_needs_data_and_config_errors():
+    agent = AdaRIPAgent(ScriptedRIP([0.0]), config=AdaRIPConfig(update="manual"))
+    with pytest.raises(AdaRIPError, match="buffer is empty"):
+        agent.update()
+    with pytest.raises(AdaRIPError, match="query"):
+        AdaRIPConfig(query="sometimes")
+    with pytest.raises(AdaRIPError, match="update"):
+        AdaRIPConfig(update=0)
+    with pytest.raises(AdaRIPError, match="tau_exit"):
+        AdaRIPConfig(tau=1.0, tau_exit=2.0)
+    with pytest.raises(AdaRIPError, match="plan"):
+        agent.add_demonstration(SimpleNamespace(raster=None, ego=None), np.zeros((8, 3)))
+    with pytest.raises(AdaRIPError, match="plan"):
+        agent.add_demonstration(SimpleNamespace(raster=None, ego=None), np.full((8, 2), np.nan))
