@@ -1,0 +1,146 @@
+"""`rip serve`, `rip export`, `rip replay` (a plug-in of rip_core.cli: ``register(sub)``).
+
+Top level imports only light modules; FastAPI, viser and torch load inside the commands.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+import socket
+import sys
+from pathlib import Path
+
+
+def _cli_error(msg: str):
+    from rip_core.cli import CLIError
+
+    return CLIError(msg)
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _port_free(host: str, port: int) -> bool:
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+            return True
+        except OSError:
+            return False
+
+
+def free_port(host: str, start: int, avoid: set[int] = frozenset(), tries: int = 200) -> int:
+    """``start`` if it can be bound on ``host``, else the next free port above it."""
+    for p in range(start, start + tries):
+        if p not in avoid and p < 65536 and _port_free(host, p):
+            return p
+    raise _cli_error(f"no free port in {start}..{start + tries - 1} on {host}; pass --port")
+
+
+def _serve(args, replay: Path | None = None) -> int:
+    import uvicorn
+
+    from .main import Settings, create_app
+
+    host = args.host
+    if not _is_loopback(host) and not args.token:
+        raise _cli_error(f"--host {host} is not a loopback address: pass --token TOKEN so that only you can control sessions")
+    if args.model and not Path(args.model).is_file():
+        raise _cli_error(f"--model {args.model}: no such file")
+    if not 0 < args.port < 65536 or not 0 < args.viser_port < 65536:
+        raise _cli_error("--port and --viser-port must be in 1..65535")
+    port = free_port(host, args.port)
+    vport = free_port(host, args.viser_port, avoid={port})
+    rec = Path(args.recordings)
+    try:
+        rec.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise _cli_error(f"--recordings {rec}: {e.strerror}") from None
+    if args.model:
+        from rip_core.learn.train import load_model
+
+        try:
+            load_model(args.model)  # fail here, in one line, not on the first session
+        except Exception as e:
+            raise _cli_error(f"--model {args.model}: {e}") from None
+    settings = Settings(host=host, port=port, viser_port=vport, token=args.token, recordings=rec, model=args.model, replay=replay)
+    app = create_app(settings)
+    shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+    url = f"http://{shown}:{port}/" + (f"?token={args.token}" if args.token else "")
+    print(url, flush=True)
+    config = uvicorn.Config(app, host=host, port=port, log_level="warning", lifespan="on")
+    server = uvicorn.Server(config)
+    server.run()  # Ctrl-C: uvicorn stops, the lifespan closes sessions (recordings consolidated) and viser
+    return 0
+
+
+def cmd_serve(args) -> int:
+    return _serve(args)
+
+
+def cmd_replay(args) -> int:
+    d = Path(args.dir)
+    if not (d / "meta" / "info.json").is_file():
+        raise _cli_error(f"{d}: not a recording (no meta/info.json); `rip export` or the dashboard's recordings list name them")
+    args.recordings = str(d.resolve().parent)
+    return _serve(args, replay=d.resolve())
+
+
+def cmd_export(args) -> int:
+    """A session's recording (its name under --recordings, or a path) -> one zip file."""
+    from .api import zip_dir
+
+    src = Path(args.source)
+    if not (src / "meta" / "info.json").is_file():
+        cand = Path(args.recordings) / args.source
+        if (cand / "meta" / "info.json").is_file():
+            src = cand
+        else:
+            raise _cli_error(f"{args.source}: not a recording directory nor a recording name under {args.recordings}")
+    out = Path(args.out)
+    if out.suffix.lower() != ".zip":
+        raise _cli_error(f"--out must end in .zip, got {out}")
+    if out.exists() and not args.force:
+        raise _cli_error(f"{out} exists; pass --force to overwrite")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    from rip_core.recording import read_recording
+
+    n = len(read_recording(src))  # readable, partial episodes included
+    out.write_bytes(zip_dir(src))
+    print(f"wrote {out} ({n} steps from {src})")
+    return 0
+
+
+def _server_args(p) -> None:
+    p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1; any other needs --token)")
+    p.add_argument("--port", type=int, default=8000, help="HTTP port for the page and the API (next free one if busy; default 8000)")
+    p.add_argument("--viser-port", type=int, default=8080, help="first port for the sessions' viser servers (default 8080)")
+    p.add_argument("--token", default=None, help="require this token for control (REST writes, the operator WebSocket)")
+    p.add_argument("--recordings", default="recordings", help="folder for session recordings (default ./recordings)")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("serve", help="the dashboard: prints one URL to open", description="Start the dashboard (FastAPI + viser). Open the printed URL; OpenAPI docs at /docs.")
+    _server_args(p)
+    p.add_argument("--model", default=None, help="ensemble checkpoint (default: the shipped rip_core/assets/ensemble.pt)")
+    p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("replay", help="open a recording in the dashboard", description="Serve the dashboard with a recording DIR opened for replay (scrub its timeline).")
+    p.add_argument("dir", help="a recording directory (has meta/info.json)")
+    _server_args(p)
+    p.set_defaults(func=cmd_replay, model=None)
+
+    p = sub.add_parser("export", help="zip a recording", description="Write a session's recording (directory, or its name under --recordings) to a zip file.")
+    p.add_argument("source", metavar="SESSION_OR_DIR")
+    p.add_argument("--out", required=True, help="output .zip file")
+    p.add_argument("--recordings", default="recordings", help="where recording names are looked up (default ./recordings)")
+    p.add_argument("--force", action="store_true", help="overwrite --out")
+    p.set_defaults(func=cmd_export)

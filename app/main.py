@@ -1,0 +1,151 @@
+"""``create_app()``: the FastAPI app; its lifespan starts and stops the viser servers.
+
+One process: uvicorn serves the REST API, the operator WebSocket and the page;
+each session draws into its own ``viser.ViserServer`` (viser's own thread), on
+``viser_port`` or the next free port. The page embeds viser's client from OUR
+origin (``/viser/``, the client's single ``index.html`` served by FastAPI) and
+points it at the session's viser websocket (``?websocket=ws://host:port``), so
+the iframe is same-origin and the page can capture the driving keys inside it
+with capture-phase listeners before viser's own camera hotkeys see them.
+"""
+
+from __future__ import annotations
+
+import logging
+import secrets
+import threading
+from contextlib import asynccontextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI
+
+log = logging.getLogger("ripdash.app")
+
+ROOT = Path(__file__).resolve().parent.parent
+STATIC = ROOT / "static"
+RECORDINGS = ROOT / "recordings"
+
+
+@dataclass
+class Settings:
+    host: str = "127.0.0.1"
+    port: int = 8000
+    viser_port: int = 8080
+    token: str | None = None
+    recordings: Path = RECORDINGS
+    model: str | None = None  # ensemble checkpoint (default: the shipped one)
+    replay: Path | None = None  # `rip replay DIR`: open this recording at start
+    demo_at_start: bool = False
+
+
+class ViserHub:
+    """Starts one ViserServer per session (port = viser_port or the next free one);
+    one is started ahead at app start-up so the first session opens at once."""
+
+    def __init__(self, host: str, port: int) -> None:
+        self.host, self.port = host, port
+        self._spare = None
+        self._servers: list[Any] = []
+        self._lock = threading.Lock()
+
+    def _new(self):
+        import viser
+
+        with self._lock:
+            used = {s.get_port() for s in self._servers}
+            port = self.port
+            while port in used:
+                port += 1
+            srv = viser.ViserServer(host=self.host, port=port, verbose=False)
+            self._servers.append(srv)
+            return srv
+
+    def start(self) -> None:
+        self._spare = self._new()
+
+    def acquire(self):
+        with self._lock:
+            srv, self._spare = self._spare, None
+        if srv is None:
+            srv = self._new()
+        return srv
+
+    def release(self, srv) -> None:
+        with self._lock:
+            if srv in self._servers:
+                self._servers.remove(srv)
+        try:
+            srv.stop()
+        except Exception:
+            pass
+
+    def stop(self) -> None:
+        for srv in list(self._servers):
+            self.release(srv)
+        self._spare = None
+
+
+@dataclass
+class AppState:
+    settings: Settings
+    sessions: dict[str, Any] = field(default_factory=dict)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    hub: ViserHub | None = None
+    models: Any = None
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    from .api import install_routes
+    from .session import ModelCache
+    from .ws import install_ws
+
+    settings = settings or Settings()
+    settings.recordings = Path(settings.recordings)
+    settings.recordings.mkdir(parents=True, exist_ok=True)
+    state = AppState(settings=settings, models=ModelCache(settings.model))
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        import torch
+
+        torch.set_num_threads(1)  # sessions plan at K x N = 5 x 80: one thread is fastest on a shared CPU
+        state.hub = ViserHub(settings.host, settings.viser_port)
+        state.hub.start()
+        if settings.replay is not None:
+            from .session import ReplaySession
+
+            rs = ReplaySession(settings.replay, state.hub.acquire())
+            state.sessions[rs.id] = rs
+        try:
+            yield
+        finally:
+            with state.lock:
+                sessions = list(state.sessions.values())
+                state.sessions.clear()
+            for s in sessions:
+                try:
+                    s.close()
+                except Exception:
+                    log.exception("closing session %s", getattr(s, "id", "?"))
+            state.hub.stop()
+
+    app = FastAPI(
+        title="ripdash",
+        version="0.1.0",
+        description=(
+            "Robust Imitative Planning dashboard: sessions (one episode each), the state stream, "
+            "takeover and labelled recordings. Writes need `Authorization: Bearer TOKEN` when the "
+            "server was started with --token."
+        ),
+        lifespan=lifespan,
+    )
+    app.state.rip = state
+    install_routes(app, state)
+    install_ws(app, state)
+    return app
+
+
+def make_token() -> str:
+    return secrets.token_urlsafe(16)

@@ -1,0 +1,80 @@
+"""Pydantic models at the edge of the API (requests; responses are the session state dict)."""
+
+from __future__ import annotations
+
+from typing import Literal, Optional
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+AgentName = Literal["dim", "rip-bcm", "rip-ma", "rip-wcm", "rip-cvar", "rip-mv", "cil", "autopilot"]
+PlannerName = Literal["gradient", "sample", "library", "hybrid"]
+QueryMode = Literal["off", "human", "autopilot"]
+
+
+class SessionCreate(BaseModel):
+    """A new session. Defaults give the dashboard's standard view (RIP-WCM, 80 sampled
+    candidates at K = 5, a person as AdaRIP's expert)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    task: str = Field("Town-v0", description="task id (`rip tasks` lists them); unknown -> 404")
+    seed: int = Field(0, ge=0, le=2**31 - 1)
+    agent: AgentName = "rip-wcm"
+    operator: Optional[str] = Field(None, description="aggregation operator override: single, bcm, ma, wcm, cvar(a), mean_var(l)")
+    planner: PlannerName = "sample"
+    K: Optional[int] = Field(None, ge=1, le=64, description="ensemble members used (default: all of the model's)")
+    tau: Optional[float] = Field(None, ge=0.0, allow_inf_nan=False, description="AdaRIP query threshold on u(y*) (default: the calibrated DEFAULT_TAU)")
+    query: QueryMode = "human"
+    rate_hz: float = Field(5.0, gt=0.0, le=60.0, allow_inf_nan=False, description="decisions per second when running (5 = real time)")
+    samples_per_member: int = Field(16, ge=1, le=256)
+    adapt_steps: int = Field(60, ge=1, le=2000)
+    name: Optional[str] = Field(None, description="recording folder name (letters, digits, . _ -)")
+    record: bool = True
+
+    @field_validator("operator")
+    @classmethod
+    def _op(cls, v):
+        if v is None:
+            return v
+        from rip_core.plan.aggregate import parse_operator
+
+        try:
+            return str(parse_operator(v))
+        except (ValueError, TypeError) as e:
+            raise ValueError(str(e)) from None
+
+
+class StepRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    n: int = Field(1, ge=1, le=500, description="decisions to advance")
+
+
+class RunRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    rate_hz: Optional[float] = Field(None, gt=0.0, le=60.0, allow_inf_nan=False)
+
+
+class ResetRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    seed: Optional[int] = Field(None, ge=0, le=2**31 - 1)
+    task: Optional[str] = None
+
+
+class ControlInput(BaseModel):
+    """A person's command: throttle in [-1, 1] (negative brakes), steer in [-1, 1]
+    (positive turns left on the dashboard)."""
+
+    model_config = ConfigDict(extra="forbid")
+    throttle: float = Field(..., ge=-1.0, le=1.0, allow_inf_nan=False)
+    steer: float = Field(..., ge=-1.0, le=1.0, allow_inf_nan=False)
+
+
+class PickRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    x: float = Field(..., allow_inf_nan=False)
+    y: float = Field(..., allow_inf_nan=False)
+
+
+class SeekRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    frame: int = Field(..., ge=0)

@@ -1,0 +1,816 @@
+"""One dashboard session: one ``rip_core.episode.Episode`` driven step by step, its
+AdaRIP wrapper (the person or the autopilot as expert), its recording and its scene.
+
+Wiring only: every number shown is computed in rip_core (``PlanResult``,
+``AdaRIPAgent.counters``, ``rip_core.recording``). Thread model: each session
+has its own loop thread for "run at a rate"; REST/WS calls step or change it
+under the session's lock, so exactly one thing advances the episode at a time.
+
+Modes: ``paused`` | ``running`` | ``waiting`` (AdaRIP asked a person, or a
+takeover started, and no input came yet: the loop holds) | ``done`` (episode
+over; reset starts the next one). A dashboard "step" is one decision: the
+control steps from one agent decision to the next (``EpisodeConfig.decision_hz``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+import uuid
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rip_core.errors import RipError
+
+log = logging.getLogger("ripdash.session")
+
+DEFAULT_PLANNER = "sample"  # 16 samples per member -> 80 candidates at K = 5, ~4 ms (benchmarks/bench_dashboard.py)
+DEMO_TASKS = ("Town-v0", "AbnormalTurns0-v0")  # in distribution, then an OOD task where u rises
+LEARNED = ("dim", "rip-bcm", "rip-ma", "rip-wcm", "rip-cvar", "rip-mv")
+
+
+class SessionError(RipError):
+    """A request the session cannot honour now (HTTP 409)."""
+
+
+@dataclass
+class SessionConfig:
+    task: str = "Town-v0"
+    seed: int = 0
+    agent: str = "rip-wcm"
+    operator: str | None = None  # override of the agent's aggregation operator
+    planner: str = DEFAULT_PLANNER
+    K: int | None = None  # ensemble members used (None: all of the model's)
+    tau: float | None = None  # None: rip_core.adarip.DEFAULT_TAU
+    query: str = "human"  # off | human | autopilot
+    rate_hz: float = 5.0  # decisions per second when running (5 = real time)
+    samples_per_member: int = 16  # sample/hybrid planners
+    adapt_steps: int = 60  # optimiser steps of "Adapt now"
+    demo: bool = False  # a prepared session: DEMO_TASKS in turn
+    name: str | None = None  # recording folder name (default: date + id)
+    record: bool = True
+
+
+class ModelCache:
+    """Loaded checkpoints, one per path (a session deep-copies what it adapts)."""
+
+    def __init__(self, default_path: str | None = None) -> None:
+        self.default_path = default_path
+        self._models: dict[str, Any] = {}
+        self._lock = threading.Lock()
+
+    def get(self, kind: str = "ensemble"):
+        from rip_core.learn.train import default_checkpoint, load_model
+
+        path = str(self.default_path) if (self.default_path and kind == "ensemble") else str(default_checkpoint(kind))
+        with self._lock:
+            if path not in self._models:
+                self._models[path] = load_model(path)
+            return self._models[path]
+
+
+def build_agent(cfg: SessionConfig, models: ModelCache):
+    """(agent for the Episode, AdaRIP agent or None, person expert or None, tracker or None)."""
+    from rip_core.plan.agent import make_agent
+
+    name = cfg.agent.strip().lower()
+    if name == "autopilot":
+        return make_agent("autopilot"), None, None, None
+    from rip_core.world.control import Tracker
+
+    if name == "cil":
+        return make_agent("cil", models.get("cil")), None, None, Tracker()
+    from rip_core.adarip import AdaRIPAgent, AdaRIPConfig, AutopilotExpert, PersonExpert
+    from rip_core.learn.models import EnsembleImitativeModel
+
+    loaded = models.get("ensemble")
+    model, norm = loaded.model, loaded.normaliser
+    K_all = int(model.num_members)
+    if cfg.K is not None and cfg.K != K_all:
+        if not 1 <= cfg.K <= K_all:
+            raise ValueError(f"K must be in 1..{K_all} (the model's ensemble size), got {cfg.K}")
+        model = EnsembleImitativeModel.from_members([model.member(k) for k in range(cfg.K)])
+        model.eval()
+    kw = {"samples_per_member": cfg.samples_per_member} if cfg.planner in ("sample", "hybrid") else {}
+    rip = make_agent(name, model, planner=cfg.planner, ego_norm=norm, seed=cfg.seed, operator=cfg.operator, **kw)
+    person = PersonExpert()
+    expert = person if cfg.query in ("human", "off") else OperatorOrAutopilot(person, AutopilotExpert())
+    ada_cfg = {"query": cfg.query, "update": "manual", "steps": cfg.adapt_steps, "seed": cfg.seed}
+    if cfg.tau is not None:
+        ada_cfg["tau"] = cfg.tau
+    ada = AdaRIPAgent(rip, expert=expert, config=AdaRIPConfig(**ada_cfg))
+    return ada, ada, person, Tracker()
+
+
+class OperatorOrAutopilot:
+    """AdaRIP's expert when queries go to the autopilot but a person may still take
+    over: delegates to the person while ``person_active`` (set by a takeover)."""
+
+    def __init__(self, person, autopilot) -> None:
+        self.person, self.autopilot = person, autopilot
+        self.person_active = False
+
+    @property
+    def name(self) -> str:
+        return "person" if self.person_active else self.autopilot.name
+
+    @property
+    def answered(self) -> bool:
+        return self.person.answered if self.person_active else True
+
+    def _active(self):
+        return self.person if self.person_active else self.autopilot
+
+    def reset(self, world) -> None:
+        self.person_active = False
+        self.person.reset(world)
+        self.autopilot.reset(world)
+
+    def begin(self) -> None:
+        self._active().begin()
+
+    def control(self, world):
+        return self._active().control(world)
+
+
+class Session:
+    """A running episode with modes, AdaRIP, recording and scene."""
+
+    def __init__(self, cfg: SessionConfig, models: ModelCache, recordings_root: Path, viser_server=None, sid: str | None = None) -> None:
+        from rip_core.episode import Episode, EpisodeConfig
+
+        self.id = sid or uuid.uuid4().hex[:8]
+        self.cfg = cfg
+        self.lock = threading.RLock()
+        self.tasks = list(DEMO_TASKS) if cfg.demo else [cfg.task]
+        self.task_i = 0
+        self.agent, self.ada, self.person, tracker = build_agent(cfg, models)
+        self.episode = Episode(self.tasks[0], self.agent, seed=cfg.seed, config=EpisodeConfig(), tracker=tracker)
+        self.mode = "paused"
+        self.reason = ""
+        self.operator: dict | None = None  # {"id", "name", "since"} of the operator WS holding the lock
+        self.viewers = 0
+        self.adapting = False
+        self.adapt_error: str | None = None
+        self.last_plan = None  # PlanResult of the last decision
+        self.last_decision_pose = None
+        self.last_label_world = None
+        self.picked: dict | None = None
+        self.events: list[dict] = []  # queries, takeovers, hand-backs, infractions
+        self.timings: dict[str, float] = {}
+        self.created = time.time()
+        self._prev_driver = "rip"
+        self._prev_queries = 0
+        self._episodes_done = 0
+        self._closed = False
+        self._wake = threading.Event()
+        self._listeners: list[Any] = []
+        self._flags: dict[str, bool] = {}
+        # recording
+        self.recording_dir = None
+        self.writer = None
+        if cfg.record:
+            from rip_core.recording import RecordingWriter, safe_child
+
+            name = cfg.name or time.strftime("%Y%m%d-%H%M%S-") + self.id
+            self.recording_dir = safe_child(recordings_root, name)
+            info = {"session": self.session_meta()}
+            self.writer = RecordingWriter(self.recording_dir, info=info, sim_hz=self.episode.world.config.sim_hz)
+        # scene
+        self.server = viser_server
+        self.scene = None
+        self._serializer = None
+        if viser_server is not None:
+            from .scene import SessionScene
+
+            self.scene = SessionScene(viser_server, title=f"ripdash · {self.id}", on_pick=self._on_pick)
+        self._begin_episode()
+        self._thread = threading.Thread(target=self._loop, name=f"session-{self.id}", daemon=True)
+        self._thread.start()
+
+    # -- meta ---------------------------------------------------------------------------
+    @property
+    def num_members(self) -> int:
+        if self.ada is not None:
+            return int(self.ada.rip.model.num_members)
+        return 1
+
+    def session_meta(self) -> dict:
+        d = asdict(self.cfg)
+        d["id"] = self.id
+        return d
+
+    @property
+    def takeover_allowed(self) -> bool:
+        return self.ada is not None
+
+    # -- episodes -----------------------------------------------------------------------
+    def _begin_episode(self) -> None:
+        from rip_core.recording import LabelTracker
+
+        ep = self.episode
+        self.labels = LabelTracker(ep)
+        self.last_plan = None
+        self.last_label_world = None
+        self._prev_driver = "rip"
+        self._prev_queries = self.ada.counters["queries"] if self.ada else 0
+        self._u_hist: list[tuple[float, float]] = []
+        if self.writer is not None:
+            self.episode_index = self.writer.begin_episode(task=ep.world.task.short_id, seed=int(ep.seed), agent=self.cfg.agent, planner=self.cfg.planner)
+        else:
+            self.episode_index = 0
+        if self.scene is not None:
+            self.scene.set_map(ep.world.road_map, self.num_members)
+            if self.writer is not None:
+                self._serializer = self.server.get_scene_serializer()
+            self._draw(initial=True)
+
+    def _end_episode(self, aborted: bool = False) -> None:
+        ep = self.episode
+        summary = ep.summary() if ep.records else {}
+        if self.ada is not None:
+            summary["counters"] = dict(self.ada.counters)
+            summary["model_version"] = int(self.ada.model_version)
+        summary["aborted"] = aborted
+        if self.writer is not None:
+            self.writer.end_episode(summary)
+            if self._serializer is not None:
+                try:
+                    data = self._serializer.serialize()
+                    p = self.writer.scene_path(self.episode_index)
+                    p.parent.mkdir(parents=True, exist_ok=True)
+                    p.write_bytes(data)
+                except Exception as e:  # the parquet is the record; the scene is a bonus
+                    log.warning("scene recording of %s failed: %s", self.id, e)
+                self._serializer = None
+        if self.ada is not None and not aborted:
+            self.ada.end_episode()
+        self._episodes_done += 1
+        self.last_summary = summary
+
+    # -- stepping -----------------------------------------------------------------------
+    def step_decision(self) -> dict:
+        """Advance to the next decision (one dashboard step). Returns the timing split."""
+        with self.lock:
+            if self._closed:
+                raise SessionError("session is closed")
+            ep = self.episode
+            if ep.done:
+                raise SessionError("the episode is over: reset the session (or the next demo task starts)")
+            if self.ada is not None and self.ada.waiting:
+                raise SessionError("waiting for the person to answer AdaRIP's query (drive, or hand back)")
+            t_sim = t_rec = 0.0
+            plan_ms = 0.0
+            first = True
+            while first or (ep.step_index % ep.every != 0 and not ep.done):
+                first = False
+                t0 = time.perf_counter()
+                rec = ep.step()
+                t1 = time.perf_counter()
+                if rec.plan is not None and hasattr(rec.plan, "timings"):
+                    plan_ms += float(rec.plan.timings.get("total_ms", 0.0))
+                self._after_step(rec)
+                t_rec += time.perf_counter() - t1
+                t_sim += t1 - t0
+                if self.ada is not None and self.ada.waiting:
+                    break
+            t2 = time.perf_counter()
+            self._draw()
+            draw_ms = (time.perf_counter() - t2) * 1000
+            sim_ms = t_sim * 1000 - plan_ms
+            self.timings = {"simulate_ms": sim_ms, "plan_ms": plan_ms, "draw_ms": draw_ms, "record_ms": t_rec * 1000}
+            if ep.done:
+                self._finish_episode()
+            elif self.ada is not None and self.ada.waiting:
+                self.mode = "waiting"
+                q = bool(self.ada.decisions) and self.ada.decisions[-1].get("mode") == "query"
+                self.reason = "AdaRIP asks a person to drive (u > tau): take the wheel, or hand back" if q else "waiting for the driver's first input"
+            self._notify()
+            return dict(self.timings)
+
+    def _after_step(self, rec) -> None:
+        from rip_core.recording import step_row
+
+        ep = self.episode
+        query = False
+        if rec.plan is not None and hasattr(rec.plan, "candidates"):
+            self.last_plan = rec.plan
+            prev = self.episode.records[-2] if len(self.episode.records) > 1 else None
+            pose = (prev.position, prev.heading) if prev is not None else (tuple(ep._start[0]), ep._start[1])
+            self.last_decision_pose = np.array([pose[0][0], pose[0][1], pose[1]], dtype=np.float64)
+            if self.ada is not None:
+                q = self.ada.counters["queries"]
+                query = q > self._prev_queries
+                self._prev_queries = q
+        start = rec.driver != "rip" and self._prev_driver == "rip"
+        end = rec.driver == "rip" and self._prev_driver != "rip"
+        self._prev_driver = rec.driver
+        if query:
+            self._event("query", rec)
+        if start:
+            self._event("takeover" if rec.driver == "person" else "intervention", rec)
+        if end:
+            self._event("hand_back", rec)
+            if isinstance(getattr(self.ada, "expert", None), OperatorOrAutopilot):
+                self.ada.expert.person_active = False
+        for k in rec.infractions:
+            self._event("infraction", rec, what=k)
+        tau = float(self.ada.cfg.tau) if self.ada is not None else None
+        mv = int(self.ada.model_version) if self.ada is not None else 0
+        if self.writer is not None:
+            self.writer.append(step_row(ep, rec, model_version=mv, tau=tau, query=query, intervention_start=start, intervention_end=end))
+        for frame, label in self.labels.update(ep):
+            if self.writer is not None:
+                self.writer.label(frame, label)
+            p = ep.records[frame - 1] if frame > 0 else None
+            p0, h0 = (np.asarray(p.position), p.heading) if p is not None else (ep._start[0], ep._start[1])
+            from .scene import ego_to_world
+
+            self.last_label_world = ego_to_world(label, p0, h0)
+        f = self._flags
+        f["query"] = f.get("query", False) or query
+        f["takeover"] = f.get("takeover", False) or start
+        f["infraction"] = f.get("infraction", False) or bool(rec.infractions)
+
+    def _event(self, kind: str, rec, **extra) -> None:
+        self.events.append({"kind": kind, "step": int(rec.step), "t": float(rec.t), "driver": rec.driver, **extra})
+        del self.events[:-200]
+
+    def _finish_episode(self) -> None:
+        self._end_episode()
+        if self.cfg.demo:  # the demo goes on: next task of DEMO_TASKS
+            self.task_i = (self.task_i + 1) % len(self.tasks)
+            self._new_episode(self.tasks[self.task_i], self.episode.seed)
+            return
+        self.mode = "done"
+        self.reason = "episode over: " + ("success" if self.last_summary.get("success") else "ended") + "; reset for a new one"
+
+    def _new_episode(self, task: str, seed: int) -> None:
+        from rip_core.episode import Episode
+
+        if task != self.episode.world.task.short_id:
+            self.episode = Episode(task, self.agent, seed=seed, config=self.episode.cfg, tracker=self.episode.tracker)
+        else:
+            self.episode.reset(seed)
+        self._begin_episode()
+
+    def reset(self, seed: int | None = None, task: str | None = None) -> None:
+        with self.lock:
+            self._end_episode(aborted=not self.episode.done)
+            if task is not None:
+                from rip_core.world.tasks import get_task
+
+                get_task(task)  # KeyError -> 404
+                self.tasks = [task]
+                self.task_i = 0
+            self._new_episode(self.tasks[self.task_i], self.episode.seed if seed is None else seed)
+            self.mode = "paused"
+            self.reason = ""
+            self._notify()
+
+    # -- run / pause --------------------------------------------------------------------
+    def run(self, rate_hz: float | None = None) -> None:
+        with self.lock:
+            if rate_hz is not None:
+                self.cfg.rate_hz = float(rate_hz)
+            if self.episode.done:
+                raise SessionError("the episode is over: reset the session first")
+            self.mode = "running"
+            self.reason = ""
+            self._wake.set()
+            self._notify()
+
+    def pause(self, reason: str = "") -> None:
+        with self.lock:
+            if self.mode in ("running", "waiting"):
+                self.mode = "paused"
+            self.reason = reason
+            self._notify()
+
+    def _loop(self) -> None:
+        next_t = time.perf_counter()
+        while not self._closed:
+            if self.mode not in ("running", "waiting"):
+                self._wake.wait(0.2)
+                self._wake.clear()
+                next_t = time.perf_counter()
+                continue
+            if self.mode == "waiting":
+                if self.ada is not None and self.ada.waiting:
+                    time.sleep(0.02)
+                    continue
+                with self.lock:
+                    if self.mode == "waiting":
+                        self.mode = "running"
+                        self.reason = ""
+            try:
+                self.step_decision()
+            except SessionError as e:
+                if self.mode != "waiting":
+                    self.mode = "paused" if not self.episode.done else "done"
+                    self.reason = str(e)
+                    self._notify()
+                continue
+            except Exception as e:  # never die silently: pause and say why
+                log.exception("session %s step failed", self.id)
+                with self.lock:
+                    self.mode = "paused"
+                    self.reason = f"error: {e}"
+                    self._notify()
+                continue
+            next_t += 1.0 / max(self.cfg.rate_hz, 0.01)
+            delay = next_t - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                next_t = time.perf_counter()
+
+    # -- takeover -----------------------------------------------------------------------
+    def take_over(self) -> None:
+        with self.lock:
+            if not self.takeover_allowed:
+                raise SessionError(f"agent {self.cfg.agent!r} cannot hand over: takeover needs a learned (RIP/DIM) agent")
+            if self.episode.done:
+                raise SessionError("the episode is over: reset first")
+            if isinstance(self.ada.expert, OperatorOrAutopilot):
+                if self.ada.intervening and not self.ada.expert.person_active:
+                    # the autopilot is answering a query: the person takes its place
+                    self.ada.expert.person_active = True
+                    self.ada.expert.person.begin()
+                self.ada.expert.person_active = True
+            self.ada.take_over()
+            if self.mode == "running":
+                self.mode = "waiting"
+                self.reason = "waiting for the driver's first input"
+            self._notify()
+
+    def hand_back(self) -> None:
+        with self.lock:
+            if self.ada is None:
+                raise SessionError("no takeover to end")
+            self.ada.hand_back()
+            if self.ada.waiting and self.person is not None:
+                # nobody answered: end the query at the next decision with RIP's plan
+                self.person.set_input(0.0, 0.0)
+            if self.mode == "waiting":
+                self.mode = "running" if self.reason.startswith(("AdaRIP", "waiting")) else "paused"
+            self._notify()
+
+    def set_input(self, throttle: Any, steer: Any) -> None:
+        """A person's command: throttle in [-1, 1] (negative brakes), steer in [-1, 1]
+        (positive = left on the dashboard, i.e. increasing heading; see app/scene.py).
+        NaN / out of range -> ValueError (HTTP 422, the WS answers with an error)."""
+        if self.person is None:
+            raise SessionError(f"agent {self.cfg.agent!r} takes no driving input")
+        self.person.set_input(throttle, steer)
+
+    def operator_lost(self) -> None:
+        """The operator's connection dropped: if a person was driving, pause safely
+        (stop stepping, drop the held input so nothing drives on a stale key)."""
+        with self.lock:
+            self.operator = None
+            if self.ada is not None and self.ada.intervening and self.ada.driver in ("person", "fallback"):
+                self.person.begin()
+                self.mode = "paused"
+                self.reason = "operator connection lost during a takeover: paused"
+            self._notify()
+
+    def adapt(self, background: bool = True) -> None:
+        """Run AdaRIP's update on the buffer (the model version increments when done)."""
+        if self.ada is None:
+            raise SessionError("no AdaRIP buffer for this agent")
+        with self.lock:
+            if self.adapting:
+                raise SessionError("an update is already running")
+            if not self.ada.buffer:
+                raise SessionError("the buffer is empty: take over and drive first (each step of a takeover becomes a demonstration after 4 s)")
+            self.adapting = True
+            self.adapt_error = None
+
+        def work() -> None:
+            try:
+                self.ada.update()
+            except Exception as e:
+                self.adapt_error = str(e)
+            finally:
+                self.adapting = False
+                self._notify()
+
+        if background:
+            threading.Thread(target=work, name=f"adapt-{self.id}", daemon=True).start()
+        else:
+            work()
+        self._notify()
+
+    # -- drawing ------------------------------------------------------------------------
+    def frame(self):
+        """The scene Frame of the current state."""
+        from .scene import Frame, ego_to_world
+
+        w = self.episode.world
+        ego = w.ego
+        p = self.last_plan
+        goals = None
+        try:
+            obs = self.episode._obs
+            goals = ego_to_world(obs.goals, ego.position, ego.heading) if obs is not None and len(obs.goals) else None
+            if self.last_decision_pose is not None and obs is not None and len(obs.goals):
+                goals = ego_to_world(obs.goals, self.last_decision_pose[:2], self.last_decision_pose[2])
+        except Exception:
+            goals = None
+        flags = getattr(self, "_flags", {})
+        self._flags = {}
+        return Frame(
+            t=float(w.t),
+            ego=np.array([ego.position[0], ego.position[1], ego.heading, ego.speed], dtype=np.float64),
+            traffic=np.array([[v.position[0], v.position[1], v.heading, v.speed] for v in w.traffic()], dtype=np.float64).reshape(-1, 4),
+            decision_pose=self.last_decision_pose,
+            candidates=None if p is None else np.asarray(p.candidates),
+            loglik=None if p is None else np.asarray(p.loglik),
+            score=None if p is None else np.asarray(p.score),
+            chosen=-1 if p is None else int(p.chosen),
+            u=None if p is None else float(p.u),
+            tau=float(self.ada.cfg.tau) if self.ada is not None else None,
+            goals=goals,
+            destination=np.asarray(w.destination),
+            expert_plan=self.last_label_world,
+            driver=self.episode.records[-1].driver if self.episode.records else "rip",
+            query=flags.get("query", False),
+            takeover=flags.get("takeover", False),
+            infraction=flags.get("infraction", False),
+        )
+
+    def _draw(self, initial: bool = False) -> None:
+        if self.scene is None:
+            return
+        self.scene.draw(self.frame(), timeline=not initial)
+        if self._serializer is not None:
+            self._serializer.insert_sleep(1.0 / self.episode.cfg.decision_hz)
+
+    def _on_pick(self, info: dict) -> None:
+        self.picked = info
+        self._notify()
+
+    # -- state --------------------------------------------------------------------------
+    def state(self, full: bool = False) -> dict:
+        """What the page and the API show. ``full`` adds the last PlanResult's arrays."""
+        with self.lock:
+            ep = self.episode
+            w = ep.world
+            recs = ep.records
+            last = recs[-1] if recs else None
+            p = self.last_plan
+            s: dict[str, Any] = {
+                "id": self.id,
+                "task": w.task.short_id,
+                "seed": int(ep.seed),
+                "agent": self.cfg.agent,
+                "planner": self.cfg.planner,
+                "query_mode": self.cfg.query,
+                "mode": self.mode,
+                "reason": self.reason,
+                "rate_hz": self.cfg.rate_hz,
+                "step": int(ep.step_index),
+                "t": round(float(w.t), 3),
+                "episode_index": int(self.episode_index),
+                "done": bool(ep.done),
+                "speed": float(w.ego.speed),
+                "position": [float(w.ego.position[0]), float(w.ego.position[1])],
+                "heading": float(w.ego.heading),
+                "u": None if p is None else float(p.u),
+                "tau": float(self.ada.cfg.tau) if self.ada is not None else None,
+                "driver": last.driver if last else "rip",
+                "infractions": int(sum(w.monitor.counts().values())),
+                "infractions_by_kind": w.monitor.counts(),
+                "progress": w.summary()["progress"],
+                "num_candidates": 0 if p is None else int(p.num_candidates),
+                "num_members": self.num_members,
+                "takeover_allowed": self.takeover_allowed,
+                "intervening": bool(self.ada.intervening) if self.ada else False,
+                "waiting": bool(self.ada.waiting) if self.ada else False,
+                "model_version": int(self.ada.model_version) if self.ada else 0,
+                "buffer_size": len(self.ada.buffer) if self.ada else 0,
+                "counters": dict(self.ada.counters) if self.ada else {},
+                "adapting": self.adapting,
+                "adapt_error": self.adapt_error,
+                "operator": self.operator,
+                "viewers": self.viewers,
+                "picked": self.picked,
+                "events": self.events[-20:],
+                "timings": self.timings,
+                "recording": self.recording_dir.name if self.recording_dir else None,
+                "demo": self.cfg.demo,
+                "viser_port": self.server.get_port() if self.server is not None else None,
+            }
+            if full and p is not None:
+                s["plan"] = p.to_dict()
+            return s
+
+    # -- listeners (the WS state stream) ------------------------------------------------
+    def subscribe(self, cb) -> None:
+        self._listeners.append(cb)
+
+    def unsubscribe(self, cb) -> None:
+        if cb in self._listeners:
+            self._listeners.remove(cb)
+
+    def _notify(self) -> None:
+        for cb in list(self._listeners):
+            try:
+                cb()
+            except Exception:
+                pass
+
+    # -- close --------------------------------------------------------------------------
+    def close(self) -> None:
+        with self.lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._wake.set()
+            try:
+                self._end_episode(aborted=not self.episode.done)
+            finally:
+                self._listeners.clear()
+        self._thread.join(timeout=5)
+
+
+class ReplaySession:
+    """A recording opened in the dashboard: the same scene drawn from recorded rows,
+    with a timeline to scrub (``seek``) or play (``run``)."""
+
+    kind = "replay"
+
+    def __init__(self, recording_dir, viser_server) -> None:
+        from rip_core.recording import read_recording, recording_info
+        from rip_core.world.env import World
+
+        self.dir = Path(recording_dir)
+        self.info = recording_info(self.dir)
+        self.df = read_recording(self.dir)
+        if not len(self.df):
+            raise SessionError(f"{self.dir}: the recording has no steps")
+        self.id = "replay-" + uuid.uuid4().hex[:6]
+        self.lock = threading.RLock()
+        self.server = viser_server
+        self.recording_dir = self.dir
+        self.frame_i = 0
+        self.mode = "paused"
+        self.rate_hz = 10.0
+        self._listeners: list[Any] = []
+        self._closed = False
+        self._task = None
+        self.scene = None
+        self.picked = None
+        self.ada = None
+        from .scene import SessionScene
+
+        self.scene = SessionScene(viser_server, title=f"replay · {self.dir.name}")
+        self._worlds: dict[str, Any] = {}
+        self.seek(0)
+        self._thread = threading.Thread(target=self._loop, daemon=True)
+        self._thread.start()
+
+    def _map_for(self, task: str) -> None:
+        from rip_core.world.env import World
+
+        if task != self._task:
+            w = self._worlds.get(task) or World(task)
+            self._worlds[task] = w
+            row = self.df[self.df.task == task]
+            K = len(next((l for l in row.loglik if l is not None), [[0]]))
+            self.scene.set_map(w.road_map, max(K, 1))
+            self._task = task
+
+    def seek(self, frame: int) -> None:
+        from .scene import Frame
+
+        with self.lock:
+            n = len(self.df)
+            if not 0 <= frame < n:
+                raise ValueError(f"frame must be in 0..{n - 1}, got {frame}")
+            self.frame_i = int(frame)
+            r = self.df.iloc[self.frame_i]
+            self._map_for(r.task)
+            ep = self.df[(self.df.episode_index == r.episode_index) & (self.df.frame_index <= r.frame_index) & self.df.decision]
+            d = ep.iloc[-1] if len(ep) else None
+            pose = None
+            if d is not None:
+                prev = self.df[(self.df.episode_index == r.episode_index) & (self.df.frame_index == d.frame_index - 1)]
+                src = prev.iloc[0] if len(prev) else d
+                pose = np.array([src.ego_x, src.ego_y, src.ego_heading])
+            arr = lambda v: None if v is None else np.array([np.asarray(x, dtype=np.float64) for x in v]) if len(v) else np.zeros((0,))
+            cands = None if d is None or d.candidates is None else np.array([[list(p) for p in c] for c in d.candidates], dtype=np.float64)
+            self.scene.draw(
+                Frame(
+                    t=float(r.timestamp),
+                    ego=np.array([r.ego_x, r.ego_y, r.ego_heading, r.ego_speed]),
+                    traffic=np.array([list(v) for v in r.traffic], dtype=np.float64).reshape(-1, 4) if r.traffic is not None else np.zeros((0, 4)),
+                    decision_pose=pose,
+                    candidates=cands,
+                    loglik=None if d is None or d.loglik is None else arr(d.loglik),
+                    score=None if d is None or d.score is None else np.asarray(d.score, dtype=np.float64),
+                    chosen=-1 if d is None else int(d.chosen),
+                    u=None if d is None or d.u is None or not np.isfinite(d.u) else float(d.u),
+                    tau=None if r.tau is None or not np.isfinite(r.tau) else float(r.tau),
+                    driver=str(r.driver),
+                    query=bool(r.query),
+                    takeover=bool(r.intervention_start),
+                    infraction=len(r.infractions) > 0,
+                ),
+                timeline=False,
+            )
+            self._notify()
+
+    def run(self, rate_hz: float | None = None) -> None:
+        if rate_hz:
+            self.rate_hz = float(rate_hz)
+        self.mode = "running"
+        self._notify()
+
+    def pause(self, reason: str = "") -> None:
+        self.mode = "paused"
+        self._notify()
+
+    def step_decision(self) -> dict:
+        if self.frame_i + 1 >= len(self.df):
+            raise SessionError("end of the recording")
+        self.seek(self.frame_i + 1)
+        return {}
+
+    def _loop(self) -> None:
+        while not self._closed:
+            if self.mode == "running":
+                try:
+                    self.step_decision()
+                except SessionError:
+                    self.mode = "paused"
+                    self._notify()
+                time.sleep(1.0 / self.rate_hz)
+            else:
+                time.sleep(0.1)
+
+    def _refuse(self, *a, **k):
+        raise SessionError("a replay cannot be driven; start a live session")
+
+    take_over = hand_back = adapt = reset = _refuse
+
+    def set_input(self, *a, **k):
+        self._refuse()
+
+    def operator_lost(self) -> None:
+        self.operator = None
+
+    operator = None
+    viewers = 0
+
+    def state(self, full: bool = False) -> dict:
+        with self.lock:
+            r = self.df.iloc[self.frame_i]
+            return {
+                "id": self.id,
+                "kind": "replay",
+                "recording": self.dir.name,
+                "mode": self.mode,
+                "reason": "",
+                "frame": self.frame_i,
+                "frames": len(self.df),
+                "step": int(r.frame_index),
+                "episode_index": int(r.episode_index),
+                "task": str(r.task),
+                "seed": int(r.seed),
+                "t": float(r.timestamp),
+                "speed": float(r.ego_speed),
+                "driver": str(r.driver),
+                "u": None if r.u is None or not np.isfinite(r.u) else float(r.u),
+                "tau": None if r.tau is None or not np.isfinite(r.tau) else float(r.tau),
+                "model_version": int(r.model_version),
+                "infractions": int(sum(len(x) for x in self.df.infractions.iloc[: self.frame_i + 1] if x is not None)),
+                "takeover_allowed": False,
+                "operator": None,
+                "viewers": 0,
+                "scenes": self.info.get("scenes", []),
+                "viser_port": self.server.get_port(),
+            }
+
+    def subscribe(self, cb) -> None:
+        self._listeners.append(cb)
+
+    def unsubscribe(self, cb) -> None:
+        if cb in self._listeners:
+            self._listeners.remove(cb)
+
+    def _notify(self) -> None:
+        for cb in list(self._listeners):
+            try:
+                cb()
+            except Exception:
+                pass
+
+    def close(self) -> None:
+        self._closed = True

@@ -1,0 +1,462 @@
+"""Labelled recordings: one row per control step, one parquet file per episode.
+
+Layout of a recording directory (LeRobot-like)::
+
+    <dir>/meta/info.json                    what the recording is: format, fps, columns
+    <dir>/meta/episodes.jsonl               one line per finished episode (summary)
+    <dir>/data/chunk-000/episode_000000.parquet        a finished episode
+    <dir>/data/chunk-000/episode_000001.partial.jsonl  the episode being recorded
+    <dir>/scene/episode_000000.viser        3D replay for viser's player (written by app)
+
+Crash safety: while an episode runs, every step is appended to its
+``.partial.jsonl`` as ONE ``write`` of one JSON line followed by ``flush`` (the
+bytes are in the OS when ``append`` returns, so killing the process loses at
+most the step in flight). Labels, known only T positions after their step,
+are appended as separate ``{"_label": frame, ...}`` lines. ``end_episode``
+consolidates the stream into the parquet file (written to a temporary name and
+renamed) and only then removes the stream. ``read_recording`` reads both
+forms, so a recording whose consolidation never happened is still readable;
+a torn last line (the step in flight) is skipped.
+
+Columns (``COLUMNS`` documents each; ``SCHEMA`` is the parquet schema). Array
+columns hold nested lists; ``null`` where a step has no such value (no
+decision at this control step, no label):
+
+    episode_index, frame_index, index, timestamp, wall_time, task, seed,
+    model_version, decision, ego_x, ego_y, ego_heading, ego_speed, ego_s,
+    acceleration, steering, traffic [M, 4], candidates [N, T, 2], loglik [K, N],
+    score [N], chosen, plan [T, 2], u, tau, driver, query, intervention_start,
+    intervention_end, label_plan [T, 2], infractions
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import numpy as np
+
+from .errors import RipError
+
+FORMAT = "ripdash-recording-v1"
+CHUNK = "chunk-000"
+
+#: column -> (arrow type name, description)
+COLUMNS: dict[str, str] = {
+    "episode_index": "int64: episode number within the recording (0, 1, ...)",
+    "frame_index": "int64: control step within the episode (0, 1, ...)",
+    "index": "int64: row number over the whole recording",
+    "timestamp": "float64: simulated time after the step [s]",
+    "wall_time": "float64: unix time the step was recorded [s]",
+    "task": "string: task id (e.g. Town-v0)",
+    "seed": "int64: episode seed",
+    "model_version": "int64: AdaRIP model version that planned this step (0 = as loaded)",
+    "decision": "bool: the agent decided (planned) at this step",
+    "ego_x": "float64: ego x after the step, world frame [m]",
+    "ego_y": "float64: ego y after the step, world frame [m]",
+    "ego_heading": "float64: ego heading after the step [rad]",
+    "ego_speed": "float64: ego speed after the step [m/s]",
+    "ego_s": "float64: progress along the route [m]",
+    "acceleration": "float64: commanded acceleration [m/s^2]",
+    "steering": "float64: commanded steering [rad]",
+    "traffic": "list<list<float32>> [M, 4]: other vehicles after the step (x, y, heading, speed)",
+    "candidates": "list<list<list<float32>>> [N, T, 2]: ego-frame candidate plans (decision steps)",
+    "loglik": "list<list<float32>> [K, N]: log q_k(y_n|x) of every candidate under every member",
+    "score": "list<float32> [N]: aggregated objective of every candidate",
+    "chosen": "int64: index of the chosen plan y* in candidates (-1: no decision)",
+    "plan": "list<list<float32>> [T, 2]: the chosen plan y*, ego frame",
+    "u": "float64: Var_k log q_k(y*|x), Eq. (var) (NaN: no decision)",
+    "tau": "float64: AdaRIP query threshold in force (NaN: none)",
+    "driver": "string: who drove this step: rip, person, autopilot, cil",
+    "query": "bool: AdaRIP queried the expert at this step (u > tau)",
+    "intervention_start": "bool: an expert or person took control at this step",
+    "intervention_end": "bool: control returned to the agent at this step",
+    "label_plan": "list<list<float32>> [T, 2]: the expert's/person's driven future from this decision step, ego frame (demonstration label y)",
+    "infractions": "list<string>: infractions new at this step (collision, offroad, lane_invasion, wrong_way)",
+}
+
+
+def _schema():
+    import pyarrow as pa
+
+    f32 = pa.float32()
+    l1, l2, l3 = pa.list_(f32), pa.list_(pa.list_(f32)), pa.list_(pa.list_(pa.list_(f32)))
+    types = {
+        "episode_index": pa.int64(),
+        "frame_index": pa.int64(),
+        "index": pa.int64(),
+        "timestamp": pa.float64(),
+        "wall_time": pa.float64(),
+        "task": pa.string(),
+        "seed": pa.int64(),
+        "model_version": pa.int64(),
+        "decision": pa.bool_(),
+        "ego_x": pa.float64(),
+        "ego_y": pa.float64(),
+        "ego_heading": pa.float64(),
+        "ego_speed": pa.float64(),
+        "ego_s": pa.float64(),
+        "acceleration": pa.float64(),
+        "steering": pa.float64(),
+        "traffic": l2,
+        "candidates": l3,
+        "loglik": l2,
+        "score": l1,
+        "chosen": pa.int64(),
+        "plan": l2,
+        "u": pa.float64(),
+        "tau": pa.float64(),
+        "driver": pa.string(),
+        "query": pa.bool_(),
+        "intervention_start": pa.bool_(),
+        "intervention_end": pa.bool_(),
+        "label_plan": l2,
+        "infractions": pa.list_(pa.string()),
+    }
+    assert list(types) == list(COLUMNS)
+    return pa.schema([pa.field(k, v) for k, v in types.items()])
+
+
+class RecordingError(RipError):
+    """A recording directory or name that cannot be used."""
+
+
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+
+
+def safe_child(root: "str | Path", name: str) -> Path:
+    """``root / name`` for a plain recording name; anything that could leave ``root``
+    (``..``, slashes, absolute paths, odd characters) raises ``RecordingError``."""
+    if not isinstance(name, str) or not _NAME.match(name) or ".." in name:
+        raise RecordingError(f"bad recording name {name!r}: use letters, digits, '.', '_' and '-' only")
+    root = Path(root).resolve()
+    p = (root / name).resolve()
+    if p.parent != root:
+        raise RecordingError(f"recording name {name!r} leaves the recordings folder")
+    return p
+
+
+def _lst(a: Any) -> Any:
+    if a is None:
+        return None
+    return np.round(np.asarray(a, dtype=np.float32).astype(np.float64), 4).tolist()
+
+
+def _f(x: Any) -> float | None:
+    x = float(x)
+    return x if np.isfinite(x) else None
+
+
+def step_row(episode: Any, record: Any, *, model_version: int = 0, tau: float | None = None, query: bool = False,
+             intervention_start: bool = False, intervention_end: bool = False) -> dict[str, Any]:
+    """One row (without episode/frame/global indices) from an ``Episode`` after ``record``
+    (a ``StepRecord``) was stepped. A decision step's ``PlanResult`` fills the plan columns."""
+    w = episode.world
+    traffic = [[float(v.position[0]), float(v.position[1]), float(v.heading), float(v.speed)] for v in w.traffic()]
+    p = record.plan
+    row: dict[str, Any] = {
+        "timestamp": float(record.t),
+        "wall_time": time.time(),
+        "task": w.task.short_id,
+        "seed": int(episode.seed),
+        "model_version": int(model_version),
+        "decision": bool(record.decision),
+        "ego_x": record.position[0],
+        "ego_y": record.position[1],
+        "ego_heading": record.heading,
+        "ego_speed": record.speed,
+        "ego_s": record.s,
+        "acceleration": record.acceleration,
+        "steering": record.steering,
+        "traffic": _lst(traffic) if traffic else [],
+        "candidates": None,
+        "loglik": None,
+        "score": None,
+        "chosen": -1,
+        "plan": None,
+        "u": None,
+        "tau": None if tau is None else _f(tau),
+        "driver": str(record.driver),
+        "query": bool(query),
+        "intervention_start": bool(intervention_start),
+        "intervention_end": bool(intervention_end),
+        "label_plan": None,
+        "infractions": list(record.infractions),
+    }
+    if p is not None and hasattr(p, "candidates"):
+        row.update(candidates=_lst(p.candidates), loglik=_lst(p.loglik), score=_lst(np.nan_to_num(p.score, nan=-1e9, neginf=-1e9)),
+                   chosen=int(p.chosen), plan=_lst(p.plan), u=_f(p.u))
+    elif p is not None:
+        row.update(plan=_lst(p))
+    return row
+
+
+@dataclass
+class _Open:
+    index: int
+    path: Path
+    fh: Any
+    frames: int = 0
+    meta: dict = field(default_factory=dict)
+
+
+class RecordingWriter:
+    """Append-only writer for one recording directory (one dashboard session).
+
+    ``begin_episode(task, seed)`` -> episode index; ``append(row)`` per step (``step_row``);
+    ``label(frame, plan)`` when a label is known; ``end_episode(summary)`` consolidates.
+    """
+
+    def __init__(self, root: "str | Path", info: dict | None = None, sim_hz: int = 10) -> None:
+        self.root = Path(root)
+        (self.root / "data" / CHUNK).mkdir(parents=True, exist_ok=True)
+        (self.root / "meta").mkdir(parents=True, exist_ok=True)
+        self.info = {
+            "format": FORMAT,
+            "fps": int(sim_hz),
+            "chunks": [CHUNK],
+            "data_path": "data/{chunk}/episode_{episode_index:06d}.parquet",
+            "partial_path": "data/{chunk}/episode_{episode_index:06d}.partial.jsonl",
+            "scene_path": "scene/episode_{episode_index:06d}.viser",
+            "created": time.time(),
+            "columns": COLUMNS,
+            "total_episodes": 0,
+            "total_frames": 0,
+            **(info or {}),
+        }
+        existing = list_episode_files(self.root)
+        self._next_episode = (max(existing) + 1) if existing else 0
+        self._next_index = _count_rows_meta(self.root)
+        self._write_info()
+        self.current: _Open | None = None
+
+    def _write_info(self) -> None:
+        tmp = self.root / "meta" / "info.json.tmp"
+        tmp.write_text(json.dumps(self.info, indent=1))
+        os.replace(tmp, self.root / "meta" / "info.json")
+
+    def episode_path(self, index: int, partial: bool = False) -> Path:
+        ext = "partial.jsonl" if partial else "parquet"
+        return self.root / "data" / CHUNK / f"episode_{index:06d}.{ext}"
+
+    def scene_path(self, index: int) -> Path:
+        return self.root / "scene" / f"episode_{index:06d}.viser"
+
+    def begin_episode(self, **meta: Any) -> int:
+        if self.current is not None:
+            self.end_episode({"aborted": True})
+        i = self._next_episode
+        self._next_episode += 1
+        path = self.episode_path(i, partial=True)
+        fh = open(path, "a", encoding="utf-8")
+        self.current = _Open(i, path, fh, meta={"start_wall_time": time.time(), **meta})
+        return i
+
+    def _write(self, obj: dict) -> None:
+        line = json.dumps(obj, separators=(",", ":"), allow_nan=False) + "\n"
+        self.current.fh.write(line)  # one write per line
+        self.current.fh.flush()
+
+    def append(self, row: dict[str, Any]) -> int:
+        """Append one step; returns its frame index."""
+        if self.current is None:
+            raise RecordingError("append() before begin_episode()")
+        c = self.current
+        row = {**row, "episode_index": c.index, "frame_index": c.frames, "index": self._next_index}
+        self._write(row)
+        c.frames += 1
+        self._next_index += 1
+        return c.frames - 1
+
+    def label(self, frame_index: int, label_plan: Any) -> None:
+        """Attach a label plan ``[T, 2]`` to an earlier frame of the current episode."""
+        if self.current is None:
+            raise RecordingError("label() before begin_episode()")
+        self._write({"_label": int(frame_index), "label_plan": _lst(label_plan)})
+
+    def end_episode(self, summary: dict | None = None) -> Path | None:
+        """Consolidate the current episode into its parquet file; returns its path."""
+        c = self.current
+        if c is None:
+            return None
+        self.current = None
+        c.fh.close()
+        out = None
+        rows = _read_partial(c.path)
+        if rows:
+            out = self.episode_path(c.index)
+            _write_parquet(rows, out)
+        meta = {"episode_index": c.index, "length": len(rows), **c.meta, "end_wall_time": time.time(), **_jsonable(summary or {})}
+        with open(self.root / "meta" / "episodes.jsonl", "a", encoding="utf-8") as f:
+            f.write(json.dumps(meta) + "\n")
+        c.path.unlink(missing_ok=True)
+        self.info["total_episodes"] += 1
+        self.info["total_frames"] += len(rows)
+        self._write_info()
+        return out
+
+    def close(self, summary: dict | None = None) -> None:
+        self.end_episode(summary)
+
+
+def _jsonable(d: dict) -> dict:
+    return json.loads(json.dumps(d, default=lambda o: o.item() if hasattr(o, "item") else str(o)))
+
+
+def _iter_episode_meta(root: Path) -> Iterable[dict]:
+    p = Path(root) / "meta" / "episodes.jsonl"
+    if not p.exists():
+        return
+    for line in p.read_text(encoding="utf-8").splitlines():
+        try:
+            yield json.loads(line)
+        except json.JSONDecodeError:
+            continue  # a torn last line
+
+
+def _count_rows_meta(root: Path) -> int:
+    return int(sum(int(m.get("length", 0)) for m in _iter_episode_meta(root)))
+
+
+def list_episode_files(root: "str | Path") -> dict[int, Path]:
+    """episode index -> its file (the parquet if consolidated, else the partial stream)."""
+    d = Path(root) / "data" / CHUNK
+    out: dict[int, Path] = {}
+    if not d.exists():
+        return out
+    for p in sorted(d.iterdir()):
+        m = re.match(r"^episode_(\d{6})\.(parquet|partial\.jsonl)$", p.name)
+        if not m:
+            continue
+        i = int(m.group(1))
+        if m.group(2) == "parquet" or i not in out:
+            out[i] = p
+    return out
+
+
+def _read_partial(path: Path) -> list[dict]:
+    rows: list[dict] = []
+    labels: dict[int, Any] = {}
+    with open(path, "r", encoding="utf-8") as f:
+        for line in f:
+            if not line.endswith("\n"):
+                break  # the step in flight when the writer died
+            try:
+                obj = json.loads(line)
+            except json.JSONDecodeError:
+                break
+            if "_label" in obj:
+                labels[int(obj["_label"])] = obj["label_plan"]
+            else:
+                rows.append(obj)
+    for r in rows:
+        if r["frame_index"] in labels:
+            r["label_plan"] = labels[r["frame_index"]]
+    return rows
+
+
+def _write_parquet(rows: list[dict], out: Path) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    schema = _schema()
+    cols = {name: [r.get(name) for r in rows] for name in schema.names}
+    table = pa.table({f.name: pa.array(cols[f.name], type=f.type) for f in schema}, schema=schema)
+    tmp = out.with_name(out.name + ".tmp")
+    pq.write_table(table, tmp)
+    os.replace(tmp, out)
+
+
+def read_episode(path: "str | Path"):
+    """One episode file (parquet or partial stream) -> ``pandas.DataFrame`` with ``COLUMNS``."""
+    import pandas as pd
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    if path.suffix == ".parquet":
+        return pq.read_table(path).to_pandas()
+    rows = _read_partial(path)
+    schema = _schema()
+    if not rows:
+        return schema.empty_table().to_pandas()
+    return pa.table({f.name: pa.array([r.get(f.name) for r in rows], type=f.type) for f in schema}, schema=schema).to_pandas()
+
+
+def read_recording(root: "str | Path"):
+    """All episodes of a recording directory -> one ``pandas.DataFrame`` (rows in order)."""
+    import pandas as pd
+
+    root = Path(root)
+    if not (root / "meta" / "info.json").exists():
+        raise RecordingError(f"{root}: not a recording (no meta/info.json)")
+    files = list_episode_files(root)
+    frames = [read_episode(files[i]) for i in sorted(files)]
+    if not frames:
+        return _schema().empty_table().to_pandas()
+    return pd.concat(frames, ignore_index=True)
+
+
+def recording_info(root: "str | Path") -> dict:
+    """``meta/info.json`` plus the episode list (finished and in progress)."""
+    root = Path(root)
+    p = root / "meta" / "info.json"
+    if not p.exists():
+        raise RecordingError(f"{root}: not a recording (no meta/info.json)")
+    info = json.loads(p.read_text())
+    finished = {m["episode_index"]: m for m in _iter_episode_meta(root)}
+    eps = []
+    for i, f in sorted(list_episode_files(root).items()):
+        eps.append({"episode_index": i, "file": str(f.relative_to(root)), "finished": f.suffix == ".parquet", **finished.get(i, {})})
+    info["episodes"] = eps
+    scenes = sorted((root / "scene").glob("*.viser")) if (root / "scene").exists() else []
+    info["scenes"] = [str(s.relative_to(root)) for s in scenes]
+    return info
+
+
+class LabelTracker:
+    """Emits the label of each decision step driven by an expert or person once its
+    whole horizon has been driven: the T ego-frame positions at the plan spacing
+    (the same construction as ``Episode.driven_plans``)."""
+
+    def __init__(self, episode: Any, drivers_labelled: tuple[str, ...] = ("person", "autopilot")) -> None:
+        cfg, w = episode.cfg, episode.world
+        dt = 1.0 / w.config.sim_hz
+        spacing = cfg.horizon_s / cfg.plan_steps
+        self.offsets = np.round(np.arange(1, cfg.plan_steps + 1) * spacing / dt).astype(int)  # [T]
+        self.drivers = drivers_labelled
+        self.pending: list[int] = []
+
+    def reset(self) -> None:
+        self.pending = []
+
+    def update(self, episode: Any) -> list[tuple[int, np.ndarray]]:
+        """Call after each step: returns ``[(frame_index, label [T, 2]), ...]`` newly complete."""
+        from .world.observe import world_to_ego
+
+        recs = episode.records
+        last = recs[-1]
+        if last.decision and last.driver in self.drivers:
+            self.pending.append(last.step)
+        out = []
+        n = len(recs)
+        keep = []
+        for step in self.pending:
+            idx = step + self.offsets
+            # position after k steps from the decision = record (step + k - 1); start = before step
+            if idx[-1] - 1 >= n:
+                keep.append(step)
+                continue
+            if step == 0:
+                p0, h0 = episode._start
+            else:
+                p0, h0 = np.asarray(recs[step - 1].position), recs[step - 1].heading
+            pos = np.array([recs[i - 1].position for i in idx])
+            out.append((step, world_to_ego(pos, p0, h0).astype(np.float32)))
+        self.pending = keep
+        return out
