@@ -26,13 +26,15 @@ class CLIError(Exception):
     """A user error: printed as one line, exit code 2."""
 
 
-def _agent(name: str, checkpoint: str | None = None, planner: str = "gradient", seed: int = 0):
+def _agent(name: str, checkpoint: str | None = None, planner: str = "gradient", seed: int = 0, **kwargs):
     from .plan.agent import load_agent
 
     if checkpoint and not Path(checkpoint).exists():
         raise CLIError(f"--model {checkpoint}: no such file")
+    if str(name).strip().lower() in ("autopilot", "cil"):
+        kwargs = {}
     try:
-        return load_agent(name, checkpoint, planner=planner, seed=seed)
+        return load_agent(name, checkpoint, planner=planner, seed=seed, **kwargs)
     except ValueError as e:
         raise CLIError(str(e)) from None
 
@@ -81,7 +83,9 @@ def cmd_drive(args) -> int:
         get_task(args.task)
     except KeyError as e:
         raise CLIError(str(e).strip("'\"")) from None
-    agent = _agent(args.agent, args.model, args.planner, args.seed)
+    if not args.epsilon > 0:
+        raise CLIError(f"--epsilon must be > 0, got {args.epsilon}")
+    agent = _agent(args.agent, args.model, args.planner, args.seed, epsilon=args.epsilon, goal=args.goal, reach=args.reach)
     tracker = None
     if getattr(agent, "kind", "direct") == "planner":
         from .world.control import Tracker
@@ -184,6 +188,9 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     s.add_argument("--agent", default="autopilot", help="autopilot (default), dim, rip-bcm, rip-ma, rip-wcm, rip-cvar, rip-mv or cil")
     s.add_argument("--planner", default="gradient", help="gradient (default), sample, library or hybrid (learned agents)")
     s.add_argument("--model", default=None, help="checkpoint for learned agents (default: the shipped model)")
+    s.add_argument("--goal", default="route", choices=("route", "points"), help="goal likelihood log p(G|y): route (default: every plan step near the route, end pulled toward the furthest goal) or points (the paper's final position near one of the route goals)")
+    s.add_argument("--epsilon", type=float, default=1.0, help="goal tolerance eps in metres (default 1)")
+    s.add_argument("--reach", type=float, default=8.0, help="route goal: tolerance of the pull toward the furthest goal, metres (default 8; 0 = none)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", action="store_true", help="print the summary as one JSON line")
     s.add_argument("--plot", metavar="FILE", help="draw the driven path over the map to a PNG")
