@@ -8,6 +8,7 @@ pure logic on a sequence of u values.
 
 from __future__ import annotations
 
+import json
 import math
 import threading
 from types import SimpleNamespace
@@ -284,3 +285,72 @@ def test_update_needs_data_and_config_errors():
         agent.add_demonstration(SimpleNamespace(raster=None, ego=None), np.zeros((8, 3)))
     with pytest.raises(AdaRIPError, match="plan"):
         agent.add_demonstration(SimpleNamespace(raster=None, ego=None), np.full((8, 2), np.nan))
+
+
+# ----------------------------------------------------------------------------- the CLI
+
+
+def rip(*args: str, cwd=None, timeout: float = 240):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "rip_core.cli", *args], capture_output=True, text=True, timeout=timeout, cwd=cwd)
+
+
+def rip_main(capsys, *args: str):
+    """`rip ARGS` in this process (fast: torch is loaded once) -> (exit code, stdout, stderr)."""
+    from rip_core.cli import main
+
+    code = main(list(args))
+    out = capsys.readouterr()
+    return SimpleNamespace(returncode=code, stdout=out.out, stderr=out.err)
+
+
+def test_rip_calibrate_on_recorded_scores(tmp_path, capsys):
+    # 10 infractions whose 4 s windows peak at u = 1..10; Town scenes u = 0.01..1.00
+    episodes = []
+    for i in range(10):
+        t = [0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
+        u = [0.0, 0.0, float(i + 1), 0.0, 0.0, 0.0]
+        episodes.append({"task": "Hills1-v0", "seed": i, "t": t, "u": u, "infractions": [{"t": 5.0, "kind": "offroad"}]})
+    episodes.append({"task": "Town-v0", "seed": 99, "t": [0.0, 0.2, 0.4, 0.6], "u": [0.1, 0.2, 0.3, 20.0], "infractions": []})
+    f = tmp_path / "scores.json"
+    f.write_text(json.dumps({"episodes": episodes, "town_val_u": [i / 100 for i in range(1, 101)], "agent": "rip-wcm"}))
+    r = rip("calibrate", "--scores", str(f), "--method", "miss", "--miss-rate", "0.2", "--json")  # as a user runs it
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert 2.0 <= out["tau"] < 3.0 and out["miss_rate"] == pytest.approx(0.2) and out["infractions"] == 10
+    assert out["query_rate_town_episodes"] == pytest.approx(0.25)
+    r = rip_main(capsys, "calibrate", "--scores", str(f), "--method", "both", "--alpha", "0.1", "--miss-rate", "0.2")
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith("tau = 0.901 ") and "10.0 % of 100 Town validation scenes" in r.stdout and "miss rate: 0.0 % of 10 infractions" in r.stdout
+    r = rip_main(capsys, "calibrate", "--scores", str(f), "--id-source", "episodes", "--alpha", "0.25", "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["tau"] == pytest.approx(np.quantile([0.1, 0.2, 0.3, 20.0], 0.75))
+    bad = rip_main(capsys, "calibrate", "--scores", str(tmp_path / "missing.json"))
+    assert bad.returncode == 2 and bad.stderr.strip().count("\n") == 0 and "no such file" in bad.stderr
+    bad = rip_main(capsys, "calibrate", "--data", str(tmp_path / "nodata"), "--scenes", "3")
+    assert bad.returncode == 2 and "rip collect" in bad.stderr
+
+
+def test_rip_adapt_small_run_writes_curves(tmp_path, capsys):
+    out = tmp_path / "adapt"
+    args = ["adapt", "--task", "Roundabouts1-v0", "--demos", "0,3", "--trials", "1", "--town-trials", "1", "--max-seconds", "5", "--adapt-episodes", "1", "--tau", "0.05", "--planner", "sample", "--ft-steps", "5", "--replay", "none", "--out", str(out), "--quiet"]
+    r = rip(*args)
+    assert r.returncode == 0, r.stderr
+    import csv
+
+    rows = list(csv.DictReader(open(out / "adaptation.csv")))
+    assert [(x["eval_task"], x["demos"], x["reached"]) for x in rows] == [("ripdash/Roundabouts1-v0", "0", "True"), ("Town-v0", "0", "True"), ("ripdash/Roundabouts1-v0", "3", "True"), ("Town-v0", "3", "True")]
+    assert [x["model_version"] for x in rows] == ["0", "0", "1", "1"]
+    for x in rows:
+        assert 0.0 <= float(x["success_rate"]) <= 1.0 and x["trials"] == "1"
+    data = json.loads((out / "adaptation.json").read_text())
+    res = data["results"]["ripdash/Roundabouts1-v0"]
+    assert res["summary"]["queries"] >= 1 and res["summary"]["demos_collected"] >= 3 and 0 < res["summary"]["intervention_rate"] <= 1
+    assert data["meta"]["config"]["tau"] == 0.05 and "labelled expert sample" in data["meta"]["demonstration"]
+    assert (out / "adaptation.png").stat().st_size > 5000
+    assert "n=  3" in r.stdout or "wrote" in r.stdout
+    for bad in (["--task", "Nowhere-v0"], ["--demos", "a,b"], ["--trials", "0"], ["--tau", "-1"], ["--replay", str(tmp_path / "none-here")]):
+        b = rip_main(capsys, "adapt", "--task", "Hills1-v0", "--out", str(tmp_path / "x"), *bad)
+        assert b.returncode == 2 and b.stderr.startswith("rip adapt: error:") and b.stderr.strip().count("\n") == 0, (bad, b.stderr)
