@@ -78,7 +78,11 @@ def _serve(args, replay: Path | None = None) -> int:
     print(url, flush=True)
     config = uvicorn.Config(app, host=host, port=port, log_level="warning", lifespan="on")
     server = uvicorn.Server(config)
-    server.run()  # Ctrl-C: uvicorn stops, the lifespan closes sessions (recordings consolidated) and viser
+    try:
+        server.run()  # Ctrl-C: uvicorn stops, the lifespan closes sessions (recordings consolidated) and viser
+    except KeyboardInterrupt:  # uvicorn re-raises the captured SIGINT after its clean shutdown
+        pass
+    print(f"rip {args.command}: stopped; recordings are in {rec}", file=sys.stderr)
     return 0
 
 

@@ -1,0 +1,377 @@
+"""The dashboard against a real uvicorn on 127.0.0.1 (httpx, websockets): sessions,
+PlanResult shapes in the state, takeover over the WebSocket, recordings, bad input,
+access control, the scene's coordinate mapping, and `rip serve` as a process."""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+httpx = pytest.importorskip("httpx")
+websockets = pytest.importorskip("websockets")
+uvicorn = pytest.importorskip("uvicorn")
+pytest.importorskip("viser")
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class LiveServer:
+    """create_app() under a real uvicorn.Server in a thread (started and stopped here)."""
+
+    def __init__(self, recordings: Path, token: str | None = None) -> None:
+        from app.main import Settings, create_app
+
+        self.port = free_port()
+        self.app = create_app(Settings(port=self.port, viser_port=free_port(), recordings=recordings, token=token))
+        self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning"))
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.ws_url = f"ws://127.0.0.1:{self.port}"
+        self.recordings = recordings
+
+    def __enter__(self):
+        self.thread.start()
+        t0 = time.time()
+        while not self.server.started:
+            if time.time() - t0 > 30:
+                raise RuntimeError("uvicorn did not start")
+            time.sleep(0.02)
+        return self
+
+    def __exit__(self, *exc):
+        self.server.should_exit = True
+        self.thread.join(timeout=30)
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    with LiveServer(tmp_path_factory.mktemp("recordings")) as srv:
+        yield srv
+
+
+@pytest.fixture()
+def client(live):
+    with httpx.Client(base_url=live.url, timeout=60) as c:
+        yield c
+
+
+def create(client, **kw) -> dict:
+    body = {"task": "Town-v0", "seed": 0, "query": "off", **kw}
+    r = client.post("/api/sessions", json=body)
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+# ----------------------------------------------------------------------------- life cycle
+
+
+def test_session_life_cycle(client):
+    st = create(client)
+    sid = st["id"]
+    assert st["mode"] == "paused" and st["step"] == 0 and st["driver"] == "rip"
+    assert sid in [s["id"] for s in client.get("/api/sessions").json()]
+    page = client.get("/")
+    assert page.status_code == 200 and "viser" in page.text  # the operator page embeds the scene
+    assert "<div id=\"root\">" in client.get("/viser/").text  # viser's client from our origin
+    r = client.post(f"/api/sessions/{sid}/step", json={"n": 2})
+    assert r.status_code == 200 and r.json()["step"] == 4  # 2 decisions x 2 control steps (5 Hz of 10 Hz)
+    assert client.post(f"/api/sessions/{sid}/run", json={"rate_hz": 20}).json()["mode"] == "running"
+    t0 = time.time()
+    while client.get(f"/api/sessions/{sid}", params={"plan": False}).json()["step"] < 10 and time.time() - t0 < 20:
+        time.sleep(0.05)
+    paused = client.post(f"/api/sessions/{sid}/pause").json()
+    assert paused["mode"] == "paused" and paused["step"] >= 10
+    time.sleep(0.3)
+    assert client.get(f"/api/sessions/{sid}").json()["step"] == client.get(f"/api/sessions/{sid}").json()["step"]
+    reset = client.post(f"/api/sessions/{sid}/reset", json={"seed": 3}).json()
+    assert reset["step"] == 0 and reset["seed"] == 3 and reset["episode_index"] == 1
+    d = client.delete(f"/api/sessions/{sid}")
+    assert d.status_code == 200
+    assert client.get(f"/api/sessions/{sid}").status_code == 404
+
+
+def test_state_has_plan_result_with_shapes(client):
+    st = create(client, K=5, planner="sample")
+    sid = st["id"]
+    s = client.post(f"/api/sessions/{sid}/step").json()
+    p = s["plan"]
+    cand = np.array(p["candidates"])
+    N, T, two = cand.shape
+    ll = np.array(p["loglik"])
+    assert two == 2 and T == 8 and N >= 64 and s["num_candidates"] == N
+    assert ll.shape == (5, N) and s["num_members"] == 5
+    assert np.array(p["score"]).shape == (N,)
+    assert 0 <= p["chosen"] < N
+    assert np.allclose(np.array(p["plan"]), cand[p["chosen"]])
+    assert np.allclose(p["loglik_chosen"], ll[:, p["chosen"]])
+    assert math.isclose(p["u"], float(np.var(ll[:, p["chosen"]])), rel_tol=1e-4, abs_tol=1e-6)  # Eq. (var)
+    assert s["u"] == p["u"] and set(s["timings"]) == {"simulate_ms", "plan_ms", "draw_ms", "record_ms"}
+    # a click near a candidate reports its per-member log-likelihoods, score and variance
+    from app.scene import ego_to_world
+
+    n = int(np.argmax(np.linalg.norm(cand[:, -1], axis=-1)))
+    tip = ego_to_world(cand[n, -1], np.array(s["position"]), s["heading"])
+    info = client.post(f"/api/sessions/{sid}/pick", json={"x": float(tip[0]), "y": float(tip[1])}).json()
+    assert len(info["loglik"]) == 5 and math.isclose(info["variance"], float(np.var(info["loglik"])), rel_tol=1e-6)
+    assert np.allclose(info["loglik"], ll[:, info["index"]], atol=1e-4)
+    assert client.get(f"/api/sessions/{sid}").json()["picked"]["index"] == info["index"]
+    client.delete(f"/api/sessions/{sid}")
+
+
+# ----------------------------------------------------------------------------- takeover
+
+
+async def _ws_takeover(live, sid: str) -> dict:
+    uri = f"{live.ws_url}/ws/sessions/{sid}?role=operator&name=tester"
+    async with websockets.connect(uri) as ws:
+        hello = json.loads(await ws.recv())
+        assert hello["type"] == "hello" and hello["role"] == "operator"
+
+        async def until(pred, timeout=30.0):
+            t0 = time.time()
+            while time.time() - t0 < timeout:
+                m = json.loads(await asyncio.wait_for(ws.recv(), timeout))
+                if pred(m):
+                    return m
+            raise AssertionError("no such message")
+
+        # a second operator is refused the lock and sees who holds it
+        async with websockets.connect(f"{live.ws_url}/ws/sessions/{sid}?role=operator&name=other") as ws2:
+            h2 = json.loads(await ws2.recv())
+            assert h2["role"] == "viewer" and h2["locked"] and h2["operator"]["name"] == "tester"
+        await ws.send(json.dumps({"type": "cmd", "action": "takeover"}))
+        await until(lambda m: m.get("type") == "ack" and m["action"] == "takeover")
+        speeds = []
+        for i in range(40):  # full throttle for 8 decisions, then coast: 8 s of person driving
+            await ws.send(json.dumps({"type": "control", "throttle": 1.0 if i < 8 else 0.0, "steer": 0.0}))
+            await ws.send(json.dumps({"type": "cmd", "action": "step"}))
+            await until(lambda m: m.get("type") == "ack" and m["action"] == "step")
+        await ws.send(json.dumps({"type": "control", "throttle": float("nan"), "steer": 0.0}))
+        err = await until(lambda m: m.get("type") == "error")
+        assert "finite" in err["message"]
+        st = await until(lambda m: m.get("type") == "state" and m["step"] >= 80)
+        return st
+
+
+def test_takeover_over_websocket_drives_and_labels(live, client):
+    sid = create(client, seed=0, query="off")["id"]
+    before = client.post(f"/api/sessions/{sid}/step", json={"n": 2}).json()
+    assert before["driver"] == "rip" and before["buffer_size"] == 0
+    st = asyncio.run(_ws_takeover(live, sid))
+    assert st["driver"] == "person" and st["intervening"]
+    assert st["speed"] > before["speed"] + 3.0  # full throttle (3 m/s2) moved the car faster than RIP was going
+    assert st["buffer_size"] >= 15  # every decision with a driven 4 s future became (x, y)
+    assert st["counters"]["takeovers"] == 1
+    # the WebSocket closed during the takeover: the session paused safely
+    t0 = time.time()
+    while (after := client.get(f"/api/sessions/{sid}").json())["operator"] is not None and time.time() - t0 < 5:
+        time.sleep(0.05)
+    assert after["mode"] == "paused" and "lost" in after["reason"] and after["operator"] is None
+    assert client.post(f"/api/sessions/{sid}/step").status_code == 409  # no stale input drives on
+    # "Adapt now": the update runs on the buffer and the model version increments
+    v = client.post(f"/api/sessions/{sid}/adapt", params={"wait": True}).json()
+    assert v["model_version"] == 1 and v["counters"]["updates"] == 1
+    hb = client.post(f"/api/sessions/{sid}/handback").json()
+    assert hb["takeover_allowed"]
+    rec = client.delete(f"/api/sessions/{sid}").json()["recording"]
+    # the recording says who drove, with the person's labels
+    from rip_core.recording import read_recording
+
+    df = read_recording(live.recordings / rec)
+    assert (df.driver == "person").sum() >= 70 and (df.driver == "rip").sum() >= 4
+    assert df.intervention_start.sum() == 1
+    first = int(df.index[df.intervention_start][0])
+    assert df.driver[first] == "person" and df.driver[first - 1] == "rip"
+    person_acc = df.acceleration[(df.driver == "person")].to_numpy()
+    assert np.isclose(person_acc[:10], 3.0).all()  # throttle 1 -> PersonConfig.acc_max
+    labelled = df[df.label_plan.notna()]
+    assert len(labelled) >= 15 and (labelled.driver == "person").all()
+    assert np.array(list(labelled.label_plan.iloc[0])).shape == (8, 2)
+
+
+# ----------------------------------------------------------------------------- recordings
+
+
+def test_recording_read_back_with_pandas(live, client):
+    import pandas as pd
+
+    from rip_core.recording import COLUMNS
+
+    st = create(client, seed=1, name="readback-test")
+    sid = st["id"]
+    client.post(f"/api/sessions/{sid}/step", json={"n": 5})
+    listing = {r["name"]: r for r in client.get("/api/recordings").json()}
+    assert "readback-test" in listing
+    client.delete(f"/api/sessions/{sid}")  # ends the episode: parquet + .viser written
+    d = live.recordings / "readback-test"
+    pq = d / "data" / "chunk-000" / "episode_000000.parquet"
+    df = pd.read_parquet(pq)
+    assert list(df.columns) == list(COLUMNS)
+    assert len(df) == 10 and list(df.frame_index) == list(range(10))  # one row per control step
+    dec = df[df.decision]
+    assert len(dec) == 5 and (dec.chosen >= 0).all()
+    assert np.array([list(x) for x in dec.loglik.iloc[0]]).shape[0] == 5
+    assert (df.task == "Town-v0").all() and (df.seed == 1).all() and (df.model_version == 0).all()
+    info = json.loads((d / "meta" / "info.json").read_text())
+    assert info["total_frames"] == 10 and info["session"]["seed"] == 1
+    assert (d / "scene" / "episode_000000.viser").stat().st_size > 1000
+    assert len((d / "meta" / "episodes.jsonl").read_text().splitlines()) == 1
+    z = client.get("/api/recordings/readback-test/download")
+    assert z.status_code == 200
+    names = zipfile.ZipFile(io.BytesIO(z.content)).namelist()
+    assert "readback-test/data/chunk-000/episode_000000.parquet" in names and "readback-test/meta/info.json" in names
+    f = client.get("/api/recordings/readback-test/files/scene/episode_000000.viser")
+    assert f.status_code == 200 and len(f.content) > 1000
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+def test_bad_input_gets_4xx(live, client):
+    assert client.get("/api/sessions/nope").status_code == 404
+    r = client.post("/api/sessions", json={"task": "Nowhere-v0"})
+    assert r.status_code == 404 and "unknown task" in r.json()["detail"]
+    for bad in ({"agent": "nobody"}, {"K": 0}, {"K": 9}, {"tau": -1}, {"planner": "x"}, {"query": "maybe"}, {"operator": "cvar(7)"}, {"seed": -1}, {"rate_hz": 0}, {"wat": 1}):
+        r = client.post("/api/sessions", json={"task": "Town-v0", **bad})
+        assert r.status_code == 422, (bad, r.status_code, r.text)
+        assert r.json()["detail"]
+    for name in ("../escape", "a/b", "..", ".hidden"):
+        r = client.post("/api/sessions", json={"task": "Town-v0", "name": name})
+        assert r.status_code in (400, 422), (name, r.text)
+    assert not (live.recordings.parent / "escape").exists()
+    assert client.get("/api/recordings/..%2F..%2Fetc").status_code in (400, 404)
+    assert client.get("/api/recordings/nothing-here").status_code == 404
+    sid = create(client, agent="autopilot")["id"]
+    assert client.post(f"/api/sessions/{sid}/takeover").status_code == 409  # autopilot cannot hand over
+    client.delete(f"/api/sessions/{sid}")
+    sid = create(client)["id"]
+    for ctl in ({"throttle": 2.0, "steer": 0.0}, {"throttle": 0.0, "steer": -1.5}, {"throttle": "fast", "steer": 0}):
+        assert client.post(f"/api/sessions/{sid}/control", json=ctl).status_code == 422
+    r = client.post(f"/api/sessions/{sid}/control", content=b'{"throttle": NaN, "steer": 0}', headers={"content-type": "application/json"})
+    assert r.status_code == 422
+    assert client.post(f"/api/sessions/{sid}/step", json={"n": 0}).status_code == 422
+    assert client.post(f"/api/sessions/{sid}/pick", json={"x": 1e6, "y": 0}).status_code == 404  # nothing there
+    client.delete(f"/api/sessions/{sid}")
+
+    async def ws_unknown():
+        async with websockets.connect(f"{live.ws_url}/ws/sessions/nope") as ws:
+            m = json.loads(await ws.recv())
+            assert m["type"] == "error" and "no session" in m["message"]
+
+    asyncio.run(ws_unknown())
+
+
+def test_token_guards_control(tmp_path):
+    with LiveServer(tmp_path / "rec", token="s3cret") as srv, httpx.Client(base_url=srv.url, timeout=60) as c:
+        assert c.get("/api/info").json()["token_required"]
+        r = c.post("/api/sessions", json={"query": "off"})
+        assert r.status_code == 401 and "token" in r.json()["detail"]
+        r = c.post("/api/sessions", json={"query": "off", "record": False}, headers={"Authorization": "Bearer s3cret"})
+        assert r.status_code == 201
+        sid = r.json()["id"]
+        assert c.get(f"/api/sessions/{sid}").status_code == 200  # viewing needs no token
+        assert c.post(f"/api/sessions/{sid}/step").status_code == 401
+
+        async def ws_checks():
+            async with websockets.connect(f"{srv.ws_url}/ws/sessions/{sid}?role=operator") as ws:
+                m = json.loads(await ws.recv())
+                assert m["type"] == "error" and "token" in m["message"]
+            async with websockets.connect(f"{srv.ws_url}/ws/sessions/{sid}?role=operator&token=s3cret") as ws:
+                assert json.loads(await ws.recv())["role"] == "operator"
+
+        asyncio.run(ws_checks())
+
+
+# ----------------------------------------------------------------------------- the scene
+
+
+def test_scene_mapping_keeps_left_left():
+    """World (x, y) -> scene (x, y, z up) is not mirrored: the ego's left (ego frame +y)
+    and a left steer (positive, heading increases) appear on the left seen from above,
+    and lanes keep to the right of their direction."""
+    from app.scene import ego_to_world, heading_to_wxyz, to_scene
+    from rip_core.world.env import World
+    from rip_core.world.geometry import right_normal
+
+    for h in (0.0, 0.7, 2.5, -1.9):
+        fwd = to_scene(ego_to_world(np.array([1.0, 0.0]), np.zeros(2), h))
+        left = to_scene(ego_to_world(np.array([0.0, 1.0]), np.zeros(2), h))
+        assert np.cross(fwd, left)[2] == pytest.approx(1.0)  # left of forward, z up
+        q = heading_to_wxyz(np.array([h]))[0]  # the car mesh faces its heading
+        w, z = q[0], q[3]
+        x_axis = np.array([1 - 2 * z * z, 2 * w * z, 0.0])
+        assert np.allclose(x_axis, fwd)
+    d = np.array([1.0, 0.0])
+    assert np.cross(to_scene(d), to_scene(right_normal(d)))[2] < 0  # a lane's right is on the right
+    w = World("Town-v0")
+    w.reset(0)
+    p0, h0 = w.ego.position.copy(), float(w.ego.heading)
+    for _ in range(15):
+        w.step(0.0, 0.3)  # positive steering
+    disp = to_scene(w.ego.position - p0)
+    assert float(w.ego.heading) > h0
+    assert np.cross(to_scene(ego_to_world(np.array([1.0, 0.0]), np.zeros(2), h0)), disp)[2] > 0  # it went left
+
+
+# ----------------------------------------------------------------------------- rip serve
+
+
+def test_rip_serve_process_prints_one_url_and_shuts_down_cleanly(tmp_path):
+    rip = str(Path(sys.executable).with_name("rip"))
+    bad = subprocess.run([rip, "serve", "--host", "0.0.0.0"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "--token" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    busy = socket.socket()
+    busy.bind(("127.0.0.1", 0))
+    busy.listen(1)
+    port = busy.getsockname()[1]  # the asked-for port is taken: serve picks the next free one
+    rec = tmp_path / "rec"
+    proc = subprocess.Popen([rip, "serve", "--port", str(port), "--viser-port", str(free_port()), "--recordings", str(rec)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        url = proc.stdout.readline().strip()
+        assert url.startswith("http://127.0.0.1:") and not url.endswith(f":{port}/")
+        t0 = time.time()
+        while True:
+            try:
+                if httpx.get(url + "api/info", timeout=5).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            assert time.time() - t0 < 60 and proc.poll() is None
+            time.sleep(0.2)
+        sid = httpx.post(url + "api/sessions", json={"query": "off", "name": "served"}, timeout=60).json()["id"]
+        assert httpx.post(url + f"api/sessions/{sid}/step", json={"n": 3}, timeout=60).status_code == 200
+        proc.send_signal(signal.SIGINT)  # Ctrl-C
+        assert proc.wait(timeout=60) == 0
+    finally:
+        busy.close()
+        if proc.poll() is None:
+            proc.kill()
+    from rip_core.recording import read_recording
+
+    assert (rec / "served" / "data" / "chunk-000" / "episode_000000.parquet").exists()  # consolidated on shutdown
+    assert len(read_recording(rec / "served")) == 6
+    out = tmp_path / "served.zip"
+    ex = subprocess.run([rip, "export", "served", "--recordings", str(rec), "--out", str(out)], capture_output=True, text=True, timeout=60)
+    assert ex.returncode == 0 and out.exists() and "6 steps" in ex.stdout
+    ex = subprocess.run([rip, "export", "nothing", "--recordings", str(rec), "--out", str(out)], capture_output=True, text=True, timeout=60)
+    assert ex.returncode == 2 and "not a recording" in ex.stderr
