@@ -126,13 +126,13 @@ class RecordingError(RipError):
     """A recording directory or name that cannot be used."""
 
 
-_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
 
 
 def safe_child(root: "str | Path", name: str) -> Path:
     """``root / name`` for a plain recording name; anything that could leave ``root``
     (``..``, slashes, absolute paths, odd characters) raises ``RecordingError``."""
-    if not isinstance(name, str) or not _NAME.match(name) or ".." in name:
+    if not isinstance(name, str) or not _NAME.fullmatch(name) or ".." in name:
         raise RecordingError(f"bad recording name {name!r}: use letters, digits, '.', '_' and '-' only")
     root = Path(root).resolve()
     p = (root / name).resolve()
