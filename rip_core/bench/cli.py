@@ -1,0 +1,136 @@
+"""`rip bench` and `rip report` (a plug-in of ``rip_core.cli``: light imports only here)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+PROFILE_NAMES = ("smoke", "full")
+
+
+def _cli_error(msg: str):
+    from ..cli import CLIError
+
+    return CLIError(msg)
+
+
+def _parse_opt(text: str) -> tuple[str, object]:
+    if "=" not in text:
+        raise _cli_error(f"--planner-opt {text!r}: expected KEY=VALUE, e.g. steps=8")
+    k, v = text.split("=", 1)
+    for cast in (int, float):
+        try:
+            return k.strip(), cast(v)
+        except ValueError:
+            pass
+    return k.strip(), v
+
+
+def cmd_bench(args) -> int:
+    from .executors import EXECUTORS
+    from .runner import PROFILES, BenchConfig, run_bench
+
+    if args.profile not in PROFILE_NAMES:
+        raise _cli_error(f"unknown --profile {args.profile!r}; valid profiles: {', '.join(PROFILE_NAMES)}")
+    if args.executor not in EXECUTORS:
+        raise _cli_error(f"unknown --executor {args.executor!r}; valid executors: {', '.join(EXECUTORS)}")
+    prof = PROFILES[args.profile]
+    from ..world.tasks import task_ids
+
+    sel = args.tasks if args.tasks is not None else prof["tasks"]
+    if isinstance(sel, str):
+        try:
+            tasks = [t.split("/", 1)[-1] for t in task_ids(sel)]
+        except KeyError as e:
+            raise _cli_error(str(e).strip("'\"")) from None
+    else:
+        tasks = list(sel)
+    methods = [m for m in args.methods.split(",")] if args.methods is not None else list(prof["methods"])
+    if args.planner_opt:
+        planner_kwargs = dict(_parse_opt(o) for o in args.planner_opt)
+    elif args.planner != "gradient":
+        planner_kwargs = {}  # the profile's sizes are the gradient planner's
+    else:
+        planner_kwargs = dict(prof["planner_kwargs"])
+    max_seconds = prof["max_seconds"] if args.max_seconds is None else (None if args.max_seconds == 0 else args.max_seconds)
+    if args.max_seconds is not None and args.max_seconds < 0:
+        raise _cli_error(f"--max-seconds must be >= 0 (0: no cut), got {args.max_seconds}")
+    cfg = BenchConfig(
+        tasks=tuple(tasks),
+        methods=tuple(methods),
+        trials=prof["trials"] if args.trials is None else args.trials,
+        seed=args.seed,
+        max_seconds=max_seconds,
+        planner=args.planner,
+        planner_kwargs=planner_kwargs,
+        checkpoint=args.model,
+        cil_checkpoint=args.cil_model,
+    ).validate()
+    if any(m not in ("autopilot", "cil") for m in cfg.methods):
+        from ..plan.planners import make_planner
+
+        try:
+            make_planner(cfg.planner, **cfg.planner_kwargs)
+        except (TypeError, ValueError) as e:
+            raise _cli_error(f"--planner {cfg.planner} {cfg.planner_kwargs or ''}: {e}".replace("\n", " ")) from None
+    out = args.out or os.path.join("out", f"bench-{args.profile}")
+    workers = args.workers if args.workers is not None else (1 if args.executor == "serial" else max(1, os.cpu_count() or 1))
+    s = run_bench(cfg, out, executor=args.executor, workers=workers, address=args.address, progress=not args.quiet)
+    rate = f", {s.episodes_per_minute:.1f} episodes/min" if s.ran else ""
+    print(f"rip bench: ran {s.ran} episodes ({s.failed} failed), skipped {s.skipped} already done, {s.jobs} in the run; {s.wall_s:.1f} s{rate}")
+    print(f"tables in {out}: episodes.parquet, steps.parquet, episodes.csv; next: rip report {out}")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from .report import build_report
+
+    if args.n_boot < 2:
+        raise _cli_error(f"--n-boot must be at least 2, got {args.n_boot}")
+    if not args.horizon > 0:
+        raise _cli_error(f"--horizon must be > 0, got {args.horizon}")
+    paths = build_report(args.dir, args.out, n_boot=args.n_boot, seed=args.seed, horizon_s=args.horizon)
+    print(f"wrote {os.path.dirname(paths['report.md'])}: " + ", ".join(os.path.basename(p) for p in paths.values()))
+    return 0
+
+
+def register(sub) -> None:
+    s = sub.add_parser(
+        "bench",
+        help="run the CARNOVEL-HE benchmark (tasks x methods x trials) into parquet tables",
+        description=(
+            "Run every (task, method, trial) as one episode with its own seed (the same scenes for every method) and "
+            "store per-episode and per-step tables in --out. Resumable: a rerun skips finished episodes and retries "
+            "failed ones. Profiles: 'full' (default) = the paper's experiment (27 OOD tasks, 6 methods, 10 trials); "
+            "'smoke' = 3 tasks of 3 families, dim/rip-wcm/autopilot, 1 trial, episodes cut at 12 s, small planner. "
+            "Explicit flags override the profile."
+        ),
+    )
+    s.add_argument("--profile", default="full", help="smoke | full (default full)")
+    s.add_argument("--tasks", default=None, help="all | ood | a family (AbnormalTurns, BusyTown, Hills, Roundabouts, Town) | comma-separated ids (default: the profile's)")
+    s.add_argument("--methods", default=None, help="comma-separated: cil, dim, rip-bcm, rip-ma, rip-wcm, rip-cvar, rip-mv, autopilot (default: the profile's)")
+    s.add_argument("--trials", type=int, default=None, help="trials per (task, method) (default: the profile's; full: 10)")
+    s.add_argument("--seed", type=int, default=0, help="base seed; trial k of a task gets a seed derived from (seed, task, k) (default 0)")
+    s.add_argument("--max-seconds", type=float, default=None, help="cut episodes after this many simulated seconds (0: no cut; default: the profile's, full: none)")
+    s.add_argument("--planner", default="gradient", help="planner of the learned agents: gradient (default), sample, library, hybrid")
+    s.add_argument("--planner-opt", action="append", metavar="KEY=VALUE", help="planner constructor option, repeatable (e.g. num_restarts=4, steps=4); replaces the profile's")
+    s.add_argument("--model", default=None, help="ensemble checkpoint for dim/rip-* (default: the shipped one)")
+    s.add_argument("--cil-model", default=None, help="CIL checkpoint (default: the shipped one)")
+    s.add_argument("--executor", default="process", help="serial | process (default, a local process pool) | ray")
+    s.add_argument("--workers", type=int, default=None, help="parallel workers (process pool size / local Ray CPUs; default: the CPU count)")
+    s.add_argument("--address", default=None, help="Ray cluster address (or set RAY_ADDRESS); none: a local Ray")
+    s.add_argument("--out", default=None, help="output folder (default: out/bench-PROFILE)")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_bench)
+
+    s = sub.add_parser(
+        "report",
+        help="paper-style tables (Markdown + CSV) and figures from a `rip bench` folder",
+        description="Rebuild Table carnovel, the Appendix B tables, the detection and recovery scores, Figure detection and a per-task success heatmap from the stored tables of DIR.",
+    )
+    s.add_argument("dir", help="a `rip bench --out` folder")
+    s.add_argument("--out", default=None, help="report folder (default: DIR/report)")
+    s.add_argument("--n-boot", type=int, default=1000, help="bootstrap resamples for the standard errors (default 1000)")
+    s.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
+    s.add_argument("--horizon", type=float, default=4.0, help="seconds ahead an infraction counts for the detection score (default 4, as in the paper)")
+    s.set_defaults(func=cmd_report)
