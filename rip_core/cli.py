@@ -189,7 +189,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     s.add_argument("--planner", default="gradient", help="gradient (default), sample, library or hybrid (learned agents)")
     s.add_argument("--model", default=None, help="checkpoint for learned agents (default: the shipped model)")
     s.add_argument("--goal", default="route", choices=("route", "points"), help="goal likelihood log p(G|y): route (default: every plan step near the route, end pulled toward the furthest goal) or points (the paper's final position near one of the route goals)")
-    s.add_argument("--epsilon", type=float, default=1.0, help="goal tolerance eps in metres (default 1)")
+    s.add_argument("--epsilon", type=float, default=0.5, help="goal tolerance eps in metres (default 0.5)")
     s.add_argument("--reach", type=float, default=8.0, help="route goal: tolerance of the pull toward the furthest goal, metres (default 8; 0 = none)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", action="store_true", help="print the summary as one JSON line")
