@@ -45,9 +45,10 @@ def test_smoke_tables_hold_every_episode_and_step(serial_run):
     seeds = eps.groupby("task")["seed"].nunique()
     assert (seeds == 1).all() and eps.groupby("task")["seed"].first().nunique() == 3
     assert make_jobs(smoke_config(trials=3))[0].seed == make_jobs(smoke_config())[0].seed == trial_seed(0, SMOKE["tasks"][0], 0)
-    for r in eps.to_dict("records"):  # 12 s cut at 10 Hz unless the episode ended first
+    for r in eps.to_dict("records"):  # 10 s cut at 10 Hz unless the episode ended first
         st = steps[(steps["task"] == r["task"]) & (steps["method"] == r["method"])]
-        assert len(st) == r["steps"] and r["steps"] <= 120 and r["truncated"] == (r["steps"] == 120 and not r["success"])
+        assert len(st) == r["steps"] and r["steps"] <= 100
+        assert (r["steps"] == 100) if r["truncated"] else (r["success"] or r["collision"] + r["offroad"] > 0)
         assert r["infractions"] == sum(len([k for k in c.split(",") if k]) for c in st["infractions"])
         assert st["decision"].sum() == r["decisions"] == (r["steps"] + 1) // 2
         dec = st[st["decision"]]
@@ -78,7 +79,7 @@ def test_cli_bench_process_pool_same_tables_then_report(serial_run, tmp_path):
     for name in ("detection.png", "success_heatmap.png"):
         assert (rep / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and (rep / name).stat().st_size > 10_000
     md = (rep / "report.md").read_text()
-    for needle in ("## Table carnovel", "## Appendix B", "## Detection score", "## Recovery score", "| DIM |", "| RIP-WCM (ours) |", "cut at 12 simulated s"):
+    for needle in ("## Table carnovel", "## Appendix B", "## Detection score", "## Recovery score", "| DIM |", "| RIP-WCM (ours) |", "cut at 10 simulated s"):
         assert needle in md, needle
     eps, _ = load_tables(out)
     table = pd.read_csv(rep / "carnovel.csv").set_index(["family", "method"])

@@ -102,7 +102,7 @@ def register(sub) -> None:
             "Run every (task, method, trial) as one episode with its own seed (the same scenes for every method) and "
             "store per-episode and per-step tables in --out. Resumable: a rerun skips finished episodes and retries "
             "failed ones. Profiles: 'full' (default) = the paper's experiment (27 OOD tasks, 6 methods, 10 trials); "
-            "'smoke' = 3 tasks of 3 families, dim/rip-wcm/autopilot, 1 trial, episodes cut at 12 s, small planner. "
+            "'smoke' = 3 tasks of 3 families, dim/rip-wcm/autopilot, 1 trial, episodes cut at 10 s, small planner. "
             "Explicit flags override the profile."
         ),
     )

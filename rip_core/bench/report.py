@@ -227,6 +227,13 @@ def _markdown(run_dir, meta, episodes, fam, families, methods, det, crash_df, re
                 r = cell.get((g, me))
                 row.append(f"{_fmt(r['recovery'], r['recovery_se'], 1)} ({r['pairs']})" if r else "-")
             L.append("| " + " | ".join(row) + " |")
+    L += ["", "## Cost", "", "Per episode, mean over this run's finished episodes (wall time includes the machine's other load).", ""]
+    L += ["| Method | Episodes | Simulated s | Wall s | CPU s | Plan ms per decision |", "|---|---:|---:|---:|---:|---:|"]
+    for me in methods:
+        g = ok[ok["method"] == me]
+        if len(g):
+            cells = [g[c].mean() if c in g else float("nan") for c in ("duration_s", "wall_s", "cpu_s", "plan_ms_mean")]
+            L.append(f"| {DISPLAY.get(me, me)} | {len(g)} | " + " | ".join(_num_f(v, d) for v, d in zip(cells, (1, 2, 2, 1))) + " |")
     L += ["", "## Per task", "", "Success (%) per task and method: `per_task.csv`.", "", "![success per task](success_heatmap.png)", ""]
     if len(failed):
         L += ["## Failed runs", "", "| Task | Method | Trial | Error |", "|---|---|---:|---|"]
@@ -236,6 +243,10 @@ def _markdown(run_dir, meta, episodes, fam, families, methods, det, crash_df, re
             L.append(f"| ... | | | {len(failed) - 30} more in episodes.csv |")
         L.append("")
     return "\n".join(L)
+
+
+def _num_f(v, digits: int) -> str:
+    return f"{v:.{digits}f}" if v is not None and np.isfinite(v) else "-"
 
 
 def _num(v, digits: int = 3) -> str:

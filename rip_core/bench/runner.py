@@ -49,7 +49,7 @@ from ..errors import RipError
 DEFAULT_METHODS: tuple[str, ...] = ("cil", "dim", "rip-bcm", "rip-ma", "rip-wcm", "autopilot")
 
 #: columns that measure wall time: they differ between runs, everything else must not
-TIMING_COLUMNS: tuple[str, ...] = ("wall_s", "plan_ms_mean", "plan_ms")
+TIMING_COLUMNS: tuple[str, ...] = ("wall_s", "cpu_s", "plan_ms_mean", "plan_ms")
 
 INFRACTION_KINDS = ("collision", "offroad", "lane_invasion", "wrong_way")
 
@@ -57,7 +57,7 @@ EPISODE_COLUMNS = (
     "task", "family", "method", "trial", "seed", "status", "error",
     "success", "infractions", *INFRACTION_KINDS, "infractions_per_km", "distance_m", "route_m",
     "progress", "duration_s", "timeout", "truncated", "steps", "decisions", "u_mean", "u_max",
-    "wall_s", "plan_ms_mean",
+    "wall_s", "cpu_s", "plan_ms_mean",
 )  # fmt: skip
 
 STEP_COLUMNS = (
@@ -93,8 +93,15 @@ class BenchConfig:
     cil_checkpoint: str | None = None
 
     def validate(self) -> "BenchConfig":
-        """Resolve task ids and check every field; raises ``BenchError`` (one line)."""
-        from ..plan.agent import AGENT_NAMES
+        """Resolve task ids and check every field; raises ``BenchError`` (one line).
+        The cheap checks come first (the method names need torch's import)."""
+        if int(self.trials) < 1:
+            raise BenchError(f"--trials must be at least 1, got {self.trials}")
+        if self.max_seconds is not None and not float(self.max_seconds) > 0:
+            raise BenchError(f"--max-seconds must be > 0, got {self.max_seconds}")
+        for name, p in (("--model", self.checkpoint), ("--cil-model", self.cil_checkpoint)):
+            if p is not None and not Path(p).is_file():
+                raise BenchError(f"{name} {p}: no such file")
         from ..world.tasks import get_task
 
         tasks = []
@@ -106,20 +113,15 @@ class BenchConfig:
         if not tasks:
             raise BenchError("no tasks selected")
         methods = [m.strip().lower() for m in self.methods if m.strip()]
+        if not methods:
+            raise BenchError("no methods selected")
+        from ..plan.agent import AGENT_NAMES
+
         for m in methods:
             if m not in AGENT_NAMES:
                 raise BenchError(f"unknown method {m!r}; valid methods: {', '.join(AGENT_NAMES)}")
-        if not methods:
-            raise BenchError("no methods selected")
         if len(set(tasks)) != len(tasks) or len(set(methods)) != len(methods):
             raise BenchError("a task or method is listed twice")
-        if int(self.trials) < 1:
-            raise BenchError(f"--trials must be at least 1, got {self.trials}")
-        if self.max_seconds is not None and not float(self.max_seconds) > 0:
-            raise BenchError(f"--max-seconds must be > 0, got {self.max_seconds}")
-        for name, p in (("--model", self.checkpoint), ("--cil-model", self.cil_checkpoint)):
-            if p is not None and not Path(p).is_file():
-                raise BenchError(f"{name} {p}: no such file")
         self.tasks, self.methods, self.trials = tuple(tasks), tuple(methods), int(self.trials)
         self.max_seconds = None if self.max_seconds is None else float(self.max_seconds)
         return self
@@ -148,12 +150,12 @@ class BenchConfig:
 
 #: ``--profile`` presets (explicit flags override them)
 PROFILES: dict[str, dict[str, Any]] = {
-    # three families, three methods, one short trial, small planner: the test suite's run
+    # three families, three methods, one 10-s trial, small planner: the test suite's run
     "smoke": {
         "tasks": ("AbnormalTurns4-v0", "Hills1-v0", "Roundabouts1-v0"),
         "methods": ("dim", "rip-wcm", "autopilot"),
         "trials": 1,
-        "max_seconds": 12.0,
+        "max_seconds": 10.0,
         "planner_kwargs": {"num_restarts": 4, "steps": 4},
     },
     # the paper's experiment: 27 OOD tasks x 6 methods x 10 trials, full planner
@@ -237,7 +239,7 @@ def run_job(job: Job) -> dict[str, Any]:
 
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # results must not depend on the worker's thread count
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     ep = None
     status, error = "ok", ""
     try:
@@ -251,8 +253,8 @@ def run_job(job: Job) -> dict[str, Any]:
         status, error = "failed", _one_line(e)
     finally:
         torch.set_num_threads(threads)
-    wall = time.perf_counter() - t0
-    return {"episode": _episode_row(job, ep, status, error, wall), "steps": _step_columns(job, ep)}
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return {"episode": _episode_row(job, ep, status, error, wall, cpu), "steps": _step_columns(job, ep)}
 
 
 def failed_result(job: Job, exc: BaseException) -> dict[str, Any]:
@@ -260,11 +262,11 @@ def failed_result(job: Job, exc: BaseException) -> dict[str, Any]:
     return {"episode": _episode_row(job, None, "failed", _one_line(exc), float("nan")), "steps": _step_columns(job, None)}
 
 
-def _episode_row(job: Job, ep, status: str, error: str, wall: float) -> dict[str, Any]:
+def _episode_row(job: Job, ep, status: str, error: str, wall: float, cpu: float = float("nan")) -> dict[str, Any]:
     from ..world.tasks import get_task
 
     row: dict[str, Any] = {c: None for c in EPISODE_COLUMNS}
-    row.update(task=job.task, family=get_task(job.task).family, method=job.method, trial=job.trial, seed=job.seed, status=status, error=error, wall_s=wall)
+    row.update(task=job.task, family=get_task(job.task).family, method=job.method, trial=job.trial, seed=job.seed, status=status, error=error, wall_s=wall, cpu_s=cpu)
     recs = ep.records if ep is not None else []
     us = [float(r.plan.u) for r in recs if r.decision and getattr(r.plan, "u", None) is not None]
     ms = [float(r.plan.timings.get("total_ms", np.nan)) for r in recs if r.decision and getattr(r.plan, "timings", None)]
@@ -323,7 +325,7 @@ def _episode_schema():
         **{k: pa.int32() for k in INFRACTION_KINDS}, "infractions_per_km": pa.float64(), "distance_m": pa.float64(),
         "route_m": pa.float64(), "progress": pa.float64(), "duration_s": pa.float64(), "timeout": pa.bool_(),
         "truncated": pa.bool_(), "steps": pa.int32(), "decisions": pa.int32(), "u_mean": pa.float64(),
-        "u_max": pa.float64(), "wall_s": pa.float64(), "plan_ms_mean": pa.float64(),
+        "u_max": pa.float64(), "wall_s": pa.float64(), "cpu_s": pa.float64(), "plan_ms_mean": pa.float64(),
     }  # fmt: skip
     return pa.schema([(c, types[c]) for c in EPISODE_COLUMNS])
 
@@ -339,6 +341,15 @@ def _step_schema():
         "score_chosen": pa.float64(), "plan_ms": pa.float64(),
     }  # fmt: skip
     return pa.schema([(c, types[c]) for c in STEP_COLUMNS])
+
+
+def _conform(table, schema):
+    """``table`` in ``schema``'s column order and types; columns it lacks (a part written
+    by an older version) become nulls."""
+    import pyarrow as pa
+
+    cols = [table.column(f.name).cast(f.type) if f.name in table.column_names else pa.nulls(table.num_rows, f.type) for f in schema]
+    return pa.Table.from_arrays(cols, schema=schema)
 
 
 class RunStore:
@@ -429,8 +440,8 @@ class RunStore:
             sp = p.with_name(p.name.replace(".episode.", ".steps."))
             if not sp.exists():
                 continue
-            eps.append(pq.read_table(p, schema=_episode_schema()))
-            steps.append(pq.read_table(sp, schema=_step_schema()))
+            eps.append(_conform(pq.read_table(p), _episode_schema()))
+            steps.append(_conform(pq.read_table(sp), _step_schema()))
         ep_t = pa.concat_tables(eps) if eps else _episode_schema().empty_table()
         st_t = pa.concat_tables(steps) if steps else _step_schema().empty_table()
         ep_t = ep_t.sort_by([("task", "ascending"), ("method", "ascending"), ("trial", "ascending")])
