@@ -9,7 +9,8 @@ worker count, each into a fresh folder, in this one invocation. Reported per row
 seconds (pool start-up included), episodes per minute, the summed per-episode busy time
 (``wall_s`` of the jobs) beside their CPU time (``cpu_s``: their share of a core
 while they ran; well under 1 means other processes took the cores) and the load
-average around the row; then the scaling ratio
+average around the row, and the CPU time of the runner's own process (storing
+results, scheduling: what could serialise the workers); then the scaling ratio
 (episodes/min at W workers over 1 worker; target >= 1.7x at 2 workers on 2 cores) and a
 check that the tables of every row are identical (timing columns aside).
 
@@ -55,15 +56,15 @@ def main() -> int:
     for w in workers:
         out = root / f"w{w}"
         load0 = os.getloadavg()[0]
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         s = run_bench(BenchConfig(**cfg), out, executor="process", workers=w, progress=False)
-        wall = time.perf_counter() - t0
+        wall, parent_cpu = time.perf_counter() - t0, time.process_time() - c0
         eps, _ = load_tables(out)
         busy, cpu = float(eps["wall_s"].sum()), float(eps["cpu_s"].sum())
-        rows.append({"workers": w, "episodes": s.ran, "failed": s.failed, "wall_s": wall, "episodes_per_min": 60 * s.ran / wall, "busy_s": busy, "cpu_s": cpu, "load_before": load0, "load_after": os.getloadavg()[0]})
+        rows.append({"workers": w, "episodes": s.ran, "failed": s.failed, "wall_s": wall, "episodes_per_min": 60 * s.ran / wall, "busy_s": busy, "cpu_s": cpu, "parent_cpu_s": parent_cpu, "load_before": load0, "load_after": os.getloadavg()[0]})
         dirs.append(out)
         r = rows[-1]
-        print(f"  {w} worker(s): {r['episodes']} episodes ({r['failed']} failed) in {wall:.1f} s = {r['episodes_per_min']:.1f} episodes/min; busy {busy:.1f} s, CPU {cpu:.1f} s; load {load0:.2f} -> {r['load_after']:.2f}", flush=True)
+        print(f"  {w} worker(s): {r['episodes']} episodes ({r['failed']} failed) in {wall:.1f} s = {r['episodes_per_min']:.1f} episodes/min; episodes' wall {busy:.1f} s, CPU {cpu:.1f} s; the runner process's own CPU {parent_cpu:.1f} s; load {load0:.2f} -> {r['load_after']:.2f}", flush=True)
     base = rows[0]["episodes_per_min"]
     print()
     print("| workers | episodes | wall s | episodes / min | scaling vs 1 | episode wall s (sum) | episode CPU s (sum) | CPU / wall in episodes | load avg (1 min) before -> after |")

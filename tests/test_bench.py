@@ -173,3 +173,14 @@ def test_report_of_missing_or_empty_folder_exits_2(tmp_path, capsys):
     assert len(err) == 2 and all(e.startswith("rip report: error:") for e in err)
     r = subprocess.run([sys.executable, "-m", "rip_core.cli", "bench", "--trials", "0"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and r.stderr.strip() == "rip bench: error: --trials must be at least 1, got 0"
+
+
+def test_process_executor_reports_a_dead_worker_and_goes_on():
+    """A worker that dies outright (as if killed for memory) is reported through
+    ``on_error`` (the runner records the job as failed); no hang, no exception."""
+    import os
+
+    from rip_core.bench.executors import ProcessExecutor
+
+    got = list(ProcessExecutor(1).run(os._exit, [3], on_error=lambda job, exc: ("failed", job, type(exc).__name__)))
+    assert got == [("failed", 3, "BrokenProcessPool")]

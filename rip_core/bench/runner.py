@@ -447,11 +447,13 @@ class RunStore:
         ep_t = ep_t.sort_by([("task", "ascending"), ("method", "ascending"), ("trial", "ascending")])
         st_t = st_t.sort_by([("task", "ascending"), ("method", "ascending"), ("trial", "ascending"), ("step", "ascending")])
         for table, name in ((ep_t, "episodes"), (st_t, "steps")):
-            tmp = self.out / f"{name}.parquet.tmp"
+            tmp = self.out / f"{name}.parquet.{os.getpid()}.tmp"  # a report may merge while a run does
             pq.write_table(table, tmp)
             os.replace(tmp, self.out / f"{name}.parquet")
         ep_df, st_df = ep_t.to_pandas(), st_t.to_pandas()
-        ep_df.to_csv(self.out / "episodes.csv", index=False)
+        tmp = self.out / f"episodes.csv.{os.getpid()}.tmp"
+        ep_df.to_csv(tmp, index=False)
+        os.replace(tmp, self.out / "episodes.csv")
         return ep_df, st_df
 
 
