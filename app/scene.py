@@ -223,14 +223,14 @@ class SessionScene:
             data=(np.zeros(1), np.zeros(1), np.zeros(1), np.full(1, np.nan), np.full(1, np.nan), np.full(1, np.nan)),
             series=(
                 viser.uplot.Series(label="t [s]"),
-                viser.uplot.Series(label="u(y*)", stroke="#4cc9f0", width=2),
-                viser.uplot.Series(label="tau", stroke="#f72585", width=1, dash=[6, 4]),
+                viser.uplot.Series(label="u(y*)", stroke="#4cc9f0", width=2, points={"show": False}),
+                viser.uplot.Series(label="tau", stroke="#f72585", width=1, dash=[6, 4], points={"show": False}),
                 viser.uplot.Series(label="query", stroke="#ffd166", width=0, points={"show": True, "size": 9, "fill": "#ffd166"}),
                 viser.uplot.Series(label="takeover", stroke="#06d6a0", width=0, points={"show": True, "size": 9, "fill": "#06d6a0"}),
                 viser.uplot.Series(label="infraction", stroke="#ef476f", width=0, points={"show": True, "size": 9, "fill": "#ef476f"}),
             ),
             title="uncertainty u(y*) = Var_k log q_k(y*|x)",
-            scales={"y": {"distr": 3}},
+            scales={"x": {"time": False}, "y": {"distr": 3}},
             aspect=1.6,
         )
         self.g_pick = gui.add_markdown("Click a candidate in the scene to see its log-likelihoods.")
@@ -271,6 +271,13 @@ class SessionScene:
             cur = self.g_color.value if self.g_color.value in options else "variance"
             self.g_color.options = options
             self.g_color.value = cur
+            self.picked = None
+            self.g_pick.content = "Click a candidate in the scene to see its log-likelihoods."
+            for name in ("/plans/picked", "/plans/expert", "/plans/candidates", "/plans/chosen"):
+                try:
+                    s.remove_by_name(name)
+                except Exception:
+                    pass
             self._t, self._u, self._tau = [], [], []
             self._marks = {k: [] for k in self._marks}
             self._apply_layers()
@@ -343,7 +350,7 @@ class SessionScene:
                     ch = polylines_to_segments(lines[f.chosen : f.chosen + 1] + np.array([0, 0, 0.05]))
                     self._nodes["chosen plan"] = s.add_line_segments("/plans/chosen", ch, (255, 255, 255), thickness=cfg.chosen_thickness, visible=self._vis("chosen plan"))
             if f.expert_plan is not None:
-                e2 = np.vstack([f.ego[None, :2], f.expert_plan])
+                e2 = np.asarray(f.expert_plan, dtype=np.float64)  # [T, 2] world: where the expert/person drove
                 e3 = to_scene(e2, self._z(e2) + cfg.plan_lift + 0.1)
                 self._nodes["expert plan"] = s.add_line_segments("/plans/expert", polylines_to_segments(e3[None]), (6, 214, 160), thickness=cfg.expert_thickness, visible=self._vis("expert plan"))
             if f.goals is not None and len(f.goals):
@@ -352,7 +359,7 @@ class SessionScene:
                 if f.destination is not None:
                     d = np.asarray(f.destination, dtype=np.float64)[None]
                     pts = np.vstack([pts, to_scene(d, self._z(d) + 1.0).astype(np.float32)])
-                self._nodes["goals"] = s.add_point_cloud("/goals", pts, colors=(42, 157, 143), point_size=1.2, point_shape="circle", visible=self._vis("goals"))
+                self._nodes["goals"] = s.add_point_cloud("/goals", pts, colors=(42, 157, 143), point_size=0.8, point_shape="circle", visible=self._vis("goals"))
             if timeline and f.u is not None:
                 self._timeline(f)
             self._follow(list(self.server.get_clients().values()), f)

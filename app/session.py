@@ -232,6 +232,7 @@ class Session:
 
         ep = self.episode
         self.labels = LabelTracker(ep)
+        self.picked = None
         self.last_plan = None
         self.last_label_world = None
         self._prev_driver = "rip"
@@ -305,10 +306,13 @@ class Session:
                 self._finish_episode()
             elif self.ada is not None and self.ada.waiting:
                 self.mode = "waiting"
-                q = bool(self.ada.decisions) and self.ada.decisions[-1].get("mode") == "query"
-                self.reason = "AdaRIP asks a person to drive (u > tau): take the wheel, or hand back" if q else "waiting for the driver's first input"
+                self.reason = self._waiting_reason()
             self._notify()
             return dict(self.timings)
+
+    def _waiting_reason(self) -> str:
+        q = bool(self.ada.decisions) and self.ada.decisions[-1].get("mode") == "query"
+        return "AdaRIP asks a person to drive (u > tau): take the wheel, or hand back" if q else "waiting for the driver's first input"
 
     def _after_step(self, rec) -> None:
         from rip_core.recording import step_row
@@ -417,6 +421,11 @@ class Session:
                 self._wake.clear()
                 next_t = time.perf_counter()
                 continue
+            if self.mode == "running" and self.ada is not None and self.ada.waiting:
+                with self.lock:
+                    self.mode = "waiting"
+                    self.reason = self._waiting_reason()
+                    self._notify()
             if self.mode == "waiting":
                 if self.ada is not None and self.ada.waiting:
                     time.sleep(0.02)

@@ -119,7 +119,9 @@ function setIframe(port) {
   iframePort = port;
   const fr = $("viser");
   const wsUrl = `ws://${location.hostname}:${port}`;
-  fr.src = `/viser/?websocket=${encodeURIComponent(wsUrl)}&hideViserLogo`;
+  // extra viser client options from our own URL, e.g. /?viser=fixedDpr%3D0.5 (software WebGL)
+  const extra = params.get("viser") ? "&" + params.get("viser") : "";
+  fr.src = `/viser/?websocket=${encodeURIComponent(wsUrl)}&hideViserLogo${extra}`;
 }
 
 function driving() {
