@@ -273,11 +273,14 @@ class SessionScene:
             self.g_color.value = cur
             self.picked = None
             self.g_pick.content = "Click a candidate in the scene to see its log-likelihoods."
-            for name in ("/plans/picked", "/plans/expert", "/plans/candidates", "/plans/chosen"):
-                try:
-                    s.remove_by_name(name)
-                except Exception:
-                    pass
+            for layer in ("candidates", "chosen plan", "expert plan"):
+                node = self._nodes.pop(layer, None)
+                if node is not None:
+                    node.remove()
+            try:
+                s.remove_by_name("/plans/picked")
+            except Exception:
+                pass
             self._t, self._u, self._tau = [], [], []
             self._marks = {k: [] for k in self._marks}
             self._apply_layers()

@@ -31,6 +31,7 @@ log = logging.getLogger("ripdash.session")
 
 DEFAULT_PLANNER = "sample"  # 16 samples per member -> 80 candidates at K = 5, ~4 ms (benchmarks/bench_dashboard.py)
 DEMO_TASKS = ("Town-v0", "AbnormalTurns0-v0")  # in distribution, then an OOD task where u rises
+DEMO_SECONDS = 25.0  # simulated seconds on each demo task before the next one
 LEARNED = ("dim", "rip-bcm", "rip-ma", "rip-wcm", "rip-cvar", "rip-mv")
 
 
@@ -302,7 +303,7 @@ class Session:
             draw_ms = (time.perf_counter() - t2) * 1000
             sim_ms = t_sim * 1000 - plan_ms
             self.timings = {"simulate_ms": sim_ms, "plan_ms": plan_ms, "draw_ms": draw_ms, "record_ms": t_rec * 1000}
-            if ep.done:
+            if ep.done or (self.cfg.demo and ep.world.t >= DEMO_SECONDS):
                 self._finish_episode()
             elif self.ada is not None and self.ada.waiting:
                 self.mode = "waiting"

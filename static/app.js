@@ -165,7 +165,8 @@ function render(s) {
     p.className = "prompt driving";
     p.textContent = `You are driving (${s.driver}) — W/S throttle/brake, A/D steer. Hand back when done.`;
   } else p.className = "prompt hidden";
-  if (s.picked) {
+  if (!s.picked) $("picked").textContent = "";
+  else {
     const ll = s.picked.loglik.map((v) => v.toFixed(2)).join(", ");
     $("picked").innerHTML = `<b>candidate ${s.picked.index}</b>${s.picked.chosen ? " (chosen)" : ""}: log q_k = [${ll}] · score ${fmt(s.picked.score, 4)} · variance ${fmt(s.picked.variance)}`;
   }

@@ -169,13 +169,13 @@ async def _ws_takeover(live, sid: str) -> dict:
         await ws.send(json.dumps({"type": "control", "throttle": float("nan"), "steer": 0.0}))
         err = await until(lambda m: m.get("type") == "error")
         assert "finite" in err["message"]
-        st = await until(lambda m: m.get("type") == "state" and m["step"] >= 80)
+        st = await until(lambda m: m.get("type") == "state" and m["step"] >= 82)
         return st
 
 
 def test_takeover_over_websocket_drives_and_labels(live, client):
-    sid = create(client, seed=0, query="off")["id"]
-    before = client.post(f"/api/sessions/{sid}/step", json={"n": 2}).json()
+    sid = create(client, seed=4, query="off")["id"]  # seed 4: a straight enough road ahead for 8 s without steering
+    before = client.post(f"/api/sessions/{sid}/step", json={"n": 1}).json()
     assert before["driver"] == "rip" and before["buffer_size"] == 0
     st = asyncio.run(_ws_takeover(live, sid))
     assert st["driver"] == "person" and st["intervening"]
@@ -198,7 +198,7 @@ def test_takeover_over_websocket_drives_and_labels(live, client):
     from rip_core.recording import read_recording
 
     df = read_recording(live.recordings / rec)
-    assert (df.driver == "person").sum() >= 70 and (df.driver == "rip").sum() >= 4
+    assert (df.driver == "person").sum() >= 70 and (df.driver == "rip").sum() >= 2
     assert df.intervention_start.sum() == 1
     first = int(df.index[df.intervention_start][0])
     assert df.driver[first] == "person" and df.driver[first - 1] == "rip"

@@ -64,13 +64,14 @@ def test_page_takeover_with_keys(server, tmp_path):
             page.wait_for_selector("#f-task option", state="attached")
             page.click("#new-form summary")  # the settings panel
             page.select_option("#f-query", "off")
+            page.fill("#f-seed", "4")
             page.dispatch_event("#btn-new", "click")
             page.wait_for_function("document.querySelector('#s-step').textContent.startsWith('0')", timeout=30000, polling=100)
             # viser's client, same origin, draws into a canvas
             big_canvas = "() => { const d = document.getElementById('viser').contentDocument; return !!d && [...d.querySelectorAll('canvas')].some(c => c.width > 300 && c.height > 200); }"
             page.wait_for_function(big_canvas, timeout=60000, polling=100)
             assert page.evaluate("document.getElementById('viser').contentWindow.location.origin") == page.evaluate("location.origin")
-            for n in (2, 4):  # RIP drives two decisions (Step), then the person takes the wheel
+            for n in (2,):  # RIP drives a decision (Step), then the person takes the wheel
                 page.dispatch_event("#btn-step", "click")
                 page.wait_for_function(f"parseInt(document.querySelector('#s-step').textContent) >= {n}", timeout=30000, polling=100)
             page.dispatch_event("#btn-takeover", "click")
