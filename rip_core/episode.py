@@ -135,7 +135,7 @@ class Episode:
             float(acc),
             float(steer),
             float(ego.s),
-            str(getattr(self.agent, "driver", None) or getattr(self.agent, "name", type(self.agent).__name__)),
+            str(self.agent.driver) if kind == "switching" else getattr(self.agent, "name", type(self.agent).__name__),
             [i.kind for i in info.new_infractions],
             plan_out,
         )
