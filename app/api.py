@@ -13,7 +13,7 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 
 from .main import STATIC
-from .schemas import ControlInput, PickRequest, ResetRequest, RunRequest, SeekRequest, SessionCreate, StepRequest
+from .schemas import ControlInput, DemoRequest, PickRequest, ResetRequest, RunRequest, SeekRequest, SessionCreate, StepRequest
 
 
 def check_token(state, supplied: str | None) -> None:
@@ -106,9 +106,9 @@ def install_routes(app: FastAPI, state) -> None:
     def list_sessions() -> list[dict]:
         return [s.state() for s in list(state.sessions.values())]
 
-    def _create(body: SessionCreate, demo: bool = False) -> dict:
+    def _create(body: SessionCreate, demo: bool = False, demo_seconds: float = 25.0) -> dict:
         task_or_404(body.task)
-        cfg = SessionConfig(**body.model_dump(), demo=demo)
+        cfg = SessionConfig(**body.model_dump(), demo=demo, demo_seconds=demo_seconds)
         if cfg.name is not None:
             from rip_core.recording import safe_child
 
@@ -132,11 +132,14 @@ def install_routes(app: FastAPI, state) -> None:
         return _create(body)
 
     @app.post("/api/demo", status_code=201, tags=["sessions"], dependencies=[Depends(require_token)])
-    def create_demo() -> dict:
+    def create_demo(body: DemoRequest | None = None) -> dict:
         """The prepared demo: RIP-WCM drives Town-v0, then an OOD task (AbnormalTurns0-v0)
-        where the variance visibly rises; autopilot answers the queries; starts running."""
-        st = _create(SessionCreate(task="Town-v0", agent="rip-wcm", query="autopilot", seed=0), demo=True)
-        state.sessions[st["id"]].run()
+        where the variance visibly rises (``seconds`` simulated seconds each, in turn);
+        the autopilot answers AdaRIP's queries; starts running unless ``run`` is false."""
+        body = body or DemoRequest()
+        st = _create(SessionCreate(task="Town-v0", agent="rip-wcm", query="autopilot", seed=0), demo=True, demo_seconds=body.seconds)
+        if body.run:
+            state.sessions[st["id"]].run()
         return state.sessions[st["id"]].state()
 
     @app.get("/api/sessions/{sid}", tags=["sessions"])

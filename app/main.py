@@ -11,6 +11,8 @@ with capture-phase listeners before viser's own camera hotkeys see them.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
 import secrets
 import threading
@@ -58,7 +60,8 @@ class ViserHub:
             port = self.port
             while port in used:
                 port += 1
-            srv = viser.ViserServer(host=self.host, port=port, verbose=False)
+            with contextlib.redirect_stdout(io.StringIO()):  # viser prints its own URL box: `rip serve` prints ONE URL
+                srv = viser.ViserServer(host=self.host, port=port, verbose=False)
             self._servers.append(srv)
             return srv
 

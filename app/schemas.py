@@ -78,3 +78,9 @@ class PickRequest(BaseModel):
 class SeekRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
     frame: int = Field(..., ge=0)
+
+
+class DemoRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    seconds: float = Field(25.0, gt=0.0, le=600.0, allow_inf_nan=False, description="simulated seconds on each demo task")
+    run: bool = True

@@ -53,6 +53,7 @@ class SessionConfig:
     samples_per_member: int = 16  # sample/hybrid planners
     adapt_steps: int = 60  # optimiser steps of "Adapt now"
     demo: bool = False  # a prepared session: DEMO_TASKS in turn
+    demo_seconds: float = DEMO_SECONDS  # simulated seconds per demo task
     name: str | None = None  # recording folder name (default: date + id)
     record: bool = True
 
@@ -303,7 +304,7 @@ class Session:
             draw_ms = (time.perf_counter() - t2) * 1000
             sim_ms = t_sim * 1000 - plan_ms
             self.timings = {"simulate_ms": sim_ms, "plan_ms": plan_ms, "draw_ms": draw_ms, "record_ms": t_rec * 1000}
-            if ep.done or (self.cfg.demo and ep.world.t >= DEMO_SECONDS):
+            if ep.done or (self.cfg.demo and ep.world.t >= self.cfg.demo_seconds):
                 self._finish_episode()
             elif self.ada is not None and self.ada.waiting:
                 self.mode = "waiting"

@@ -242,6 +242,26 @@ def test_recording_read_back_with_pandas(live, client):
     assert "readback-test/data/chunk-000/episode_000000.parquet" in names and "readback-test/meta/info.json" in names
     f = client.get("/api/recordings/readback-test/files/scene/episode_000000.viser")
     assert f.status_code == 200 and len(f.content) > 1000
+    assert client.get("/api/recordings/readback-test/files/../../x").status_code == 404
+    # open it in the dashboard: a replay session with a timeline to scrub
+    rp = client.post("/api/recordings/readback-test/replay")
+    assert rp.status_code == 201 and rp.json()["kind"] == "replay" and rp.json()["frames"] == 10
+    rid = rp.json()["id"]
+    sk = client.post(f"/api/sessions/{rid}/seek", json={"frame": 7}).json()
+    assert sk["frame"] == 7 and sk["t"] == pytest.approx(float(df.timestamp[7])) and sk["speed"] == pytest.approx(float(df.ego_speed[7]))
+    assert client.post(f"/api/sessions/{rid}/seek", json={"frame": 10}).status_code == 422
+    assert client.post(f"/api/sessions/{rid}/takeover").status_code == 409
+    client.delete(f"/api/sessions/{rid}")
+
+
+def test_demo_goes_from_town_to_an_ood_task(client):
+    st = client.post("/api/demo", json={"seconds": 1.0, "run": False})
+    assert st.status_code == 201
+    st = st.json()
+    assert st["demo"] and st["task"] == "Town-v0" and st["query_mode"] == "autopilot"
+    s = client.post(f"/api/sessions/{st['id']}/step", json={"n": 6}).json()
+    assert s["task"] == "AbnormalTurns0-v0" and s["episode_index"] == 1
+    client.delete(f"/api/sessions/{st['id']}")
 
 
 # ----------------------------------------------------------------------------- bad input
