@@ -1,0 +1,80 @@
+"""Closed-loop first look (issue 4): success and infractions of learned agents over
+trials on one task per family, with the shipped model and the default planner.
+
+    .venv/bin/python benchmarks/closed_loop.py --trials 10 --workers 2 --out /tmp/closed_loop.jsonl
+
+Trial i of every task uses seed 100 + i, the same for every method. Each episode runs
+through ``rip_core.episode.Episode`` with the PID tracker (one torch thread per worker).
+Prints a Markdown table; ``--out`` keeps one JSON summary per episode (appended, so a
+rerun with the same file adds rows: delete it first). The full benchmark with errors
+and detection scores is ``rip bench`` (issue 5); this is the quick look.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+from multiprocessing import get_context
+
+import numpy as np
+from tqdm import tqdm
+
+TASKS = "Town-v0,AbnormalTurns0-v0,BusyTown0-v0,Hills0-v0,Roundabouts0-v0"
+
+
+def job(a):
+    task, agent, seed = a
+    import torch
+
+    torch.set_num_threads(1)
+    from rip_core.episode import Episode
+    from rip_core.plan.agent import load_agent
+    from rip_core.world.control import Tracker
+
+    ep = Episode(task, load_agent(agent, seed=seed), seed=seed, tracker=Tracker())
+    s = ep.run()
+    us = [r.plan.u for r in ep.records if r.decision and r.plan is not None]
+    s["u_mean"], s["u_max"] = float(np.mean(us)), float(np.max(us))
+    return s
+
+
+def table(rows: list[dict], tasks: list[str]) -> str:
+    c = collections.defaultdict(list)
+    for d in rows:
+        c[(d["task"], d["agent"])].append(d)
+    out = ["| task | method | success | infractions/km | collisions | off-road | mean u(y*) | median of max u(y*) |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+    short = [t if t.endswith("-v0") else t + "-v0" for t in tasks]
+    for k in sorted(c, key=lambda k: (short.index(k[0]) if k[0] in short else 99, k[1])):
+        v = c[k]
+        km = sum(x["distance_m"] for x in v) / 1000
+        kinds = lambda name: sum(x["infractions_by_kind"][name] for x in v)  # noqa: E731
+        out.append(
+            f"| {k[0]} | {k[1]} | {sum(x['success'] for x in v)}/{len(v)} | {sum(x['infractions'] for x in v) / max(km, 1e-9):.1f} | {kinds('collision')} | {kinds('offroad')} | "
+            f"{np.mean([x['u_mean'] for x in v]):.2f} | {np.median([x['u_max'] for x in v]):.1f} |"
+        )
+    return "\n".join(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--tasks", default=TASKS, help="comma-separated task ids")
+    ap.add_argument("--methods", default="dim,rip-wcm")
+    ap.add_argument("--trials", type=int, default=10)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", default=None, help="JSONL file of episode summaries (appended)")
+    args = ap.parse_args()
+    tasks, methods = args.tasks.split(","), args.methods.split(",")
+    jobs = [(t, m, 100 + i) for t in tasks for i in range(args.trials) for m in methods]
+    rows = []
+    with get_context("spawn").Pool(args.workers) as pool:
+        for s in tqdm(pool.imap_unordered(job, jobs), total=len(jobs), desc="episodes"):
+            rows.append(s)
+            if args.out:
+                with open(args.out, "a") as f:
+                    f.write(json.dumps(s) + "\n")
+    print(table(rows, tasks))
+
+
+if __name__ == "__main__":
+    main()
