@@ -32,6 +32,11 @@ log = logging.getLogger("ripdash.session")
 DEFAULT_PLANNER = "sample"  # 16 samples per member -> 80 candidates at K = 5, ~4 ms (benchmarks/bench_dashboard.py)
 DEMO_TASKS = ("Town-v0", "AbnormalTurns0-v0")  # in distribution, then an OOD task where u rises
 DEMO_SECONDS = 25.0  # simulated seconds on each demo task before the next one
+#: AdaRIP's tau for the sample planner: DEFAULT_TAU is calibrated for the gradient planner,
+#: whose optimised y* has lower variance (it would query 8 % of in-distribution decisions of
+#: the sample planner). The 0.95 quantile of u(y*), RIP-WCM + sample (16/member), autopilot-
+#: driven Town seeds 100-109, 500 decisions: `benchmarks/bench_dashboard.py --calibrate-tau`.
+SAMPLE_TAU = 1.74
 LEARNED = ("dim", "rip-bcm", "rip-ma", "rip-wcm", "rip-cvar", "rip-mv")
 
 
@@ -105,6 +110,8 @@ def build_agent(cfg: SessionConfig, models: ModelCache):
     ada_cfg = {"query": cfg.query, "update": "manual", "steps": cfg.adapt_steps, "seed": cfg.seed}
     if cfg.tau is not None:
         ada_cfg["tau"] = cfg.tau
+    elif cfg.planner == "sample":
+        ada_cfg["tau"] = SAMPLE_TAU
     ada = AdaRIPAgent(rip, expert=expert, config=AdaRIPConfig(**ada_cfg))
     return ada, ada, person, Tracker()
 

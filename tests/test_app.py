@@ -136,6 +136,10 @@ def test_state_has_plan_result_with_shapes(client):
     assert np.allclose(info["loglik"], ll[:, info["index"]], atol=1e-4)
     assert client.get(f"/api/sessions/{sid}").json()["picked"]["index"] == info["index"]
     client.delete(f"/api/sessions/{sid}")
+    small = create(client, K=3)  # the first 3 members of the shipped ensemble
+    p3 = client.post(f"/api/sessions/{small['id']}/step").json()["plan"]
+    assert np.array(p3["loglik"]).shape[0] == 3
+    client.delete(f"/api/sessions/{small['id']}")
 
 
 # ----------------------------------------------------------------------------- takeover
