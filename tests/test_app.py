@@ -399,3 +399,38 @@ def test_rip_serve_process_prints_one_url_and_shuts_down_cleanly(tmp_path):
     assert ex.returncode == 0 and out.exists() and "6 steps" in ex.stdout
     ex = subprocess.run([rip, "export", "nothing", "--recordings", str(rec), "--out", str(out)], capture_output=True, text=True, timeout=60)
     assert ex.returncode == 2 and "not a recording" in ex.stderr
+
+
+def test_killed_server_leaves_readable_recordings(tmp_path):
+    """SIGKILL mid-run: every step the API reported is in the recording, which reads back."""
+    rip = str(Path(sys.executable).with_name("rip"))
+    rec = tmp_path / "rec"
+    proc = subprocess.Popen([rip, "serve", "--port", str(free_port()), "--viser-port", str(free_port()), "--recordings", str(rec)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        url = proc.stdout.readline().strip()
+        t0 = time.time()
+        while True:
+            try:
+                if httpx.get(url + "api/info", timeout=5).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            assert time.time() - t0 < 60 and proc.poll() is None
+            time.sleep(0.2)
+        sid = httpx.post(url + "api/sessions", json={"query": "off", "name": "killed", "seed": 4}, timeout=60).json()["id"]
+        httpx.post(url + f"api/sessions/{sid}/run", json={"rate_hz": 30}, timeout=60)
+        seen = 0
+        while seen < 30:
+            seen = httpx.get(url + f"api/sessions/{sid}", params={"plan": False}, timeout=30).json()["step"]
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    from rip_core.recording import COLUMNS, read_recording
+
+    assert (rec / "killed" / "data" / "chunk-000" / "episode_000000.partial.jsonl").exists()  # never consolidated
+    df = read_recording(rec / "killed")
+    assert len(df) >= seen and list(df.columns) == list(COLUMNS)
+    assert list(df.frame_index) == list(range(len(df)))

@@ -91,22 +91,16 @@ def test_page_takeover_with_keys(server, tmp_path):
             time.sleep(1.6)
             speed1 = _num(page.inner_text("#s-speed"))
             page.keyboard.up("w")
+            page.dispatch_event("#btn-pause", "click")
             assert page.inner_text("#s-driver") == "person"
             assert speed1 > speed0 + 2.0, (speed0, speed1)
             sid = page.eval_on_selector("#session-select", "e => e.value")
             recorded = app.state.rip.sessions[sid].recording_dir
-            # the picture for the docs: a fresh episode, RIP driving, its candidates coloured by variance
-            page.dispatch_event("#btn-pause", "click")
-            page.dispatch_event("#btn-reset", "click")
-            page.wait_for_function("document.querySelector('#s-step').textContent.startsWith('0 ')", timeout=15000, polling=100)
-            for n in range(2, 10, 2):
-                page.dispatch_event("#btn-step", "click")
-                page.wait_for_function(f"parseInt(document.querySelector('#s-step').textContent) >= {n}", timeout=15000, polling=100)
             try:  # viser's "software WebGL" notice would cover the view in the picture
                 page.frame_locator("#viser").locator(".mantine-Notification-closeButton").first.click(timeout=3000)
             except Exception:
                 pass
-            page.wait_for_timeout(1000)
+            page.wait_for_timeout(800)
             shot = tmp_path / "dashboard.png"
             page.screenshot(path=str(shot))
             assert shot.stat().st_size > 20000
