@@ -75,13 +75,20 @@ __all__ = [
     "query_rate",
 ]
 
-#: Query threshold on u(y*) for the shipped ensemble (rip_core/assets/ensemble.pt) with the
-#: default gradient planner and the wcm operator. How it was obtained (see the module of
-#: ``rip_core.adarip_cli`` and benchmarks/adaptation/README.md):
-#:   rip calibrate --method quantile --alpha 0.05 --scenes 400 --seed 0
-#: = the 0.95 quantile of u(y*) of RIP-WCM's chosen plans on 400 Town validation scenes
-#: (data/town val split), i.e. an expected query rate of 5 % in distribution.
-DEFAULT_TAU = 1.0
+#: Query threshold on u(y*) for the shipped ensemble (rip_core/assets/ensemble.pt), agent
+#: rip-wcm with the default gradient planner, calibrated as in the paper (a target share of
+#: false negatives): the largest tau such that at most 10 % of the infractions of 20
+#: closed-loop validation episodes (4 seeds each of Town-v0, AbnormalTurns4, BusyTown2,
+#: Hills1, Roundabouts1; seeds 900000-900003) are not preceded by u > tau within 4 s:
+#:   rip calibrate --method both --miss-rate 0.1 --alpha 0.05 --scenes 400 --episodes 4 \
+#:       --save-scores benchmarks/adaptation/calibration_scores.json
+#:   rip calibrate --scores benchmarks/adaptation/calibration_scores.json --method miss --miss-rate 0.1
+#: -> tau = 1.175: miss rate 1 of 14 infractions (7.1 %); query rate 5.4 % of closed-loop Town
+#: decisions (9.7 % over all 20 episodes). The (1 - 0.05) quantile of u on the closed-loop
+#: Town decisions agrees (1.219, --id-source episodes); the offline one on recorded Town
+#: validation scenes (the expert's states) is far lower (0.286) and would query 22 % of
+#: closed-loop Town decisions. See benchmarks/adaptation/README.md.
+DEFAULT_TAU = 1.175
 
 
 class AdaRIPError(RipError, ValueError):
@@ -360,6 +367,7 @@ class AdaRIPAgent:
         self.replay = replay
         self._replay_tensors = None
         self._lock = threading.RLock()
+        self._update_lock = threading.Lock()
         self.buffer: list[tuple[Any, np.ndarray]] = []  # (Observation, plan [T, 2])
         self.model_version = 0
         self.versions: list[dict[str, Any]] = [{"version": 0, "buffer_size": 0, "what": "as loaded"}]
@@ -617,19 +625,21 @@ class AdaRIPAgent:
         replay, on a copy of the current model; the RIP agent then plans with the new
         ensemble. Returns the new model version id. Raises ``AdaRIPError`` if the buffer
         is empty."""
-        with self._lock:
-            demos = self.buffer_demonstrations(n)
-            current = self.rip.model
-            version = self.model_version + 1
-        res = finetune(current, self.rip.ego_norm, demos, self._replay(), self.cfg, seed=int(self.cfg.seed) * 1009 + version)
-        with self._lock:
-            self.rip.model = res.model
-            self.model_version = version
-            self.counters["updates"] += 1
-            self._completed_since_update = 0
-            self._new_since_update = False
-            self.versions.append({"version": version, "buffer_size": len(demos.y), **res.info})
-            return version
+        with self._update_lock:  # one update at a time (a dashboard may run it in a thread)
+            with self._lock:
+                demos = self.buffer_demonstrations(n)
+                current = self.rip.model
+                version = self.model_version + 1
+                self._completed_since_update = 0
+                self._new_since_update = False
+            # planning goes on with the current model meanwhile (the lock is not held here)
+            res = finetune(current, self.rip.ego_norm, demos, self._replay(), self.cfg, seed=int(self.cfg.seed) * 1009 + version)
+            with self._lock:
+                self.rip.model = res.model  # swapped between decisions: a plan never mixes versions
+                self.model_version = version
+                self.counters["updates"] += 1
+                self.versions.append({"version": version, "buffer_size": len(demos.y), **res.info})
+                return version
 
     def save(self, path) -> "Any":
         """Write the current (adapted) ensemble as a ripdash checkpoint (``load_model`` reads it)."""
@@ -919,10 +929,12 @@ class AdaptExperiment:
             raise AdaRIPError(f"max_seconds must be > 0, got {self.max_seconds}")
 
 
-def run_adaptation(exp: AdaptExperiment, make_rip, config: AdaRIPConfig, replay=None, progress=None) -> dict[str, Any]:
+def run_adaptation(exp: AdaptExperiment, make_rip, config: AdaRIPConfig, replay=None, progress=None, base_cache: dict | None = None) -> dict[str, Any]:
     """Run one ``AdaptExperiment``. ``make_rip()`` -> a fresh ``RIPAgent`` (the base model);
-    ``progress(n_episodes)`` is called after each episode. Returns ``{"rows": [...],
-    "adaptation": [...], "evaluation": [...]}``: one row per (n, evaluated task)."""
+    ``progress(n_episodes)`` is called after each episode. ``base_cache``: a dict shared by
+    the experiments of one run, so the unadapted model's (n = 0) Town trials are driven
+    once, not once per task. Returns ``{"rows": [...], "adaptation": [...],
+    "evaluation": [...], "summary": {...}}``: one row per (n, evaluated task)."""
     import torch
 
     from .bench.metrics import bootstrap_se
@@ -983,12 +995,18 @@ def run_adaptation(exp: AdaptExperiment, make_rip, config: AdaRIPConfig, replay=
         rip.model = model
         for task, trials in eval_sets:
             res = []
-            for s in seeds(EVAL_SEED_BASE, exp.seed, trials):
+            key = (task, trials, exp.seed, exp.max_seconds)
+            if version == 0 and base_cache is not None and key in base_cache:
+                res = [dict(r) for r in base_cache[key]]
+                tick(len(res))
+            for s in seeds(EVAL_SEED_BASE, exp.seed, trials) if not res else ():
                 with torch.no_grad():
                     out = drive_scores(rip, task, s, exp.max_seconds)
                 u = np.asarray(out["u"])
                 res.append({"task": task, "seed": s, "demos": n, "model_version": version, "success": bool(out["summary"]["success"]), "infractions": out["summary"]["infractions"], "progress": out["summary"]["progress"], "duration_s": out["summary"]["duration_s"], "query_rate": float(np.mean(u > cfg.tau)) if u.size else float("nan"), "u_median": float(np.median(u)) if u.size else float("nan")})
                 tick(1)
+            if version == 0 and base_cache is not None:
+                base_cache[key] = [dict(r) for r in res]
             evaluations.extend(res)
             succ = np.array([r["success"] for r in res], dtype=float)
             rows.append(

@@ -207,10 +207,11 @@ def cmd_calibrate(args) -> int:
     def pct(v):
         return "n/a" if v is None or v != v else f"{100 * v:.1f} %"
 
-    print(f"tau = {tau:.4g}   ({' ; '.join(f'{k}: {v:.4g}' for k, v in taus.items())}; chosen: the lower, so both targets hold)")
+    how = f"quantile: {taus['quantile']:.4g}; miss: {taus['miss']:.4g}; chosen: the lower, so both targets hold" if len(taus) == 2 else ("the (1 - alpha) quantile of in-distribution u" if "quantile" in taus else "the largest tau meeting the target miss rate")
+    print(f"tau = {tau:.4g}   ({how})")
     if id_u.size:
         where = "Town validation scenes (offline)" if args.id_source == "scenes" else "decisions of the closed-loop Town episodes"
-        print(f"  expected query rate in distribution: {pct(out['expected_query_rate_in_distribution'])} of {id_u.size} {where} (u of {out['agent']}'s chosen plans; target alpha {pct(args.alpha)})")
+        print(f"  expected query rate in distribution: {pct(out['expected_query_rate_in_distribution'])} of {id_u.size} {where} (u of {out['agent']}'s chosen plans" + (f"; target alpha {pct(args.alpha)})" if "quantile" in taus else ")"))
     if ep_u.size:
         print(f"  query rate on the {len(scores['episodes'])} validation episodes: {pct(out['query_rate_validation_episodes'])} of {ep_u.size} decisions" + (f" (Town episodes: {pct(out['query_rate_town_episodes'])})" if town_ep_u.size else ""))
     if inf_scores.size:
@@ -273,10 +274,11 @@ def cmd_adapt(args) -> int:
     t0 = time.time()
     results = {}
     rows = []
+    base_cache: dict = {}  # the unadapted model's Town trials, shared by the tasks
     try:
         for e in exps:
             bar.set_postfix(task=e.task.split("/")[-1])
-            res = A.run_adaptation(e, make_rip, config, replay=replay, progress=lambda k=1: bar.update(k))
+            res = A.run_adaptation(e, make_rip, config, replay=replay, progress=lambda k=1: bar.update(k), base_cache=base_cache)
             bar.total -= e.adapt_episodes - res["summary"]["adapt_episodes"]  # adaptation stopped early
             bar.refresh()
             results[e.task] = res
