@@ -96,10 +96,8 @@ def test_page_takeover_with_keys(server, tmp_path):
             assert speed1 > speed0 + 2.0, (speed0, speed1)
             sid = page.eval_on_selector("#session-select", "e => e.value")
             recorded = app.state.rip.sessions[sid].recording_dir
-            try:  # viser's "software WebGL" notice would cover the view in the picture
-                page.frame_locator("#viser").locator(".mantine-Notification-closeButton").first.click(timeout=3000)
-            except Exception:
-                pass
+            # viser's "software WebGL" notice (headless Chromium) would cover the view in the picture
+            page.evaluate("() => { const d = document.getElementById('viser').contentDocument; const st = d.createElement('style'); st.textContent = '.mantine-Notifications-root{display:none!important}'; d.head.appendChild(st); }")
             page.wait_for_timeout(800)
             shot = tmp_path / "dashboard.png"
             page.screenshot(path=str(shot))
