@@ -124,12 +124,17 @@ function setIframe(port) {
   fr.src = `/viser/?websocket=${encodeURIComponent(wsUrl)}&hideViserLogo${extra}`;
 }
 
+// the person is in control after pressing Take over, or after answering AdaRIP's query with
+// a drive key; a pending query is NOT answered by the page on its own (the session waits)
+let inControl = false;
+let tookAt = 0; // ms: a takeover's first states may predate it
 function driving() {
-  return st && st.you_operate && st.intervening && st.kind !== "replay";
+  return inControl && st && st.you_operate && st.intervening && st.kind !== "replay";
 }
 
 function render(s) {
   st = s;
+  if ((!s.intervening || !s.you_operate) && Date.now() - tookAt > 2000) inControl = false;
   if (s.viser_port) setIframe(s.viser_port);
   $("empty").classList.add("hidden");
   $("s-mode").textContent = s.mode + (s.reason ? ` — ${s.reason}` : "");
@@ -182,7 +187,8 @@ function onKey(ev) {
   if (!driving() && !(st && st.mode === "waiting")) return; // not in control: viser may use the keys
   ev.preventDefault();
   ev.stopImmediatePropagation();
-  if (ev.type === "keydown") held.add(ev.code); else held.delete(ev.code);
+  if (ev.type === "keydown") { held.add(ev.code); if (st && st.mode === "waiting" && st.you_operate) { inControl = true; tookAt = Date.now(); } }
+  else held.delete(ev.code);
 }
 function attachKeys(win) {
   win.addEventListener("keydown", onKey, true);
@@ -207,9 +213,7 @@ function currentInput() {
 }
 
 setInterval(() => {
-  const waitingForMe = st && st.you_operate && st.mode === "waiting" && held.size > 0;
-  if (!ws || ws.readyState !== 1 || !(driving() || waitingForMe)) { $("input").textContent = "—"; return; }
-  if (st.mode === "waiting" && held.size === 0) return; // the first key press answers the query
+  if (!ws || ws.readyState !== 1 || !driving()) { $("input").textContent = "—"; return; }
   const inp = currentInput();
   ws.send(JSON.stringify({ type: "control", ...inp }));
   $("input").textContent = `throttle ${inp.throttle.toFixed(1)}, steer ${inp.steer.toFixed(1)}`;
@@ -231,7 +235,7 @@ $("btn-run").onclick = () => (st && st.kind === "replay" ? api("POST", `/api/ses
 $("btn-pause").onclick = () => (st && st.kind === "replay" ? api("POST", `/api/sessions/${sid}/pause`) : cmd("pause"));
 $("btn-reset").onclick = () => cmd("reset");
 $("btn-delete").onclick = async () => { await api("DELETE", `/api/sessions/${sid}`); sid = null; if (ws) { ws.onclose = null; ws.close(); } $("viser").src = "about:blank"; iframePort = null; refreshSessions(); refreshRecordings(); };
-$("btn-takeover").onclick = () => { cmd("takeover"); $("btn-takeover").blur(); };
+$("btn-takeover").onclick = () => { inControl = true; tookAt = Date.now(); cmd("takeover"); $("btn-takeover").blur(); };
 $("btn-handback").onclick = () => cmd("handback");
 $("btn-adapt").onclick = () => cmd("adapt");
 $("btn-refresh-rec").onclick = refreshRecordings;

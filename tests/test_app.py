@@ -213,6 +213,25 @@ def test_takeover_over_websocket_drives_and_labels(live, client):
     assert np.array(list(labelled.label_plan.iloc[0])).shape == (8, 2)
 
 
+def test_human_query_pauses_until_a_person_answers(client):
+    sid = create(client, query="human", tau=0.0, seed=4)["id"]  # tau 0: RIP asks at the first decision
+    client.post(f"/api/sessions/{sid}/run", json={"rate_hz": 20})
+    t0 = time.time()
+    while (st := client.get(f"/api/sessions/{sid}", params={"plan": False}).json())["mode"] != "waiting" and time.time() - t0 < 10:
+        time.sleep(0.05)
+    assert st["mode"] == "waiting" and st["reason"].startswith("AdaRIP asks") and st["counters"]["queries"] == 1
+    time.sleep(0.4)
+    held = client.get(f"/api/sessions/{sid}", params={"plan": False}).json()
+    assert held["step"] == st["step"] and held["mode"] == "waiting"  # nobody answered: nothing moves
+    assert client.post(f"/api/sessions/{sid}/step").status_code == 409
+    assert client.post(f"/api/sessions/{sid}/control", json={"throttle": 0.5, "steer": 0.0}).status_code == 200
+    t0 = time.time()
+    while (st := client.get(f"/api/sessions/{sid}", params={"plan": False}).json())["step"] < held["step"] + 6 and time.time() - t0 < 10:
+        time.sleep(0.05)
+    assert st["driver"] == "person" and st["mode"] == "running"
+    client.delete(f"/api/sessions/{sid}")
+
+
 # ----------------------------------------------------------------------------- recordings
 
 
