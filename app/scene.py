@@ -88,7 +88,7 @@ def _box() -> tuple[np.ndarray, np.ndarray]:
 
 def road_mesh(road_map) -> tuple[np.ndarray, np.ndarray]:
     """Road surfaces (lane strips, junction and roundabout polygons) -> (vertices [V, 3], faces [F, 3])."""
-    verts, faces = [], []
+    verts, faces, lift = [], [], []
     n = 0
     for lane in road_map.lanes.values():
         pts = np.asarray(lane.points, dtype=np.float64)
@@ -101,6 +101,7 @@ def road_mesh(road_map) -> tuple[np.ndarray, np.ndarray]:
         P = len(pts)
         v = np.vstack([left, right])
         verts.append(v)
+        lift.append(np.full(len(v), 0.03))  # lanes above junction plates: no z-fighting
         i = np.arange(P - 1)
         faces.append(np.concatenate([np.stack([n + i, n + P + i, n + i + 1], 1), np.stack([n + i + 1, n + P + i, n + P + i + 1], 1)]))
         n += 2 * P
@@ -109,14 +110,14 @@ def road_mesh(road_map) -> tuple[np.ndarray, np.ndarray]:
         c = poly.mean(0)
         P = len(poly)
         verts.append(np.vstack([c[None], poly]))
+        lift.append(np.full(P + 1, 0.01))
         i = np.arange(P)
         faces.append(np.stack([np.full(P, n), n + 1 + i, n + 1 + (i + 1) % P], 1))
         n += P + 1
     v2 = np.vstack(verts)
-    z = road_map.elevation(v2[:, 0], v2[:, 1]) + 0.02
+    z = road_map.elevation(v2[:, 0], v2[:, 1]) + np.concatenate(lift)
     f = np.concatenate(faces).astype(np.uint32)
-    # both windings so the road is visible from any side without "double" materials
-    return to_scene(v2, z).astype(np.float32), np.concatenate([f, f[:, ::-1]])
+    return to_scene(v2, z).astype(np.float32), f  # counter-clockwise seen from above: normals up
 
 
 def terrain_mesh(road_map, cells: int = 48) -> tuple[np.ndarray, np.ndarray]:
@@ -264,7 +265,7 @@ class SessionScene:
             tv, tf = terrain_mesh(road_map)
             self._nodes["terrain"] = s.add_mesh_simple("/map/terrain", tv, tf, color=(96, 130, 84), flat_shading=False, side="double")
             rv, rf = road_mesh(road_map)
-            self._nodes["roads"] = s.add_mesh_simple("/map/roads", rv, rf, color=(58, 58, 62))
+            self._nodes["roads"] = s.add_mesh_simple("/map/roads", rv, rf, color=(58, 58, 62), side="double")
             ms = marking_segments(road_map)
             self._nodes["markings"] = s.add_line_segments("/map/markings", ms, (235, 235, 235), thickness=0.15)
             options = ("variance",) + tuple(f"member {k}" for k in range(num_members))

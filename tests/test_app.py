@@ -367,6 +367,11 @@ def test_scene_mapping_keeps_left_left():
     d = np.array([1.0, 0.0])
     assert np.cross(to_scene(d), to_scene(right_normal(d)))[2] < 0  # a lane's right is on the right
     w = World("Town-v0")
+    from app.scene import road_mesh
+
+    v, f = road_mesh(w.road_map)  # the road surface faces up (lit from above) after the mapping
+    nz = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])[:, 2]
+    assert (nz > 0).mean() > 0.98
     w.reset(0)
     p0, h0 = w.ego.position.copy(), float(w.ego.heading)
     for _ in range(15):
