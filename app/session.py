@@ -281,9 +281,12 @@ class Session:
         self.last_summary = summary
 
     # -- stepping -----------------------------------------------------------------------
-    def step_decision(self) -> dict:
-        """Advance to the next decision (one dashboard step). Returns the timing split."""
+    def step_decision(self, only_if_running: bool = False) -> dict:
+        """Advance to the next decision (one dashboard step). Returns the timing split.
+        ``only_if_running``: the run loop's call; a no-op if a pause came first."""
         with self.lock:
+            if only_if_running and self.mode != "running":
+                return dict(self.timings)
             if self._closed:
                 raise SessionError("session is closed")
             ep = self.episode
@@ -444,7 +447,7 @@ class Session:
                         self.mode = "running"
                         self.reason = ""
             try:
-                self.step_decision()
+                self.step_decision(only_if_running=True)
             except SessionError as e:
                 if self.mode != "waiting":
                     self.mode = "paused" if not self.episode.done else "done"
