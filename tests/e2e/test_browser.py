@@ -1,9 +1,11 @@
 """End to end in headless Debian Chromium (Playwright): load the page, see viser's
 canvas, start a session, take over, hold W inside the 3D view, and see the driver
-switch and the speed rise, on the page and in the recording. Saves a screenshot."""
+switch and the speed rise, on the page and in the recording. Saves a screenshot
+(to the test's tmp folder; with RIPDASH_SAVE_SCREENSHOT=1 also to docs/screenshots/)."""
 
 from __future__ import annotations
 
+import os
 import shutil
 import socket
 import threading
@@ -102,9 +104,10 @@ def test_page_takeover_with_keys(server, tmp_path):
             shot = tmp_path / "dashboard.png"
             page.screenshot(path=str(shot))
             assert shot.stat().st_size > 20000
-            out = ROOT / "docs" / "screenshots" / "dashboard.png"
-            out.parent.mkdir(parents=True, exist_ok=True)
-            shutil.copyfile(shot, out)
+            if os.environ.get("RIPDASH_SAVE_SCREENSHOT"):  # refresh the committed picture on request only
+                out = ROOT / "docs" / "screenshots" / "dashboard.png"
+                out.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(shot, out)
             assert not errors, errors
         finally:
             browser.close()
