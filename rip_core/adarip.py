@@ -65,6 +65,8 @@ __all__ = [
     "AdaRIPConfig",
     "AdaRIPAgent",
     "DEFAULT_TAU",
+    "DEFAULT_TAUS",
+    "default_tau",
     "FinetuneResult",
     "finetune",
     "driven_label",
@@ -89,6 +91,22 @@ __all__ = [
 #: validation scenes (the expert's states) is far lower (0.286) and would query 22 % of
 #: closed-loop Town decisions. See benchmarks/adaptation/README.md.
 DEFAULT_TAU = 1.175
+
+#: Calibrated tau per planner (same agent, model, episodes and target miss rate as above):
+#: the sample planner's best sample has a far higher u than the gradient planner's
+#: optimised y*.  rip calibrate --planner sample --method both --miss-rate 0.1 --episodes 4 \
+#:   --save-scores benchmarks/adaptation/calibration_scores_sample.json
+#: -> 7.759: miss rate 7.1 % of 14 infractions, 5.0 % of closed-loop Town decisions query.
+DEFAULT_TAUS = {"gradient": DEFAULT_TAU, "sample": 7.759}
+
+
+def default_tau(planner: str = "gradient") -> float:
+    """The calibrated tau of rip-wcm on the shipped model for ``planner``; ``AdaRIPError``
+    for a planner not calibrated yet (run ``rip calibrate --planner NAME --method miss``)."""
+    try:
+        return DEFAULT_TAUS[str(planner)]
+    except KeyError:
+        raise AdaRIPError(f"no calibrated tau for the {planner!r} planner (calibrated: {', '.join(DEFAULT_TAUS)}); run `rip calibrate --planner {planner} --method miss` and pass --tau") from None
 
 
 class AdaRIPError(RipError, ValueError):
@@ -347,6 +365,16 @@ class AdaRIPAgent:
 
     State a dashboard reads: ``driver``, ``follow_plan``, ``waiting``, ``model_version``,
     ``counters``, ``buffer``, ``last_result``, ``decisions``, ``versions``.
+
+    ``counters`` (since construction, over all episodes): ``queries`` (u > tau starts),
+    ``takeovers`` (``take_over`` calls), ``steps`` (control steps seen by
+    ``observe_step``), ``expert_steps`` (steps RIP did not drive: the expert's, plus
+    ``fallback_steps`` spent waiting for a person), ``intervention_rate`` = expert_steps /
+    steps, ``decisions``, ``labels`` (demonstrations added), ``buffer_size``, ``updates``,
+    ``episodes`` (``end_episode`` calls). ``decisions``: this episode's per-decision log
+    (``t``, ``step``, ``u``, ``driver``, ``mode``, ``segment``, ``model_version``,
+    ``waiting``); ``versions``: one entry per model version (buffer size, fine-tune losses,
+    seconds).
     """
 
     kind = "switching"

@@ -245,7 +245,7 @@ def cmd_adapt(args) -> int:
         raise _cli_error(f"--out {out}: exists and is not a folder")
     try:
         config = A.AdaRIPConfig(
-            tau=args.tau if args.tau is not None else A.DEFAULT_TAU,
+            tau=args.tau if args.tau is not None else A.default_tau(args.planner),
             tau_exit=args.tau_exit,
             min_handback_s=args.min_handback_s,
             query="autopilot",
@@ -383,7 +383,7 @@ def register(sub) -> None:
     s.add_argument("--out", required=True, metavar="DIR", help="output folder")
     s.add_argument("--adapt-episodes", type=int, default=20, help="at most this many adaptation episodes per task (default %(default)s)")
     s.add_argument("--max-seconds", type=float, default=None, help="cap on simulated seconds per episode (capped episodes that have not arrived count as failures)")
-    s.add_argument("--tau", type=float, default=None, help="query threshold (default: the calibrated rip_core.adarip.DEFAULT_TAU)")
+    s.add_argument("--tau", type=float, default=None, help="query threshold (default: the planner's calibrated tau, rip_core.adarip.DEFAULT_TAUS: gradient 1.175, sample 7.759)")
     s.add_argument("--tau-exit", type=float, default=None, help="hand-back threshold (default tau / 2)")
     s.add_argument("--min-handback-s", type=float, default=1.0, help="u must stay below tau-exit this long before RIP drives again (default %(default)s)")
     s.add_argument("--ft-steps", type=int, default=60, help="fine-tune steps per update (default %(default)s)")

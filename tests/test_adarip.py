@@ -351,6 +351,6 @@ def test_rip_adapt_small_run_writes_curves(tmp_path, capsys):
     assert data["meta"]["config"]["tau"] == 0.05 and "labelled expert sample" in data["meta"]["demonstration"]
     assert (out / "adaptation.png").stat().st_size > 5000
     assert "n=  3" in r.stdout or "wrote" in r.stdout
-    for bad in (["--task", "Nowhere-v0"], ["--demos", "a,b"], ["--trials", "0"], ["--tau", "-1"], ["--replay", str(tmp_path / "none-here")]):
+    for bad in (["--task", "Nowhere-v0"], ["--planner", "library"], ["--demos", "a,b"], ["--trials", "0"], ["--tau", "-1"], ["--replay", str(tmp_path / "none-here")]):
         b = rip_main(capsys, "adapt", "--task", "Hills1-v0", "--out", str(tmp_path / "x"), *bad)
         assert b.returncode == 2 and b.stderr.startswith("rip adapt: error:") and b.stderr.strip().count("\n") == 0, (bad, b.stderr)
