@@ -23,7 +23,7 @@ class SessionCreate(BaseModel):
     operator: Optional[str] = Field(None, description="aggregation operator override: single, bcm, ma, wcm, cvar(a), mean_var(l)")
     planner: PlannerName = "sample"
     K: Optional[int] = Field(None, ge=1, le=64, description="ensemble members used (default: all of the model's)")
-    tau: Optional[float] = Field(None, ge=0.0, allow_inf_nan=False, description="AdaRIP query threshold on u(y*) (default: calibrated for the planner: app.session.SAMPLE_TAU for sample, rip_core.adarip.DEFAULT_TAU otherwise)")
+    tau: Optional[float] = Field(None, ge=0.0, allow_inf_nan=False, description="AdaRIP query threshold on u(y*) (default: calibrated for the planner, rip_core.adarip.DEFAULT_TAUS; the gradient planner's for others)")
     query: QueryMode = "human"
     rate_hz: float = Field(5.0, gt=0.0, le=60.0, allow_inf_nan=False, description="decisions per second when running (5 = real time)")
     samples_per_member: int = Field(16, ge=1, le=256)

@@ -32,11 +32,6 @@ log = logging.getLogger("ripdash.session")
 DEFAULT_PLANNER = "sample"  # 16 samples per member -> 80 candidates at K = 5, ~4 ms (benchmarks/bench_dashboard.py)
 DEMO_TASKS = ("Town-v0", "AbnormalTurns0-v0")  # in distribution, then an OOD task where u rises
 DEMO_SECONDS = 25.0  # simulated seconds on each demo task before the next one
-#: AdaRIP's tau for the sample planner: DEFAULT_TAU is calibrated for the gradient planner,
-#: whose optimised y* has lower variance (it would query 8 % of in-distribution decisions of
-#: the sample planner). The 0.95 quantile of u(y*), RIP-WCM + sample (16/member), autopilot-
-#: driven Town seeds 100-109, 500 decisions: `benchmarks/bench_dashboard.py --calibrate-tau`.
-SAMPLE_TAU = 1.74
 LEARNED = ("dim", "rip-bcm", "rip-ma", "rip-wcm", "rip-cvar", "rip-mv")
 
 
@@ -52,7 +47,7 @@ class SessionConfig:
     operator: str | None = None  # override of the agent's aggregation operator
     planner: str = DEFAULT_PLANNER
     K: int | None = None  # ensemble members used (None: all of the model's)
-    tau: float | None = None  # None: rip_core.adarip.DEFAULT_TAU
+    tau: float | None = None  # None: rip_core.adarip.DEFAULT_TAUS[planner]
     query: str = "human"  # off | human | autopilot
     rate_hz: float = 5.0  # decisions per second when running (5 = real time)
     samples_per_member: int = 16  # sample/hybrid planners
@@ -92,7 +87,7 @@ def build_agent(cfg: SessionConfig, models: ModelCache):
 
     if name == "cil":
         return make_agent("cil", models.get("cil")), None, None, Tracker()
-    from rip_core.adarip import AdaRIPAgent, AdaRIPConfig, AutopilotExpert, PersonExpert
+    from rip_core.adarip import DEFAULT_TAUS, AdaRIPAgent, AdaRIPConfig, AutopilotExpert, PersonExpert
     from rip_core.learn.models import EnsembleImitativeModel
 
     loaded = models.get("ensemble")
@@ -110,8 +105,8 @@ def build_agent(cfg: SessionConfig, models: ModelCache):
     ada_cfg = {"query": cfg.query, "update": "manual", "steps": cfg.adapt_steps, "seed": cfg.seed}
     if cfg.tau is not None:
         ada_cfg["tau"] = cfg.tau
-    elif cfg.planner == "sample":
-        ada_cfg["tau"] = SAMPLE_TAU
+    else:  # calibrated per planner on the planner's own closed-loop decisions (rip calibrate --method miss)
+        ada_cfg["tau"] = DEFAULT_TAUS.get(cfg.planner, DEFAULT_TAUS["gradient"])
     ada = AdaRIPAgent(rip, expert=expert, config=AdaRIPConfig(**ada_cfg))
     return ada, ada, person, Tracker()
 

@@ -124,31 +124,6 @@ def run(planner: str, decisions: int, task: str, seed: int, samples: int) -> dic
     }
 
 
-def calibrate_tau(seeds: range, every: int = 4, max_steps: int = 200, alpha: float = 0.05) -> float:
-    """tau for the dashboard's default planner: the (1 - alpha) quantile of u(y*) of RIP-WCM
-    with the sample planner on in-distribution states (the autopilot drives Town; RIP plans
-    on every ``every``-th decision's observation), like rip_core.adarip.DEFAULT_TAU for the
-    gradient planner."""
-    from rip_core.adarip import tau_for_query_rate
-    from rip_core.episode import Episode
-    from rip_core.plan.agent import load_agent
-    from rip_core.world.expert import Autopilot
-
-    rip = load_agent("rip-wcm", planner="sample", samples_per_member=16)
-    us = []
-    for seed in seeds:
-        ep = Episode("Town-v0", Autopilot(), seed=seed)
-        n = 0
-        while not ep.done and n < max_steps:
-            r = ep.step()
-            n += 1
-            if r.decision and n % every == 1:
-                us.append(rip.plan(ep.world.observe()).u)
-    tau = tau_for_query_rate(np.array(us), alpha)
-    print(f"{len(us)} in-distribution decisions (Town seeds {seeds.start}-{seeds.stop - 1}): median u {np.median(us):.3f}, tau at {alpha:.0%} query rate = {tau:.3f}")
-    return tau
-
-
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--decisions", type=int, default=150)
@@ -157,14 +132,10 @@ def main() -> int:
     p.add_argument("--planners", default="sample,hybrid,gradient")
     p.add_argument("--samples-per-member", type=int, default=16)
     p.add_argument("--threads", type=int, default=1, help="torch threads (the server uses 1)")
-    p.add_argument("--calibrate-tau", action="store_true", help="print the sample planner's tau (app.session.SAMPLE_TAU) and exit")
     args = p.parse_args()
     import torch
 
     torch.set_num_threads(args.threads)
-    if args.calibrate_tau:
-        calibrate_tau(range(100, 110))
-        return 0
     global MODELS
     from app.session import ModelCache
 
