@@ -159,7 +159,28 @@ class OperatorOrAutopilot:
         return self._active().control(world)
 
 
-class Session:
+class Listeners:
+    """The WebSocket state stream's subscribers: callbacks run after every change
+    (a failing one never stops the session). Needs ``self._listeners = []``."""
+
+    _listeners: list[Any]
+
+    def subscribe(self, cb) -> None:
+        self._listeners.append(cb)
+
+    def unsubscribe(self, cb) -> None:
+        if cb in self._listeners:
+            self._listeners.remove(cb)
+
+    def _notify(self) -> None:
+        for cb in list(self._listeners):
+            try:
+                cb()
+            except Exception:
+                log.debug("state listener failed", exc_info=True)
+
+
+class Session(Listeners):
     """A running episode with modes, AdaRIP, recording and scene."""
 
     def __init__(self, cfg: SessionConfig, models: ModelCache, recordings_root: Path, viser_server=None, sid: str | None = None) -> None:
@@ -644,21 +665,6 @@ class Session:
                 s["plan"] = p.to_dict()
             return s
 
-    # -- listeners (the WS state stream) ------------------------------------------------
-    def subscribe(self, cb) -> None:
-        self._listeners.append(cb)
-
-    def unsubscribe(self, cb) -> None:
-        if cb in self._listeners:
-            self._listeners.remove(cb)
-
-    def _notify(self) -> None:
-        for cb in list(self._listeners):
-            try:
-                cb()
-            except Exception:
-                pass
-
     # -- close --------------------------------------------------------------------------
     def close(self) -> None:
         with self.lock:
@@ -673,7 +679,7 @@ class Session:
         self._thread.join(timeout=5)
 
 
-class ReplaySession:
+class ReplaySession(Listeners):
     """A recording opened in the dashboard: the same scene drawn from recorded rows,
     with a timeline to scrub (``seek``) or play (``run``)."""
 
@@ -830,20 +836,6 @@ class ReplaySession:
                 "scenes": self.info.get("scenes", []),
                 "viser_port": self.server.get_port(),
             }
-
-    def subscribe(self, cb) -> None:
-        self._listeners.append(cb)
-
-    def unsubscribe(self, cb) -> None:
-        if cb in self._listeners:
-            self._listeners.remove(cb)
-
-    def _notify(self) -> None:
-        for cb in list(self._listeners):
-            try:
-                cb()
-            except Exception:
-                pass
 
     def close(self) -> None:
         self._closed = True

@@ -397,15 +397,7 @@ def test_rip_serve_process_prints_one_url_and_shuts_down_cleanly(tmp_path):
     try:
         url = proc.stdout.readline().strip()
         assert url.startswith("http://127.0.0.1:") and not url.endswith(f":{port}/")
-        t0 = time.time()
-        while True:
-            try:
-                if httpx.get(url + "api/info", timeout=5).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            assert time.time() - t0 < 60 and proc.poll() is None
-            time.sleep(0.2)
+        _wait_until_up(url, proc)
         sid = httpx.post(url + "api/sessions", json={"query": "off", "name": "served"}, timeout=60).json()["id"]
         assert httpx.post(url + f"api/sessions/{sid}/step", json={"n": 3}, timeout=60).status_code == 200
         proc.send_signal(signal.SIGINT)  # Ctrl-C
@@ -432,15 +424,7 @@ def test_killed_server_leaves_readable_recordings(tmp_path):
     proc = subprocess.Popen([rip, "serve", "--port", str(free_port()), "--viser-port", str(free_port()), "--recordings", str(rec)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
         url = proc.stdout.readline().strip()
-        t0 = time.time()
-        while True:
-            try:
-                if httpx.get(url + "api/info", timeout=5).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            assert time.time() - t0 < 60 and proc.poll() is None
-            time.sleep(0.2)
+        _wait_until_up(url, proc)
         sid = httpx.post(url + "api/sessions", json={"query": "off", "name": "killed", "seed": 4}, timeout=60).json()["id"]
         httpx.post(url + f"api/sessions/{sid}/run", json={"rate_hz": 30}, timeout=60)
         seen = 0
@@ -458,3 +442,16 @@ def test_killed_server_leaves_readable_recordings(tmp_path):
     df = read_recording(rec / "killed")
     assert len(df) >= seen and list(df.columns) == list(COLUMNS)
     assert list(df.frame_index) == list(range(len(df)))
+
+
+def _wait_until_up(url: str, proc) -> None:
+    """Poll the served API until it answers (the process must stay alive, 60 s at most)."""
+    t0 = time.time()
+    while True:
+        try:
+            if httpx.get(url + "api/info", timeout=5).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        assert time.time() - t0 < 60 and proc.poll() is None
+        time.sleep(0.2)
