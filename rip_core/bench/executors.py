@@ -123,6 +123,10 @@ class RayExecutor(Executor):
                 if self.address:
                     ray.init(address=self.address, log_to_driver=False)
                 else:
+                    # Ray renices its workers to 15 by default: on a busy machine they then get a
+                    # fraction of the CPU the process pool's workers get (measured here: a pure-Python
+                    # loop 26x slower, torch's import 39 s instead of 3). Episodes are the workload.
+                    os.environ.setdefault("RAY_worker_niceness", "0")
                     ray.init(num_cpus=self.workers, include_dashboard=False, log_to_driver=False)
             except Exception as e:  # noqa: BLE001
                 raise ExecutorError(f"could not start Ray{' at ' + self.address if self.address else ''}: {type(e).__name__}: {e}".splitlines()[0]) from None
