@@ -638,14 +638,14 @@ class AdaRIPAgent:
         if self.replay is None or len(self.replay.y) == 0:
             return None
         if self._replay_tensors is None:
-            from .learn.train import _to_tensors
+            from .learn.train import to_tensors
 
             n = len(self.replay.y)
             idx = None
             if n > self.cfg.replay_pool:
                 rng = np.random.default_rng([int(self.cfg.seed), 31337])
                 idx = np.sort(rng.choice(n, size=self.cfg.replay_pool, replace=False))
-            self._replay_tensors = _to_tensors(self.replay, _normaliser(self.rip.ego_norm), idx)
+            self._replay_tensors = to_tensors(self.replay, _normaliser(self.rip.ego_norm), idx)
         return self._replay_tensors
 
     def update(self, n: int | None = None) -> int:
@@ -714,14 +714,14 @@ def finetune(model, ego_norm, buffer, replay_tensors, config: AdaRIPConfig, seed
     import torch
 
     from .learn.models import bootstrap_indices
-    from .learn.train import TensorData, _to_tensors, _train_loss
+    from .learn.train import TensorData, to_tensors, train_loss
 
     t0 = time.perf_counter()
     if type(model).__name__ != "EnsembleImitativeModel":
         raise AdaRIPError(f"AdaRIP fine-tunes a stacked ensemble (EnsembleImitativeModel); got a {type(model).__name__}")
     new = copy.deepcopy(model)
     K = int(new.num_members)
-    buf = _to_tensors(buffer, _normaliser(ego_norm), None)
+    buf = to_tensors(buffer, _normaliser(ego_norm), None)
     nB = len(buf)
     nR = len(replay_tensors) if replay_tensors is not None and config.replay_ratio > 0 else 0
     if nR:
@@ -756,13 +756,13 @@ def finetune(model, ego_norm, buffer, replay_tensors, config: AdaRIPConfig, seed
                 if bR:
                     jR = torch.randint(0, nR, (K, bR), generator=gen)
                     idx = torch.cat([idx, torch.gather(rows_R, 1, jR)], 1)  # [K, b]
-                losses = _train_loss("ensemble", new, data, idx, noise, gen)  # [K], Eq. mle per member
+                losses = train_loss("ensemble", new, data, idx, noise, gen)  # [K], Eq. mle per member
                 opt.zero_grad(set_to_none=True)
                 losses.sum().backward()  # members are independent: one backward for all K
                 if config.grad_clip is not None:
-                    from .learn.train import _clip_per_member
+                    from .learn.train import clip_per_member
 
-                    _clip_per_member(params, float(config.grad_clip), True)
+                    clip_per_member(params, float(config.grad_clip), True)
                 opt.step()
                 lv = [float(v) for v in losses.detach()]
                 if step == 0:

@@ -223,7 +223,7 @@ def test_adaptation_lowers_ood_u_and_keeps_town_nll(loaded, tmp_path):
     u of the expert's plans on a HELD-OUT episode of that task drops, Town validation NLL
     does not rise by more than 0.5 nats per plan."""
     from rip_core.learn.data import collect, load_demonstrations
-    from rip_core.learn.train import _to_tensors, evaluate
+    from rip_core.learn.train import to_tensors, evaluate
     from rip_core.plan.agent import make_agent
 
     task = "ripdash/AbnormalTurns4-v0"
@@ -234,13 +234,13 @@ def test_adaptation_lowers_ood_u_and_keeps_town_nll(loaded, tmp_path):
     assert len(ood_tr) > 20 and len(ood_va) > 20 and len(town_va) > 50
 
     def expert_u(model, d) -> np.ndarray:
-        td = _to_tensors(d, loaded.normaliser, None)
+        td = to_tensors(d, loaded.normaliser, None)
         with torch.no_grad():
             ll = model.log_prob(td.raster, td.ego, td.y.unsqueeze(1))[..., 0]  # [K, N]
         return ll.double().var(0, unbiased=False).numpy()  # Eq. (var) per sample
 
     def town_nll(model) -> float:
-        return float(np.mean(evaluate("ensemble", model, _to_tensors(town_va, loaded.normaliser, None))))
+        return float(np.mean(evaluate("ensemble", model, to_tensors(town_va, loaded.normaliser, None))))
 
     agent = AdaRIPAgent(make_agent("rip-wcm", loaded), config=AdaRIPConfig(update="manual", steps=60, replay_ratio=0.5, seed=0), replay=town_tr)
     for i in range(len(ood_tr)):

@@ -203,7 +203,7 @@ def test_early_stopping_keeps_the_best_weights():
     per_member_best = [min(e["val_per_member"][k] for e in h) for k in range(2)]
     assert per_member_best == pytest.approx(s["best_val_per_member"])
     assert h[-1]["val"] > s["best_val"] + 1.0  # the last epoch is worse than the kept weights
-    val_t = train_mod._to_tensors(val_d, res.normaliser, None)
+    val_t = train_mod.to_tensors(val_d, res.normaliser, None)
     assert evaluate("ensemble", res.model, val_t) == pytest.approx(s["best_val_per_member"], abs=1e-3)
 
 

@@ -256,7 +256,7 @@ def _subset_indices(n: int, cap: int | None, seed: int, stream: int) -> np.ndarr
     return np.sort(rng.choice(n, size=int(cap), replace=False))
 
 
-def _to_tensors(d: Any, norm: EgoNormaliser, idx: np.ndarray | None) -> TensorData:
+def to_tensors(d: Any, norm: EgoNormaliser, idx: np.ndarray | None) -> TensorData:
     """Demonstrations-like -> ``TensorData`` (one conversion; no copy of a float32 raster)."""
 
     def arr(a, dtype):
@@ -391,7 +391,7 @@ def _jitter(y: Tensor, sigma: float, generator: torch.Generator | None) -> Tenso
     return y + sigma * torch.randn(y.shape, generator=generator, dtype=y.dtype)
 
 
-def _train_loss(kind: str, model: nn.Module, data: TensorData, idx: Tensor, plan_noise: float = 0.0, generator: torch.Generator | None = None) -> Tensor:
+def train_loss(kind: str, model: nn.Module, data: TensorData, idx: Tensor, plan_noise: float = 0.0, generator: torch.Generator | None = None) -> Tensor:
     """Per-member training objective on batch ``idx [K, b]`` -> ``[K]`` (K = 1 unless ensemble)."""
     if kind == "ensemble":
         raster, ego, _, y = _member_batch(data, idx)
@@ -426,7 +426,7 @@ def evaluate(kind: str, model: nn.Module, data: TensorData, batch_size: int = 25
     return [float(v) for v in (total / max(n, 1))] if total is not None else []
 
 
-def _clip_per_member(params: Sequence[Tensor], max_norm: float, stacked: bool) -> Tensor:
+def clip_per_member(params: Sequence[Tensor], max_norm: float, stacked: bool) -> Tensor:
     """Clip each member's gradient norm (stacked params: leading K axis) -> norms ``[K]``."""
     grads = [p.grad for p in params if p.grad is not None]
     if not grads:
@@ -494,10 +494,10 @@ def _fit(train_demos, val_demos, config: TrainConfig, progress: bool, on_epoch, 
     tr_idx = _subset_indices(len(train_demos.y), config.max_samples, config.seed, 1)
     ego_tr = np.asarray(train_demos.ego) if tr_idx is None else np.asarray(train_demos.ego)[tr_idx]
     norm = EgoNormaliser.fit(ego_tr)
-    train = _to_tensors(train_demos, norm, tr_idx)
+    train = to_tensors(train_demos, norm, tr_idx)
     val = None
     if val_demos is not None:
-        val = _to_tensors(val_demos, norm, _subset_indices(len(val_demos.y), config.max_val_samples, config.seed, 2))
+        val = to_tensors(val_demos, norm, _subset_indices(len(val_demos.y), config.max_val_samples, config.seed, 2))
     if kind == "cil" and getattr(train_demos, "command", None) is None:
         raise ValueError("train: the cil kind needs a 'command' array")
     mcfg = _model_config(config, train)
@@ -552,11 +552,11 @@ def _fit(train_demos, val_demos, config: TrainConfig, progress: bool, on_epoch, 
         try:
             for bi, s in enumerate(range(0, N, B)):
                 idx = order[:, s : s + B]
-                losses = _train_loss(kind, model, train, idx, config.plan_noise, gen)  # [K]
+                losses = train_loss(kind, model, train, idx, config.plan_noise, gen)  # [K]
                 opt.zero_grad(set_to_none=True)
                 losses.sum().backward()  # members' losses are independent: one backward for all
                 if config.grad_clip is not None:
-                    _clip_per_member(params, float(config.grad_clip), stacked)
+                    clip_per_member(params, float(config.grad_clip), stacked)
                 opt.step()
                 loss_sum += losses.detach().double() * idx.shape[1]
                 bar.update(1)
