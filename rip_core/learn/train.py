@@ -529,8 +529,8 @@ def _fit(train_demos, val_demos, config: TrainConfig, progress: bool, on_epoch, 
     B = int(config.batch_size)
     n_batches = math.ceil(N / B)
 
-    def val_losses(train_loss: list[float]) -> list[float]:
-        return evaluate(kind, model, val, config.val_batch_size) if val is not None else train_loss
+    def val_losses(tr_loss: list[float]) -> list[float]:
+        return evaluate(kind, model, val, config.val_batch_size) if val is not None else tr_loss
 
     # epoch 0: the untrained model (reference for "training lowered the val loss")
     t0 = time.perf_counter()
@@ -562,10 +562,10 @@ def _fit(train_demos, val_demos, config: TrainConfig, progress: bool, on_epoch, 
                 bar.update(1)
                 if progress and (bi % 10 == 0 or bi == n_batches - 1):
                     bar.set_postfix(loss=f"{float(loss_sum.sum()) / (K * (s + idx.shape[1])):.3f}")
-            train_loss = [float(v) for v in loss_sum / N]
+            tr_loss = [float(v) for v in loss_sum / N]
             t_train = time.perf_counter() - t0
             t1 = time.perf_counter()
-            vl = val_losses(train_loss)
+            vl = val_losses(tr_loss)
             t_val = time.perf_counter() - t1
             improved = []
             for k in range(K):
@@ -583,8 +583,8 @@ def _fit(train_demos, val_demos, config: TrainConfig, progress: bool, on_epoch, 
                         best_state[name] = v.detach().clone()
             entry = {
                 "epoch": epoch,
-                "loss": float(np.mean(train_loss)),
-                "loss_per_member": train_loss,
+                "loss": float(np.mean(tr_loss)),
+                "loss_per_member": tr_loss,
                 "val": float(np.mean(vl)),
                 "val_per_member": vl,
                 "improved": improved,
@@ -597,7 +597,7 @@ def _fit(train_demos, val_demos, config: TrainConfig, progress: bool, on_epoch, 
             bar.close()
         if on_epoch is not None:
             on_epoch(entry)
-        if not any(math.isfinite(v) for v in train_loss):
+        if not any(math.isfinite(v) for v in tr_loss):
             stopped = "diverged"
             warnings.warn(f"training diverged at epoch {epoch} (non-finite loss); keeping the best weights", stacklevel=3)
             break
