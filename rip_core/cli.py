@@ -226,20 +226,20 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_eval_offline)
 
     # Commands that live beside what they run. Each module keeps its top level free of
-    # heavy imports and defines ``register(sub)`` adding its sub-parsers; ``app.cli``
-    # is the one place the CLI reaches into the web package (serve, replay).
+    # heavy imports and defines ``register(sub)`` adding its sub-parsers. Other packages
+    # add commands through the "ripdash.commands" entry-point group (the dashboard's
+    # serve/export/replay: ``app.cli:register`` in pyproject.toml), so rip_core never
+    # names the web package.
     for module in _PLUGINS:
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as e:
-            if e.name and module.startswith(e.name):
-                continue  # not written yet / not installed
-            raise
-        mod.register(sub)
+        importlib.import_module(module).register(sub)
+    from importlib.metadata import entry_points
+
+    for ep in entry_points(group="ripdash.commands"):
+        ep.load()(sub)
     return p
 
 
-_PLUGINS = ("rip_core.bench.cli", "rip_core.adarip_cli", "app.cli")
+_PLUGINS = ("rip_core.bench.cli", "rip_core.adarip_cli")
 
 
 def main(argv: list[str] | None = None) -> int:
