@@ -397,16 +397,6 @@ def polyline_distance(points: Any, polyline: Any) -> Any:
     """Distance of each point to a polyline: ``points [..., P, 2]``, ``polyline [..., V, 2]``
     (V >= 1 vertices; leading dims broadcast) -> ``[..., P]`` metres (numpy or torch,
     differentiable almost everywhere for torch)."""
-    d2 = polyline_sq_distance(points, polyline)
-    if _is_torch(d2):
-        import torch
-
-        return torch.sqrt(d2 + 1e-12)
-    return np.sqrt(d2)
-
-
-def polyline_sq_distance(points: Any, polyline: Any) -> Any:
-    """Squared distance of each point to a polyline (see ``polyline_distance``) -> ``[..., P]``."""
     t = _is_torch(points) or _is_torch(polyline)
     like = points if _is_torch(points) else (polyline if t else None)
     points = _as_array(points, like)
@@ -426,8 +416,12 @@ def polyline_sq_distance(points: Any, polyline: Any) -> Any:
             h = np.clip((ap * ab[..., None, :, :]).sum(-1) / np.maximum(ab2, 1e-9)[..., None, :], 0.0, 1.0)
         e = ap - h[..., None] * ab[..., None, :, :]  # [..., P, S, 2]
         d2s = (e * e).sum(-1)  # [..., P, S]
-        d2 = d2s.amin(-1) if t else d2s.min(-1)
-    return d2
+        d2 = d2s.min(-1).values if t else d2s.min(-1)
+    if t:
+        import torch
+
+        return torch.sqrt(d2 + 1e-12)
+    return np.sqrt(d2)
 
 
 def route_loglik(plans: Any, goals: Any, epsilon: float, reach: float | None = 8.0) -> Any:
@@ -477,9 +471,9 @@ def route_loglik(plans: Any, goals: Any, epsilon: float, reach: float | None = 8
         poly = np.concatenate([origin, goals], -2)
     shape = plans.shape  # [..., N, T, 2]
     flat = plans.reshape(*shape[:-3], shape[-3] * shape[-2], 2)  # [..., N*T, 2]
-    d2 = polyline_sq_distance(flat, poly).reshape(*shape[:-1])  # [..., N, T]
+    d = polyline_distance(flat, poly).reshape(*shape[:-1])  # [..., N, T]
     log_eps = epsilon.log() if _is_torch(epsilon) else math.log(epsilon)
-    log_n = -0.5 * d2 / (epsilon * epsilon) - 0.5 * math.log(2.0 * math.pi) - log_eps
+    log_n = -0.5 * d * d / (epsilon * epsilon) - 0.5 * math.log(2.0 * math.pi) - log_eps
     out = log_n.sum(-1)
     if reach is not None and reach > 0:
         far = goals[..., -1:, :]  # [..., 1, 2]
