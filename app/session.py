@@ -82,7 +82,7 @@ def build_agent(cfg: SessionConfig, models: ModelCache):
 
     name = cfg.agent.strip().lower()
     if name == "autopilot":
-        return NamedDriver(make_agent("autopilot"), "autopilot"), None, None, None
+        return make_agent("autopilot"), None, None, None
     from rip_core.world.control import Tracker
 
     if name == "cil":
@@ -109,23 +109,6 @@ def build_agent(cfg: SessionConfig, models: ModelCache):
         ada_cfg["tau"] = DEFAULT_TAUS.get(cfg.planner, DEFAULT_TAUS["gradient"])
     ada = AdaRIPAgent(rip, expert=expert, config=AdaRIPConfig(**ada_cfg))
     return ada, ada, person, Tracker()
-
-
-class NamedDriver:
-    """A direct driver under a fixed name. ``Episode`` names each step's driver from
-    ``agent.driver`` first, and the Autopilot's ``driver`` attribute is its RouteDriver
-    object (records would read ``<RouteDriver object ...>``)."""
-
-    kind = "direct"
-
-    def __init__(self, agent, name: str) -> None:
-        self.agent, self.name, self.driver = agent, name, name
-
-    def reset(self, world) -> None:
-        self.agent.reset(world)
-
-    def control(self, world):
-        return self.agent.control(world)
 
 
 class OperatorOrAutopilot:

@@ -20,9 +20,7 @@ from rip_core.world.expert import Autopilot
 
 
 def _drive(writer: RecordingWriter, n: int, seed: int = 0) -> Episode:
-    from app.session import NamedDriver  # the Autopilot's own .driver is its RouteDriver object
-
-    ep = Episode("Town-v0", NamedDriver(Autopilot(), "autopilot"), seed=seed)
+    ep = Episode("Town-v0", Autopilot(), seed=seed)
     lt = LabelTracker(ep, drivers_labelled=("autopilot",))
     writer.begin_episode(task="Town-v0", seed=seed)
     for _ in range(n):

@@ -281,12 +281,6 @@ def _episode_row(job: Job, ep, status: str, error: str, wall: float, cpu: float 
     return row
 
 
-def _driver_name(driver: str, method: str) -> str:
-    """``StepRecord.driver``; an object's repr (the autopilot's ``driver`` attribute is its
-    RouteDriver, whose repr holds a memory address) becomes the method name."""
-    return method if str(driver).startswith("<") else str(driver)
-
-
 def _step_columns(job: Job, ep) -> dict[str, list]:
     cols: dict[str, list] = {c: [] for c in STEP_COLUMNS}
     for r in ep.records if ep is not None else []:
@@ -294,7 +288,7 @@ def _step_columns(job: Job, ep) -> dict[str, list]:
         has_u = p is not None and getattr(p, "u", None) is not None
         vals = (
             job.task, job.method, job.trial, r.step, r.t, r.position[0], r.position[1], r.heading, r.speed,
-            r.acceleration, r.steering, r.s, _driver_name(r.driver, job.method), bool(r.decision), ",".join(r.infractions),
+            r.acceleration, r.steering, r.s, r.driver, bool(r.decision), ",".join(r.infractions),
             float(p.u) if has_u else None,
             [float(v) for v in np.asarray(p.loglik_chosen).ravel()] if has_u else None,
             float(np.asarray(p.score)[p.chosen]) if has_u else None,
