@@ -31,8 +31,6 @@ def _agent(name: str, checkpoint: str | None = None, planner: str = "gradient", 
 
     if checkpoint and not Path(checkpoint).exists():
         raise CLIError(f"--model {checkpoint}: no such file")
-    if str(name).strip().lower() in ("autopilot", "cil"):
-        kwargs = {}
     try:
         return load_agent(name, checkpoint, planner=planner, seed=seed, **kwargs)
     except ValueError as e:

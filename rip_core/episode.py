@@ -105,24 +105,17 @@ class Episode:
             if self.cfg.record_observations:
                 self.observations.append(self._obs)
         kind = getattr(self.agent, "kind", "direct")
-        if kind == "direct":
-            acc, steer = self.agent.control(w)
-        elif kind == "switching":
+        if decision and kind != "direct":
+            plan_out = self.agent.plan(self._obs)
+        # a planner's plan drives through the Tracker; a switching agent says who drives
+        follow = kind != "direct" and (kind != "switching" or self.agent.follow_plan)
+        if follow:
             if decision:
-                plan_out = self.agent.plan(self._obs)
-                if self.agent.follow_plan:
-                    plan = getattr(plan_out, "plan", plan_out)
-                    self.tracker.set_plan(np.asarray(plan, dtype=float), w.ego.position, w.ego.heading, w.t)
-            if self.agent.follow_plan:
-                acc, steer = self.tracker.control(w.ego, w.t)
-            else:
-                acc, steer = self.agent.control(w)
-        else:
-            if decision:
-                plan_out = self.agent.plan(self._obs)
                 plan = getattr(plan_out, "plan", plan_out)
                 self.tracker.set_plan(np.asarray(plan, dtype=float), w.ego.position, w.ego.heading, w.t)
             acc, steer = self.tracker.control(w.ego, w.t)
+        else:
+            acc, steer = self.agent.control(w)
         ego = w.ego
         info = w.step(acc, steer)
         rec = StepRecord(
