@@ -325,6 +325,22 @@ def variance(loglik: Any) -> Any:
 # ----------------------------------------------------------------------------- goal likelihood
 
 
+def _goal_inputs(plans: Any, epsilon: Any, *others: Any) -> tuple[Any, Any]:
+    """Checked goal-likelihood inputs: ``plans [..., N, T>=1, 2]`` as an array (torch if
+    any of plans/others is) and a finite ``epsilon > 0``; ValueError naming what is wrong."""
+    if not _is_torch(epsilon):
+        epsilon = float(epsilon)
+        if not (epsilon > 0.0 and math.isfinite(epsilon)):
+            raise ValueError(f"epsilon must be a finite number > 0, got {epsilon}")
+    like = next((a for a in (plans, *others) if _is_torch(a)), None)
+    plans = _as_array(plans, like)
+    if plans.ndim < 3 or plans.shape[-1] != 2:
+        raise ValueError(f"plans must have shape [..., N, T, 2], got {tuple(plans.shape)}")
+    if plans.shape[-2] < 1:
+        raise ValueError("plans have T=0 steps")
+    return plans, epsilon
+
+
 def goal_loglik(plans: Any, goals: Any, epsilon: float, weights: Any = None) -> Any:
     """Goal likelihood log p(G|y) of Eq. (generic-objective).
 
@@ -347,16 +363,7 @@ def goal_loglik(plans: Any, goals: Any, epsilon: float, weights: Any = None) -> 
         ``[..., N]`` log-density (nats), numpy or torch (torch if either input is),
         differentiable with respect to ``plans`` (and ``goals``) for torch.
     """
-    if not _is_torch(epsilon):
-        epsilon = float(epsilon)
-        if not (epsilon > 0.0 and math.isfinite(epsilon)):
-            raise ValueError(f"epsilon must be a finite number > 0, got {epsilon}")
-    like = next((a for a in (plans, goals, weights) if _is_torch(a)), None)
-    plans = _as_array(plans, like)
-    if plans.ndim < 3 or plans.shape[-1] != 2:
-        raise ValueError(f"plans must have shape [..., N, T, 2], got {tuple(plans.shape)}")
-    if plans.shape[-2] < 1:
-        raise ValueError("plans have T=0 steps")
+    plans, epsilon = _goal_inputs(plans, epsilon, goals, weights)
     t = _is_torch(plans)
     y_T = plans[..., -1, :]  # [..., N, 2] final positions
     if goals is None:
@@ -449,14 +456,7 @@ def route_loglik(plans: Any, goals: Any, epsilon: float, reach: float | None = 8
         reach: tolerance (m) of the pull toward the furthest goal.
     Returns: ``[..., N]`` (numpy or torch, differentiable for torch).
     """
-    if not _is_torch(epsilon):
-        epsilon = float(epsilon)
-        if not (epsilon > 0.0 and math.isfinite(epsilon)):
-            raise ValueError(f"epsilon must be a finite number > 0, got {epsilon}")
-    like = next((a for a in (plans, goals) if _is_torch(a)), None)
-    plans = _as_array(plans, like)
-    if plans.ndim < 3 or plans.shape[-1] != 2:
-        raise ValueError(f"plans must have shape [..., N, T, 2], got {tuple(plans.shape)}")
+    plans, epsilon = _goal_inputs(plans, epsilon, goals)
     t = _is_torch(plans)
     if goals is None or np.shape(goals)[-2] == 0:
         z = plans[..., 0, 0]
