@@ -1,5 +1,5 @@
 """Tests for rip_core.learn.models: the imitation prior q(y|x) (Eq. r2p2), the stacked
-ensemble, MC dropout, the CIL baseline and the training helpers (Eq. mle)."""
+ensemble, MC dropout, the training helpers (Eq. mle); and rip_core.learn.baselines (CIL)."""
 
 from __future__ import annotations
 
@@ -10,14 +10,15 @@ import numpy as np
 import pytest
 import torch
 
+from rip_core.learn.baselines import CILModel, cil_loss
 from rip_core.learn.models import (
-    CILModel,
     DropoutImitativeModel,
     EnsembleImitativeModel,
     ImitativeModel,
     ModelConfig,
+    bootstrap_episode_indices,
     bootstrap_indices,
-    cil_loss,
+    member_seed,
     nll_loss,
 )
 
@@ -97,6 +98,46 @@ def test_density_integrates_to_one_T1():
         dens = m.log_prob_from_context(ctx, grid).exp().reshape(g, g).double()
     mass = torch.trapezoid(torch.trapezoid(dens, axes[1].double(), dim=1), axes[0].double())
     assert abs(mass.item() - 1.0) < 1e-3
+
+
+@pytest.mark.parametrize("at_floor", [False, True])
+def test_ensemble_density_normalises_T2(at_floor):
+    """T = 2, every member of the fused ensemble decoder: q(y_1, y_2 | x) (metres) is
+    integrated over R^4 on a nested grid (y_1 around each member's first-step mean, y_2
+    around its conditional mean given that y_1; +-8 sigma, trapezoid): the mass is 1.
+    ``at_floor``: the std heads pushed down to the floor (0.05 m), where the density is
+    sharpest; a missing change of units (s -> metres) would give 10^4, not 1."""
+    cfg = tiny(horizon=2, hidden=8, ensemble_size=2)
+    ens = EnsembleImitativeModel(cfg, seed=11).eval()
+    if at_floor:
+        with torch.no_grad():
+            ens.scale_head.weight.zero_()
+            ens.scale_head.bias.fill_(-20.0)  # softplus -> 2e-9: sigma = min_scale
+    raster, ego, _ = inputs(cfg, b=1)
+    g = 17  # spacing 1 sigma: the trapezoid rule's error on a Gaussian is ~1e-8
+    u = torch.linspace(-8.0, 8.0, g, dtype=torch.float64)
+    w = torch.full((g,), 16.0 / (g - 1), dtype=torch.float64)
+    w[0] = w[-1] = w[0] / 2  # trapezoid weights in standard units
+    uu = torch.stack(torch.meshgrid(u, u, indexing="ij"), -1).reshape(-1, 2)  # [g^2, 2]
+    ww = (w[:, None] * w[None, :]).reshape(-1)  # [g^2]
+    K = cfg.ensemble_size
+    with torch.no_grad():
+        ctx = ens.encode(raster, ego)
+        mu1, s1 = ens.gaussian_params_from_context(ctx, torch.zeros(1, 1, 2, 2))
+        mu1, s1 = mu1[:, 0, 0, 0].double(), s1[:, 0, 0, 0].double()  # [K, 2] metres
+        if at_floor:
+            torch.testing.assert_close(s1, torch.full_like(s1, cfg.min_scale * cfg.plan_scale), rtol=1e-4, atol=0.0)
+        y1 = mu1[:, None, :] + s1[:, None, :] * uu[None]  # [K, g^2, 2]
+        probe = torch.stack([y1, torch.zeros_like(y1)], dim=2).float()  # [K, g^2, T=2, 2]
+        mu2, s2 = ens.gaussian_params_from_context(ctx, probe[:, None])
+        mu2, s2 = mu2[:, 0, :, 1].double(), s2[:, 0, :, 1].double()  # [K, g^2, 2]: y_2 | y_1
+        y2 = mu2[:, :, None, :] + s2[:, :, None, :] * uu[None, None]  # [K, g^2, g^2, 2]
+        plans = torch.stack([y1[:, :, None, :].expand_as(y2), y2], dim=3).reshape(K, -1, 2, 2)
+        ll = torch.cat([ens.log_prob_from_context(ctx, c[:, None].float())[:, 0] for c in plans.split(40000, dim=1)], dim=1)
+    jac = (s1.prod(-1)[:, None, None] * s2.prod(-1)[:, :, None]).expand(K, g * g, g * g).reshape(K, -1)  # du -> dy
+    weight = (ww[:, None] * ww[None, :]).reshape(-1)
+    mass = (ll.double().exp() * jac * weight).sum(dim=1)  # [K]
+    torch.testing.assert_close(mass, torch.ones(K, dtype=torch.float64), rtol=0.0, atol=2e-3)
 
 
 def test_log_prob_matches_closed_form_and_is_causal():
@@ -233,6 +274,38 @@ def test_bootstrap_indices():
             assert not np.array_equal(idx[i], idx[j])
     # with replacement: some samples repeated (P(no repeat) is astronomically small)
     assert all(len(np.unique(row)) < 100 for row in idx)
+
+
+def test_episode_bootstrap_resamples_whole_episodes():
+    rng = np.random.default_rng(0)
+    lengths = rng.integers(20, 60, size=30)
+    episode = np.repeat(np.arange(30) * 7 + 100, lengths)  # ids need not be 0..E-1
+    n = len(episode)
+    idx = bootstrap_episode_indices(episode, 5, seed=2)
+    assert idx.shape == (5, n) and idx.dtype == np.int64 and idx.min() >= 0 and idx.max() < n
+    np.testing.assert_array_equal(idx, bootstrap_episode_indices(episode, 5, seed=2))
+    assert not np.array_equal(idx, bootstrap_episode_indices(episode, 5, seed=3))
+    for row in idx:
+        eps, counts = np.unique(episode[row], return_counts=True)
+        full = counts % lengths[(eps - 100) // 7] == 0
+        assert (~full).sum() <= 1  # every episode whole (repeated whole), the last one cut
+        assert len(eps) < 30  # with replacement: some episodes left out
+    # members differ in WHICH episodes they hold, not only in frame multiplicities
+    sets = [frozenset(np.unique(episode[row])) for row in idx]
+    assert len(set(sets)) == 5
+    with pytest.raises(ValueError):
+        bootstrap_episode_indices(np.array([], dtype=np.int64), 2, 0)
+
+
+def test_members_start_from_independent_seeds():
+    """Member k's initial weights come from its own seed, whatever K is."""
+    a = EnsembleImitativeModel(tiny(ensemble_size=2), seed=5)
+    b = EnsembleImitativeModel(tiny(ensemble_size=4), seed=5)
+    for name, p in a.state_dict().items():
+        torch.testing.assert_close(p, b.state_dict()[name][:2])
+    one = ImitativeModel(tiny(), seed=member_seed(5, 1))
+    torch.testing.assert_close(a.member(1).state_dict()["gru.weight_hh_l0"], one.state_dict()["gru.weight_hh_l0"])
+    assert len({member_seed(5, k) for k in range(5)} | {member_seed(6, k) for k in range(5)}) == 10
 
 
 # --------------------------------------------------------------------------- gradients

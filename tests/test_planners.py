@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from rip_core.learn.models import CILModel, DropoutImitativeModel, EnsembleImitativeModel, ImitativeModel, ModelConfig
+from rip_core.learn.baselines import CILModel
+from rip_core.learn.models import DropoutImitativeModel, EnsembleImitativeModel, ImitativeModel, ModelConfig
 from rip_core.plan.agent import AGENT_NAMES, CILAgent, PlanResult, RIPAgent, make_agent
 from rip_core.plan.planners import (
     GradientPlanner,

@@ -17,7 +17,7 @@ import torch
 import rip_core
 import rip_core.learn.train as train_mod
 from rip_core.learn.data import ARRAY_KEYS, FORMAT_VERSION, DataError, Demonstrations, content_hash
-from rip_core.learn.models import bootstrap_indices
+from rip_core.learn.models import bootstrap_episode_indices, bootstrap_indices
 from rip_core.learn.train import (
     CheckpointError,
     LoadedModel,
@@ -154,9 +154,10 @@ def test_ensemble_training_lowers_val_nll(trained):
     assert trained.model.training is False
 
 
-def test_members_train_on_their_own_bootstrap_samples(demos, monkeypatch):
+@pytest.mark.parametrize("unit", ["episode", "frame"])
+def test_members_train_on_their_own_bootstrap_samples(unit, demos, monkeypatch):
     n, k, seed = len(demos[0]), 3, 5
-    boot = bootstrap_indices(n, k, seed)
+    boot = bootstrap_episode_indices(demos[0].episode, k, seed) if unit == "episode" else bootstrap_indices(n, k, seed)
     assert all(not np.array_equal(boot[i], boot[j]) for i in range(k) for j in range(i + 1, k))
     seen = []
     real = train_mod._member_batch
@@ -166,14 +167,51 @@ def test_members_train_on_their_own_bootstrap_samples(demos, monkeypatch):
         return real(data, idx)
 
     monkeypatch.setattr(train_mod, "_member_batch", spy)
-    res = fit(*demos, cfg(epochs=1, seed=seed), progress=False)
+    res = fit(*demos, cfg(epochs=1, seed=seed, bootstrap=unit), progress=False)
     used = torch.cat(seen, dim=1).numpy()  # [K, N]: everything each member saw in epoch 1
     assert used.shape == (k, n)
     for m in range(k):  # member m saw exactly its own resample D_m, once each draw
         np.testing.assert_array_equal(np.sort(used[m]), np.sort(boot[m]))
-        assert 0.5 * n < len(np.unique(used[m])) < 0.8 * n  # with replacement: ~63% distinct
+        assert len(np.unique(used[m])) < 0.9 * n  # with replacement: some left out
+        if unit == "episode":  # whole episodes (but for the last one drawn)
+            eps, counts = np.unique(demos[0].episode[used[m]], return_counts=True)
+            whole = counts % np.bincount(demos[0].episode)[eps] == 0
+            assert (~whole).sum() <= 1
     assert len(set(res.bootstrap["sha256"])) == k
     assert res.bootstrap["unique"] == [len(np.unique(b)) for b in boot]
+    assert res.bootstrap["unit"] == unit
+
+
+def test_dim_is_one_model_on_all_the_data(demos, monkeypatch, tmp_path):
+    """--kind dim: one imitative model, no bootstrap (every frame once an epoch); it is
+    saved as kind 'dim', loads as one member, and only the dim agent accepts it."""
+    from rip_core.plan.agent import load_agent
+
+    seen = []
+    real = train_mod._member_batch
+
+    def spy(data, idx):
+        seen.append(idx.clone())
+        return real(data, idx)
+
+    monkeypatch.setattr(train_mod, "_member_batch", spy)
+    path = tmp_path / "dim.pt"
+    s = train(demos, path, cfg(kind="dim", epochs=2, members=5), progress=False)
+    used = torch.cat(seen, dim=1).numpy()
+    assert used.shape == (1, 2 * len(demos[0]))
+    np.testing.assert_array_equal(np.sort(used[0, : len(demos[0])]), np.arange(len(demos[0])))
+    assert s["members"] == 1 and s["best_val"] < s["initial_val"]
+    lm = load_model(path)
+    assert lm.kind == "dim" and lm.num_members == 1
+    val = demos[1]
+    assert lm.loglik(val.raster[0], val.ego[0], val.y[:4]).shape == (1, 4)
+    assert lm.sample(val.raster[0], val.ego[0], 3).shape == (1, 3, T, 2)
+    agent = load_agent("dim", str(path), num_restarts=2, steps=1)
+    assert agent.model.num_members == 1
+    with pytest.raises(ValueError, match="ensemble"):
+        load_agent("rip-wcm", str(path))
+    with pytest.raises(ValueError):
+        fit(*demos, cfg(kind="dim", model_overrides={**TINY, "ensemble_size": 3}), progress=False)
 
 
 def test_epoch_order_is_a_per_member_shuffle():
@@ -241,6 +279,13 @@ def test_dropout_and_cil_train_and_round_trip(kind, demos, tmp_path):
         np.testing.assert_allclose(pb[0], p1, atol=1e-5)
         with pytest.raises(TypeError):
             lm.loglik(val.raster[0], val.ego[0], val.y[:2])
+        # it reads the speed alone: another yaw rate or acceleration changes nothing
+        ego2 = val.ego[:3].copy()
+        ego2[:, 1:] += 5.0
+        np.testing.assert_array_equal(lm.predict(val.raster[:3], ego2, val.command[:3]), pb)
+        ego3 = val.ego[:3].copy()
+        ego3[:, 0] += 5.0
+        assert not np.allclose(lm.predict(val.raster[:3], ego3, val.command[:3]), pb)
     else:
         assert lm.num_members == 4 and lm.config.dropout == pytest.approx(0.1)
         ll1 = before.loglik(val.raster[0], val.ego[0], val.y[:5], generator=torch.Generator().manual_seed(0))
@@ -394,5 +439,9 @@ def test_config_validation():
         TrainConfig(model_overrides={"not_a_field": 1})
     with pytest.raises(ValueError):
         TrainConfig(members=0)
+    with pytest.raises(ValueError, match="bootstrap"):
+        TrainConfig(bootstrap="scene")
+    with pytest.raises(ValueError):
+        TrainConfig(cil_speed_weight=-1.0)
     c = TrainConfig(kind="cil", model_overrides={"hidden": 8})
     assert TrainConfig.from_dict(c.to_dict()) == c

@@ -12,14 +12,18 @@ Reads top to bottom:
                             hand-written backward (``_ens_gru_forward`` / ``_EnsembleLogProb``).
 4. ``DropoutImitativeModel``   MC dropout (Gal & Ghahramani 2016): M stochastic passes
                             of one model, batched, seedable; looks like an ensemble of M.
-5. ``CILModel``             conditional imitation learning baseline (Codevilla et al. 2018).
-6. ``bootstrap_indices``, ``nll_loss``, ``cil_loss``  training helpers.
+5. ``bootstrap_indices``, ``bootstrap_episode_indices``, ``nll_loss``  training helpers.
+
+The CIL baseline (``CILModel``, ``cil_loss``) lives in ``rip_core.learn.baselines``.
 
 Units. Plans ``y  # [..., T, 2]`` are ego-frame positions in metres (x forward, y lateral).
 Internally every model works on ``s = y / plan_scale`` (normalised units); reported
 log-likelihoods are densities of ``y`` in METRES, i.e.
 ``log q(y|x) = log q_s(y / plan_scale | x) - T * pos_dim * log(plan_scale)``.
-``min_scale`` is in normalised units (0.05 * 10 m = 0.5 m by default).
+``min_scale`` is in normalised units (0.005 * 10 m = 0.05 m by default: a floor that keeps
+the density finite, set well below the per-step spread of the data so that it does not
+bind; the old 0.5 m floor held every member's sigma at the same value along expert plans,
+so members could disagree only through their means).
 
 Planning interface shared by the three density models (a planner can duck-type them):
 
@@ -67,15 +71,18 @@ class ModelConfig:
         pos_dim: size of one plan point (2: x forward, y lateral).
         hidden: GRU hidden size H.
         feat: context feature size F.
-        min_scale: lower bound on each per-step std, normalised units (sigma = softplus + min).
+        min_scale: lower bound on each per-step std, normalised units (sigma = softplus + min);
+            0.005 = 0.05 m at the default plan_scale.
         dropout: dropout probability p (MC dropout at inference; ordinary dropout in training).
         plan_scale: metres per normalised plan unit (plans are divided by it internally).
         conv_channels / conv_kernels / conv_strides: the CNN over the raster, one entry per layer.
         ego_hidden: width of the ego-state MLP.
         ensemble_size: K, members of ``EnsembleImitativeModel``.
         mc_samples: M, default number of MC-dropout passes of ``DropoutImitativeModel``.
-        cil_hidden: width of each CIL command branch.
+        cil_hidden: width of each CIL command branch (and of its speed branch).
         num_commands: number of CIL branches (4: follow, left, right, straight).
+        cil_ego_inputs: indices of the ego state CIL reads (default (0,): speed only; no yaw
+            rate, no acceleration; see ``rip_core.learn.baselines``).
     """
 
     in_channels: int = 4
@@ -85,7 +92,7 @@ class ModelConfig:
     pos_dim: int = 2
     hidden: int = 64
     feat: int = 64
-    min_scale: float = 0.05
+    min_scale: float = 0.005
     dropout: float = 0.0
     plan_scale: float = 10.0
     conv_channels: tuple[int, ...] = (16, 32, 32)
@@ -96,8 +103,12 @@ class ModelConfig:
     mc_samples: int = 8
     cil_hidden: int = 64
     num_commands: int = 4
+    cil_ego_inputs: tuple[int, ...] = (0,)
 
     def __post_init__(self) -> None:
+        self.cil_ego_inputs = tuple(int(i) for i in self.cil_ego_inputs)
+        if any(not 0 <= i < self.ego_dim for i in self.cil_ego_inputs) or len(set(self.cil_ego_inputs)) != len(self.cil_ego_inputs):
+            raise ValueError(f"cil_ego_inputs must be distinct indices into the ego state [0, {self.ego_dim}), got {self.cil_ego_inputs}")
         self.conv_channels = tuple(int(c) for c in self.conv_channels)
         self.conv_kernels = tuple(int(k) for k in self.conv_kernels)
         self.conv_strides = tuple(int(s) for s in self.conv_strides)
@@ -809,8 +820,13 @@ class EnsembleImitativeModel(nn.Module):
         super().__init__()
         self.config = config or ModelConfig()
         K = self.config.ensemble_size
-        with _seeded_init(seed):  # independent init per member, as K separate models would get
+        # independent initialisation per member: member k draws its weights from its own
+        # seed (member_seed(seed, k)), as K separately seeded models would, so member k's
+        # start does not depend on K or on the other members
+        if seed is None:
             members = [ImitativeModel(self.config) for _ in range(K)]
+        else:
+            members = [ImitativeModel(self.config, seed=member_seed(seed, k)) for k in range(K)]
         self._names: list[str] = [n for n, _ in members[0].named_parameters()]
         for name in self._names:
             stacked = torch.stack([dict(m.named_parameters())[name].detach() for m in members])
@@ -1190,46 +1206,48 @@ class DropoutImitativeModel(nn.Module):
 
 
 # ---------------------------------------------------------------------------------------
-# 5. CIL baseline (Codevilla et al. 2018): command-conditioned behaviour cloning
+# 5. Training helpers
 # ---------------------------------------------------------------------------------------
 
 
-class CILModel(nn.Module):
-    """Conditional imitation learning: shared encoder over (raster, ego), one MLP branch
-    per high-level command (``COMMANDS``), deterministic regression of the plan.
-
-    ``forward(raster [B,C,H,W], ego [B,E], command [B] long) -> plan [B, T, D]`` (metres).
-    No likelihood. The branch for each sample is gathered, so only it gets gradients.
-    """
-
-    def __init__(self, config: ModelConfig | None = None, seed: int | None = None) -> None:
-        super().__init__()
-        self.config = c = config or ModelConfig()
-        out = c.horizon * c.pos_dim  # a whole plan per branch
-        with _seeded_init(seed):
-            self.encoder = ContextEncoder(c)
-            l1 = [nn.Linear(c.feat, c.cil_hidden) for _ in range(c.num_commands)]
-            l2 = [nn.Linear(c.cil_hidden, out) for _ in range(c.num_commands)]
-        self.branch_w1 = nn.Parameter(torch.stack([l.weight.detach() for l in l1]))  # [4, h, F]
-        self.branch_b1 = nn.Parameter(torch.stack([l.bias.detach() for l in l1]))  # [4, h]
-        self.branch_w2 = nn.Parameter(torch.stack([l.weight.detach() for l in l2]))  # [4, T*D, h]
-        self.branch_b2 = nn.Parameter(torch.stack([l.bias.detach() for l in l2]))  # [4, T*D]
-
-    def forward(self, raster: Tensor, ego: Tensor, command: Tensor) -> Tensor:
-        c = self.config
-        mask = None
-        if self.training and c.dropout > 0:
-            mask = _dropout_mask((raster.shape[0], c.feat), c.dropout, raster, None)
-        f = self.encoder(raster, ego, mask)  # [B, F]
-        cmd = command.long()
-        h = F.relu(torch.bmm(self.branch_w1[cmd], f.unsqueeze(-1)).squeeze(-1) + self.branch_b1[cmd])
-        o = torch.bmm(self.branch_w2[cmd], h.unsqueeze(-1)).squeeze(-1) + self.branch_b2[cmd]
-        return o.reshape(-1, c.horizon, c.pos_dim) * c.plan_scale
+def member_seed(seed: int, k: int) -> int:
+    """Initialisation seed of ensemble member ``k`` of a run seeded ``seed`` (distinct per
+    (seed, k) pair; member 0 of seed s is NOT the single model of seed s)."""
+    return int(np.random.SeedSequence([int(seed), 1 + int(k)]).generate_state(1)[0])
 
 
-# ---------------------------------------------------------------------------------------
-# 6-7. Training helpers
-# ---------------------------------------------------------------------------------------
+def bootstrap_episode_indices(episode: np.ndarray, k: int, seed: int) -> np.ndarray:
+    """Bootstrap over EPISODES for K members -> ``[K, N]`` int64 frame indices.
+
+    Frames of one episode are strongly correlated, so resampling frames gives members
+    nearly the same data. Here each member draws whole episodes with replacement (from
+    its own stream of ``np.random.default_rng(seed)``) until it holds at least N frames;
+    the last episode drawn gives only the frames still needed (a seeded random subset),
+    so every member's resample has exactly N frames like a frame bootstrap.
+    ``episode [N]`` holds each frame's episode id (any hashable ints)."""
+    episode = np.asarray(episode)
+    n = int(episode.shape[0])
+    if n == 0:
+        raise ValueError("bootstrap_episode_indices: no frames")
+    _, inv = np.unique(episode, return_inverse=True)
+    order = np.argsort(inv, kind="stable")
+    counts = np.bincount(inv)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    groups = [order[a : a + c] for a, c in zip(starts, counts)]
+    rng = np.random.default_rng(seed)
+    out = np.empty((int(k), n), dtype=np.int64)
+    for m in range(int(k)):
+        parts, total = [], 0
+        while total < n:
+            g = groups[int(rng.integers(len(groups)))]
+            parts.append(g)
+            total += len(g)
+        if total > n:
+            last = parts[-1]
+            need = n - (total - len(last))
+            parts[-1] = last[np.sort(rng.choice(len(last), size=need, replace=False))]
+        out[m] = np.concatenate(parts)
+    return out
 
 
 def bootstrap_indices(n_samples: int, k: int, seed: int) -> np.ndarray:
@@ -1266,18 +1284,6 @@ def nll_loss(
     return -model.log_prob(raster, ego, y_true.unsqueeze(1)).mean()
 
 
-def cil_loss(
-    model: CILModel, raster: Tensor, ego: Tensor, command: Tensor, y_true: Tensor, kind: str = "l1"
-) -> Tensor:
-    """CIL regression loss in normalised units (metres / plan_scale): ``y_true [B, T, D]`` -> scalar."""
-    diff = (model(raster, ego, command) - y_true) / model.config.plan_scale
-    if kind == "l1":
-        return diff.abs().mean()
-    if kind == "mse":
-        return (diff * diff).mean()
-    raise ValueError(f"unknown loss kind {kind!r} (use 'l1' or 'mse')")
-
-
 __all__ = [
     "COMMANDS",
     "ModelConfig",
@@ -1287,8 +1293,8 @@ __all__ = [
     "ImitativeModel",
     "EnsembleImitativeModel",
     "DropoutImitativeModel",
-    "CILModel",
+    "member_seed",
     "bootstrap_indices",
+    "bootstrap_episode_indices",
     "nll_loss",
-    "cil_loss",
 ]

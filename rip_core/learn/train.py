@@ -6,10 +6,13 @@ Reads top to bottom:
 2. Data                   demonstrations -> torch tensors once; ego standardised with the
                           training mean/std (``EgoNormaliser``, stored in the checkpoint).
 3. ``fit``                the loop. Deep ensemble: member k trains on its own bootstrap
-                          resample D_k of D (Alg. 1 line 3), ALL K members in one batched
-                          forward/backward pass with one Adam over the stacked parameters,
-                          by MLE (Eq. mle, Alg. 1 line 4). MC dropout: one model with
-                          dropout p, by NLL. CIL: command-branched regression, L1.
+                          resample D_k of D (Alg. 1 line 3; whole EPISODES are resampled,
+                          not frames), ALL K members in one batched forward/backward pass
+                          with one Adam over the stacked parameters, by MLE (Eq. mle,
+                          Alg. 1 line 4). DIM: ONE imitative model on all of D (no
+                          bootstrap; the fused K = 1 ensemble code). MC dropout: one model
+                          with dropout p, by NLL. CIL (``baselines``): command-branched
+                          regression, L1, plus the speed branch.
                           Validation each epoch; early stopping keeps the best weights
                           (per member for the ensemble: K separate runs would do the same).
 4. Checkpoints            ``save_checkpoint`` / ``load_checkpoint`` (``CheckpointError``), and
@@ -51,19 +54,20 @@ import torch
 import torch.nn as nn
 
 from .. import __version__
+from .baselines import CILModel, cil_loss
 from .models import (
-    CILModel,
     DropoutImitativeModel,
     EnsembleImitativeModel,
     ModelConfig,
+    bootstrap_episode_indices,
     bootstrap_indices,
-    cil_loss,
     nll_loss,
 )
 
 Tensor = torch.Tensor
 
-KINDS = ("ensemble", "dropout", "cil")
+KINDS = ("ensemble", "dim", "dropout", "cil")
+BOOTSTRAP_UNITS = ("episode", "frame")
 CHECKPOINT_FORMAT = "ripdash-checkpoint"
 CHECKPOINT_FORMAT_VERSION = 1
 
@@ -77,10 +81,14 @@ class TrainConfig:
     """One training run.
 
     Attributes:
-        kind: "ensemble" (deep ensemble of K imitative models, bootstrap), "dropout"
-            (one imitative model with MC dropout) or "cil" (CIL baseline).
+        kind: "ensemble" (deep ensemble of K imitative models, bootstrap), "dim" (ONE
+            imitative model on all the data, the DIM baseline), "dropout" (one imitative
+            model with MC dropout) or "cil" (CIL baseline).
         members: K ensemble members; for "dropout" the number of MC passes M used at
-            inference (``ModelConfig.mc_samples``); ignored by "cil".
+            inference (``ModelConfig.mc_samples``); ignored by "dim" and "cil".
+        bootstrap: the ensemble's resampling unit: "episode" (default: whole episodes with
+            replacement, ``bootstrap_episode_indices``) or "frame" (frames, i.i.d.).
+        cil_speed_weight: weight of the CIL speed-branch L1 loss (standardised speed).
         epochs: maximum epochs; an epoch is one pass of N samples per member.
         batch_size: samples per member per optimiser step.
         lr: Adam learning rate.
@@ -117,6 +125,8 @@ class TrainConfig:
     num_threads: int = 2
     dropout: float = 0.1
     plan_noise: float = 0.1  # m, std of the plan-noise augmentation (0 = off); density kinds only
+    bootstrap: str = "episode"
+    cil_speed_weight: float = 0.05
     val_batch_size: int = 256
     model_overrides: dict[str, Any] = field(default_factory=dict)
 
@@ -126,8 +136,10 @@ class TrainConfig:
         for name in ("members", "epochs", "batch_size", "val_batch_size"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if self.lr < 0 or self.weight_decay < 0 or self.min_delta < 0:
-            raise ValueError("lr, weight_decay and min_delta must be >= 0")
+        if self.bootstrap not in BOOTSTRAP_UNITS:
+            raise ValueError(f"bootstrap must be one of {', '.join(BOOTSTRAP_UNITS)}; got {self.bootstrap!r}")
+        if self.lr < 0 or self.weight_decay < 0 or self.min_delta < 0 or self.cil_speed_weight < 0:
+            raise ValueError("lr, weight_decay, min_delta and cil_speed_weight must be >= 0")
         if self.patience < 0 or self.num_threads < 0:
             raise ValueError("patience and num_threads must be >= 0")
         if not 0.0 <= self.dropout < 1.0:
@@ -220,13 +232,15 @@ class TensorData:
     """Training-ready samples: tensors on the CPU, ego standardised.
 
     ``raster [N, C, H, W]`` float32 (shares memory with the numpy array when possible),
-    ``ego [N, E]`` float32 standardised, ``command [N]`` int64, ``y [N, T, 2]`` float32 metres.
+    ``ego [N, E]`` float32 standardised, ``command [N]`` int64, ``y [N, T, 2]`` float32 metres,
+    ``episode [N]`` int64 episode ids (None when the data has none).
     """
 
     raster: Tensor
     ego: Tensor
     command: Tensor
     y: Tensor
+    episode: Tensor | None = None
 
     def __len__(self) -> int:
         return int(self.y.shape[0])
@@ -267,11 +281,13 @@ def to_tensors(d: Any, norm: EgoNormaliser, idx: np.ndarray | None) -> TensorDat
 
     n = len(d.y) if idx is None else len(idx)
     cmd = getattr(d, "command", None)
+    ep = getattr(d, "episode", None)
     return TensorData(
         raster=arr(d.raster, np.float32),
         ego=torch.from_numpy(np.ascontiguousarray(norm(arr(d.ego, np.float32).numpy()), dtype=np.float32)),
         command=arr(cmd, np.int64) if cmd is not None else torch.zeros(n, dtype=torch.int64),
         y=arr(d.y, np.float32),
+        episode=arr(ep, np.int64) if ep is not None else None,
     )
 
 
@@ -327,18 +343,27 @@ def _model_config(config: TrainConfig, train: TensorData) -> ModelConfig:
         raise ValueError(f"rasters must be square, got {tuple(train.raster.shape[2:])}")
     kind = {
         "ensemble": {"ensemble_size": config.members},
+        "dim": {"ensemble_size": 1},
         "dropout": {"dropout": config.dropout, "mc_samples": config.members},
         "cil": {},
     }[config.kind]
     clash = {k: v for k, v in config.model_overrides.items() if k in shaped and v != shaped[k]}
     if clash:
         raise ValueError(f"model_overrides {clash} contradict the data ({ {k: shaped[k] for k in clash} })")
-    return ModelConfig.from_dict({**ModelConfig().to_dict(), **kind, **config.model_overrides, **shaped})
+    over = dict(config.model_overrides)
+    if config.kind == "dim" and over.get("ensemble_size", 1) != 1:
+        raise ValueError("the dim kind is one model (ensemble_size 1)")
+    return ModelConfig.from_dict({**ModelConfig().to_dict(), **kind, **over, **shaped})
 
 
 def build_model(kind: str, model_config: ModelConfig, seed: int | None = None) -> nn.Module:
-    """A fresh model of ``kind`` ("ensemble" | "dropout" | "cil")."""
+    """A fresh model of ``kind`` ("ensemble" | "dim" | "dropout" | "cil"). DIM is the
+    ensemble code with K = 1 (the fused decoder), trained without a bootstrap."""
     if kind == "ensemble":
+        return EnsembleImitativeModel(model_config, seed=seed)
+    if kind == "dim":
+        if model_config.ensemble_size != 1:
+            raise ValueError(f"a dim model has one member, its config says ensemble_size {model_config.ensemble_size}")
         return EnsembleImitativeModel(model_config, seed=seed)
     if kind == "dropout":
         return DropoutImitativeModel(model_config, seed=seed)
@@ -348,6 +373,8 @@ def build_model(kind: str, model_config: ModelConfig, seed: int | None = None) -
 
 
 def model_kind(model: nn.Module) -> str:
+    """The kind of a model (an ``EnsembleImitativeModel`` reads as "ensemble"; pass the
+    kind to ``save_checkpoint`` to store a K = 1 one as "dim")."""
     if isinstance(model, EnsembleImitativeModel):
         return "ensemble"
     if isinstance(model, DropoutImitativeModel):
@@ -391,16 +418,16 @@ def _jitter(y: Tensor, sigma: float, generator: torch.Generator | None) -> Tenso
     return y + sigma * torch.randn(y.shape, generator=generator, dtype=y.dtype)
 
 
-def train_loss(kind: str, model: nn.Module, data: TensorData, idx: Tensor, plan_noise: float = 0.0, generator: torch.Generator | None = None) -> Tensor:
+def train_loss(kind: str, model: nn.Module, data: TensorData, idx: Tensor, plan_noise: float = 0.0, generator: torch.Generator | None = None, cil_speed_weight: float = 0.0) -> Tensor:
     """Per-member training objective on batch ``idx [K, b]`` -> ``[K]`` (K = 1 unless ensemble)."""
-    if kind == "ensemble":
+    if kind in ("ensemble", "dim"):
         raster, ego, _, y = _member_batch(data, idx)
         return nll_loss(model, raster, ego, _jitter(y, plan_noise, generator))  # Eq. mle, each member on its own D_k
     i = idx[0]
     raster, ego, y = data.raster.index_select(0, i), data.ego.index_select(0, i), data.y.index_select(0, i)
     if kind == "dropout":
         return nll_loss(model, raster, ego, _jitter(y, plan_noise, generator)).reshape(1)  # Eq. mle with dropout masks
-    return cil_loss(model, raster, ego, data.command.index_select(0, i), y, "l1").reshape(1)
+    return cil_loss(model, raster, ego, data.command.index_select(0, i), y, "l1", speed_weight=cil_speed_weight).reshape(1)
 
 
 @torch.no_grad()
@@ -504,18 +531,29 @@ def _fit(train_demos, val_demos, config: TrainConfig, progress: bool, on_epoch, 
     model = build_model(kind, mcfg, seed=config.seed)
     model.train()
     params = list(model.parameters())
-    stacked = kind == "ensemble"
+    stacked = kind in ("ensemble", "dim")
     K = mcfg.ensemble_size if stacked else 1
     N = len(train)
 
-    # Alg. 1 line 3: D_k ~boot D, one resample per member (single-model kinds: D itself)
-    if stacked:
-        rows = torch.from_numpy(bootstrap_indices(N, K, config.seed))
+    # Alg. 1 line 3: D_k ~boot D, one resample per member (single-model kinds, DIM
+    # included: D itself). The unit is the episode: frames of one episode are nearly
+    # copies of each other, so a frame bootstrap gives every member almost the same data.
+    unit = None
+    if kind == "ensemble":
+        unit = config.bootstrap
+        if unit == "episode" and train.episode is None:
+            warnings.warn("training data has no episode ids: bootstrapping frames", stacklevel=3)
+            unit = "frame"
+        if unit == "episode":
+            rows = torch.from_numpy(bootstrap_episode_indices(train.episode.numpy(), K, config.seed))
+        else:
+            rows = torch.from_numpy(bootstrap_indices(N, K, config.seed))
     else:
         rows = torch.arange(N, dtype=torch.int64).unsqueeze(0)
     boot_info = {
         "seed": int(config.seed),
-        "bootstrap": bool(stacked),
+        "bootstrap": kind == "ensemble",
+        "unit": unit,
         "n": int(N),
         "sha256": [hashlib.sha256(r.numpy().tobytes()).hexdigest()[:16] for r in rows],
         "unique": [int(torch.unique(r).numel()) for r in rows],
@@ -552,7 +590,7 @@ def _fit(train_demos, val_demos, config: TrainConfig, progress: bool, on_epoch, 
         try:
             for bi, s in enumerate(range(0, N, B)):
                 idx = order[:, s : s + B]
-                losses = train_loss(kind, model, train, idx, config.plan_noise, gen)  # [K]
+                losses = train_loss(kind, model, train, idx, config.plan_noise, gen, config.cil_speed_weight)  # [K]
                 opt.zero_grad(set_to_none=True)
                 losses.sum().backward()  # members' losses are independent: one backward for all
                 if config.grad_clip is not None:
@@ -644,17 +682,24 @@ def _one_line(e: BaseException, limit: int = 200) -> str:
     return f"{type(e).__name__}: {e}".replace("\n", " ").replace("\r", " ")[:limit]
 
 
-def save_checkpoint(path, model: nn.Module, meta: dict[str, Any]) -> Path:
+def save_checkpoint(path, model: nn.Module, meta: dict[str, Any], kind: str | None = None) -> Path:
     """Write ``model`` and ``meta`` to ``path`` (atomically: temp file + rename).
 
     The file is a ``torch.save``'d plain dict (``torch.load(weights_only=True)`` reads it):
     ``format``, ``format_version``, ``kind``, ``model_config``, ``state_dict``,
     ``package_version``, ``torch_version`` and every key of ``meta`` (expected:
     ``normalisation`` (``EgoNormaliser.to_dict()``), ``train_config``, ``data_hash``,
-    ``history``, ``seed``, ...). Returns the path.
+    ``history``, ``seed``, ...). ``kind`` overrides the kind read from the model's class
+    ("dim" for a K = 1 ``EnsembleImitativeModel``). Returns the path.
     """
     path = Path(path)
-    kind = model_kind(model)
+    found = model_kind(model)
+    if kind is None:
+        kind = found
+    elif kind != found and not (found == "ensemble" and kind == "dim"):
+        raise ValueError(f"cannot store a {type(model).__name__} as kind {kind!r}")
+    if kind == "dim" and model.config.ensemble_size != 1:
+        raise ValueError("a dim checkpoint holds one model (ensemble_size 1)")
     if "normalisation" not in meta:
         raise ValueError("meta needs 'normalisation' (EgoNormaliser.to_dict())")
     reserved = {"format", "format_version", "kind", "model_config", "state_dict"}
@@ -907,7 +952,7 @@ def train(data, out_path, config: TrainConfig | None = None, progress: bool = Tr
             "bootstrap": result.bootstrap,
             "created_unix": round(time.time(), 3),
         }
-        save_checkpoint(out_path, result.model, meta)
+        save_checkpoint(out_path, result.model, meta, kind=result.kind)
     return summary
 
 
@@ -933,7 +978,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     p = parser
     p.add_argument("--data", required=True, metavar="DIR", help="demonstrations folder written by `rip collect` (train/ and val/ splits)")
     p.add_argument("--out", required=True, metavar="FILE", help="checkpoint to write (e.g. models/ensemble.pt)")
-    p.add_argument("--kind", choices=KINDS, default=_D.kind, help="ensemble: K imitative models on bootstrap resamples (RIP); dropout: one model with MC dropout; cil: CIL baseline (default %(default)s)")
+    p.add_argument("--kind", choices=KINDS, default=_D.kind, help="ensemble: K imitative models on bootstrap resamples (RIP); dim: one imitative model on all the data (DIM); dropout: one model with MC dropout; cil: CIL baseline (default %(default)s)")
     p.add_argument("--members", type=int, default=_D.members, metavar="K", help="ensemble members K (MC-dropout passes for --kind dropout; default %(default)s)")
     p.add_argument("--epochs", type=int, default=_D.epochs, help="maximum epochs, one pass of N samples per member (default %(default)s)")
     p.add_argument("--batch-size", type=int, default=_D.batch_size, help="samples per member per step (default %(default)s)")
@@ -944,6 +989,8 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     p.add_argument("--max-samples", type=int, default=None, metavar="N", help="train on at most N samples (a seeded random subset)")
     p.add_argument("--threads", type=int, default=_D.num_threads, help="torch CPU threads (default %(default)s; 0 = torch's choice). On a busy machine run with OMP_WAIT_POLICY=PASSIVE in the environment or use --threads 1: spinning OpenMP threads slow training several-fold there")
     p.add_argument("--dropout", type=float, default=_D.dropout, help="dropout p for --kind dropout (default %(default)s)")
+    p.add_argument("--bootstrap", choices=BOOTSTRAP_UNITS, default=_D.bootstrap, help="what the ensemble's bootstrap resamples: whole episodes or single frames (default %(default)s)")
+    p.add_argument("--cil-speed-weight", type=float, default=_D.cil_speed_weight, help="weight of the CIL speed-prediction loss (default %(default)s)")
     p.add_argument("--plan-noise", type=float, default=_D.plan_noise, help="std (m) of Gaussian noise added to training plans, so the autoregressive model tolerates off-path prefixes (default %(default)s; 0 = off)")
     p.add_argument("--model", action="append", type=_override, default=[], metavar="KEY=VALUE", help="override a model setting, e.g. --model hidden=128 (repeatable)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
@@ -965,6 +1012,8 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         num_threads=args.threads,
         dropout=args.dropout,
         plan_noise=args.plan_noise,
+        bootstrap=args.bootstrap,
+        cil_speed_weight=args.cil_speed_weight,
         model_overrides=dict(args.model or []),
     )
 

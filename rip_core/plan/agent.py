@@ -231,7 +231,7 @@ class CILAgent:
 
 #: agent name -> operator spec (None: not a RIP agent)
 _RIP_OPERATORS: dict[str, str] = {
-    "dim": "single",  # Deep Imitative Model: member 0 only
+    "dim": "single",  # Deep Imitative Model: one model (dim.pt; member 0 of an ensemble given explicitly)
     "rip-bcm": "bcm",
     "rip-ma": "ma",
     "rip-wcm": "wcm",
@@ -276,10 +276,16 @@ def make_agent(
     return RIPAgent(model, operator=op, planner=planner, epsilon=epsilon, ego_norm=ego_norm, name=key, seed=seed, **planner_kwargs)
 
 
+#: agent name -> the shipped checkpoint kind it loads by default (others: "ensemble")
+_DEFAULT_KIND = {"dim": "dim", "cil": "cil"}
+
+
 def load_agent(name: str, checkpoint: "str | None" = None, planner: str = "gradient", seed: int = 0, **kwargs: Any):
     """A named agent with its model loaded: the shipped checkpoint by default
-    (``rip_core/assets/ensemble.pt`` for the RIP/DIM agents, ``cil.pt`` for ``cil``),
-    or ``checkpoint``. The autopilot needs no model."""
+    (``rip_core/assets/dim.pt``, one model that samples only from itself, for ``dim``;
+    ``ensemble.pt`` for the RIP agents; ``cil.pt`` for ``cil``), or ``checkpoint``
+    (``dim`` with an ensemble checkpoint plans with its member 0 alone). The autopilot
+    needs no model."""
     key = str(name).strip().lower()
     if key == "autopilot":
         return make_agent(key)
@@ -287,8 +293,10 @@ def load_agent(name: str, checkpoint: "str | None" = None, planner: str = "gradi
         raise ValueError(f"unknown agent {name!r}; valid agents: {', '.join(AGENT_NAMES)}, autopilot")
     from rip_core.learn.train import default_checkpoint, load_model
 
-    path = checkpoint or default_checkpoint("cil" if key == "cil" else "ensemble")
+    path = checkpoint or default_checkpoint(_DEFAULT_KIND.get(key, "ensemble"))
     model = load_model(path)
     if (key == "cil") != (model.kind == "cil"):
         raise ValueError(f"agent {key!r} cannot use a {model.kind} checkpoint ({path})")
+    if model.kind == "dim" and key != "dim":
+        raise ValueError(f"agent {key!r} needs an ensemble (K > 1), {path} is a single dim model")
     return make_agent(key, model, planner=planner, seed=seed, **kwargs)
