@@ -158,11 +158,21 @@ def cmd_eval_offline(args) -> int:
 
     if not Path(args.model).exists():
         raise CLIError(f"--model {args.model}: no such file")
+    dim = None if args.dim_model == "member0" else args.dim_model
+    if dim is None and args.dim_model != "member0":
+        from .learn.train import default_checkpoint
+
+        dim = default_checkpoint("dim")
+    if dim is not None and not Path(dim).exists():
+        raise CLIError(f"--dim-model {dim}: no such file")
     cfg = OfflineConfig(n_plans=args.plans, max_scenes=args.max_scenes, seed=args.seed)
-    summary = eval_offline(args.model, args.data, [d for d in (args.ood or "").split(",") if d], args.out, cfg, progress=not args.quiet)
+    try:
+        summary = eval_offline(args.model, args.data, [d for d in (args.ood or "").split(",") if d], args.out, cfg, progress=not args.quiet, dim_model=dim)
+    except ValueError as e:
+        raise CLIError(str(e).splitlines()[0]) from None
     print(format_tables(summary))
     if args.out:
-        print(f"\nwrote {args.out}: scenes.csv, forecasting.csv, separation.csv, summary.json, " + ", ".join(Path(p).name for p in summary.get("plots", [])))
+        print(f"\nwrote {args.out}: scenes.csv, forecasting.csv, separation.csv, density.csv, summary.json, " + ", ".join(Path(p).name for p in summary.get("plots", [])))
     return 0
 
 
@@ -217,6 +227,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     s.add_argument("--data", required=True, help="Town demonstrations folder (its val split is used)")
     s.add_argument("--ood", default="", help="comma-separated folders of OOD demonstrations (`rip collect --tasks ood`)")
     s.add_argument("--out", default=None, help="folder for CSV tables, summary.json and plots")
+    s.add_argument("--dim-model", default=None, help="the DIM baseline's checkpoint (default: the shipped rip_core/assets/dim.pt); 'member0' uses the ensemble's member 0")
     s.add_argument("--plans", type=int, default=50, help="N plans per scene (default 50, as in the paper)")
     s.add_argument("--max-scenes", type=int, default=300, help="scenes per dataset (Town val, each OOD family)")
     s.add_argument("--seed", type=int, default=0)

@@ -445,3 +445,63 @@ def test_config_validation():
         TrainConfig(cil_speed_weight=-1.0)
     c = TrainConfig(kind="cil", model_overrides={"hidden": 8})
     assert TrainConfig.from_dict(c.to_dict()) == c
+
+
+# --------------------------------------------------------------------------- offline evaluation
+
+
+def test_eval_offline_reports_both_u_the_floor_and_member_correlation(trained, demos, tmp_path):
+    """`rip eval-offline` per family: u on the expert plan and on the planner's own y*,
+    the share of steps at the std floor, the members' log q correlation, NLL/minADE/minFDE;
+    DIM from its own model (u = 0 on its own y*)."""
+    from rip_core.learn.evaluate import OfflineConfig, eval_offline
+
+    n_threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny matmuls: more threads only wait on each other
+    try:
+        _eval_offline_checks(trained, demos, tmp_path, OfflineConfig, eval_offline)
+    finally:
+        torch.set_num_threads(n_threads)
+
+
+def _eval_offline_checks(trained, demos, tmp_path, OfflineConfig, eval_offline):
+    town, ood = tmp_path / "town", tmp_path / "ood"
+    write_data_dir(town, demos[0], demos[1])
+    shifted = make_demos(16, seed=9, flip=True)
+    shifted.task = np.array(["ripdash/Hills0-v0"] * 8 + ["ripdash/BusyTown0-v0"] * 8)
+    extra = make_demos(4, seed=10, flip=True)
+    extra.task = np.array(["ripdash/Hills0-v0"] * 4)
+    write_data_dir(ood, shifted, extra, purpose="eval")
+    dim = train(demos, tmp_path / "dim.pt", cfg(kind="dim", epochs=2), progress=False)
+    ens = LoadedModel.from_fit(trained)
+    cfg_off = OfflineConfig(n_plans=4, steps=2, max_scenes=8, seed=0)
+    s = eval_offline(ens, town, [ood], tmp_path / "out", cfg_off, progress=False, dim_model=dim["checkpoint"])
+    fams = {e["family"] for e in s["density"]}
+    assert fams == {"Town", "Hills", "BusyTown"}
+    sep = {e["family"]: e for e in s["separation"]}
+    assert set(sep) == {"Hills", "BusyTown", "all OOD"}
+    for e in sep.values():
+        assert 0.0 <= e["auroc_expert"] <= 1.0 and 0.0 <= e["auroc_plan"] <= 1.0
+    rows = list(__import__("csv").DictReader(open(tmp_path / "out" / "scenes.csv")))
+    assert len(rows) == 8 + 8 + 8 and {"u_expert", "u_plan_rip-wcm", "floor_share", "ll_0", "ll_2"} <= set(rows[0])
+    for r in rows:
+        ll = np.array([float(r[f"ll_{k}"]) for k in range(3)])
+        assert float(r["u_expert"]) == pytest.approx(np.var(ll), rel=1e-6, abs=1e-9)
+        assert float(r["u_plan_dim"]) == 0.0  # DIM is one model: nothing to disagree with
+        assert float(r["u_plan_rip-wcm"]) != float(r["u_expert"])  # y* is not y_E
+        assert 0.0 <= float(r["floor_share"]) <= 1.0
+    town_rows = [r for r in rows if r["family"] == "Town"]
+    L = np.array([[float(r[f"ll_{k}"]) for k in range(3)] for r in town_rows])
+    c = np.corrcoef(L.T)
+    dens = {e["family"]: e for e in s["density"]}
+    assert dens["Town"]["member_corr"] == pytest.approx(np.mean(c[np.triu_indices(3, 1)]))
+    for e in s["forecasting"]:
+        assert {"nll", "minade1", "minade5", "minfde1"} <= set(e) and e["minade5"] <= e["minade1"]
+    text = __import__("rip_core.learn.evaluate", fromlist=["format_tables"]).format_tables(s)
+    assert "u(y_E)" in text and "u(y*)" in text and "at floor" in text and "member r" in text
+    # with every std at the floor, every step counts as at the floor
+    with torch.no_grad():
+        ens.model.scale_head.weight.zero_()
+        ens.model.scale_head.bias.fill_(-20.0)
+    s2 = eval_offline(ens, town, (), None, OfflineConfig(n_plans=2, steps=1, max_scenes=5, methods=("rip-wcm",)), progress=False)
+    assert s2["density"][0]["floor_share"] == 1.0

@@ -1,19 +1,29 @@
 """Offline forecasting (paper Section 4.1, our data) and uncertainty separation.
 
-For every held-out scene (x, y*) and every method (DIM = one member, RIP-BCM,
+For every held-out scene (x, y_E) (y_E: the plan the expert drove) and every method
+(DIM = its own single model when one is given, else member 0 of the ensemble; RIP-BCM,
 RIP-MA, RIP-WCM), N = 50 plans are found by gradient ascent on the aggregated
 imitation prior alone (no goals, as in the paper's nuScenes protocol: "we only
 optimise the imitation prior ... running N planning procedures with different
-random initializations"), ranked by the objective, and scored against y*:
+random initializations"), ranked by the objective, and scored against y_E:
 
-* NLL = -⊕_k log q_k(y*|x): the expert plan's negative log-likelihood under the
-  method's aggregation (DIM: member 0; MA: the mean; WCM: the worst member).
+* NLL = -⊕_k log q_k(y_E|x): the expert plan's negative log-likelihood under the
+  method's aggregation (DIM: its one model; MA: the mean; WCM: the worst member).
 * minADE_1 / minFDE_1 of the top-ranked plan, minADE_5 over the top five.
 
-Uncertainty u = Var_k log q_k(y*|x) (Eq. var) separates OOD scenes from Town
-ones: the ratio of medians and the AUROC per family; and a Shifts-style
-retention curve (sort scenes by u, keep the most certain fraction) with its
-area (R-AUC) against random and oracle orderings.
+Two uncertainties, kept apart (the planner never sees y_E when it drives):
+
+* ``u_expert`` = Var_k log q_k(y_E|x) on the expert plan;
+* ``u_plan`` = Var_k log q_k(y*|x) on the planner's OWN top plan y* (RIP-WCM's by
+  default, the driving agent's; each method's is in ``scenes.csv``), Eq. (var) as the
+  agent reports it.
+
+Per family: both u's against held-out Town (ratio of medians, AUROC), the share of
+expert-plan steps whose per-step std sits at the floor (``min_scale``; within 10 %
+of it), and the members' correlation: Pearson's r of log q_i(y_E|x) and log q_j(y_E|x)
+across the family's scenes, averaged over member pairs. A Shifts-style retention curve
+(sort scenes by u_plan, keep the most certain fraction) with its area (R-AUC) against
+random and oracle orderings.
 """
 
 from __future__ import annotations
@@ -41,6 +51,10 @@ class OfflineConfig:
     max_scenes: int = 300  # per dataset (Town val, each OOD family), drawn evenly
     seed: int = 0
     methods: tuple[str, ...] = tuple(METHODS)
+    u_method: str = "rip-wcm"  # whose y* u_plan is measured on (the driving agent)
+
+#: a per-step std counts as "at the floor" below this multiple of it
+FLOOR_MARGIN = 1.1
 
 
 def _family(task_id: str) -> str:
@@ -56,8 +70,9 @@ def _pick(n: int, k: int, seed: int) -> np.ndarray:
     return np.sort(rng.choice(n, size=k, replace=False))
 
 
-def score_scenes(loaded, demos, config: OfflineConfig, label: str, progress: bool = True) -> list[dict]:
-    """Per-scene metrics for every method -> rows (one dict per scene)."""
+def score_scenes(loaded, demos, config: OfflineConfig, label: str, progress: bool = True, dim=None) -> list[dict]:
+    """Per-scene metrics for every method -> rows (one dict per scene). ``dim``: the DIM
+    baseline's own ``LoadedModel`` (one model); None: DIM is the ensemble's member 0."""
     from tqdm import tqdm
 
     from ..plan.planners import GradientPlanner
@@ -66,31 +81,64 @@ def score_scenes(loaded, demos, config: OfflineConfig, label: str, progress: boo
     idx = _pick(len(demos), config.max_scenes, config.seed)
     rows = []
     model = loaded.model
+    floor_m = float(loaded.config.min_scale * loaded.config.plan_scale)
     for i in tqdm(idx, desc=f"offline {label}", disable=not progress, leave=False):
         raster, ego, y_star = demos.raster[i], demos.ego[i], demos.y[i]
+        y_t = torch.as_tensor(y_star[None], dtype=torch.float32)
         with torch.no_grad():
             ctx = loaded.encode(raster, ego)
-            ll_star = model.loglik_from_context(ctx, torch.as_tensor(y_star[None], dtype=torch.float32)).numpy()[:, 0]  # [K]
-        row = {"dataset": label, "task": str(demos.task[i]), "family": _family(demos.task[i]), "scene": int(i), "u": float(np.var(ll_star))}
+            ll_star = model.loglik_from_context(ctx, y_t).numpy()[:, 0]  # [K]
+            _, sigma = model.gaussian_params_from_context(ctx, y_t[None])  # [K, 1, 1, T, D] metres
+            dctx = dim.encode(raster, ego) if dim is not None else None
+            ll_dim = float(dim.model.loglik_from_context(dctx, y_t).numpy()[0, 0]) if dim is not None else None
+        sig = sigma.numpy().reshape(len(ll_star), -1)
+        row = {
+            "dataset": label, "task": str(demos.task[i]), "family": _family(demos.task[i]), "scene": int(i),
+            "u_expert": float(np.var(ll_star)),
+            "floor_share": float(np.mean(sig <= FLOOR_MARGIN * floor_m)),
+            "sigma_median": float(np.median(sig)),
+        }  # fmt: skip
+        row.update({f"ll_{k}": float(v) for k, v in enumerate(ll_star)})
         for name in config.methods:
             op = parse_operator(METHODS[name])
-            row[f"nll_{name}"] = float(-aggregate(ll_star[:, None], op)[0])
+            own = name == "dim" and dim is not None
+            row[f"nll_{name}"] = -ll_dim if own else float(-aggregate(ll_star[:, None], op)[0])
             planner.reset(config.seed * 1000003 + int(i))
-            out = planner.plan(model, ctx, goals=None, operator=op)
+            out = planner.plan(dim.model if own else model, dctx if own else ctx, goals=None, operator=op)
             cand = out.candidates.numpy() if hasattr(out.candidates, "numpy") else np.asarray(out.candidates)
             score = out.score.numpy() if hasattr(out.score, "numpy") else np.asarray(out.score)
+            ll = out.loglik.numpy() if hasattr(out.loglik, "numpy") else np.asarray(out.loglik)
             order = np.argsort(-score, kind="mergesort")
             errs = ade(cand[order], y_star)
             row[f"minade1_{name}"] = float(errs[0])
             row[f"minade5_{name}"] = float(errs[:5].min())
             row[f"minfde1_{name}"] = float(fde(cand[order[0]], y_star))
+            row[f"u_plan_{name}"] = float(np.var(ll[:, order[0]].astype(np.float64)))
         rows.append(row)
     return rows
 
 
+def member_correlation(rows: list[dict]) -> float:
+    """Mean over member pairs of Pearson's r of log q_i(y_E|x), log q_j(y_E|x) across
+    ``rows`` (NaN for fewer than 3 scenes or one member)."""
+    keys = sorted((k for k in rows[0] if k.startswith("ll_")), key=lambda k: int(k[3:])) if rows else []
+    if len(rows) < 3 or len(keys) < 2:
+        return float("nan")
+    L = np.array([[r[k] for k in keys] for r in rows], dtype=np.float64)  # [S, K]
+    c = np.corrcoef(L.T)
+    iu = np.triu_indices(len(keys), 1)
+    return float(np.nanmean(c[iu]))
+
+
+def _u_method(rows: list[dict], methods) -> str:
+    """The method whose y* carries u_plan: rip-wcm when it ran, else the last RIP method."""
+    ms = [m for m in methods if m != "dim"] or list(methods)
+    return "rip-wcm" if "rip-wcm" in ms else ms[-1]
+
+
 def summarise(rows: list[dict], methods) -> dict:
     """Tables and separation statistics from per-scene rows."""
-    out: dict = {"forecasting": [], "separation": [], "retention": {}}
+    out: dict = {"forecasting": [], "separation": [], "density": [], "retention": {}, "u_method": _u_method(rows, methods)}
     datasets = list(dict.fromkeys(r["dataset"] for r in rows))
     for ds in datasets:
         rs = [r for r in rows if r["dataset"] == ds]
@@ -101,29 +149,38 @@ def summarise(rows: list[dict], methods) -> dict:
                 entry[metric] = float(v.mean())
                 entry[f"{metric}_se"] = bootstrap_se(v)
             out["forecasting"].append(entry)
-    town = np.array([r["u"] for r in rows if r["family"] == "Town"])
-    for fam in dict.fromkeys(r["family"] for r in rows):
-        if fam == "Town":
-            continue
-        u = np.array([r["u"] for r in rows if r["family"] == fam])
-        if len(town) == 0 or len(u) == 0:
-            continue
-        out["separation"].append(
+    um = f"u_plan_{_u_method(rows, methods)}"
+    fams = list(dict.fromkeys(r["family"] for r in rows))
+    for fam in fams:
+        rs = [r for r in rows if r["family"] == fam]
+        out["density"].append(
             {
                 "family": fam,
-                "scenes": len(u),
-                "median_u": float(np.median(u)),
-                "median_u_town": float(np.median(town)),
-                "ratio_of_medians": float(np.median(u) / max(np.median(town), 1e-12)),
-                "auroc": auroc(np.concatenate([u, town]), np.concatenate([np.ones(len(u)), np.zeros(len(town))])),
+                "scenes": len(rs),
+                "floor_share": float(np.mean([r["floor_share"] for r in rs])),
+                "sigma_median": float(np.median([r["sigma_median"] for r in rs])),
+                "member_corr": member_correlation(rs),
             }
         )
-    if len(town) and len(town) < len(rows):
-        u_all = np.array([r["u"] for r in rows])
-        ood = np.array([r["family"] != "Town" for r in rows])
-        out["separation"].append({"family": "all OOD", "scenes": int(ood.sum()), "median_u": float(np.median(u_all[ood])), "median_u_town": float(np.median(town)), "ratio_of_medians": float(np.median(u_all[ood]) / max(np.median(town), 1e-12)), "auroc": auroc(u_all, ood)})
-    # retention over all scenes, error = each method's minADE_1
-    u_all = np.array([r["u"] for r in rows])
+    town = {k: np.array([r[k] for r in rows if r["family"] == "Town"]) for k in ("u_expert", um)}
+    ood_all = np.array([r["family"] != "Town" for r in rows])
+    groups = [(f, np.array([r["family"] == f for r in rows])) for f in fams if f != "Town"]
+    if len(groups) > 1:
+        groups.append(("all OOD", ood_all))
+    for fam, sel in groups:
+        if len(town["u_expert"]) == 0 or not sel.any():
+            continue
+        entry = {"family": fam, "scenes": int(sel.sum())}
+        for key, name in (("u_expert", "expert"), (um, "plan")):
+            u_all = np.array([r[key] for r in rows])
+            u, t = u_all[sel], town[key]
+            entry[f"median_u_{name}"] = float(np.median(u))
+            entry[f"median_u_{name}_town"] = float(np.median(t))
+            entry[f"ratio_{name}"] = float(np.median(u) / max(np.median(t), 1e-12))
+            entry[f"auroc_{name}"] = auroc(np.concatenate([u, t]), np.concatenate([np.ones(len(u)), np.zeros(len(t))]))
+        out["separation"].append(entry)
+    # retention over all scenes, error = each method's minADE_1, order = u on y*
+    u_all = np.array([r[um] for r in rows])
     rng = np.random.default_rng(0)
     for m in methods:
         err = np.array([r[f"minade1_{m}"] for r in rows])
@@ -150,10 +207,21 @@ def format_tables(summary: dict) -> str:
         lines.append(
             f"{e['dataset']:22s} {e['method']:8s} {e['nll']:9.2f} ±{e['nll_se']:5.2f} {e['minade1']:7.2f} ±{e['minade1_se']:4.2f} {e['minade5']:7.2f} ±{e['minade5_se']:4.2f} {e['minfde1']:7.2f} ±{e['minfde1_se']:4.2f}"
         )
-    lines += ["", "Uncertainty u = Var_k log q_k(y*|x): OOD family vs held-out Town", f"{'family':15s} {'scenes':>6s} {'median u':>10s} {'Town median':>12s} {'ratio':>7s} {'AUROC':>6s}"]
+    um = summary.get("u_method", "rip-wcm")
+    lines += ["", "Density along the expert plan y_E, per family", f"{'family':15s} {'scenes':>6s} {'at floor':>9s} {'median sigma m':>15s} {'member r':>9s}"]
+    for e in summary["density"]:
+        lines.append(f"{e['family']:15s} {e['scenes']:6d} {100 * e['floor_share']:8.1f}% {e['sigma_median']:15.3f} {e['member_corr']:9.3f}")
+    lines += [
+        "",
+        f"Uncertainty u = Var_k log q_k(.|x) on the expert plan y_E and on the planner's own y* ({um}): OOD family vs held-out Town",
+        f"{'family':15s} {'scenes':>6s} {'u(y_E) med':>11s} {'Town':>8s} {'AUROC':>6s} {'u(y*) med':>10s} {'Town':>8s} {'AUROC':>6s}",
+    ]
     for e in summary["separation"]:
-        lines.append(f"{e['family']:15s} {e['scenes']:6d} {e['median_u']:10.3f} {e['median_u_town']:12.3f} {e['ratio_of_medians']:7.2f} {e['auroc']:6.3f}")
-    lines += ["", "Retention on minADE_1 (R-AUC, lower is better)", f"{'method':8s} {'by u':>7s} {'random':>7s} {'oracle':>7s}"]
+        lines.append(
+            f"{e['family']:15s} {e['scenes']:6d} {e['median_u_expert']:11.3f} {e['median_u_expert_town']:8.3f} {e['auroc_expert']:6.3f} "
+            f"{e['median_u_plan']:10.3f} {e['median_u_plan_town']:8.3f} {e['auroc_plan']:6.3f}"
+        )
+    lines += ["", f"Retention on minADE_1 ordered by u(y*) of {um} (R-AUC, lower is better)", f"{'method':8s} {'by u':>7s} {'random':>7s} {'oracle':>7s}"]
     for m, r in summary["retention"].items():
         lines.append(f"{m:8s} {r['r_auc']:7.3f} {r['r_auc_random']:7.3f} {r['r_auc_oracle']:7.3f}")
     return "\n".join(lines)
@@ -174,7 +242,7 @@ def plot(summary: dict, rows: list[dict], out_dir: Path) -> list[Path]:
     ax.plot(any_m["fractions"], any_m["oracle"], "k:", lw=1, label="oracle")
     ax.set_xlabel("retention fraction (most certain first)")
     ax.set_ylabel("mean minADE$_1$ [m]")
-    ax.set_title("Retention by ensemble variance u")
+    ax.set_title("Retention by ensemble variance u(y*)")
     ax.legend(fontsize=7)
     fig.tight_layout()
     p = out_dir / "retention.png"
@@ -183,10 +251,11 @@ def plot(summary: dict, rows: list[dict], out_dir: Path) -> list[Path]:
     paths.append(p)
     fig, ax = plt.subplots(figsize=(6, 4))
     fams = list(dict.fromkeys(r["family"] for r in rows))
-    data = [np.log10(np.maximum([r["u"] for r in rows if r["family"] == f], 1e-6)) for f in fams]
+    um = f"u_plan_{summary.get('u_method', 'rip-wcm')}"
+    data = [np.log10(np.maximum([r[um] for r in rows if r["family"] == f], 1e-6)) for f in fams]
     ax.boxplot(data, tick_labels=fams, showfliers=False)
     ax.set_ylabel("log10 u = log10 Var_k log q_k(y*|x)")
-    ax.set_title("Ensemble disagreement on the expert plan, by family")
+    ax.set_title(f"Ensemble disagreement on the planner's own y* ({summary.get('u_method', 'rip-wcm')}), by family")
     fig.tight_layout()
     p = out_dir / "uncertainty_by_family.png"
     fig.savefig(p, dpi=120)
@@ -195,25 +264,32 @@ def plot(summary: dict, rows: list[dict], out_dir: Path) -> list[Path]:
     return paths
 
 
-def eval_offline(model_path, town_data, ood_data=(), out_dir=None, config: OfflineConfig | None = None, progress: bool = True) -> dict:
-    """Run the offline evaluation; returns the summary (and writes CSV/JSON/plots to ``out_dir``)."""
+def eval_offline(model_path, town_data, ood_data=(), out_dir=None, config: OfflineConfig | None = None, progress: bool = True, dim_model=None) -> dict:
+    """Run the offline evaluation; returns the summary (and writes CSV/JSON/plots to ``out_dir``).
+    ``dim_model``: the DIM baseline's checkpoint (or ``LoadedModel``); None: member 0."""
     from .data import load_demonstrations
     from .train import LoadedModel
 
     cfg = config or OfflineConfig()
     loaded = LoadedModel.from_checkpoint(model_path) if not hasattr(model_path, "model") else model_path
-    if loaded.kind == "cil":
-        raise ValueError("offline forecasting needs a density model (ensemble or dropout), not cil")
+    if loaded.kind in ("cil", "dim"):
+        raise ValueError(f"offline forecasting needs an ensemble (or MC-dropout) model for u, not {loaded.kind}")
+    dim = None
+    if dim_model is not None:
+        dim = LoadedModel.from_checkpoint(dim_model) if not hasattr(dim_model, "model") else dim_model
+        if dim.kind != "dim":
+            raise ValueError(f"--dim-model must be a dim checkpoint, got {dim.kind}")
     torch.manual_seed(cfg.seed)
     t0 = time.time()
-    rows = score_scenes(loaded, load_demonstrations(town_data, split="val"), cfg, "Town (held-out)", progress)
+    rows = score_scenes(loaded, load_demonstrations(town_data, split="val"), cfg, "Town (held-out)", progress, dim)
     for d in ood_data:
         demos = load_demonstrations(d, split="all")
         fams = np.array([_family(t) for t in demos.task])
         for fam in dict.fromkeys(fams):
             sub = demos.subset(np.nonzero(fams == fam)[0])
-            rows += score_scenes(loaded, sub, cfg, fam, progress)
+            rows += score_scenes(loaded, sub, cfg, fam, progress, dim)
     summary = summarise(rows, cfg.methods)
+    summary["dim_model"] = None if dim is None else str(dim.path)
     summary["seconds"] = round(time.time() - t0, 1)
     summary["config"] = cfg.__dict__ | {"methods": list(cfg.methods)}
     if out_dir is not None:
@@ -232,6 +308,10 @@ def eval_offline(model_path, town_data, ood_data=(), out_dir=None, config: Offli
                 w = csv.DictWriter(fh, fieldnames=list(summary["separation"][0]))
                 w.writeheader()
                 w.writerows(summary["separation"])
+        with open(out / "density.csv", "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(summary["density"][0]))
+            w.writeheader()
+            w.writerows(summary["density"])
         (out / "summary.json").write_text(json.dumps(summary, indent=1))
         summary["plots"] = [str(p) for p in plot(summary, rows, out)]
     return summary
