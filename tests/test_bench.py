@@ -56,7 +56,8 @@ def test_smoke_tables_hold_every_episode_and_step(serial_run):
             assert dec["u"].isna().all() and set(st["driver"]) == {"autopilot"}
         else:
             assert dec["u"].notna().all() and (dec["u"] >= 0).all()
-            assert all(len(v) == 5 for v in dec["loglik_chosen"])  # K = 5 members
+            K = 1 if r["method"] == "dim" else 5  # DIM is one model; the ensemble has 5 members
+            assert all(len(v) == K for v in dec["loglik_chosen"])
             assert np.isclose(dec["u"], [np.var(v) for v in dec["loglik_chosen"]]).all()  # Eq. (var)
             assert dec["score_chosen"].notna().all() and st[~st["decision"]]["u"].isna().all()
     # the driven distance matches the step positions
@@ -132,7 +133,7 @@ def test_resume_skips_finished_work(serial_run, tmp_path):
 def test_failing_episode_is_recorded_not_fatal(tmp_path):
     bad = tmp_path / "broken.pt"
     bad.write_bytes(b"not a checkpoint" * 64)
-    cfg = BenchConfig(tasks=("Hills1-v0",), methods=("dim", "autopilot"), trials=2, max_seconds=3.0, checkpoint=str(bad))
+    cfg = BenchConfig(tasks=("Hills1-v0",), methods=("dim", "autopilot"), trials=2, max_seconds=3.0, dim_checkpoint=str(bad))
     s = run_bench(cfg, tmp_path / "fail", executor="serial", progress=False)
     assert (s.ran, s.failed) == (4, 2)
     eps, steps = load_tables(tmp_path / "fail")

@@ -65,6 +65,7 @@ def cmd_bench(args) -> int:
         planner_kwargs=planner_kwargs,
         checkpoint=args.model,
         cil_checkpoint=args.cil_model,
+        dim_checkpoint=args.dim_model,
     ).validate()
     if any(m not in ("autopilot", "cil") for m in cfg.methods):
         from ..plan.planners import make_planner
@@ -114,7 +115,8 @@ def register(sub) -> None:
     s.add_argument("--max-seconds", type=float, default=None, help="cut episodes after this many simulated seconds (0: no cut; default: the profile's, full: none)")
     s.add_argument("--planner", default="gradient", help="planner of the learned agents: gradient (default), sample, library, hybrid")
     s.add_argument("--planner-opt", action="append", metavar="KEY=VALUE", help="planner constructor option, repeatable (e.g. num_restarts=4, steps=4); replaces the profile's")
-    s.add_argument("--model", default=None, help="ensemble checkpoint for dim/rip-* (default: the shipped one)")
+    s.add_argument("--model", default=None, help="ensemble checkpoint for the rip-* agents (default: the shipped one)")
+    s.add_argument("--dim-model", default=None, help="DIM checkpoint, one model (default: the shipped dim.pt; an ensemble here plans with its member 0)")
     s.add_argument("--cil-model", default=None, help="CIL checkpoint (default: the shipped one)")
     s.add_argument("--executor", default="process", help="serial | process (default, a local process pool) | ray")
     s.add_argument("--workers", type=int, default=None, help="parallel workers (process pool size / local Ray CPUs; default: the CPU count)")

@@ -79,8 +79,8 @@ class BenchConfig:
 
     ``max_seconds`` cuts every episode after that many simulated seconds (None: the
     task's own time limit); ``planner`` / ``planner_kwargs`` configure the learned agents'
-    planner (``rip_core.plan.planners.make_planner``); ``checkpoint`` / ``cil_checkpoint``
-    default to the shipped models."""
+    planner (``rip_core.plan.planners.make_planner``); ``checkpoint`` (the RIP agents'
+    ensemble) / ``dim_checkpoint`` / ``cil_checkpoint`` default to the shipped models."""
 
     tasks: tuple[str, ...]
     methods: tuple[str, ...] = DEFAULT_METHODS
@@ -91,6 +91,7 @@ class BenchConfig:
     planner_kwargs: dict[str, Any] = field(default_factory=dict)
     checkpoint: str | None = None
     cil_checkpoint: str | None = None
+    dim_checkpoint: str | None = None
 
     def validate(self) -> "BenchConfig":
         """Resolve task ids and check every field; raises ``BenchError`` (one line).
@@ -99,7 +100,7 @@ class BenchConfig:
             raise BenchError(f"--trials must be at least 1, got {self.trials}")
         if self.max_seconds is not None and not float(self.max_seconds) > 0:
             raise BenchError(f"--max-seconds must be > 0, got {self.max_seconds}")
-        for name, p in (("--model", self.checkpoint), ("--cil-model", self.cil_checkpoint)):
+        for name, p in (("--model", self.checkpoint), ("--cil-model", self.cil_checkpoint), ("--dim-model", self.dim_checkpoint)):
             if p is not None and not Path(p).is_file():
                 raise BenchError(f"{name} {p}: no such file")
         from ..world.tasks import get_task
@@ -131,8 +132,9 @@ class BenchConfig:
         from ..learn.train import default_checkpoint
 
         learned = [m for m in self.methods if m != "autopilot"]
-        ens = any(m != "cil" for m in learned)
+        ens = any(m not in ("cil", "dim") for m in learned)
         cil = "cil" in learned
+        dim = "dim" in learned
 
         def ck(p, kind):
             path = Path(p) if p else default_checkpoint(kind)
@@ -145,6 +147,7 @@ class BenchConfig:
             "planner_kwargs": dict(sorted(self.planner_kwargs.items())),
             "checkpoint": ck(self.checkpoint, "ensemble") if ens else None,
             "cil_checkpoint": ck(self.cil_checkpoint, "cil") if cil else None,
+            "dim_checkpoint": ck(self.dim_checkpoint, "dim") if dim else None,
         }
 
 
@@ -205,7 +208,7 @@ def make_jobs(cfg: BenchConfig) -> list[Job]:
         for task in cfg.tasks:
             s = trial_seed(cfg.seed, task, k)
             for m in cfg.methods:
-                ck = cfg.cil_checkpoint if m == "cil" else (None if m == "autopilot" else cfg.checkpoint)
+                ck = {"cil": cfg.cil_checkpoint, "dim": cfg.dim_checkpoint, "autopilot": None}.get(m, cfg.checkpoint)
                 jobs.append(Job(task, m, k, s, cfg.max_seconds, cfg.planner, kw, ck))
     return jobs
 
@@ -365,7 +368,7 @@ class RunStore:
             except (OSError, ValueError) as e:
                 raise BenchError(f"{meta_path}: unreadable ({e}); use another --out") from None
             old = meta.get("settings", {})
-            optional = ("checkpoint", "cil_checkpoint")  # None: no method of that run used it
+            optional = ("checkpoint", "cil_checkpoint", "dim_checkpoint")  # None: no method of that run used it
             diff = [k for k in settings if old.get(k) != settings[k] and not (k in optional and (old.get(k) is None or settings[k] is None))]
             for k in optional:
                 if old.get(k) is None and settings.get(k) is not None:
