@@ -154,6 +154,49 @@ def test_stop_and_hold_on_a_downhill():
     assert abs(path[-1, 0] - 12.0) < 0.3
 
 
+def _hill_and_flat():
+    """Hills1 without traffic, and the same roads built flat (for a same-state comparison)."""
+    from rip_core.world.roads import build_map, hills_spec
+
+    w = World("Hills1-v0", WorldConfig(traffic=False))
+    w.reset(0)
+    spec = hills_spec(1)
+    spec.elevation = None
+    return w, build_map(spec)
+
+
+def test_the_tracker_gets_no_grade_feedback_only():
+    w, flat_map = _hill_and_flat()
+    route = w.route
+    ss = np.linspace(10.0, route.length - 10.0, 300)
+    grades = [w.road_map.grade(route.position_at(s), float(route.heading_at(s))) for s in ss]
+    s_up = float(ss[int(np.argmax(grades))])
+    assert max(grades) > 0.2
+    _place(w, 8.0, route.position_at(s_up), route.heading_at(s_up))
+    t = DT_PLAN * np.arange(1, 9)
+    plan = np.stack([8.0 * t, np.zeros_like(t)], axis=1)
+
+    def first_control(config, road_map):
+        tr = Tracker(config)
+        tr.set_plan(plan, w.ego.position, w.ego.heading, w.t)
+        w.ego.road_map = road_map
+        try:
+            return tr.control(w.ego, w.t)
+        finally:
+            w.ego.road_map = w.road_map
+
+    # by default the command is the same on the 23 % climb as on flat ground: no grade input
+    assert first_control(None, w.road_map) == first_control(None, flat_map)
+    # the privileged option adds g * grade
+    ff = TrackerConfig(grade_feedforward=True)
+    assert first_control(ff, w.road_map)[0] > first_control(ff, flat_map)[0] + 1.5
+    # feedback alone still follows 8 m/s up the climb, after a lag that shows the slope
+    _, path, spd = _follow(w, plan, steps=40)
+    assert spd[:5].min() < 7.8  # gravity first pulls the car below the plan
+    assert np.all(np.abs(spd[20:] - 8.0) < 0.4), spd
+    assert abs(path[-1, 0] - 32.0) < 1.0
+
+
 @pytest.mark.parametrize(
     "plan, message",
     [

@@ -305,6 +305,90 @@ def test_raster_elevation_town_zero_hills_nonzero():
     assert peak > 0.5  # more than 2.5 m of relative elevation seen along the route
 
 
+def _ego_at(w: World, s: float, speed: float = 0.0) -> None:
+    """Put the ego on its route at arc length ``s``, along the route, at ``speed``."""
+    w.ego.position = w.route.position_at(s)
+    w.ego.heading = float(w.route.heading_at(s))
+    w.ego.speed = float(speed)
+    w.ego.s = float(s)
+
+
+def test_a_crest_hides_the_car_that_flat_ground_shows():
+    from rip_core.world.observe import Observer
+    from rip_core.world.roads import build_map, hills_spec
+
+    w = World("Hills1-v0", WorldConfig(traffic=False))
+    w.reset(0)
+    # the route climbs from y = -150 to the crest at y = 0: the ego 15 m below the top
+    s_ego = float(w.route.project(np.array([1.75, -15.0]))[0])
+    _ego_at(w, s_ego)
+    near = TrafficVehicle(w.road, w.road_map, w.route, s_ego + 15.0, speed=0.0, target_speed=0.0, uid=98)
+    far = TrafficVehicle(w.road, w.road_map, w.route, s_ego + 40.0, speed=0.0, target_speed=0.0, uid=99)  # 25 m past the top
+    w.road.vehicles.extend([near, far])
+    hills = w.observe().raster[2]
+    spec = hills_spec(1)
+    spec.elevation = None  # the same roads, flat
+    flat = Observer(build_map(spec), CFG).raster(w.ego.position, w.ego.heading, w.road.vehicles, w.ego)[2]
+    for r in (hills, flat):
+        assert r[CFG.to_cell((15.0, 0.0))] == 1.0  # the car before the crest is seen on both
+    assert flat[CFG.to_cell((40.0, 0.0))] == 1.0
+    assert hills[CFG.to_cell((40.0, 0.0))] == 0.0 and hills[CFG.to_cell((36.0, 0.0))] == 0.0  # behind the crest: gone
+    assert w.observer.in_sight(w.ego.position, near) and not w.observer.in_sight(w.ego.position, far)
+    # from the top the same car is in sight again
+    _ego_at(w, s_ego + 15.0)
+    assert w.observer.in_sight(w.ego.position, far)
+    assert w.observe().raster[2][CFG.to_cell((25.0, 0.0))] == 1.0
+
+
+def test_downhill_braking_takes_longer_than_on_flat_ground():
+    def stop_distance(w: World) -> float:
+        p0 = w.ego.position.copy()
+        while w.ego.speed > 0.0:
+            w.ego.set_control(-6.0, 0.0)  # full braking
+            w.road.step(w.dt)
+        return float(np.linalg.norm(w.ego.position - p0))
+
+    flat = quiet_world(min_room=20.0)
+    flat.ego.speed = 9.0
+    d_flat = stop_distance(flat)
+    w = World("Hills1-v0", WorldConfig(traffic=False))
+    w.reset(0)
+    ss = np.linspace(10.0, w.route.length - 10.0, 300)
+    grades = np.array([w.road_map.grade(w.route.position_at(s), float(w.route.heading_at(s))) for s in ss])
+    assert grades.min() < -0.2 and grades.max() > 0.2  # grades over 20 %
+    _ego_at(w, float(ss[np.argmin(grades)]) - 5.0, speed=9.0)  # brake into the steepest descent
+    d_down = stop_distance(w)
+    assert d_flat == pytest.approx(81.0 / 12.0, rel=0.1)
+    assert d_down > 1.4 * d_flat, (d_down, d_flat)
+
+
+def test_leader_is_the_nearest_car_ahead_in_the_ego_corridor():
+    w = quiet_world(min_room=40.0)
+    assert w.leader() is None
+    park_car(w, (30.0, 0.0), uid=90)
+    assert w.leader(15.0) is None and w.leader(30.0) is not None  # 25 m bumper gap
+    park_car(w, (-8.0, 0.0), uid=91)  # behind: not a leader
+    park_car(w, (9.0, LANE_W), rel_heading=np.pi, uid=92).speed = 5.0  # oncoming, in the other lane
+    assert w.leader(15.0) is None
+    park_car(w, (12.0, 0.3), uid=93)
+    gap, speed = w.leader(15.0)
+    assert gap == pytest.approx(12.0 - CAR_L, abs=0.6) and speed == 0.0  # along the 1 m route polyline
+
+
+def test_town_traffic_has_leaders_on_the_route_slow_cars_and_stops():
+    w = World("Town-v0")
+    ahead, slow, stopping, cars = 0, 0, 0, 0
+    for seed in range(10):
+        w.reset(seed)
+        ahead += w.leader(40.0) is not None  # the on-route car, placed 18-30 m ahead
+        for v in w.traffic():
+            cars += 1
+            slow += v.target_speed <= 0.65 * 9.0 + 1e-9
+            stopping += bool(v.stops)
+    assert ahead >= 6, ahead
+    assert 0.08 * cars <= slow <= 0.4 * cars and 0.03 * cars <= stopping <= 0.25 * cars, (cars, slow, stopping)
+
+
 # ----------------------------------------------------------------------------- monitor
 def test_forced_collision_terminates():
     w = quiet_world(min_room=35.0)

@@ -18,10 +18,11 @@ The plan is read as a time-parametrised trajectory:
 Longitudinal: PID on speed toward ``s'(t)`` with the schedule's acceleration
 ``s''(t)`` as feedforward, plus a term on the along-track position error
 ``s(t) - u_ego`` (stay on schedule), an integral with conditional integration
-and a clamp (anti-windup), and an optional grade feedforward on hills (an
-inclinometer's reading; the learned planner does not need to know it). A
-stop the car has reached is a hold: the brakes stay on (against gravity too),
-so the car neither creeps nor (EgoVehicle clamps speed at 0) reverses; a
+and a clamp (anti-windup). Feedback only on hills: the tracker gets no grade
+(``grade_feedforward`` off by default; on, it adds g * grade, an inclinometer's
+privileged reading), so a slope shows as a tracking error the feedback removes. A
+stop the car has reached is a hold: the brakes stay on (``hold_brake`` holds on
+grades up to 30 %), so the car neither creeps nor (EgoVehicle clamps speed at 0) reverses; a
 stopping envelope ``v^2 / 2d`` keeps it from running past a stop when the
 plan brakes harder than the PID follows.
 
@@ -57,7 +58,7 @@ class TrackerConfig:
     k_s: float = 9.0  # 1/s2 on the along-track position error
     s_err_max: float = 4.0  # m: the position error term saturates here
     feedforward: bool = True  # schedule acceleration s''(t) as feedforward
-    grade_feedforward: bool = True  # add g * grade on slopes (Hills)
+    grade_feedforward: bool = False  # add g * grade on slopes (privileged; off: feedback only)
     schedule: str = "spline"  # "spline" (C2, monotone-clipped) or "pchip" for s(tau)
     preview: float = 0.05  # s: speed reference taken this far ahead (Euler step moves with the pre-step speed)
     # stop and hold
@@ -349,7 +350,7 @@ class Tracker:
         d_stop = float(self.stop_u[i_stop] - self.u_ego) if i_stop < len(self.stop_u) else np.inf
         if i_stop < len(self.stop_u) and t >= self.stop_t0[i_stop] - 1e-9 and d_stop < cfg.hold_distance and v_ref < cfg.stop_speed:
             # the plan waits here and we are there (or past it): brakes on, no creeping;
-            # on a downhill the brake also beats gravity (speed is clamped at 0, no reversing)
+            # with the grade known, the brake also adds gravity on a downhill (speed is clamped at 0, no reversing)
             acc = -cfg.hold_brake - cfg.k_v * v + GRAVITY * min(grade, 0.0)
             self.integral = 0.0
             mode = "hold"

@@ -19,7 +19,7 @@ from .monitor import Infraction, Monitor, MonitorConfig
 from .observe import Observer, ObsConfig
 from .roads import RoadMap
 from .tasks import TaskSpec, build_task_map, get_task
-from .traffic import DriverParams, EgoVehicle, RoutePath, TrafficVehicle
+from .traffic import DriverParams, EgoVehicle, RouteDriver, RoutePath, TrafficVehicle
 
 COMMANDS = ("follow", "left", "right", "straight")
 
@@ -178,11 +178,11 @@ class World:
             if s > self.dest_s - 10:
                 break
             i, s_lane = self.route.lane_at(s)
-            lanes = self.route.lanes[i:]
+            lanes = self.route.lanes[i:] if spec.on_route_lanes <= 0 else self.route.lanes[i : i + spec.on_route_lanes]
             lanes = lanes + self._random_walk(lanes[-1], 200.0)[1:]
             pos = self.route.position_at(s)
             if self._clear(pos, 12.0, 15.0):
-                self._add_traffic(lanes, s_lane, rng.uniform(*spec.speed_factor))
+                self._add_traffic(lanes, s_lane, self._speed_factor())
             s += rng.uniform(20.0, 45.0)
         for _ in range(spec.count):
             self._spawn_one(ego_clear=25.0)
@@ -198,9 +198,17 @@ class World:
             pos = lane.position(s, 0.0)
             if not self._clear(pos, 12.0, ego_clear):
                 continue
-            self._add_traffic(self._random_walk(start), s, rng.uniform(*spec.speed_factor))
+            self._add_traffic(self._random_walk(start), s, self._speed_factor())
             return True
         return False
+
+    def _speed_factor(self) -> float:
+        """A traffic car's speed as a fraction of the limit; a share ``slow`` of the cars
+        draws from ``slow_factor`` (no extra random draw where ``slow`` is 0)."""
+        spec, rng = self.task.traffic, self.rng
+        if spec.slow > 0 and rng.random() < spec.slow:
+            return float(rng.uniform(*spec.slow_factor))
+        return float(rng.uniform(*spec.speed_factor))
 
     # -- stepping -------------------------------------------------------------------------
     def step(self, acceleration: float, steering: float) -> StepInfo:
@@ -257,6 +265,16 @@ class World:
         raster = self.observer.raster(ego.position, ego.heading, self.road.vehicles, ego)
         goals = self.observer.goals(self.route, ego.s, ego.position, ego.heading)
         return Observation(raster, self.ego_state(), goals, self.command(), self.t)
+
+    def leader(self, within: float = 15.0) -> tuple[float, float] | None:
+        """The nearest car ahead in the ego's route corridor (the follower's test of
+        ``RouteDriver.leader``: within 2.2 m of the route polyline, not oncoming) whose
+        bumper gap is at most ``within`` metres -> (gap, its speed along the route), or None."""
+        driver = RouteDriver(DriverParams(look=within + 10.0))
+        gap, dv = driver.leader(self.ego, self.road.vehicles)
+        if gap is None or gap > within:
+            return None
+        return float(gap), float(self.ego.speed - dv)
 
     def traffic(self) -> list[TrafficVehicle]:
         return [v for v in self.road.vehicles if v is not self.ego]

@@ -9,7 +9,10 @@ the centre column, ``back`` cells above the bottom row, looking up:
 Channels:
   0 drivable area (any lane or junction area), 0/1
   1 lane markings and road edges, 0/1
-  2 other vehicles (their footprints), 0/1
+  2 other vehicles (their footprints), 0/1; on hills only those in line of sight:
+    a car whose roof (``vehicle_height``, front, centre and rear) cannot be seen
+    from the ego's eye (``eye_height`` above the road) over the elevation field
+    is left out, so a crest hides what lies beyond it
   3 elevation relative to the ego, (z - z_ego) / ``elev_scale`` clipped to [-1, 1];
     exactly zero everywhere on flat maps (Town), so Hills is a true covariate shift.
 
@@ -39,6 +42,8 @@ class ObsConfig:
     elev_scale: float = 5.0  # metres of relative elevation mapped to 1.0
     n_goals: int = 5  # route goal waypoints given to the planner
     goal_spacing: float = 8.0  # metres between route goals
+    eye_height: float = 1.3  # m: the ego's eye above the road (line of sight over crests)
+    vehicle_height: float = 1.4  # m: other cars' roofs (hidden when no part of the roof is in sight)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -155,6 +160,8 @@ class Observer:
             rel = world_to_ego(v.position, position, heading)
             if abs(rel[0]) > radius or abs(rel[1]) > radius:
                 continue
+            if not self.road_map.flat and not self.in_sight(position, v):
+                continue
             h = v.heading - heading
             c, s = np.cos(h), np.sin(h)
             dx = self.cells[..., 0] - rel[0]
@@ -169,6 +176,26 @@ class Observer:
             z0 = float(self.road_map.elevation(position[0], position[1]))
             out[3] = np.clip((z - z0) / cfg.elev_scale, -1.0, 1.0)
         return out
+
+    def in_sight(self, eye_xy: np.ndarray, vehicle, step: float = 0.5) -> bool:
+        """True if any of the vehicle's roof points (front, centre, rear) can be seen
+        from ``eye_height`` above the road at ``eye_xy``: the straight sight line stays
+        above the elevation field (sampled every ``step`` metres). Always True on flat maps."""
+        rm, cfg = self.road_map, self.cfg
+        if rm.flat:
+            return True
+        eye = np.asarray(eye_xy, dtype=float)
+        z_eye = float(rm.elevation(eye[0], eye[1])) + cfg.eye_height
+        d = np.array([np.cos(vehicle.heading), np.sin(vehicle.heading)]) * (vehicle.LENGTH / 2)
+        targets = np.stack([vehicle.position + d, vehicle.position, vehicle.position - d])  # [3, 2]
+        z_t = rm.elevation(targets[:, 0], targets[:, 1]) + cfg.vehicle_height  # [3]
+        dist = float(np.max(np.linalg.norm(targets - eye, axis=1)))
+        n = max(int(np.ceil(dist / step)), 2)
+        f = np.arange(1, n) / n  # interior of the sight line [n-1]
+        pts = eye[None, None, :] + f[None, :, None] * (targets - eye)[:, None, :]  # [3, n-1, 2]
+        ground = rm.elevation(pts[..., 0], pts[..., 1])  # [3, n-1]
+        line = z_eye + f[None, :] * (z_t - z_eye)[:, None]
+        return bool(np.any(np.all(ground < line, axis=1)))
 
     def goals(self, path, s: float, position: np.ndarray, heading: float) -> np.ndarray:
         """The next ``n_goals`` route waypoints ahead of progress ``s``, ego frame -> [G, 2]."""

@@ -482,8 +482,11 @@ def abnormal_spec(variant: int) -> GraphSpec:
 
 
 def hills_spec(variant: int) -> GraphSpec:
-    """Roads over an elevation profile (Hills0..3): grade acts on dynamics."""
-    amp, sigma, layout = [(6.0, 40.0, "line"), (10.0, 45.0, "line"), (8.0, 35.0, "junction"), (12.0, 50.0, "curve")][variant]
+    """Roads over a Gaussian hill (Hills0..3): grades of 16-23 % act on the dynamics
+    (uphill the ego keeps under 1 m/s2 of its 3 m/s2 for accelerating, downhill its
+    braking loses up to 2.2 m/s2) and the crests (curvature amp / sigma^2) hide cars
+    beyond about 30-35 m from the ego's eye height (``ObsConfig.eye_height``)."""
+    amp, sigma, layout = [(8.0, 30.0, "line"), (12.0, 32.0, "line"), (10.0, 28.0, "junction"), (14.0, 40.0, "curve")][variant]
     if layout == "line":
         nodes = {"S": (0.0, -150.0), "E": (0.0, 150.0)}
         edges = [EdgeSpec("S", "E")]

@@ -25,13 +25,19 @@ OOD_FAMILIES = FAMILIES[1:]
 class TrafficSpec:
     """How many traffic cars, how fast (fraction of the speed limit), how many of
     them stop now and then (``stopping``: fraction, dwell seconds range), and how
-    many are placed on the ego's own route ahead of it."""
+    many are placed on the ego's own route ahead of it (``on_route``; they share
+    ``on_route_lanes`` lanes of the route before their own random walk, 0: the
+    whole route). ``slow``: the fraction of cars that draw their speed factor
+    from ``slow_factor`` instead (slower leaders)."""
 
     count: int = 8
     speed_factor: tuple[float, float] = (0.75, 1.0)
     stopping: float = 0.0
     dwell: tuple[float, float] = (3.0, 6.0)
     on_route: int = 0
+    on_route_lanes: int = 0
+    slow: float = 0.0
+    slow_factor: tuple[float, float] = (0.4, 0.65)
 
 
 @dataclass(frozen=True)
@@ -68,7 +74,18 @@ def _busy(i, start, dest, count, speed, stopping, desc):
 
 def _build_registry() -> dict[str, TaskSpec]:
     tasks = [
-        TaskSpec("ripdash/Town-v0", "Town", -1, "town_spec", (), TrafficSpec(count=10), None, None, 1.0, "training distribution: grid town, light traffic, random routes"),
+        TaskSpec(
+            "ripdash/Town-v0",
+            "Town",
+            -1,
+            "town_spec",
+            (),
+            TrafficSpec(count=12, stopping=0.1, dwell=(2.0, 5.0), on_route=1, on_route_lanes=3, slow=0.2),
+            None,
+            None,
+            1.0,
+            "training distribution: grid town, light traffic with some slower leaders ahead on the route and a few stopping cars, random routes",
+        ),
         _abnormal(0, ("S", "X"), ("X", "A1"), "Y junction: sharp right turn of 130 deg into an acute arm"),
         _abnormal(1, ("S", "X"), ("X", "A1"), "skewed junction: sharp left turn of 120 deg"),
         _abnormal(2, ("S", "E"), ("S", "E"), "hairpin: 180-degree bend of radius 14 m"),
@@ -93,13 +110,15 @@ def _build_registry() -> dict[str, TaskSpec]:
     for i, (s, d, n, sp, st) in enumerate(busy):
         tasks.append(_busy(i, s, d, n, sp, st, f"dense slow traffic ({n} cars, {int(st * 100)}% stopping) on a Town route"))
     hills = [
-        (("S", "E"), ("S", "E"), "straight road over a 6 m hill"),
-        (("S", "E"), ("S", "E"), "straight road over a 10 m hill (steeper grade)"),
-        (("S", "X"), ("X", "W"), "a junction on the crest of an 8 m hill, turn left"),
-        (("S", "E"), ("S", "E"), "a long curve over a 12 m hill"),
+        (("S", "E"), ("S", "E"), "straight road over an 8 m hill (16 % grades)"),
+        (("S", "E"), ("S", "E"), "straight road over a 12 m hill (23 % grades, a sharp crest)"),
+        (("S", "X"), ("X", "W"), "a junction on the crest of a 10 m hill (22 % grades), turn left"),
+        (("S", "E"), ("S", "E"), "a long curve over a 14 m hill (21 % grades)"),
     ]
+    # cars ahead on the route, some slow, some stopping: what the crest hides
+    hills_traffic = TrafficSpec(count=4, stopping=0.3, dwell=(2.0, 5.0), on_route=2, slow=0.4)
     for i, (s, d, desc) in enumerate(hills):
-        tasks.append(TaskSpec(f"ripdash/Hills{i}-v0", "Hills", i, "hills_spec", (i,), TrafficSpec(count=4), s, d, 1.0, desc))
+        tasks.append(TaskSpec(f"ripdash/Hills{i}-v0", "Hills", i, "hills_spec", (i,), hills_traffic, s, d, 1.0, desc))
     rounds = [
         (("A0", "R0"), ("R1", "A1"), "one-lane roundabout, 3 arms, radius 14 m, first exit"),
         (("A0", "R0"), ("R2", "A2"), "one-lane roundabout, 4 arms, radius 18 m, second exit"),

@@ -160,6 +160,7 @@ class RouteDriver:
         self.yielding_to: list[int] = []
         self.leader_gap: float | None = None
         self.leader_speed = 0.0
+        self.commit_s: float | None = None  # path s up to which a driver that ran out of patience goes
 
     # -- longitudinal ------------------------------------------------------------------
     def leader(self, me, others) -> tuple[float | None, float]:
@@ -205,6 +206,8 @@ class RouteDriver:
         gaps: list[float] = []
         self.yielding_to = []
         v = max(me.speed, 0.0)
+        if self.commit_s is not None and me.s >= self.commit_s:
+            self.commit_s = None
         i_lane, _ = path.lane_at(me.s)
         for i in range(i_lane, len(path.lanes)):
             off = path.offsets[i]
@@ -253,8 +256,12 @@ class RouteDriver:
                         else:
                             first = (t_o, o.uid) < (t_me, me.uid)
                             must_yield = first and t_o < t_clear
-                        if must_yield and self.wait_time > p.patience and me.speed < 0.5:
-                            must_yield = False  # break a deadlock: go when nobody is inside
+                        if must_yield and (self.commit_s is not None or (self.wait_time > p.patience and me.speed < 0.5)):
+                            # break a deadlock: go when nobody is inside, and keep going until
+                            # past this zone (yielding again on the way in would restart the wait)
+                            must_yield = False
+                            if self.commit_s is None:
+                                self.commit_s = float(off + c.s_out)
                     if must_yield:
                         gaps.append(max(d_in - p.stop_offset, 0.05))
                         self.yielding_to.append(o.uid)
