@@ -1,5 +1,6 @@
-"""Closed loop with the shipped model: RIP plans, the PID tracker drives, the world
-judges (issue 4: "a closed-loop episode on Town with the shipped model completes")."""
+"""Closed loop with the shipped models: RIP plans, the PID tracker drives, the world
+judges (issue 4: "a closed-loop episode on Town with the shipped model completes");
+DIM (its own single model) and CIL complete a Town episode too (issue 11)."""
 
 from __future__ import annotations
 
@@ -48,3 +49,19 @@ def test_closed_loop_replays_identically(one_thread):
     (a, ua), (b, ub) = run(), run()
     np.testing.assert_array_equal(a, b)
     assert ua == ub
+
+
+@pytest.mark.parametrize("name", ["dim", "cil"])
+def test_baselines_complete_a_town_episode(name, one_thread):
+    """Tuning seed (not one of the benchmark's report seeds 100-109)."""
+    agent = load_agent(name, seed=SEEDS[name])
+    ep = Episode("Town-v0", agent, seed=SEEDS[name], tracker=Tracker())
+    summary = ep.run()
+    assert summary["success"], summary
+    assert summary["infractions_by_kind"]["collision"] == 0 and summary["infractions_by_kind"]["offroad"] == 0, summary
+    plans = [r.plan for r in ep.records if r.decision]
+    assert all(p.num_members == 1 for p in plans)  # DIM is one model; CIL has no ensemble
+
+
+#: Town seeds on which each baseline is checked (chosen among 0-9, never 100-109)
+SEEDS = {"dim": 4, "cil": 4}

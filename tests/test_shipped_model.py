@@ -1,6 +1,8 @@
-"""The shipped default ensemble: it loads, it is what its metadata says, and its
-variance u = Var_k log q_k(y*|x) of the expert plan is clearly higher on OOD
-observations than on held-out Town ones (the property RIP rests on).
+"""The shipped models: they load and are what their metadata says (the ensemble K = 5
+on an episode bootstrap, DIM one model, CIL; all three on the same data, 20 MB at
+most in all); the per-step std floor does not bind along Town expert plans; and the
+ensemble's variance u = Var_k log q_k(y*|x) of the expert plan is clearly higher on
+OOD observations than on held-out Town ones (the property RIP rests on).
 
 Scenes come from fresh autopilot episodes on seeds the training collection never
 used (collection seeds are ``seed * 100003 + i`` for small i; these are 90000+).
@@ -42,6 +44,39 @@ def test_shipped_checkpoint_metadata(model):
     meta = model.meta
     assert meta["data_hash"] and meta["format"] == "ripdash-checkpoint"
     assert meta["summary"]["best_val"] < meta["summary"]["initial_val"]
+    assert meta["bootstrap"]["unit"] == "episode"
+    assert model.config.min_scale * model.config.plan_scale <= 0.05  # the std floor, metres
+
+
+def test_shipped_dim_and_cil_are_their_own_models(model):
+    dim, cil = load_model(default_checkpoint("dim")), load_model(default_checkpoint("cil"))
+    assert dim.kind == "dim" and dim.num_members == 1 and cil.kind == "cil"
+    assert dim.meta["bootstrap"]["bootstrap"] is False  # all of the training data
+    assert dim.meta["data_hash"] == cil.meta["data_hash"] == model.meta["data_hash"]
+    assert cil.config.cil_ego_inputs == (0,)  # speed only: no yaw rate, no acceleration
+    total = sum(p.stat().st_size for p in default_checkpoint().parent.glob("*.pt"))
+    assert total <= 20 * 2**20, f"shipped models take {total / 2**20:.1f} MB"
+
+
+def test_std_floor_does_not_bind_on_town_expert_plans(model):
+    """Fresh autopilot Town episodes: under 10 % of the expert plans' per-step stds sit at
+    the floor (within 10 % of it), for the ensemble's members and for DIM."""
+    dim = load_model(default_checkpoint("dim"))
+    shares = {"ensemble": [], "dim": []}
+    for seed in (90001, 90002):
+        ep = Episode("Town-v0", Autopilot(), seed=seed, config=EpisodeConfig(record_observations=True))
+        ep.run()
+        keep, y = ep.driven_plans()
+        for j, d in enumerate(keep[::3]):
+            o = ep.observations[d]
+            yt = torch.as_tensor(y[j * 3][None, None], dtype=torch.float32)
+            for name, m in (("ensemble", model), ("dim", dim)):
+                with torch.no_grad():
+                    _, sigma = m.model.gaussian_params_from_context(m.encode(o.raster, o.ego), yt)
+                floor = m.config.min_scale * m.config.plan_scale
+                shares[name].append(float((sigma <= 1.1 * floor).float().mean()))
+    for name, v in shares.items():
+        assert np.mean(v) < 0.10, f"{name}: {100 * np.mean(v):.1f} % of expert-plan steps at the std floor"
 
 
 def test_variance_higher_out_of_distribution(model):
