@@ -3,7 +3,9 @@ trials on one task per family, with the shipped model and the default planner.
 
     .venv/bin/python benchmarks/closed_loop.py --trials 10 --workers 2 --out /tmp/closed_loop.jsonl
 
-Trial i of every task uses seed 100 + i, the same for every method. Each episode runs
+Trial i of every task uses seed FIRST + i (``--first-seed``, default 100), the same for
+every method. Town training collections use episode seeds ``seed * 100003 + i`` (0-199
+for ``--seed 0 --episodes 200``), so report Town on seeds outside them (e.g. 1000). Each episode runs
 through ``rip_core.episode.Episode`` with the PID tracker (one torch thread per worker).
 Prints a Markdown table; ``--out`` keeps one JSON summary per episode (appended, so a
 rerun with the same file adds rows: delete it first). The full benchmark with errors
@@ -61,11 +63,12 @@ def main() -> None:
     ap.add_argument("--tasks", default=TASKS, help="comma-separated task ids")
     ap.add_argument("--methods", default="dim,rip-wcm")
     ap.add_argument("--trials", type=int, default=10)
+    ap.add_argument("--first-seed", type=int, default=100, help="trial i runs on seed FIRST + i (default %(default)s)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=None, help="JSONL file of episode summaries (appended)")
     args = ap.parse_args()
     tasks, methods = args.tasks.split(","), args.methods.split(",")
-    jobs = [(t, m, 100 + i) for t in tasks for i in range(args.trials) for m in methods]
+    jobs = [(t, m, args.first_seed + i) for t in tasks for i in range(args.trials) for m in methods]
     rows = []
     with get_context("spawn").Pool(args.workers) as pool:
         for s in tqdm(pool.imap_unordered(job, jobs), total=len(jobs), desc="episodes"):
