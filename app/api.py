@@ -12,8 +12,10 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 
-from .main import STATIC
 from .schemas import ControlInput, DemoRequest, PickRequest, ResetRequest, RunRequest, SeekRequest, SessionCreate, StepRequest
+
+#: the operator page (plain HTML/JS/CSS), shipped inside the package: any install serves it
+STATIC = Path(__file__).resolve().parent / "static"
 
 
 def check_token(state, supplied: str | None) -> None:
@@ -87,18 +89,17 @@ def install_routes(app: FastAPI, state) -> None:
     @app.get("/api/info", tags=["info"])
     def info() -> dict:
         """Tasks, agents, planners, query modes and the defaults of a new session."""
-        from rip_core.plan.agent import AGENT_NAMES
-        from rip_core.plan.planners import PLANNER_NAMES
+        from rip_core.names import AGENT_NAMES, PLANNER_NAMES, QUERY_MODES
         from rip_core.world.tasks import TASKS
 
         return {
             "tasks": [t.short_id for t in TASKS.values()],
             "agents": list(AGENT_NAMES),
             "planners": list(PLANNER_NAMES),
-            "query_modes": ["off", "human", "autopilot"],
+            "query_modes": list(QUERY_MODES),
             "defaults": SessionCreate().model_dump(),
             "token_required": bool(state.settings.token),
-            "replay": [s.id for s in state.sessions.values() if getattr(s, "kind", "") == "replay"],
+            "replay": [s.id for s in state.sessions.values() if s.kind == "replay"],
         }
 
     # -- sessions -----------------------------------------------------------------------

@@ -13,7 +13,7 @@ from pathlib import Path
 
 
 def _cli_error(msg: str):
-    from rip_core.cli import CLIError
+    from rip_core.errors import CLIError
 
     return CLIError(msg)
 
@@ -65,7 +65,7 @@ def _serve(args, replay: Path | None = None) -> int:
     except OSError as e:
         raise _cli_error(f"--recordings {rec}: {e.strerror}") from None
     if args.model:
-        from rip_core.learn.train import load_model
+        from rip_core.learn.checkpoint import load_model
 
         try:
             load_model(args.model)  # fail here, in one line, not on the first session

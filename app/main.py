@@ -26,7 +26,6 @@ from fastapi import FastAPI
 log = logging.getLogger("ripdash.app")
 
 ROOT = Path(__file__).resolve().parent.parent
-STATIC = ROOT / "static"
 RECORDINGS = ROOT / "recordings"
 
 

@@ -26,6 +26,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from rip_core.world.geometry import ego_to_world, lane_edges
+
 # fixed colour ranges (legend): log q_k(y|x) in nats, log10 Var_k log q_k
 LOGLIK_RANGE = (-30.0, -5.0)
 LOGVAR_RANGE = (-1.5, 1.5)
@@ -54,13 +56,6 @@ def heading_to_wxyz(heading: np.ndarray) -> np.ndarray:
     """Headings ``[N]`` (world, rad) -> quaternions ``[N, 4]`` (rotation about scene +z)."""
     h = np.asarray(heading, dtype=np.float64)
     return np.stack([np.cos(h / 2), np.zeros_like(h), np.zeros_like(h), np.sin(h / 2)], axis=-1)
-
-
-def ego_to_world(points: np.ndarray, position: np.ndarray, heading: float) -> np.ndarray:
-    """Ego-frame points ``[..., 2]`` (x forward, y left) -> world ``[..., 2]``."""
-    c, s = np.cos(heading), np.sin(heading)
-    p = np.asarray(points, dtype=np.float64)
-    return np.stack([c * p[..., 0] - s * p[..., 1], s * p[..., 0] + c * p[..., 1]], axis=-1) + np.asarray(position, dtype=np.float64)
 
 
 def candidate_values(loglik: np.ndarray, color_by: str) -> tuple[np.ndarray, tuple[float, float], str]:
@@ -94,10 +89,7 @@ def road_mesh(road_map) -> tuple[np.ndarray, np.ndarray]:
         pts = np.asarray(lane.points, dtype=np.float64)
         if len(pts) < 2:
             continue
-        seg = np.diff(pts, axis=0)
-        nrm = np.stack([-seg[:, 1], seg[:, 0]], axis=1) / np.maximum(np.linalg.norm(seg, axis=1, keepdims=True), 1e-9)
-        nrm = np.vstack([nrm, nrm[-1:]])
-        left, right = pts + nrm * lane.width / 2, pts - nrm * lane.width / 2
+        left, right = lane_edges(pts, lane.width)
         P = len(pts)
         v = np.vstack([left, right])
         verts.append(v)
@@ -174,6 +166,57 @@ class Frame:
     query: bool = False
     takeover: bool = False
     infraction: bool = False
+
+
+def _nested(v: Any) -> np.ndarray | None:
+    """A step-table array cell (nested lists from ``step_row``, or the numpy object arrays
+    pandas reads back from parquet) -> a float64 array; None stays None."""
+    if v is None:
+        return None
+    if isinstance(v, (list, tuple, np.ndarray)) and len(v) and isinstance(v[0], (list, tuple, np.ndarray)):
+        return np.stack([_nested(x) for x in v])
+    return np.asarray(v, dtype=np.float64)
+
+
+def _num(v: Any) -> float | None:
+    return None if v is None or not np.isfinite(float(v)) else float(v)
+
+
+def frame_from_row(row, decision=None, decision_pose=None, *, flags: dict | None = None, expert_plan=None, destination=None) -> Frame:
+    """The frame of one step-table row (``rip_core.loop.schema``): the live session and the
+    replay both draw through here, from the same rows, so they look the same.
+
+    ``row``: the step drawn (a dict from ``step_row`` or a pandas row of a recording);
+    ``decision``: the row of the decision whose plans are shown (None: none yet);
+    ``decision_pose``: ``[3]`` the pose before that decision (the plans' frame);
+    ``flags``: query/takeover/infraction over the steps this frame covers (default: ``row``'s);
+    ``expert_plan``: ``[T, 2]`` world, the latest driven label; ``destination``: ``[2]`` world."""
+    d = decision
+    traffic = _nested(row["traffic"])
+    goals = None
+    if d is not None and decision_pose is not None and d.get("goals") is not None and len(d["goals"]):
+        goals = ego_to_world(_nested(d["goals"]), np.asarray(decision_pose[:2]), float(decision_pose[2]))
+    f = flags if flags is not None else {"query": bool(row["query"]), "takeover": bool(row["intervention_start"]), "infraction": len(row["infractions"]) > 0}
+    has_plan = d is not None and d["candidates"] is not None
+    return Frame(
+        t=float(row["timestamp"]),
+        ego=np.array([row["ego_x"], row["ego_y"], row["ego_heading"], row["ego_speed"]], dtype=np.float64),
+        traffic=traffic.reshape(-1, 4) if traffic is not None and traffic.size else np.zeros((0, 4)),
+        decision_pose=None if decision_pose is None else np.asarray(decision_pose, dtype=np.float64),
+        candidates=_nested(d["candidates"]) if has_plan else None,
+        loglik=_nested(d["loglik"]) if has_plan else None,
+        score=_nested(d["score"]) if has_plan else None,
+        chosen=int(d["chosen"]) if has_plan else -1,
+        u=_num(d["u"]) if d is not None else None,
+        tau=_num(row["tau"]),
+        goals=goals,
+        destination=None if destination is None else np.asarray(destination, dtype=np.float64),
+        expert_plan=expert_plan,
+        driver=str(row["driver"]),
+        query=bool(f.get("query", False)),
+        takeover=bool(f.get("takeover", False)),
+        infraction=bool(f.get("infraction", False)),
+    )
 
 
 @dataclass
@@ -371,6 +414,19 @@ class SessionScene:
 
     def _vis(self, layer: str) -> bool:
         return bool(self.g_layers[layer].value)
+
+    def set_timeline(self, t, u, tau, query, takeover, infraction) -> None:
+        """Replace the whole timeline (a replay seeking): one value per decision ``[D]``;
+        the markers are booleans, drawn at their decision's u."""
+        if not len(t):  # no decision yet: uPlot wants one point
+            t, u, tau, query, takeover, infraction = [0.0], [np.nan], [np.nan], [False], [False], [False]
+        L = self.cfg.timeline_len
+        uu = np.maximum(np.asarray(u, dtype=np.float64), 1e-4)[-L:]
+        self._t, self._u, self._tau = list(np.asarray(t, np.float64)[-L:]), list(uu), list(np.asarray(tau, np.float64)[-L:])
+        for k, m in (("query", query), ("takeover", takeover), ("infraction", infraction)):
+            self._marks[k] = list(np.where(np.asarray(m, bool)[-L:], uu, np.nan))
+        with self.lock:
+            self.g_plot.data = tuple(np.asarray(a, dtype=np.float64) for a in (self._t, self._u, self._tau, self._marks["query"], self._marks["takeover"], self._marks["infraction"]))
 
     def _timeline(self, f: Frame) -> None:
         u = max(float(f.u), 1e-4)

@@ -6,9 +6,12 @@ from typing import Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-AgentName = Literal["dim", "rip-bcm", "rip-ma", "rip-wcm", "rip-cvar", "rip-mv", "cil", "autopilot"]
-PlannerName = Literal["gradient", "sample", "library", "hybrid"]
-QueryMode = Literal["off", "human", "autopilot"]
+from rip_core.names import AGENT_NAMES, PLANNER_NAMES, QUERY_MODES
+
+# the request types are built from rip_core's one list of each name
+AgentName = Literal[AGENT_NAMES]
+PlannerName = Literal[PLANNER_NAMES]
+QueryMode = Literal[QUERY_MODES]
 
 
 class SessionCreate(BaseModel):

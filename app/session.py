@@ -1,4 +1,4 @@
-"""One dashboard session: one ``rip_core.episode.Episode`` driven step by step, its
+"""One dashboard session: one ``rip_core.loop.episode.Episode`` driven step by step, its
 AdaRIP wrapper (the person or the autopilot as expert), its recording and its scene.
 
 Wiring only: every number shown is computed in rip_core (``PlanResult``,
@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from rip_core.adarip import OperatorOrAutopilot
 from rip_core.errors import RipError
 
 log = logging.getLogger("ripdash.session")
@@ -32,7 +33,6 @@ log = logging.getLogger("ripdash.session")
 DEFAULT_PLANNER = "sample"  # 16 samples per member -> 80 candidates at K = 5, ~4 ms (benchmarks/bench_dashboard.py)
 DEMO_TASKS = ("Town-v0", "AbnormalTurns0-v0")  # in distribution, then an OOD task where u rises
 DEMO_SECONDS = 25.0  # simulated seconds on each demo task before the next one
-LEARNED = ("dim", "rip-bcm", "rip-ma", "rip-wcm", "rip-cvar", "rip-mv")
 
 
 class SessionError(RipError):
@@ -67,7 +67,7 @@ class ModelCache:
         self._lock = threading.Lock()
 
     def get(self, kind: str = "ensemble"):
-        from rip_core.learn.train import default_checkpoint, load_model
+        from rip_core.learn.checkpoint import default_checkpoint, load_model
 
         path = str(self.default_path) if (self.default_path and kind == "ensemble") else str(default_checkpoint(kind))
         with self._lock:
@@ -76,70 +76,20 @@ class ModelCache:
             return self._models[path]
 
 
-def build_agent(cfg: SessionConfig, models: ModelCache):
-    """(agent for the Episode, AdaRIP agent or None, person expert or None, tracker or None)."""
-    from rip_core.plan.agent import make_agent
+def agent_spec(cfg: SessionConfig):
+    """The session's ``rip_core.agents.AgentSpec``: a learned agent runs inside AdaRIP
+    (a person, or the autopilot, as expert), with tau calibrated per planner
+    (``rip_core.adarip.DEFAULT_TAUS``) unless the session sets one."""
+    from rip_core.adarip import DEFAULT_TAUS, AdaRIPConfig
+    from rip_core.agents import RIP_AGENT_NAMES, AgentSpec
 
     name = cfg.agent.strip().lower()
-    if name == "autopilot":
-        return make_agent("autopilot"), None, None, None
-    from rip_core.world.control import Tracker
-
-    if name == "cil":
-        return make_agent("cil", models.get("cil")), None, None, Tracker()
-    from rip_core.adarip import DEFAULT_TAUS, AdaRIPAgent, AdaRIPConfig, AutopilotExpert, PersonExpert
-    from rip_core.learn.models import EnsembleImitativeModel
-
-    loaded = models.get("ensemble")
-    model, norm = loaded.model, loaded.normaliser
-    K_all = int(model.num_members)
-    if cfg.K is not None and cfg.K != K_all:
-        if not 1 <= cfg.K <= K_all:
-            raise ValueError(f"K must be in 1..{K_all} (the model's ensemble size), got {cfg.K}")
-        model = EnsembleImitativeModel.from_members([model.member(k) for k in range(cfg.K)])
-        model.eval()
     kw = {"samples_per_member": cfg.samples_per_member} if cfg.planner in ("sample", "hybrid") else {}
-    rip = make_agent(name, model, planner=cfg.planner, ego_norm=norm, seed=cfg.seed, operator=cfg.operator, **kw)
-    person = PersonExpert()
-    expert = person if cfg.query in ("human", "off") else OperatorOrAutopilot(person, AutopilotExpert())
-    ada_cfg = {"query": cfg.query, "update": "manual", "steps": cfg.adapt_steps, "seed": cfg.seed}
-    if cfg.tau is not None:
-        ada_cfg["tau"] = cfg.tau
-    else:  # calibrated per planner on the planner's own closed-loop decisions (rip calibrate --method miss)
-        ada_cfg["tau"] = DEFAULT_TAUS.get(cfg.planner, DEFAULT_TAUS["gradient"])
-    ada = AdaRIPAgent(rip, expert=expert, config=AdaRIPConfig(**ada_cfg))
-    return ada, ada, person, Tracker()
-
-
-class OperatorOrAutopilot:
-    """AdaRIP's expert when queries go to the autopilot but a person may still take
-    over: delegates to the person while ``person_active`` (set by a takeover)."""
-
-    def __init__(self, person, autopilot) -> None:
-        self.person, self.autopilot = person, autopilot
-        self.person_active = False
-
-    @property
-    def name(self) -> str:
-        return "person" if self.person_active else self.autopilot.name
-
-    @property
-    def answered(self) -> bool:
-        return self.person.answered if self.person_active else True
-
-    def _active(self):
-        return self.person if self.person_active else self.autopilot
-
-    def reset(self, world) -> None:
-        self.person_active = False
-        self.person.reset(world)
-        self.autopilot.reset(world)
-
-    def begin(self) -> None:
-        self._active().begin()
-
-    def control(self, world):
-        return self._active().control(world)
+    ada = None
+    if name in RIP_AGENT_NAMES:
+        tau = cfg.tau if cfg.tau is not None else DEFAULT_TAUS.get(cfg.planner, DEFAULT_TAUS["gradient"])
+        ada = AdaRIPConfig(query=cfg.query, update="manual", steps=cfg.adapt_steps, seed=cfg.seed, tau=tau)
+    return AgentSpec(name, planner=cfg.planner, planner_kwargs=kw, seed=cfg.seed, operator=cfg.operator, K=cfg.K, adarip=ada)
 
 
 class Listeners:
@@ -166,15 +116,25 @@ class Listeners:
 class Session(Listeners):
     """A running episode with modes, AdaRIP, recording and scene."""
 
+    kind = "live"
+
     def __init__(self, cfg: SessionConfig, models: ModelCache, recordings_root: Path, viser_server=None, sid: str | None = None) -> None:
-        from rip_core.episode import Episode, EpisodeConfig
+        from rip_core.loop.episode import Episode, EpisodeConfig
 
         self.id = sid or uuid.uuid4().hex[:8]
         self.cfg = cfg
         self.lock = threading.RLock()
         self.tasks = list(DEMO_TASKS) if cfg.demo else [cfg.task]
         self.task_i = 0
-        self.agent, self.ada, self.person, tracker = build_agent(cfg, models)
+        from rip_core.adarip import AdaRIPAgent, PersonExpert
+        from rip_core.agents import build_agent
+
+        spec = agent_spec(cfg)
+        self.agent, tracker = build_agent(spec, None if spec.model_kind is None else models.get(spec.model_kind))
+        self.ada = self.agent if isinstance(self.agent, AdaRIPAgent) else None
+        self.person = None
+        if self.ada is not None:
+            self.person = self.ada.expert if isinstance(self.ada.expert, PersonExpert) else self.ada.expert.person
         self.episode = Episode(self.tasks[0], self.agent, seed=cfg.seed, config=EpisodeConfig(), tracker=tracker)
         self.mode = "paused"
         self.reason = ""
@@ -189,8 +149,6 @@ class Session(Listeners):
         self.events: list[dict] = []  # queries, takeovers, hand-backs, infractions
         self.timings: dict[str, float] = {}
         self.created = time.time()
-        self._prev_driver = "rip"
-        self._prev_queries = 0
         self._episodes_done = 0
         self._closed = False
         self._wake = threading.Event()
@@ -236,18 +194,18 @@ class Session(Listeners):
 
     # -- episodes -----------------------------------------------------------------------
     def _begin_episode(self) -> None:
-        from rip_core.recording import LabelTracker
-
         ep = self.episode
-        self.labels = LabelTracker(ep)
         self.picked = None
         self.last_plan = None
         self.last_label_world = None
-        self._prev_driver = "rip"
-        self._prev_queries = self.ada.counters["queries"] if self.ada else 0
+        self.last_row = None  # the step-table row of the latest step (the frame is drawn from it)
+        self.last_decision_row = None
+        self.last_decision_pose = None
         self._u_hist: list[tuple[float, float]] = []
         if self.writer is not None:
-            self.episode_index = self.writer.begin_episode(task=ep.world.task.short_id, seed=int(ep.seed), agent=self.cfg.agent, planner=self.cfg.planner)
+            p0, h0 = ep.pose_before(0)
+            start = [float(p0[0]), float(p0[1]), float(h0)]  # the first decision's frame (a replay reads it)
+            self.episode_index = self.writer.begin_episode(task=ep.world.task.short_id, seed=int(ep.seed), agent=self.cfg.agent, planner=self.cfg.planner, start_pose=start, destination=[float(v) for v in ep.world.destination])
         else:
             self.episode_index = 0
         if self.scene is not None:
@@ -301,7 +259,7 @@ class Session(Listeners):
                 t0 = time.perf_counter()
                 rec = ep.step()
                 t1 = time.perf_counter()
-                if rec.plan is not None and hasattr(rec.plan, "timings"):
+                if rec.plan is not None:
                     plan_ms += float(rec.plan.timings.get("total_ms", 0.0))
                 self._after_step(rec)
                 t_rec += time.perf_counter() - t1
@@ -326,47 +284,36 @@ class Session(Listeners):
         return "AdaRIP asks a person to drive (u > tau): take the wheel, or hand back" if q else "waiting for the driver's first input"
 
     def _after_step(self, rec) -> None:
-        from rip_core.recording import step_row
+        """Read the step's record: remember the decision, log its events, write its row and
+        the labels it completed, and flag what the next frame marks."""
+        from rip_core.loop.schema import step_row
+        from rip_core.world.geometry import ego_to_world
 
         ep = self.episode
-        query = False
-        if rec.plan is not None and hasattr(rec.plan, "candidates"):
+        row = step_row(rec, task=ep.world.task.short_id, seed=int(ep.seed))
+        self.last_row = row
+        if rec.decision:
+            self.last_decision_row = row
+            p0, h0 = ep.pose_before(rec.step)
+            self.last_decision_pose = np.array([p0[0], p0[1], h0], dtype=np.float64)
+        if rec.plan is not None:
             self.last_plan = rec.plan
-            prev = self.episode.records[-2] if len(self.episode.records) > 1 else None
-            pose = (prev.position, prev.heading) if prev is not None else (tuple(ep._start[0]), ep._start[1])
-            self.last_decision_pose = np.array([pose[0][0], pose[0][1], pose[1]], dtype=np.float64)
-            if self.ada is not None:
-                q = self.ada.counters["queries"]
-                query = q > self._prev_queries
-                self._prev_queries = q
-        start = rec.driver != "rip" and self._prev_driver == "rip"
-        end = rec.driver == "rip" and self._prev_driver != "rip"
-        self._prev_driver = rec.driver
-        if query:
-            self._event("query", rec)
-        if start:
-            self._event("takeover" if rec.driver == "person" else "intervention", rec)
-        if end:
-            self._event("hand_back", rec)
-            if isinstance(getattr(self.ada, "expert", None), OperatorOrAutopilot):
-                self.ada.expert.person_active = False
+        for kind in rec.events:
+            self._event(kind, rec)
+        if rec.intervention_end and isinstance(getattr(self.ada, "expert", None), OperatorOrAutopilot):
+            self.ada.expert.person_active = False
         for k in rec.infractions:
             self._event("infraction", rec, what=k)
-        tau = float(self.ada.cfg.tau) if self.ada is not None else None
-        mv = int(self.ada.model_version) if self.ada is not None else 0
         if self.writer is not None:
-            self.writer.append(step_row(ep, rec, model_version=mv, tau=tau, query=query, intervention_start=start, intervention_end=end))
-        for frame, label in self.labels.update(ep):
+            self.writer.append(row)
+        for frame, label in rec.labels:
             if self.writer is not None:
                 self.writer.label(frame, label)
-            p = ep.records[frame - 1] if frame > 0 else None
-            p0, h0 = (np.asarray(p.position), p.heading) if p is not None else (ep._start[0], ep._start[1])
-            from .scene import ego_to_world
-
+            p0, h0 = ep.pose_before(frame)
             self.last_label_world = ego_to_world(label, p0, h0)
         f = self._flags
-        f["query"] = f.get("query", False) or query
-        f["takeover"] = f.get("takeover", False) or start
+        f["query"] = f.get("query", False) or rec.query
+        f["takeover"] = f.get("takeover", False) or rec.intervention_start
         f["infraction"] = f.get("infraction", False) or bool(rec.infractions)
 
     def _event(self, kind: str, rec, **extra) -> None:
@@ -383,7 +330,7 @@ class Session(Listeners):
         self.reason = "episode over: " + ("success" if self.last_summary.get("success") else "ended") + "; reset for a new one"
 
     def _new_episode(self, task: str, seed: int) -> None:
-        from rip_core.episode import Episode
+        from rip_core.loop.episode import Episode
 
         if task != self.episode.world.task.short_id:
             self.episode = Episode(task, self.agent, seed=seed, config=self.episode.cfg, tracker=self.episode.tracker)
@@ -546,41 +493,19 @@ class Session(Listeners):
 
     # -- drawing ------------------------------------------------------------------------
     def frame(self):
-        """The scene Frame of the current state."""
-        from .scene import Frame, ego_to_world
+        """The scene Frame of the current state: drawn from the latest step-table row and
+        the last decision's row (``app.scene.frame_from_row``, as a replay draws it)."""
+        from .scene import frame_from_row
 
         w = self.episode.world
-        ego = w.ego
-        p = self.last_plan
-        goals = None
-        try:
-            obs = self.episode._obs
-            goals = ego_to_world(obs.goals, ego.position, ego.heading) if obs is not None and len(obs.goals) else None
-            if self.last_decision_pose is not None and obs is not None and len(obs.goals):
-                goals = ego_to_world(obs.goals, self.last_decision_pose[:2], self.last_decision_pose[2])
-        except Exception:
-            goals = None
-        flags = getattr(self, "_flags", {})
-        self._flags = {}
-        return Frame(
-            t=float(w.t),
-            ego=np.array([ego.position[0], ego.position[1], ego.heading, ego.speed], dtype=np.float64),
-            traffic=np.array([[v.position[0], v.position[1], v.heading, v.speed] for v in w.traffic()], dtype=np.float64).reshape(-1, 4),
-            decision_pose=self.last_decision_pose,
-            candidates=None if p is None else np.asarray(p.candidates),
-            loglik=None if p is None else np.asarray(p.loglik),
-            score=None if p is None else np.asarray(p.score),
-            chosen=-1 if p is None else int(p.chosen),
-            u=None if p is None else float(p.u),
-            tau=float(self.ada.cfg.tau) if self.ada is not None else None,
-            goals=goals,
-            destination=np.asarray(w.destination),
-            expert_plan=self.last_label_world,
-            driver=self.episode.records[-1].driver if self.episode.records else "rip",
-            query=flags.get("query", False),
-            takeover=flags.get("takeover", False),
-            infraction=flags.get("infraction", False),
-        )
+        row = self.last_row
+        if row is None:  # before the first step: the world as reset
+            ego = w.ego
+            tr = [[v.position[0], v.position[1], v.heading, v.speed] for v in w.traffic()]
+            row = {"timestamp": float(w.t), "ego_x": float(ego.position[0]), "ego_y": float(ego.position[1]), "ego_heading": float(ego.heading), "ego_speed": float(ego.speed),
+                   "traffic": tr, "tau": self.ada.tau if self.ada is not None else None, "driver": "rip", "query": False, "intervention_start": False, "infractions": []}
+        flags, self._flags = self._flags, {}
+        return frame_from_row(row, self.last_decision_row, self.last_decision_pose, flags=flags, expert_plan=self.last_label_world, destination=w.destination)
 
     def _draw(self, initial: bool = False) -> None:
         if self.scene is None:
@@ -690,6 +615,7 @@ class ReplaySession(Listeners):
         self.scene = None
         self.picked = None
         self.ada = None
+        self._decision = None
         from .scene import SessionScene
 
         self.scene = SessionScene(viser_server, title=f"replay · {self.dir.name}")
@@ -709,8 +635,22 @@ class ReplaySession(Listeners):
             self.scene.set_map(w.road_map, max(K, 1))
             self._task = task
 
+    def _episode_rows(self, r):
+        """The rows of ``r``'s episode up to and including ``r``."""
+        df = self.df
+        return df[(df.episode_index == r.episode_index) & (df.frame_index <= r.frame_index)]
+
+    def _start_pose(self, episode_index: int):
+        meta = next((e for e in self.info.get("episodes", []) if e.get("episode_index") == episode_index), {})
+        return meta.get("start_pose")
+
     def seek(self, frame: int) -> None:
-        from .scene import Frame
+        """Draw recorded row ``frame`` as the live session drew it (``frame_from_row``):
+        the last decision's plans in the pose before it, the latest label known by then,
+        the episode's u timeline with its markers up to this row."""
+        from rip_core.world.geometry import ego_to_world
+
+        from .scene import frame_from_row
 
         with self.lock:
             n = len(self.df)
@@ -719,34 +659,47 @@ class ReplaySession(Listeners):
             self.frame_i = int(frame)
             r = self.df.iloc[self.frame_i]
             self._map_for(r.task)
-            ep = self.df[(self.df.episode_index == r.episode_index) & (self.df.frame_index <= r.frame_index) & self.df.decision]
-            d = ep.iloc[-1] if len(ep) else None
-            pose = None
-            if d is not None:
-                prev = self.df[(self.df.episode_index == r.episode_index) & (self.df.frame_index == d.frame_index - 1)]
-                src = prev.iloc[0] if len(prev) else d
-                pose = np.array([src.ego_x, src.ego_y, src.ego_heading])
-            arr = lambda v: None if v is None else np.array([np.asarray(x, dtype=np.float64) for x in v]) if len(v) else np.zeros((0,))
-            cands = None if d is None or d.candidates is None else np.array([[list(p) for p in c] for c in d.candidates], dtype=np.float64)
-            self.scene.draw(
-                Frame(
-                    t=float(r.timestamp),
-                    ego=np.array([r.ego_x, r.ego_y, r.ego_heading, r.ego_speed]),
-                    traffic=np.array([list(v) for v in r.traffic], dtype=np.float64).reshape(-1, 4) if r.traffic is not None else np.zeros((0, 4)),
-                    decision_pose=pose,
-                    candidates=cands,
-                    loglik=None if d is None or d.loglik is None else arr(d.loglik),
-                    score=None if d is None or d.score is None else np.asarray(d.score, dtype=np.float64),
-                    chosen=-1 if d is None else int(d.chosen),
-                    u=None if d is None or d.u is None or not np.isfinite(d.u) else float(d.u),
-                    tau=None if r.tau is None or not np.isfinite(r.tau) else float(r.tau),
-                    driver=str(r.driver),
-                    query=bool(r.query),
-                    takeover=bool(r.intervention_start),
-                    infraction=len(r.infractions) > 0,
-                ),
-                timeline=False,
-            )
+            ep = self._episode_rows(r)
+            frames = ep.frame_index.to_numpy()
+            pose_of = lambda i: (np.array([ep.ego_x.iloc[i - 1], ep.ego_y.iloc[i - 1], ep.ego_heading.iloc[i - 1]]) if i > 0 else None)
+            start = self._start_pose(int(r.episode_index))
+
+            def pose_before(k: int):  # row position k in ep
+                p = pose_of(k)
+                if p is None:
+                    p = np.asarray(start, dtype=np.float64) if start is not None else np.array([ep.ego_x.iloc[0], ep.ego_y.iloc[0], ep.ego_heading.iloc[0]])
+                return p
+
+            dec_pos = np.flatnonzero(ep.decision.to_numpy(dtype=bool))
+            d = ep.iloc[dec_pos[-1]] if len(dec_pos) else None
+            pose = pose_before(int(dec_pos[-1])) if len(dec_pos) else None
+            # the latest label known at this row: its decision + horizon steps driven
+            horizon = int(round(4.0 * int(self.info.get("fps", 10))))
+            expert = None
+            for k in dec_pos[::-1]:
+                lab = ep.label_plan.iloc[k]
+                if lab is not None and frames[k] + horizon - 1 <= r.frame_index:
+                    expert = ego_to_world(np.array([np.asarray(p, dtype=np.float64) for p in lab]), *(lambda p: (p[:2], float(p[2])))(pose_before(int(k))))
+                    break
+            # one timeline point per decision, flags over its control steps (as live draws them)
+            grp = np.cumsum(ep.decision.to_numpy(dtype=bool)) - 1
+            t_l, u_l, tau_l, q_l, to_l, inf_l = [], [], [], [], [], []
+            for g in range(int(grp.max()) + 1 if len(grp) else 0):
+                rows = ep[grp == g]
+                u = rows.u.iloc[0]
+                if u is None or not np.isfinite(u):
+                    continue
+                t_l.append(float(rows.timestamp.iloc[-1]))
+                u_l.append(float(u))
+                tau = rows.tau.iloc[-1]
+                tau_l.append(float(tau) if tau is not None and np.isfinite(tau) else np.nan)
+                q_l.append(bool(rows["query"].any()))
+                to_l.append(bool(rows.intervention_start.any()))
+                inf_l.append(any(len(x) for x in rows.infractions))
+            self.scene.set_timeline(t_l, u_l, tau_l, q_l, to_l, inf_l)
+            dest = next((e.get("destination") for e in self.info.get("episodes", []) if e.get("episode_index") == int(r.episode_index)), None)
+            self.scene.draw(frame_from_row(r, d, pose, expert_plan=expert, destination=dest), timeline=False)
+            self._decision = d
             self._notify()
 
     def run(self, rate_hz: float | None = None) -> None:
@@ -792,8 +745,18 @@ class ReplaySession(Listeners):
     viewers = 0
 
     def state(self, full: bool = False) -> dict:
+        from rip_core.loop.types import event_kinds
+        from rip_core.names import INFRACTION_KINDS
+
         with self.lock:
             r = self.df.iloc[self.frame_i]
+            ep = self._episode_rows(r)
+            d = self._decision
+            events = []
+            for row in ep.itertuples():
+                kinds = event_kinds(bool(row.query), bool(row.intervention_start), bool(row.intervention_end), str(row.driver))
+                events += [{"kind": k, "step": int(row.frame_index), "t": float(row.timestamp), "driver": str(row.driver)} for k in kinds]
+                events += [{"kind": "infraction", "step": int(row.frame_index), "t": float(row.timestamp), "driver": str(row.driver), "what": str(k)} for k in (row.infractions if row.infractions is not None else [])]
             return {
                 "id": self.id,
                 "kind": "replay",
@@ -812,7 +775,11 @@ class ReplaySession(Listeners):
                 "u": None if r.u is None or not np.isfinite(r.u) else float(r.u),
                 "tau": None if r.tau is None or not np.isfinite(r.tau) else float(r.tau),
                 "model_version": int(r.model_version),
-                "infractions": int(sum(len(x) for x in self.df.infractions.iloc[: self.frame_i + 1] if x is not None)),
+                "infractions": int(sum(len(x) for x in ep.infractions if x is not None)),
+                "infractions_by_kind": {k: int(sum(k in list(x) for x in ep.infractions if x is not None)) for k in INFRACTION_KINDS},
+                "num_candidates": 0 if d is None or d.candidates is None else int(len(d.candidates)),
+                "num_members": 0 if d is None or d.loglik is None else int(len(d.loglik)),
+                "events": events[-20:],
                 "takeover_allowed": False,
                 "operator": None,
                 "viewers": 0,

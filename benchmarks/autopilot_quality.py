@@ -18,7 +18,7 @@ import numpy as np
 
 def run_one(job):
     task, seed = job
-    from rip_core.episode import Episode
+    from rip_core.loop.episode import Episode
     from rip_core.world.expert import Autopilot
 
     t0 = time.time()

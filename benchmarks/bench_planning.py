@@ -4,7 +4,7 @@ the Appendix "Online planning with a trajectory library").
     .venv/bin/python benchmarks/bench_planning.py --decisions 50 --threads 2
 
 Observations are real: the autopilot drives a Town-v0 episode through
-``rip_core.episode.Episode`` with ``record_observations=True``; the trajectory
+``rip_core.loop.episode.Episode`` with ``record_observations=True``; the trajectory
 library is K-means (k=64) over the autopilot's driven plans from other Town seeds.
 Every planner plans on the same observations, round-robin per observation (so
 machine-load drift hits all rows alike); times are ``agent.plan`` wall ms, encode
@@ -21,7 +21,7 @@ included, after a warm-up. Rows:
 * ``hybrid``        library + 2 samples/member scored, top 8 refined by 8 Adam steps
 
 Ratios: reference / batched (target >= 5x) and gradient / library (paper: 20x).
-``--checkpoint FILE`` plans with a trained ensemble (``rip_core.learn.train``),
+``--checkpoint FILE`` plans with a trained ensemble (``rip_core.learn.train``, read by ``rip_core.learn.checkpoint``),
 else a randomly initialised ``EnsembleImitativeModel(ModelConfig(ensemble_size=5))``.
 ``--out FILE.json`` keeps the numbers.
 """
@@ -68,9 +68,9 @@ def load_model(checkpoint: str | None):
     from rip_core.learn.models import EnsembleImitativeModel, ModelConfig
 
     if checkpoint:
-        from rip_core.learn import train
+        from rip_core.learn import checkpoint as ckpt
 
-        model, meta = train.load_checkpoint(checkpoint)
+        model, meta = ckpt.load_checkpoint(checkpoint)
         norm = meta.get("normalisation") or {}
         ego_norm = (np.asarray(norm["ego_mean"]), np.asarray(norm["ego_std"])) if "ego_mean" in norm else None
         return model.eval(), ego_norm, f"checkpoint {checkpoint} ({meta.get('kind')}, K={model.num_members})"
@@ -80,7 +80,7 @@ def load_model(checkpoint: str | None):
 
 def town_observations(n: int, seed: int, task: str):
     """>= n decision observations from autopilot episodes of ``task`` (seeds seed, seed+1, ...)."""
-    from rip_core.episode import Episode, EpisodeConfig
+    from rip_core.loop.episode import Episode, EpisodeConfig
     from rip_core.world.expert import Autopilot
 
     obs, s = [], seed
@@ -94,7 +94,7 @@ def town_observations(n: int, seed: int, task: str):
 
 def expert_plans(seeds, task: str) -> np.ndarray:
     """The autopilot's driven plans ``[M, T, 2]`` over episodes with these seeds."""
-    from rip_core.episode import Episode
+    from rip_core.loop.episode import Episode
     from rip_core.world.expert import Autopilot
 
     out = []

@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/bench_tracker.py --seeds 10
     .venv/bin/python benchmarks/bench_tracker.py --quick
 
-Part 1, open loop (``rip_core.world.control.tracking_error``): the autopilot drives
+Part 1, open loop (``rip_core.bench.tracking.tracking_error``): the autopilot drives
 each seed through ``Episode``; at every ``--every``-th decision step (default 5, i.e.
 every 1 s) the world is deep-copied, and afterwards, in each copy, the Tracker
 follows the expert's own driven plan y for that step (T=8 points, 0.5 s apart,
@@ -32,8 +32,9 @@ import time
 
 import numpy as np
 
-from rip_core.episode import Episode
-from rip_core.world.control import Tracker, TrackerConfig, expert_plan_agent, tracking_error
+from rip_core.loop.episode import Episode
+from rip_core.bench.tracking import expert_plan_agent, tracking_error
+from rip_core.world.control import Tracker, TrackerConfig
 from rip_core.world.expert import Autopilot
 
 OOD = ("AbnormalTurns0-v0", "BusyTown0-v0", "Hills1-v0", "Roundabouts1-v0")

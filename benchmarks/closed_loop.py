@@ -4,7 +4,7 @@ trials on one task per family, with the shipped model and the default planner.
     .venv/bin/python benchmarks/closed_loop.py --trials 10 --workers 2 --out /tmp/closed_loop.jsonl
 
 Trial i of every task uses seed 100 + i, the same for every method. Each episode runs
-through ``rip_core.episode.Episode`` with the PID tracker (one torch thread per worker).
+through ``rip_core.loop.episode.Episode`` with the PID tracker (one torch thread per worker).
 Prints a Markdown table; ``--out`` keeps one JSON summary per episode (appended, so a
 rerun with the same file adds rows: delete it first). The full benchmark with errors
 and detection scores is ``rip bench`` (issue 5); this is the quick look.
@@ -28,11 +28,11 @@ def job(a):
     import torch
 
     torch.set_num_threads(1)
-    from rip_core.episode import Episode
-    from rip_core.plan.agent import load_agent
-    from rip_core.world.control import Tracker
+    from rip_core.loop.episode import Episode
+    from rip_core.agents import AgentSpec, build_agent
 
-    ep = Episode(task, load_agent(agent, seed=seed), seed=seed, tracker=Tracker())
+    a, tracker = build_agent(AgentSpec(agent, seed=seed))
+    ep = Episode(task, a, seed=seed, tracker=tracker)
     s = ep.run()
     us = [r.plan.u for r in ep.records if r.decision and r.plan is not None]
     s["u_mean"], s["u_max"] = float(np.mean(us)), float(np.max(us))

@@ -18,15 +18,10 @@ renamed) and only then removes the stream. ``read_recording`` reads both
 forms, so a recording whose consolidation never happened is still readable;
 a torn last line (the step in flight) is skipped.
 
-Columns (``COLUMNS`` documents each; ``SCHEMA`` is the parquet schema). Array
-columns hold nested lists; ``null`` where a step has no such value (no
-decision at this control step, no label):
-
-    episode_index, frame_index, index, timestamp, wall_time, task, seed,
-    model_version, decision, ego_x, ego_y, ego_heading, ego_speed, ego_s,
-    acceleration, steering, traffic [M, 4], candidates [N, T, 2], loglik [K, N],
-    score [N], chosen, plan [T, 2], u, tau, driver, query, intervention_start,
-    intervention_end, label_plan [T, 2], infractions
+Columns: the one step schema of ``rip_core.loop.schema`` (``COLUMNS`` documents
+each, ``step_row(record)`` fills a row), shared with the benchmark's step table.
+Array columns hold nested lists; ``null`` where a step has no such value (no
+decision at this control step, no label).
 """
 
 from __future__ import annotations
@@ -39,88 +34,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
-import numpy as np
 
 from .errors import RipError
+from .loop.schema import COLUMNS, array_list, step_schema
 
 FORMAT = "ripdash-recording-v1"
 CHUNK = "chunk-000"
-
-#: column -> (arrow type name, description)
-COLUMNS: dict[str, str] = {
-    "episode_index": "int64: episode number within the recording (0, 1, ...)",
-    "frame_index": "int64: control step within the episode (0, 1, ...)",
-    "index": "int64: row number over the whole recording",
-    "timestamp": "float64: simulated time after the step [s]",
-    "wall_time": "float64: unix time the step was recorded [s]",
-    "task": "string: task id (e.g. Town-v0)",
-    "seed": "int64: episode seed",
-    "model_version": "int64: AdaRIP model version that planned this step (0 = as loaded)",
-    "decision": "bool: the agent decided (planned) at this step",
-    "ego_x": "float64: ego x after the step, world frame [m]",
-    "ego_y": "float64: ego y after the step, world frame [m]",
-    "ego_heading": "float64: ego heading after the step [rad]",
-    "ego_speed": "float64: ego speed after the step [m/s]",
-    "ego_s": "float64: progress along the route [m]",
-    "acceleration": "float64: commanded acceleration [m/s^2]",
-    "steering": "float64: commanded steering [rad]",
-    "traffic": "list<list<float32>> [M, 4]: other vehicles after the step (x, y, heading, speed)",
-    "candidates": "list<list<list<float32>>> [N, T, 2]: ego-frame candidate plans (decision steps)",
-    "loglik": "list<list<float32>> [K, N]: log q_k(y_n|x) of every candidate under every member",
-    "score": "list<float32> [N]: aggregated objective of every candidate",
-    "chosen": "int64: index of the chosen plan y* in candidates (-1: no decision)",
-    "plan": "list<list<float32>> [T, 2]: the chosen plan y*, ego frame",
-    "u": "float64: Var_k log q_k(y*|x), Eq. (var) (NaN: no decision)",
-    "tau": "float64: AdaRIP query threshold in force (NaN: none)",
-    "driver": "string: who drove this step: rip, person, autopilot, cil",
-    "query": "bool: AdaRIP queried the expert at this step (u > tau)",
-    "intervention_start": "bool: an expert or person took control at this step",
-    "intervention_end": "bool: control returned to the agent at this step",
-    "label_plan": "list<list<float32>> [T, 2]: the expert's/person's driven future from this decision step, ego frame (demonstration label y)",
-    "infractions": "list<string>: infractions new at this step (collision, offroad, lane_invasion, wrong_way)",
-}
-
-
-def _schema():
-    import pyarrow as pa
-
-    f32 = pa.float32()
-    l1, l2, l3 = pa.list_(f32), pa.list_(pa.list_(f32)), pa.list_(pa.list_(pa.list_(f32)))
-    types = {
-        "episode_index": pa.int64(),
-        "frame_index": pa.int64(),
-        "index": pa.int64(),
-        "timestamp": pa.float64(),
-        "wall_time": pa.float64(),
-        "task": pa.string(),
-        "seed": pa.int64(),
-        "model_version": pa.int64(),
-        "decision": pa.bool_(),
-        "ego_x": pa.float64(),
-        "ego_y": pa.float64(),
-        "ego_heading": pa.float64(),
-        "ego_speed": pa.float64(),
-        "ego_s": pa.float64(),
-        "acceleration": pa.float64(),
-        "steering": pa.float64(),
-        "traffic": l2,
-        "candidates": l3,
-        "loglik": l2,
-        "score": l1,
-        "chosen": pa.int64(),
-        "plan": l2,
-        "u": pa.float64(),
-        "tau": pa.float64(),
-        "driver": pa.string(),
-        "query": pa.bool_(),
-        "intervention_start": pa.bool_(),
-        "intervention_end": pa.bool_(),
-        "label_plan": l2,
-        "infractions": pa.list_(pa.string()),
-    }
-    assert list(types) == list(COLUMNS)
-    return pa.schema([pa.field(k, v) for k, v in types.items()])
-
 
 class RecordingError(RipError):
     """A recording directory or name that cannot be used."""
@@ -141,61 +60,6 @@ def safe_child(root: "str | Path", name: str) -> Path:
     return p
 
 
-def _lst(a: Any) -> Any:
-    if a is None:
-        return None
-    return np.round(np.asarray(a, dtype=np.float32).astype(np.float64), 4).tolist()
-
-
-def _f(x: Any) -> float | None:
-    x = float(x)
-    return x if np.isfinite(x) else None
-
-
-def step_row(episode: Any, record: Any, *, model_version: int = 0, tau: float | None = None, query: bool = False,
-             intervention_start: bool = False, intervention_end: bool = False) -> dict[str, Any]:
-    """One row (without episode/frame/global indices) from an ``Episode`` after ``record``
-    (a ``StepRecord``) was stepped. A decision step's ``PlanResult`` fills the plan columns."""
-    w = episode.world
-    traffic = [[float(v.position[0]), float(v.position[1]), float(v.heading), float(v.speed)] for v in w.traffic()]
-    p = record.plan
-    row: dict[str, Any] = {
-        "timestamp": float(record.t),
-        "wall_time": time.time(),
-        "task": w.task.short_id,
-        "seed": int(episode.seed),
-        "model_version": int(model_version),
-        "decision": bool(record.decision),
-        "ego_x": record.position[0],
-        "ego_y": record.position[1],
-        "ego_heading": record.heading,
-        "ego_speed": record.speed,
-        "ego_s": record.s,
-        "acceleration": record.acceleration,
-        "steering": record.steering,
-        "traffic": _lst(traffic) if traffic else [],
-        "candidates": None,
-        "loglik": None,
-        "score": None,
-        "chosen": -1,
-        "plan": None,
-        "u": None,
-        "tau": None if tau is None else _f(tau),
-        "driver": str(record.driver),
-        "query": bool(query),
-        "intervention_start": bool(intervention_start),
-        "intervention_end": bool(intervention_end),
-        "label_plan": None,
-        "infractions": list(record.infractions),
-    }
-    if p is not None and hasattr(p, "candidates"):
-        row.update(candidates=_lst(p.candidates), loglik=_lst(p.loglik), score=_lst(np.nan_to_num(p.score, nan=-1e9, neginf=-1e9)),
-                   chosen=int(p.chosen), plan=_lst(p.plan), u=_f(p.u))
-    elif p is not None:
-        row.update(plan=_lst(p))
-    return row
-
-
 @dataclass
 class _Open:
     index: int
@@ -208,7 +72,7 @@ class _Open:
 class RecordingWriter:
     """Append-only writer for one recording directory (one dashboard session).
 
-    ``begin_episode(task, seed)`` -> episode index; ``append(row)`` per step (``step_row``);
+    ``begin_episode(task, seed)`` -> episode index; ``append(row)`` per step (``rip_core.loop.schema.step_row``);
     ``label(frame, plan)`` when a label is known; ``end_episode(summary)`` consolidates.
     """
 
@@ -277,7 +141,7 @@ class RecordingWriter:
         """Attach a label plan ``[T, 2]`` to an earlier frame of the current episode."""
         if self.current is None:
             raise RecordingError("label() before begin_episode()")
-        self._write({"_label": int(frame_index), "label_plan": _lst(label_plan)})
+        self._write({"_label": int(frame_index), "label_plan": array_list(label_plan)})
 
     def end_episode(self, summary: dict | None = None) -> Path | None:
         """Consolidate the current episode into its parquet file; returns its path."""
@@ -364,7 +228,7 @@ def _write_parquet(rows: list[dict], out: Path) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    schema = _schema()
+    schema = step_schema()
     cols = {name: [r.get(name) for r in rows] for name in schema.names}
     table = pa.table({f.name: pa.array(cols[f.name], type=f.type) for f in schema}, schema=schema)
     tmp = out.with_name(out.name + ".tmp")
@@ -382,7 +246,7 @@ def read_episode(path: "str | Path"):
     if path.suffix == ".parquet":
         return pq.read_table(path).to_pandas()
     rows = _read_partial(path)
-    schema = _schema()
+    schema = step_schema()
     if not rows:
         return schema.empty_table().to_pandas()
     return pa.table({f.name: pa.array([r.get(f.name) for r in rows], type=f.type) for f in schema}, schema=schema).to_pandas()
@@ -398,7 +262,7 @@ def read_recording(root: "str | Path"):
     files = list_episode_files(root)
     frames = [read_episode(files[i]) for i in sorted(files)]
     if not frames:
-        return _schema().empty_table().to_pandas()
+        return step_schema().empty_table().to_pandas()
     return pd.concat(frames, ignore_index=True)
 
 
@@ -417,46 +281,3 @@ def recording_info(root: "str | Path") -> dict:
     scenes = sorted((root / "scene").glob("*.viser")) if (root / "scene").exists() else []
     info["scenes"] = [str(s.relative_to(root)) for s in scenes]
     return info
-
-
-class LabelTracker:
-    """Emits the label of each decision step driven by an expert or person once its
-    whole horizon has been driven: the T ego-frame positions at the plan spacing
-    (the same construction as ``Episode.driven_plans``)."""
-
-    def __init__(self, episode: Any, drivers_labelled: tuple[str, ...] = ("person", "autopilot")) -> None:
-        cfg, w = episode.cfg, episode.world
-        dt = 1.0 / w.config.sim_hz
-        spacing = cfg.horizon_s / cfg.plan_steps
-        self.offsets = np.round(np.arange(1, cfg.plan_steps + 1) * spacing / dt).astype(int)  # [T]
-        self.drivers = drivers_labelled
-        self.pending: list[int] = []
-
-    def reset(self) -> None:
-        self.pending = []
-
-    def update(self, episode: Any) -> list[tuple[int, np.ndarray]]:
-        """Call after each step: returns ``[(frame_index, label [T, 2]), ...]`` newly complete."""
-        from .world.observe import world_to_ego
-
-        recs = episode.records
-        last = recs[-1]
-        if last.decision and last.driver in self.drivers:
-            self.pending.append(last.step)
-        out = []
-        n = len(recs)
-        keep = []
-        for step in self.pending:
-            idx = step + self.offsets
-            # position after k steps from the decision = record (step + k - 1); start = before step
-            if idx[-1] - 1 >= n:
-                keep.append(step)
-                continue
-            if step == 0:
-                p0, h0 = episode._start
-            else:
-                p0, h0 = np.asarray(recs[step - 1].position), recs[step - 1].heading
-            pos = np.array([recs[i - 1].position for i in idx])
-            out.append((step, world_to_ego(pos, p0, h0).astype(np.float32)))
-        self.pending = keep
-        return out

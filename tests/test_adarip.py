@@ -23,20 +23,19 @@ from rip_core.adarip import (
     AdaRIPError,
     AutopilotExpert,
     PersonExpert,
-    driven_label,
     infraction_scores,
     miss_rate,
     query_rate,
     tau_for_miss_rate,
     tau_for_query_rate,
 )
-from rip_core.plan.agent import PlanResult
+from rip_core.loop.types import PlanResult
 
 
 @pytest.fixture(scope="module")
 def loaded():
     torch.set_num_threads(1)
-    from rip_core.learn.train import load_model
+    from rip_core.learn.checkpoint import load_model
 
     return load_model()
 
@@ -180,7 +179,7 @@ def test_manual_takeover_and_person_waiting():
 
 
 def test_closed_loop_queries_autopilot_and_collects_its_driving(loaded):
-    from rip_core.episode import Episode, EpisodeConfig
+    from rip_core.loop.episode import Episode, EpisodeConfig
     from rip_core.plan.agent import make_agent
     from rip_core.world.control import Tracker
 
@@ -192,6 +191,12 @@ def test_closed_loop_queries_autopilot_and_collects_its_driving(loaded):
     assert "autopilot" in drivers and "rip" in drivers
     c = agent.counters
     assert c["queries"] >= 1 and c["steps"] == 120 and c["expert_steps"] == drivers.count("autopilot")
+    # the record carries the events: one query per query AdaRIP counted, each starting an intervention
+    recs = ep.records
+    assert sum(r.query for r in recs) == c["queries"] and all(r.intervention_start for r in recs if r.query)
+    assert sum(r.intervention_start for r in recs) == sum(r.intervention_end for r in recs) + (recs[-1].driver != "rip")
+    mv = [r.model_version for r in recs]
+    assert all(r.tau == 0.05 for r in recs) and mv == sorted(mv) and mv[0] == 0
     assert c["intervention_rate"] == pytest.approx(drivers.count("autopilot") / 120)
     # every query starts at a decision whose u exceeded tau, while RIP was driving
     log = agent.decisions
@@ -205,7 +210,7 @@ def test_closed_loop_queries_autopilot_and_collects_its_driving(loaded):
     expert_steps = [r.step for r in ep.records if r.decision and r.driver == "autopilot"]
     for (obs, plan), step in zip(agent.buffer, expert_steps):
         np.testing.assert_allclose(plan, by_step[step], atol=1e-5)
-        np.testing.assert_allclose(driven_label(ep, step), plan, atol=1e-6)
+        np.testing.assert_allclose(ep.driven_label(step), plan, atol=1e-6)
     # update="query": each finished query's labels triggered an update -> new versions,
     # recorded per decision; the model the agent was built with is untouched
     assert c["updates"] >= 1 and agent.model_version == c["updates"] and agent.rip.model is not loaded.model
@@ -261,7 +266,7 @@ def test_adaptation_lowers_ood_u_and_keeps_town_nll(loaded, tmp_path):
     for k, v in state(adapted).items():
         assert torch.equal(v, again.rip.model.state_dict()[k]), k
     # a checkpoint of the adapted model loads and scores like it
-    from rip_core.learn.train import load_model
+    from rip_core.learn.checkpoint import load_model
 
     path = agent.save(tmp_path / "adapted.pt")
     back = load_model(path)

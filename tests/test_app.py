@@ -13,7 +13,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 import zipfile
 from pathlib import Path
@@ -29,43 +28,9 @@ pytest.importorskip("viser")
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class LiveServer:
-    """create_app() under a real uvicorn.Server in a thread (started and stopped here)."""
-
-    def __init__(self, recordings: Path, token: str | None = None) -> None:
-        from app.main import Settings, create_app
-
-        self.port = free_port()
-        self.app = create_app(Settings(port=self.port, viser_port=free_port(), recordings=recordings, token=token))
-        self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning"))
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.ws_url = f"ws://127.0.0.1:{self.port}"
-        self.recordings = recordings
-
-    def __enter__(self):
-        self.thread.start()
-        t0 = time.time()
-        while not self.server.started:
-            if time.time() - t0 > 30:
-                raise RuntimeError("uvicorn did not start")
-            time.sleep(0.02)
-        return self
-
-    def __exit__(self, *exc):
-        self.server.should_exit = True
-        self.thread.join(timeout=30)
-
-
 @pytest.fixture(scope="module")
-def live(tmp_path_factory):
-    with LiveServer(tmp_path_factory.mktemp("recordings")) as srv:
+def live(tmp_path_factory, start_server):
+    with start_server(tmp_path_factory.mktemp("recordings")) as srv:
         yield srv
 
 
@@ -127,7 +92,7 @@ def test_state_has_plan_result_with_shapes(client):
     assert math.isclose(p["u"], float(np.var(ll[:, p["chosen"]])), rel_tol=1e-4, abs_tol=1e-6)  # Eq. (var)
     assert s["u"] == p["u"] and set(s["timings"]) == {"simulate_ms", "plan_ms", "draw_ms", "record_ms"}
     # a click near a candidate reports its per-member log-likelihoods, score and variance
-    from app.scene import ego_to_world
+    from rip_core.world.geometry import ego_to_world
 
     n = int(np.argmax(np.linalg.norm(cand[:, -1], axis=-1)))
     tip = ego_to_world(cand[n, -1], np.array(s["position"]), s["heading"])
@@ -277,6 +242,38 @@ def test_recording_read_back_with_pandas(live, client):
     client.delete(f"/api/sessions/{rid}")
 
 
+def test_replay_draws_the_live_frame_from_the_same_rows(live, client):
+    """Live and replay build the frame from the same step-table rows: the last live frame
+    and the replay of that row match, and the replay's timeline and sidebar are filled."""
+    st = create(client, seed=2, name="same-frame")
+    sid = st["id"]
+    client.post(f"/api/sessions/{sid}/step", json={"n": 4})
+    sess = live.app.state.rip.sessions[sid]
+    lf = sess.scene.last
+    live_plot = [np.asarray(a, dtype=float) for a in sess.scene.g_plot.data]
+    live_state = client.get(f"/api/sessions/{sid}", params={"plan": False}).json()
+    client.delete(f"/api/sessions/{sid}")
+    rp = client.post("/api/recordings/same-frame/replay").json()
+    rid = rp["id"]
+    seek = client.post(f"/api/sessions/{rid}/seek", json={"frame": rp["frames"] - 1}).json()
+    rf = live.app.state.rip.sessions[rid].scene.last
+    assert rf.t == lf.t and rf.driver == lf.driver and rf.chosen == lf.chosen >= 0
+    np.testing.assert_array_equal(rf.ego, lf.ego)
+    np.testing.assert_array_equal(rf.decision_pose, lf.decision_pose)  # the pose before the decision
+    for name in ("traffic", "candidates", "loglik", "score", "goals"):  # float32 columns: equal up to their storage
+        np.testing.assert_allclose(getattr(rf, name), getattr(lf, name), rtol=1e-6, atol=1e-5, err_msg=name)
+    assert rf.u == pytest.approx(lf.u) and rf.tau == pytest.approx(lf.tau)
+    # the timeline: one point per decision with u, tau and the markers, as live drew it
+    rep_plot = [np.asarray(a, dtype=float) for a in live.app.state.rip.sessions[rid].scene.g_plot.data]
+    assert len(rep_plot[0]) == len(live_plot[0]) == 4
+    for a, b in zip(rep_plot, live_plot):
+        np.testing.assert_allclose(a, b, equal_nan=True)
+    # the sidebar: candidates and members of the shown decision, the events so far
+    assert seek["num_candidates"] == live_state["num_candidates"] == len(lf.candidates) > 0
+    assert seek["num_members"] == live_state["num_members"] == 5 and seek["events"] == []
+    client.delete(f"/api/sessions/{rid}")
+
+
 def test_demo_goes_from_town_to_an_ood_task(client):
     st = client.post("/api/demo", json={"seconds": 1.0, "run": False})
     assert st.status_code == 201
@@ -324,8 +321,8 @@ def test_bad_input_gets_4xx(live, client):
     asyncio.run(ws_unknown())
 
 
-def test_token_guards_control(tmp_path):
-    with LiveServer(tmp_path / "rec", token="s3cret") as srv, httpx.Client(base_url=srv.url, timeout=60) as c:
+def test_token_guards_control(tmp_path, start_server):
+    with start_server(tmp_path / "rec", token="s3cret") as srv, httpx.Client(base_url=srv.url, timeout=60) as c:
         assert c.get("/api/info").json()["token_required"]
         r = c.post("/api/sessions", json={"query": "off"})
         assert r.status_code == 401 and "token" in r.json()["detail"]
@@ -352,7 +349,8 @@ def test_scene_mapping_keeps_left_left():
     """World (x, y) -> scene (x, y, z up) is not mirrored: the ego's left (ego frame +y)
     and a left steer (positive, heading increases) appear on the left seen from above,
     and lanes keep to the right of their direction."""
-    from app.scene import ego_to_world, heading_to_wxyz, to_scene
+    from app.scene import heading_to_wxyz, to_scene
+    from rip_core.world.geometry import ego_to_world
     from rip_core.world.env import World
     from rip_core.world.geometry import right_normal
 
@@ -384,7 +382,7 @@ def test_scene_mapping_keeps_left_left():
 # ----------------------------------------------------------------------------- rip serve
 
 
-def test_rip_serve_process_prints_one_url_and_shuts_down_cleanly(tmp_path):
+def test_rip_serve_process_prints_one_url_and_shuts_down_cleanly(tmp_path, free_port, wait_up):
     rip = str(Path(sys.executable).with_name("rip"))
     bad = subprocess.run([rip, "serve", "--host", "0.0.0.0"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "--token" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
@@ -397,7 +395,7 @@ def test_rip_serve_process_prints_one_url_and_shuts_down_cleanly(tmp_path):
     try:
         url = proc.stdout.readline().strip()
         assert url.startswith("http://127.0.0.1:") and not url.endswith(f":{port}/")
-        _wait_until_up(url, proc)
+        wait_up(url, proc)
         sid = httpx.post(url + "api/sessions", json={"query": "off", "name": "served"}, timeout=60).json()["id"]
         assert httpx.post(url + f"api/sessions/{sid}/step", json={"n": 3}, timeout=60).status_code == 200
         proc.send_signal(signal.SIGINT)  # Ctrl-C
@@ -417,14 +415,14 @@ def test_rip_serve_process_prints_one_url_and_shuts_down_cleanly(tmp_path):
     assert ex.returncode == 2 and "not a recording" in ex.stderr
 
 
-def test_killed_server_leaves_readable_recordings(tmp_path):
+def test_killed_server_leaves_readable_recordings(tmp_path, free_port, wait_up):
     """SIGKILL mid-run: every step the API reported is in the recording, which reads back."""
     rip = str(Path(sys.executable).with_name("rip"))
     rec = tmp_path / "rec"
     proc = subprocess.Popen([rip, "serve", "--port", str(free_port()), "--viser-port", str(free_port()), "--recordings", str(rec)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
         url = proc.stdout.readline().strip()
-        _wait_until_up(url, proc)
+        wait_up(url, proc)
         sid = httpx.post(url + "api/sessions", json={"query": "off", "name": "killed", "seed": 4}, timeout=60).json()["id"]
         httpx.post(url + f"api/sessions/{sid}/run", json={"rate_hz": 30}, timeout=60)
         seen = 0
@@ -442,16 +440,3 @@ def test_killed_server_leaves_readable_recordings(tmp_path):
     df = read_recording(rec / "killed")
     assert len(df) >= seen and list(df.columns) == list(COLUMNS)
     assert list(df.frame_index) == list(range(len(df)))
-
-
-def _wait_until_up(url: str, proc) -> None:
-    """Poll the served API until it answers (the process must stay alive, 60 s at most)."""
-    t0 = time.time()
-    while True:
-        try:
-            if httpx.get(url + "api/info", timeout=5).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        assert time.time() - t0 < 60 and proc.poll() is None
-        time.sleep(0.2)

@@ -49,7 +49,7 @@ def test_smoke_tables_hold_every_episode_and_step(serial_run):
         st = steps[(steps["task"] == r["task"]) & (steps["method"] == r["method"])]
         assert len(st) == r["steps"] and r["steps"] <= 100
         assert (r["steps"] == 100) if r["truncated"] else (r["success"] or r["collision"] + r["offroad"] > 0)
-        assert r["infractions"] == sum(len([k for k in c.split(",") if k]) for c in st["infractions"])
+        assert r["infractions"] == sum(len(c) for c in st["infractions"])
         assert st["decision"].sum() == r["decisions"] == (r["steps"] + 1) // 2
         dec = st[st["decision"]]
         if r["method"] == "autopilot":
@@ -62,7 +62,7 @@ def test_smoke_tables_hold_every_episode_and_step(serial_run):
     # the driven distance matches the step positions
     r = eps.iloc[0]
     st = steps[(steps["task"] == r["task"]) & (steps["method"] == r["method"])]
-    assert np.linalg.norm(np.diff(st[["x", "y"]].to_numpy(), axis=0), axis=1).sum() == pytest.approx(r["distance_m"], abs=1.0)
+    assert np.linalg.norm(np.diff(st[["ego_x", "ego_y"]].to_numpy(), axis=0), axis=1).sum() == pytest.approx(r["distance_m"], abs=1.0)
 
 
 def test_cli_bench_process_pool_same_tables_then_report(serial_run, tmp_path):

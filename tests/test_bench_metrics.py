@@ -93,8 +93,8 @@ def steps_table(task, method, trial, n_dec, infractions=None, u=None, nll=None, 
         k = i // every
         rows.append(
             {
-                "task": task, "method": method, "trial": trial, "step": i, "t": round((i + 1) * dt, 6), "decision": dec,
-                "infractions": (infractions or {}).get(i, ""),
+                "task": task, "method": method, "trial": trial, "frame_index": i, "timestamp": round((i + 1) * dt, 6), "decision": dec,
+                "infractions": [k for k in [(infractions or {}).get(i)] if k],
                 "u": (u[k] if u is not None else 0.1) if dec else np.nan,
                 "loglik_chosen": [-(nll[k] if nll is not None else 1.0)] + [0.0] * 4 if dec else None,
             }
@@ -108,7 +108,7 @@ def test_decision_labels_four_second_window_and_censoring():
     eps = episodes_table([{"task": "Hills0-v0", "method": "rip-wcm", "trial": 0, "success": False, "infractions": 1}])
     d = M.decision_labels(eps, st, horizon_s=4.0)
     assert len(d) == 50
-    pos = d[d["infraction_ahead"]]["t"].to_numpy()
+    pos = d[d["infraction_ahead"]]["timestamp"].to_numpy()
     assert pos.min() == pytest.approx(2.1) and pos.max() == pytest.approx(5.9)  # t in [6 - 4, 6]
     assert d["crash_ahead"].equals(d["infraction_ahead"])
     # lane invasions count as infractions, not as crashes
@@ -119,7 +119,7 @@ def test_decision_labels_four_second_window_and_censoring():
     st3 = steps_table("Hills0-v0", "rip-wcm", 0, 50)
     eps3 = episodes_table([{"task": "Hills0-v0", "method": "rip-wcm", "trial": 0, "success": False, "truncated": True}])
     d3 = M.decision_labels(eps3, st3)
-    assert d3["t"].max() == pytest.approx(5.9) and len(d3) == 30
+    assert d3["timestamp"].max() == pytest.approx(5.9) and len(d3) == 30
     # failed runs are left out
     eps4 = episodes_table([{"task": "Hills0-v0", "method": "rip-wcm", "trial": 0, "success": False, "status": "failed"}])
     assert M.decision_labels(eps4, st3).empty

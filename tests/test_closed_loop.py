@@ -4,25 +4,14 @@ judges (issue 4: "a closed-loop episode on Town with the shipped model completes
 from __future__ import annotations
 
 import numpy as np
-import pytest
-import torch
 
-from rip_core.episode import Episode
-from rip_core.plan.agent import load_agent
-from rip_core.world.control import Tracker
-
-
-@pytest.fixture
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)  # the run below is seeded; fix the reduction order too
-    yield
-    torch.set_num_threads(n)
+from rip_core.loop.episode import Episode
+from rip_core.agents import AgentSpec, build_agent
 
 
 def test_rip_wcm_completes_a_town_episode_with_the_shipped_model(one_thread):
-    agent = load_agent("rip-wcm", seed=4)  # shipped ensemble, gradient planner, route goal
-    ep = Episode("Town-v0", agent, seed=4, tracker=Tracker())
+    agent, tracker = build_agent(AgentSpec("rip-wcm", seed=4))  # shipped ensemble, gradient planner, route goal
+    ep = Episode("Town-v0", agent, seed=4, tracker=tracker)
     summary = ep.run()
     assert summary["success"], summary
     assert summary["infractions"] == 0, summary
@@ -41,7 +30,8 @@ def test_rip_wcm_completes_a_town_episode_with_the_shipped_model(one_thread):
 
 def test_closed_loop_replays_identically(one_thread):
     def run():
-        ep = Episode("Town-v0", load_agent("rip-wcm", seed=4), seed=4, tracker=Tracker())
+        a, tr = build_agent(AgentSpec("rip-wcm", seed=4))
+        ep = Episode("Town-v0", a, seed=4, tracker=tr)
         ep.run(max_steps=60)
         return ep.trajectory(), [r.plan.u for r in ep.records if r.decision]
 

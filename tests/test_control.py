@@ -7,11 +7,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rip_core.episode import Episode
-from rip_core.world.control import Tracker, TrackerConfig, expert_plan_agent, tracking_error
+from rip_core.loop.episode import Episode
+from rip_core.bench.tracking import expert_plan_agent, tracking_error
+from rip_core.world.control import Tracker, TrackerConfig
 from rip_core.world.env import World, WorldConfig
 from rip_core.world.expert import Autopilot
-from rip_core.world.observe import world_to_ego
+from rip_core.world.geometry import world_to_ego
 
 DT_PLAN = 0.5
 
@@ -199,4 +200,4 @@ def test_expert_plan_agent_drives_an_episode_through_the_tracker():
     assert out["agent"] == "autopilot-plan"
     assert abs(out["duration_s"] - direct["duration_s"]) < 0.1 * direct["duration_s"] + 0.5
     plans = [r.plan for r in ep.records if r.decision]
-    assert all(p.shape == (8, 2) for p in plans)
+    assert all(p.plan.shape == (8, 2) and p.num_candidates == 1 and not p.has_uncertainty for p in plans)  # a bare plan: no u

@@ -10,7 +10,7 @@ import warnings
 import numpy as np
 import pytest
 
-from rip_core.episode import Episode, EpisodeConfig
+from rip_core.loop.episode import Episode, EpisodeConfig
 from rip_core.learn.data import (
     DataError,
     Demonstrations,

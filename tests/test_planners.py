@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from rip_core.learn.models import CILModel, DropoutImitativeModel, EnsembleImitativeModel, ImitativeModel, ModelConfig
-from rip_core.plan.agent import AGENT_NAMES, CILAgent, PlanResult, RIPAgent, make_agent
+from rip_core.loop.types import PlanResult
+from rip_core.plan.agent import AGENT_NAMES, CILAgent, RIPAgent, make_agent
 from rip_core.plan.planners import (
     GradientPlanner,
     HybridPlanner,
@@ -35,13 +36,7 @@ def make_obs(seed: int = 0, goals=None) -> Observation:
     return Observation(raster, np.array([6.0, 0.0, 0.0], np.float32), np.asarray(goals, np.float32), 0, 0.0)
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny tensors: intra-op threads only add barrier waits (badly so on a busy machine)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")  # tiny tensors: intra-op threads only add barrier waits
 
 
 @pytest.fixture(scope="module")
@@ -307,7 +302,7 @@ def test_make_agent_names(ensemble):
 
 
 def test_rip_agent_drives_an_episode(ensemble):
-    from rip_core.episode import Episode
+    from rip_core.loop.episode import Episode
     from rip_core.world.control import Tracker
 
     agent = make_agent("rip-wcm", ensemble, planner="library")

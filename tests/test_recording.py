@@ -14,19 +14,19 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from rip_core.episode import Episode
-from rip_core.recording import COLUMNS, LabelTracker, RecordingError, RecordingWriter, list_episode_files, read_recording, recording_info, safe_child, step_row
+from rip_core.loop.episode import Episode
+from rip_core.loop.schema import COLUMNS, step_row
+from rip_core.recording import RecordingError, RecordingWriter, list_episode_files, read_recording, recording_info, safe_child
 from rip_core.world.expert import Autopilot
 
 
 def _drive(writer: RecordingWriter, n: int, seed: int = 0) -> Episode:
     ep = Episode("Town-v0", Autopilot(), seed=seed)
-    lt = LabelTracker(ep, drivers_labelled=("autopilot",))
     writer.begin_episode(task="Town-v0", seed=seed)
     for _ in range(n):
         rec = ep.step()
-        writer.append(step_row(ep, rec, tau=1.0))
-        for frame, y in lt.update(ep):
+        writer.append(step_row(rec, task="Town-v0", seed=seed))
+        for frame, y in rec.labels:  # the autopilot is an expert: its decisions get labels
             writer.label(frame, y)
     return ep
 
@@ -39,7 +39,8 @@ def test_writer_consolidates_to_parquet_with_documented_columns(tmp_path):
     assert list(df.columns) == list(COLUMNS)
     assert len(df) == 60 and list(df.frame_index) == list(range(60)) and list(df["index"]) == list(range(60))
     assert np.allclose(df[["ego_x", "ego_y"]].to_numpy(), ep.trajectory())
-    assert (df.driver == "autopilot").all() and (df.tau == 1.0).all()
+    assert (df.driver == "autopilot").all() and df.tau.isna().all()  # a direct driver queries nobody
+    assert not (df["query"] | df.intervention_start | df.intervention_end).any()
     assert np.array([list(v) for v in df.traffic.iloc[-1]]).shape == (len(ep.world.traffic()), 4)
     # labels: the autopilot's driven futures, identical to Episode.driven_plans
     keep, plans = ep.driven_plans()
@@ -62,15 +63,16 @@ _CHILD = textwrap.dedent(
     import sys
     from pathlib import Path
     sys.path.insert(0, {root!r})
-    from rip_core.episode import Episode
-    from rip_core.recording import RecordingWriter, step_row
+    from rip_core.loop.episode import Episode
+    from rip_core.loop.schema import step_row
+    from rip_core.recording import RecordingWriter
     from rip_core.world.expert import Autopilot
     w = RecordingWriter(Path({out!r}))
     ep = Episode("Town-v0", Autopilot(), seed=0)
     w.begin_episode(task="Town-v0", seed=0)
     while True:
         rec = ep.step()
-        i = w.append(step_row(ep, rec))
+        i = w.append(step_row(rec, task="Town-v0", seed=0))
         print(i, flush=True)
     """
 )

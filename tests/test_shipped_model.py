@@ -13,8 +13,8 @@ import pytest
 import torch
 
 from rip_core.bench.metrics import auroc
-from rip_core.episode import Episode, EpisodeConfig
-from rip_core.learn.train import default_checkpoint, load_model
+from rip_core.loop.episode import Episode, EpisodeConfig
+from rip_core.learn.checkpoint import default_checkpoint, load_model
 from rip_core.world.expert import Autopilot
 
 

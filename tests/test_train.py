@@ -18,18 +18,13 @@ import rip_core
 import rip_core.learn.train as train_mod
 from rip_core.learn.data import ARRAY_KEYS, FORMAT_VERSION, DataError, Demonstrations, content_hash
 from rip_core.learn.models import bootstrap_indices
+from rip_core.learn.checkpoint import CheckpointError, LoadedModel, load_checkpoint, load_model, save_checkpoint
+from rip_core.cli.train import add_train_arguments, run_from_args
 from rip_core.learn.train import (
-    CheckpointError,
-    LoadedModel,
     TrainConfig,
-    add_train_arguments,
     epoch_order,
     evaluate,
     fit,
-    load_checkpoint,
-    load_model,
-    run_from_args,
-    save_checkpoint,
     train,
 )
 

@@ -20,11 +20,12 @@ import numpy as np
 import pytest
 
 import rip_core.world  # noqa: F401  (registers the gymnasium ids)
-from rip_core.episode import Episode
+from rip_core.loop.episode import Episode
 from rip_core.world.env import COMMANDS, RipDriveEnv, World, WorldConfig, find_road_lane
 from rip_core.world.expert import Autopilot
 from rip_core.world.geometry import point_segment_distance, unit, wrap
-from rip_core.world.observe import CHANNELS, ObsConfig, world_to_ego
+from rip_core.world.geometry import world_to_ego
+from rip_core.world.observe import CHANNELS, ObsConfig
 from rip_core.world.tasks import OOD_FAMILIES, TASKS, get_task, task_ids
 from rip_core.world.traffic import EgoVehicle, TrafficVehicle
 
@@ -427,3 +428,48 @@ def test_roundabout_island_is_not_drivable():
     drive(w, 1.0, 0.0, 400)  # straight through the island
     s = w.summary()
     assert not s["success"] and s["infractions_by_kind"]["offroad"] >= 1, s
+
+
+# ----------------------------------------------------------------------------- the public task API
+
+
+def _dogleg(length: float = 90.0):
+    """A task's road builder written outside the library: a road with a 60-degree bend."""
+    from rip_core.world.roads import EdgeSpec, GraphSpec
+
+    bend = (length * np.cos(np.radians(60)), length + length * np.sin(np.radians(60)))
+    return GraphSpec({"S": (0.0, 0.0), "X": (0.0, length), "E": bend}, [EdgeSpec("S", "X"), EdgeSpec("X", "E")], name="dogleg")
+
+
+def test_a_new_task_with_a_callable_builder_drives_without_touching_the_library():
+    import gymnasium as gym
+
+    from rip_core.world.tasks import TASKS, TaskSpec, TrafficSpec, build_task_map, get_task, register_task
+
+    spec = TaskSpec("ripdash/Dogleg-v0", "Town", -1, _dogleg, (90.0,), TrafficSpec(count=2), ("S", "X"), ("X", "E"), 1.5, "a bend of 60 degrees")
+    assert spec.id not in TASKS
+    # World and Episode take the spec as it is: no registration needed
+    ep = Episode(spec, Autopilot(), seed=3)
+    summary = ep.run()
+    assert summary["success"] and summary["infractions"] == 0 and summary["route_m"] > 100
+    assert len(ep.world.traffic()) == 2
+    # registered: the id works everywhere a task id does, gym.make included
+    try:
+        register_task(spec)
+        assert get_task("Dogleg-v0") is spec
+        env = gym.make("ripdash/Dogleg-v0")
+        obs, info = env.reset(seed=3)
+        assert obs["raster"].shape[0] == 4
+        env.close()
+        with pytest.raises(ValueError, match="registered already"):
+            register_task(spec)
+        # the map cache is keyed by content: the same id with another road gets its own map
+        longer = TaskSpec(spec.id, "Town", -1, _dogleg, (140.0,), TrafficSpec(count=2), ("S", "X"), ("X", "E"), 1.5)
+        register_task(longer, replace=True)
+        assert build_task_map("Dogleg-v0") is not build_task_map(spec) and build_task_map("Dogleg-v0") is build_task_map(longer)
+        assert World("Dogleg-v0").road_map is build_task_map(longer)
+    finally:
+        TASKS.pop(spec.id, None)
+        gym.registry.pop(spec.id, None)
+    with pytest.raises(KeyError, match="unknown builder"):
+        register_task(TaskSpec("ripdash/Nowhere-v0", "Town", -1, "no_such_builder"))

@@ -91,8 +91,9 @@ def r_auc(uncertainty, error, fractions=None) -> float:
 # The functions below read the benchmark's stored tables (``rip_core.bench.runner``):
 #   episodes: one row per (task, method, trial): family, status ("ok" | "failed"), success,
 #             infractions, infractions_per_km, distance_m, collision, offroad, ...
-#   steps:    one row per control step: task, method, trial, step, t, decision, infractions
-#             (comma-joined kinds, "" for none), u, loglik_chosen [K], score_chosen, ...
+#   steps:    one row per control step, the one step schema (``rip_core.loop.schema``):
+#             task, method, trial, frame_index, timestamp, decision, infractions (a list of
+#             kinds), u, loglik_chosen [K], score_chosen, query, intervention_start, ...
 # Everything a report prints is recomputed from these two tables.
 
 CRASH_KINDS = ("collision", "offroad")  # the terminal infractions ("crashes")
@@ -198,7 +199,13 @@ def family_table(episodes, n_boot: int = 1000, seed: int = 0, by: str = "family"
 
 
 def _kinds(cell) -> list[str]:
-    return [k for k in str(cell).split(",") if k] if cell is not None else []
+    """A step's infraction kinds (a list; a comma-joined string in tables written before
+    the one step schema)."""
+    if cell is None:
+        return []
+    if isinstance(cell, str):
+        return [k for k in cell.split(",") if k]
+    return [str(k) for k in cell]
 
 
 def decision_labels(episodes, steps, horizon_s: float = 4.0):
@@ -216,13 +223,13 @@ def decision_labels(episodes, steps, horizon_s: float = 4.0):
     st = steps.merge(ok, on=EPISODE_KEY, how="inner")
     out = []
     for _, g in st.groupby(EPISODE_KEY, sort=False):
-        g = g.sort_values("step")
-        t = g["t"].to_numpy(dtype=float)
+        g = g.sort_values("frame_index")
+        t = g["timestamp"].to_numpy(dtype=float)
         kinds = [_kinds(c) for c in g["infractions"]]
         inf_t = np.array([ti for ti, k in zip(t, kinds) if k])
         crash_t = np.array([ti for ti, k in zip(t, kinds) if any(x in CRASH_KINDS for x in k)])
         dec = g[g["decision"].to_numpy(dtype=bool)].copy()
-        td = dec["t"].to_numpy(dtype=float)
+        td = dec["timestamp"].to_numpy(dtype=float)
 
         def ahead(times):
             if len(times) == 0:
@@ -302,10 +309,10 @@ def crash_analysis(episodes, steps, method: str, score: str = "u", horizon_s: fl
     crash_scores, early = [], 0
     by_ep = {k: g for k, g in d.groupby(EPISODE_KEY, sort=False)}
     for key, g in st.groupby(EPISODE_KEY, sort=False):
-        crashes = [float(t) for t, c in zip(g["t"], g["infractions"]) if any(k in CRASH_KINDS for k in _kinds(c))]
+        crashes = [float(t) for t, c in zip(g["timestamp"], g["infractions"]) if any(k in CRASH_KINDS for k in _kinds(c))]
         dec = by_ep.get(key)
         for tc in crashes:
-            before = dec[dec["t"].to_numpy(dtype=float) <= tc - horizon_s + 1e-9] if dec is not None else None
+            before = dec[dec["timestamp"].to_numpy(dtype=float) <= tc - horizon_s + 1e-9] if dec is not None else None
             if before is None or before.empty:
                 early += 1
                 continue

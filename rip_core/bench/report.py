@@ -25,10 +25,11 @@ from typing import Any
 
 import numpy as np
 
+from ..names import RIP_AGENT_NAMES
 from . import metrics
 from .runner import BenchError, load_tables
 
-METHOD_ORDER = ("cil", "dim", "rip-bcm", "rip-ma", "rip-wcm", "rip-cvar", "rip-mv", "autopilot")
+METHOD_ORDER = ("cil", *RIP_AGENT_NAMES, "autopilot")  # the paper's table order: CIL, DIM, the RIP operators, the expert
 DISPLAY = {
     "cil": "CIL",
     "dim": "DIM",

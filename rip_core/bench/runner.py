@@ -1,10 +1,11 @@
 """The CARNOVEL-HE benchmark runner: (task, method, trial) jobs -> parquet tables on disk.
 
-Every job drives one ``rip_core.episode.Episode`` (the one loop every consumer shares)
+Every job drives one ``rip_core.loop.episode.Episode`` (the one loop every consumer shares)
 with one agent on one seed, and returns two tables: one row for the episode (outcome,
 infractions by kind, distance, duration) and one row per control step (position,
-speed, driver, the infractions of that step and, at decision steps, the chosen plan's
-u(y*), loglik_chosen [K] and aggregated score). Any metric can be recomputed from them
+speed, driver, the infractions and events of that step and, at decision steps, the
+chosen plan's u(y*), loglik_chosen [K] and aggregated score: the scalar columns of the
+one step schema, ``rip_core.loop.schema``, filled by ``step_row(record)``). Any metric can be recomputed from them
 later (``rip_core.bench.metrics``, ``rip report``).
 
 Seeds: trial k of a task uses ``trial_seed(seed, task, k)`` for the world (traffic) and
@@ -44,6 +45,8 @@ from typing import Any
 import numpy as np
 
 from ..errors import RipError
+from ..loop.schema import BENCH_COLUMNS, step_row, step_schema
+from ..names import INFRACTION_KINDS
 
 #: the six methods of the paper's online experiments
 DEFAULT_METHODS: tuple[str, ...] = ("cil", "dim", "rip-bcm", "rip-ma", "rip-wcm", "autopilot")
@@ -51,7 +54,6 @@ DEFAULT_METHODS: tuple[str, ...] = ("cil", "dim", "rip-bcm", "rip-ma", "rip-wcm"
 #: columns that measure wall time: they differ between runs, everything else must not
 TIMING_COLUMNS: tuple[str, ...] = ("wall_s", "cpu_s", "plan_ms_mean", "plan_ms")
 
-INFRACTION_KINDS = ("collision", "offroad", "lane_invasion", "wrong_way")
 
 EPISODE_COLUMNS = (
     "task", "family", "method", "trial", "seed", "status", "error",
@@ -60,10 +62,13 @@ EPISODE_COLUMNS = (
     "wall_s", "cpu_s", "plan_ms_mean",
 )  # fmt: skip
 
-STEP_COLUMNS = (
-    "task", "method", "trial", "step", "t", "x", "y", "heading", "speed", "acceleration", "steering",
-    "s", "driver", "decision", "infractions", "u", "loglik_chosen", "score_chosen", "plan_ms",
-)  # fmt: skip
+#: the step table: the job keys, then the scalar columns of the one step schema
+#: (``rip_core.loop.schema``, the recorder's names)
+STEP_KEYS = ("method", "trial")
+STEP_COLUMNS = ("task", *STEP_KEYS, *BENCH_COLUMNS[1:])
+
+#: step columns renamed by the one step schema: a part written before keeps its values
+LEGACY_STEP_NAMES = {"step": "frame_index", "t": "timestamp", "x": "ego_x", "y": "ego_y", "heading": "ego_heading", "speed": "ego_speed", "s": "ego_s"}
 
 
 class BenchError(RipError):
@@ -128,7 +133,7 @@ class BenchConfig:
 
     def settings(self) -> dict[str, Any]:
         """What fixes the numbers of a job (a rerun on the same folder must match these)."""
-        from ..learn.train import default_checkpoint
+        from ..learn.checkpoint import default_checkpoint
 
         learned = [m for m in self.methods if m != "autopilot"]
         ens = any(m != "cil" for m in learned)
@@ -219,16 +224,11 @@ def _one_line(e: BaseException) -> str:
     return (f"{type(e).__name__}: {e}".replace("\n", " ").replace("\r", " ")[:400] + where)
 
 
-def build_agent(job: Job):
-    """The job's agent (seeded with the trial seed) and its tracker (None for direct drivers)."""
-    from ..plan.agent import load_agent
-    from ..world.control import Tracker
+def agent_spec(job: Job):
+    """The job's ``AgentSpec`` (its agent is seeded with the trial seed)."""
+    from ..agents import AgentSpec
 
-    if job.method == "autopilot":
-        return load_agent("autopilot"), None
-    kwargs = dict(job.planner_kwargs) if job.method != "cil" else {}
-    agent = load_agent(job.method, job.checkpoint, planner=job.planner, seed=job.seed, **kwargs)
-    return agent, (Tracker() if getattr(agent, "kind", "direct") in ("planner", "switching") else None)
+    return AgentSpec(job.method, checkpoint=job.checkpoint, planner=job.planner, planner_kwargs=dict(job.planner_kwargs), seed=job.seed)
 
 
 def run_job(job: Job) -> dict[str, Any]:
@@ -243,9 +243,10 @@ def run_job(job: Job) -> dict[str, Any]:
     ep = None
     status, error = "ok", ""
     try:
-        from ..episode import Episode
+        from ..agents import build_agent
+        from ..loop.episode import Episode
 
-        agent, tracker = build_agent(job)
+        agent, tracker = build_agent(agent_spec(job))
         ep = Episode(job.task, agent, seed=job.seed, tracker=tracker)
         max_steps = None if job.max_seconds is None else int(round(job.max_seconds * ep.world.config.sim_hz))
         ep.run(max_steps)
@@ -268,8 +269,8 @@ def _episode_row(job: Job, ep, status: str, error: str, wall: float, cpu: float 
     row: dict[str, Any] = {c: None for c in EPISODE_COLUMNS}
     row.update(task=job.task, family=get_task(job.task).family, method=job.method, trial=job.trial, seed=job.seed, status=status, error=error, wall_s=wall, cpu_s=cpu)
     recs = ep.records if ep is not None else []
-    us = [float(r.plan.u) for r in recs if r.decision and getattr(r.plan, "u", None) is not None]
-    ms = [float(r.plan.timings.get("total_ms", np.nan)) for r in recs if r.decision and getattr(r.plan, "timings", None)]
+    us = [r.u for r in recs if r.u is not None]
+    ms = [r.plan.total_ms for r in recs if r.plan is not None and r.plan.timings]
     row.update(steps=len(recs), decisions=sum(r.decision for r in recs), u_mean=float(np.mean(us)) if us else None, u_max=float(np.max(us)) if us else None, plan_ms_mean=float(np.mean(ms)) if ms else None)
     if ep is not None and ep.world.ego is not None:
         s = ep.summary()
@@ -284,18 +285,9 @@ def _episode_row(job: Job, ep, status: str, error: str, wall: float, cpu: float 
 def _step_columns(job: Job, ep) -> dict[str, list]:
     cols: dict[str, list] = {c: [] for c in STEP_COLUMNS}
     for r in ep.records if ep is not None else []:
-        p = r.plan if r.decision else None
-        has_u = p is not None and getattr(p, "u", None) is not None
-        vals = (
-            job.task, job.method, job.trial, r.step, r.t, r.position[0], r.position[1], r.heading, r.speed,
-            r.acceleration, r.steering, r.s, r.driver, bool(r.decision), ",".join(r.infractions),
-            float(p.u) if has_u else None,
-            [float(v) for v in np.asarray(p.loglik_chosen).ravel()] if has_u else None,
-            float(np.asarray(p.score)[p.chosen]) if has_u else None,
-            float(p.timings.get("total_ms", np.nan)) if has_u and getattr(p, "timings", None) else None,
-        )  # fmt: skip
-        for c, v in zip(STEP_COLUMNS, vals):
-            cols[c].append(v)
+        row = {**step_row(r, task=job.task, seed=job.seed, wall_time=0.0), "method": job.method, "trial": job.trial}
+        for c in STEP_COLUMNS:
+            cols[c].append(row[c])
     return cols
 
 
@@ -327,22 +319,25 @@ def _episode_schema():
 def _step_schema():
     import pyarrow as pa
 
-    types = {
-        "task": pa.string(), "method": pa.string(), "trial": pa.int32(), "step": pa.int32(), "t": pa.float64(),
-        "x": pa.float64(), "y": pa.float64(), "heading": pa.float64(), "speed": pa.float64(),
-        "acceleration": pa.float64(), "steering": pa.float64(), "s": pa.float64(), "driver": pa.string(),
-        "decision": pa.bool_(), "infractions": pa.string(), "u": pa.float64(), "loglik_chosen": pa.list_(pa.float64()),
-        "score_chosen": pa.float64(), "plan_ms": pa.float64(),
-    }  # fmt: skip
-    return pa.schema([(c, types[c]) for c in STEP_COLUMNS])
+    return step_schema(BENCH_COLUMNS[1:], prefix=[("task", pa.string()), ("method", pa.string()), ("trial", pa.int32())])
 
 
 def _conform(table, schema):
     """``table`` in ``schema``'s column order and types; columns it lacks (a part written
     by an older version) become nulls."""
     import pyarrow as pa
+    import pyarrow.compute as pc
 
-    cols = [table.column(f.name).cast(f.type) if f.name in table.column_names else pa.nulls(table.num_rows, f.type) for f in schema]
+    names = {LEGACY_STEP_NAMES.get(n, n): n for n in table.column_names}
+
+    def col(f):
+        c = table.column(names[f.name])
+        if f.name == "infractions" and pa.types.is_string(c.type):  # older parts: comma-joined kinds
+            c = pc.split_pattern(pc.fill_null(c, ""), ",")
+            c = pa.chunked_array([pa.array([[k for k in v if k] for v in ch.to_pylist()], type=f.type) for ch in c.chunks], type=f.type)
+        return c.cast(f.type)
+
+    cols = [col(f) if f.name in names else pa.nulls(table.num_rows, f.type) for f in schema]
     return pa.Table.from_arrays(cols, schema=schema)
 
 
@@ -439,7 +434,7 @@ class RunStore:
         ep_t = pa.concat_tables(eps) if eps else _episode_schema().empty_table()
         st_t = pa.concat_tables(steps) if steps else _step_schema().empty_table()
         ep_t = ep_t.sort_by([("task", "ascending"), ("method", "ascending"), ("trial", "ascending")])
-        st_t = st_t.sort_by([("task", "ascending"), ("method", "ascending"), ("trial", "ascending"), ("step", "ascending")])
+        st_t = st_t.sort_by([("task", "ascending"), ("method", "ascending"), ("trial", "ascending"), ("frame_index", "ascending")])
         for table, name in ((ep_t, "episodes"), (st_t, "steps")):
             tmp = self.out / f"{name}.parquet.{os.getpid()}.tmp"  # a report may merge while a run does
             pq.write_table(table, tmp)

@@ -63,7 +63,7 @@ from typing import Any, Callable, Iterator, Sequence
 
 import numpy as np
 
-from ..episode import Episode, EpisodeConfig
+from ..loop.episode import Episode, EpisodeConfig
 from ..world.env import Observation, WorldConfig
 from ..world.expert import Autopilot, AutopilotConfig
 from ..world.tasks import get_task, task_ids

@@ -159,46 +159,10 @@ def format_tables(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def plot(summary: dict, rows: list[dict], out_dir: Path) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    paths = []
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for m, r in summary["retention"].items():
-        ax.plot(r["fractions"], r["by_u"], label=f"{m} by u (R-AUC {r['r_auc']:.2f})")
-    any_m = next(iter(summary["retention"].values()))
-    ax.plot(any_m["fractions"], any_m["random"], "k--", lw=1, label="random")
-    ax.plot(any_m["fractions"], any_m["oracle"], "k:", lw=1, label="oracle")
-    ax.set_xlabel("retention fraction (most certain first)")
-    ax.set_ylabel("mean minADE$_1$ [m]")
-    ax.set_title("Retention by ensemble variance u")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    p = out_dir / "retention.png"
-    fig.savefig(p, dpi=120)
-    plt.close(fig)
-    paths.append(p)
-    fig, ax = plt.subplots(figsize=(6, 4))
-    fams = list(dict.fromkeys(r["family"] for r in rows))
-    data = [np.log10(np.maximum([r["u"] for r in rows if r["family"] == f], 1e-6)) for f in fams]
-    ax.boxplot(data, tick_labels=fams, showfliers=False)
-    ax.set_ylabel("log10 u = log10 Var_k log q_k(y*|x)")
-    ax.set_title("Ensemble disagreement on the expert plan, by family")
-    fig.tight_layout()
-    p = out_dir / "uncertainty_by_family.png"
-    fig.savefig(p, dpi=120)
-    plt.close(fig)
-    paths.append(p)
-    return paths
-
-
 def eval_offline(model_path, town_data, ood_data=(), out_dir=None, config: OfflineConfig | None = None, progress: bool = True) -> dict:
     """Run the offline evaluation; returns the summary (and writes CSV/JSON/plots to ``out_dir``)."""
     from .data import load_demonstrations
-    from .train import LoadedModel
+    from .checkpoint import LoadedModel
 
     cfg = config or OfflineConfig()
     loaded = LoadedModel.from_checkpoint(model_path) if not hasattr(model_path, "model") else model_path
@@ -233,5 +197,7 @@ def eval_offline(model_path, town_data, ood_data=(), out_dir=None, config: Offli
                 w.writeheader()
                 w.writerows(summary["separation"])
         (out / "summary.json").write_text(json.dumps(summary, indent=1))
-        summary["plots"] = [str(p) for p in plot(summary, rows, out)]
+        from .plots import plot_offline
+
+        summary["plots"] = [str(p) for p in plot_offline(summary, rows, out)]
     return summary

@@ -12,10 +12,11 @@ Reads top to bottom:
                           dropout p, by NLL. CIL: command-branched regression, L1.
                           Validation each epoch; early stopping keeps the best weights
                           (per member for the ensemble: K separate runs would do the same).
-4. Checkpoints            ``save_checkpoint`` / ``load_checkpoint`` (``CheckpointError``), and
-                          ``LoadedModel``: model + normalisation for planners.
-5. ``train``              data dir (or in-memory (train, val) pair) -> checkpoint + summary.
-6. CLI glue               ``add_train_arguments(parser)``, ``run_from_args(args)`` for ``rip train``.
+4. ``train``              data dir (or in-memory (train, val) pair) -> checkpoint + summary,
+                          written by ``rip_core.learn.checkpoint.save_checkpoint``.
+
+Checkpoint files (``load_model``, ``LoadedModel``) live in ``rip_core.learn.checkpoint``;
+the ``rip train`` command line in ``rip_core.cli.train``.
 
 Units: plans ``y  # [N, T, 2]`` stay in metres (the models scale internally); losses are
 the models' own (NLL of y in metres, nats; CIL L1 in normalised plan units).
@@ -31,15 +32,10 @@ the global torch RNG state is restored after training.
 
 from __future__ import annotations
 
-from ..errors import RipError
-
-import argparse
 import dataclasses
 import hashlib
-import json
 import math
 import os
-import sys
 import time
 import warnings
 from dataclasses import dataclass, field
@@ -50,11 +46,8 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from .. import __version__
+from .checkpoint import KINDS, EgoNormaliser, build_model, plain, save_checkpoint
 from .models import (
-    CILModel,
-    DropoutImitativeModel,
-    EnsembleImitativeModel,
     ModelConfig,
     bootstrap_indices,
     cil_loss,
@@ -62,10 +55,6 @@ from .models import (
 )
 
 Tensor = torch.Tensor
-
-KINDS = ("ensemble", "dropout", "cil")
-CHECKPOINT_FORMAT = "ripdash-checkpoint"
-CHECKPOINT_FORMAT_VERSION = 1
 
 # ---------------------------------------------------------------------------------------
 # 1. Config
@@ -144,7 +133,7 @@ class TrainConfig:
             raise ValueError(f"unknown ModelConfig field(s) in model_overrides: {', '.join(sorted(unknown))}")
 
     def to_dict(self) -> dict[str, Any]:
-        return _plain(dataclasses.asdict(self))
+        return plain(dataclasses.asdict(self))
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
@@ -152,67 +141,9 @@ class TrainConfig:
         return cls(**{k: v for k, v in d.items() if k in names})
 
 
-def _plain(x: Any) -> Any:
-    """Plain, ``torch.load(weights_only=True)``-safe copy: dict/list/str/int/float/bool/None/Tensor."""
-    if isinstance(x, dict):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
-    if isinstance(x, torch.Tensor):
-        return x.detach().cpu().clone()
-    if isinstance(x, np.ndarray):
-        return _plain(x.tolist())
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (np.floating,)):
-        return float(x)
-    if isinstance(x, (np.bool_,)):
-        return bool(x)
-    if isinstance(x, Path):
-        return str(x)
-    if x is None:
-        return None
-    for t in (bool, int, float, str):  # exact builtins (e.g. torch.__version__ is a str subclass)
-        if isinstance(x, t):
-            return t(x)
-    return str(x)
-
-
 # ---------------------------------------------------------------------------------------
 # 2. Data
 # ---------------------------------------------------------------------------------------
-
-
-@dataclass
-class EgoNormaliser:
-    """Ego state standardisation with training statistics: ``(ego - mean) / std``."""
-
-    mean: Tensor  # [E]
-    std: Tensor  # [E]
-
-    @classmethod
-    def fit(cls, ego: np.ndarray) -> "EgoNormaliser":
-        """``ego [N, E]`` -> mean/std over N (std floored: a constant feature gets std 1)."""
-        e = np.asarray(ego, dtype=np.float64)
-        mean = e.mean(axis=0)
-        std = e.std(axis=0)
-        std = np.where(std > 1e-6, std, 1.0)
-        return cls(torch.tensor(mean, dtype=torch.float32), torch.tensor(std, dtype=torch.float32))
-
-    def __call__(self, ego):
-        """``ego [..., E]`` (numpy or torch) -> standardised, same type (torch keeps grad)."""
-        if isinstance(ego, torch.Tensor):
-            m, s = self.mean.to(ego.device, ego.dtype), self.std.to(ego.device, ego.dtype)
-            return (ego - m) / s
-        e = np.asarray(ego, dtype=np.float32)
-        return (e - self.mean.numpy()) / self.std.numpy()
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"ego_mean": [float(v) for v in self.mean], "ego_std": [float(v) for v in self.std]}
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "EgoNormaliser":
-        return cls(torch.tensor(d["ego_mean"], dtype=torch.float32), torch.tensor(d["ego_std"], dtype=torch.float32))
 
 
 @dataclass
@@ -334,27 +265,6 @@ def _model_config(config: TrainConfig, train: TensorData) -> ModelConfig:
     if clash:
         raise ValueError(f"model_overrides {clash} contradict the data ({ {k: shaped[k] for k in clash} })")
     return ModelConfig.from_dict({**ModelConfig().to_dict(), **kind, **config.model_overrides, **shaped})
-
-
-def build_model(kind: str, model_config: ModelConfig, seed: int | None = None) -> nn.Module:
-    """A fresh model of ``kind`` ("ensemble" | "dropout" | "cil")."""
-    if kind == "ensemble":
-        return EnsembleImitativeModel(model_config, seed=seed)
-    if kind == "dropout":
-        return DropoutImitativeModel(model_config, seed=seed)
-    if kind == "cil":
-        return CILModel(model_config, seed=seed)
-    raise ValueError(f"kind must be one of {', '.join(KINDS)}; got {kind!r}")
-
-
-def model_kind(model: nn.Module) -> str:
-    if isinstance(model, EnsembleImitativeModel):
-        return "ensemble"
-    if isinstance(model, DropoutImitativeModel):
-        return "dropout"
-    if isinstance(model, CILModel):
-        return "cil"
-    raise TypeError(f"not a ripdash model: {type(model).__name__}")
 
 
 # ---------------------------------------------------------------------------------------
@@ -632,253 +542,7 @@ def _fit(train_demos, val_demos, config: TrainConfig, progress: bool, on_epoch, 
 
 
 # ---------------------------------------------------------------------------------------
-# 4. Checkpoints
-# ---------------------------------------------------------------------------------------
-
-
-class CheckpointError(RipError):
-    """A checkpoint file is missing, unreadable, truncated, foreign or inconsistent (one line)."""
-
-
-def _one_line(e: BaseException, limit: int = 200) -> str:
-    return f"{type(e).__name__}: {e}".replace("\n", " ").replace("\r", " ")[:limit]
-
-
-def save_checkpoint(path, model: nn.Module, meta: dict[str, Any]) -> Path:
-    """Write ``model`` and ``meta`` to ``path`` (atomically: temp file + rename).
-
-    The file is a ``torch.save``'d plain dict (``torch.load(weights_only=True)`` reads it):
-    ``format``, ``format_version``, ``kind``, ``model_config``, ``state_dict``,
-    ``package_version``, ``torch_version`` and every key of ``meta`` (expected:
-    ``normalisation`` (``EgoNormaliser.to_dict()``), ``train_config``, ``data_hash``,
-    ``history``, ``seed``, ...). Returns the path.
-    """
-    path = Path(path)
-    kind = model_kind(model)
-    if "normalisation" not in meta:
-        raise ValueError("meta needs 'normalisation' (EgoNormaliser.to_dict())")
-    reserved = {"format", "format_version", "kind", "model_config", "state_dict"}
-    obj = {k: _plain(v) for k, v in meta.items() if k not in reserved}
-    obj.update(
-        {
-            "format": CHECKPOINT_FORMAT,
-            "format_version": CHECKPOINT_FORMAT_VERSION,
-            "kind": kind,
-            "model_config": model.config.to_dict(),
-            "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
-            "package_version": str(__version__),
-            "torch_version": str(torch.__version__),
-        }
-    )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    return path
-
-
-_REQUIRED_KEYS = ("kind", "model_config", "state_dict", "normalisation")
-
-
-def load_checkpoint(path) -> tuple[nn.Module, dict[str, Any]]:
-    """Read a checkpoint -> ``(model in eval mode, meta)``; ``meta`` is the stored dict
-    without ``state_dict``. Any problem raises ``CheckpointError`` (one line naming the file)."""
-    p = Path(path)
-    if not p.exists():
-        raise CheckpointError(f"{p}: no such checkpoint file")
-    if p.is_dir():
-        raise CheckpointError(f"{p}: is a directory, not a checkpoint file")
-    try:
-        with open(p, "rb") as f:
-            head = f.read(4)
-    except OSError as e:
-        raise CheckpointError(f"{p}: unreadable ({_one_line(e)})") from None
-    if not head:
-        raise CheckpointError(f"{p}: empty file, not a checkpoint")
-    try:
-        obj = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as e:  # torch raises RuntimeError, UnpicklingError, EOFError, IndexError, ...
-        if head != b"PK\x03\x04":  # torch.save writes a zip archive
-            raise CheckpointError(f"{p}: not a torch checkpoint file (unrecognised contents)") from None
-        if "weights only" in str(e).lower() or "weights_only" in str(e).lower():
-            raise CheckpointError(f"{p}: a torch file holding arbitrary Python objects, not a ripdash checkpoint (refused to unpickle)") from None
-        raise CheckpointError(f"{p}: truncated or corrupt torch file ({_one_line(e, 120)})") from None
-    if not isinstance(obj, dict) or obj.get("format") != CHECKPOINT_FORMAT:
-        what = f"a dict with keys {sorted(map(str, obj))[:6]}" if isinstance(obj, dict) else f"a {type(obj).__name__}"
-        raise CheckpointError(f"{p}: not a ripdash checkpoint (a torch file holding {what}, no 'format': '{CHECKPOINT_FORMAT}')")
-    version = obj.get("format_version")
-    if not isinstance(version, int) or version > CHECKPOINT_FORMAT_VERSION or version < 1:
-        raise CheckpointError(f"{p}: checkpoint format_version {version!r}; this ripdash {__version__} reads 1..{CHECKPOINT_FORMAT_VERSION}")
-    missing = [k for k in _REQUIRED_KEYS if k not in obj]
-    if missing:
-        raise CheckpointError(f"{p}: incomplete ripdash checkpoint (missing {', '.join(missing)})")
-    kind = obj["kind"]
-    if kind not in KINDS:
-        raise CheckpointError(f"{p}: unknown model kind {kind!r} (known: {', '.join(KINDS)})")
-    try:
-        mcfg = ModelConfig.from_dict(dict(obj["model_config"]))
-    except (TypeError, ValueError) as e:
-        raise CheckpointError(f"{p}: bad model_config ({_one_line(e)})") from None
-    try:
-        model = build_model(kind, mcfg)
-        model.load_state_dict(obj["state_dict"], strict=True)
-    except (RuntimeError, KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(f"{p}: state_dict does not match its {kind} model_config ({_one_line(e)})") from None
-    try:
-        EgoNormaliser.from_dict(obj["normalisation"])
-    except (KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(f"{p}: bad normalisation stats ({_one_line(e)})") from None
-    model.eval()
-    meta = {k: v for k, v in obj.items() if k != "state_dict"}
-    return model, meta
-
-
-def _tensor(x, dtype=torch.float32) -> Tensor:
-    if isinstance(x, torch.Tensor):
-        return x if x.dtype == dtype else x.to(dtype)
-    return torch.as_tensor(np.asarray(x), dtype=dtype)
-
-
-@dataclass
-class LoadedModel:
-    """A trained model bundled with its ego normalisation: what planners use.
-
-    All methods take the RAW ego state (as in ``Observation.ego``) and standardise it.
-    Inputs may be numpy or torch; ``loglik``/``sample``/``predict`` return numpy when
-    their main input is numpy (no grad), torch otherwise (grad flows when an input
-    requires it, e.g. gradient-based planning through ``log q_k(y|x)``).
-    """
-
-    model: nn.Module
-    kind: str
-    normaliser: EgoNormaliser
-    meta: dict[str, Any] = field(default_factory=dict)
-    path: str | None = None
-
-    @classmethod
-    def from_checkpoint(cls, path) -> "LoadedModel":
-        model, meta = load_checkpoint(path)
-        return cls(model, meta["kind"], EgoNormaliser.from_dict(meta["normalisation"]), meta, str(path))
-
-    @classmethod
-    def from_fit(cls, result: FitResult) -> "LoadedModel":
-        return cls(result.model, result.kind, result.normaliser, {"summary": result.summary})
-
-    @property
-    def config(self) -> ModelConfig:
-        return self.model.config
-
-    @property
-    def num_members(self) -> int:
-        """K (ensemble), M (MC-dropout passes) or 1 (CIL)."""
-        return int(getattr(self.model, "num_members", 1))
-
-    @property
-    def horizon(self) -> int:
-        return self.config.horizon
-
-    def normalise_ego(self, ego):
-        """Raw ``ego [..., E]`` -> standardised (same type)."""
-        return self.normaliser(ego)
-
-    def _need_density(self) -> None:
-        if self.kind == "cil":
-            raise TypeError("a CIL model has no likelihood; use predict(raster, ego, command)")
-
-    def _batched(self, raster, ego) -> tuple[Tensor, Tensor, bool]:
-        r, e = _tensor(raster), _tensor(ego)
-        single = r.dim() == 3
-        if single:
-            r = r.unsqueeze(0)
-        if e.dim() == 1:
-            e = e.unsqueeze(0)
-        c = self.config
-        if r.dim() != 4 or tuple(r.shape[1:]) != (c.in_channels, c.raster_size, c.raster_size):
-            raise ValueError(f"raster must be [C,H,W] or [B,C,H,W] with C,H,W = {c.in_channels},{c.raster_size},{c.raster_size}; got {tuple(r.shape)}")
-        if e.shape != (r.shape[0], c.ego_dim):
-            raise ValueError(f"ego must be [E] or [B,E] with E = {c.ego_dim} matching the rasters; got {tuple(e.shape)}")
-        return r, self.normaliser(e), single
-
-    def encode(self, raster, ego, generator: torch.Generator | None = None):
-        """Encode context(s) once (ego raw): ``raster [B,C,H,W]``, ``ego [B,E]`` -> model context.
-        For MC dropout the M dropout masks are drawn here (from ``generator``)."""
-        self._need_density()
-        r, e, _ = self._batched(raster, ego)
-        if self.kind == "dropout":
-            return self.model.encode(r, e, generator=generator)
-        return self.model.encode(r, e)
-
-    def log_prob_from_context(self, ctx, y: Tensor) -> Tensor:
-        """``y [B, N, T, 2]`` metres -> ``[K, B, N]`` (torch; differentiable in y)."""
-        return self.model.log_prob_from_context(ctx, y)
-
-    def loglik_from_context(self, ctx, y: Tensor) -> Tensor:
-        """One context: ``y [N, T, 2]`` -> ``[K, N]`` (torch)."""
-        return self.model.loglik_from_context(ctx, y)
-
-    def loglik(self, raster, ego, plans, generator: torch.Generator | None = None):
-        """log q_k(y|x) of N plans in ONE context: ``raster [C,H,W]``, ``ego [3]`` (raw),
-        ``plans [N, T, 2]`` metres -> ``[K, N]`` (numpy if ``plans`` is numpy)."""
-        self._need_density()
-        as_numpy = not isinstance(plans, torch.Tensor)
-        y = _tensor(plans)
-        grad = torch.is_grad_enabled() and any(isinstance(a, torch.Tensor) and a.requires_grad for a in (raster, ego, plans))
-        with torch.set_grad_enabled(grad):
-            r, e, _ = self._batched(raster, ego)
-            if r.shape[0] != 1:
-                raise ValueError("loglik scores plans in one context; use encode + log_prob_from_context for batches")
-            ctx = self.model.encode(r, e, generator=generator) if self.kind == "dropout" else self.model.encode(r, e)
-            out = self.model.loglik_from_context(ctx, y)
-        return out.detach().numpy() if as_numpy else out
-
-    def sample(self, raster, ego, n_per_member: int, generator: torch.Generator | None = None):
-        """Each member samples ``n_per_member`` plans (ancestral sampling of Eq. r2p2):
-        one context ``[C,H,W]`` -> ``[K, n, T, 2]``; a batch ``[B,C,H,W]`` -> ``[K, B, n, T, 2]``
-        (metres; numpy if ``raster`` is numpy)."""
-        self._need_density()
-        as_numpy = not isinstance(raster, torch.Tensor)
-        with torch.no_grad():
-            r, e, single = self._batched(raster, ego)
-            s = self.model.sample(r, e, n_per_member, generator=generator)
-        s = s[:, 0] if single else s
-        return s.numpy() if as_numpy else s
-
-    def predict(self, raster, ego, command):
-        """CIL: the plan for ``command`` -> ``[T, 2]`` (one context) or ``[B, T, 2]``."""
-        if self.kind != "cil":
-            raise TypeError(f"predict is for the cil kind; a {self.kind} model scores plans with loglik/sample")
-        as_numpy = not isinstance(raster, torch.Tensor)
-        with torch.no_grad():
-            r, e, single = self._batched(raster, ego)
-            cmd = torch.as_tensor(np.asarray(command), dtype=torch.int64).reshape(-1)
-            out = self.model(r, e, cmd)
-        out = out[0] if single else out
-        return out.numpy() if as_numpy else out
-
-
-def load_model(path=None) -> LoadedModel:
-    """``LoadedModel.from_checkpoint(path)``; ``None`` loads the shipped default ensemble."""
-    return LoadedModel.from_checkpoint(default_checkpoint() if path is None else path)
-
-
-ASSETS = Path(__file__).resolve().parent.parent / "assets"
-
-
-def default_checkpoint(kind: str = "ensemble") -> Path:
-    """The shipped model of a kind (``rip_core/assets/<kind>.pt``); see assets/README.md
-    for the command that reproduces it."""
-    p = ASSETS / f"{kind}.pt"
-    if not p.exists():
-        raise CheckpointError(f"{p}: shipped {kind} model missing (reinstall ripdash, or rebuild it with the command in rip_core/assets/README.md)")
-    return p
-
-
-# ---------------------------------------------------------------------------------------
-# 5. train(): data -> checkpoint + summary
+# 4. train(): data -> checkpoint + summary
 # ---------------------------------------------------------------------------------------
 
 
@@ -911,105 +575,13 @@ def train(data, out_path, config: TrainConfig | None = None, progress: bool = Tr
     return summary
 
 
-# ---------------------------------------------------------------------------------------
-# 6. CLI glue (`rip train`)
-# ---------------------------------------------------------------------------------------
-
-_D = TrainConfig()
-
-
-def _override(text: str) -> tuple[str, Any]:
-    if "=" not in text:
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
-    key, value = text.split("=", 1)
-    try:
-        return key.strip(), json.loads(value)
-    except ValueError:
-        return key.strip(), value
-
-
-def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add the ``rip train`` options to ``parser`` (a sub-command parser)."""
-    p = parser
-    p.add_argument("--data", required=True, metavar="DIR", help="demonstrations folder written by `rip collect` (train/ and val/ splits)")
-    p.add_argument("--out", required=True, metavar="FILE", help="checkpoint to write (e.g. models/ensemble.pt)")
-    p.add_argument("--kind", choices=KINDS, default=_D.kind, help="ensemble: K imitative models on bootstrap resamples (RIP); dropout: one model with MC dropout; cil: CIL baseline (default %(default)s)")
-    p.add_argument("--members", type=int, default=_D.members, metavar="K", help="ensemble members K (MC-dropout passes for --kind dropout; default %(default)s)")
-    p.add_argument("--epochs", type=int, default=_D.epochs, help="maximum epochs, one pass of N samples per member (default %(default)s)")
-    p.add_argument("--batch-size", type=int, default=_D.batch_size, help="samples per member per step (default %(default)s)")
-    p.add_argument("--lr", type=float, default=_D.lr, help="Adam learning rate (default %(default)s)")
-    p.add_argument("--weight-decay", type=float, default=_D.weight_decay, help="decoupled (AdamW) weight decay (default %(default)s)")
-    p.add_argument("--patience", type=int, default=_D.patience, help="stop after this many epochs without a validation improvement; 0 = never (default %(default)s)")
-    p.add_argument("--seed", type=int, default=_D.seed, help="seed for init, bootstrap, shuffling and dropout (default %(default)s)")
-    p.add_argument("--max-samples", type=int, default=None, metavar="N", help="train on at most N samples (a seeded random subset)")
-    p.add_argument("--threads", type=int, default=_D.num_threads, help="torch CPU threads (default %(default)s; 0 = torch's choice). On a busy machine run with OMP_WAIT_POLICY=PASSIVE in the environment or use --threads 1: spinning OpenMP threads slow training several-fold there")
-    p.add_argument("--dropout", type=float, default=_D.dropout, help="dropout p for --kind dropout (default %(default)s)")
-    p.add_argument("--plan-noise", type=float, default=_D.plan_noise, help="std (m) of Gaussian noise added to training plans, so the autoregressive model tolerates off-path prefixes (default %(default)s; 0 = off)")
-    p.add_argument("--model", action="append", type=_override, default=[], metavar="KEY=VALUE", help="override a model setting, e.g. --model hidden=128 (repeatable)")
-    p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
-    return p
-
-
-def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    return TrainConfig(
-        kind=args.kind,
-        members=args.members,
-        epochs=args.epochs,
-        batch_size=args.batch_size,
-        lr=args.lr,
-        weight_decay=args.weight_decay,
-        patience=args.patience,
-        seed=args.seed,
-        max_samples=args.max_samples,
-        num_threads=args.threads,
-        dropout=args.dropout,
-        plan_noise=args.plan_noise,
-        model_overrides=dict(args.model or []),
-    )
-
-
-def run_from_args(args: argparse.Namespace) -> int:
-    """Run ``rip train`` from parsed arguments -> exit code (0 ok, 2 bad input, one line on stderr)."""
-    from .data import DataError
-
-    try:
-        config = config_from_args(args)
-        summary = train(args.data, args.out, config, progress=not args.quiet)
-    except (DataError, CheckpointError, ValueError, TypeError) as e:
-        print(f"rip train: error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
-        return 2
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        metric = summary["val_metric"]
-        print(
-            f"wrote {summary['checkpoint']}: {summary['kind']} K={summary['members']}, "
-            f"best val {metric} {summary['best_val']:.4f} (epoch {summary['best_epoch']}; untrained {summary['initial_val']:.4f}), "
-            f"{summary['epochs_run']} epochs ({summary['stopped']}) in {summary['seconds']:.1f} s, "
-            f"{summary['n_train']} train / {summary['n_val']} val samples"
-        )
-    return 0
-
-
 __all__ = [
-    "KINDS",
     "TrainConfig",
-    "EgoNormaliser",
     "TensorData",
     "FitResult",
     "load_training_data",
-    "build_model",
     "epoch_order",
     "evaluate",
     "fit",
     "train",
-    "CheckpointError",
-    "save_checkpoint",
-    "load_checkpoint",
-    "LoadedModel",
-    "load_model",
-    "add_train_arguments",
-    "config_from_args",
-    "run_from_args",
 ]

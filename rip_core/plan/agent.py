@@ -13,90 +13,30 @@ and report the chosen plan y* with its epistemic uncertainty
 uncertainty). ``make_agent`` builds the named agents of the benchmark (``dim``,
 ``rip-bcm``, ``rip-ma``, ``rip-wcm``, ``rip-cvar``, ``rip-mv``, ``cil``, ``autopilot``).
 
-Planner agents follow ``rip_core.episode``'s protocol: ``kind = "planner"``, ``name``,
+Planner agents follow ``rip_core.loop.types.PlannerAgent``: ``kind = "planner"``, ``name``,
 ``reset(world)``, ``plan(observation) -> PlanResult``; the episode hands
-``result.plan  # [T, 2]`` to the Tracker.
+``result.plan  # [T, 2]`` to the Tracker. Loading a named agent with its model is
+``rip_core.agents`` (``AgentSpec``, ``build_agent``).
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import torch
 
+from ..loop.types import PlanResult
+from ..names import AGENT_NAMES, AGENT_OPERATORS, RIP_AGENT_NAMES
 from .aggregate import Operator, parse_operator
 from .planners import Planner, encode_observation, make_planner, normalize_ego
 
-__all__ = ["AGENT_NAMES", "PlanResult", "RIPAgent", "CILAgent", "make_agent"]
-
-
-# ----------------------------------------------------------------------------- the record
-
-
-@dataclass
-class PlanResult:
-    """One decision of a planning agent.
-
-    Attributes:
-        candidates:    ``[N, T, 2]`` float32 ego-frame plans the planner ended with (metres).
-        loglik:        ``[K, N]`` float32 log q_k(y_n|x) of every candidate under every member.
-        score:         ``[N]`` float32 objective ⊕_k log q_k + w_G log p(G|y) of each candidate.
-        chosen:        index of y* in ``candidates`` (argmax of ``score``).
-        plan:          ``[T, 2]`` = ``candidates[chosen]``, what the Tracker drives.
-        u:             Var_k log q_k(y*|x), Eq. (var), population variance (0 for K=1).
-        loglik_chosen: ``[K]`` = ``loglik[:, chosen]``.
-        timings:       wall ms: ``encode_ms``, ``plan_ms`` (the planner), ``total_ms``, plus
-                       the planner's stages (``sample_ms``, ``optimise_ms``, ``score_ms``).
-        operator:      the operator's canonical spec (``"wcm"``, ``"cvar(0.4)"``; ``"none"`` for CIL).
-        planner:       the planner's name (``gradient``, ``sample``, ``library``, ``hybrid``, ``cil``).
-    """
-
-    candidates: np.ndarray
-    loglik: np.ndarray
-    score: np.ndarray
-    chosen: int
-    plan: np.ndarray
-    u: float
-    loglik_chosen: np.ndarray
-    timings: dict[str, float] = field(default_factory=dict)
-    operator: str = ""
-    planner: str = ""
-
-    @property
-    def num_members(self) -> int:
-        """K."""
-        return int(self.loglik.shape[0])
-
-    @property
-    def num_candidates(self) -> int:
-        """N."""
-        return int(self.candidates.shape[0])
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-able dict: arrays become nested lists of floats."""
-
-        def lst(a: Any) -> list:
-            return np.asarray(a, dtype=float).tolist()
-
-        return {
-            "candidates": lst(self.candidates),
-            "loglik": lst(self.loglik),
-            "score": lst(self.score),
-            "chosen": int(self.chosen),
-            "plan": lst(self.plan),
-            "u": float(self.u),
-            "loglik_chosen": lst(self.loglik_chosen),
-            "timings": {k: float(v) for k, v in self.timings.items()},
-            "operator": str(self.operator),
-            "planner": str(self.planner),
-        }
+__all__ = ["AGENT_NAMES", "RIP_AGENT_NAMES", "RIPAgent", "CILAgent", "make_agent"]
 
 
 def _unwrap(model: Any, ego_norm: Any) -> tuple[Any, Any]:
-    """Accept a ``rip_core.learn.train.LoadedModel`` (``.model`` + ``.normaliser``): the bare
+    """Accept a ``rip_core.learn.checkpoint.LoadedModel`` (``.model`` + ``.normaliser``): the bare
     model, and its ego normalisation unless one was given explicitly."""
     if hasattr(model, "normaliser") and hasattr(model, "model") and hasattr(model.model, "config"):
         return model.model, (ego_norm if ego_norm is not None else model.normaliser)
@@ -112,7 +52,7 @@ class RIPAgent:
     Args:
         model: an ``EnsembleImitativeModel`` (or ``DropoutImitativeModel``, or a single
             ``ImitativeModel`` for DIM), in the mode the caller wants (eval for driving);
-            or a ``rip_core.learn.train.LoadedModel``, whose normaliser is then ``ego_norm``.
+            or a ``rip_core.learn.checkpoint.LoadedModel``, whose normaliser is then ``ego_norm``.
         operator: ⊕ spec or ``Operator`` (default ``"wcm"``, Eq. RIP-WCM).
         planner: ``"gradient"`` (default, the paper's), ``"sample"``, ``"library"``,
             ``"hybrid"`` or a ``Planner`` instance.
@@ -229,16 +169,7 @@ class CILAgent:
 
 # ----------------------------------------------------------------------------- registry
 
-#: agent name -> operator spec (None: not a RIP agent)
-_RIP_OPERATORS: dict[str, str] = {
-    "dim": "single",  # Deep Imitative Model: member 0 only
-    "rip-bcm": "bcm",
-    "rip-ma": "ma",
-    "rip-wcm": "wcm",
-    "rip-cvar": "cvar(0.4)",
-    "rip-mv": "mean_var(1.0)",
-}
-AGENT_NAMES: tuple[str, ...] = tuple(_RIP_OPERATORS) + ("cil", "autopilot")
+
 
 
 def make_agent(
@@ -272,23 +203,5 @@ def make_agent(
         raise ValueError(f"agent {key!r} needs a model (an ensemble checkpoint, or a CILModel for 'cil')")
     if key == "cil":
         return CILAgent(model, ego_norm=ego_norm)
-    op = operator if operator is not None else _RIP_OPERATORS[key]
+    op = operator if operator is not None else AGENT_OPERATORS[key]
     return RIPAgent(model, operator=op, planner=planner, epsilon=epsilon, ego_norm=ego_norm, name=key, seed=seed, **planner_kwargs)
-
-
-def load_agent(name: str, checkpoint: "str | None" = None, planner: str = "gradient", seed: int = 0, **kwargs: Any):
-    """A named agent with its model loaded: the shipped checkpoint by default
-    (``rip_core/assets/ensemble.pt`` for the RIP/DIM agents, ``cil.pt`` for ``cil``),
-    or ``checkpoint``. The autopilot needs no model."""
-    key = str(name).strip().lower()
-    if key == "autopilot":
-        return make_agent(key)
-    if key not in AGENT_NAMES:
-        raise ValueError(f"unknown agent {name!r}; valid agents: {', '.join(AGENT_NAMES)}, autopilot")
-    from rip_core.learn.train import default_checkpoint, load_model
-
-    path = checkpoint or default_checkpoint("cil" if key == "cil" else "ensemble")
-    model = load_model(path)
-    if (key == "cil") != (model.kind == "cil"):
-        raise ValueError(f"agent {key!r} cannot use a {model.kind} checkpoint ({path})")
-    return make_agent(key, model, planner=planner, seed=seed, **kwargs)

@@ -40,6 +40,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from ..names import PLANNER_NAMES
 from .aggregate import GOAL_LIKELIHOODS, Operator, goal_term, parse_operator
 
 Tensor = torch.Tensor
@@ -59,7 +60,6 @@ __all__ = [
     "encode_observation",
 ]
 
-PLANNER_NAMES: tuple[str, ...] = ("gradient", "sample", "library", "hybrid")
 
 
 def _ms(t0: float) -> float:

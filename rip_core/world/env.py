@@ -15,13 +15,13 @@ import gymnasium as gym
 import numpy as np
 from highway_env.road.road import Road
 
+from ..names import COMMANDS
 from .monitor import Infraction, Monitor, MonitorConfig
 from .observe import Observer, ObsConfig
 from .roads import RoadMap
 from .tasks import TaskSpec, build_task_map, get_task
 from .traffic import DriverParams, EgoVehicle, RoutePath, TrafficVehicle
 
-COMMANDS = ("follow", "left", "right", "straight")
 
 
 @dataclass
@@ -70,7 +70,7 @@ class World:
     def __init__(self, task: str | TaskSpec, config: WorldConfig | None = None):
         self.task = get_task(task) if isinstance(task, str) else task
         self.config = config or WorldConfig()
-        self.road_map: RoadMap = build_task_map(self.task.id)
+        self.road_map: RoadMap = build_task_map(self.task)
         self.observer = Observer(self.road_map, self.config.obs)
         self.dt = 1.0 / self.config.sim_hz
         self.road: Road | None = None

@@ -95,3 +95,51 @@ def point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.nd
     t = np.clip(np.sum(ap * ab[None], axis=2) / ab2[None], 0.0, 1.0)
     proj = a[None] + t[..., None] * ab[None]
     return np.linalg.norm(p[:, None, :] - proj, axis=2)
+
+
+# ---------------------------------------------------------------------------------------
+# frames: world (x east, y left of x, headings counter-clockwise) <-> ego (x forward, y left)
+
+
+def ego_to_world(xy: np.ndarray, position: np.ndarray, heading: float) -> np.ndarray:
+    """Ego-frame points [..., 2] (x forward, y left) -> world frame."""
+    c, s = np.cos(heading), np.sin(heading)
+    xy = np.asarray(xy, dtype=float)
+    return np.stack([position[0] + c * xy[..., 0] - s * xy[..., 1], position[1] + s * xy[..., 0] + c * xy[..., 1]], axis=-1)
+
+
+def world_to_ego(xy: np.ndarray, position: np.ndarray, heading: float) -> np.ndarray:
+    """World points [..., 2] -> ego frame (x forward, y left)."""
+    c, s = np.cos(heading), np.sin(heading)
+    d = np.asarray(xy, dtype=float) - np.asarray(position, dtype=float)
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+
+
+# ---------------------------------------------------------------------------------------
+# lane outlines (the scene, the map render and the observation raster draw from these)
+
+
+def segment_normals(points: np.ndarray) -> np.ndarray:
+    """Unit left normals of a polyline's segments ``[P, 2]`` -> ``[P - 1, 2]``."""
+    pts = np.asarray(points)
+    seg = np.diff(pts, axis=0)
+    return np.stack([-seg[:, 1], seg[:, 0]], axis=1) / np.maximum(np.linalg.norm(seg, axis=1, keepdims=True), 1e-9)
+
+
+def lane_edges(points: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
+    """A lane's left and right edges ``([P, 2], [P, 2])``: its centre line offset by half
+    its width along each vertex's normal (the last segment's at the end)."""
+    pts = np.asarray(points)
+    nrm = segment_normals(pts)
+    nrm = np.vstack([nrm, nrm[-1:]])
+    return pts + nrm * width / 2, pts - nrm * width / 2
+
+
+def lane_quads(points: np.ndarray, width: float) -> np.ndarray:
+    """A lane as one quad per segment ``[P - 1, 4, 2]`` (left start, left end, right end,
+    right start), each offset along its own segment's normal: no gaps at bends when filled."""
+    pts = np.asarray(points)
+    nrm = segment_normals(pts)
+    hw = width / 2
+    a, b = pts[:-1], pts[1:]
+    return np.stack([a + nrm * hw, b + nrm * hw, b - nrm * hw, a - nrm * hw], axis=1)

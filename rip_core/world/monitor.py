@@ -14,9 +14,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..names import INFRACTION_KINDS
 from .geometry import wrap
 
-INFRACTION_KINDS = ("collision", "offroad", "lane_invasion", "wrong_way")
 TERMINAL_KINDS = ("collision", "offroad")
 
 

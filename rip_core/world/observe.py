@@ -28,6 +28,8 @@ from functools import lru_cache
 import numpy as np
 from PIL import Image, ImageDraw
 
+from .geometry import ego_to_world, lane_quads, world_to_ego
+
 CHANNELS = ("drivable", "markings", "vehicles", "elevation")
 
 
@@ -72,12 +74,7 @@ class MapRaster:
         drv = Image.new("L", (W, H), 0)
         d = ImageDraw.Draw(drv)
         for lane in road_map.lanes.values():
-            pts = lane.points
-            seg = np.diff(pts, axis=0)
-            nrm = np.stack([-seg[:, 1], seg[:, 0]], axis=1) / np.maximum(np.linalg.norm(seg, axis=1, keepdims=True), 1e-9)
-            hw = lane.width / 2
-            for k in range(len(seg)):
-                quad = np.array([pts[k] + nrm[k] * hw, pts[k + 1] + nrm[k] * hw, pts[k + 1] - nrm[k] * hw, pts[k] - nrm[k] * hw])
+            for quad in lane_quads(lane.points, lane.width):
                 d.polygon([tuple(p) for p in self._px(quad)], fill=1)
         for poly in road_map.junction_polygons:
             d.polygon([tuple(p) for p in self._px(poly)], fill=1)
@@ -115,20 +112,6 @@ class MapRaster:
 @lru_cache(maxsize=64)
 def map_raster(road_map) -> MapRaster:
     return MapRaster(road_map)
-
-
-def ego_to_world(xy: np.ndarray, position: np.ndarray, heading: float) -> np.ndarray:
-    """Ego-frame points [..., 2] (x forward, y left) -> world frame."""
-    c, s = np.cos(heading), np.sin(heading)
-    xy = np.asarray(xy, dtype=float)
-    return np.stack([position[0] + c * xy[..., 0] - s * xy[..., 1], position[1] + s * xy[..., 0] + c * xy[..., 1]], axis=-1)
-
-
-def world_to_ego(xy: np.ndarray, position: np.ndarray, heading: float) -> np.ndarray:
-    """World points [..., 2] -> ego frame (x forward, y left)."""
-    c, s = np.cos(heading), np.sin(heading)
-    d = np.asarray(xy, dtype=float) - np.asarray(position, dtype=float)
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
 
 
 class Observer:

@@ -4,17 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from .geometry import lane_edges
+
 
 def draw_map(ax, road_map, alpha: float = 1.0) -> None:
     from matplotlib.patches import Polygon
 
     for lane in road_map.lanes.values():
-        pts = lane.points
-        seg = np.diff(pts, axis=0)
-        nrm = np.stack([-seg[:, 1], seg[:, 0]], axis=1) / np.maximum(np.linalg.norm(seg, axis=1, keepdims=True), 1e-9)
-        nrm = np.vstack([nrm, nrm[-1:]])
-        left = pts + nrm * lane.width / 2
-        right = pts - nrm * lane.width / 2
+        left, right = lane_edges(lane.points, lane.width)
         ax.add_patch(Polygon(np.vstack([left, right[::-1]]), closed=True, fc="#3a3a3a", ec="none", alpha=alpha, zorder=1))
     for poly in road_map.junction_polygons:
         ax.add_patch(Polygon(poly, closed=True, fc="#3a3a3a", ec="none", alpha=alpha, zorder=1))

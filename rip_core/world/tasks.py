@@ -8,12 +8,19 @@ Families and counts follow the paper (Appendix A): Town-v0 is the training
 distribution; AbnormalTurns0-6, BusyTown0-10, Hills0-3 and Roundabouts0-4 are
 the 27 out-of-distribution tasks. Each OOD task has one fixed start/destination
 pair; its trials differ by seed (traffic spawn and speeds).
+
+A new task needs no edit of this module: a ``TaskSpec`` whose ``builder`` is a
+callable (``(*builder_args) -> roads.GraphSpec``) or the name of a builder given to
+``register_builder`` runs in ``World(spec)`` as it is, and ``register_task(spec)``
+adds it to the registry and to gymnasium (``gym.make(spec.id)``). Maps are cached
+by the spec's content (builder and arguments), never by id alone.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import lru_cache
+from typing import Callable, Union
 
 from . import roads
 
@@ -39,7 +46,7 @@ class TaskSpec:
     id: str  # gymnasium id, e.g. "ripdash/Roundabouts1-v0"
     family: str
     index: int  # -1 for Town
-    builder: str  # name of a function in roads producing a GraphSpec
+    builder: "Union[str, Callable[..., roads.GraphSpec]]"  # a registered builder's name, or the builder itself
     builder_args: tuple = ()
     traffic: TrafficSpec = field(default_factory=TrafficSpec)
     start: tuple[str, str] | None = None  # road (from node, to node); None: random route
@@ -112,7 +119,45 @@ def _build_registry() -> dict[str, TaskSpec]:
     return {t.id: t for t in tasks}
 
 
+#: road builders by name: ``(*builder_args) -> roads.GraphSpec``
+BUILDERS: dict[str, Callable[..., "roads.GraphSpec"]] = {name: getattr(roads, name) for name in ("town_spec", "abnormal_spec", "hills_spec", "roundabout_spec")}
+
 TASKS: dict[str, TaskSpec] = _build_registry()
+
+
+def register_builder(name: str, builder: Callable[..., "roads.GraphSpec"]) -> None:
+    """Make ``builder`` available to ``TaskSpec(builder=name)`` (replaces an earlier one)."""
+    if not callable(builder):
+        raise TypeError(f"builder {name!r} must be callable, got {type(builder).__name__}")
+    BUILDERS[str(name)] = builder
+
+
+def resolve_builder(task: TaskSpec) -> Callable[..., "roads.GraphSpec"]:
+    """The callable that builds ``task``'s road graph."""
+    if callable(task.builder):
+        return task.builder
+    if task.builder not in BUILDERS:
+        raise KeyError(f"task {task.id}: unknown builder {task.builder!r}; known: {', '.join(BUILDERS)} (or pass a callable, or register_builder)")
+    return BUILDERS[task.builder]
+
+
+def register_task(task: TaskSpec, replace: bool = False) -> TaskSpec:
+    """Add ``task`` to the registry (``get_task``, ``rip`` commands) and to gymnasium
+    (``gym.make(task.id)``). The id must look like ``ripdash/Name-v0``; an id already
+    taken raises ``ValueError`` unless ``replace``. Returns the task."""
+    import gymnasium as gym
+
+    if not isinstance(task, TaskSpec):
+        raise TypeError(f"register_task takes a TaskSpec, got {type(task).__name__}")
+    if not task.id.startswith("ripdash/") or not task.id.endswith("-v0") or "/" in task.short_id:
+        raise ValueError(f"task id {task.id!r} must look like 'ripdash/Name-v0'")
+    if task.id in TASKS and not replace:
+        raise ValueError(f"task {task.id} is registered already (pass replace=True to replace it)")
+    resolve_builder(task)  # an unknown builder name fails here, not at the first episode
+    TASKS[task.id] = task
+    if task.id not in gym.registry:
+        gym.register(id=task.id, entry_point="rip_core.world.env:RipDriveEnv", kwargs={"task_id": task.id})
+    return task
 
 
 def get_task(task_id: str) -> TaskSpec:
@@ -135,9 +180,14 @@ def task_ids(selector: str = "all") -> list[str]:
     return [get_task(s.strip()).id for s in sel.split(",") if s.strip()]
 
 
+def build_task_map(task: "TaskSpec | str") -> roads.RoadMap:
+    """The task's map (a spec, or a registered id), built once per process per content:
+    the cache key is the builder itself and its arguments (maps are deterministic), so a
+    re-registered id with another builder gets its own map."""
+    spec = get_task(task) if isinstance(task, str) else task
+    return _build_map(resolve_builder(spec), tuple(spec.builder_args))
+
+
 @lru_cache(maxsize=64)
-def build_task_map(task_id: str) -> roads.RoadMap:
-    """The task's map, built once per process (maps are deterministic)."""
-    task = get_task(task_id)
-    builder = getattr(roads, task.builder)
-    return roads.build_map(builder(*task.builder_args))
+def _build_map(builder: Callable[..., "roads.GraphSpec"], args: tuple) -> roads.RoadMap:
+    return roads.build_map(builder(*args))

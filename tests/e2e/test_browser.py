@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import socket
-import threading
 import time
 from pathlib import Path
 
@@ -25,29 +23,9 @@ ROOT = Path(__file__).resolve().parents[2]
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture()
-def server(tmp_path):
-    from app.main import Settings, create_app
-
-    port = _free_port()
-    rec = tmp_path / "recordings"
-    app = create_app(Settings(port=port, viser_port=_free_port(), recordings=rec))
-    srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    th = threading.Thread(target=srv.run, daemon=True)
-    th.start()
-    t0 = time.time()
-    while not srv.started:
-        assert time.time() - t0 < 30
-        time.sleep(0.02)
-    yield f"http://127.0.0.1:{port}", rec, app
-    srv.should_exit = True
-    th.join(timeout=30)
+def server(running_server):
+    yield running_server.url, running_server.recordings, running_server.app
 
 
 def _num(text: str) -> float:

@@ -1,16 +1,16 @@
-"""`rip bench` and `rip report` (a plug-in of ``rip_core.cli``: light imports only here)."""
+"""`rip bench` and `rip report` (registered by ``rip_core.cli``: light imports only here)."""
 
 from __future__ import annotations
 
 import argparse
 import os
 
+from ..errors import CLIError
+
 PROFILE_NAMES = ("smoke", "full")
 
 
-def _cli_error(msg: str):
-    from ..cli import CLIError
-
+def _cli_error(msg: str) -> CLIError:
     return CLIError(msg)
 
 
@@ -27,8 +27,8 @@ def _parse_opt(text: str) -> tuple[str, object]:
 
 
 def cmd_bench(args) -> int:
-    from .executors import EXECUTORS
-    from .runner import PROFILES, BenchConfig, run_bench
+    from ..bench.executors import EXECUTORS
+    from ..bench.runner import PROFILES, BenchConfig, run_bench
 
     if args.profile not in PROFILE_NAMES:
         raise _cli_error(f"unknown --profile {args.profile!r}; valid profiles: {', '.join(PROFILE_NAMES)}")
@@ -83,7 +83,7 @@ def cmd_bench(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from .report import build_report
+    from ..bench.report import build_report
 
     if args.n_boot < 2:
         raise _cli_error(f"--n-boot must be at least 2, got {args.n_boot}")

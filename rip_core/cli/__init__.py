@@ -1,7 +1,10 @@
-"""The `rip` command line: tasks, render, drive, collect (more with later issues).
+"""The `rip` command line, one package: tasks, render, drive, collect, train
+(``cli/train.py``), eval-offline here; bench and report (``cli/bench.py``);
+calibrate and adapt (``cli/adarip.py``); the dashboard's serve, export and replay
+come from ``app.cli`` through the "ripdash.commands" entry point.
 
 Every sub-command has ``--help``. Bad input exits with code 2 and one line
-saying what to fix.
+saying what to fix (``rip_core.errors.CLIError``, a ``RipError``).
 """
 
 from __future__ import annotations
@@ -19,26 +22,26 @@ from pathlib import Path
 # a 2-thread training epoch 10x slower on a loaded 2-core machine); must precede torch.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from .errors import RipError
+from ..agents import AgentSpec
+from ..errors import CLIError, RipError
+from ..names import AGENT_NAMES, PLANNER_NAMES
+from .flags import Flag, add_config_flags, config_values
 
 
-class CLIError(Exception):
-    """A user error: printed as one line, exit code 2."""
+def _agent(spec):
+    """``rip_core.agents.build_agent(spec)`` -> (agent, tracker); bad input -> ``CLIError``."""
+    from ..agents import build_agent
 
-
-def _agent(name: str, checkpoint: str | None = None, planner: str = "gradient", seed: int = 0, **kwargs):
-    from .plan.agent import load_agent
-
-    if checkpoint and not Path(checkpoint).exists():
-        raise CLIError(f"--model {checkpoint}: no such file")
+    if spec.checkpoint and not Path(spec.checkpoint).exists():
+        raise CLIError(f"--model {spec.checkpoint}: no such file")
     try:
-        return load_agent(name, checkpoint, planner=planner, seed=seed, **kwargs)
+        return build_agent(spec)
     except ValueError as e:
         raise CLIError(str(e)) from None
 
 
 def cmd_tasks(args) -> int:
-    from .world.tasks import TASKS, task_ids
+    from ..world.tasks import TASKS, task_ids
 
     ids = task_ids(args.select)
     for tid in ids:
@@ -51,7 +54,7 @@ def cmd_tasks(args) -> int:
 
 
 def cmd_render(args) -> int:
-    from .world.render import render_world
+    from ..world.render import render_world
 
     w = _world(args.task)
     w.reset(args.seed)
@@ -65,7 +68,7 @@ def cmd_render(args) -> int:
 
 
 def _world(task: str):
-    from .world.env import World
+    from ..world.env import World
 
     try:
         return World(task)
@@ -74,8 +77,8 @@ def _world(task: str):
 
 
 def cmd_drive(args) -> int:
-    from .episode import Episode
-    from .world.tasks import get_task
+    from ..loop.episode import Episode
+    from ..world.tasks import get_task
 
     try:
         get_task(args.task)
@@ -83,21 +86,18 @@ def cmd_drive(args) -> int:
         raise CLIError(str(e).strip("'\"")) from None
     if not args.epsilon > 0:
         raise CLIError(f"--epsilon must be > 0, got {args.epsilon}")
-    agent = _agent(args.agent, args.model, args.planner, args.seed, epsilon=args.epsilon, goal=args.goal, reach=args.reach)
-    tracker = None
-    if getattr(agent, "kind", "direct") == "planner":
-        from .world.control import Tracker
-
-        tracker = Tracker()
+    spec = AgentSpec(args.agent, **config_values(args, DRIVE_FLAGS), planner_kwargs={"goal": args.goal, "reach": args.reach})
+    agent, tracker = _agent(spec)
     ep = Episode(args.task, agent, seed=args.seed, tracker=tracker)
     summary = ep.run()
-    us = [r.plan.u for r in ep.records if r.decision and r.plan is not None and hasattr(r.plan, "u")]
+    summary["events"] = ep.events()
+    us = [r.u for r in ep.records if r.u is not None]
     if us:
         summary["u_mean"] = round(float(np.mean(us)), 4)
         summary["u_max"] = round(float(np.max(us)), 4)
         summary["planner"] = args.planner
     if args.plot:
-        from .world.render import render_world
+        from ..world.render import render_world
 
         colour = None
         if us:  # colour the driven path by the u of the decision that drove each step
@@ -118,6 +118,8 @@ def cmd_drive(args) -> int:
         kinds = ", ".join(f"{k} {v}" for k, v in summary["infractions_by_kind"].items() if v) or "none"
         print(f"  infractions  {summary['infractions']} ({kinds}); {summary['infractions_per_km']:.2f} per km")
         print(f"  distance     {summary['distance_m']:.1f} m of a {summary['route_m']:.1f} m route in {summary['duration_s']:.1f} s")
+        ev = ", ".join(f"{e['kind']} at {e['t']:.1f} s" for e in summary["events"] if e["kind"] != "infraction") or "none"
+        print(f"  events       {ev}")
         if us:
             print(f"  uncertainty  u(y*) mean {summary['u_mean']:.4f}, max {summary['u_max']:.4f} (Var_k log q_k of the chosen plan)")
         if args.plot:
@@ -126,8 +128,8 @@ def cmd_drive(args) -> int:
 
 
 def cmd_collect(args) -> int:
-    from .learn.data import collect
-    from .world.tasks import task_ids
+    from ..learn.data import collect
+    from ..world.tasks import task_ids
 
     if args.episodes < 1:
         raise CLIError("--episodes must be at least 1")
@@ -137,7 +139,7 @@ def cmd_collect(args) -> int:
         tasks = task_ids(args.tasks)
     except KeyError as e:
         raise CLIError(str(e).strip("'\"")) from None
-    from .world.expert import AutopilotConfig
+    from ..world.expert import AutopilotConfig
 
     if args.perturb < 0:
         raise CLIError("--perturb must be >= 0")
@@ -148,13 +150,13 @@ def cmd_collect(args) -> int:
 
 
 def cmd_train(args) -> int:
-    from .learn.train import run_from_args
+    from .train import run_from_args
 
     return run_from_args(args)
 
 
 def cmd_eval_offline(args) -> int:
-    from .learn.evaluate import OfflineConfig, eval_offline, format_tables
+    from ..learn.evaluate import OfflineConfig, eval_offline, format_tables
 
     if not Path(args.model).exists():
         raise CLIError(f"--model {args.model}: no such file")
@@ -164,6 +166,15 @@ def cmd_eval_offline(args) -> int:
     if args.out:
         print(f"\nwrote {args.out}: scenes.csv, forecasting.csv, separation.csv, summary.json, " + ", ".join(Path(p).name for p in summary.get("plots", [])))
     return 0
+
+
+#: rip drive's agent options, one per AgentSpec field they set (rip_core.cli.flags)
+DRIVE_FLAGS = (
+    Flag("planner", f"{', '.join(PLANNER_NAMES)} (learned agents; default %(default)s)"),
+    Flag("checkpoint", "checkpoint for learned agents (default: the shipped model)", name="--model", metavar="FILE"),
+    Flag("epsilon", "goal tolerance eps in metres (default %(default)s)"),
+    Flag("seed", "seed of the world and the planner (default %(default)s)"),
+)
 
 
 def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
@@ -183,13 +194,10 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
 
     s = sub.add_parser("drive", help="drive one episode and print its summary")
     s.add_argument("--task", required=True, help="task id, e.g. Town-v0")
-    s.add_argument("--agent", default="autopilot", help="autopilot (default), dim, rip-bcm, rip-ma, rip-wcm, rip-cvar, rip-mv or cil")
-    s.add_argument("--planner", default="gradient", help="gradient (default), sample, library or hybrid (learned agents)")
-    s.add_argument("--model", default=None, help="checkpoint for learned agents (default: the shipped model)")
+    s.add_argument("--agent", default="autopilot", help=f"{', '.join(AGENT_NAMES)} (default %(default)s)")
+    add_config_flags(s, AgentSpec, DRIVE_FLAGS)
     s.add_argument("--goal", default="route", choices=("route", "points"), help="goal likelihood log p(G|y): route (default: every plan step near the route, end pulled toward the furthest goal) or points (the paper's final position near one of the route goals)")
-    s.add_argument("--epsilon", type=float, default=0.5, help="goal tolerance eps in metres (default 0.5)")
     s.add_argument("--reach", type=float, default=8.0, help="route goal: tolerance of the pull toward the furthest goal, metres (default 8; 0 = none)")
-    s.add_argument("--seed", type=int, default=0)
     s.add_argument("--json", action="store_true", help="print the summary as one JSON line")
     s.add_argument("--plot", metavar="FILE", help="draw the driven path over the map to a PNG")
     s.set_defaults(func=cmd_drive)
@@ -206,8 +214,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_collect)
 
     s = sub.add_parser("train", help="train an imitative model (ensemble, MC dropout) or the CIL baseline")
-    if argv and argv[0] == "train":  # its options live in learn/train.py, which imports torch
-        from .learn.train import add_train_arguments
+    if argv and argv[0] == "train":  # its options come from TrainConfig, whose module imports torch
+        from .train import add_train_arguments
 
         add_train_arguments(s)
     s.set_defaults(func=cmd_train)
@@ -237,7 +245,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     return p
 
 
-_PLUGINS = ("rip_core.bench.cli", "rip_core.adarip_cli")
+_PLUGINS = ("rip_core.cli.bench", "rip_core.cli.adarip")
 
 
 def main(argv: list[str] | None = None) -> int:

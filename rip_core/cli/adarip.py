@@ -13,20 +13,15 @@ import sys
 import time
 from pathlib import Path
 
-from .errors import RipError
+from ..errors import CLIError
+from ..names import PLANNER_NAMES
 
 DEFAULT_DATA = "data/town"
 DEFAULT_CAL_TASKS = "Town-v0,AbnormalTurns4-v0,BusyTown2-v0,Hills1-v0,Roundabouts1-v0"
 
 
-class AdaRIPCLIError(RipError):
-    """Bad input to `rip calibrate` / `rip adapt` (one line, exit code 2). A ``RipError``, not
-    ``rip_core.cli.CLIError``: under ``python -m rip_core.cli`` that module is ``__main__``
-    and its CLIError a different class."""
-
-
-def _cli_error(msg: str) -> AdaRIPCLIError:
-    return AdaRIPCLIError(msg)
+def _cli_error(msg: str) -> CLIError:
+    return CLIError(msg)
 
 
 def _floats(text: str, what: str) -> list[float]:
@@ -47,7 +42,7 @@ def _ints(text: str, what: str) -> list[int]:
 
 
 def _tasks(text: str) -> list[str]:
-    from .world.tasks import task_ids
+    from ..world.tasks import task_ids
 
     try:
         ids = task_ids(text)
@@ -72,11 +67,11 @@ def _planner_kwargs(args) -> dict:
 
 def _rip_factory(args):
     """-> (make_rip() building a fresh RIPAgent on the loaded model, LoadedModel)."""
-    from .learn.train import CheckpointError, default_checkpoint, load_model
-    from .plan.agent import make_agent
+    from ..agents import RIP_AGENT_NAMES, AgentSpec, load_agent
+    from ..learn.checkpoint import CheckpointError, default_checkpoint, load_model
 
-    if not args.agent.startswith("rip-") and args.agent != "dim":
-        raise _cli_error(f"--agent must be a RIP agent (dim, rip-bcm, rip-ma, rip-wcm, rip-cvar, rip-mv), got {args.agent!r}")
+    if args.agent not in RIP_AGENT_NAMES:
+        raise _cli_error(f"--agent must be a RIP agent ({', '.join(RIP_AGENT_NAMES)}), got {args.agent!r}")
     path = args.model or default_checkpoint("ensemble")
     try:
         loaded = load_model(path)
@@ -84,11 +79,11 @@ def _rip_factory(args):
         raise _cli_error(str(e)) from None
     if loaded.kind != "ensemble":
         raise _cli_error(f"--model {path}: AdaRIP needs an ensemble checkpoint, this one is {loaded.kind}")
-    kw = _planner_kwargs(args)
+    spec = AgentSpec(args.agent, checkpoint=str(path), planner=args.planner, planner_kwargs=_planner_kwargs(args), seed=args.seed)
 
     def make_rip():
         try:
-            return make_agent(args.agent, loaded, planner=args.planner, seed=args.seed, **kw)
+            return load_agent(spec, loaded)
         except ValueError as e:
             raise _cli_error(str(e)) from None
 
@@ -99,7 +94,7 @@ def _rip_factory(args):
 def _add_agent_options(s) -> None:
     s.add_argument("--agent", default="rip-wcm", help="RIP agent whose u(y*) is thresholded (default %(default)s)")
     s.add_argument("--model", default=None, metavar="FILE", help="ensemble checkpoint (default: the shipped rip_core/assets/ensemble.pt)")
-    s.add_argument("--planner", default="gradient", choices=("gradient", "sample", "library", "hybrid"), help="planner (default %(default)s, the paper's; 'sample' and 'library' are several times faster)")
+    s.add_argument("--planner", default="gradient", choices=PLANNER_NAMES, help="planner (default %(default)s, the paper's; 'sample' and 'library' are several times faster)")
     s.add_argument("--restarts", type=int, default=None, metavar="N", help="gradient/hybrid planner: parallel restarts (default 10)")
     s.add_argument("--opt-steps", type=int, default=None, metavar="N", help="gradient/hybrid planner: Adam steps per decision (default 12)")
     s.add_argument("--threads", type=int, default=1, help="torch CPU threads (default %(default)s: the machine is shared)")
@@ -115,7 +110,8 @@ def cmd_calibrate(args) -> int:
     import torch
     from tqdm.auto import tqdm
 
-    from . import adarip as A
+    from .. import adarip as A
+    from ..bench import adaptation as X
 
     torch.set_num_threads(max(1, args.threads))
     if not 0.0 <= args.alpha <= 1.0:
@@ -143,25 +139,25 @@ def cmd_calibrate(args) -> int:
         make_rip, loaded = _rip_factory(args)
         scores.update(agent=args.agent, planner=args.planner, model=str(args.model or "shipped"), seed=args.seed)
     if need_id and scores.get("town_val_u") is None:
-        from .learn.data import DataError, load_demonstrations
+        from ..learn.data import DataError, load_demonstrations
 
         try:
             val = load_demonstrations(args.data, "val")
         except DataError as e:
             raise _cli_error(f"--data: {e} (collect Town demonstrations with `rip collect --episodes 20 --out {args.data}`)") from None
         with torch.no_grad():
-            u = A.chosen_plan_u(make_rip(), val, scenes=args.scenes, seed=args.seed, progress=not args.quiet)
+            u = X.chosen_plan_u(make_rip(), val, scenes=args.scenes, seed=args.seed, progress=not args.quiet)
         scores["town_val_u"] = u.tolist()
         scores["town_val"] = {"data": str(args.data), "scenes": len(u)}
     if need_ep and not scores["episodes"]:
         if args.scores:
             raise _cli_error(f"--scores {args.scores}: holds no validation episodes for --method {args.method}")
         tasks = _tasks(args.tasks)
-        jobs = [(t, s) for t in tasks for s in A.seeds(A.CALIBRATION_SEED_BASE, args.seed, args.episodes)]
+        jobs = [(t, s) for t in tasks for s in X.seeds(X.CALIBRATION_SEED_BASE, args.seed, args.episodes)]
         rip = make_rip()
         for task, s in tqdm(jobs, desc="validation episodes", unit="ep", disable=args.quiet, dynamic_ncols=True):
             with torch.no_grad():
-                scores["episodes"].append(A.drive_scores(rip, task, s, args.max_seconds))
+                scores["episodes"].append(X.drive_scores(rip, task, s, args.max_seconds))
     if args.save_scores:
         Path(args.save_scores).parent.mkdir(parents=True, exist_ok=True)
         Path(args.save_scores).write_text(json.dumps(scores))
@@ -231,7 +227,8 @@ def cmd_adapt(args) -> int:
     import torch
     from tqdm.auto import tqdm
 
-    from . import adarip as A
+    from .. import adarip as A
+    from ..bench import adaptation as X
 
     torch.set_num_threads(max(1, args.threads))
     tasks = _tasks(args.task)
@@ -256,16 +253,16 @@ def cmd_adapt(args) -> int:
             replay_ratio=args.replay_ratio if args.replay != "none" else 0.0,
             seed=args.seed,
         )
-        exps = [A.AdaptExperiment(task=t, demos=tuple(demos), trials=args.trials, town_trials=args.town_trials, adapt_episodes=args.adapt_episodes, max_seconds=args.max_seconds, seed=args.seed) for t in tasks]
+        exps = [X.AdaptExperiment(task=t, demos=tuple(demos), trials=args.trials, town_trials=args.town_trials, adapt_episodes=args.adapt_episodes, max_seconds=args.max_seconds, seed=args.seed) for t in tasks]
     except A.AdaRIPError as e:
         raise _cli_error(str(e)) from None
     make_rip, loaded = _rip_factory(args)
     replay = None
     if args.replay != "none" and config.replay_ratio > 0:
-        from .learn.data import DataError
+        from ..learn.data import DataError
 
         try:
-            replay = A.load_replay(args.replay, config.replay_pool, seed=args.seed)
+            replay = X.load_replay(args.replay, config.replay_pool, seed=args.seed)
         except (DataError, A.AdaRIPError) as e:
             raise _cli_error(f"--replay: {e} (pass --replay none to adapt without replay)") from None
     out.mkdir(parents=True, exist_ok=True)
@@ -278,7 +275,7 @@ def cmd_adapt(args) -> int:
     try:
         for e in exps:
             bar.set_postfix(task=e.task.split("/")[-1])
-            res = A.run_adaptation(e, make_rip, config, replay=replay, progress=lambda k=1: bar.update(k), base_cache=base_cache)
+            res = X.run_adaptation(e, make_rip, config, replay=replay, progress=lambda k=1: bar.update(k), base_cache=base_cache)
             bar.total -= e.adapt_episodes - res["summary"]["adapt_episodes"]  # adaptation stopped early
             bar.refresh()
             results[e.task] = res
@@ -304,7 +301,7 @@ def cmd_adapt(args) -> int:
         w.writeheader()
         for r in rows:
             w.writerow({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()})
-    A.plot_adaptation(rows, out / "adaptation.png", title=f"AdaRIP ({args.agent}, {args.planner}), tau={config.tau:g}; {args.trials} trials, seed {args.seed}")
+    X.plot_adaptation(rows, out / "adaptation.png", title=f"AdaRIP ({args.agent}, {args.planner}), tau={config.tau:g}; {args.trials} trials, seed {args.seed}")
     if args.json:
         print(json.dumps({"rows": rows, "out": str(out)}, default=_jsonable))
         return 0

@@ -1,0 +1,90 @@
+"""`rip train` (moved from ``rip_core.learn.train``, which keeps the training itself).
+
+Its flags are derived from ``TrainConfig`` (``rip_core.cli.flags``): name, type and
+default come from the field. Importing this module is light; torch loads with
+``rip_core.learn.train`` when the command runs or its options are built.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+from .flags import Flag, add_config_flags, config_values
+
+#: rip train's options, one per TrainConfig field they set
+FLAGS: tuple[Flag, ...] = (
+    Flag("kind", "ensemble: K imitative models on bootstrap resamples (RIP); dropout: one model with MC dropout; cil: CIL baseline (default %(default)s)"),
+    Flag("members", "ensemble members K (MC-dropout passes for --kind dropout; default %(default)s)", metavar="K"),
+    Flag("epochs", "maximum epochs, one pass of N samples per member (default %(default)s)"),
+    Flag("batch_size", "samples per member per step (default %(default)s)"),
+    Flag("lr", "Adam learning rate (default %(default)s)"),
+    Flag("weight_decay", "decoupled (AdamW) weight decay (default %(default)s)"),
+    Flag("patience", "stop after this many epochs without a validation improvement; 0 = never (default %(default)s)"),
+    Flag("seed", "seed for init, bootstrap, shuffling and dropout (default %(default)s)"),
+    Flag("max_samples", "train on at most N samples (a seeded random subset)", metavar="N"),
+    Flag("num_threads", "torch CPU threads (default %(default)s; 0 = torch's choice). On a busy machine run with OMP_WAIT_POLICY=PASSIVE in the environment or use --threads 1: spinning OpenMP threads slow training several-fold there", name="--threads", metavar="THREADS"),
+    Flag("dropout", "dropout p for --kind dropout (default %(default)s)"),
+    Flag("plan_noise", "std (m) of Gaussian noise added to training plans, so the autoregressive model tolerates off-path prefixes (default %(default)s; 0 = off)"),
+)
+
+
+def _override(text: str) -> tuple[str, Any]:
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    key, value = text.split("=", 1)
+    try:
+        return key.strip(), json.loads(value)
+    except ValueError:
+        return key.strip(), value
+
+
+def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the ``rip train`` options to ``parser`` (a sub-command parser)."""
+    import dataclasses
+
+    from ..learn.checkpoint import KINDS
+    from ..learn.train import TrainConfig
+
+    p = parser
+    p.add_argument("--data", required=True, metavar="DIR", help="demonstrations folder written by `rip collect` (train/ and val/ splits)")
+    p.add_argument("--out", required=True, metavar="FILE", help="checkpoint to write (e.g. models/ensemble.pt)")
+    add_config_flags(p, TrainConfig, [dataclasses.replace(f, choices=KINDS) if f.field == "kind" else f for f in FLAGS])
+    p.add_argument("--model", action="append", type=_override, default=[], metavar="KEY=VALUE", help="override a model setting, e.g. --model hidden=128 (repeatable)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    return p
+
+
+def config_from_args(args: argparse.Namespace):
+    """The ``TrainConfig`` the parsed flags describe."""
+    from ..learn.train import TrainConfig
+
+    return TrainConfig(**config_values(args, FLAGS), model_overrides=dict(args.model or []))
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """Run ``rip train`` from parsed arguments -> exit code (0 ok, 2 bad input, one line on stderr)."""
+    from ..learn.checkpoint import CheckpointError
+    from ..learn.data import DataError
+    from ..learn.train import train
+
+    try:
+        config = config_from_args(args)
+        summary = train(args.data, args.out, config, progress=not args.quiet)
+    except (DataError, CheckpointError, ValueError, TypeError) as e:
+        print(f"rip train: error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        metric = summary["val_metric"]
+        print(
+            f"wrote {summary['checkpoint']}: {summary['kind']} K={summary['members']}, "
+            f"best val {metric} {summary['best_val']:.4f} (epoch {summary['best_epoch']}; untrained {summary['initial_val']:.4f}), "
+            f"{summary['epochs_run']} epochs ({summary['stopped']}) in {summary['seconds']:.1f} s, "
+            f"{summary['n_train']} train / {summary['n_val']} val samples"
+        )
+    return 0

@@ -1,0 +1,30 @@
+"""The one source of the names the library, the CLI and the dashboard share.
+
+Pure data (no imports), so anything can read it without loading torch or the
+simulator: the CLI's ``--help``, the dashboard's request schemas (``app/schemas.py``
+builds its ``Literal`` types from these), the benchmark's validation.
+"""
+
+from __future__ import annotations
+
+#: learned agent -> its aggregation operator (``rip_core.plan.aggregate``); DIM is member 0 only
+AGENT_OPERATORS: dict[str, str] = {
+    "dim": "single",  # Deep Imitative Model: member 0 only
+    "rip-bcm": "bcm",
+    "rip-ma": "ma",
+    "rip-wcm": "wcm",
+    "rip-cvar": "cvar(0.4)",
+    "rip-mv": "mean_var(1.0)",
+}
+#: the learned agents that plan with the imitative ensemble (DIM and the RIP operators)
+RIP_AGENT_NAMES: tuple[str, ...] = tuple(AGENT_OPERATORS)
+#: every agent
+AGENT_NAMES: tuple[str, ...] = RIP_AGENT_NAMES + ("cil", "autopilot")
+#: the planners of ``rip_core.plan.planners.make_planner``
+PLANNER_NAMES: tuple[str, ...] = ("gradient", "sample", "library", "hybrid")
+#: who answers AdaRIP's queries: nobody (off), a person (human), the autopilot
+QUERY_MODES: tuple[str, ...] = ("off", "human", "autopilot")
+#: infraction kinds of ``rip_core.world.monitor``
+INFRACTION_KINDS: tuple[str, ...] = ("collision", "offroad", "lane_invasion", "wrong_way")
+#: high-level route commands of an ``Observation`` (``command`` indexes this; CIL's branches)
+COMMANDS: tuple[str, ...] = ("follow", "left", "right", "straight")
