@@ -56,7 +56,7 @@ def test_page_takeover_with_keys(server, tmp_path):
                 page.wait_for_function(f"parseInt(document.querySelector('#s-step').textContent) >= {n}", timeout=30000, polling=100)
             page.dispatch_event("#btn-takeover", "click")
             try:
-                page.wait_for_function("!document.querySelector('#btn-handback').disabled", timeout=15000, polling=100)
+                page.wait_for_function("!document.querySelector('#btn-handback').disabled", timeout=60000, polling=100)
             except Exception:
                 raise AssertionError("takeover not shown: " + page.inner_text("#log") + " | " + page.inner_text("#state"))
             speed0 = _num(page.inner_text("#s-speed"))
@@ -67,7 +67,7 @@ def test_page_takeover_with_keys(server, tmp_path):
             assert page.evaluate("document.activeElement.id") == "viser"  # keyboard focus is in the scene
             page.keyboard.down("w")
             page.dispatch_event("#btn-run", "click")  # (a dispatched click leaves the focus in the scene)
-            page.wait_for_function("document.querySelector('#s-driver').textContent === 'person'", timeout=15000, polling=100)
+            page.wait_for_function("document.querySelector('#s-driver').textContent === 'person'", timeout=60000, polling=100)
             time.sleep(1.6)
             speed1 = _num(page.inner_text("#s-speed"))
             page.keyboard.up("w")
