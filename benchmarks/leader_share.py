@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 def run_one(job):
     task, seed = job
-    from rip_core.episode import Episode
+    from rip_core.loop.episode import Episode
     from rip_core.world.expert import Autopilot
 
     ep = Episode(task, Autopilot(), seed=seed)
@@ -76,7 +76,7 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=None, help="write per-episode rows as JSON")
     args = ap.parse_args()
-    from rip_core.episode import Episode  # noqa: F401  (imported before the workers fork)
+    from rip_core.loop.episode import Episode  # noqa: F401  (imported before the workers fork)
     from rip_core.world.expert import Autopilot  # noqa: F401
     from rip_core.world.tasks import FAMILIES, TASKS
 

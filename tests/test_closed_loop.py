@@ -6,24 +6,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
-from rip_core.episode import Episode
-from rip_core.plan.agent import load_agent
-from rip_core.world.control import Tracker
-
-
-@pytest.fixture
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)  # the run below is seeded; fix the reduction order too
-    yield
-    torch.set_num_threads(n)
+from rip_core.loop.episode import Episode
+from rip_core.agents import AgentSpec, build_agent
 
 
 def test_rip_wcm_completes_a_town_episode_with_the_shipped_model(one_thread):
-    agent = load_agent("rip-wcm", seed=4)  # shipped ensemble, gradient planner, route goal
-    ep = Episode("Town-v0", agent, seed=4, tracker=Tracker())
+    agent, tracker = build_agent(AgentSpec("rip-wcm", seed=4))  # shipped ensemble, gradient planner, route goal
+    ep = Episode("Town-v0", agent, seed=4, tracker=tracker)
     summary = ep.run()
     assert summary["success"], summary
     assert summary["infractions"] == 0, summary
@@ -42,7 +32,8 @@ def test_rip_wcm_completes_a_town_episode_with_the_shipped_model(one_thread):
 
 def test_closed_loop_replays_identically(one_thread):
     def run():
-        ep = Episode("Town-v0", load_agent("rip-wcm", seed=4), seed=4, tracker=Tracker())
+        a, tr = build_agent(AgentSpec("rip-wcm", seed=4))
+        ep = Episode("Town-v0", a, seed=4, tracker=tr)
         ep.run(max_steps=60)
         return ep.trajectory(), [r.plan.u for r in ep.records if r.decision]
 
@@ -53,9 +44,9 @@ def test_closed_loop_replays_identically(one_thread):
 
 @pytest.mark.parametrize("name", ["dim", "cil"])
 def test_baselines_complete_a_town_episode(name, one_thread):
-    """Tuning seed (not one of the benchmark's report seeds 100-109)."""
-    agent = load_agent(name, seed=SEEDS[name])
-    ep = Episode("Town-v0", agent, seed=SEEDS[name], tracker=Tracker())
+    """A tuning seed, not one of the benchmark's report seeds."""
+    agent, tracker = build_agent(AgentSpec(name, seed=SEEDS[name]))
+    ep = Episode("Town-v0", agent, seed=SEEDS[name], tracker=tracker)
     summary = ep.run()
     assert summary["success"], summary
     assert summary["infractions_by_kind"]["collision"] == 0 and summary["infractions_by_kind"]["offroad"] == 0, summary
@@ -63,5 +54,5 @@ def test_baselines_complete_a_town_episode(name, one_thread):
     assert all(p.num_members == 1 for p in plans)  # DIM is one model; CIL has no ensemble
 
 
-#: Town seeds on which each baseline is checked (chosen among 0-9, never 100-109)
+#: Town seeds on which each baseline is checked (tuning seeds 0-9, never the report seeds 1000-1009)
 SEEDS = {"dim": 4, "cil": 4}

@@ -18,18 +18,13 @@ import rip_core
 import rip_core.learn.train as train_mod
 from rip_core.learn.data import ARRAY_KEYS, FORMAT_VERSION, DataError, Demonstrations, content_hash
 from rip_core.learn.models import bootstrap_episode_indices, bootstrap_indices
+from rip_core.learn.checkpoint import CheckpointError, LoadedModel, load_checkpoint, load_model, save_checkpoint
+from rip_core.cli.train import add_train_arguments, run_from_args
 from rip_core.learn.train import (
-    CheckpointError,
-    LoadedModel,
     TrainConfig,
-    add_train_arguments,
     epoch_order,
     evaluate,
     fit,
-    load_checkpoint,
-    load_model,
-    run_from_args,
-    save_checkpoint,
     train,
 )
 
@@ -185,7 +180,7 @@ def test_members_train_on_their_own_bootstrap_samples(unit, demos, monkeypatch):
 def test_dim_is_one_model_on_all_the_data(demos, monkeypatch, tmp_path):
     """--kind dim: one imitative model, no bootstrap (every frame once an epoch); it is
     saved as kind 'dim', loads as one member, and only the dim agent accepts it."""
-    from rip_core.plan.agent import load_agent
+    from rip_core.agents import AgentSpec, load_agent
 
     seen = []
     real = train_mod._member_batch
@@ -206,10 +201,10 @@ def test_dim_is_one_model_on_all_the_data(demos, monkeypatch, tmp_path):
     val = demos[1]
     assert lm.loglik(val.raster[0], val.ego[0], val.y[:4]).shape == (1, 4)
     assert lm.sample(val.raster[0], val.ego[0], 3).shape == (1, 3, T, 2)
-    agent = load_agent("dim", str(path), num_restarts=2, steps=1)
+    agent = load_agent(AgentSpec("dim", checkpoint=str(path), planner_kwargs={"num_restarts": 2, "steps": 1}))
     assert agent.model.num_members == 1
     with pytest.raises(ValueError, match="ensemble"):
-        load_agent("rip-wcm", str(path))
+        load_agent(AgentSpec("rip-wcm", checkpoint=str(path)))
     with pytest.raises(ValueError):
         fit(*demos, cfg(kind="dim", model_overrides={**TINY, "ensemble_size": 3}), progress=False)
 

@@ -26,7 +26,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .models import COMMANDS, ContextEncoder, ModelConfig, _dropout_mask, _seeded_init
+from ..names import COMMANDS
+from .models import ContextEncoder, ModelConfig, _dropout_mask, _seeded_init
 
 Tensor = torch.Tensor
 
