@@ -295,9 +295,9 @@ def test_raster_elevation_town_zero_hills_nonzero():
             assert np.all(ep.world.observe().raster[3] == 0.0)
     ep = Episode("Hills1-v0", Autopilot(), seed=0)
     o = ep.world.observe()
-    # at the start (foot of the hill) the road ahead is higher than the ego
-    ahead = o.raster[3][CFG.to_cell((40.0, 0.0))]
-    assert ahead > 0.05 and abs(o.raster[3][CFG.to_cell((0.0, 0.0))]) < 0.02
+    # elevation is relative to the ego (0 at its cell); the issue-11 Hills start on a near-flat
+    # stretch (0.1 m of relief in view), so the relief is checked along the drive below
+    assert abs(o.raster[3][CFG.to_cell((0.0, 0.0))]) < 0.02
     peak = 0.0
     while not ep.done and ep.step_index < 400:
         ep.step()
