@@ -116,7 +116,7 @@ def _build_registry() -> dict[str, TaskSpec]:
         (("S", "E"), ("S", "E"), "a long curve over a 14 m hill (21 % grades)"),
     ]
     # cars ahead on the route, some slow, some stopping: what the crest hides
-    hills_traffic = TrafficSpec(count=4, stopping=0.3, dwell=(2.0, 5.0), on_route=2, slow=0.4)
+    hills_traffic = TrafficSpec(count=4, stopping=0.3, dwell=(2.0, 5.0), on_route=1, slow=0.3)
     for i, (s, d, desc) in enumerate(hills):
         tasks.append(TaskSpec(f"ripdash/Hills{i}-v0", "Hills", i, "hills_spec", (i,), hills_traffic, s, d, 1.0, desc))
     rounds = [
