@@ -4,6 +4,7 @@ tables; resume; a failing episode is recorded; bad input exits 2."""
 
 from __future__ import annotations
 
+import json
 import shutil
 import subprocess
 import sys
@@ -74,18 +75,32 @@ def test_cli_bench_process_pool_same_tables_then_report(serial_run, tmp_path):
     # rip report: Markdown + CSV + PNGs, rebuilt from the stored tables
     assert rip_main(["report", str(out), "--n-boot", "200"]) == 0
     rep = out / "report"
-    for name in ("report.md", "carnovel.csv", "per_task.csv", "detection.csv", "crash.csv", "recovery.csv"):
+    for name in ("report.md", "summary.json", "carnovel.csv", "per_task.csv", "paired.csv", "detection.csv", "crash.csv", "retention.csv", "recovery.csv"):
         assert (rep / name).stat().st_size > 0, name
-    for name in ("detection.png", "success_heatmap.png"):
+    for name in ("detection.png", "retention.png", "success_heatmap.png"):
         assert (rep / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and (rep / name).stat().st_size > 10_000
     md = (rep / "report.md").read_text()
-    for needle in ("## Table carnovel", "## Appendix B", "## Detection score", "## Recovery score", "| DIM |", "| RIP-WCM (ours) |", "cut at 10 simulated s"):
+    for needle in ("## Table carnovel", "## Appendix B", "## Paired differences", "## Detection score", "## Retention", "## Recovery score", "| DIM |", "| RIP-WCM (ours) |", "cut at 10 simulated s"):
         assert needle in md, needle
-    eps, _ = load_tables(out)
+    eps, steps = load_tables(out)
     table = pd.read_csv(rep / "carnovel.csv").set_index(["family", "method"])
+    summary = json.loads((rep / "summary.json").read_text())
+    fam_json = {(r["family"], r["method"]): r for r in summary["family"]}
     for (fam, m), g in eps.groupby(["family", "method"]):
         assert table.loc[(fam, m), "distance"] == pytest.approx(g["distance_m"].mean())
-        assert table.loc[(fam, m), "success"] == pytest.approx(100 * g["success"].mean())
+        assert table.loc[(fam, m), "success"] == pytest.approx(100 * g["success"].mean()) == fam_json[(fam, m)]["success"]
+        assert fam_json[(fam, m)]["distance"] == pytest.approx(g["distance_m"].mean()) and fam_json[(fam, m)]["tasks"] == 1
+    # paired rip-wcm - dim on the same scenes, per family and over all; detection counts every recorded infraction
+    paired = {(r["family"], r["method"], r["reference"]): r for r in summary["paired"]}
+    for fam, g in eps.groupby("family"):
+        s = g.set_index("method")["success"].astype(float)
+        assert paired[(fam, "rip-wcm", "dim")]["success_diff"] == pytest.approx(100 * (s["rip-wcm"] - s["dim"]))
+    det = {(r["method"], r["score"]): r for r in summary["detection"]["pooled"]}
+    for m in ("dim", "rip-wcm"):
+        st = steps[(steps["method"] == m) & (steps["infractions"] != "")]
+        assert det[(m, "u")]["positives"] == st.groupby(["task", "trial"])["t"].nunique().sum()
+        assert det[(m, "u")]["negatives"] > 0
+    assert {(r["method"], r["score"]) for r in summary["retention"]} == {("dim", "u"), ("dim", "nll"), ("rip-wcm", "u"), ("rip-wcm", "nll")}
     # Appendix B: the learned method that drove furthest on Hills is bold in Hills' Distance column
     hills = table.loc["Hills"].drop(index="autopilot")
     best = hills["distance"].idxmax()

@@ -404,3 +404,85 @@ def test_jsonable_turns_nan_into_null():
     t = pd.DataFrame({"a": [1.0, np.nan], "b": [np.int64(2), np.int64(3)], "c": [np.inf, 0.5]})
     out = json.loads(json.dumps(S.to_jsonable({"t": t, "x": np.float32(0.25), "v": np.arange(2)})))
     assert out == {"t": [{"a": 1.0, "b": 2, "c": None}, {"a": None, "b": 3, "c": 0.5}], "x": 0.25, "v": [0, 1]}
+
+
+# ----------------------------------------------------------------------------- rip report on a small run
+
+
+def _write_run(folder):
+    """A hand-made run folder: AbnormalTurns (3 tasks) and Roundabouts (2) x dim, rip-wcm,
+    autopilot x 4 trials. AbnormalTurns: dim succeeds on tasks 0 and 1 only (all trials),
+    rip-wcm also on trial 0 of task 2; Roundabouts: both succeed on trials 0-1. Failures
+    are collisions at t = 8.0 s, and rip-wcm's u is high in the 4 s before them."""
+    rows, st = [], []
+    for fam, n_tasks in (("AbnormalTurns", 3), ("Roundabouts", 2)):
+        for i in range(n_tasks):
+            task = f"{fam}{i}-v0"
+            for k in range(4):
+                for m in ("dim", "rip-wcm", "autopilot"):
+                    if m == "autopilot":
+                        ok = True
+                    elif fam == "AbnormalTurns":
+                        ok = i < 2 or (m == "rip-wcm" and k == 0)
+                    else:
+                        ok = k < 2
+                    n_dec = 100 if ok else 40
+                    u = np.full(n_dec, 0.2 + 0.01 * k)
+                    if not ok and m == "rip-wcm":
+                        u[21:40] = 3.0
+                    s = steps(task, m, k, n_dec, infractions=None if ok else {79: "collision"}, u=u)
+                    if m == "autopilot":
+                        s = s.assign(u=np.nan, loglik_chosen=None)
+                    st.append(s)
+                    rows.append({"task": task, "family": fam, "method": m, "trial": k, "success": ok, "infractions": 0 if ok else 1,
+                                 "distance_m": 200.0 if ok else 80.0, "duration_s": n_dec * 0.2, "collision": 0 if ok else 1, "wall_s": 1.0, "cpu_s": 1.0, "plan_ms_mean": 5.0})  # fmt: skip
+    folder.mkdir()
+    episodes(rows).to_parquet(folder / "episodes.parquet")
+    pd.concat(st, ignore_index=True).to_parquet(folder / "steps.parquet")
+    return folder
+
+
+def test_rip_report_on_a_small_run_writes_every_table_and_summary(tmp_path):
+    import json
+
+    from rip_core.cli import main as rip_main
+
+    run = _write_run(tmp_path / "run")
+    assert rip_main(["report", str(run), "--n-boot", "300"]) == 0
+    rep = run / "report"
+    summary = json.loads((rep / "summary.json").read_text())
+    md = (rep / "report.md").read_text()
+    fam = {(r["family"], r["method"]): r for r in summary["family"]}
+    # AbnormalTurns: dim 8 of 12, rip-wcm 9 of 12; the tasks differ, so the clustered SE is wider
+    assert fam[("AbnormalTurns", "dim")]["success"] == pytest.approx(200 / 3) and fam[("AbnormalTurns", "rip-wcm")]["success"] == pytest.approx(75)
+    assert fam[("AbnormalTurns", "dim")]["success_se"] > 1.5 * fam[("AbnormalTurns", "dim")]["success_se_episode"]
+    assert fam[("AbnormalTurns", "dim")]["tasks"] == 3 and fam[("AbnormalTurns", "dim")]["failed"] == 0
+    # every Table carnovel cell is the summary's number
+    for (f, m), r in fam.items():
+        if f == "AbnormalTurns" and m != "autopilot":
+            row = next(ln for ln in md.split("## Table carnovel")[1].splitlines() if ln.startswith(f"| {'DIM' if m == 'dim' else 'RIP-WCM (ours)'} |"))
+            assert f"{r['success']:.2f} ± {r['success_se']:.2f}" in row and f"{r['infra_km']:.2f} ± {r['infra_km_se']:.2f}" in row
+    # paired: rip-wcm - dim = +1 scene of 12 on AbnormalTurns (task 2 better, two tied: sign p = 1), 0 on Roundabouts
+    paired = {(r["family"], r["method"], r["reference"]): r for r in summary["paired"]}
+    at = paired[("AbnormalTurns", "rip-wcm", "dim")]
+    assert at["success_diff"] == pytest.approx(100 / 12) and (at["tasks_better"], at["tasks_worse"], at["tasks_tied"]) == (1, 0, 2) and at["sign_p"] == 1.0
+    assert paired[("Roundabouts", "rip-wcm", "dim")]["success_diff"] == 0 and paired[("Roundabouts", "rip-wcm", "dim")]["sign_p"] is None
+    assert f"| AbnormalTurns | RIP-WCM − DIM | 3 | 12 | {at['success_diff']:.1f} ± {at['success_diff_se']:.1f} | 1/0/2 | 1.000 |" in md
+    # detection: one positive window per collision (rip-wcm: 3 + 4 failures), u catches every one
+    det = {(r["method"], r["score"]): r for r in summary["detection"]["pooled"]}
+    assert det[("rip-wcm", "u")]["positives"] == 7 and det[("rip-wcm", "u")]["auroc"] == 1.0
+    assert det[("dim", "u")]["auroc"] < 1.0
+    assert {(r["method"], r["kind"]) for r in summary["detection"]["by_kind"]} >= {("rip-wcm", "collision")}
+    crash = {(r["method"], r["score"]): r for r in summary["crash_window"]}
+    assert crash[("rip-wcm", "u")]["crashes"] == 7 and crash[("rip-wcm", "u")]["median_crash"] == 3.0
+    # retention: handing over rip-wcm's uncertain decisions rescues its failures (the autopilot succeeds everywhere)
+    ret = {(r["method"], r["score"]): r for r in summary["retention"]}
+    assert ret[("rip-wcm", "u")]["r_auc"] > ret[("rip-wcm", "u")]["r_auc_random"] and ret[("rip-wcm", "u")]["expert"] == "autopilot"
+    curve = next(c for c in summary["retention_curves"] if (c["method"], c["score"]) == ("rip-wcm", "u"))
+    assert curve["success"][0] == pytest.approx(ret[("rip-wcm", "u")]["success_own"]) and curve["success"][-1] == 100.0
+    for name in ("paired.csv", "detection_within_task.csv", "detection_by_kind.csv", "retention.csv", "cost.csv"):
+        assert (rep / name).stat().st_size > 0, name
+    for name in ("detection.png", "retention.png", "success_heatmap.png"):
+        assert (rep / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    for needle in ("## Paired differences", "### By infraction kind", "### Crash analysis over the 4-s window", "## Retention", "labels are swapped"):
+        assert needle in md, needle

@@ -1,16 +1,22 @@
 """`rip report DIR`: the paper's tables and figures, rebuilt from a run's stored tables.
 
-Reads ``episodes.parquet`` / ``steps.parquet`` (``rip_core.bench.runner``) and writes to
-``DIR/report`` (or ``out``):
+Reads ``episodes.parquet`` / ``steps.parquet`` (``rip_core.bench.runner``); the statistics
+are ``rip_core.bench.stats`` (definitions there). Writes to ``DIR/report`` (or ``out``):
 
 * ``report.md``: Table carnovel (AbnormalTurns, Hills, Roundabouts: Success, Infra/km),
   the Appendix B tables (every family: Success, Infra/km, Distance), each cell
-  ``mean ± bootstrap s.e.`` with the best learned method in bold; the detection score
-  (AUROC / AUPRC of u(y*) for an infraction within 4 s, with the base rate), the crash
-  analysis of Figure detection, the recovery score, and the failed episodes.
-* ``carnovel.csv`` (per family and method), ``per_task.csv``, ``detection.csv``,
-  ``crash.csv``, ``recovery.csv``: the same numbers, machine-readable.
-* ``detection.png`` (Figure detection) and ``success_heatmap.png`` (per-task success).
+  ``mean ± task-clustered bootstrap s.e.`` with the best learned method in bold; paired
+  per-scene differences (each RIP method - DIM, RIP-WCM - RIP-BCM, RIP-MA - RIP-BCM) with
+  clustered SEs and a sign test over tasks; window-maximum detection (AUROC / AUPRC of
+  every per-decision score for an infraction within 4 s: pooled, within task, by kind);
+  the crash analysis over the whole 4-s window; the retention curve (R-AUC) of handing
+  decisions to the expert; the recovery score; cost; the failed episodes.
+* ``summary.json``: every number of those tables (NaN as null), plus the retention
+  curves on a 101-point grid.
+* ``carnovel.csv`` (per family and method), ``per_task.csv``, ``paired.csv``,
+  ``detection.csv`` (pooled), ``detection_within_task.csv``, ``detection_by_kind.csv``,
+  ``crash.csv``, ``retention.csv``, ``recovery.csv``, ``cost.csv``: the same tables as CSV.
+* ``detection.png`` (Figure detection), ``retention.png`` and ``success_heatmap.png``.
 
 Infractions per km are the total infractions over the total km driven in a cell (the
 paper prints "x 1e-3"; ours are plain per-km counts). The autopilot is the privileged
@@ -25,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from . import metrics
+from . import metrics, stats
 from .runner import BenchError, load_tables
 
 METHOD_ORDER = ("cil", "dim", "rip-bcm", "rip-ma", "rip-wcm", "rip-cvar", "rip-mv", "autopilot")
@@ -98,11 +104,6 @@ def family_markdown(table, families, metric_keys, methods) -> str:
     return "\n".join(lines)
 
 
-def per_task_table(episodes, n_boot: int, seed: int):
-    """Success / infractions / distance per (task, method)."""
-    return metrics.family_table(episodes, n_boot=n_boot, seed=seed, by="task")
-
-
 def _run_meta(run_dir: Path) -> dict[str, Any]:
     p = run_dir / "run.json"
     try:
@@ -111,10 +112,36 @@ def _run_meta(run_dir: Path) -> dict[str, Any]:
         return {}
 
 
-def build_report(run_dir, out=None, n_boot: int = 1000, seed: int = 0, horizon_s: float = 4.0) -> dict[str, str]:
-    """Write the report files; returns {name: path}."""
+def _failed_counts(episodes, by: str):
+    g = episodes.assign(_failed=(episodes["status"] != "ok").astype(int)).groupby([by, "method"])["_failed"].sum()
+    return g
+
+
+def _with_failed(table, episodes, by: str):
+    f = _failed_counts(episodes, by)
+    table = table.copy()
+    table.insert(table.columns.get_loc("n") + 1, "failed", [int(f.get((k, m), 0)) for k, m in zip(table[by], table["method"])])
+    return table
+
+
+def cost_table(episodes, methods):
+    """Per method, the mean per-episode simulated time, wall time, CPU time and plan time."""
     import pandas as pd
 
+    ok = episodes[episodes["status"] == "ok"]
+    rows = []
+    for me in methods:
+        g = ok[ok["method"] == me]
+        if len(g):
+            row = {"method": me, "episodes": len(g)}
+            for c in ("duration_s", "wall_s", "cpu_s", "plan_ms_mean"):
+                row[c] = float(pd.to_numeric(g[c], errors="coerce").mean()) if c in g else float("nan")
+            rows.append(row)
+    return pd.DataFrame(rows, columns=["method", "episodes", "duration_s", "wall_s", "cpu_s", "plan_ms_mean"])
+
+
+def build_report(run_dir, out=None, n_boot: int = 1000, seed: int = 0, horizon_s: float = 4.0) -> dict[str, str]:
+    """Write the report files; returns {name: path}."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise BenchError(f"{run_dir}: no such folder")
@@ -127,55 +154,83 @@ def build_report(run_dir, out=None, n_boot: int = 1000, seed: int = 0, horizon_s
     methods = _order(episodes["method"], METHOD_ORDER)
     families = _order(episodes["family"], FAMILY_ORDER)
     paths: dict[str, str] = {}
+    prep = stats.prepare(episodes, steps)
+    n_boot_det = min(n_boot, 200)  # the detection and retention bootstraps recompute a ranking each time
 
-    # -- success / infractions / distance -------------------------------------------------------
-    fam = metrics.family_table(episodes, n_boot=n_boot, seed=seed)
+    def rank(table, cols):
+        order = {c: {v: i for i, v in enumerate(o)} for c, o in cols.items()}
+        return table.sort_values(list(cols), key=lambda c: c.map(order[c.name]), kind="mergesort").reset_index(drop=True)
+
+    # -- success / infractions / distance: task-clustered SEs ----------------------------------
+    fam = _with_failed(stats.family_table(prep, n_boot=n_boot, seed=seed), episodes, "family")
+    fam = rank(fam, {"family": families, "method": methods})
     fam.attrs["tasks_per_family"] = episodes.groupby("family")["task"].nunique().to_dict()
     trials = episodes.groupby(["task", "method"])["trial"].nunique()
     fam.attrs["trials"] = int(trials.max()) if len(trials) and trials.min() == trials.max() else None
-    fam = fam.sort_values(["family", "method"], key=lambda c: c.map({v: i for i, v in enumerate(families if c.name == "family" else methods)})).reset_index(drop=True)
-    fam.to_csv(out / "carnovel.csv", index=False)
-    paths["carnovel.csv"] = str(out / "carnovel.csv")
-    per_task = per_task_table(episodes, n_boot, seed)
-    per_task.to_csv(out / "per_task.csv", index=False)
-    paths["per_task.csv"] = str(out / "per_task.csv")
-
-    # -- detection, crash analysis, recovery --------------------------------------------------
-    labels = metrics.decision_labels(episodes, steps, horizon_s)
-    det = metrics.detection_table(episodes, steps, horizon_s, n_boot=min(n_boot, 200), seed=seed, labels=labels)
-    det.to_csv(out / "detection.csv", index=False)
-    paths["detection.csv"] = str(out / "detection.csv")
-    crash_rows, crash = [], {}
-    for me in methods:
-        if me in ("cil", "autopilot") or labels[labels["method"] == me]["u"].isna().all():
-            continue
-        for score in ("u", "nll") if me == "dim" else ("u",):
-            c = metrics.crash_analysis(episodes, steps, me, score, horizon_s, labels=labels)
-            crash[(me, score)] = c
-            crash_rows.append({k: c[k] for k in ("method", "score", "crashes", "early", "median_crash", "median_rest", "auroc")} | {"rest": len(c["rest"])})
-    crash_df = pd.DataFrame(crash_rows, columns=["method", "score", "crashes", "early", "rest", "median_crash", "median_rest", "auroc"])
-    crash_df.to_csv(out / "crash.csv", index=False)
-    paths["crash.csv"] = str(out / "crash.csv")
+    per_task = _with_failed(stats.family_table(prep, by="task", n_boot=n_boot, seed=seed), episodes, "task")
+    paired = stats.paired_differences(prep, n_boot=n_boot, seed=seed)
+    # -- detection (window maximum), crash window, retention, recovery -------------------------
+    samples: dict = {}
+    by_method = {"method": methods, "score": prep.scores}
+    det = {k: rank(v, by_method) for k, v in stats.detection_tables(prep, horizon_s, n_boot=n_boot_det, seed=seed, samples=samples).items()}
+    crash = rank(stats.crash_window_table(prep, horizon_s, n_boot=n_boot_det, seed=seed, samples=samples), by_method)
+    ret, curves = stats.retention_table(prep, n_boot=n_boot_det, seed=seed)
+    ret = rank(ret, by_method)
     rec = metrics.recovery_table(episodes, n_boot=n_boot, seed=seed)
-    rec.to_csv(out / "recovery.csv", index=False)
-    paths["recovery.csv"] = str(out / "recovery.csv")
+    cost = cost_table(episodes, methods)
+    tables = {
+        "carnovel.csv": fam, "per_task.csv": per_task, "paired.csv": paired, "detection.csv": det["pooled"],
+        "detection_within_task.csv": det["within_task"], "detection_by_kind.csv": det["by_kind"], "crash.csv": crash,
+        "retention.csv": ret, "recovery.csv": rec, "cost.csv": cost,
+    }  # fmt: skip
+    for name, t in tables.items():
+        t.to_csv(out / name, index=False)
+        paths[name] = str(out / name)
 
     # -- figures -----------------------------------------------------------------------------
-    paths["detection.png"] = str(detection_figure(labels, crash, methods, out / "detection.png", horizon_s))
+    paths["detection.png"] = str(detection_figure(samples, crash, methods, out / "detection.png", horizon_s))
+    paths["retention.png"] = str(retention_figure(curves, ret, methods, out / "retention.png"))
     paths["success_heatmap.png"] = str(success_heatmap(per_task, methods, out / "success_heatmap.png"))
 
+    # -- summary.json: every number of the tables ----------------------------------------------
+    grid = np.linspace(0.0, 1.0, 101)
+    failed = episodes[episodes["status"] != "ok"]
+    summary = {
+        "run": str(run_dir),
+        "settings": meta.get("settings", {}),
+        "report": {"n_boot": n_boot, "n_boot_detection": n_boot_det, "seed": seed, "horizon_s": horizon_s,
+                   "se": "task-clustered two-stage bootstrap: tasks of the group with replacement, then the trials (episodes, pairs) of each drawn task with replacement"},
+        "episodes": {"total": len(episodes), "failed_runs": len(failed), "tasks": int(episodes["task"].nunique()), "methods": methods, "families": families,
+                     "tasks_per_family": fam.attrs["tasks_per_family"], "trials": fam.attrs["trials"]},
+        "scores": {k: stats.score_label(k) for k in prep.scores},
+        "family": fam, "per_task": per_task, "paired": paired,
+        "detection": {"pooled": det["pooled"], "within_task": det["within_task"], "by_kind": det["by_kind"]},
+        "crash_window": crash, "retention": ret,
+        "retention_curves": [{"method": m, "score": sc, "share": grid, "success": np.interp(grid, c.share, c.success)} for (m, sc), c in curves.items()],
+        "recovery": rec, "cost": cost,
+        "failed_runs": failed[["task", "method", "trial", "error"]] if len(failed) else [],
+    }  # fmt: skip
+    (out / "summary.json").write_text(json.dumps(stats.to_jsonable(summary), indent=1, default=str))
+    paths["summary.json"] = str(out / "summary.json")
+
     # -- markdown ----------------------------------------------------------------------------
-    md = _markdown(run_dir, meta, episodes, fam, families, methods, det, crash_df, rec, horizon_s, n_boot, seed)
+    md = _markdown(run_dir, meta, episodes, fam, families, methods, det, crash, paired, ret, rec, cost, horizon_s, n_boot, n_boot_det, seed)
     (out / "report.md").write_text(md)
     paths["report.md"] = str(out / "report.md")
     return paths
 
 
-def _markdown(run_dir, meta, episodes, fam, families, methods, det, crash_df, rec, horizon_s, n_boot, seed) -> str:
+def _p(v) -> str:
+    if v is None or not np.isfinite(v):
+        return "-"
+    return f"{v:.3f}" if v >= 0.001 else f"{v:.1e}"
+
+
+def _markdown(run_dir, meta, episodes, fam, families, methods, det, crash, paired, ret, rec, cost, horizon_s, n_boot, n_boot_det, seed) -> str:
     st = meta.get("settings", {})
     inv = meta.get("invocations", [])
-    ok = episodes[episodes["status"] == "ok"]
     failed = episodes[episodes["status"] != "ok"]
+    H = f"{horizon_s:g}"
     L = [f"# CARNOVEL-HE benchmark: {run_dir}", ""]
     L.append(f"{len(episodes)} episodes ({len(failed)} failed runs, left out of the metrics): {episodes['task'].nunique()} tasks × {len(methods)} methods × up to {int(episodes['trial'].max()) + 1} trials.")
     cut = st.get("max_seconds")
@@ -186,7 +241,19 @@ def _markdown(run_dir, meta, episodes, fam, families, methods, det, crash_df, re
         wall = sum(float(i.get("wall_s") or 0) for i in inv)
         m = inv[-1].get("machine", {})
         L.append(f"Wall time: {wall:.0f} s over {len(inv)} invocation(s); last on {m.get('host')} ({m.get('cpus')} CPUs, load {m.get('load_avg')}), executor {inv[-1].get('executor')}.")
-    L.append(f"Errors are bootstrap standard errors over the episodes of each cell ({n_boot} resamples, seed {seed}). Infra/km: total infractions / total km driven. Bold: best learned method; the autopilot is the privileged expert (reference).")
+    L.append(
+        f"Errors (±) are task-clustered bootstrap standard errors ({n_boot} resamples, seed {seed}): the tasks of a family are drawn with replacement, "
+        "then the trials of each drawn task, because trials of one task share its map and are not independent. (Earlier reports resampled episodes; "
+        "those narrower errors are kept as `*_se_episode` in `carnovel.csv` and `summary.json`.) With one task in a family the error covers trial noise only. "
+        "Infra/km: total infractions / total km driven. Bold: best learned method; the autopilot is the privileged expert (reference). "
+        "Every number below is also in `summary.json`."
+    )
+    L.append("")
+    L.append(
+        "Operator names follow the paper's equations: RIP-WCM aggregates with min_k log q_k (the worst case), RIP-BCM with max_k log q_k (the best case). "
+        "The authors' public code computes WCM as -max_k(-log q_k), i.e. the best case, and BCM as the worst case: its labels are swapped against the equations, "
+        "so this project's BCM is the code's \"WCM\" and the other way round."
+    )
     L.append("")
     main = [f for f in MAIN_FAMILIES if f in families]
     if main:
@@ -194,29 +261,95 @@ def _markdown(run_dir, meta, episodes, fam, families, methods, det, crash_df, re
     L += ["## Appendix B: all families", ""]
     for i in range(0, len(families), 2):
         L += [family_markdown(fam, families[i : i + 2], ["success", "infra_km", "distance"], methods), ""]
-    L += ["## Detection score", ""]
-    L.append(f"Each decision step is labelled positive when an infraction happens within the next {horizon_s:g} s; the uncertainty at that step ranks the steps. Base rate = share of positives (AUPRC of a random ranking). ± cluster-bootstrap s.e. over episodes.")
-    L.append("")
-    if det.empty:
-        L.append("No method with an uncertainty was run (or no decision steps were recorded).")
+    L += ["## Paired differences on the same scenes", ""]
+    if paired.empty:
+        L.append("Needs two of the compared methods (each RIP method - DIM, RIP-WCM - RIP-BCM, RIP-MA - RIP-BCM) in the run.")
     else:
-        L += ["| Method | Score | Decisions | Positives | Base rate | AUROC | AUPRC |", "|---|---|---:|---:|---:|---:|---:|"]
-        for r in det.to_dict("records"):
-            L.append(f"| {DISPLAY.get(r['method'], r['method'])} | {metrics.DETECTION_SCORES[r['score']]} | {r['decisions']} | {r['positives']} | {r['base_rate']:.3f} | {_fmt(r['auroc'], r['auroc_se'], 3)} | {_fmt(r['auprc'], r['auprc_se'], 3)} |")
-    L += ["", "### Crash analysis (Figure detection)", ""]
-    L.append(f"The uncertainty {horizon_s:g} s before each crash (collision or leaving the road; the last decision at or before that time) against every decision with no infraction ahead. `early`: crashes less than {horizon_s:g} s into an episode (left out).")
+        L.append(
+            "Every method drives the same seeded scenes of a (task, trial), so differences are taken per scene. Success diff: percentage points, method - reference, "
+            "over the scenes both finished, ± task-clustered bootstrap SE (tasks, then scene pairs within each task). Tasks +/−/=: tasks where the method's success "
+            "(mean over that task's scenes) is higher / lower / equal. Sign p: exact two-sided sign test over tasks, ties dropped. "
+            "Infra/km diff: the difference of the two infra/km ratios; its sign test counts a task as better when the method has fewer infractions per km."
+        )
+        L.append("")
+        L += ["| Family | Method − reference | Tasks | Scenes | Success diff (pp) | Tasks +/−/= | Sign p | Infra/km diff | Sign p (infra) |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+        fams = _order(paired["family"], FAMILY_ORDER + ("all",))
+        for f in fams:
+            for r in paired[paired["family"] == f].to_dict("records"):
+                name = f"{_short(r['method'])} − {_short(r['reference'])}"
+                L.append(f"| {f} | {name} | {r['tasks']} | {r['pairs']} | {_fmt(r['success_diff'], r['success_diff_se'], 1)} | {r['tasks_better']}/{r['tasks_worse']}/{r['tasks_tied']} | {_p(r['sign_p'])} | {_fmt(r['infra_km_diff'], r['infra_km_diff_se'], 2)} | {_p(r['infra_sign_p'])} |")
     L.append("")
-    if crash_df.empty:
-        L.append("No method with an uncertainty was run.")
+    L += ["## Detection score (window maximum)", ""]
+    L.append(
+        f"Each per-decision score is summarised by its maximum over a {H}-s window. Positive: one window per infraction (the decisions in the {H} s before and up to it, "
+        f"(t - {H} s, t]). Negative: a {H}-s window of decisions none of which has an infraction within {H} s ahead (runs of such decisions cut into whole {H}-s windows; "
+        f"decisions of a run cut by `--max-seconds` whose {H} s were not observed are left out). AUROC: P(positive window's max > negative window's), ties half; "
+        "AUPRC: average precision, base rate = positives / windows. Pooled: all windows of a method, ± task-clustered bootstrap SE "
+        f"({n_boot_det} resamples: tasks, then episodes). Within task: AUROC/AUPRC inside each task with both classes, averaged over those tasks, ± SD / sqrt(tasks). "
+        "Short: infractions less than one window into the episode (their window holds fewer decisions; kept)."
+    )
+    L.append("")
+    pooled = det["pooled"]
+    if pooled.empty:
+        L.append("No method with a per-decision score was run (or no window had both classes).")
     else:
-        L += ["| Method | Score | Crashes | Early | Rest | Median before crash | Median rest | AUROC crash vs rest |", "|---|---|---:|---:|---:|---:|---:|---:|"]
-        for r in crash_df.to_dict("records"):
-            L.append(f"| {DISPLAY.get(r['method'], r['method'])} | {metrics.DETECTION_SCORES[r['score']]} | {r['crashes']} | {r['early']} | {r['rest']} | {_num(r['median_crash'])} | {_num(r['median_rest'])} | {_num(r['auroc'], 3)} |")
-    L += ["", "![detection](detection.png)", "", "## Recovery score", ""]
+        wt = {(r["method"], r["score"]): r for r in det["within_task"].to_dict("records")}
+        L += ["| Method | Score | Positives (short) | Negatives | Base rate | AUROC pooled | AUPRC pooled | AUROC within task (tasks) | AUPRC within task |", "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+        for r in pooled.to_dict("records"):
+            w = wt.get((r["method"], r["score"]), {})
+            L.append(
+                f"| {DISPLAY.get(r['method'], r['method'])} | {stats.score_label(r['score'])} | {r['positives']} ({r['short']}) | {r['negatives']} | {_num_f(r['base_rate'], 3)} | "
+                f"{_fmt(r['auroc'], r['auroc_se'], 3)} | {_fmt(r['auprc'], r['auprc_se'], 3)} | {_fmt(w.get('auroc'), w.get('auroc_se'), 3)} ({w.get('tasks', 0)}) | {_fmt(w.get('auprc'), w.get('auprc_se'), 3)} |"
+            )
+        bk = det["by_kind"]
+        if not bk.empty:
+            L += ["", "### By infraction kind", "", f"The positives of one kind against all negative windows (the same negatives as above).", ""]
+            L += ["| Method | Score | Kind | Positives | Base rate | AUROC | AUPRC |", "|---|---|---|---:|---:|---:|---:|"]
+            for r in bk.to_dict("records"):
+                L.append(f"| {DISPLAY.get(r['method'], r['method'])} | {stats.score_label(r['score'])} | {r['kind']} | {r['positives']} | {_num_f(r['base_rate'], 3)} | {_fmt(r['auroc'], r['auroc_se'], 3)} | {_fmt(r['auprc'], r['auprc_se'], 3)} |")
+    L += ["", f"### Crash analysis over the {H}-s window (Figure detection)", ""]
+    L.append(
+        f"Crashes: collisions and off-road exits. Each crash is scored by the maximum over the whole {H}-s window before it, against the negative windows above. "
+        "Median episode: the median over crashes of the crash episode's own median score. For comparison, the single point earlier reports used: "
+        f"the score of the last decision at or before t - {H} s, against every decision with no infraction within {H} s (early: crashes with no decision that far back)."
+    )
+    L.append("")
+    if crash.empty:
+        L.append("No method with a per-decision score was run.")
+    else:
+        L += ["| Method | Score | Crashes (short) | Negatives | Median window max, crash | Median window max, negative | Median episode | AUROC crash vs negative | Point median (early) | Point AUROC |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        for r in crash.to_dict("records"):
+            L.append(
+                f"| {DISPLAY.get(r['method'], r['method'])} | {stats.score_label(r['score'])} | {r['crashes']} ({r['short']}) | {r['negatives']} | {_num(r['median_crash'])} | {_num(r['median_negative'])} | "
+                f"{_num(r['median_episode'])} | {_fmt(r['auroc'], r['auroc_se'], 3)} | {_num(r['point_median'])} ({r['point_early']}) | {_num(r['point_auroc'], 3)} |"
+            )
+    L += ["", "![detection](detection.png)", "", "## Retention: handing decisions to the expert", ""]
+    L.append(
+        "An offline estimate from the closed-loop runs. For a threshold tau, an episode is handed to the expert (the autopilot) at its first decision whose score is >= tau, "
+        "and the expert drives every later decision; the share handed over counts those decisions among all the method's recorded decisions. A handed-over episode takes the "
+        "expert's outcome on the same scene when the hand-over comes before the failure (the first collision or off-road exit, or the end of an episode that failed otherwise); "
+        "otherwise it keeps its own. tau runs through every score value, from share 0 (the method alone) to share 1 (the expert alone). R-AUC: the area under success (%) against "
+        f"the share (higher is better), ± task-clustered bootstrap SE; random: the mean R-AUC of 20 seeded i.i.d. uniform scores. Optimistic for the hand-over: the expert is "
+        "assumed to recover any scene it is given before the failure, and an episode keeps its recorded length."
+    )
+    L.append("")
+    if ret.empty:
+        L.append("No method with a per-decision score was run.")
+    else:
+        share_cols = [c for c in ret.columns if c.startswith("success_at_")]
+        L += ["| Method | Score | Episodes | Success alone | Expert alone | R-AUC | R-AUC random | " + " | ".join(f"Success at {c.rsplit('_', 1)[1]} % handed" for c in share_cols) + " |", "|---|---|---:|---:|---:|---:|---:|" + "---:|" * len(share_cols)]
+        for r in ret.to_dict("records"):
+            L.append(
+                f"| {DISPLAY.get(r['method'], r['method'])} | {stats.score_label(r['score'])} | {r['episodes']} | {_num_f(r['success_own'], 1)} | {_num_f(r['success_expert'], 1)} | "
+                f"{_fmt(r['r_auc'], r['r_auc_se'], 1)} | {_num_f(r['r_auc_random'], 1)} | " + " | ".join(_num_f(r[c], 1) for c in share_cols) + " |"
+            )
+        if any(not str(e).endswith("autopilot") for e in ret["expert"]):
+            L += ["", "The autopilot did not drive every scene of this run: scenes it did not drive count as expert successes."]
+    L += ["", "![retention](retention.png)", "", "## Recovery score", ""]
     if rec.empty:
         L.append("Needs `dim` in the run and at least one (task, trial) where it did not succeed.")
     else:
-        L.append("Among the (task, trial) pairs where DIM (uncertainty-unaware) did not succeed, the share each method completed (%). DIM is 0 by construction.")
+        L.append("Among the (task, trial) pairs where DIM (uncertainty-unaware) did not succeed, the share each method completed (%), ± bootstrap s.e. over those pairs. DIM is 0 by construction.")
         L.append("")
         groups = _order(rec["family"], FAMILY_ORDER + ("all",))
         L += ["| Method | " + " | ".join(f"{g} (pairs)" for g in groups) + " |", "|---|" + "---:|" * len(groups)]
@@ -229,12 +362,9 @@ def _markdown(run_dir, meta, episodes, fam, families, methods, det, crash_df, re
             L.append("| " + " | ".join(row) + " |")
     L += ["", "## Cost", "", "Per episode, mean over this run's finished episodes (wall time includes the machine's other load).", ""]
     L += ["| Method | Episodes | Simulated s | Wall s | CPU s | Plan ms per decision |", "|---|---:|---:|---:|---:|---:|"]
-    for me in methods:
-        g = ok[ok["method"] == me]
-        if len(g):
-            cells = [g[c].mean() if c in g else float("nan") for c in ("duration_s", "wall_s", "cpu_s", "plan_ms_mean")]
-            L.append(f"| {DISPLAY.get(me, me)} | {len(g)} | " + " | ".join(_num_f(v, d) for v, d in zip(cells, (1, 2, 2, 1))) + " |")
-    L += ["", "## Per task", "", "Success (%) per task and method: `per_task.csv`.", "", "![success per task](success_heatmap.png)", ""]
+    for r in cost.to_dict("records"):
+        L.append(f"| {DISPLAY.get(r['method'], r['method'])} | {r['episodes']} | " + " | ".join(_num_f(r[c], d) for c, d in zip(("duration_s", "wall_s", "cpu_s", "plan_ms_mean"), (1, 2, 2, 1))) + " |")
+    L += ["", "## Per task", "", "Success (%) per task and method, ± bootstrap s.e. over the task's trials: `per_task.csv`.", "", "![success per task](success_heatmap.png)", ""]
     if len(failed):
         L += ["## Failed runs", "", "| Task | Method | Trial | Error |", "|---|---|---:|---|"]
         for r in failed.head(30).to_dict("records"):
@@ -243,6 +373,10 @@ def _markdown(run_dir, meta, episodes, fam, families, methods, det, crash_df, re
             L.append(f"| ... | | | {len(failed) - 30} more in episodes.csv |")
         L.append("")
     return "\n".join(L)
+
+
+def _short(method: str) -> str:
+    return DISPLAY.get(method, method).split(" (")[0]
 
 
 def _num_f(v, digits: int) -> str:
@@ -262,54 +396,85 @@ def _plt():
     return plt
 
 
-def detection_figure(labels, crash: dict, methods, path: Path, horizon_s: float = 4.0) -> Path:
-    """Figure detection: ROC of u(y*) for an infraction within ``horizon_s`` per method, and
-    the crash analysis (uncertainty before each crash vs the rest) for RIP's variance
-    (blue) and DIM's negative log-likelihood (orange)."""
+def _score_tr(score: str):
+    if score == "u":
+        return (lambda v: np.log10(np.maximum(np.asarray(v, float), 1e-6))), "log10 u(y*)"
+    return (lambda v: np.asarray(v, float)), stats.score_label(score)
+
+
+def detection_figure(samples: dict, crash, methods, path: Path, horizon_s: float = 4.0) -> Path:
+    """Figure detection from the window maxima (``stats.window_samples``): the ROC of u(y*)
+    for an infraction (every method with u), and the crash windows against the negative
+    windows for RIP's u(y*) (blue) and DIM's NLL (orange)."""
     plt = _plt()
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.3))
     ax = axes[0]
     ax.plot([0, 1], [0, 1], color="0.7", lw=1, ls="--")
     drew = False
+    w_u = samples.get("u")
     for me in methods:
-        g = labels[labels["method"] == me]
-        if me in ("cil", "autopilot") or g.empty or g["u"].isna().all():
+        if w_u is None or me in ("cil", "autopilot"):
             continue
-        s = g["u"].to_numpy(float)
-        y = g["infraction_ahead"].to_numpy(bool)
-        keep = np.isfinite(s)
-        fpr, tpr = metrics.roc_curve(s[keep], y[keep])
+        g = w_u[w_u["method"] == me]
+        y = g["label"].to_numpy(bool)
+        fpr, tpr = metrics.roc_curve(g["value"].to_numpy(float), y)
         if len(fpr):
-            ax.plot(fpr, tpr, lw=1.5, label=f"{DISPLAY.get(me, me)} (AUROC {metrics._fast_auroc(s[keep], y[keep]):.2f})")
+            ax.plot(fpr, tpr, lw=1.5, label=f"{DISPLAY.get(me, me)} (AUROC {stats.auroc(g['value'], y):.2f})")
             drew = True
-    ax.set(xlabel="false positive rate", ylabel="true positive rate", title=f"u(y*) vs an infraction within {horizon_s:g} s", xlim=(0, 1), ylim=(0, 1))
+    ax.set(xlabel="false positive rate", ylabel="true positive rate", title=f"max u(y*) over {horizon_s:g} s: infraction vs none", xlim=(0, 1), ylim=(0, 1))
     if drew:
         ax.legend(fontsize=8, loc="lower right")
     else:
-        ax.text(0.5, 0.5, "no decisions with both classes", ha="center", va="center", transform=ax.transAxes)
-    rip = next((k for k in (("rip-wcm", "u"), ("rip-ma", "u")) if k in crash), next((k for k in crash if k[0].startswith("rip") and k[1] == "u"), None))
-    for ax, key, colour, label in ((axes[1], rip, "#0072BD", "variance u(y*)"), (axes[2], ("dim", "nll"), "#D95319", "NLL -log q_1(y*|x)")):
-        c = crash.get(key) if key else None
-        if c is None:
-            ax.text(0.5, 0.5, f"{'RIP' if colour == '#0072BD' else 'DIM'} {label}: method not in this run", ha="center", va="center", transform=ax.transAxes)
+        ax.text(0.5, 0.5, "no windows with both classes", ha="center", va="center", transform=ax.transAxes)
+    have = {(r["method"], r["score"]) for r in crash.to_dict("records")} if len(crash) else set()
+    rip = next((k for k in (("rip-wcm", "u"), ("rip-ma", "u")) if k in have), next((k for k in sorted(have) if k[0].startswith("rip") and k[1] == "u"), None))
+    for ax, key, colour in ((axes[1], rip, "#0072BD"), (axes[2], ("dim", "nll"), "#D95319")):
+        if key is None or key not in have or samples.get(key[1]) is None:
+            ax.text(0.5, 0.5, f"{'RIP u(y*)' if colour == '#0072BD' else 'DIM NLL'}: not in this run", ha="center", va="center", transform=ax.transAxes)
             ax.set_axis_off()
             continue
-        if key[1] == "u":
-            tr, xl = (lambda v: np.log10(np.maximum(v, 1e-6))), "log10 u(y*)"
-        else:
-            tr, xl = (lambda v: v), "-log q_1(y*|x)"
-        rest, cr = tr(c["rest"]), tr(c["crash"])
-        allv = np.r_[rest, cr]
+        w = samples[key[1]]
+        w = w[w["method"] == key[0]]
+        tr, xl = _score_tr(key[1])
+        cr = tr(w[w["label"] & w["kinds"].map(lambda ks: any(k in ("collision", "offroad") for k in ks))]["value"])
+        neg = tr(w[~w["label"]]["value"])
+        allv = np.r_[neg, cr]
+        allv = allv[np.isfinite(allv)]
         bins = np.linspace(allv.min(), allv.max(), 31) if len(allv) and allv.min() < allv.max() else 10
-        if len(rest):
-            ax.hist(rest, bins=bins, density=True, color="0.75", label=f"rest ({len(rest)} decisions)")
+        if len(neg):
+            ax.hist(neg, bins=bins, density=True, color="0.75", label=f"no infraction within {horizon_s:g} s ({len(neg)} windows)")
         if len(cr):
             ax.hist(cr, bins=bins, density=True, color=colour, alpha=0.75, label=f"{horizon_s:g} s before a crash ({len(cr)})")
         else:
             ax.text(0.5, 0.9, "no crashes recorded", ha="center", transform=ax.transAxes)
-        name = DISPLAY.get(key[0], key[0]).split(" (")[0]
-        ax.set(xlabel=xl, ylabel="density", title=f"{name}: {label}" + (f", AUROC {c['auroc']:.2f}" if np.isfinite(c["auroc"]) else ""))
+        r = crash[(crash["method"] == key[0]) & (crash["score"] == key[1])].iloc[0]
+        ax.set(xlabel=f"window max of {xl}", ylabel="density", title=f"{_short(key[0])}: crash windows" + (f", AUROC {r['auroc']:.2f}" if np.isfinite(r["auroc"]) else ""))
         ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def retention_figure(curves: dict, ret, methods, path: Path) -> Path:
+    """Success (%) against the share of decisions handed to the expert, per method, for
+    every score (``stats.retention_curve``)."""
+    plt = _plt()
+    scores = list(dict.fromkeys(sc for _, sc in curves)) or ["u"]
+    fig, axes = plt.subplots(1, len(scores), figsize=(5.5 * len(scores), 4.3), squeeze=False)
+    for ax, sc in zip(axes[0], scores):
+        drew = False
+        for me in methods:
+            c = curves.get((me, sc))
+            if c is None or not len(c.share):
+                continue
+            ax.plot(100 * c.share, c.success, lw=1.5, label=f"{_short(me)} (R-AUC {c.r_auc:.1f})")
+            drew = True
+        ax.set(xlabel="decisions handed to the expert (%)", ylabel="success (%)", title=f"retention by {stats.score_label(sc)}", xlim=(0, 100), ylim=(0, 102))
+        if drew:
+            ax.legend(fontsize=8, loc="lower right")
+        else:
+            ax.text(0.5, 0.5, "no method with this score", ha="center", va="center", transform=ax.transAxes)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

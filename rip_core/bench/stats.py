@@ -683,15 +683,19 @@ class Retention:
     expert: float
 
 
-def _retention_records(prep: Prepared, method: str, score: str | None, expert_success: np.ndarray, rng=None):
+def _method_decisions(prep: Prepared, method: str) -> dict[int, pd.DataFrame]:
+    ids = set(prep.episodes.loc[prep.episodes["method"] == method, "ep"])
+    return {k: g.sort_values("t", kind="mergesort") for k, g in prep.decisions[prep.decisions["ep"].isin(ids)].groupby("ep")}
+
+
+def _retention_records(prep: Prepared, method: str, score: str | None, expert_success: np.ndarray, rng=None, groups=None):
     """Per episode of ``method``: (values, d_handed, d_outcome) of the prefix-maximum
     records of its score (see :func:`retention_curve`), its decision count, own and
-    handed-over outcomes."""
+    handed-over outcomes. ``groups``: ``_method_decisions`` to reuse."""
     e = prep.episodes
     sel = e["method"].to_numpy() == method
     ids = e["ep"].to_numpy()[sel]
-    dec_by = prep.decisions[prep.decisions["ep"].isin(set(ids))].groupby("ep")
-    groups = {k: g for k, g in dec_by}
+    groups = _method_decisions(prep, method) if groups is None else groups
     recs = []
     for pos, ep_id in zip(np.nonzero(sel)[0], ids):
         g = groups.get(ep_id)
@@ -700,7 +704,6 @@ def _retention_records(prep: Prepared, method: str, score: str | None, expert_su
         if g is None or g.empty:
             recs.append((np.zeros(0), np.zeros(0), np.zeros(0), 0, y, x))
             continue
-        g = g.sort_values("t", kind="mergesort")
         t = g["t"].to_numpy(float)
         s = rng.random(len(t)) if score is None else g[score].to_numpy(float)
         s = np.where(np.isfinite(s), s, -np.inf)
@@ -793,18 +796,20 @@ def retention_table(prep: Prepared, expert: str = "autopilot", n_boot: int = 200
     ex, full = expert_outcomes(prep, expert)
     rows, curves = [], {}
     e = prep.episodes
+    groups: dict[str, dict] = {}
+    random_auc: dict[str, list[float]] = {}
     for score in prep.scores:
         for m in _scored_methods(prep, score):
-            recs = _retention_records(prep, m, score, ex)
+            if m not in groups:
+                groups[m] = _method_decisions(prep, m)
+                random_auc[m] = [_curve_from_records(_retention_records(prep, m, None, ex, np.random.default_rng([seed, r]), groups[m])).r_auc for r in range(n_random)]
+            recs = _retention_records(prep, m, score, ex, groups=groups[m])
             cur = _curve_from_records(recs)
             curves[(m, score)] = cur
             sub = e[e["method"] == m].reset_index(drop=True)
             units = _units(sub)
             se = cluster_bootstrap(units, lambda i: _curve_from_records(recs, i).r_auc, n_boot, seed)
-            rnd = []
-            for r in range(n_random):
-                rr = _retention_records(prep, m, None, ex, np.random.default_rng([seed, r]))
-                rnd.append(_curve_from_records(rr).r_auc)
+            rnd = random_auc[m]
             row = {"method": m, "score": score, "episodes": len(sub), "expert": expert if full else f"{expert} (missing scenes counted as success)",
                    "success_own": cur.own, "success_expert": cur.expert, "r_auc": cur.r_auc, "r_auc_se": se,
                    "r_auc_random": float(np.mean(rnd)), "r_auc_random_sd": float(np.std(rnd, ddof=1)) if n_random > 1 else float("nan")}  # fmt: skip
