@@ -486,3 +486,41 @@ def test_rip_report_on_a_small_run_writes_every_table_and_summary(tmp_path):
         assert (rep / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
     for needle in ("## Paired differences", "### By infraction kind", "### Crash analysis over the 4-s window", "## Retention", "labels are swapped"):
         assert needle in md, needle
+
+
+def test_vectorised_bootstrap_matches_the_replicates_it_stands_for():
+    rng = np.random.default_rng(5)
+    s = rng.integers(0, 8, 60).astype(float)  # ties
+    y = rng.random(60) < 0.3
+    W = rng.integers(0, 3, size=(25, 60))
+    W[0] = 1
+    wa, wp = S.weighted_auroc(s, y, W), S.weighted_average_precision(s, y, W)
+    for b in range(25):
+        idx = np.repeat(np.arange(60), W[b])
+        assert wa[b] == pytest.approx(S.auroc(s[idx], y[idx]), abs=1e-12)
+        assert wp[b] == pytest.approx(S.average_precision(s[idx], y[idx]), abs=1e-12)
+    # the ratio fast path and the generic bootstrap draw the same replicates
+    tasks = [[np.array([i * 5 + j]) for j in range(5)] for i in range(4)]
+    x, km = rng.poisson(2.0, 20).astype(float), rng.uniform(0.1, 1.0, 20)
+    fast = S.cluster_ratio_se(tasks, x, km, n_boot=300, seed=2)
+    slow = S.cluster_bootstrap(tasks, lambda i: x[i].sum() / km[i].sum(), n_boot=300, seed=2)
+    assert fast == pytest.approx(slow, rel=1e-9)
+    # two-row units (a pair's episodes) move together
+    pairs = [[np.array([2 * (i * 3 + j), 2 * (i * 3 + j) + 1]) for j in range(3)] for i in range(3)]
+    v = np.tile([1.0, -1.0], 9)  # each unit sums to 0: every replicate's sum is 0
+    assert S.cluster_bootstrap(pairs, lambda i: v[i].sum(), n_boot=200) == 0.0
+    C = S.bootstrap_counts(pairs, n_boot=100, seed=0)
+    assert C.shape == (100, 9) and (C.sum(axis=1) == 9).all()
+
+
+def test_vectorised_retention_bootstrap_matches_the_curve():
+    prep = _detection_run()
+    ex, _ = S.expert_outcomes(prep)
+    recs = S._retention_records(prep, "rip-wcm", "u", ex)
+    C = np.random.default_rng(0).integers(0, 3, size=(20, len(recs)))
+    C[0] = 1
+    fast = S._r_auc_replicates(recs, C)
+    for b in range(20):
+        idx = np.repeat(np.arange(len(recs)), C[b])
+        assert fast[b] == pytest.approx(S._curve_from_records(recs, idx).r_auc, abs=1e-9)
+    assert fast[0] == pytest.approx(S.retention_curve(prep, "rip-wcm", "u").r_auc)

@@ -203,50 +203,132 @@ def prepare(episodes: pd.DataFrame, steps: pd.DataFrame, scores: Sequence[str] |
 # ----------------------------------------------------------------------------- bootstrap
 
 
+def bootstrap_counts(tasks: Sequence[Sequence[np.ndarray]], n_boot: int = 1000, seed: int = 0, within: bool = True) -> np.ndarray:
+    """The task-clustered two-stage resamples as counts: ``C[b, k]`` = how many times
+    unit k (numbered task by task, unit by unit) is in replicate b.
+
+    A replicate draws ``len(tasks)`` tasks with replacement and, if ``within``, each
+    drawn task's units with replacement (else every unit of a drawn task once)."""
+    sizes = np.array([len(t) for t in tasks], dtype=int)
+    T, K = len(sizes), int(sizes.sum())
+    rng = np.random.default_rng(seed)
+    if T == 0:
+        return np.zeros((n_boot, 0), dtype=np.int64)
+    start = np.r_[0, np.cumsum(sizes)[:-1]]
+    picks = rng.integers(0, T, size=(n_boot, T))
+    n = sizes[picks]  # [B, T]
+    n_max = int(sizes.max())
+    if within:
+        j = np.floor(rng.random((n_boot, T, n_max)) * n[..., None]).astype(int)
+    else:
+        j = np.broadcast_to(np.arange(n_max), (n_boot, T, n_max))
+    mask = np.arange(n_max)[None, None, :] < n[..., None]
+    unit = np.minimum(start[picks][..., None] + j, K - 1)
+    flat = (np.arange(n_boot)[:, None, None] * K + unit)[mask]
+    return np.bincount(flat, minlength=n_boot * K).reshape(n_boot, K)
+
+
+def _layout(tasks: Sequence[Sequence[np.ndarray]]):
+    """(rows of every unit concatenated, each unit's length) in ``bootstrap_counts`` order."""
+    units = [np.asarray(u, dtype=int).ravel() for t in tasks for u in t]
+    return (np.concatenate(units) if units else np.zeros(0, int)), np.array([len(u) for u in units], dtype=int)
+
+
+def _se(vals: np.ndarray) -> float:
+    vals = np.asarray(vals, dtype=float)
+    vals = vals[np.isfinite(vals)]
+    return float(np.std(vals, ddof=1)) if len(vals) >= 2 else float("nan")
+
+
 def cluster_bootstrap(tasks: Sequence[Sequence[np.ndarray]], stat: Callable[[np.ndarray], float], n_boot: int = 1000, seed: int = 0, within: bool = True) -> float:
     """Task-clustered two-stage bootstrap standard error of ``stat``.
 
     ``tasks[i]``: the units of task i, each an index array of the rows it owns (an
     episode's samples, a trial pair, or one row). A replicate draws ``len(tasks)`` tasks
-    with replacement and, if ``within``, each drawn task's units with replacement; ``stat``
-    gets the concatenated row indices. Replicates where ``stat`` is not finite are dropped.
-    Returns the standard deviation (ddof 1) of the replicates; NaN with no task or fewer
-    than two finite replicates; 0 when the statistic cannot vary."""
+    with replacement and, if ``within``, each drawn task's units with replacement
+    (:func:`bootstrap_counts`); ``stat`` gets the replicate's row indices (repeated as
+    drawn). Replicates where ``stat`` is not finite are dropped. Returns the standard
+    deviation (ddof 1) of the replicates; NaN with no task or fewer than two finite
+    replicates; 0 when the statistic cannot vary."""
     tasks = [list(t) for t in tasks if len(t)]
     if not tasks:
         return float("nan")
-    rng = np.random.default_rng(seed)
-    T = len(tasks)
-    flat = [np.concatenate([np.asarray(u, dtype=int) for u in t]) for t in tasks]
-    vals = np.empty(n_boot)
-    picks = rng.integers(0, T, size=(n_boot, T))
-    if all(len(u) == 1 for t in tasks for u in t):
-        # one row per unit (an episode, a pair): draw every replicate at once
-        sizes = np.array([len(f) for f in flat])
-        rows = np.concatenate(flat)
-        start = np.r_[0, np.cumsum(sizes)[:-1]]
-        n_max = int(sizes.max())
-        n = sizes[picks]  # [B, T]
-        if within:
-            j = np.floor(rng.random((n_boot, T, n_max)) * n[..., None]).astype(int)
-        else:
-            j = np.broadcast_to(np.arange(n_max), (n_boot, T, n_max))
-        mask = np.arange(n_max)[None, None, :] < n[..., None]
-        idx = rows[np.minimum(start[picks][..., None] + j, len(rows) - 1)]
-        for b in range(n_boot):
-            vals[b] = stat(idx[b][mask[b]])
-    else:
-        for b in range(n_boot):
-            parts = []
-            for i in picks[b]:
-                units = tasks[i]
-                if within:
-                    parts.extend(units[j] for j in rng.integers(0, len(units), size=len(units)))
-                else:
-                    parts.append(flat[i])
-            vals[b] = stat(np.concatenate(parts).astype(int))
-    vals = vals[np.isfinite(vals)]
-    return float(np.std(vals, ddof=1)) if len(vals) >= 2 else float("nan")
+    C = bootstrap_counts(tasks, n_boot, seed, within)
+    rows, lens = _layout(tasks)
+    vals = np.array([stat(np.repeat(rows, np.repeat(c, lens))) for c in C])
+    return _se(vals)
+
+
+def cluster_ratio_se(tasks, num, den=None, n_boot: int = 1000, seed: int = 0, within: bool = True, minus=None) -> float:
+    """:func:`cluster_bootstrap` of sum(num) / sum(den) over the rows (den None: the
+    mean), computed for every replicate at once; ``minus = (num2, den2)`` gives the SE
+    of the difference of two such ratios on the same rows. A replicate whose
+    denominator is 0 has ratio 0 (no km driven, no infraction per km)."""
+    tasks = [list(t) for t in tasks if len(t)]
+    if not tasks:
+        return float("nan")
+    C = bootstrap_counts(tasks, n_boot, seed, within).astype(float)
+    rows, lens = _layout(tasks)
+    owner = np.repeat(np.arange(len(lens)), lens)
+
+    def ratio(a, b):
+        ua = np.bincount(owner, weights=np.asarray(a, float)[rows], minlength=len(lens))
+        ub = np.bincount(owner, weights=(np.ones(len(rows)) if b is None else np.asarray(b, float)[rows]), minlength=len(lens))
+        top, bottom = C @ ua, C @ ub
+        return np.where(bottom > 0, top / np.where(bottom > 0, bottom, 1.0), 0.0)
+
+    vals = ratio(num, den)
+    if minus is not None:
+        vals = vals - ratio(*minus)
+    return _se(vals)
+
+
+def _row_weights(tasks, n_boot: int, seed: int, within: bool, n_rows: int) -> np.ndarray:
+    """``W[b, r]``: how many times row r is in replicate b (rows not in any unit: 0)."""
+    C = bootstrap_counts(tasks, n_boot, seed, within)
+    rows, lens = _layout(tasks)
+    W = np.zeros((n_boot, n_rows))
+    W[:, rows] = np.repeat(C, lens, axis=1)  # every row belongs to one unit
+    return W
+
+
+def weighted_auroc(scores, labels, W) -> np.ndarray:
+    """:func:`auroc` of the sample repeated ``W[b]`` times, for every row b of ``W``
+    at once (ties half). NaN where a class has no weight."""
+    s = np.asarray(scores, float)
+    y = np.asarray(labels).astype(bool)
+    W = np.atleast_2d(np.asarray(W, float))
+    order = np.argsort(s, kind="mergesort")
+    s, y, W = s[order], y[order], W[:, order]
+    starts = np.r_[0, np.nonzero(np.diff(s))[0] + 1] if len(s) else np.zeros(0, int)
+    if len(s) == 0:
+        return np.full(len(W), np.nan)
+    P = np.add.reduceat(W * y, starts, axis=1)
+    N = np.add.reduceat(W * ~y, starts, axis=1)
+    below = np.cumsum(N, axis=1) - N
+    tp, tn = P.sum(axis=1), N.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where((tp > 0) & (tn > 0), (P * (below + 0.5 * N)).sum(axis=1) / (tp * tn), np.nan)
+
+
+def weighted_average_precision(scores, labels, W) -> np.ndarray:
+    """:func:`average_precision` of the sample repeated ``W[b]`` times, for every row b."""
+    s = np.asarray(scores, float)
+    y = np.asarray(labels).astype(bool)
+    W = np.atleast_2d(np.asarray(W, float))
+    if len(s) == 0:
+        return np.full(len(W), np.nan)
+    order = np.argsort(-s, kind="mergesort")
+    s, y, W = s[order], y[order], W[:, order]
+    starts = np.r_[0, np.nonzero(np.diff(s))[0] + 1]
+    P = np.add.reduceat(W * y, starts, axis=1)
+    N = np.add.reduceat(W * ~y, starts, axis=1)
+    tp = np.cumsum(P, axis=1)
+    seen = tp + np.cumsum(N, axis=1)
+    total = tp[:, -1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        precision = np.where(seen > 0, tp / np.where(seen > 0, seen, 1.0), 0.0)
+        return np.where(total > 0, (P * precision).sum(axis=1) / total, np.nan)
 
 
 def _units(frame: pd.DataFrame, unit_col: str | None = None) -> list[list[np.ndarray]]:
@@ -297,13 +379,13 @@ def family_table(prep: Prepared, by: str = "family", n_boot: int = 1000, seed: i
                 "tasks": int(g["task"].nunique()),
                 "n": len(g),
                 "success": float(succ.mean()),
-                "success_se": cluster_bootstrap(units, lambda i: float(succ[i].mean()), n_boot, seed, within),
+                "success_se": cluster_ratio_se(units, succ, None, n_boot, seed, within),
                 "success_se_episode": bootstrap_se(succ, n_boot, seed),
                 "infra_km": float(inf.sum() / km.sum()) if km.sum() > 0 else 0.0,
-                "infra_km_se": cluster_bootstrap(units, _ratio(inf, km), n_boot, seed, within),
+                "infra_km_se": cluster_ratio_se(units, inf, km, n_boot, seed, within),
                 "infra_km_se_episode": bootstrap_ratio_se(inf, km, n_boot, seed),
                 "distance": float(dist.mean()),
-                "distance_se": cluster_bootstrap(units, lambda i: float(dist[i].mean()), n_boot, seed, within),
+                "distance_se": cluster_ratio_se(units, dist, None, n_boot, seed, within),
             }
         )
     cols = [by, "method", "tasks", "n", "success", "success_se", "success_se_episode", "infra_km", "infra_km_se", "infra_km_se_episode", "distance", "distance_se"]
@@ -377,11 +459,11 @@ def paired_differences(prep: Prepared, pairs: Iterable[tuple[str, str]] = DEFAUL
                 {
                     by: key, "method": m, "reference": ref, "tasks": int(g["task"].nunique()), "pairs": len(g),
                     "success_method": float(g["success_a"].mean() * 100), "success_reference": float(g["success_b"].mean() * 100),
-                    "success_diff": float(d.mean()), "success_diff_se": cluster_bootstrap(units, lambda i: float(d[i].mean()), n_boot, seed, within),
+                    "success_diff": float(d.mean()), "success_diff_se": cluster_ratio_se(units, d, None, n_boot, seed, within),
                     "tasks_better": int((td > 0).sum()), "tasks_worse": int((td < 0).sum()), "tasks_tied": int((td == 0).sum()),
                     "sign_p": sign_test(int((td > 0).sum()), int((td < 0).sum())),
                     "infra_km_method": _ratio(ia, ka)(np.arange(len(g))), "infra_km_reference": _ratio(ib, kb)(np.arange(len(g))),
-                    "infra_km_diff": idiff(np.arange(len(g))), "infra_km_diff_se": cluster_bootstrap(units, idiff, n_boot, seed, within),
+                    "infra_km_diff": idiff(np.arange(len(g))), "infra_km_diff_se": cluster_ratio_se(units, ia, ka, n_boot, seed, within, minus=(ib, kb)),
                     "infra_tasks_better": int((tinf < 0).sum()), "infra_tasks_worse": int((tinf > 0).sum()),
                     "infra_sign_p": sign_test(int((tinf < 0).sum()), int((tinf > 0).sum())),
                 }
@@ -523,14 +605,15 @@ def _detect_row(w: pd.DataFrame, n_boot: int, seed: int) -> dict[str, Any]:
     y = w["label"].to_numpy(bool)
     v = w["value"].to_numpy(float)
     units = _units(w, "ep")
+    W = _row_weights(units, n_boot, seed, True, len(w)) if units else np.zeros((0, len(w)))
     return {
         "positives": int(y.sum()),
         "negatives": int((~y).sum()),
         "base_rate": float(y.mean()) if len(y) else float("nan"),
         "auroc": auroc(v, y),
-        "auroc_se": cluster_bootstrap(units, lambda i: auroc(v[i], y[i]), n_boot, seed),
+        "auroc_se": _se(weighted_auroc(v, y, W)) if len(W) else float("nan"),
         "auprc": average_precision(v, y),
-        "auprc_se": cluster_bootstrap(units, lambda i: average_precision(v[i], y[i]), n_boot, seed),
+        "auprc_se": _se(weighted_average_precision(v, y, W)) if len(W) else float("nan"),
     }
 
 
@@ -683,9 +766,12 @@ class Retention:
     expert: float
 
 
-def _method_decisions(prep: Prepared, method: str) -> dict[int, pd.DataFrame]:
+def _method_decisions(prep: Prepared, method: str) -> dict[int, dict[str, np.ndarray]]:
+    """ep -> {"t": times, score: values} of the method's decisions, in time order."""
     ids = set(prep.episodes.loc[prep.episodes["method"] == method, "ep"])
-    return {k: g.sort_values("t", kind="mergesort") for k, g in prep.decisions[prep.decisions["ep"].isin(ids)].groupby("ep")}
+    d = prep.decisions[prep.decisions["ep"].isin(ids)].sort_values(["ep", "t"], kind="mergesort")
+    cols = {c: d[c].to_numpy(dtype=float) for c in ["t", *prep.scores]}
+    return {k: {c: v[idx] for c, v in cols.items()} for k, idx in d.groupby("ep", sort=False).indices.items()}
 
 
 def _retention_records(prep: Prepared, method: str, score: str | None, expert_success: np.ndarray, rng=None, groups=None):
@@ -695,17 +781,18 @@ def _retention_records(prep: Prepared, method: str, score: str | None, expert_su
     e = prep.episodes
     sel = e["method"].to_numpy() == method
     ids = e["ep"].to_numpy()[sel]
+    succ, fail = e["success"].to_numpy(dtype=float), e["t_fail"].to_numpy(dtype=float)
     groups = _method_decisions(prep, method) if groups is None else groups
     recs = []
     for pos, ep_id in zip(np.nonzero(sel)[0], ids):
         g = groups.get(ep_id)
-        y = float(e["success"].iat[pos])
+        y = float(succ[pos])
         x = float(expert_success[pos])
-        if g is None or g.empty:
+        if g is None or not len(g["t"]):
             recs.append((np.zeros(0), np.zeros(0), np.zeros(0), 0, y, x))
             continue
-        t = g["t"].to_numpy(float)
-        s = rng.random(len(t)) if score is None else g[score].to_numpy(float)
+        t = g["t"]
+        s = rng.random(len(t)) if score is None else g[score]
         s = np.where(np.isfinite(s), s, -np.inf)
         n = len(s)
         run = np.maximum.accumulate(s)
@@ -715,7 +802,7 @@ def _retention_records(prep: Prepared, method: str, score: str | None, expert_su
             recs.append((np.zeros(0), np.zeros(0), np.zeros(0), n, y, x))
             continue
         handed = n - rec  # decisions from the trigger on (0-based index)
-        t_fail = float(e["t_fail"].iat[pos])
+        t_fail = float(fail[pos])
         outcome = np.where(t[rec] < t_fail, x, y)  # handed over before the failure: the expert's outcome
         # thresholds fall from the episode maximum (last record) to its first decision
         prev_h = np.r_[handed[1:], 0]
@@ -750,6 +837,36 @@ def _curve_from_records(recs, idx=None) -> Retention:
         succ = np.r_[succ, exp / n_ep * 100.0]
     area = float(np.trapezoid(succ, share))
     return Retention(share, succ, area, own / n_ep * 100.0, exp / n_ep * 100.0)
+
+
+def _r_auc_replicates(recs, C: np.ndarray) -> np.ndarray:
+    """The R-AUC of the episodes repeated ``C[b, i]`` times (``recs[i]``), for every
+    replicate b at once; the same curve as :func:`_curve_from_records`."""
+    C = np.atleast_2d(np.asarray(C, float))
+    lens = np.array([len(r[0]) for r in recs], dtype=int)
+    n = np.array([r[3] for r in recs], float)
+    y = np.array([r[4] for r in recs], float)
+    x = np.array([r[5] for r in recs], float)
+    total, n_ep = C @ n, C.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        own, exp = C @ y / n_ep * 100.0, C @ x / n_ep * 100.0
+        if lens.sum() == 0:
+            return np.where(total > 0, (own + exp) / 2.0, np.nan)
+        v = np.concatenate([r[0] for r in recs])
+        h = np.concatenate([r[1] for r in recs])
+        o = np.concatenate([r[2] for r in recs])
+        owner = np.repeat(np.arange(len(recs)), lens)
+        order = np.argsort(-v, kind="mergesort")
+        v, h, o, owner = v[order], h[order], o[order], owner[order]
+        last = np.r_[np.nonzero(np.diff(v))[0], len(v) - 1]
+        Wr = C[:, owner]
+        share = np.cumsum(Wr * h, axis=1)[:, last] / total[:, None]
+        succ = own[:, None] + np.cumsum(Wr * o, axis=1)[:, last] / n_ep[:, None] * 100.0
+        B = len(C)
+        share = np.hstack([np.zeros((B, 1)), share, np.ones((B, 1))])  # a zero-width last step when the share already reached 1
+        succ = np.hstack([own[:, None], succ, exp[:, None]])
+        area = np.trapezoid(succ, share, axis=1)
+    return np.where(total > 0, area, np.nan)
 
 
 def expert_outcomes(prep: Prepared, expert: str = "autopilot") -> tuple[np.ndarray, bool]:
@@ -808,7 +925,7 @@ def retention_table(prep: Prepared, expert: str = "autopilot", n_boot: int = 200
             curves[(m, score)] = cur
             sub = e[e["method"] == m].reset_index(drop=True)
             units = _units(sub)
-            se = cluster_bootstrap(units, lambda i: _curve_from_records(recs, i).r_auc, n_boot, seed)
+            se = _se(_r_auc_replicates(recs, bootstrap_counts(units, n_boot, seed))) if units else float("nan")
             rnd = random_auc[m]
             row = {"method": m, "score": score, "episodes": len(sub), "expert": expert if full else f"{expert} (missing scenes counted as success)",
                    "success_own": cur.own, "success_expert": cur.expert, "r_auc": cur.r_auc, "r_auc_se": se,
