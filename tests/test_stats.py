@@ -524,3 +524,20 @@ def test_vectorised_retention_bootstrap_matches_the_curve():
         idx = np.repeat(np.arange(len(recs)), C[b])
         assert fast[b] == pytest.approx(S._curve_from_records(recs, idx).r_auc, abs=1e-9)
     assert fast[0] == pytest.approx(S.retention_curve(prep, "rip-wcm", "u").r_auc)
+
+
+def test_failed_runs_and_seed_mismatches_are_left_out():
+    rows = [
+        {"task": "Hills0-v0", "family": "Hills", "method": "dim", "trial": 0, "seed": 11, "success": True, "infractions": 0, "distance_m": 200.0},
+        {"task": "Hills0-v0", "family": "Hills", "method": "dim", "trial": 1, "seed": 12, "success": False, "infractions": 2, "distance_m": 50.0},
+        {"task": "Hills0-v0", "family": "Hills", "method": "dim", "trial": 2, "seed": 13, "status": "failed", "error": "boom", "success": False, "infractions": None, "distance_m": None},
+        {"task": "Hills0-v0", "family": "Hills", "method": "rip-wcm", "trial": 0, "seed": 11, "success": True, "infractions": 0, "distance_m": 300.0},
+        {"task": "Hills0-v0", "family": "Hills", "method": "rip-wcm", "trial": 1, "seed": 99, "success": True, "infractions": 0, "distance_m": 300.0},
+        {"task": "Hills0-v0", "family": "Hills", "method": "rip-wcm", "trial": 2, "seed": 13, "success": True, "infractions": 0, "distance_m": 300.0},
+    ]
+    prep = S.prepare(episodes(rows), pd.DataFrame(columns=["task", "method", "trial", "step", "t", "decision", "infractions"]), scores=[])
+    t = S.family_table(prep, n_boot=200).set_index("method")
+    assert (t.loc["dim", "n"], t.loc["dim", "success"], t.loc["dim", "infra_km"]) == (2, 50.0, pytest.approx(2 / 0.25))
+    # pairs: trial 0 only (trial 1 has two seeds, trial 2 a failed dim run)
+    p = S.paired_differences(prep, n_boot=200).iloc[0]
+    assert (p["pairs"], p["unpaired"], p["success_diff"]) == (1, 1, 0.0)

@@ -278,6 +278,9 @@ def _markdown(run_dir, meta, episodes, fam, families, methods, det, crash, paire
             for r in paired[paired["family"] == f].to_dict("records"):
                 name = f"{_short(r['method'])} − {_short(r['reference'])}"
                 L.append(f"| {f} | {name} | {r['tasks']} | {r['pairs']} | {_fmt(r['success_diff'], r['success_diff_se'], 1)} | {r['tasks_better']}/{r['tasks_worse']}/{r['tasks_tied']} | {_p(r['sign_p'])} | {_fmt(r['infra_km_diff'], r['infra_km_diff_se'], 2)} | {_p(r['infra_sign_p'])} |")
+        bad = paired[paired["family"] == "all"]["unpaired"].sum() if (paired["family"] == "all").any() else paired["unpaired"].sum()
+        if bad:
+            L += ["", f"{int(bad)} (task, trial) pairs were left out: their two episodes ran with different seeds."]
     L.append("")
     L += ["## Detection score (window maximum)", ""]
     L.append(

@@ -59,6 +59,7 @@ class Schema:
     infractions: str = "infractions"  # count per episode
     distance_m: str = "distance_m"
     truncated: str = "truncated"  # cut by --max-seconds before the episode ended
+    seed: str = "seed"  # the scene's seed: the same for every method of a (task, trial)
     # steps table
     step: str = "step"
     time: str = "t"  # simulated seconds at the step
@@ -161,6 +162,7 @@ def prepare(episodes: pd.DataFrame, steps: pd.DataFrame, scores: Sequence[str] |
             "infractions": ok[c.infractions].astype(float).to_numpy(),
             "km": ok[c.distance_m].astype(float).to_numpy() / 1000.0,
             "truncated": (ok[c.truncated].fillna(False).astype(bool).to_numpy() if c.truncated in ok else np.zeros(len(ok), bool)),
+            "seed": (pd.to_numeric(ok[c.seed], errors="coerce").to_numpy(dtype=float) if c.seed in ok else np.full(len(ok), np.nan)),
         }
     )
     eps["ep"] = np.arange(len(eps))
@@ -332,16 +334,24 @@ def weighted_average_precision(scores, labels, W) -> np.ndarray:
 
 
 def _units(frame: pd.DataFrame, unit_col: str | None = None) -> list[list[np.ndarray]]:
-    """Row positions of ``frame`` grouped by task, then by ``unit_col`` (None: one row
-    per unit)."""
-    out = []
-    pos = np.arange(len(frame))
-    for _, idx in frame.groupby("task", sort=True).indices.items():
-        if unit_col is None:
-            out.append([pos[[i]] for i in idx])
-        else:
-            sub = frame.iloc[idx]
-            out.append([pos[idx][j] for j in sub.groupby(unit_col, sort=True).indices.values()])
+    """Row positions of ``frame`` grouped by task (sorted), then by ``unit_col`` (sorted;
+    None: one row per unit)."""
+    if len(frame) == 0:
+        return []
+    task = pd.factorize(frame["task"], sort=True)[0]
+    unit = pd.factorize(frame[unit_col], sort=True)[0] if unit_col is not None else np.arange(len(frame))
+    order = np.lexsort((np.arange(len(frame)), unit, task))
+    t_s, u_s = task[order], unit[order]
+    cut = np.nonzero((np.diff(t_s) != 0) | (np.diff(u_s) != 0))[0] + 1
+    pieces = np.split(order, cut)
+    starts = np.r_[0, cut]
+    out: list[list[np.ndarray]] = []
+    last_task = -1
+    for p, st in zip(pieces, starts):
+        if t_s[st] != last_task:
+            out.append([])
+            last_task = t_s[st]
+        out[-1].append(p)
     return out
 
 
@@ -414,7 +424,9 @@ DEFAULT_PAIRS = (("rip-bcm", "dim"), ("rip-ma", "dim"), ("rip-wcm", "dim"), ("ri
 def paired_differences(prep: Prepared, pairs: Iterable[tuple[str, str]] = DEFAULT_PAIRS, by: str = "family", n_boot: int = 1000, seed: int = 0, within: bool = True, overall: bool = True) -> pd.DataFrame:
     """Paired differences ``method - reference`` on the same (task, trial) scenes.
 
-    Only (task, trial) pairs where both methods finished are used. Per group of ``by``
+    Only (task, trial) pairs where both methods finished are used, and, where the run
+    records seeds, only those whose two episodes had the same seed (``unpaired`` counts
+    the pairs dropped for a seed mismatch). Per group of ``by``
     (and ``all`` over every group when ``overall``):
 
     * ``success_diff`` (percentage points) = mean over the pairs of success(method) -
@@ -429,7 +441,7 @@ def paired_differences(prep: Prepared, pairs: Iterable[tuple[str, str]] = DEFAUL
       infractions per km (better = fewer), ``infra_sign_p``.
     Pairs whose methods are not both in the run are skipped."""
     e = prep.episodes
-    cols = [by, "method", "reference", "tasks", "pairs", "success_method", "success_reference", "success_diff", "success_diff_se",
+    cols = [by, "method", "reference", "tasks", "pairs", "unpaired", "success_method", "success_reference", "success_diff", "success_diff_se",
             "tasks_better", "tasks_worse", "tasks_tied", "sign_p", "infra_km_method", "infra_km_reference", "infra_km_diff",
             "infra_km_diff_se", "infra_tasks_better", "infra_tasks_worse", "infra_sign_p"]  # fmt: skip
     rows = []
@@ -437,9 +449,12 @@ def paired_differences(prep: Prepared, pairs: Iterable[tuple[str, str]] = DEFAUL
     for m, ref in pairs:
         if m not in present or ref not in present:
             continue
-        a = e[e["method"] == m][["task", "family", "trial", "success", "infractions", "km"]]
-        b = e[e["method"] == ref][["task", "trial", "success", "infractions", "km"]]
+        a = e[e["method"] == m][["task", "family", "trial", "seed", "success", "infractions", "km"]]
+        b = e[e["method"] == ref][["task", "trial", "seed", "success", "infractions", "km"]]
         j = a.merge(b, on=["task", "trial"], suffixes=("_a", "_b")).sort_values(["task", "trial"]).reset_index(drop=True)
+        same = ~(j["seed_a"].notna() & j["seed_b"].notna() & (j["seed_a"] != j["seed_b"]))
+        mismatched = j[~same]
+        j = j[same].reset_index(drop=True)
         if j.empty:
             continue
         groups = list(j.groupby(by, sort=True)) + ([("all", j)] if overall and j[by].nunique() > 1 else [])
@@ -458,6 +473,7 @@ def paired_differences(prep: Prepared, pairs: Iterable[tuple[str, str]] = DEFAUL
             rows.append(
                 {
                     by: key, "method": m, "reference": ref, "tasks": int(g["task"].nunique()), "pairs": len(g),
+                    "unpaired": int(len(mismatched) if key == "all" else (mismatched[by] == key).sum()),
                     "success_method": float(g["success_a"].mean() * 100), "success_reference": float(g["success_b"].mean() * 100),
                     "success_diff": float(d.mean()), "success_diff_se": cluster_ratio_se(units, d, None, n_boot, seed, within),
                     "tasks_better": int((td > 0).sum()), "tasks_worse": int((td < 0).sum()), "tasks_tied": int((td == 0).sum()),
