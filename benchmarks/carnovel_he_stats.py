@@ -62,7 +62,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     pt = pd.read_csv(a.per_task)
     old = pd.read_csv(a.carnovel).set_index(["family", "method"])
-    empty = pd.DataFrame(columns=["task", "method", "trial", "step", "t", "decision", "infractions"])
+    c = S.SCHEMA
+    empty = pd.DataFrame(columns=[c.task, c.method, c.trial, c.step, c.time, c.decision, c.step_infractions])
     trials = S.prepare(trial_rows(pt), empty, scores=[])
     totals = S.prepare(task_rows(pt), empty, scores=[])
     fam = S.family_table(trials, n_boot=a.n_boot, seed=a.seed)

@@ -22,17 +22,21 @@ def episodes(rows):
     return pd.DataFrame([{**base, **r} for r in rows])
 
 
+#: the step table's columns these tests fill (the one step schema's names)
+EMPTY_STEPS = ["task", "method", "trial", "frame_index", "timestamp", "decision", "infractions"]
+
+
 def steps(task, method, trial, n_dec, infractions=None, u=None, every=2, dt=0.1, nll=None):
     """A decision every ``every`` steps (decision k at t = (every k + 1) dt);
-    ``infractions``: {step: "kind" or "a,b"}; ``u``: one value per decision."""
+    ``infractions``: {step: "kind" or "a,b"} (stored as a list); ``u``: one value per decision."""
     rows = []
     for i in range(n_dec * every):
         dec = i % every == 0
         k = i // every
         rows.append(
             {
-                "task": task, "method": method, "trial": trial, "step": i, "t": round((i + 1) * dt, 6), "decision": dec,
-                "infractions": (infractions or {}).get(i, ""),
+                "task": task, "method": method, "trial": trial, "frame_index": i, "timestamp": round((i + 1) * dt, 6), "decision": dec,
+                "infractions": [x for x in (infractions or {}).get(i, "").split(",") if x],
                 "u": (float(u[k]) if u is not None else 0.1) if dec else np.nan,
                 "loglik_chosen": [-(nll[k] if nll is not None else 1.0)] + [0.0] * 4 if dec else None,
             }
@@ -43,7 +47,7 @@ def steps(task, method, trial, n_dec, infractions=None, u=None, every=2, dt=0.1,
 def outcome_run(success: dict, method="m", family="Roundabouts"):
     """Episodes only (no steps): ``success`` = {task: [0/1 per trial]}."""
     rows = [{"task": t, "family": family, "method": method, "trial": k, "success": bool(v)} for t, vals in success.items() for k, v in enumerate(vals)]
-    return S.prepare(episodes(rows), pd.DataFrame(columns=["task", "method", "trial", "step", "t", "decision", "infractions", "u"]), scores=[])
+    return S.prepare(episodes(rows), pd.DataFrame(columns=EMPTY_STEPS + ["u"]), scores=[])
 
 
 # ----------------------------------------------------------------------------- 1. clustered SEs
@@ -76,7 +80,7 @@ def test_clustered_ratio_se_and_seeding():
     for i, rate in enumerate([1.0, 1.0, 20.0, 20.0]):
         for k in range(8):
             rows.append({"task": f"AbnormalTurns{i}-v0", "family": "AbnormalTurns", "method": "m", "trial": k, "success": True, "infractions": int(rate), "distance_m": 1000.0})
-    prep = S.prepare(episodes(rows), pd.DataFrame(columns=["task", "method", "trial", "step", "t", "decision", "infractions"]), scores=[])
+    prep = S.prepare(episodes(rows), pd.DataFrame(columns=EMPTY_STEPS), scores=[])
     a = S.family_table(prep, n_boot=2000, seed=3).iloc[0]
     assert a["infra_km"] == pytest.approx(10.5)
     # within tasks every episode has the same rate: the SE is the tasks' (rates 1,1,20,20): 9.5 / sqrt(4)
@@ -128,7 +132,7 @@ def test_paired_differences_by_hand():
         for t, vals in res.items():
             for k, v in enumerate(vals):
                 rows.append({"task": f"Roundabouts{t[1]}-v0", "family": "Roundabouts", "method": m, "trial": k, "success": bool(v), "infractions": 1 - v, "distance_m": 200.0})
-    prep = S.prepare(episodes(rows), pd.DataFrame(columns=["task", "method", "trial", "step", "t", "decision", "infractions"]), scores=[])
+    prep = S.prepare(episodes(rows), pd.DataFrame(columns=EMPTY_STEPS), scores=[])
     p = S.paired_differences(prep, n_boot=2000, seed=0)
     assert len(p) == 1  # only rip-wcm - dim has both methods in the run
     r = p.iloc[0]
@@ -161,7 +165,7 @@ def test_pairing_removes_scene_difficulty():
             ok_a = ok_b or k == int(np.argmax(hard))  # A rescues the first hard scene
             rows.append({"task": f"AbnormalTurns{i}-v0", "family": "AbnormalTurns", "method": "rip-ma", "trial": k, "success": ok_a})
             rows.append({"task": f"AbnormalTurns{i}-v0", "family": "AbnormalTurns", "method": "dim", "trial": k, "success": ok_b})
-    prep = S.prepare(episodes(rows), pd.DataFrame(columns=["task", "method", "trial", "step", "t", "decision", "infractions"]), scores=[])
+    prep = S.prepare(episodes(rows), pd.DataFrame(columns=EMPTY_STEPS), scores=[])
     r = S.paired_differences(prep, n_boot=2000, seed=0).iloc[0]
     fam = S.family_table(prep, n_boot=2000, seed=0).set_index("method")
     unpaired = math.hypot(fam.loc["rip-ma", "success_se"], fam.loc["dim", "success_se"])
@@ -375,11 +379,11 @@ def test_renamed_columns_and_list_infractions_give_the_same_numbers():
     eps = prep.episodes.assign(status="ok", distance_m=prep.episodes["km"] * 1000)
     st = _detection_steps(prep)
     assert S.detection_tables(S.prepare(eps, st, scores=["u"]), 4.0, n_boot=30)["pooled"].equals(base["pooled"])
-    # other column names (one Schema) and infractions stored as lists, as issue 13's schema may
-    schema = S.Schema(task="task_id", trial="trial_k", success="ok", status="state", ok="done", time="timestamp", step_infractions="events")
+    # other column names (one Schema) and infractions as comma-joined strings (the step table before issue 13)
+    schema = S.Schema(task="task_id", trial="trial_k", success="ok", status="state", ok="done", step="step", time="t", step_infractions="events")
     eps2 = eps.assign(status="done").rename(columns={"task": "task_id", "trial": "trial_k", "success": "ok", "status": "state"})
-    st2 = st.rename(columns={"task": "task_id", "trial": "trial_k", "t": "timestamp", "infractions": "events"})
-    st2["events"] = [[k for k in c.split(",") if k] for c in st2["events"]]
+    st2 = st.rename(columns={"task": "task_id", "trial": "trial_k", "frame_index": "step", "timestamp": "t", "infractions": "events"})
+    st2["events"] = [",".join(c) for c in st2["events"]]
     prep2 = S.prepare(eps2, st2, scores=["u"], schema=schema)
     for name, table in S.detection_tables(prep2, 4.0, n_boot=30).items():
         pd.testing.assert_frame_equal(table, base[name])
@@ -388,7 +392,7 @@ def test_renamed_columns_and_list_infractions_give_the_same_numbers():
 def test_new_score_columns_by_name():
     prep = _detection_run()
     st = _detection_steps(prep)
-    st["plan_spread_m"] = np.where(st["decision"], -st["t"], np.nan)  # a score item 2 might add
+    st["plan_spread_m"] = np.where(st["decision"], -st["timestamp"], np.nan)  # a score item 2 might add
     eps = prep.episodes.assign(status="ok", distance_m=100.0)
     p2 = S.prepare(eps, st, scores=["u", "plan_spread_m"])
     assert p2.scores == ["u", "plan_spread_m"] and S.score_label("plan_spread_m") == "plan_spread_m"
@@ -535,7 +539,7 @@ def test_failed_runs_and_seed_mismatches_are_left_out():
         {"task": "Hills0-v0", "family": "Hills", "method": "rip-wcm", "trial": 1, "seed": 99, "success": True, "infractions": 0, "distance_m": 300.0},
         {"task": "Hills0-v0", "family": "Hills", "method": "rip-wcm", "trial": 2, "seed": 13, "success": True, "infractions": 0, "distance_m": 300.0},
     ]
-    prep = S.prepare(episodes(rows), pd.DataFrame(columns=["task", "method", "trial", "step", "t", "decision", "infractions"]), scores=[])
+    prep = S.prepare(episodes(rows), pd.DataFrame(columns=EMPTY_STEPS), scores=[])
     t = S.family_table(prep, n_boot=200).set_index("method")
     assert (t.loc["dim", "n"], t.loc["dim", "success"], t.loc["dim", "infra_km"]) == (2, 50.0, pytest.approx(2 / 0.25))
     # pairs: trial 0 only (trial 1 has two seeds, trial 2 a failed dim run)

@@ -38,7 +38,8 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 import pandas as pd
 
-from ..world.monitor import INFRACTION_KINDS, TERMINAL_KINDS
+from ..names import INFRACTION_KINDS
+from ..world.monitor import TERMINAL_KINDS
 from .metrics import _fast_auroc
 
 # ----------------------------------------------------------------------------- schema
@@ -60,11 +61,11 @@ class Schema:
     distance_m: str = "distance_m"
     truncated: str = "truncated"  # cut by --max-seconds before the episode ended
     seed: str = "seed"  # the scene's seed: the same for every method of a (task, trial)
-    # steps table
-    step: str = "step"
-    time: str = "t"  # simulated seconds at the step
+    # steps table (the one step schema, ``rip_core.loop.schema``)
+    step: str = "frame_index"
+    time: str = "timestamp"  # simulated seconds after the step
     decision: str = "decision"  # bool: a plan was chosen at this step
-    step_infractions: str = "infractions"  # kinds new at this step: "a,b" string or a list
+    step_infractions: str = "infractions"  # kinds new at this step: a list ("a,b" strings also read)
     loglik: str = "loglik_chosen"  # [K] log q_k(y*|x) of the chosen plan
 
     @property

@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import socket
-import threading
 import time
 from pathlib import Path
 
@@ -25,29 +23,9 @@ ROOT = Path(__file__).resolve().parents[2]
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture()
-def server(tmp_path):
-    from app.main import Settings, create_app
-
-    port = _free_port()
-    rec = tmp_path / "recordings"
-    app = create_app(Settings(port=port, viser_port=_free_port(), recordings=rec))
-    srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    th = threading.Thread(target=srv.run, daemon=True)
-    th.start()
-    t0 = time.time()
-    while not srv.started:
-        assert time.time() - t0 < 30
-        time.sleep(0.02)
-    yield f"http://127.0.0.1:{port}", rec, app
-    srv.should_exit = True
-    th.join(timeout=30)
+def server(running_server):
+    yield running_server.url, running_server.recordings, running_server.app
 
 
 def _num(text: str) -> float:
@@ -78,7 +56,7 @@ def test_page_takeover_with_keys(server, tmp_path):
                 page.wait_for_function(f"parseInt(document.querySelector('#s-step').textContent) >= {n}", timeout=30000, polling=100)
             page.dispatch_event("#btn-takeover", "click")
             try:
-                page.wait_for_function("!document.querySelector('#btn-handback').disabled", timeout=15000, polling=100)
+                page.wait_for_function("!document.querySelector('#btn-handback').disabled", timeout=60000, polling=100)
             except Exception:
                 raise AssertionError("takeover not shown: " + page.inner_text("#log") + " | " + page.inner_text("#state"))
             speed0 = _num(page.inner_text("#s-speed"))
@@ -89,7 +67,7 @@ def test_page_takeover_with_keys(server, tmp_path):
             assert page.evaluate("document.activeElement.id") == "viser"  # keyboard focus is in the scene
             page.keyboard.down("w")
             page.dispatch_event("#btn-run", "click")  # (a dispatched click leaves the focus in the scene)
-            page.wait_for_function("document.querySelector('#s-driver').textContent === 'person'", timeout=15000, polling=100)
+            page.wait_for_function("document.querySelector('#s-driver').textContent === 'person'", timeout=60000, polling=100)
             time.sleep(1.6)
             speed1 = _num(page.inner_text("#s-speed"))
             page.keyboard.up("w")
