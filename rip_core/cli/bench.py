@@ -128,7 +128,11 @@ def register(sub) -> None:
     s = sub.add_parser(
         "report",
         help="paper-style tables (Markdown + CSV) and figures from a `rip bench` folder",
-        description="Rebuild Table carnovel, the Appendix B tables, the detection and recovery scores, Figure detection and a per-task success heatmap from the stored tables of DIR.",
+        description=(
+            "Rebuild Table carnovel and the Appendix B tables (task-clustered bootstrap errors), paired per-scene differences with a sign test, "
+            "the window-maximum detection score, the crash analysis over the 4-s window, the retention curve, the recovery score, Figure detection "
+            "and a per-task success heatmap from the stored tables of DIR; every number also goes to summary.json."
+        ),
     )
     s.add_argument("dir", help="a `rip bench --out` folder")
     s.add_argument("--out", default=None, help="report folder (default: DIR/report)")
