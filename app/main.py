@@ -50,6 +50,8 @@ class ViserHub:
         self._spare = None
         self._servers: list[Any] = []
         self._lock = threading.Lock()
+        #: the header our /viser-ws proxy sends upstream; viser drops any other connection
+        self.secret = secrets.token_urlsafe(24)
 
     def _new(self):
         import viser
@@ -61,6 +63,7 @@ class ViserHub:
                 port += 1
             with contextlib.redirect_stdout(io.StringIO()):  # viser prints its own URL box: `rip serve` prints ONE URL
                 srv = viser.ViserServer(host=self.host, port=port, verbose=False)
+            gate_viser(srv, self.secret)
             self._servers.append(srv)
             return srv
 
@@ -89,6 +92,26 @@ class ViserHub:
         self._spare = None
 
 
+def gate_viser(srv, secret: str) -> None:
+    """Only our token- and Origin-checked proxy (``/viser-ws/PORT``) may open the scene:
+    viser 1.1.1 has no auth hook, but it awaits its connect callbacks before it sends a
+    client anything, so the first callback closes a connection without the proxy's
+    secret header (viser's private ``_websock_server``; viser is pinned at 1.1.1)."""
+    from .api import PROXY_HEADER
+
+    ws_srv = srv._websock_server
+
+    async def gate(client) -> None:
+        conn = ws_srv._live_connections.get(client.client_id)
+        if conn is None:
+            return
+        got = conn.request.headers.get(PROXY_HEADER, "") if conn.request is not None else ""
+        if not secrets.compare_digest(got.encode(), secret.encode()):
+            await conn.close(4403, "open the scene through the dashboard (/viser-ws/PORT)")
+
+    ws_srv._client_connect_cb.insert(0, gate)
+
+
 @dataclass
 class AppState:
     settings: Settings
@@ -113,7 +136,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         import torch
 
         torch.set_num_threads(1)  # sessions plan at K x N = 5 x 80: one thread is fastest on a shared CPU
-        state.hub = ViserHub(settings.host, settings.viser_port)
+        # viser listens on loopback only: browsers reach the scene through /viser-ws/PORT (token-checked)
+        state.hub = ViserHub("127.0.0.1", settings.viser_port)
         state.hub.start()
         if settings.replay is not None:
             from .session import ReplaySession
@@ -144,8 +168,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.rip = state
+    from .api import Guard
+
+    app.add_middleware(Guard, state=state)
     install_routes(app, state)
     install_ws(app, state)
+    from .api import document_errors
+
+    document_errors(app)
     return app
 
 

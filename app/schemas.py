@@ -18,7 +18,7 @@ class SessionCreate(BaseModel):
     """A new session. Defaults give the dashboard's standard view (RIP-WCM, 80 sampled
     candidates at K = 5, a person as AdaRIP's expert)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
     task: str = Field("Town-v0", description="task id (`rip tasks` lists them); unknown -> 404")
     seed: int = Field(0, ge=0, le=2**31 - 1)
@@ -28,7 +28,7 @@ class SessionCreate(BaseModel):
     K: Optional[int] = Field(None, ge=1, le=64, description="ensemble members used (default: all of the model's)")
     tau: Optional[float] = Field(None, ge=0.0, allow_inf_nan=False, description="AdaRIP query threshold on u(y*) (default: calibrated for the planner, rip_core.adarip.DEFAULT_TAUS; the gradient planner's for others)")
     query: QueryMode = "human"
-    rate_hz: float = Field(5.0, gt=0.0, le=60.0, allow_inf_nan=False, description="decisions per second when running (5 = real time)")
+    rate_hz: float = Field(5.0, ge=0.1, le=60.0, allow_inf_nan=False, description="decisions per second when running (5 = real time)")
     samples_per_member: int = Field(16, ge=1, le=256)
     adapt_steps: int = Field(60, ge=1, le=2000)
     name: Optional[str] = Field(None, description="recording folder name (letters, digits, . _ -)")
@@ -48,17 +48,17 @@ class SessionCreate(BaseModel):
 
 
 class StepRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     n: int = Field(1, ge=1, le=500, description="decisions to advance")
 
 
 class RunRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    rate_hz: Optional[float] = Field(None, gt=0.0, le=60.0, allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", strict=True)
+    rate_hz: Optional[float] = Field(None, ge=0.1, le=60.0, allow_inf_nan=False)
 
 
 class ResetRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     seed: Optional[int] = Field(None, ge=0, le=2**31 - 1)
     task: Optional[str] = None
 
@@ -67,23 +67,23 @@ class ControlInput(BaseModel):
     """A person's command: throttle in [-1, 1] (negative brakes), steer in [-1, 1]
     (positive turns left on the dashboard)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     throttle: float = Field(..., ge=-1.0, le=1.0, allow_inf_nan=False)
     steer: float = Field(..., ge=-1.0, le=1.0, allow_inf_nan=False)
 
 
 class PickRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     x: float = Field(..., allow_inf_nan=False)
     y: float = Field(..., allow_inf_nan=False)
 
 
 class SeekRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     frame: int = Field(..., ge=0)
 
 
 class DemoRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
     seconds: float = Field(25.0, gt=0.0, le=600.0, allow_inf_nan=False, description="simulated seconds on each demo task")
     run: bool = True

@@ -82,12 +82,26 @@ def install_ws(app: FastAPI, state) -> None:
         send_task = asyncio.create_task(sender())
         try:
             while True:
-                msg = await ws.receive_json()
+                raw = await ws.receive()
+                if raw["type"] == "websocket.disconnect":
+                    break
+                text = raw.get("text")
+                if text is None:
+                    await ws.send_json({"type": "error", "code": 400, "message": "messages are JSON text, not binary"})
+                    continue
+                if len(text) > MAX_MESSAGE:
+                    await ws.send_json({"type": "error", "code": 413, "message": f"message too large ({len(text)} characters; at most {MAX_MESSAGE})"})
+                    continue
+                try:
+                    msg = json.loads(text)
+                except (ValueError, RecursionError) as e:
+                    await ws.send_json({"type": "error", "code": 400, "message": f"messages are JSON objects; this one does not parse ({str(e)[:80]})"})
+                    continue
                 if not isinstance(msg, dict):
-                    await ws.send_json({"type": "error", "message": "messages are JSON objects"})
+                    await ws.send_json({"type": "error", "code": 400, "message": "messages are JSON objects"})
                     continue
                 if not is_op:
-                    await ws.send_json({"type": "error", "message": "viewers cannot control: the session is operated by " + str((s.operator or {}).get("name", "nobody") if s.operator else "nobody (reconnect with role=operator)")})
+                    await ws.send_json({"type": "error", "code": 409, "message": "viewers cannot control: the session is operated by " + str((s.operator or {}).get("name", "nobody") if s.operator else "nobody (reconnect with role=operator)")})
                     continue
                 kind = msg.get("type")
                 try:
@@ -97,24 +111,51 @@ def install_ws(app: FastAPI, state) -> None:
                             raise ValueError(f"throttle and steer must be finite numbers in [-1, 1], got {th!r}, {st_!r}")
                         s.set_input(th, st_)
                     elif kind == "cmd":
+                        _check_command(msg)
                         await asyncio.to_thread(_command, s, msg)
                         await ws.send_json({"type": "ack", "action": msg.get("action")})
                     else:
                         raise ValueError(f"unknown message type {kind!r} (control, cmd)")
                 except (SessionError, ValueError) as e:
-                    await ws.send_json({"type": "error", "message": str(e)})
+                    await ws.send_json({"type": "error", "code": 409 if isinstance(e, SessionError) else 422, "message": str(e)[:500]})
         except WebSocketDisconnect:
             pass
         except Exception:
             pass
         finally:
             send_task.cancel()
+            try:
+                await send_task  # retrieve its exception (a disconnect mid-send): no "never retrieved" noise
+            except BaseException:
+                pass
             s.unsubscribe(on_change)
             if is_op:
                 s.operator_lost()
             else:
                 with s.lock:
                     s.viewers = max(0, s.viewers - 1)
+
+
+#: the longest message text accepted (characters): a control message is ~60
+MAX_MESSAGE = 16 * 1024
+
+
+def _check_command(msg: dict) -> None:
+    """The same rules as REST (app.schemas): a bad seed or rate is refused with a message
+    and changes nothing."""
+    from pydantic import ValidationError
+
+    from .schemas import ResetRequest, RunRequest
+
+    a = msg.get("action")
+    try:
+        if a == "reset":
+            ResetRequest.model_validate({k: msg[k] for k in ("seed",) if k in msg})
+        elif a == "run":
+            RunRequest.model_validate({k: msg[k] for k in ("rate_hz",) if k in msg})
+    except ValidationError as e:
+        err = e.errors()[0]
+        raise ValueError(f"{a}: {'.'.join(map(str, err['loc']))}: {err['msg']}") from None
 
 
 def _command(s, msg: dict) -> None:

@@ -323,13 +323,15 @@ def test_bad_input_gets_4xx(live, client):
 
 def test_token_guards_control(tmp_path, start_server):
     with start_server(tmp_path / "rec", token="s3cret") as srv, httpx.Client(base_url=srv.url, timeout=60) as c:
-        assert c.get("/api/info").json()["token_required"]
+        assert c.get("/api/info").status_code == 401
+        assert c.get("/api/info", headers={"Authorization": "Bearer s3cret"}).json()["token_required"]
         r = c.post("/api/sessions", json={"query": "off"})
         assert r.status_code == 401 and "token" in r.json()["detail"]
         r = c.post("/api/sessions", json={"query": "off", "record": False}, headers={"Authorization": "Bearer s3cret"})
         assert r.status_code == 201
         sid = r.json()["id"]
-        assert c.get(f"/api/sessions/{sid}").status_code == 200  # viewing needs no token
+        assert c.get(f"/api/sessions/{sid}").status_code == 401  # with a token set, viewing needs it too (issue 14)
+        assert c.get(f"/api/sessions/{sid}", headers={"Authorization": "Bearer s3cret"}).status_code == 200
         assert c.post(f"/api/sessions/{sid}/step").status_code == 401
 
         async def ws_checks():
