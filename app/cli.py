@@ -68,9 +68,11 @@ def _serve(args, replay: Path | None = None) -> int:
         from rip_core.learn.checkpoint import load_model
 
         try:
-            load_model(args.model)  # fail here, in one line, not on the first session
+            loaded = load_model(args.model)  # fail here, in one line, not on the first session
         except Exception as e:
             raise _cli_error(f"--model {args.model}: {e}") from None
+        if loaded.kind not in ("ensemble", "dropout"):
+            raise _cli_error(f"--model {args.model}: a {loaded.kind!r} model; the dashboard plans with a density model (kind 'ensemble' or 'dropout', e.g. rip_core/assets/ensemble.pt)")
     settings = Settings(host=host, port=port, viser_port=vport, token=args.token, recordings=rec, model=args.model, replay=replay)
     app = create_app(settings)
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
@@ -92,8 +94,17 @@ def cmd_serve(args) -> int:
 
 def cmd_replay(args) -> int:
     d = Path(args.dir)
-    if not (d / "meta" / "info.json").is_file():
-        raise _cli_error(f"{d}: not a recording (no meta/info.json); `rip export` or the dashboard's recordings list name them")
+    if not _is_recording(d):
+        raise _cli_error(f"{str(d)[:100]}: not a recording (no meta/info.json); `rip export` or the dashboard's recordings list name them")
+    from rip_core.recording import RecordingError, read_recording, recording_info
+
+    try:  # refuse a damaged recording here, in one line, before the server starts
+        recording_info(d)
+        read_recording(d)
+    except RecordingError as e:
+        raise _cli_error(str(e)) from None
+    except Exception as e:
+        raise _cli_error(f"{d}: unreadable recording ({type(e).__name__}: {str(e)[:120]})") from None
     args.recordings = str(d.resolve().parent)
     return _serve(args, replay=d.resolve())
 
@@ -102,25 +113,56 @@ def cmd_export(args) -> int:
     """A session's recording (its name under --recordings, or a path) -> one zip file."""
     from .api import zip_dir
 
-    src = Path(args.source)
-    if not (src / "meta" / "info.json").is_file():
-        cand = Path(args.recordings) / args.source
-        if (cand / "meta" / "info.json").is_file():
-            src = cand
-        else:
-            raise _cli_error(f"{args.source}: not a recording directory nor a recording name under {args.recordings}")
+    from rip_core.recording import RecordingError, read_recording
+
+    src = _find_recording(args.source, Path(args.recordings))
     out = Path(args.out)
     if out.suffix.lower() != ".zip":
         raise _cli_error(f"--out must end in .zip, got {out}")
     if out.exists() and not args.force:
         raise _cli_error(f"{out} exists; pass --force to overwrite")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    from rip_core.recording import read_recording
-
-    n = len(read_recording(src))  # readable, partial episodes included
-    out.write_bytes(zip_dir(src))
+    try:
+        n = len(read_recording(src))  # readable, partial episodes included
+    except RecordingError as e:
+        raise _cli_error(f"{src}: {e}") from None
+    except Exception as e:  # a damaged file the reader did not foresee: still one line
+        raise _cli_error(f"{src}: unreadable recording ({type(e).__name__}: {str(e)[:120]})") from None
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_bytes(zip_dir(src))
+    except OSError as e:
+        raise _cli_error(f"--out {out}: cannot write ({e.strerror or e})") from None
     print(f"wrote {out} ({n} steps from {src})")
     return 0
+
+
+def _is_recording(d: Path) -> bool:
+    try:
+        return (d / "meta" / "info.json").is_file()
+    except OSError:  # a name too long for the file system
+        return False
+
+
+def _find_recording(source: str, recordings: Path) -> Path:
+    """A recording directory, a recording name under ``recordings``, or a session id
+    (the ``session`` its meta/info.json names)."""
+    import json
+
+    for cand in (Path(source), recordings / source):
+        if _is_recording(cand):
+            return cand
+    if recordings.is_dir():
+        for d in sorted(recordings.iterdir()):
+            if not _is_recording(d):
+                continue
+            try:
+                info = json.loads((d / "meta" / "info.json").read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                continue
+            sess = info.get("session") if isinstance(info, dict) else None
+            if isinstance(sess, dict) and sess.get("id") == source:
+                return d
+    raise _cli_error(f"{source[:100]}: not a recording directory, nor a recording name or session id under {recordings}")
 
 
 def _server_args(p) -> None:

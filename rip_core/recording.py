@@ -29,6 +29,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import warnings
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -179,12 +180,12 @@ def _iter_episode_meta(root: Path) -> Iterable[dict]:
     for line in p.read_text(encoding="utf-8").splitlines():
         try:
             yield json.loads(line)
-        except json.JSONDecodeError:
+        except (ValueError, RecursionError):
             continue  # a torn last line
 
 
 def _count_rows_meta(root: Path) -> int:
-    return int(sum(int(m.get("length", 0)) for m in _iter_episode_meta(root)))
+    return int(sum(int(m.get("length", 0) or 0) for m in _iter_episode_meta(root) if isinstance(m, dict) and isinstance(m.get("length", 0), (int, float))))
 
 
 def list_episode_files(root: "str | Path") -> dict[int, Path]:
@@ -206,20 +207,26 @@ def list_episode_files(root: "str | Path") -> dict[int, Path]:
 def _read_partial(path: Path) -> list[dict]:
     rows: list[dict] = []
     labels: dict[int, Any] = {}
-    with open(path, "r", encoding="utf-8") as f:
+    bad = 0
+    with open(path, "r", encoding="utf-8", errors="replace") as f:
         for line in f:
             if not line.endswith("\n"):
                 break  # the step in flight when the writer died
             try:
                 obj = json.loads(line)
-            except json.JSONDecodeError:
-                break
+                if not isinstance(obj, dict):
+                    raise ValueError("not an object")
+            except (ValueError, RecursionError):
+                bad += 1  # one garbled line loses only itself
+                continue
             if "_label" in obj:
                 labels[int(obj["_label"])] = obj["label_plan"]
             else:
                 rows.append(obj)
+    if bad:
+        warnings.warn(f"{path}: skipped {bad} unreadable line(s); kept {len(rows)} rows", RuntimeWarning, stacklevel=2)
     for r in rows:
-        if r["frame_index"] in labels:
+        if r.get("frame_index") in labels:
             r["label_plan"] = labels[r["frame_index"]]
     return rows
 
@@ -243,13 +250,29 @@ def read_episode(path: "str | Path"):
     import pyarrow.parquet as pq
 
     path = Path(path)
-    if path.suffix == ".parquet":
-        return pq.read_table(path).to_pandas()
-    rows = _read_partial(path)
     schema = step_schema()
+    if path.suffix == ".parquet":
+        try:
+            table = pq.read_table(path)
+        except (OSError, pa.ArrowException) as e:
+            raise RecordingError(f"{path}: damaged episode file ({str(e)[:120]})") from None
+        missing = [n for n in schema.names if n not in table.column_names]
+        if missing:
+            raise RecordingError(f"{path}: not a ripdash episode (missing columns {', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''})")
+        try:
+            return table.select(schema.names).cast(schema).to_pandas()
+        except (pa.ArrowException, ValueError) as e:
+            raise RecordingError(f"{path}: columns of the wrong type ({str(e)[:120]})") from None
+    try:
+        rows = _read_partial(path)
+    except OSError as e:
+        raise RecordingError(f"{path}: unreadable ({e.strerror or e})") from None
     if not rows:
         return schema.empty_table().to_pandas()
-    return pa.table({f.name: pa.array([r.get(f.name) for r in rows], type=f.type) for f in schema}, schema=schema).to_pandas()
+    try:
+        return pa.table({f.name: pa.array([r.get(f.name) for r in rows], type=f.type) for f in schema}, schema=schema).to_pandas()
+    except (pa.ArrowException, ValueError, TypeError) as e:
+        raise RecordingError(f"{path}: rows that do not fit the step table ({str(e)[:120]})") from None
 
 
 def read_recording(root: "str | Path"):
@@ -272,8 +295,13 @@ def recording_info(root: "str | Path") -> dict:
     p = root / "meta" / "info.json"
     if not p.exists():
         raise RecordingError(f"{root}: not a recording (no meta/info.json)")
-    info = json.loads(p.read_text())
-    finished = {m["episode_index"]: m for m in _iter_episode_meta(root)}
+    try:
+        info = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, ValueError, RecursionError) as e:
+        raise RecordingError(f"{root.name}: damaged meta/info.json ({str(e)[:80]})") from None
+    if not isinstance(info, dict):
+        raise RecordingError(f"{root.name}: damaged meta/info.json (not a JSON object)")
+    finished = {m["episode_index"]: m for m in _iter_episode_meta(root) if isinstance(m, dict) and isinstance(m.get("episode_index"), int)}
     eps = []
     for i, f in sorted(list_episode_files(root).items()):
         eps.append({"episode_index": i, "file": str(f.relative_to(root)), "finished": f.suffix == ".parquet", **finished.get(i, {})})

@@ -43,7 +43,10 @@ def _agent(spec):
 def cmd_tasks(args) -> int:
     from ..world.tasks import TASKS, task_ids
 
-    ids = task_ids(args.select)
+    try:
+        ids = task_ids(args.select)
+    except KeyError as e:
+        raise CLIError(str(e).strip("'\"")) from None
     for tid in ids:
         t = TASKS[tid]
         line = f"{t.short_id} {t.family}"

@@ -161,6 +161,23 @@ def save_checkpoint(path, model: nn.Module, meta: dict[str, Any]) -> Path:
 _REQUIRED_KEYS = ("kind", "model_config", "state_dict", "normalisation")
 
 
+def verify_archive(p: Path) -> None:
+    """Check every member's CRC-32 in a ``torch.save`` zip archive (torch's own reader does
+    not): a flipped byte anywhere in the file raises ``CheckpointError`` naming it, where it
+    would otherwise load weights silently wrong (u = NaN)."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(p) as z:
+            bad = z.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError) as e:
+        raise CheckpointError(f"{p}: corrupt checkpoint archive ({_one_line(e, 120)})") from None
+    except Exception as e:  # zlib.error and friends from a damaged member
+        raise CheckpointError(f"{p}: corrupt checkpoint archive ({_one_line(e, 120)})") from None
+    if bad is not None:
+        raise CheckpointError(f"{p}: corrupt checkpoint (CRC mismatch in {bad}); re-copy or retrain it")
+
+
 def load_checkpoint(path) -> tuple[nn.Module, dict[str, Any]]:
     """Read a checkpoint -> ``(model in eval mode, meta)``; ``meta`` is the stored dict
     without ``state_dict``. Any problem raises ``CheckpointError`` (one line naming the file)."""
@@ -176,6 +193,8 @@ def load_checkpoint(path) -> tuple[nn.Module, dict[str, Any]]:
         raise CheckpointError(f"{p}: unreadable ({_one_line(e)})") from None
     if not head:
         raise CheckpointError(f"{p}: empty file, not a checkpoint")
+    if head == b"PK\x03\x04":
+        verify_archive(p)
     try:
         obj = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises RuntimeError, UnpicklingError, EOFError, IndexError, ...
