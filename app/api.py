@@ -255,7 +255,13 @@ def install_routes(app: FastAPI, state) -> None:
     def list_sessions() -> list[dict]:
         return [s.state() for s in list(state.sessions.values())]
 
+    def room_for_one() -> None:
+        cap = state.settings.max_sessions
+        if len(state.sessions) >= cap:
+            raise HTTPException(429, f"{len(state.sessions)} sessions are open, the cap is {cap} (rip serve --max-sessions): delete one first")
+
     def _create(body: SessionCreate, demo: bool = False, demo_seconds: float = 25.0) -> dict:
+        room_for_one()
         task_or_404(body.task)
         cfg = SessionConfig(**body.model_dump(), demo=demo, demo_seconds=demo_seconds)
         if cfg.name is not None:
@@ -442,9 +448,11 @@ def install_routes(app: FastAPI, state) -> None:
         """Open a recording in the dashboard (a replay session with a timeline to scrub)."""
         from .session import ReplaySession
 
+        room_for_one()
+        d = rec_dir(name)
         srv = state.hub.acquire()
         try:
-            rs = ReplaySession(rec_dir(name), srv)
+            rs = ReplaySession(d, srv)
         except BaseException:
             state.hub.release(srv)
             raise
@@ -532,6 +540,8 @@ def document_errors(app: FastAPI) -> None:
             add(r, 404, "no such session, recording, task or file")
         if "/recordings" in r.path or r.path == "/api/sessions":
             add(r, 400, "a bad recording name or a damaged recording")
+        if r.path in ("/api/sessions", "/api/demo", "/api/recordings/{name}/replay") and "POST" in r.methods:
+            add(r, 429, "the session cap is reached")
 
 
 def zip_dir(d: Path) -> bytes:

@@ -73,13 +73,20 @@ def _serve(args, replay: Path | None = None) -> int:
             raise _cli_error(f"--model {args.model}: {e}") from None
         if loaded.kind not in ("ensemble", "dropout"):
             raise _cli_error(f"--model {args.model}: a {loaded.kind!r} model; the dashboard plans with a density model (kind 'ensemble' or 'dropout', e.g. rip_core/assets/ensemble.pt)")
-    settings = Settings(host=host, port=port, viser_port=vport, token=args.token, recordings=rec, model=args.model, replay=replay)
+    if args.max_sessions < 1:
+        raise _cli_error(f"--max-sessions must be >= 1, got {args.max_sessions}")
+    settings = Settings(host=host, port=port, viser_port=vport, token=args.token, recordings=rec, model=args.model, replay=replay, max_sessions=args.max_sessions)
     app = create_app(settings)
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
     url = f"http://{shown}:{port}/" + (f"?token={args.token}" if args.token else "")
     print(url, flush=True)
     config = uvicorn.Config(app, host=host, port=port, log_level="warning", lifespan="on")
     server = uvicorn.Server(config)
+    import signal
+
+    # uvicorn shuts down cleanly on SIGTERM, then re-raises it: a no-op handler here makes
+    # that re-raise harmless, so SIGTERM ends like Ctrl-C (exit 0, the line below)
+    signal.signal(signal.SIGTERM, lambda *_: None)
     try:
         server.run()  # Ctrl-C: uvicorn stops, the lifespan closes sessions (recordings consolidated) and viser
     except KeyboardInterrupt:  # uvicorn re-raises the captured SIGINT after its clean shutdown
@@ -171,6 +178,7 @@ def _server_args(p) -> None:
     p.add_argument("--viser-port", type=int, default=8080, help="first port for the sessions' viser servers (default 8080)")
     p.add_argument("--token", default=None, help="require this token for control (REST writes, the operator WebSocket)")
     p.add_argument("--recordings", default="recordings", help="folder for session recordings (default ./recordings)")
+    p.add_argument("--max-sessions", type=int, default=16, help="sessions open at once; past it a create gets 429 (default 16)")
 
 
 def register(sub) -> None:

@@ -39,6 +39,7 @@ class Settings:
     model: str | None = None  # ensemble checkpoint (default: the shipped one)
     replay: Path | None = None  # `rip replay DIR`: open this recording at start
     demo_at_start: bool = False
+    max_sessions: int = 16  # live + replay sessions at once; past it a create gets 429
 
 
 class ViserHub:

@@ -174,3 +174,19 @@ def test_cli_slips(tmp_path):
     (foreign / "meta").mkdir(parents=True)
     (foreign / "meta" / "info.json").write_text("[1]")
     assert "info.json" in one_line_exit_2(rip("replay", str(foreign)))
+
+
+def test_sigterm_stops_serve_cleanly(tmp_path, free_port, wait_up):
+    import signal
+
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "rip_core.cli", "serve", "--port", str(port), "--viser-port", str(free_port()), "--recordings", str(tmp_path / "rec")], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_up(f"http://127.0.0.1:{port}/", proc, timeout_s=240)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, (proc.returncode, err[-1500:])
+    assert "stopped; recordings are in" in err and "Traceback" not in err

@@ -272,3 +272,20 @@ def test_openapi_documents_what_the_server_answers(plain_srv):
     # the server's own 422s (raised after validation) have the documented list shape too
     r = c.post("/api/sessions", json={"task": "Town-v0", "query": "off", "K": 9})
     assert r.status_code == 422 and isinstance(r.json()["detail"], list) and r.json()["detail"][0]["msg"]
+
+
+def test_session_cap_gives_429(plain_srv):
+    srv, c = plain_srv
+    settings = srv.app.state.rip.settings  # the live server's own setting (rip serve --max-sessions)
+    keep = settings.max_sessions
+    settings.max_sessions = len(c.get("/api/sessions").json()) + 1
+    try:
+        sid = _create(c, agent="autopilot")["id"]
+        r = c.post("/api/sessions", json={"query": "off", "record": False, "agent": "autopilot"})
+        assert r.status_code == 429 and "cap" in r.json()["detail"]
+        assert c.post("/api/demo", json={"run": False}).status_code == 429
+        assert c.delete(f"/api/sessions/{sid}").status_code == 200
+        sid = _create(c, agent="autopilot")["id"]  # room again
+        c.delete(f"/api/sessions/{sid}")
+    finally:
+        settings.max_sessions = keep
