@@ -54,14 +54,19 @@ class LiveServer:
         self.ws_url = f"ws://127.0.0.1:{self.port}"
         self.recordings = recordings
 
-    def __enter__(self) -> "LiveServer":
+    def start(self, timeout_s: float = 300.0) -> "LiveServer":
+        """Start serving and wait until uvicorn is up (start-up took 40 s at load 13 on
+        2 cores, hence the generous wait); also usable without ``with``."""
         self.thread.start()
         t0 = time.time()
         while not self.server.started:
-            if time.time() - t0 > 30:
+            if time.time() - t0 > timeout_s or not self.thread.is_alive():
                 raise RuntimeError("uvicorn did not start")
             time.sleep(0.02)
         return self
+
+    def __enter__(self) -> "LiveServer":
+        return self.start()
 
     def __exit__(self, *exc) -> None:
         self.server.should_exit = True

@@ -22,20 +22,6 @@ from rip_core.world.expert import Autopilot
 ROOT = Path(__file__).resolve().parent.parent
 
 
-
-def _up(server_cls, recordings, token=None):
-    """``conftest.LiveServer``, waiting as long as a loaded 2-core machine needs (its own
-    wait is 30 s; start-up took 40 s at load 13)."""
-    import time as _t
-
-    srv = server_cls(recordings, token=token)
-    srv.thread.start()
-    t0 = _t.time()
-    while not srv.server.started:
-        assert _t.time() - t0 < 300 and srv.thread.is_alive(), "uvicorn did not start"
-        _t.sleep(0.05)
-    return srv
-
 def rip(*args: str, timeout: float = 180, cwd=None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "rip_core.cli", *args], capture_output=True, text=True, timeout=timeout, cwd=cwd)
 
@@ -83,7 +69,7 @@ def recs(tmp_path_factory):
 @pytest.fixture(scope="module")
 def srv(recs, start_server):
     httpx = pytest.importorskip("httpx")
-    s = _up(start_server, recs)
+    s = start_server(recs).start()
     try:
         with httpx.Client(base_url=s.url, timeout=60) as c:
             yield s, c

@@ -22,20 +22,6 @@ from websockets.exceptions import ConnectionClosed, InvalidStatus  # noqa: E402
 VISER_PROTO = "viser-v1.1.1"
 
 
-
-def _up(server_cls, recordings, token=None):
-    """``conftest.LiveServer``, waiting as long as a loaded 2-core machine needs (its own
-    wait is 30 s; start-up took 40 s at load 13)."""
-    import time as _t
-
-    srv = server_cls(recordings, token=token)
-    srv.thread.start()
-    t0 = _t.time()
-    while not srv.server.started:
-        assert _t.time() - t0 < 300 and srv.thread.is_alive(), "uvicorn did not start"
-        _t.sleep(0.05)
-    return srv
-
 def _create(c, **kw) -> dict:
     r = c.post("/api/sessions", json={"task": "Town-v0", "seed": 0, "query": "off", "record": False, **kw})
     assert r.status_code == 201, r.text
@@ -53,7 +39,7 @@ async def _first_message(uri: str, timeout: float = 20, **kw):
 
 @pytest.fixture(scope="module")
 def tok_srv(tmp_path_factory, start_server):
-    srv = _up(start_server, tmp_path_factory.mktemp("rec-token"), token="s3cret")
+    srv = start_server(tmp_path_factory.mktemp("rec-token"), token="s3cret").start()
     try:
         with httpx.Client(base_url=srv.url, timeout=60) as c:
             yield srv, c
@@ -63,7 +49,7 @@ def tok_srv(tmp_path_factory, start_server):
 
 @pytest.fixture(scope="module")
 def plain_srv(tmp_path_factory, start_server):
-    srv = _up(start_server, tmp_path_factory.mktemp("rec-plain"))
+    srv = start_server(tmp_path_factory.mktemp("rec-plain")).start()
     try:
         with httpx.Client(base_url=srv.url, timeout=60) as c:
             yield srv, c
@@ -258,8 +244,6 @@ def test_strict_types_and_body_limits(plain_srv):
     # a validation error does not echo a large input back
     r = c.post("/api/sessions", json={"task": "Town-v0", "name": "n" * 20000, "seed": "x" * 20000})
     assert r.status_code == 422 and len(r.content) < 4000, len(r.content)
-
-
 
 
 def test_openapi_documents_what_the_server_answers(plain_srv):
