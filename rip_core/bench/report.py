@@ -379,6 +379,14 @@ def _markdown(run_dir, meta, episodes, fam, families, methods, det, crash, paire
     return "\n".join(L)
 
 
+def _legend_or_note(ax, drew: bool, empty: str) -> None:
+    """The legend of the curves drawn on ``ax``, or ``empty`` in its middle if none was."""
+    if drew:
+        ax.legend(fontsize=8, loc="lower right")
+    else:
+        ax.text(0.5, 0.5, empty, ha="center", va="center", transform=ax.transAxes)
+
+
 def _short(method: str) -> str:
     return DISPLAY.get(method, method).split(" (")[0]
 
@@ -426,10 +434,7 @@ def detection_figure(samples: dict, crash, methods, path: Path, horizon_s: float
             ax.plot(fpr, tpr, lw=1.5, label=f"{DISPLAY.get(me, me)} (AUROC {stats.auroc(g['value'], y):.2f})")
             drew = True
     ax.set(xlabel="false positive rate", ylabel="true positive rate", title=f"max u(y*) over {horizon_s:g} s: infraction vs none", xlim=(0, 1), ylim=(0, 1))
-    if drew:
-        ax.legend(fontsize=8, loc="lower right")
-    else:
-        ax.text(0.5, 0.5, "no windows with both classes", ha="center", va="center", transform=ax.transAxes)
+    _legend_or_note(ax, drew, "no windows with both classes")
     have = {(r["method"], r["score"]) for r in crash.to_dict("records")} if len(crash) else set()
     rip = next((k for k in (("rip-wcm", "u"), ("rip-ma", "u")) if k in have), next((k for k in sorted(have) if k[0].startswith("rip") and k[1] == "u"), None))
     for ax, key, colour in ((axes[1], rip, "#0072BD"), (axes[2], ("dim", "nll"), "#D95319")):
@@ -475,10 +480,7 @@ def retention_figure(curves: dict, ret, methods, path: Path) -> Path:
             ax.plot(100 * c.share, c.success, lw=1.5, label=f"{_short(me)} (R-AUC {c.r_auc:.1f})")
             drew = True
         ax.set(xlabel="decisions handed to the expert (%)", ylabel="success (%)", title=f"retention by {stats.score_label(sc)}", xlim=(0, 100), ylim=(0, 102))
-        if drew:
-            ax.legend(fontsize=8, loc="lower right")
-        else:
-            ax.text(0.5, 0.5, "no method with this score", ha="center", va="center", transform=ax.transAxes)
+        _legend_or_note(ax, drew, "no method with this score")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
