@@ -301,7 +301,8 @@ class SessionScene:
 
     # -- static ---------------------------------------------------------------------------
     def set_map(self, road_map, num_members: int) -> None:
-        """(Re)build the static layers for a task's map."""
+        """(Re)build the static layers for a task's map; a new episode starts a new timeline."""
+        self.set_timeline([], [], [], [], [], [])
         with self.lock, self.server.atomic():
             self.road_map = road_map
             s = self.server.scene

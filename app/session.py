@@ -146,7 +146,8 @@ class Session(Listeners):
         self.last_decision_pose = None
         self.last_label_world = None
         self.picked: dict | None = None
-        self.events: list[dict] = []  # queries, takeovers, hand-backs, infractions
+        self.events: list[dict] = []  # queries, takeovers, hand-backs, infractions, episode ends
+        self.last_end: dict | None = None  # why the last episode ended, who drove
         self.timings: dict[str, float] = {}
         self.created = time.time()
         self._episodes_done = 0
@@ -202,12 +203,17 @@ class Session(Listeners):
         self.last_decision_row = None
         self.last_decision_pose = None
         self._u_hist: list[tuple[float, float]] = []
+        # the episode's whole timeline (every late viewer gets all of it with the state):
+        # one point per decision, one mark per event; a new episode starts a new one
+        self.timeline: dict[str, Any] = {"episode": 0, "t": [], "u": [], "tau": [], "step": [], "marks": []}
+        self.inspecting: int | None = None
         if self.writer is not None:
             p0, h0 = ep.pose_before(0)
             start = [float(p0[0]), float(p0[1]), float(h0)]  # the first decision's frame (a replay reads it)
             self.episode_index = self.writer.begin_episode(task=ep.world.task.short_id, seed=int(ep.seed), agent=self.cfg.agent, planner=self.cfg.planner, start_pose=start, destination=[float(v) for v in ep.world.destination])
         else:
             self.episode_index = 0
+        self.timeline["episode"] = int(self.episode_index)
         if self.scene is not None:
             self.scene.set_map(ep.world.road_map, self.num_members)
             if self.writer is not None:
@@ -251,6 +257,10 @@ class Session(Listeners):
                 raise SessionError("the episode is over: reset the session (or the next demo task starts)")
             if self.ada is not None and self.ada.waiting:
                 raise SessionError("waiting for the person to answer AdaRIP's query (drive, or hand back)")
+            if self.inspecting is not None:  # back to the present
+                self.inspecting = None
+            if self.person is not None:
+                self.person.step_started()  # the age of the person's input is judged now (250 ms: released)
             t_sim = t_rec = 0.0
             plan_ms = 0.0
             first = True
@@ -286,6 +296,7 @@ class Session(Listeners):
     def _after_step(self, rec) -> None:
         """Read the step's record: remember the decision, log its events, write its row and
         the labels it completed, and flag what the next frame marks."""
+        from rip_core.loop.episode import fill_label
         from rip_core.loop.schema import step_row
         from rip_core.world.geometry import ego_to_world
 
@@ -298,7 +309,20 @@ class Session(Listeners):
             self.last_decision_pose = np.array([p0[0], p0[1], h0], dtype=np.float64)
         if rec.plan is not None:
             self.last_plan = rec.plan
-        for kind in rec.events:
+        # a person's takeover (not a query): its first step may be the fallback's, waiting
+        # for the first key; it is a takeover all the same
+        person_starts = rec.intervention_start and rec.driver in ("person", "fallback")  # a person drives next
+        person_takeover = person_starts and not rec.query
+        kinds = ["takeover" if k == "intervention" and person_takeover else k for k in rec.events]
+        tl = self.timeline
+        if rec.decision and rec.u is not None:
+            tl["t"].append(round(float(rec.t), 3))
+            tl["u"].append(float(f"{rec.u:.4g}"))
+            tl["tau"].append(None if rec.tau is None else float(f"{rec.tau:.4g}"))
+            tl["step"].append(int(rec.step))
+        for kind in kinds + (["infraction"] if rec.infractions else []):
+            tl["marks"].append({"kind": kind, "t": round(float(rec.t), 3), "step": int(rec.step), "driver": rec.driver, **({"what": ",".join(rec.infractions)} if kind == "infraction" else {})})
+        for kind in kinds:
             self._event(kind, rec)
         if rec.intervention_end and isinstance(getattr(self.ada, "expert", None), OperatorOrAutopilot):
             self.ada.expert.person_active = False
@@ -306,11 +330,13 @@ class Session(Listeners):
             self._event("infraction", rec, what=k)
         if self.writer is not None:
             self.writer.append(row)
+            if person_starts:  # Sirius: the decisions that led to a person taking over
+                self.writer.mark(ep.pre_intervention_steps(rec.step), pre_intervention=True)
         for frame, label in rec.labels:
             if self.writer is not None:
                 self.writer.label(frame, label)
             p0, h0 = ep.pose_before(frame)
-            self.last_label_world = ego_to_world(label, p0, h0)
+            self.last_label_world = ego_to_world(fill_label(label)[0], p0, h0)
         f = self._flags
         f["query"] = f.get("query", False) or rec.query
         f["takeover"] = f.get("takeover", False) or rec.intervention_start
@@ -320,14 +346,35 @@ class Session(Listeners):
         self.events.append({"kind": kind, "step": int(rec.step), "t": float(rec.t), "driver": rec.driver, **extra})
         del self.events[:-200]
 
+    def _end_reason(self) -> tuple[str, str]:
+        """Why the episode ended (success, collision, offroad, timeout, demo_time) and who
+        drove its last step."""
+        ep = self.episode
+        w = ep.world
+        who = ep.records[-1].driver if ep.records else "rip"
+        if w.success:
+            why = "success"
+        else:
+            from rip_core.world.monitor import TERMINAL_KINDS
+
+            term = [i.kind for i in w.monitor.infractions if i.kind in TERMINAL_KINDS]
+            why = term[0] if term else ("timeout" if w.done else "demo_time")
+        return why, who
+
     def _finish_episode(self) -> None:
+        why, who = self._end_reason()
+        if self.episode.records:
+            self._event("episode_end", self.episode.records[-1], what=why)
+            self.timeline["marks"].append({"kind": "episode_end", "t": round(float(self.episode.world.t), 3), "step": len(self.episode.records) - 1, "driver": who, "what": why})
+        self.last_end = {"why": why, "driver": who, "episode_index": int(self.episode_index), "t": round(float(self.episode.world.t), 2)}
         self._end_episode()
         if self.cfg.demo:  # the demo goes on: next task of DEMO_TASKS
             self.task_i = (self.task_i + 1) % len(self.tasks)
             self._new_episode(self.tasks[self.task_i], self.episode.seed)
             return
         self.mode = "done"
-        self.reason = "episode over: " + ("success" if self.last_summary.get("success") else "ended") + "; reset for a new one"
+        said = {"success": "success, the destination reached", "collision": "a collision", "offroad": "off the road", "timeout": "timeout, the time limit passed"}.get(why, why)
+        self.reason = f"episode over: {said} (t = {self.last_end['t']:.1f} s, {who} driving); reset for a new one"
 
     def _new_episode(self, task: str, seed: int) -> None:
         from rip_core.loop.episode import Episode
@@ -514,6 +561,30 @@ class Session(Listeners):
         if self._serializer is not None:
             self._serializer.insert_sleep(1.0 / self.episode.cfg.decision_hz)
 
+    def inspect(self, step: int) -> None:
+        """Pause and show the episode's decision at control step ``step`` (a click on the
+        timeline): its plans in the pose before it, as the frame drew it then. The next
+        Step or Run goes back to the present."""
+        from rip_core.loop.schema import step_row
+
+        from .scene import frame_from_row
+
+        with self.lock:
+            ep = self.episode
+            if not isinstance(step, int) or isinstance(step, bool) or not 0 <= step < len(ep.records):
+                raise ValueError(f"step must be a control step of this episode, 0..{len(ep.records) - 1}; got {step!r}")
+            k = step
+            while k > 0 and not ep.records[k].decision:
+                k -= 1
+            self.mode = "paused"
+            self.reason = f"showing the decision at step {k} (t = {ep.records[k].t:.1f} s); Step or Run returns to the present"
+            self.inspecting = k
+            if self.scene is not None:
+                row = step_row(ep.records[k], task=ep.world.task.short_id, seed=int(ep.seed))
+                p0, h0 = ep.pose_before(k)
+                self.scene.draw(frame_from_row(row, row, np.array([p0[0], p0[1], h0]), destination=ep.world.destination), timeline=False)
+            self._notify()
+
     def _on_pick(self, info: dict) -> None:
         self.picked = info
         self._notify()
@@ -568,7 +639,14 @@ class Session(Listeners):
                 "recording": self.recording_dir.name if self.recording_dir else None,
                 "demo": self.cfg.demo,
                 "viser_port": self.server.get_port() if self.server is not None else None,
+                "timeline": self.timeline,
+                "inspecting": self.inspecting,
+                "last_end": self.last_end,
             }
+            if self.inspecting is not None:  # the sidebar shows the decision the scene shows
+                r = recs[self.inspecting]
+                s.update(t=round(float(r.t), 3), speed=float(r.speed), driver=r.driver, u=r.u, tau=r.tau,
+                         num_candidates=0 if r.plan is None else int(r.plan.num_candidates))
             if full and p is not None:
                 s["plan"] = p.to_dict()
             return s
@@ -643,6 +721,35 @@ class ReplaySession(Listeners):
     def _start_pose(self, episode_index: int):
         meta = next((e for e in self.info.get("episodes", []) if e.get("episode_index") == episode_index), {})
         return meta.get("start_pose")
+
+    def _timeline(self, episode_index: int) -> dict:
+        """The whole recorded episode's timeline (as the live page built it): one point per
+        decision with its global ``frame`` (a click seeks there), one mark per event."""
+        from rip_core.loop.types import event_kinds
+
+        cache = self.__dict__.setdefault("_timelines", {})
+        if episode_index in cache:
+            return cache[episode_index]
+        df = self.df
+        pos = np.flatnonzero((df.episode_index == episode_index).to_numpy())
+        tl: dict[str, Any] = {"episode": int(episode_index), "t": [], "u": [], "tau": [], "step": [], "frame": [], "marks": []}
+        for i in pos:
+            r = df.iloc[i]
+            u = r.u
+            if bool(r.decision) and u is not None and np.isfinite(u):
+                tl["t"].append(round(float(r.timestamp), 3))
+                tl["u"].append(float(f"{u:.4g}"))
+                tl["tau"].append(None if r.tau is None or not np.isfinite(r.tau) else float(f"{r.tau:.4g}"))
+                tl["step"].append(int(r.frame_index))
+                tl["frame"].append(int(i))
+            inf = list(r.infractions) if r.infractions is not None else []
+            kinds = event_kinds(bool(r.query), bool(r.intervention_start), bool(r.intervention_end), str(r.driver))
+            if bool(r.intervention_start) and not bool(r.query) and str(r.driver) in ("person", "fallback"):
+                kinds = ["takeover" if k == "intervention" else k for k in kinds]  # as live names it
+            for kind in kinds + (["infraction"] if inf else []):
+                tl["marks"].append({"kind": kind, "t": round(float(r.timestamp), 3), "step": int(r.frame_index), "frame": int(i), "driver": str(r.driver), **({"what": ",".join(inf)} if kind == "infraction" else {})})
+        cache[episode_index] = tl
+        return tl
 
     def seek(self, frame: int) -> None:
         """Draw recorded row ``frame`` as the live session drew it (``frame_from_row``):
@@ -730,6 +837,15 @@ class ReplaySession(Listeners):
             else:
                 time.sleep(0.1)
 
+    def inspect(self, step: int) -> None:
+        """A click on the timeline in replay: seek to control step ``step`` of the episode shown."""
+        r = self.df.iloc[self.frame_i]
+        pos = np.flatnonzero(((self.df.episode_index == r.episode_index) & (self.df.frame_index == step)).to_numpy())
+        if not len(pos):
+            raise ValueError(f"step {step!r} is not in episode {int(r.episode_index)} of this recording")
+        self.mode = "paused"
+        self.seek(int(pos[0]))
+
     def _refuse(self, *a, **k):
         raise SessionError("a replay cannot be driven; start a live session")
 
@@ -785,6 +901,7 @@ class ReplaySession(Listeners):
                 "viewers": 0,
                 "scenes": self.info.get("scenes", []),
                 "viser_port": self.server.get_port(),
+                "timeline": self._timeline(int(r.episode_index)),
             }
 
     def close(self) -> None:

@@ -177,5 +177,7 @@ def _command(s, msg: dict) -> None:
         s.reset(seed=msg.get("seed"))
     elif a == "adapt":
         s.adapt()
+    elif a == "inspect":  # issue 15: a click on the timeline pauses and shows that decision
+        s.inspect(msg.get("step"))
     else:
         raise ValueError(f"unknown action {a!r}: takeover, handback, step, run, pause, reset, adapt")

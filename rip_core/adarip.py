@@ -46,6 +46,7 @@ log ``agent.decisions`` (step, t, u, driver, model_version, ...) say what drove 
 
 from __future__ import annotations
 
+import collections
 import copy
 import math
 import threading
@@ -57,6 +58,7 @@ import numpy as np
 
 from .errors import RipError
 from .names import QUERY_MODES
+from .loop.episode import fill_label
 
 __all__ = [
     "AdaRIPError",
@@ -166,6 +168,14 @@ class PersonConfig:
     acc_max: float = 3.0  # m/s2 at throttle +1
     brake_max: float = 6.0  # m/s2 of braking at throttle -1
     steer_max: float = math.pi / 4  # rad at steer +-1 (positive steers right: the world's y points down)
+    # a key held is sent again and again; no message for release_s [s] = every key released
+    # (a lost keyup, a frozen tab). None: hold the last input (scripted callers).
+    release_s: "float | None" = 0.25
+    # coast-down: rolling resistance + drivetrain [m/s2] and air drag [1/m] (acc -= a + c v^2),
+    # applied with the throttle released (or braking), so a released throttle slows the car
+    # (about 0.55 m/s2 at 10 m/s) instead of holding speed; acc_max stays the net full throttle
+    rolling_acc: float = 0.3
+    drag_per_m: float = 0.0025
 
 
 class PersonExpert:
@@ -174,7 +184,10 @@ class PersonExpert:
 
     ``answered`` is False from ``begin()`` (a query or takeover starting) until the first
     ``set_input``; until then ``control`` returns None (AdaRIP falls back to braking and
-    reports ``waiting``). After that the latest input is held until the next one.
+    reports ``waiting``). After that the latest input holds until the next one, or until
+    ``release_s`` passes without one (then all keys count as released: throttle 0, steer
+    0). Rolling resistance and drag act on every command, so a released throttle slows
+    the car. ``history`` keeps the last inputs as (unix time, throttle, steer).
     """
 
     name = "person"
@@ -184,7 +197,10 @@ class PersonExpert:
         self._lock = threading.Lock()
         self._input: tuple[float, float] | None = None
         self._answered = False
+        self._input_at = 0.0
+        self._step_at: "float | None" = None
         self.inputs = 0  # set_input calls accepted, ever
+        self.history: "collections.deque[tuple[float, float, float]]" = collections.deque(maxlen=512)
 
     @staticmethod
     def _check(name: str, v: Any) -> float:
@@ -204,8 +220,10 @@ class PersonExpert:
         s = self._check("steer", steer)
         with self._lock:
             self._input = (t, s)
+            self._input_at = time.monotonic()
             self._answered = True
             self.inputs += 1
+            self.history.append((time.time(), t, s))
 
     @property
     def answered(self) -> bool:
@@ -221,14 +239,26 @@ class PersonExpert:
     def reset(self, world=None) -> None:
         self.begin()
 
+    def step_started(self) -> None:
+        """The driving loop starts a decision now: the input's age is judged at this
+        moment (so a slow plan in between does not make a fresh key look released)."""
+        with self._lock:
+            self._step_at = time.monotonic()
+
     def control(self, world=None) -> "tuple[float, float] | None":
+        cfg = self.cfg
         with self._lock:
             inp = self._input if self._answered else None
+            now = self._step_at if self._step_at is not None else time.monotonic()
+            stale = cfg.release_s is not None and now - self._input_at > cfg.release_s
         if inp is None:
             return None
-        t, s = inp
-        acc = t * self.cfg.acc_max if t >= 0 else t * self.cfg.brake_max
-        return float(acc), float(s * self.cfg.steer_max)
+        t, s = (0.0, 0.0) if stale else inp
+        acc = t * cfg.acc_max if t >= 0 else t * cfg.brake_max
+        v = float(world.ego.speed) if world is not None else 0.0
+        if t <= 0.0 and v > 0.05:  # coasting or braking (at rest nothing pushes back: no reversing)
+            acc -= cfg.rolling_acc + cfg.drag_per_m * v * v
+        return float(acc), float(s * cfg.steer_max)
 
 
 class OperatorOrAutopilot:
@@ -590,6 +620,9 @@ class AdaRIPAgent:
                 span = episode.records[p.step : p.step + self._horizon_steps(episode)]
                 if any(not r.expert for r in span):
                     continue
+            # at the episode's end a label is driven only partly: the recording keeps the
+            # mask; the buffer takes the filled label (last driven position held)
+            y, _valid = fill_label(y)
             self.add_demonstration(p.obs, y)
         self._pending = keep
 

@@ -37,7 +37,7 @@ from typing import Any, Iterable
 
 
 from .errors import RipError
-from .loop.schema import COLUMNS, array_list, step_schema
+from .loop.schema import COLUMNS, array_list, features, step_schema
 
 FORMAT = "ripdash-recording-v1"
 CHUNK = "chunk-000"
@@ -90,6 +90,7 @@ class RecordingWriter:
             "scene_path": "scene/episode_{episode_index:06d}.viser",
             "created": time.time(),
             "columns": COLUMNS,
+            "features": features(),  # LeRobot v3 style: dtype, shape, names of every column
             "total_episodes": 0,
             "total_frames": 0,
             **(info or {}),
@@ -139,10 +140,27 @@ class RecordingWriter:
         return c.frames - 1
 
     def label(self, frame_index: int, label_plan: Any) -> None:
-        """Attach a label plan ``[T, 2]`` to an earlier frame of the current episode."""
+        """Attach a label plan ``[T, 2]`` to an earlier frame of the current episode: that
+        frame becomes a ``demonstration``. NaN rows (driven past the episode's end) are
+        filled and masked by ``rip_core.loop.episode.fill_label`` (``label_valid``)."""
+        from .loop.episode import fill_label
+
         if self.current is None:
             raise RecordingError("label() before begin_episode()")
-        self._write({"_label": int(frame_index), "label_plan": array_list(label_plan)})
+        y, valid = fill_label(label_plan)
+        self._write({"_label": int(frame_index), "label_plan": array_list(y), "label_valid": [bool(v) for v in valid], "demonstration": True})
+
+    def mark(self, frame_indices: Iterable[int], **flags: bool) -> None:
+        """Set boolean columns (e.g. ``pre_intervention=True``) on earlier frames of the
+        current episode (known only later, like labels)."""
+        if self.current is None:
+            raise RecordingError("mark() before begin_episode()")
+        frames = [int(frame) for frame in frame_indices]
+        bad = [k for k in flags if k not in COLUMNS]
+        if bad:
+            raise RecordingError(f"mark(): unknown column(s) {bad}")
+        if frames:
+            self._write({"_mark": frames, **{k: bool(v) for k, v in flags.items()}})
 
     def end_episode(self, summary: dict | None = None) -> Path | None:
         """Consolidate the current episode into its parquet file; returns its path."""
@@ -216,18 +234,25 @@ def _read_partial(path: Path) -> list[dict]:
                 obj = json.loads(line)
                 if not isinstance(obj, dict):
                     raise ValueError("not an object")
-            except (ValueError, RecursionError):
+                if "_label" in obj:  # a label line: its columns go onto that frame
+                    targets = [int(obj.pop("_label"))]
+                elif "_mark" in obj:  # flags set later on earlier frames (pre_intervention)
+                    targets = [int(frame) for frame in obj.pop("_mark")]
+                else:
+                    targets = None
+            except (ValueError, TypeError, RecursionError):
                 bad += 1  # one garbled line loses only itself
                 continue
-            if "_label" in obj:
-                labels[int(obj["_label"])] = obj["label_plan"]
-            else:
+            if targets is None:
                 rows.append(obj)
+            else:
+                for frame in targets:
+                    labels.setdefault(frame, {}).update(obj)
     if bad:
         warnings.warn(f"{path}: skipped {bad} unreadable line(s); kept {len(rows)} rows", RuntimeWarning, stacklevel=2)
     for r in rows:
         if r.get("frame_index") in labels:
-            r["label_plan"] = labels[r["frame_index"]]
+            r.update(labels[r["frame_index"]])
     return rows
 
 

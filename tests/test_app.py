@@ -148,7 +148,7 @@ def test_takeover_over_websocket_drives_and_labels(live, client):
     assert before["driver"] == "rip" and before["buffer_size"] == 0
     st = asyncio.run(_ws_takeover(live, sid))
     assert st["driver"] == "person" and st["intervening"]
-    assert st["speed"] > before["speed"] + 3.0  # full throttle (3 m/s2) moved the car faster than RIP was going
+    assert st["speed"] > before["speed"]  # full throttle (3 m/s2) for 1.6 s, then 6.4 s of coasting down
     assert st["buffer_size"] >= 15  # every decision with a driven 4 s future became (x, y)
     assert st["counters"]["takeovers"] == 1
     # the WebSocket closed during the takeover: the session paused safely
@@ -173,6 +173,8 @@ def test_takeover_over_websocket_drives_and_labels(live, client):
     assert df.driver[first] == "person" and df.driver[first - 1] == "rip"
     person_acc = df.acceleration[(df.driver == "person")].to_numpy()
     assert np.isclose(person_acc[:10], 3.0).all()  # throttle 1 -> PersonConfig.acc_max
+    v = df.ego_speed[df.driver == "person"].to_numpy()
+    assert v.max() > before["speed"] + 3.0 and v[-1] < v.max() - 1.0  # throttle, then released: it slows
     labelled = df[df.label_plan.notna()]
     assert len(labelled) >= 15 and (labelled.driver == "person").all()
     assert np.array(list(labelled.label_plan.iloc[0])).shape == (8, 2)

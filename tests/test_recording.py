@@ -113,3 +113,77 @@ def test_recording_names_cannot_escape(tmp_path):
             safe_child(tmp_path, bad)
     with pytest.raises(RecordingError):
         read_recording(tmp_path)  # not a recording
+
+
+def test_takeover_driven_to_the_episode_end_is_labelled_through_the_end(tmp_path, one_thread):
+    """A person takes over and drives (full throttle, a little steer) until the episode
+    ends: every one of their decisions is a demonstration, the last 4 s included (label =
+    what was driven, ``label_valid`` False past the end), the rows carry the HIL flags,
+    meta/info.json declares every column, and AdaRIP's buffer holds as many as the file."""
+    from app.session import ModelCache, Session, SessionConfig
+    from rip_core.loop.episode import PRE_INTERVENTION_S
+
+    s = Session(SessionConfig(task="Town-v0", seed=0, samples_per_member=2, query="off"), ModelCache(), tmp_path)
+    try:
+        for _ in range(6):  # RIP drives a little first: its decisions before the takeover
+            s.step_decision()
+        s.take_over()
+        n = 0
+        while not s.episode.done and n < 400:
+            s.set_input(1.0, 0.35)
+            s.step_decision()
+            s.pause()  # the test steps: no run loop in between (a takeover's wait would start one)
+            n += 1
+        assert s.episode.done, "the person's drive did not end the episode"
+        buffer_size = len(s.ada.buffer)
+        rec_dir = s.recording_dir
+    finally:
+        s.close()
+    df = read_recording(rec_dir)
+    assert list(df.columns) == list(COLUMNS)
+    person = df[df.driver == "person"]
+    dec = person[person.decision]
+    assert len(dec) > 10 and person.intervention.all() and (person.action_source == "person").all()
+    # every person decision with at least one position driven is labelled, the last ones too
+    end = len(df)
+    offsets = np.arange(1, 9) * 5
+    expect = [int(f) for f in dec.frame_index if f + offsets[0] <= end]
+    got = [int(f) for f in df.frame_index[df.demonstration]]
+    assert got == expect and df.demonstration.sum() == buffer_size
+    assert df.label_plan.notna().sum() == buffer_size
+    partial = df[df.demonstration & df.label_valid.map(lambda v: v is not None and not all(v))]
+    assert len(partial) >= 7, "the decisions of the last 4 s carry partial labels"
+    for _, r in partial.iterrows():  # valid exactly where the horizon was driven, held after
+        valid = np.array(r.label_valid, dtype=bool)
+        assert list(valid) == list(r.frame_index + offsets <= end)
+        y = np.array([list(p) for p in r.label_plan])
+        assert np.allclose(y[~valid], y[valid][-1])
+    # the last partial label's last valid position is the car's position at that time
+    # (the record offsets[k] - 1 after the decision), in the decision's frame
+    from rip_core.world.geometry import world_to_ego
+
+    r = partial.iloc[-1]
+    valid = np.array(r.label_valid, dtype=bool)
+    y = np.array([list(p) for p in r.label_plan])
+    at = df.iloc[int(r.frame_index + offsets[valid][-1] - 1)]
+    p0 = df.iloc[int(r.frame_index) - 1]  # the pose before the decision: its frame
+    there = world_to_ego(np.array([[at.ego_x, at.ego_y]]), np.array([p0.ego_x, p0.ego_y]), p0.ego_heading)[0]
+    assert np.allclose(y[-1], there, atol=1e-3)
+    # RIP's decisions: not interventions, source rip, proposed = executed; the ones in the
+    # 2 s before the takeover are marked pre_intervention
+    rip = df[df.driver == "rip"]
+    assert len(rip) and not rip.intervention.any() and (rip.action_source == "rip").all()
+    assert np.allclose(np.stack(rip.proposed_action.map(np.array)), np.stack(rip.action.map(np.array)))
+    t0 = int(df.frame_index[df.intervention_start].iloc[0])
+    pre = [int(f) for f in df.frame_index[df.pre_intervention]]
+    assert pre == [f for f in rip[rip.decision].frame_index if f >= t0 - PRE_INTERVENTION_S * 10] and pre
+    # while the person drives RIP still proposes: a command different from the person's
+    props = np.stack(person.proposed_action.map(np.array))
+    assert np.isfinite(props).all() and not np.allclose(props, np.stack(person.action.map(np.array)))
+    info = json.loads((rec_dir / "meta" / "info.json").read_text())
+    feats = info["features"]
+    assert list(feats) == list(COLUMNS)
+    assert feats["label_plan"]["shape"] == [None, 2] and feats["label_plan"]["dtype"] == "float32"
+    assert feats["action"] == {"dtype": "float64", "shape": [2], "names": ["acceleration", "steering"], "description": COLUMNS["action"].split(": ", 1)[1]}
+    assert feats["demonstration"]["dtype"] == "bool" and feats["demonstration"]["shape"] == [1]
+    assert all({"dtype", "shape", "names", "description"} <= set(f) for f in feats.values())

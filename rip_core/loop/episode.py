@@ -15,10 +15,20 @@ plan, traffic, tau, model version, the events (query, intervention start/end) an
 labels that became known. The pose a step started from is ``pose_before(step)``; the
 expert label of a decision is ``driven_label(step)`` (one rule, used by data
 collection, the recorder and AdaRIP alike).
+
+Labels to the last step: when the episode ends (``World.done``: success, collision,
+off-road, timeout) the expert decisions whose horizon was not driven yet are labelled
+on the last record with what *was* driven, NaN beyond the end
+(``driven_label(step, partial=True)``); ``fill_label`` turns such a label into the
+filled ``[T, 2]`` (the last driven position held: the car stopped there) and its
+validity mask ``[T]``. A decision with no driven position at all (in the last
+``label_offsets[0]`` steps, 0.5 s) has nothing to label and gets none. The
+pre-intervention rule is here too: ``pre_intervention_steps``.
 """
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,7 +39,31 @@ from ..world.control import Tracker
 from ..world.tasks import TaskSpec
 from .types import Agent, PlanResult, StepRecord, agent_kind
 
-__all__ = ["Episode", "EpisodeConfig", "StepRecord", "PlanResult"]
+__all__ = ["Episode", "EpisodeConfig", "StepRecord", "PlanResult", "fill_label", "PRE_INTERVENTION_S"]
+
+#: the seconds before a person takes over whose agent decisions are marked ``pre_intervention``
+#: (Sirius, Liu et al. 2022, relabels the samples just before an intervention as the
+#: ones that led to it; they use a window of about this size)
+PRE_INTERVENTION_S = 2.0
+
+
+def fill_label(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A label ``[T, 2]`` that may end in NaN rows (driven past the episode's end) ->
+    (``[T, 2]`` float32 with each NaN row replaced by the last driven position,
+    ``[T]`` bool validity mask: True where the position was driven). A label with no
+    driven row is a ``ValueError``."""
+    y = np.asarray(y, dtype=np.float32)
+    valid = np.isfinite(y).all(axis=1)
+    if not valid.any():
+        raise ValueError("a label needs at least one driven position")
+    out = y.copy()
+    last = out[np.nonzero(valid)[0][0]]
+    for i in range(len(out)):
+        if valid[i]:
+            last = out[i]
+        else:
+            out[i] = last
+    return out, valid
 
 
 @dataclass
@@ -72,6 +106,9 @@ class Episode:
         self.agent.reset(self.world)
         if self.tracker is not None:
             self.tracker.reset()
+        # a switching agent's plan keeps a shadow Tracker while an expert drives: the
+        # action RIP proposed at every step (the real one follows only RIP's own plan)
+        self._shadow = copy.deepcopy(self.tracker) if self.tracker is not None and agent_kind(self.agent) == "switching" else None
         self.observation = obs
         return obs
 
@@ -94,16 +131,27 @@ class Episode:
         r = self.records[step - 1]
         return np.asarray(r.position, dtype=float), float(r.heading)
 
-    def driven_label(self, step: int) -> np.ndarray | None:
+    def driven_label(self, step: int, partial: bool = False) -> np.ndarray | None:
         """The T ego-frame positions actually driven after decision step ``step`` ->
         ``[T, 2]`` float32 (the expert label y of a demonstration), or None while its
-        horizon is not driven yet."""
+        horizon is not driven yet. ``partial``: the positions driven so far, NaN rows for
+        the rest (None if not even the first was driven) -- the rule at an episode's end."""
         idx = step + self.label_offsets  # position after k steps from the decision = record (step + k - 1)
-        if idx[-1] > len(self.records):
+        n = len(self.records)
+        if idx[-1] > n and not (partial and idx[0] <= n):
             return None
         p0, h0 = self.pose_before(step)
-        pos = np.array([self.records[i - 1].position for i in idx])  # [T, 2] world
-        return world_to_ego(pos, p0, h0).astype(np.float32)
+        have = idx[idx <= n]
+        pos = np.array([self.records[i - 1].position for i in have]).reshape(-1, 2)  # world
+        out = np.full((len(idx), 2), np.nan, dtype=np.float32)
+        out[: len(have)] = world_to_ego(pos, p0, h0)
+        return out
+
+    def pre_intervention_steps(self, step: int, seconds: float = PRE_INTERVENTION_S) -> list[int]:
+        """The agent's own decision steps (driver ``rip``) in the ``seconds`` before control
+        step ``step`` (a person's takeover): the decisions that led to it."""
+        lo = step - int(round(seconds * self.world.config.sim_hz))
+        return [r.step for r in self.records[max(lo, 0) : step] if r.decision and r.driver == "rip"]
 
     def step(self) -> StepRecord:
         w = self.world
@@ -121,10 +169,18 @@ class Episode:
                 raise TypeError(f"{type(self.agent).__name__}.plan must return a PlanResult, got {type(plan_out).__name__}")
         # a planner's plan drives through the Tracker; a switching agent says who drives
         follow = kind == "planner" or (kind == "switching" and self.agent.follow_plan)
+        proposed = None
+        if self._shadow is not None:
+            if decision:
+                self._shadow.set_plan(np.asarray(plan_out.plan, dtype=float), w.ego.position, w.ego.heading, w.t)
+            if self._shadow.plan_world is not None:
+                proposed = tuple(float(v) for v in self._shadow.control(w.ego, w.t))
         if follow:
             if decision:
                 self.tracker.set_plan(np.asarray(plan_out.plan, dtype=float), w.ego.position, w.ego.heading, w.t)
             acc, steer = self.tracker.control(w.ego, w.t)
+            if kind == "planner":
+                proposed = (float(acc), float(steer))
         else:
             acc, steer = self.agent.control(w)
         ego = w.ego
@@ -139,11 +195,15 @@ class Episode:
             tau = None if self.agent.tau is None else float(self.agent.tau)
             version = int(self.agent.model_version)
             expert = not follow and driver != "fallback"
+            intervention = expert
+            source = driver if driver in ("person", "autopilot", "fallback") else "rip"
         else:
             driver = str(self.agent.name)
             start = end = query = False
             tau, version = None, 0
             expert = kind == "direct"
+            intervention = False
+            source = ("person" if driver == "person" else "autopilot") if expert else "rip"
         rec = StepRecord(
             step=self.step_index,
             t=info.t,
@@ -164,6 +224,9 @@ class Episode:
             intervention_start=start,
             intervention_end=end,
             expert=expert,
+            intervention=intervention,
+            source=source,
+            proposed=proposed,
             goals=self.observation.goals if decision else None,
         )
         self.records.append(rec)
@@ -179,6 +242,13 @@ class Episode:
                 else:
                     rec.labels.append((k, y))
             self._pending_labels = keep
+        if self.world.done and self._pending_labels:
+            # the episode ends: label every pending decision with what was driven (NaN beyond)
+            for k in self._pending_labels:
+                y = self.driven_label(k, partial=True)
+                if y is not None:
+                    rec.labels.append((k, y))
+            self._pending_labels = []
         if kind == "switching":
             self.agent.observe_step(self, rec)
         return rec

@@ -54,6 +54,31 @@ COLUMNS: dict[str, str] = {
     "score_chosen": "float64: the aggregated objective of y*",
     "plan_ms": "float64: wall ms of the decision (PlanResult.timings total_ms)",
     "goals": "list<list<float32>> [G, 2]: the decision's route goals, ego frame (decision steps)",
+    "label_valid": "list<bool> [T]: which positions of label_plan were driven (False: past the episode's end, the last driven position held)",
+    "demonstration": "bool: this decision is a labelled demonstration (x, label_plan); AdaRIP's buffer holds the same ones",
+    "intervention": "bool: an expert or person drove instead of the agent's plan (LeRobot's is_intervention)",
+    "pre_intervention": "bool: an agent decision in the PRE_INTERVENTION_S (2 s) before a person took over (Sirius)",
+    "action_source": "string: who produced the executed action: rip (the agent's plan), autopilot, person, fallback",
+    "action": "list<float64> [2]: the executed command (acceleration [m/s^2], steering [rad])",
+    "proposed_action": "list<float64> [2]: the command the agent's plan proposed at this step (acceleration, steering); null: no plan",
+}
+
+#: the arrow types' LeRobot v3 dtype names, and each column's shape and axis names
+#: (``features`` of meta/info.json). Variable sizes: M vehicles, N candidates, K members,
+#: T plan positions, G goals -> ``null`` in the shape.
+_FEATURE_SHAPES: dict[str, tuple[tuple, "list[str] | None"]] = {
+    "traffic": ((None, 4), ["vehicle", "x, y, heading, speed"]),
+    "candidates": ((None, None, 2), ["candidate", "t", "x, y"]),
+    "loglik": ((None, None), ["member", "candidate"]),
+    "score": ((None,), ["candidate"]),
+    "plan": ((None, 2), ["t", "x, y"]),
+    "label_plan": ((None, 2), ["t", "x, y"]),
+    "label_valid": ((None,), ["t"]),
+    "infractions": ((None,), ["infraction"]),
+    "loglik_chosen": ((None,), ["member"]),
+    "goals": ((None, 2), ["goal", "x, y"]),
+    "action": ((2,), ["acceleration", "steering"]),
+    "proposed_action": ((2,), ["acceleration", "steering"]),
 }
 
 #: the benchmark's step table: the scalar columns (plus its job keys method, trial)
@@ -78,7 +103,9 @@ def _types() -> dict[str, Any]:
         "u": pa.float64(), "tau": pa.float64(), "driver": pa.string(), "query": pa.bool_(),
         "intervention_start": pa.bool_(), "intervention_end": pa.bool_(), "label_plan": l2,
         "infractions": pa.list_(pa.string()), "loglik_chosen": pa.list_(pa.float64()), "score_chosen": pa.float64(),
-        "plan_ms": pa.float64(), "goals": l2,
+        "plan_ms": pa.float64(), "goals": l2, "label_valid": pa.list_(pa.bool_()), "demonstration": pa.bool_(),
+        "intervention": pa.bool_(), "pre_intervention": pa.bool_(), "action_source": pa.string(),
+        "action": pa.list_(pa.float64()), "proposed_action": pa.list_(pa.float64()),
     }  # fmt: skip
     assert list(t) == list(COLUMNS)
     return t
@@ -91,6 +118,23 @@ def step_schema(columns: "tuple[str, ...] | list[str] | None" = None, prefix: "l
 
     t = _types()
     return pa.schema([pa.field(k, v) for k, v in (prefix or [])] + [pa.field(c, t[c]) for c in (columns or COLUMNS)])
+
+
+def features() -> dict[str, dict[str, Any]]:
+    """Every column as LeRobot v3 declares its ``features``: ``{name: {"dtype", "shape",
+    "names", "description"}}`` (dtype of the innermost element; shape ``[1]`` for a
+    scalar, ``null`` for a size that varies per row)."""
+    import pyarrow as pa
+
+    out = {}
+    for name, t in _types().items():
+        inner = t
+        while pa.types.is_list(inner):
+            inner = inner.value_type
+        dtype = {"float": "float32", "double": "float64"}.get(str(inner), str(inner))
+        shape, names = _FEATURE_SHAPES.get(name, ((1,), None))
+        out[name] = {"dtype": dtype, "shape": list(shape), "names": names, "description": COLUMNS[name].split(": ", 1)[1]}
+    return out
 
 
 def array_list(a: Any) -> Any:
@@ -147,6 +191,13 @@ def step_row(record: StepRecord, *, task: str, seed: int, wall_time: float | Non
         "score_chosen": None,
         "plan_ms": None,
         "goals": None if record.goals is None else array_list(record.goals),
+        "label_valid": None,
+        "demonstration": False,  # set with the label, known T steps later
+        "intervention": bool(record.intervention),
+        "pre_intervention": False,  # set when a person takes over within PRE_INTERVENTION_S
+        "action_source": str(record.source),
+        "action": [float(record.acceleration), float(record.steering)],
+        "proposed_action": None if record.proposed is None else [float(v) for v in record.proposed],
     }
     if p is not None:
         row.update(candidates=array_list(p.candidates), loglik=array_list(p.loglik), score=array_list(np.nan_to_num(p.score, nan=-1e9, neginf=-1e9)),

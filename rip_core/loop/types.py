@@ -147,9 +147,21 @@ class StepRecord:
         intervention_start: an expert or a person took the wheel at this step.
         intervention_end:   the wheel went back to the agent's plan at this step (hand-back).
         expert:        an expert (autopilot or person, not a fallback) drove: a decision
-                       step with ``expert`` True gets a label once its horizon is driven.
+                       step with ``expert`` True gets a label once its horizon is driven
+                       (or, at the episode's end, as far as it was driven: NaN rows beyond).
+        intervention:  an expert or person drove *instead of* the agent's plan (a switching
+                       agent's expert steps; LeRobot's ``is_intervention``). A direct
+                       driver (the autopilot as the agent) is a demonstrator, not an
+                       intervention.
+        source:        the action source: ``rip`` (the agent's plan; any planner), ``autopilot``,
+                       ``person`` or ``fallback``.
+        proposed:      ``(acceleration, steering)`` the Tracker would have commanded for the
+                       agent's plan at this step (None: the agent plans nothing, e.g. a
+                       direct driver); equals the executed command while the plan drives.
         labels:        ``(decision step, y [T, 2])`` of earlier expert decisions whose whole
-                       horizon was driven by the end of this step (``Episode.driven_label``).
+                       horizon was driven by the end of this step (``Episode.driven_label``);
+                       on the episode's last step also every pending one, ``y`` NaN beyond
+                       the end (``rip_core.loop.episode.fill_label`` -> filled y + mask).
         goals:         ``[G, 2]`` the decision's route goals, ego frame (decision steps only).
     """
 
@@ -172,6 +184,9 @@ class StepRecord:
     intervention_start: bool = False
     intervention_end: bool = False
     expert: bool = False
+    intervention: bool = False
+    source: str = "rip"
+    proposed: tuple[float, float] | None = None
     labels: list[tuple[int, np.ndarray]] = field(default_factory=list)
     goals: np.ndarray | None = None
 

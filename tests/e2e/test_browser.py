@@ -58,7 +58,7 @@ def test_page_takeover_with_keys(server, tmp_path):
             try:
                 page.wait_for_function("!document.querySelector('#btn-handback').disabled", timeout=60000, polling=100)
             except Exception:
-                raise AssertionError("takeover not shown: " + page.inner_text("#log") + " | " + page.inner_text("#state"))
+                raise AssertionError("takeover not shown: " + page.inner_text("#log") + " | " + page.inner_text("#state") + f" | page errors {errors}")
             speed0 = _num(page.inner_text("#s-speed"))
             # focus INSIDE the 3D view: the parent's capture-phase listener on the iframe's
             # window must still get the key (and keep it from viser's camera)
@@ -70,12 +70,45 @@ def test_page_takeover_with_keys(server, tmp_path):
             page.wait_for_function("document.querySelector('#s-driver').textContent === 'person'", timeout=60000, polling=100)
             time.sleep(1.6)
             speed1 = _num(page.inner_text("#s-speed"))
+            sid = page.eval_on_selector("#session-select", "e => e.value")
+            sess = app.state.rip.sessions[sid]
+            # the keyup goes out at once: time from keyup to the server holding throttle 0
+            t_up = time.time()
             page.keyboard.up("w")
+            zero = None
+            while zero is None and time.time() - t_up < 30:
+                zero = next((h[0] for h in list(sess.person.history) if h[0] >= t_up and h[1] == 0.0), None)
+                time.sleep(0.005)
+            assert zero is not None, "the server never saw the throttle released"
+            keyup_ms = (zero - t_up) * 1000
+            print(f"\n[e2e] keyup -> server sees throttle 0: {keyup_ms:.0f} ms")
+            time.sleep(1.5)  # coasting: the released throttle slows the car
             page.dispatch_event("#btn-pause", "click")
             assert page.inner_text("#s-driver") == "person"
             assert speed1 > speed0 + 2.0, (speed0, speed1)
-            sid = page.eval_on_selector("#session-select", "e => e.value")
-            recorded = app.state.rip.sessions[sid].recording_dir
+            recorded = sess.recording_dir
+            # the page's frame rate under software WebGL (viser's canvas, requestAnimationFrame)
+            fps = page.evaluate("() => new Promise(res => { const w = document.getElementById('viser').contentWindow; let n = 0; const t0 = performance.now(); const f = () => { n++; if (performance.now() - t0 < 3000) w.requestAnimationFrame(f); else res(n * 1000 / (performance.now() - t0)); }; w.requestAnimationFrame(f); })")
+            print(f"[e2e] page frames per second (software WebGL, 1400x820, fixedDpr 0.75): {fps:.1f}")
+            # the timeline is the episode's history: a point per decision, the takeover marked
+            n_dec = len(sess.timeline["t"])
+            page.wait_for_function(f"Number(document.querySelector('#timeline').dataset.points) === {n_dec}", timeout=30000, polling=200)
+            assert n_dec >= 5 and any(m["kind"] == "takeover" for m in sess.timeline["marks"])
+            # a late viewer (a second tab) gets all of it, names itself, and has a key help
+            late = browser.new_page(viewport={"width": 1400, "height": 820})
+            late.on("pageerror", lambda e: errors.append(str(e)))
+            late.goto(url + "/?viser=fixedDpr%3D0.5")
+            late.wait_for_function(f"Number(document.querySelector('#timeline').dataset.points) === {n_dec} && Number(document.querySelector('#timeline').dataset.marks) >= 1", timeout=60000, polling=200)
+            assert late.title().startswith("ripdash · tab-") and late.title() != page.title()
+            assert late.inner_text("#lock").startswith("operated by tab-")
+            late.keyboard.press("?")
+            assert late.is_visible("#help") and "Space" in late.inner_text("#help") and "the chosen plan" in late.inner_text("#help")
+            late.close()
+            # live: a click on the timeline pauses and shows that decision
+            tl = page.locator("#timeline").bounding_box()
+            page.mouse.click(tl["x"] + tl["width"] * 0.3, tl["y"] + tl["height"] * 0.3)
+            page.wait_for_function("document.querySelector('#s-mode').textContent.includes('showing the decision')", timeout=30000, polling=200)
+            assert sess.inspecting is not None and sess.inspecting < sess.episode.step_index
             # viser's "software WebGL" notice (headless Chromium) would cover the view in the picture
             page.evaluate("() => { const d = document.getElementById('viser').contentDocument; const st = d.createElement('style'); st.textContent = '.mantine-Notifications-root{display:none!important}'; d.head.appendChild(st); }")
             page.wait_for_timeout(800)
@@ -86,6 +119,15 @@ def test_page_takeover_with_keys(server, tmp_path):
                 out = ROOT / "docs" / "screenshots" / "dashboard.png"
                 out.parent.mkdir(parents=True, exist_ok=True)
                 shutil.copyfile(shot, out)
+            # replay of this recording: its timeline is filled, and a click seeks
+            name = recorded.name
+            page.evaluate(f"async () => {{ const s = await api('POST', '/api/recordings/{name}/replay'); await refreshSessions(s.id); }}")
+            page.wait_for_function("!document.querySelector('#replay').classList.contains('hidden') && Number(document.querySelector('#timeline').dataset.points) > 0", timeout=60000, polling=200)
+            assert int(page.eval_on_selector("#timeline", "e => e.dataset.points")) == n_dec
+            f0 = page.eval_on_selector("#scrub", "e => e.value")
+            tl = page.locator("#timeline").bounding_box()
+            page.mouse.click(tl["x"] + tl["width"] * 0.7, tl["y"] + tl["height"] * 0.3)
+            page.wait_for_function(f"document.querySelector('#scrub').value !== '{f0}'", timeout=30000, polling=200)
             assert not errors, errors
         finally:
             browser.close()
@@ -100,3 +142,8 @@ def test_page_takeover_with_keys(server, tmp_path):
     person = df[df.driver == "person"]
     assert person.ego_speed.max() > df.ego_speed.iloc[first] + 2.0
     assert np.isclose(person.acceleration.to_numpy(), 3.0).sum() >= 5  # W = full throttle (PersonConfig.acc_max)
+    # after the keyup the car coasts down: negative acceleration, falling speed
+    tail = person.iloc[-8:]
+    assert (tail.acceleration < 0).all() and tail.ego_speed.iloc[-1] < tail.ego_speed.iloc[0]
+    # the HIL columns: a person's steps are interventions, and RIP proposed something else
+    assert person.intervention.all() and (person.action_source == "person").all()
