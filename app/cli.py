@@ -79,10 +79,19 @@ def _serve(args, replay: Path | None = None) -> int:
     app = create_app(settings)
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
     url = f"http://{shown}:{port}/" + (f"?token={args.token}" if args.token else "")
-    print(url, flush=True)
     config = uvicorn.Config(app, host=host, port=port, log_level="warning", lifespan="on")
     server = uvicorn.Server(config)
     import signal
+    import threading
+    import time
+
+    def announce() -> None:  # the URL once the API answers: uvicorn has run the lifespan and bound the port
+        while not server.started and not server.should_exit:
+            time.sleep(0.02)
+        if server.started:
+            print(url, flush=True)
+
+    threading.Thread(target=announce, name="announce-url", daemon=True).start()
 
     # uvicorn shuts down cleanly on SIGTERM, then re-raises it: a no-op handler here makes
     # that re-raise harmless, so SIGTERM ends like Ctrl-C (exit 0, the line below)

@@ -144,6 +144,23 @@ def marking_segments(road_map, dash: float = 3.0) -> np.ndarray:
     return to_scene(s2, z).astype(np.float32)
 
 
+def segments_to_ribbons(segs: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
+    """Segments ``[S, 2, 3]`` -> one flat triangle mesh of ``width``-wide strips (vertices
+    ``[4S, 3]``, faces ``[2S, 3]``, counter-clockwise seen from above). Under software WebGL
+    a plain mesh costs a fraction of viser's screen-space line segments (an instanced quad
+    per segment, drawn in two passes with an antialiasing shader): the markings were about
+    half of every frame's time."""
+    segs = np.asarray(segs, dtype=np.float64)
+    a, b = segs[:, 0], segs[:, 1]
+    d = b[:, :2] - a[:, :2]
+    L = np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    n = np.concatenate([-d[:, 1:2] / L, d[:, 0:1] / L, np.zeros_like(L)], axis=1) * (width / 2)  # left of a->b
+    v = np.stack([a - n, b - n, b + n, a + n], axis=1).reshape(-1, 3)
+    i = np.arange(len(segs))[:, None] * 4
+    f = np.concatenate([i + np.array([0, 1, 2]), i + np.array([0, 2, 3])], axis=1).reshape(-1, 3)
+    return v.astype(np.float32), f.astype(np.uint32)
+
+
 @dataclass
 class Frame:
     """What one drawn frame shows (live from an Episode, or replayed from a recording row).
@@ -254,7 +271,13 @@ class SessionScene:
         self._vehicle_cap = 0
         s = server.scene
         s.set_up_direction("+z")
-        s.add_light_ambient("/light/ambient", intensity=0.6) if hasattr(s, "add_light_ambient") else None
+        # render cost under software WebGL (issue 15): no shadow maps (viser's default key
+        # light renders the scene 3 more times into shadow cascades), and no environment map
+        # (a PMREM bake at start-up, and until it lands the first frames are near-black);
+        # the key light plus a brighter ambient light the scene from the first frame
+        s.configure_default_lights(enabled=True, cast_shadow=False)
+        s.configure_environment_map(None)
+        s.add_light_ambient("/light/ambient", intensity=1.0) if hasattr(s, "add_light_ambient") else None
         gui = server.gui
         gui.configure_theme(control_width="large", dark_mode=True, show_logo=False) if hasattr(gui, "configure_theme") else None
         self.g_info = gui.add_markdown(f"**{title}**")
@@ -307,11 +330,11 @@ class SessionScene:
             self.road_map = road_map
             s = self.server.scene
             tv, tf = terrain_mesh(road_map)
-            self._nodes["terrain"] = s.add_mesh_simple("/map/terrain", tv, tf, color=(96, 130, 84), flat_shading=False, side="double")
+            self._nodes["terrain"] = s.add_mesh_simple("/map/terrain", tv, tf, color=(96, 130, 84), flat_shading=False, side="double", cast_shadow=False, receive_shadow=False)
             rv, rf = road_mesh(road_map)
-            self._nodes["roads"] = s.add_mesh_simple("/map/roads", rv, rf, color=(58, 58, 62), side="double")
-            ms = marking_segments(road_map)
-            self._nodes["markings"] = s.add_line_segments("/map/markings", ms, (235, 235, 235), thickness=0.15)
+            self._nodes["roads"] = s.add_mesh_simple("/map/roads", rv, rf, color=(58, 58, 62), side="double", cast_shadow=False, receive_shadow=False)
+            mv, mf = segments_to_ribbons(marking_segments(road_map), width=0.15)
+            self._nodes["markings"] = s.add_mesh_simple("/map/markings", mv, mf, color=(235, 235, 235), side="double", cast_shadow=False, receive_shadow=False)
             options = ("variance",) + tuple(f"member {k}" for k in range(num_members))
             cur = self.g_color.value if self.g_color.value in options else "variance"
             self.g_color.options = options

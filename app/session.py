@@ -31,7 +31,24 @@ from rip_core.errors import RipError
 log = logging.getLogger("ripdash.session")
 
 DEFAULT_PLANNER = "sample"  # 16 samples per member -> 80 candidates at K = 5, ~4 ms (benchmarks/bench_dashboard.py)
-DEMO_TASKS = ("Town-v0", "AbnormalTurns0-v0")  # in distribution, then an OOD task where u rises
+#: the Demo's tour (issue 15): Town, then an OOD scene where u rises and RIP asks for help
+#: (the autopilot answers; its decisions become AdaRIP's demonstrations), then AdaRIP's
+#: update and the same OOD scene again. The scenes are ones where the autopilot is sound:
+#: tests/test_app.py drives each with the autopilot alone, and the whole tour (slow).
+DEMO_TOUR: tuple[dict, ...] = (
+    {"stage": "town", "task": "Town-v0", "seed": 0, "what": "Town, where the models were trained: u stays low"},
+    {"stage": "ood", "task": "AbnormalTurns1-v0", "seed": 0, "what": "an unfamiliar scene (OOD): u rises; above tau RIP asks for help and the autopilot drives"},
+    {"stage": "adapted", "task": "AbnormalTurns1-v0", "seed": 0, "what": "the same scene after AdaRIP's update on the autopilot's demonstrations"},
+)
+DEMO_TASKS = tuple(dict.fromkeys(st["task"] for st in DEMO_TOUR))  # the tasks it visits
+#: uncertainty scores beyond u(y*) that the step table may carry (issue 12's columns): the
+#: page shows those a row has, with a one-line meaning each
+EXTRA_SCORES = {
+    "u_cand_max": "max over the candidates of Var_k log q_k(y|x)",
+    "u_cand_mean": "mean over the candidates of Var_k log q_k(y|x)",
+    "member_spread": "metres between the members' own best plans",
+    "dim_nll": "-log q(y*|x) under a single DIM model",
+}
 DEMO_SECONDS = 25.0  # simulated seconds on each demo task before the next one
 
 
@@ -52,8 +69,8 @@ class SessionConfig:
     rate_hz: float = 5.0  # decisions per second when running (5 = real time)
     samples_per_member: int = 16  # sample/hybrid planners
     adapt_steps: int = 60  # optimiser steps of "Adapt now"
-    demo: bool = False  # a prepared session: DEMO_TASKS in turn
-    demo_seconds: float = DEMO_SECONDS  # simulated seconds per demo task
+    demo: bool = False  # a prepared session: the DEMO_TOUR, then a summary
+    demo_seconds: float = DEMO_SECONDS  # simulated seconds per demo stage (at most)
     name: str | None = None  # recording folder name (default: date + id)
     record: bool = True
 
@@ -124,8 +141,15 @@ class Session(Listeners):
         self.id = sid or uuid.uuid4().hex[:8]
         self.cfg = cfg
         self.lock = threading.RLock()
-        self.tasks = list(DEMO_TASKS) if cfg.demo else [cfg.task]
+        self.tasks = [cfg.task]
         self.task_i = 0
+        self.tour = [dict(st) for st in DEMO_TOUR] if cfg.demo else None
+        self.tour_i = 0
+        self.tour_log: list[dict] = []  # one entry per finished stage
+        self.tour_summary: str | None = None
+        if self.tour:
+            self.tasks = [self.tour[0]["task"]]
+            cfg.seed = int(self.tour[0]["seed"])
         from rip_core.adarip import AdaRIPAgent, PersonExpert
         from rip_core.agents import build_agent
 
@@ -189,6 +213,14 @@ class Session(Listeners):
         d["id"] = self.id
         return d
 
+    def _person_took_over(self) -> bool:
+        from rip_core.adarip import PersonExpert
+
+        a = self.ada
+        if a is None or getattr(a, "_mode", "rip") != "takeover":
+            return False
+        return isinstance(a.expert, PersonExpert) or bool(getattr(a.expert, "person_active", False))
+
     @property
     def takeover_allowed(self) -> bool:
         return self.ada is not None
@@ -220,9 +252,13 @@ class Session(Listeners):
                 self._serializer = self.server.get_scene_serializer()
             self._draw(initial=True)
 
-    def _end_episode(self, aborted: bool = False) -> None:
+    def _end_episode(self, aborted: bool = False, end: dict | None = None, by: str = "reset") -> None:
         ep = self.episode
         summary = ep.summary() if ep.records else {}
+        if end is None and ep.records:  # a reset or close mid-episode (``by``): the operator ended it
+            end = {"why": by if aborted else self._end_reason()[0], "driver": ep.records[-1].driver}
+        if end is not None:  # why it ended and who drove its last step (a replay shows it)
+            summary["end_reason"], summary["end_driver"] = end["why"], end["driver"]
         if self.ada is not None:
             summary["counters"] = dict(self.ada.counters)
             summary["model_version"] = int(self.ada.model_version)
@@ -253,6 +289,8 @@ class Session(Listeners):
             if self._closed:
                 raise SessionError("session is closed")
             ep = self.episode
+            if self.tour and self.tour_i >= len(self.tour):
+                raise SessionError("the demo is over: Repeat the demo (or Reset) starts its tour again")
             if ep.done:
                 raise SessionError("the episode is over: reset the session (or the next demo task starts)")
             if self.ada is not None and self.ada.waiting:
@@ -366,15 +404,61 @@ class Session(Listeners):
         if self.episode.records:
             self._event("episode_end", self.episode.records[-1], what=why)
             self.timeline["marks"].append({"kind": "episode_end", "t": round(float(self.episode.world.t), 3), "step": len(self.episode.records) - 1, "driver": who, "what": why})
-        self.last_end = {"why": why, "driver": who, "episode_index": int(self.episode_index), "t": round(float(self.episode.world.t), 2)}
-        self._end_episode()
-        if self.cfg.demo:  # the demo goes on: next task of DEMO_TASKS
-            self.task_i = (self.task_i + 1) % len(self.tasks)
-            self._new_episode(self.tasks[self.task_i], self.episode.seed)
+        self.last_end = {"why": why, "driver": who, "episode_index": int(self.episode_index), "t": round(float(self.episode.world.t), 2), "task": self.episode.world.task.short_id}
+        self._end_episode(end=self.last_end)
+        if self.tour:  # the demo goes on: its next stage, or its summary
+            self._tour_next(why, who)
             return
         self.mode = "done"
         said = {"success": "success, the destination reached", "collision": "a collision", "offroad": "off the road", "timeout": "timeout, the time limit passed"}.get(why, why)
         self.reason = f"episode over: {said} (t = {self.last_end['t']:.1f} s, {who} driving); reset for a new one"
+
+    # -- the demo's tour -----------------------------------------------------------------
+    def _tour_next(self, why: str, who: str) -> None:
+        """A demo stage ended: log it, then start the next one (the adapted stage first runs
+        AdaRIP's update; the run loop waits for it), or end the tour with a summary."""
+        recs = self.episode.records
+        us = np.array([r.u for r in recs if r.decision and r.u is not None and np.isfinite(r.u)], dtype=np.float64)
+        st = self.tour[self.tour_i]
+        self.tour_log.append({
+            "stage": st["stage"], "task": st["task"], "seed": int(st["seed"]), "end": why, "driver": who,
+            "t": round(float(self.episode.world.t), 1), "decisions": int(len(us)),
+            "u_median": None if not len(us) else round(float(np.median(us)), 3),
+            "u_p90": None if not len(us) else round(float(np.percentile(us, 90)), 3),
+            "queries": int(sum(1 for r in recs if r.query)),
+            "expert_steps": int(sum(1 for r in recs if r.driver == "autopilot")),
+            # a collision or leaving the road while the autopilot drove (it must not happen)
+            "autopilot_crashes": int(sum(1 for r in recs if r.driver == "autopilot" and {"collision", "offroad"} & set(r.infractions))),
+            "model_version": int(self.ada.model_version) if self.ada else 0,
+            "tau": float(self.ada.cfg.tau) if self.ada else None,
+        })
+        self.tour_i += 1
+        if self.tour_i >= len(self.tour):
+            self.mode = "done"
+            self.tour_summary = self._tour_text()
+            self.reason = "Demo over: " + self.tour_summary
+            return
+        nxt = self.tour[self.tour_i]
+        self._new_episode(nxt["task"], int(nxt["seed"]))
+        if nxt["stage"] == "adapted" and self.ada is not None:
+            if self.ada.buffer and not self.adapting:
+                self.adapt(background=True)  # the run loop holds the demo until it is done
+            elif not self.ada.buffer:
+                self.tour_log[-1]["note"] = "no demonstrations: RIP never asked for help, nothing to adapt on"
+
+    def _tour_text(self) -> str:
+        parts = []
+        for e in self.tour_log:
+            u = "—" if e["u_median"] is None else f"{e['u_median']:.3g}"
+            name = {"town": "Town", "ood": e["task"].removesuffix("-v0"), "adapted": f"same scene, model v{e['model_version']}"}.get(e["stage"], e["stage"])
+            p90 = "" if e["u_p90"] is None else f" (p90 {e['u_p90']:.3g})"
+            parts.append(f"{name}: median u {u}{p90}, {e['queries']} queries, {e['end'].replace('_', ' ')}")
+        return "; ".join(parts) + (f" (tau {self.tour_log[-1]['tau']:.3g})" if self.tour_log and self.tour_log[-1]["tau"] is not None else "")
+
+    def tour_state(self) -> dict | None:
+        if not self.tour:
+            return None
+        return {"stage": self.tour_i, "stages": self.tour, "log": self.tour_log, "summary": self.tour_summary, "adapting": self.adapting}
 
     def _new_episode(self, task: str, seed: int) -> None:
         from rip_core.loop.episode import Episode
@@ -394,7 +478,11 @@ class Session(Listeners):
                 get_task(task)  # KeyError -> 404
                 self.tasks = [task]
                 self.task_i = 0
-            self._new_episode(self.tasks[self.task_i], self.episode.seed if seed is None else seed)
+            if self.tour and task is None:  # a demo's reset starts its tour again (the model stays adapted)
+                self.tour_i, self.tour_log, self.tour_summary = 0, [], None
+                self._new_episode(self.tour[0]["task"], int(self.tour[0]["seed"]) if seed is None else seed)
+            else:
+                self._new_episode(self.tasks[self.task_i], self.episode.seed if seed is None else seed)
             self.mode = "paused"
             self.reason = ""
             self._notify()
@@ -425,6 +513,9 @@ class Session(Listeners):
                 self._wake.wait(0.2)
                 self._wake.clear()
                 next_t = time.perf_counter()
+                continue
+            if self.tour and self.adapting:  # the demo's update: the next stage waits for it
+                time.sleep(0.1)
                 continue
             if self.mode == "running" and self.ada is not None and self.ada.waiting:
                 with self.lock:
@@ -625,6 +716,9 @@ class Session(Listeners):
                 "num_members": self.num_members,
                 "takeover_allowed": self.takeover_allowed,
                 "intervening": bool(self.ada.intervening) if self.ada else False,
+                # a person took the wheel (Take over): the operator's page drives from now on,
+                # even before it saw the takeover's own state (a slow server)
+                "person_took_over": self._person_took_over(),
                 "waiting": bool(self.ada.waiting) if self.ada else False,
                 "model_version": int(self.ada.model_version) if self.ada else 0,
                 "buffer_size": len(self.ada.buffer) if self.ada else 0,
@@ -642,7 +736,14 @@ class Session(Listeners):
                 "timeline": self.timeline,
                 "inspecting": self.inspecting,
                 "last_end": self.last_end,
+                "demo_tour": self.tour_state(),
             }
+            row, drow = self.last_row, self.last_decision_row
+            if row is not None and self.inspecting is None:  # one state: the rows the scene drew
+                s.update(t=round(float(row["timestamp"]), 3), speed=float(row["ego_speed"]), driver=str(row["driver"]), tau=row["tau"] if row["tau"] is not None else s["tau"])
+                if drow is not None:
+                    s.update(u=drow["u"], num_candidates=0 if drow["candidates"] is None else int(len(drow["candidates"])))
+                    s["scores"] = _extra_scores(drow)
             if self.inspecting is not None:  # the sidebar shows the decision the scene shows
                 r = recs[self.inspecting]
                 s.update(t=round(float(r.t), 3), speed=float(r.speed), driver=r.driver, u=r.u, tau=r.tau,
@@ -659,10 +760,22 @@ class Session(Listeners):
             self._closed = True
             self._wake.set()
             try:
-                self._end_episode(aborted=not self.episode.done)
+                self._end_episode(aborted=not self.episode.done, by="closed")
             finally:
                 self._listeners.clear()
         self._thread.join(timeout=5)
+
+
+def _extra_scores(row) -> dict:
+    """The EXTRA_SCORES a step-table row carries (absent columns are left out; a null is kept)."""
+    out = {}
+    for k in EXTRA_SCORES:
+        try:
+            v = row[k]
+        except (KeyError, IndexError):
+            continue
+        out[k] = None if v is None or not np.isfinite(float(v)) else float(v)
+    return out
 
 
 class ReplaySession(Listeners):
@@ -721,6 +834,10 @@ class ReplaySession(Listeners):
     def _start_pose(self, episode_index: int):
         meta = next((e for e in self.info.get("episodes", []) if e.get("episode_index") == episode_index), {})
         return meta.get("start_pose")
+
+    def _episode_starts(self) -> dict[str, int]:
+        ei = self.df.episode_index.to_numpy()
+        return {str(int(e)): int(np.flatnonzero(ei == e)[0]) for e in np.unique(ei)}
 
     def _timeline(self, episode_index: int) -> dict:
         """The whole recorded episode's timeline (as the live page built it): one point per
@@ -869,10 +986,19 @@ class ReplaySession(Listeners):
             ep = self._episode_rows(r)
             d = self._decision
             events = []
+            meta = next((e for e in self.info.get("episodes", []) if e.get("episode_index") == int(r.episode_index)), {})
+            last_frame = int(self.df.frame_index[self.df.episode_index == r.episode_index].max())
+            end = None
+            if meta.get("end_reason"):
+                end = {"why": str(meta["end_reason"]), "driver": str(meta.get("end_driver", "")), "episode_index": int(r.episode_index), "t": round(float(self.df.timestamp[(self.df.episode_index == r.episode_index) & (self.df.frame_index == last_frame)].iloc[0]), 2), "task": str(r.task)}
             for row in ep.itertuples():
                 kinds = event_kinds(bool(row.query), bool(row.intervention_start), bool(row.intervention_end), str(row.driver))
                 events += [{"kind": k, "step": int(row.frame_index), "t": float(row.timestamp), "driver": str(row.driver)} for k in kinds]
                 events += [{"kind": "infraction", "step": int(row.frame_index), "t": float(row.timestamp), "driver": str(row.driver), "what": str(k)} for k in (row.infractions if row.infractions is not None else [])]
+            if end is not None and int(r.frame_index) == last_frame:  # the episode's end, once the replay gets there
+                events.append({"kind": "episode_end", "step": last_frame, "t": end["t"], "driver": end["driver"], "what": end["why"]})
+            ep_frames = int((self.df.episode_index == r.episode_index).sum())
+            first_pos = int(np.flatnonzero((self.df.episode_index == r.episode_index).to_numpy())[0])
             return {
                 "id": self.id,
                 "kind": "replay",
@@ -902,6 +1028,13 @@ class ReplaySession(Listeners):
                 "scenes": self.info.get("scenes", []),
                 "viser_port": self.server.get_port(),
                 "timeline": self._timeline(int(r.episode_index)),
+                "episode_frames": ep_frames,  # the slider counts this episode's steps
+                "episode_first_frame": first_pos,
+                "episode_starts": self._episode_starts(),  # episode -> its first frame (the episode picker)
+                "scores": _extra_scores(d) if d is not None else {},  # the uncertainty scores the rows carry
+                "last_end": end,
+                "buffer_size": None,
+                "adapting": False,
             }
 
     def close(self) -> None:

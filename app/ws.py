@@ -6,7 +6,8 @@ second) and at least twice a second; ``{"type": "error", "message"}``;
 
 In (operator only): ``{"type": "control", "throttle", "steer"}`` (20 Hz or more while
 driving; [-1, 1], NaN/out of range -> an error message, input ignored) and
-``{"type": "cmd", "action": takeover|handback|step|run|pause|reset|adapt, ...}``.
+``{"type": "cmd", "action": takeover|handback|step|run|pause|reset|adapt|inspect|seek, ...}``
+(``inspect``: ``step``, a live decision to show; ``seek``: ``frame``, a replay's row).
 
 One operator at a time: the first operator connection holds the session's lock
 (shown to everybody in ``state.operator``); a second operator is told
@@ -153,6 +154,11 @@ def _check_command(msg: dict) -> None:
             ResetRequest.model_validate({k: msg[k] for k in ("seed",) if k in msg})
         elif a == "run":
             RunRequest.model_validate({k: msg[k] for k in ("rate_hz",) if k in msg})
+        elif a in ("seek", "inspect"):
+            key = "frame" if a == "seek" else "step"
+            v = msg.get(key)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ValueError(f"{a}: {key} must be a non-negative integer, got {v!r}")
     except ValidationError as e:
         err = e.errors()[0]
         raise ValueError(f"{a}: {'.'.join(map(str, err['loc']))}: {err['msg']}") from None
@@ -179,5 +185,9 @@ def _command(s, msg: dict) -> None:
         s.adapt()
     elif a == "inspect":  # issue 15: a click on the timeline pauses and shows that decision
         s.inspect(msg.get("step"))
+    elif a == "seek":  # a replay's slider, timeline click or episode picker
+        if not hasattr(s, "seek"):
+            raise ValueError("seek is for replays; a live session shows a past decision with inspect")
+        s.seek(msg["frame"])
     else:
-        raise ValueError(f"unknown action {a!r}: takeover, handback, step, run, pause, reset, adapt")
+        raise ValueError(f"unknown action {a!r}: takeover, handback, step, run, pause, reset, adapt, inspect, seek")

@@ -272,18 +272,104 @@ def test_replay_draws_the_live_frame_from_the_same_rows(live, client):
         np.testing.assert_allclose(a, b, equal_nan=True)
     # the sidebar: candidates and members of the shown decision, the events so far
     assert seek["num_candidates"] == live_state["num_candidates"] == len(lf.candidates) > 0
-    assert seek["num_members"] == live_state["num_members"] == 5 and seek["events"] == []
+    assert seek["num_members"] == live_state["num_members"] == 5
+    # the episode's end, explained: the session was deleted mid-episode, with RIP driving
+    assert seek["events"] == [{"kind": "episode_end", "step": 7, "t": pytest.approx(0.8), "driver": "rip", "what": "closed"}]
+    assert seek["last_end"]["why"] == "closed" and seek["last_end"]["driver"] == "rip"
     client.delete(f"/api/sessions/{rid}")
 
 
-def test_demo_goes_from_town_to_an_ood_task(client):
+def test_demo_tour_goes_town_ood_adapted_and_ends_with_a_summary(client):
+    """The Demo's tour through the API: Town, the OOD scene, the same scene again, then a
+    summary; it ends (no loop), and further steps are refused with a message."""
+    from app.session import DEMO_TOUR
+
     st = client.post("/api/demo", json={"seconds": 1.0, "run": False})
     assert st.status_code == 201
     st = st.json()
+    sid = st["id"]
     assert st["demo"] and st["task"] == "Town-v0" and st["query_mode"] == "autopilot"
-    s = client.post(f"/api/sessions/{st['id']}/step", json={"n": 6}).json()
-    assert s["task"] == "AbnormalTurns0-v0" and s["episode_index"] == 1
-    client.delete(f"/api/sessions/{st['id']}")
+    assert [x["stage"] for x in st["demo_tour"]["stages"]] == ["town", "ood", "adapted"]
+    seen = [st["task"]]
+    for _ in range(20):
+        r = client.post(f"/api/sessions/{sid}/step", json={"n": 1})
+        if r.status_code == 409:
+            break
+        seen.append(r.json()["task"])
+    st = client.get(f"/api/sessions/{sid}", params={"plan": False}).json()
+    assert "demo is over" in r.json()["detail"]
+    assert list(dict.fromkeys(seen)) == list(dict.fromkeys(x["task"] for x in DEMO_TOUR))
+    tour = st["demo_tour"]
+    assert [e["stage"] for e in tour["log"]] == ["town", "ood", "adapted"] and tour["summary"]
+    assert all(e["u_median"] is not None and e["decisions"] >= 2 for e in tour["log"])
+    assert st["mode"] == "done" and st["reason"].startswith("Demo over:") and "median u" in st["reason"]
+    assert st["episode_index"] == 2  # three episodes, the last one stays on screen
+    client.delete(f"/api/sessions/{sid}")
+
+
+def test_demo_scenes_are_sound_for_the_autopilot(one_thread):
+    """Issue 15: in the old Demo's AbnormalTurns0 scene the autopilot collided at t = 14.3 s
+    in every loop. The tour's scenes are ones the autopilot drives for the demo's time
+    without a collision or leaving the road (the whole tour, RIP asking and the autopilot
+    answering, is the slow test below)."""
+    from app.session import DEMO_SECONDS, DEMO_TOUR
+    from rip_core.agents import AgentSpec, build_agent
+    from rip_core.loop.episode import Episode, EpisodeConfig
+
+    for task, seed in dict.fromkeys((x["task"], int(x["seed"])) for x in DEMO_TOUR):
+        agent, tracker = build_agent(AgentSpec(name="autopilot"), None)
+        ep = Episode(task, agent, seed=seed, config=EpisodeConfig(), tracker=tracker)
+        while not ep.done and ep.world.t < DEMO_SECONDS:
+            ep.step()
+        counts = ep.world.monitor.counts()
+        assert counts["collision"] == 0 and counts["offroad"] == 0, (task, seed, counts)
+
+
+def test_demo_adapts_on_the_autopilots_demonstrations(tmp_path, one_thread):
+    """The tour's adapted stage runs AdaRIP's update on what the autopilot drove, and the
+    same scene is driven again with the new model (small settings: tau low so RIP asks)."""
+    from app.session import ModelCache, Session, SessionConfig
+
+    s = Session(SessionConfig(demo=True, query="autopilot", demo_seconds=5.0, tau=0.01, samples_per_member=2, adapt_steps=3, record=False), ModelCache(), tmp_path)
+    try:
+        for _ in range(200):
+            if s.tour_i >= len(s.tour):
+                break
+            while s.adapting:  # the run loop would wait for the update; so does the test
+                time.sleep(0.05)
+            s.step_decision()
+            s.pause()
+        log = s.tour_log
+        assert [e["stage"] for e in log] == ["town", "ood", "adapted"]
+        assert log[1]["queries"] >= 1 and log[1]["expert_steps"] > 0  # RIP asked; the autopilot drove
+        assert log[1]["model_version"] == 0 and log[2]["model_version"] == 1  # the update ran in between
+        assert log[2]["task"] == log[1]["task"] and log[2]["seed"] == log[1]["seed"]  # the same scene again
+        assert s.mode == "done" and "model v1" in s.tour_summary
+    finally:
+        s.close()
+
+
+@pytest.mark.slow
+def test_the_shipped_demo_tour_shows_what_rip_is_for(tmp_path, one_thread):
+    """The Demo as shipped (default settings, DEMO_SECONDS a stage): the autopilot never
+    collides or leaves the road while it answers; u is higher on the OOD scene than on
+    Town, and RIP asks for help there. Prints each stage's figures."""
+    from app.session import ModelCache, Session, SessionConfig
+
+    s = Session(SessionConfig(demo=True, record=False, query="autopilot"), ModelCache(), tmp_path)
+    try:
+        while s.tour_i < len(s.tour):
+            while s.adapting:
+                time.sleep(0.1)
+            s.step_decision()
+            s.pause()
+        for e in s.tour_log:
+            print(e)
+        assert all(e["autopilot_crashes"] == 0 for e in s.tour_log), s.tour_log
+        town, ood, adapted = s.tour_log
+        assert ood["u_median"] > town["u_median"] and ood["queries"] >= 1
+    finally:
+        s.close()
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -399,6 +485,7 @@ def test_rip_serve_process_prints_one_url_and_shuts_down_cleanly(tmp_path, free_
     try:
         url = proc.stdout.readline().strip()
         assert url.startswith("http://127.0.0.1:") and not url.endswith(f":{port}/")
+        assert httpx.get(url + "api/info", timeout=30).status_code == 200  # printed once the API answers
         wait_up(url, proc)
         sid = httpx.post(url + "api/sessions", json={"query": "off", "name": "served"}, timeout=60).json()["id"]
         assert httpx.post(url + f"api/sessions/{sid}/step", json={"n": 3}, timeout=60).status_code == 200

@@ -116,7 +116,7 @@ def test_recording_names_cannot_escape(tmp_path):
 
 
 def test_takeover_driven_to_the_episode_end_is_labelled_through_the_end(tmp_path, one_thread):
-    """A person takes over and drives (full throttle, a little steer) until the episode
+    """A person takes over and drives (full throttle, straight) until the episode
     ends: every one of their decisions is a demonstration, the last 4 s included (label =
     what was driven, ``label_valid`` False past the end), the rows carry the HIL flags,
     meta/info.json declares every column, and AdaRIP's buffer holds as many as the file."""
@@ -130,7 +130,7 @@ def test_takeover_driven_to_the_episode_end_is_labelled_through_the_end(tmp_path
         s.take_over()
         n = 0
         while not s.episode.done and n < 400:
-            s.set_input(1.0, 0.35)
+            s.set_input(1.0, 0.0)  # full throttle, straight on: it leaves the road at a bend
             s.step_decision()
             s.pause()  # the test steps: no run loop in between (a takeover's wait would start one)
             n += 1
