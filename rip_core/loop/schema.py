@@ -54,13 +54,33 @@ COLUMNS: dict[str, str] = {
     "score_chosen": "float64: the aggregated objective of y*",
     "plan_ms": "float64: wall ms of the decision (PlanResult.timings total_ms)",
     "goals": "list<list<float32>> [G, 2]: the decision's route goals, ego frame (decision steps)",
+    # -- issue 12: objective and uncertainty diagnostics of the decision (PlanResult fields)
+    "goal_term": "float64: w_G log p(G|y*), the goal term of the chosen plan [nats]",
+    "prior_term": "float64: the aggregated prior of the chosen plan, (+)_k log q_k(y*|x) [nats]",
+    "op_single": "int64: the candidate single (DIM) would choose from the same final candidates and goal term (-1: none)",
+    "op_bcm": "int64: the candidate BCM would choose (-1: none)",
+    "op_ma": "int64: the candidate MA would choose (-1: none)",
+    "op_wcm": "int64: the candidate WCM would choose (-1: none)",
+    "op_disagree": "bool: single, BCM, MA and WCM do not all choose the same candidate (null: not computed)",
+    "goal_argmax_is_choice": "bool: the argmax of the goal term alone is y* (null: not computed)",
+    "u_cand_max": "float64: max over the candidates of Var_k log q_k(y_n|x)",
+    "u_cand_mean": "float64: mean over the candidates of Var_k log q_k(y_n|x)",
+    "member_spread": "float64: mean pairwise average displacement between the members' own best plans [m]",
+    "dim_nll": "float64: -log q_DIM(y*|x) under a separate DIM model (null: no DIM model)",
 }
+
+#: the issue-12 diagnostic columns (every one a scalar, so the benchmark writes them all)
+DIAGNOSTIC_COLUMNS: tuple[str, ...] = (
+    "goal_term", "prior_term", "op_single", "op_bcm", "op_ma", "op_wcm", "op_disagree", "goal_argmax_is_choice",
+    "u_cand_max", "u_cand_mean", "member_spread", "dim_nll",
+)  # fmt: skip
 
 #: the benchmark's step table: the scalar columns (plus its job keys method, trial)
 BENCH_COLUMNS: tuple[str, ...] = (
     "task", "frame_index", "timestamp", "ego_x", "ego_y", "ego_heading", "ego_speed", "acceleration", "steering",
     "ego_s", "driver", "decision", "infractions", "u", "loglik_chosen", "score_chosen", "plan_ms",
     "tau", "model_version", "query", "intervention_start", "intervention_end",
+    *DIAGNOSTIC_COLUMNS,
 )  # fmt: skip
 
 
@@ -79,6 +99,10 @@ def _types() -> dict[str, Any]:
         "intervention_start": pa.bool_(), "intervention_end": pa.bool_(), "label_plan": l2,
         "infractions": pa.list_(pa.string()), "loglik_chosen": pa.list_(pa.float64()), "score_chosen": pa.float64(),
         "plan_ms": pa.float64(), "goals": l2,
+        # issue 12 diagnostics
+        "goal_term": pa.float64(), "prior_term": pa.float64(), "op_single": pa.int64(), "op_bcm": pa.int64(),
+        "op_ma": pa.int64(), "op_wcm": pa.int64(), "op_disagree": pa.bool_(), "goal_argmax_is_choice": pa.bool_(),
+        "u_cand_max": pa.float64(), "u_cand_mean": pa.float64(), "member_spread": pa.float64(), "dim_nll": pa.float64(),
     }  # fmt: skip
     assert list(t) == list(COLUMNS)
     return t
@@ -147,10 +171,26 @@ def step_row(record: StepRecord, *, task: str, seed: int, wall_time: float | Non
         "score_chosen": None,
         "plan_ms": None,
         "goals": None if record.goals is None else array_list(record.goals),
+        # issue 12 diagnostics (null / -1 without a decision)
+        **{c: None for c in DIAGNOSTIC_COLUMNS},
+        "op_single": -1, "op_bcm": -1, "op_ma": -1, "op_wcm": -1,
     }
     if p is not None:
         row.update(candidates=array_list(p.candidates), loglik=array_list(p.loglik), score=array_list(np.nan_to_num(p.score, nan=-1e9, neginf=-1e9)),
                    chosen=int(p.chosen), plan=array_list(p.plan), u=_finite(p.u))
         if p.has_uncertainty:
             row.update(loglik_chosen=[float(v) for v in np.asarray(p.loglik_chosen).ravel()], score_chosen=p.score_chosen, plan_ms=_finite(p.total_ms))
+        row.update(_diagnostics(p))
     return row
+
+
+def _diagnostics(p: Any) -> dict[str, Any]:
+    """The issue-12 diagnostic columns of one ``PlanResult`` (missing fields: null / -1)."""
+    choices = getattr(p, "op_choices", None) or {}
+    out: dict[str, Any] = {f"op_{k}": int(choices.get(k, -1)) for k in ("single", "bcm", "ma", "wcm")}
+    for c in ("goal_term", "prior_term", "u_cand_max", "u_cand_mean", "member_spread", "dim_nll"):
+        out[c] = _finite(getattr(p, c, None))
+    for c in ("op_disagree", "goal_argmax_is_choice"):
+        v = getattr(p, c, None)
+        out[c] = None if v is None else bool(v)
+    return out

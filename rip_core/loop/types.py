@@ -37,6 +37,21 @@ class PlanResult:
                        the planner's stages (``sample_ms``, ``optimise_ms``, ``score_ms``).
         operator:      the operator's canonical spec (``"wcm"``, ``"cvar(0.4)"``; ``"none"`` for CIL).
         planner:       the planner's name (``gradient``, ``sample``, ``library``, ``hybrid``, ``cil``).
+
+    Objective and uncertainty diagnostics (issue 12; NaN / None / empty where the agent
+    does not compute them, e.g. CIL or the autopilot as a planner):
+
+        goal_term:     w_G log p(G|y*), the goal term of the chosen plan (nats).
+        prior_term:    ⊕_k log q_k(y*|x), the aggregated prior of the chosen plan (nats).
+        op_choices:    ``{"single", "bcm", "ma", "wcm"} -> index`` each operator's argmax of
+                       (its prior + the same goal term) over the same final candidates.
+        op_disagree:   the four operators do not all choose the same candidate.
+        goal_argmax_is_choice: the argmax of the goal term alone is y*.
+        u_cand_max, u_cand_mean: max and mean over the candidates of Var_k log q_k(y_n|x).
+        member_spread: mean pairwise average displacement [m] between the members' own
+                       best plans (member k's argmax of log q_k + goal term); NaN for K < 2.
+        dim_nll:       -log q_DIM(y*|x) under a separate DIM model (the ``dim`` agent's own
+                       model; a RIP agent's when it was given one); NaN without.
     """
 
     candidates: np.ndarray
@@ -49,6 +64,16 @@ class PlanResult:
     timings: dict[str, float] = field(default_factory=dict)
     operator: str = ""
     planner: str = ""
+    # -- issue 12: objective and uncertainty diagnostics (one block, see the docstring)
+    goal_term: float = float("nan")
+    prior_term: float = float("nan")
+    op_choices: dict[str, int] = field(default_factory=dict)
+    op_disagree: bool | None = None
+    goal_argmax_is_choice: bool | None = None
+    u_cand_max: float = float("nan")
+    u_cand_mean: float = float("nan")
+    member_spread: float = float("nan")
+    dim_nll: float = float("nan")
 
     @classmethod
     def from_plan(cls, plan: Any, planner: str = "") -> "PlanResult":
@@ -100,6 +125,16 @@ class PlanResult:
             "timings": {k: float(v) for k, v in self.timings.items()},
             "operator": str(self.operator),
             "planner": str(self.planner),
+            # issue 12 diagnostics
+            "goal_term": float(self.goal_term),
+            "prior_term": float(self.prior_term),
+            "op_choices": {k: int(v) for k, v in self.op_choices.items()},
+            "op_disagree": None if self.op_disagree is None else bool(self.op_disagree),
+            "goal_argmax_is_choice": None if self.goal_argmax_is_choice is None else bool(self.goal_argmax_is_choice),
+            "u_cand_max": float(self.u_cand_max),
+            "u_cand_mean": float(self.u_cand_mean),
+            "member_spread": float(self.member_spread),
+            "dim_nll": float(self.dim_nll),
         }
 
 

@@ -30,9 +30,50 @@ import torch
 from ..loop.types import PlanResult
 from ..names import AGENT_NAMES, AGENT_OPERATORS, RIP_AGENT_NAMES
 from .aggregate import Operator, parse_operator
+from .corridor import route_centreline
 from .planners import Planner, encode_observation, make_planner, normalize_ego
 
-__all__ = ["AGENT_NAMES", "RIP_AGENT_NAMES", "RIPAgent", "CILAgent", "make_agent"]
+__all__ = ["AGENT_NAMES", "RIP_AGENT_NAMES", "RIPAgent", "CILAgent", "make_agent", "decision_diagnostics", "DIAGNOSTIC_OPERATORS"]
+
+#: the operators compared on every decision's final candidates (``op_choices``)
+DIAGNOSTIC_OPERATORS = ("single", "bcm", "ma", "wcm")
+
+
+def _argmax(x: np.ndarray) -> int:
+    """argmax, NaN never chosen, ties to the lowest index (``aggregate.select``'s rule)."""
+    x = np.where(np.isnan(x), -np.inf, x)
+    return int(np.argmax(x))
+
+
+def decision_diagnostics(candidates: np.ndarray, loglik: np.ndarray, goal: np.ndarray, operator: Operator, chosen: int) -> dict[str, Any]:
+    """The issue-12 diagnostics of one decision (the ``PlanResult`` fields of that name).
+
+    ``candidates [N, T, 2]``, ``loglik [K, N]``, ``goal [N]`` = w_G log p(G|y_n) (as the
+    planner scored them), the agent's ``operator`` and its ``chosen`` index. Every
+    operator's choice is the argmax of its own prior plus the same goal term over the
+    same final candidates (what it would have picked from this set)."""
+    ll = np.asarray(loglik, dtype=np.float64)
+    g = np.asarray(goal, dtype=np.float64)
+    K, N = ll.shape
+    prior = np.asarray(operator(ll), dtype=np.float64)
+    choices = {name: _argmax(np.asarray(parse_operator(name)(ll)) + g) for name in DIAGNOSTIC_OPERATORS}
+    var = ll.var(axis=0) if K else np.full(N, np.nan)  # Eq. (var) of every candidate
+    spread = float("nan")
+    if K >= 2:
+        best = [_argmax(ll[k] + g) for k in range(K)]
+        y = np.asarray(candidates, dtype=np.float64)[best]  # [K, T, 2]
+        ade = np.linalg.norm(y[:, None] - y[None, :], axis=-1).mean(-1)  # [K, K]
+        spread = float(ade[np.triu_indices(K, 1)].mean())
+    return {
+        "goal_term": float(g[chosen]),
+        "prior_term": float(prior[chosen]),
+        "op_choices": choices,
+        "op_disagree": len(set(choices.values())) > 1,
+        "goal_argmax_is_choice": _argmax(g) == int(chosen),
+        "u_cand_max": float(np.nanmax(var)) if np.isfinite(var).any() else float("nan"),
+        "u_cand_mean": float(np.nanmean(var)) if np.isfinite(var).any() else float("nan"),
+        "member_spread": spread,
+    }
 
 
 def _unwrap(model: Any, ego_norm: Any) -> tuple[Any, Any]:
@@ -61,7 +102,14 @@ class RIPAgent:
             or a callable (checkpoints from ``rip_core.learn.train`` carry the stats).
         name: the driver's name in records (default ``rip-<operator>``).
         seed: seeds the planner's samples (and MC-dropout masks); ``reset`` restarts it.
+        dim_model: a separate DIM model (a ``LoadedModel``, or a bare single model) whose
+            NLL of y* is recorded per decision (``PlanResult.dim_nll``); None: NaN, except
+            for the ``single`` operator on a K = 1 model, which is its own DIM.
         planner_kwargs: passed to ``make_planner`` when ``planner`` is a name.
+
+    The ``lane`` goal (the default) reads the route's lane centre line from the world
+    the agent was ``reset`` with; an observation that is not the world's current one
+    (a different ``t``) is planned against the chords through its goals instead.
     """
 
     kind = "planner"
@@ -75,6 +123,7 @@ class RIPAgent:
         ego_norm: Any = None,
         name: str | None = None,
         seed: int = 0,
+        dim_model: Any = None,
         **planner_kwargs: Any,
     ) -> None:
         if epsilon <= 0:
@@ -88,24 +137,61 @@ class RIPAgent:
         self.seed = int(seed)
         self.name = name or f"rip-{self.operator}"
         self._mask_gen = torch.Generator().manual_seed(self.seed)
+        self.dim_model, self.dim_norm = _unwrap(dim_model, None) if dim_model is not None else (None, None)
+        self._world: Any = None
+        self._centre: Any = None
 
     def reset(self, world: Any = None, seed: int | None = None) -> None:
-        """Start an episode: restart the random streams (decisions replay identically)."""
+        """Start an episode: restart the random streams (decisions replay identically)
+        and, given the world, read its route's lane centre line (for the ``lane`` goal)."""
         if seed is not None:
             self.seed = int(seed)
         self.planner.reset(self.seed)
         self._mask_gen = torch.Generator().manual_seed(self.seed)
+        self._world = world
+        self._centre = None
+        if world is not None and getattr(world, "route", None) is not None and getattr(world, "road_map", None) is not None:
+            self._centre = route_centreline(world)
+
+    def corridor(self, observation: Any):
+        """The ``Corridor`` of this decision: the route lanes' centre line in the ego frame
+        of ``observation`` (None without a world, or for an observation that is not the
+        world's current one)."""
+        w = self._world
+        if self._centre is None or w is None or w.ego is None:
+            return None
+        if abs(float(getattr(observation, "t", np.nan)) - float(w.t)) > 1e-6:
+            return None
+        cfg = w.config.obs
+        target = min(float(w.ego.s) + cfg.goal_spacing * cfg.n_goals, float(w.route.length))  # the furthest goal
+        return self._centre.corridor(float(w.ego.s), w.ego.position, float(w.ego.heading), target)
+
+    def _dim_nll(self, observation: Any, plan: np.ndarray) -> float:
+        if self.dim_model is None:
+            return float("nan")
+        ctx = encode_observation(self.dim_model, observation, self.dim_norm)
+        with torch.no_grad():
+            ll = self.dim_model.loglik_from_context(ctx, torch.as_tensor(np.asarray(plan, np.float32))[None])
+        return float(-ll.reshape(-1)[0])
 
     def plan(self, observation: Any) -> PlanResult:
         """``observation`` (raster, ego, goals) -> ``PlanResult``; encodes the context once."""
         t0 = time.perf_counter()
         ctx = encode_observation(self.model, observation, self.ego_norm, self._mask_gen)
         t_enc = (time.perf_counter() - t0) * 1000.0
-        out = self.planner.plan(self.model, ctx, observation.goals, self.operator, self.epsilon)
+        corridor = self.corridor(observation)
+        out = self.planner.plan(self.model, ctx, observation.goals, self.operator, self.epsilon, corridor=corridor)
         c = out.chosen
         ll_c = out.loglik[:, c]  # [K]
         u = float(np.var(ll_c.astype(np.float64)))  # Eq. (var), population variance
-        timings = {"encode_ms": t_enc, **out.timings, "total_ms": (time.perf_counter() - t0) * 1000.0}
+        t1 = time.perf_counter()
+        goal = self.planner.goal_values(out.candidates, observation.goals, self.epsilon, corridor)
+        diag = decision_diagnostics(out.candidates, out.loglik, goal, self.operator, c)
+        if self.dim_model is not None:
+            diag["dim_nll"] = self._dim_nll(observation, out.candidates[c])
+        elif self.operator.name == "single" and out.loglik.shape[0] == 1:
+            diag["dim_nll"] = float(-out.loglik[0, c])
+        timings = {"encode_ms": t_enc, **out.timings, "diagnostics_ms": (time.perf_counter() - t1) * 1000.0, "total_ms": (time.perf_counter() - t0) * 1000.0}
         return PlanResult(
             candidates=out.candidates,
             loglik=out.loglik,
@@ -117,6 +203,7 @@ class RIPAgent:
             timings=timings,
             operator=str(self.operator),
             planner=self.planner.name,
+            **diag,
         )
 
 

@@ -482,17 +482,39 @@ def route_loglik(plans: Any, goals: Any, epsilon: float, reach: float | None = 8
     return out
 
 
-GOAL_LIKELIHOODS = ("route", "points")
+GOAL_LIKELIHOODS = ("lane", "route", "points")
+#: the default goal likelihood of the planners and the CLI
+DEFAULT_GOAL = "lane"
+#: the progress tolerance (m) of each goal likelihood when none is given
+DEFAULT_REACH = {"lane": 16.0, "route": 8.0, "points": None}
 
 
-def goal_term(plans: Any, goals: Any, epsilon: float, kind: str = "route", reach: float | None = 8.0) -> Any:
-    """log p(G|y) of the chosen kind: ``route`` (``route_loglik``, the default for driving)
-    or ``points`` (``goal_loglik``: the final position near one of the route goals)."""
+def goal_term(plans: Any, goals: Any, epsilon: float, kind: str = DEFAULT_GOAL, reach: float | None = None, corridor: Any = None, half_width: float | None = None) -> Any:
+    """log p(G|y) of the chosen kind, ``[..., N]``:
+
+    - ``lane`` (default): ``corridor.lane_loglik``, a flat corridor around the centre line
+      of the route's lanes plus a one-sided progress term. ``corridor`` is the decision's
+      ``corridor.Corridor`` (from the road network); without one, the chords through
+      ``goals`` stand in (``corridor.goals_corridor``). ``half_width`` its flat half width.
+    - ``route``: ``route_loglik`` (a Gaussian tube around the chords through the goals,
+      end pulled toward the furthest goal).
+    - ``points``: ``goal_loglik``, the paper's end-point Gaussian on the route goals.
+
+    ``reach`` None: the kind's default (``DEFAULT_REACH``); 0: no progress term."""
+    if kind not in GOAL_LIKELIHOODS:
+        raise ValueError(f"unknown goal likelihood {kind!r}; valid: {', '.join(GOAL_LIKELIHOODS)}")
+    if reach is None:
+        reach = DEFAULT_REACH[kind]
+    if kind == "lane":
+        from .corridor import LANE_HALF_WIDTH, goals_corridor, lane_loglik
+
+        c = corridor if corridor is not None else goals_corridor(goals)
+        if c is None:
+            return route_loglik(plans, None, epsilon)  # no goal: zeros
+        return lane_loglik(plans, c, epsilon, LANE_HALF_WIDTH if half_width is None else half_width, reach)
     if kind == "route":
         return route_loglik(plans, goals, epsilon, reach)
-    if kind == "points":
-        return goal_loglik(plans, goals, epsilon)
-    raise ValueError(f"unknown goal likelihood {kind!r}; valid: {', '.join(GOAL_LIKELIHOODS)}")
+    return goal_loglik(plans, goals, epsilon)
 
 
 # ----------------------------------------------------------------------------- objective

@@ -41,7 +41,7 @@ import numpy as np
 import torch
 
 from ..names import PLANNER_NAMES
-from .aggregate import GOAL_LIKELIHOODS, Operator, goal_term, parse_operator
+from .aggregate import DEFAULT_GOAL, GOAL_LIKELIHOODS, Operator, goal_term, parse_operator
 
 Tensor = torch.Tensor
 
@@ -162,11 +162,12 @@ def _goals_tensor(goals: Any, like: Tensor) -> Tensor | None:
     return g.reshape(-1, 2)
 
 
-def _objective(op: Operator, ll: Tensor, y: Tensor, goals: Tensor | None, epsilon: float, goal_weight: float, goal: str = "route", reach: float | None = 8.0) -> Tensor:
-    """s(y) = ⊕_k log q_k(y|x) + w_G log p(G|y), Eq. (generic-objective).  -> ``[N]``."""
+def _objective(op: Operator, ll: Tensor, y: Tensor, goals: Tensor | None, epsilon: float, goal_weight: float, goal: str = DEFAULT_GOAL, reach: float | None = None, corridor: Any = None, half_width: float | None = None) -> Tensor:
+    """s(y) = ⊕_k log q_k(y|x) + w_G log p(G|y), Eq. (generic-objective).  -> ``[N]``.
+    No goal term without goals (G = 0), whatever the kind."""
     s = op(ll)
     if goals is not None and goals.shape[0] > 0 and goal_weight != 0.0:
-        s = s + goal_weight * goal_term(y, goals, epsilon, goal, reach)
+        s = s + goal_weight * goal_term(y, goals, epsilon, goal, reach, corridor, half_width)
     return s
 
 
@@ -198,8 +199,10 @@ class Planner:
     def __init__(self, seed: int = 0, goal_weight: float = 1.0) -> None:
         self.seed = int(seed)
         self.goal_weight = float(goal_weight)
-        self.goal = "route"  # log p(G|y): "route" (aggregate.route_loglik) or "points" (goal_loglik)
-        self.reach = 8.0  # route: tolerance (m) of the pull toward the furthest goal
+        self.goal = DEFAULT_GOAL  # log p(G|y): "lane" (corridor.lane_loglik), "route" or "points"
+        self.reach: float | None = None  # progress tolerance (m); None: the goal kind's default
+        self.half_width: float | None = None  # lane: flat corridor half width (m); None: default
+        self._corridor: Any = None  # the corridor of the decision being planned (plan(corridor=))
         self.generator = torch.Generator().manual_seed(self.seed)
 
     def reset(self, seed: int | None = None) -> None:
@@ -216,6 +219,7 @@ class Planner:
         operator: "str | Operator" = "wcm",
         epsilon: float = 1.0,
         ego_norm: Any = None,
+        corridor: Any = None,
     ) -> PlannerOutput:
         """Search plans for one context.
 
@@ -228,6 +232,8 @@ class Planner:
             operator: ⊕, an ``Operator`` or spec (``"wcm"``, ``"cvar(0.4)"``, ...).
             epsilon: goal tolerance eps > 0 (m).
             ego_norm: ego normalisation, only used when an observation is passed.
+            corridor: the decision's ``corridor.Corridor`` (the route lanes' centre line,
+                ego frame) for the ``lane`` goal; None: the chords through ``goals``.
         """
         t0 = time.perf_counter()
         op = parse_operator(operator)
@@ -239,7 +245,11 @@ class Planner:
             gen = torch.Generator().manual_seed(int(torch.randint(0, 2**31 - 1, (1,), generator=self.generator)))
             ctx = encode_observation(model, ctx_or_obs, ego_norm, gen)
             timings["encode_ms"] = _ms(t0)
-        cand, ll, score, t_parts, info = self._search(model, ctx, goals, op, float(epsilon))
+        self._corridor = corridor
+        try:
+            cand, ll, score, t_parts, info = self._search(model, ctx, goals, op, float(epsilon))
+        finally:
+            self._corridor = None
         timings.update(t_parts)
         timings["plan_ms"] = _ms(t0)
         return _finish(cand, ll, score, timings, info)
@@ -253,7 +263,18 @@ class Planner:
         with torch.no_grad():
             ll = _prior(model, ctx, y)
             g = _goals_tensor(goals, y)
-            return ll, _objective(op, ll, y, g, epsilon, self.goal_weight, self.goal, self.reach)
+            return ll, _objective(op, ll, y, g, epsilon, self.goal_weight, self.goal, self.reach, self._corridor, self.half_width)
+
+    def goal_values(self, y: Any, goals: Any, epsilon: float, corridor: Any = None) -> np.ndarray:
+        """w_G log p(G|y) of plans ``y [N,T,2]`` as this planner scores them -> ``[N]``
+        float64 (zeros without goals or with w_G = 0)."""
+        y = torch.as_tensor(np.asarray(y, dtype=np.float32))
+        g = _goals_tensor(goals, y)
+        if g is None or g.shape[0] == 0 or self.goal_weight == 0.0:
+            return np.zeros(y.shape[0])
+        with torch.no_grad():
+            v = goal_term(y, g, epsilon, self.goal, self.reach, corridor, self.half_width)
+        return self.goal_weight * v.double().numpy()
 
 
 # ----------------------------------------------------------------------------- 1. gradient
@@ -336,7 +357,7 @@ class GradientPlanner(Planner):
                 last = i == steps
                 with torch.set_grad_enabled(not last):
                     ll = _prior(model, ctx, y)  # [K, N], one batched forward
-                    s = _objective(op, ll, y, g, epsilon, self.goal_weight, self.goal, self.reach)  # [N]
+                    s = _objective(op, ll, y, g, epsilon, self.goal_weight, self.goal, self.reach, self._corridor, self.half_width)  # [N]
                 sd = _nan_to_neginf(s.detach())
                 if best_ll is None:
                     best_ll = ll.detach().clone()
@@ -616,16 +637,20 @@ _PLANNERS: dict[str, Callable[..., Planner]] = {
 def make_planner(planner: "str | Planner" = "gradient", **kwargs: Any) -> Planner:
     """``"gradient" | "sample" | "library" | "hybrid"`` (+ constructor kwargs) -> planner;
     a ``Planner`` passes through. ``library=`` for library/hybrid is an array or ``.npz`` path;
-    ``goal=`` picks the goal likelihood (``"route"``, default, or ``"points"``), ``reach=``
-    the route likelihood's pull toward the furthest goal (m, default 8)."""
+    ``goal=`` picks the goal likelihood (``"lane"``, default, ``"route"`` or ``"points"``,
+    ``aggregate.goal_term``), ``reach=`` its progress tolerance (m; default 16 for lane, 8
+    for route; 0 = none), ``half_width=`` the lane corridor's flat half width (m, default 1)."""
     goal = kwargs.pop("goal", None)
     reach = kwargs.pop("reach", None)
+    half_width = kwargs.pop("half_width", None)
     if reach is not None and not (float(reach) >= 0):
         raise ValueError(f"reach must be >= 0, got {reach}")
+    if half_width is not None and not (float(half_width) >= 0):
+        raise ValueError(f"half_width must be >= 0, got {half_width}")
     if goal is not None and goal not in GOAL_LIKELIHOODS:
         raise ValueError(f"unknown goal likelihood {goal!r}; valid: {', '.join(GOAL_LIKELIHOODS)}")
     if isinstance(planner, Planner):
-        if kwargs or goal is not None or reach is not None:
+        if kwargs or goal is not None or reach is not None or half_width is not None:
             raise ValueError("planner instance given: configure it directly, not with kwargs")
         return planner
     key = str(planner).strip().lower()
@@ -636,4 +661,6 @@ def make_planner(planner: "str | Planner" = "gradient", **kwargs: Any) -> Planne
         out.goal = goal
     if reach is not None:
         out.reach = float(reach)
+    if half_width is not None:
+        out.half_width = float(half_width)
     return out
