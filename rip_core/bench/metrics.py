@@ -88,7 +88,8 @@ def r_auc(uncertainty, error, fractions=None) -> float:
 
 # ----------------------------------------------------------------------------- benchmark tables
 #
-# The functions below read the benchmark's stored tables (``rip_core.bench.runner``):
+# The function below reads the benchmark's stored tables (``rip_core.bench.runner``); the
+# family, detection and crash tables are ``rip_core.bench.stats``:
 #   episodes: one row per (task, method, trial): family, status ("ok" | "failed"), success,
 #             infractions, infractions_per_km, distance_m, collision, offroad, ...
 #   steps:    one row per control step, the one step schema (``rip_core.loop.schema``):
@@ -96,8 +97,6 @@ def r_auc(uncertainty, error, fractions=None) -> float:
 #             kinds), u, loglik_chosen [K], score_chosen, query, intervention_start, ...
 # Everything a report prints is recomputed from these two tables.
 
-CRASH_KINDS = ("collision", "offroad")  # the terminal infractions ("crashes")
-EPISODE_KEY = ["task", "method", "trial"]
 
 
 def _fast_auroc(s: np.ndarray, y: np.ndarray) -> float:
@@ -163,176 +162,6 @@ def cluster_bootstrap_se(groups, stat, n_boot: int = 200, seed: int = 0) -> floa
 
 def _ok(episodes):
     return episodes[episodes["status"] == "ok"]
-
-
-def family_table(episodes, n_boot: int = 1000, seed: int = 0, by: str = "family"):
-    """The paper's Table carnovel / Appendix B cells: one row per (``by``, method).
-
-    Columns: ``n`` (finished episodes), ``failed`` (crashed runs, left out of the metrics),
-    ``success`` (%) and ``success_se``; ``infra_km`` = total infractions / total km driven
-    and ``infra_km_se``; ``distance`` (mean metres driven) and ``distance_se``. Standard
-    errors by bootstrap over the episodes of the cell, seeded."""
-    import pandas as pd
-
-    rows = []
-    for (key, method), g in episodes.groupby([by, "method"], sort=False):
-        ok = _ok(g)
-        succ = ok["success"].to_numpy(dtype=float) * 100.0
-        inf = ok["infractions"].to_numpy(dtype=float)
-        km = ok["distance_m"].to_numpy(dtype=float) / 1000.0
-        dist = ok["distance_m"].to_numpy(dtype=float)
-        rows.append(
-            {
-                by: key,
-                "method": method,
-                "n": len(ok),
-                "failed": int(len(g) - len(ok)),
-                "success": float(succ.mean()) if len(ok) else float("nan"),
-                "success_se": bootstrap_se(succ, n_boot, seed),
-                "infra_km": float(inf.sum() / km.sum()) if km.sum() > 0 else (0.0 if len(ok) else float("nan")),
-                "infra_km_se": bootstrap_ratio_se(inf, km, n_boot, seed),
-                "distance": float(dist.mean()) if len(ok) else float("nan"),
-                "distance_se": bootstrap_se(dist, n_boot, seed),
-            }
-        )
-    return pd.DataFrame(rows, columns=[by, "method", "n", "failed", "success", "success_se", "infra_km", "infra_km_se", "distance", "distance_se"])
-
-
-def _kinds(cell) -> list[str]:
-    """A step's infraction kinds (a list; a comma-joined string in tables written before
-    the one step schema)."""
-    if cell is None:
-        return []
-    if isinstance(cell, str):
-        return [k for k in cell.split(",") if k]
-    return [str(k) for k in cell]
-
-
-def decision_labels(episodes, steps, horizon_s: float = 4.0):
-    """The decision steps of finished episodes with their labels (one row each).
-
-    ``infraction_ahead``: an infraction at this step or at any step ending within
-    ``horizon_s`` after it (the paper's 4 s window); ``crash_ahead``: the same for a
-    collision or leaving the road. ``nll0`` = -loglik_chosen[0] (DIM's negative
-    log-likelihood of its plan; member 0 is DIM's model). Decisions of episodes cut
-    short by ``--max-seconds`` (``truncated``) whose window runs past the cut are
-    dropped: what happened next was not observed."""
-    import pandas as pd
-
-    ok = _ok(episodes)[EPISODE_KEY + ["truncated", "duration_s"]]
-    st = steps.merge(ok, on=EPISODE_KEY, how="inner")
-    out = []
-    for _, g in st.groupby(EPISODE_KEY, sort=False):
-        g = g.sort_values("frame_index")
-        t = g["timestamp"].to_numpy(dtype=float)
-        kinds = [_kinds(c) for c in g["infractions"]]
-        inf_t = np.array([ti for ti, k in zip(t, kinds) if k])
-        crash_t = np.array([ti for ti, k in zip(t, kinds) if any(x in CRASH_KINDS for x in k)])
-        dec = g[g["decision"].to_numpy(dtype=bool)].copy()
-        td = dec["timestamp"].to_numpy(dtype=float)
-
-        def ahead(times):
-            if len(times) == 0:
-                return np.zeros(len(td), dtype=bool)
-            return ((times[None, :] >= td[:, None] - 1e-9) & (times[None, :] <= td[:, None] + horizon_s + 1e-9)).any(axis=1)
-
-        dec["infraction_ahead"] = ahead(inf_t)
-        dec["crash_ahead"] = ahead(crash_t)
-        if bool(g["truncated"].iloc[0]):
-            end = float(t[-1])
-            dec = dec[(td + horizon_s <= end + 1e-9) | dec["infraction_ahead"].to_numpy()]
-        out.append(dec)
-    cols = list(steps.columns) + ["infraction_ahead", "crash_ahead", "nll0"]
-    if not out:
-        return pd.DataFrame(columns=cols)
-    d = pd.concat(out, ignore_index=True)
-    d["nll0"] = [(-float(np.asarray(v)[0]) if v is not None and len(np.asarray(v)) else float("nan")) for v in d["loglik_chosen"]]
-    return d[cols]
-
-
-#: uncertainty scores a method's decisions can be ranked by
-DETECTION_SCORES = {"u": "variance u(y*) = Var_k log q_k(y*|x)", "nll": "DIM's NLL -log q_1(y*|x)"}
-
-
-def _score_column(d, score: str) -> np.ndarray:
-    return d["u" if score == "u" else "nll0"].to_numpy(dtype=float)
-
-
-def detection_table(episodes, steps, horizon_s: float = 4.0, n_boot: int = 200, seed: int = 0, methods=None, labels=None):
-    """Detection score: how well an uncertainty at decision time t ranks the decisions
-    followed by an infraction within ``horizon_s`` (AUROC, AUPRC and its base rate, the
-    positives' share), per method and score (``u`` for every method with a likelihood,
-    also ``nll`` for ``dim``). Errors by cluster bootstrap over episodes (seeded)."""
-    import pandas as pd
-
-    d = decision_labels(episodes, steps, horizon_s)
-    rows = []
-    for method, g in d.groupby("method", sort=False):
-        if methods is not None and method not in methods:
-            continue
-        if g["u"].isna().all() or method in ("cil", "autopilot"):
-            continue  # no likelihood, no uncertainty
-        for score in ("u", "nll") if method == "dim" else ("u",):
-            s = _score_column(g, score)
-            y = g["infraction_ahead"].to_numpy(dtype=bool)
-            keep = np.isfinite(s)
-            s, y = s[keep], y[keep]
-            ep = g[keep].groupby(EPISODE_KEY, sort=False).indices
-            groups = [np.asarray(v) for v in ep.values()]
-            rows.append(
-                {
-                    "method": method,
-                    "score": score,
-                    "decisions": int(len(y)),
-                    "positives": int(y.sum()),
-                    "base_rate": float(y.mean()) if len(y) else float("nan"),
-                    "auroc": _fast_auroc(s, y),
-                    "auroc_se": cluster_bootstrap_se(groups, lambda i: _fast_auroc(s[i], y[i]), n_boot, seed),
-                    "auprc": auprc(s, y),
-                    "auprc_se": cluster_bootstrap_se(groups, lambda i: auprc(s[i], y[i]), n_boot, seed),
-                }
-            )
-    return pd.DataFrame(rows, columns=["method", "score", "decisions", "positives", "base_rate", "auroc", "auroc_se", "auprc", "auprc_se"])
-
-
-def crash_analysis(episodes, steps, method: str, score: str = "u", horizon_s: float = 4.0, labels=None) -> dict:
-    """The paper's Figure detection for one method: the uncertainty ``horizon_s`` before
-    each crash (the last decision at or before t_crash - horizon_s) against the rest
-    (every decision with no infraction in its window).
-
-    Returns ``crash`` [C] and ``rest`` [R] scores, ``auroc`` (crash vs rest), the medians,
-    and ``early``: crashes less than ``horizon_s`` into their episode (no decision that
-    far back; left out). ``labels``: a precomputed ``decision_labels``."""
-    d = decision_labels(episodes, steps, horizon_s) if labels is None else labels
-    d = d[d["method"] == method]
-    st = steps[steps["method"] == method].merge(_ok(episodes)[EPISODE_KEY], on=EPISODE_KEY, how="inner")
-    crash_scores, early = [], 0
-    by_ep = {k: g for k, g in d.groupby(EPISODE_KEY, sort=False)}
-    for key, g in st.groupby(EPISODE_KEY, sort=False):
-        crashes = [float(t) for t, c in zip(g["timestamp"], g["infractions"]) if any(k in CRASH_KINDS for k in _kinds(c))]
-        dec = by_ep.get(key)
-        for tc in crashes:
-            before = dec[dec["timestamp"].to_numpy(dtype=float) <= tc - horizon_s + 1e-9] if dec is not None else None
-            if before is None or before.empty:
-                early += 1
-                continue
-            crash_scores.append(float(_score_column(before.iloc[[-1]], score)[0]))
-    rest = _score_column(d[~d["infraction_ahead"].to_numpy(dtype=bool)], score)
-    rest = rest[np.isfinite(rest)]
-    crash = np.array(crash_scores, dtype=float)
-    crash = crash[np.isfinite(crash)]
-    y = np.r_[np.ones(len(crash), bool), np.zeros(len(rest), bool)]
-    return {
-        "method": method,
-        "score": score,
-        "crash": crash,
-        "rest": rest,
-        "crashes": int(len(crash)),
-        "early": int(early),
-        "auroc": _fast_auroc(np.r_[crash, rest], y),
-        "median_crash": float(np.median(crash)) if len(crash) else float("nan"),
-        "median_rest": float(np.median(rest)) if len(rest) else float("nan"),
-    }
 
 
 def recovery_table(episodes, reference: str = "dim", n_boot: int = 1000, seed: int = 0, by: str = "family"):
