@@ -43,6 +43,10 @@ class AgentSpec:
         adarip:         wrap the agent in AdaRIP with this config (``AdaRIPConfig``; None: no
                         wrapper). Its ``query`` picks the expert: ``human``/``off`` a person,
                         ``autopilot`` the autopilot (a person may still take over).
+        dim_scorer:     a DIM checkpoint whose NLL of y* a RIP agent records per decision
+                        (``PlanResult.dim_nll``, an uncertainty score beyond the paper);
+                        ``"shipped"``: the shipped ``dim.pt``; None: none (the ``dim`` agent
+                        always records its own).
     """
 
     name: str
@@ -54,6 +58,7 @@ class AgentSpec:
     epsilon: float = 0.5
     K: int | None = None
     adarip: Any = None
+    dim_scorer: str | None = None
 
     @property
     def key(self) -> str:
@@ -100,8 +105,16 @@ def load_agent(spec: AgentSpec, model: Any = None):
 
         net = EnsembleImitativeModel.from_members([net.member(k) for k in range(spec.K)])
         net.eval()
+    extra = {}
+    if spec.dim_scorer is not None and key != "dim":
+        from .learn.checkpoint import default_checkpoint, load_model
+
+        dim = load_model(default_checkpoint("dim") if spec.dim_scorer == "shipped" else spec.dim_scorer)
+        if dim.kind != "dim":
+            raise AgentError(f"dim_scorer {spec.dim_scorer}: a {dim.kind} checkpoint, not a dim model")
+        extra["dim_model"] = dim
     try:
-        return make_agent(key, net, planner=spec.planner, epsilon=spec.epsilon, ego_norm=norm, seed=spec.seed, operator=spec.operator, **spec.planner_kwargs)
+        return make_agent(key, net, planner=spec.planner, epsilon=spec.epsilon, ego_norm=norm, seed=spec.seed, operator=spec.operator, **extra, **spec.planner_kwargs)
     except TypeError as e:  # an option the planner does not take
         raise AgentError(f"planner {spec.planner!r}: {e}") from None
 

@@ -85,7 +85,9 @@ class BenchConfig:
     ``max_seconds`` cuts every episode after that many simulated seconds (None: the
     task's own time limit); ``planner`` / ``planner_kwargs`` configure the learned agents'
     planner (``rip_core.plan.planners.make_planner``); ``checkpoint`` (the RIP agents'
-    ensemble) / ``dim_checkpoint`` / ``cil_checkpoint`` default to the shipped models."""
+    ensemble) / ``dim_checkpoint`` / ``cil_checkpoint`` default to the shipped models.
+    ``score_dim``: the RIP agents also record, per decision, the NLL of their plan under
+    the DIM checkpoint (the ``dim_nll`` column, a detection score beside u)."""
 
     tasks: tuple[str, ...]
     methods: tuple[str, ...] = DEFAULT_METHODS
@@ -97,6 +99,7 @@ class BenchConfig:
     checkpoint: str | None = None
     cil_checkpoint: str | None = None
     dim_checkpoint: str | None = None
+    score_dim: bool = True
 
     def validate(self) -> "BenchConfig":
         """Resolve task ids and check every field; raises ``BenchError`` (one line).
@@ -139,7 +142,7 @@ class BenchConfig:
         learned = [m for m in self.methods if m != "autopilot"]
         ens = any(m not in ("cil", "dim") for m in learned)
         cil = "cil" in learned
-        dim = "dim" in learned
+        dim = "dim" in learned or (ens and self.score_dim)
 
         def ck(p, kind):
             path = Path(p) if p else default_checkpoint(kind)
@@ -190,6 +193,7 @@ class Job:
     planner: str
     planner_kwargs: tuple[tuple[str, Any], ...]
     checkpoint: str | None
+    dim_scorer: str | None = None  # a RIP job's DIM checkpoint for the dim_nll score ("shipped": dim.pt)
 
     @property
     def key(self) -> tuple[str, str, int]:
@@ -214,7 +218,8 @@ def make_jobs(cfg: BenchConfig) -> list[Job]:
             s = trial_seed(cfg.seed, task, k)
             for m in cfg.methods:
                 ck = {"cil": cfg.cil_checkpoint, "dim": cfg.dim_checkpoint, "autopilot": None}.get(m, cfg.checkpoint)
-                jobs.append(Job(task, m, k, s, cfg.max_seconds, cfg.planner, kw, ck))
+                scorer = (cfg.dim_checkpoint or "shipped") if cfg.score_dim and m not in ("cil", "dim", "autopilot") else None
+                jobs.append(Job(task, m, k, s, cfg.max_seconds, cfg.planner, kw, ck, scorer))
     return jobs
 
 
@@ -231,7 +236,7 @@ def agent_spec(job: Job):
     """The job's ``AgentSpec`` (its agent is seeded with the trial seed)."""
     from ..agents import AgentSpec
 
-    return AgentSpec(job.method, checkpoint=job.checkpoint, planner=job.planner, planner_kwargs=dict(job.planner_kwargs), seed=job.seed)
+    return AgentSpec(job.method, checkpoint=job.checkpoint, planner=job.planner, planner_kwargs=dict(job.planner_kwargs), seed=job.seed, dim_scorer=job.dim_scorer)
 
 
 def run_job(job: Job) -> dict[str, Any]:

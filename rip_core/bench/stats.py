@@ -109,6 +109,11 @@ def _member0_nll(steps: pd.DataFrame, schema: Schema = SCHEMA) -> np.ndarray:
 SCORES: dict[str, Score] = {
     "u": Score("variance u(y*) = Var_k log q_k(y*|x)", column="u"),
     "nll": Score("DIM's NLL -log q_1(y*|x)", derive=_member0_nll, requires=("loglik",)),
+    # issue 12: scores beyond the paper (rip_core.plan.agent.decision_diagnostics)
+    "u_cand_max": Score("max over candidates of Var_k log q_k(y|x)", column="u_cand_max"),
+    "u_cand_mean": Score("mean over candidates of Var_k log q_k(y|x)", column="u_cand_mean"),
+    "member_spread": Score("spread of the members' best plans [m]", column="member_spread"),
+    "dim_nll": Score("NLL of y* under the DIM model -log q_DIM(y*|x)", column="dim_nll"),
 }
 
 

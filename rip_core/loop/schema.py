@@ -185,12 +185,10 @@ def step_row(record: StepRecord, *, task: str, seed: int, wall_time: float | Non
 
 
 def _diagnostics(p: Any) -> dict[str, Any]:
-    """The issue-12 diagnostic columns of one ``PlanResult`` (missing fields: null / -1)."""
-    choices = getattr(p, "op_choices", None) or {}
-    out: dict[str, Any] = {f"op_{k}": int(choices.get(k, -1)) for k in ("single", "bcm", "ma", "wcm")}
-    for c in ("goal_term", "prior_term", "u_cand_max", "u_cand_mean", "member_spread", "dim_nll"):
-        out[c] = _finite(getattr(p, c, None))
-    for c in ("op_disagree", "goal_argmax_is_choice"):
-        v = getattr(p, c, None)
-        out[c] = None if v is None else bool(v)
+    """The issue-12 diagnostic columns of one ``PlanResult`` (not computed: null / -1)."""
+    out: dict[str, Any] = {f"op_{k}": int(p.op_choices.get(k, -1)) for k in ("single", "bcm", "ma", "wcm")}
+    out.update(goal_term=_finite(p.goal_term), prior_term=_finite(p.prior_term), u_cand_max=_finite(p.u_cand_max),
+               u_cand_mean=_finite(p.u_cand_mean), member_spread=_finite(p.member_spread), dim_nll=_finite(p.dim_nll),
+               op_disagree=None if p.op_disagree is None else bool(p.op_disagree),
+               goal_argmax_is_choice=None if p.goal_argmax_is_choice is None else bool(p.goal_argmax_is_choice))
     return out

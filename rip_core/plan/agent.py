@@ -150,7 +150,7 @@ class RIPAgent:
         self._mask_gen = torch.Generator().manual_seed(self.seed)
         self._world = world
         self._centre = None
-        if world is not None and getattr(world, "route", None) is not None and getattr(world, "road_map", None) is not None:
+        if world is not None:
             self._centre = route_centreline(world)
 
     def corridor(self, observation: Any):
@@ -160,7 +160,7 @@ class RIPAgent:
         w = self._world
         if self._centre is None or w is None or w.ego is None:
             return None
-        if abs(float(getattr(observation, "t", np.nan)) - float(w.t)) > 1e-6:
+        if abs(float(observation.t) - float(w.t)) > 1e-6:
             return None
         cfg = w.config.obs
         target = min(float(w.ego.s) + cfg.goal_spacing * cfg.n_goals, float(w.route.length))  # the furthest goal
