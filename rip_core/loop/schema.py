@@ -61,6 +61,19 @@ COLUMNS: dict[str, str] = {
     "action_source": "string: who produced the executed action: rip (the agent's plan), autopilot, person, fallback",
     "action": "list<float64> [2]: the executed command (acceleration [m/s^2], steering [rad])",
     "proposed_action": "list<float64> [2]: the command the agent's plan proposed at this step (acceleration, steering); null: no plan",
+    # -- issue 12: objective and uncertainty diagnostics of the decision (PlanResult fields)
+    "goal_term": "float64: w_G log p(G|y*), the goal term of the chosen plan [nats]",
+    "prior_term": "float64: the aggregated prior of the chosen plan, (+)_k log q_k(y*|x) [nats]",
+    "op_single": "int64: the candidate single (DIM) would choose from the same final candidates and goal term (-1: none)",
+    "op_bcm": "int64: the candidate BCM would choose (-1: none)",
+    "op_ma": "int64: the candidate MA would choose (-1: none)",
+    "op_wcm": "int64: the candidate WCM would choose (-1: none)",
+    "op_disagree": "bool: single, BCM, MA and WCM do not all choose the same candidate (null: not computed)",
+    "goal_argmax_is_choice": "bool: the argmax of the goal term alone is y* (null: not computed)",
+    "u_cand_max": "float64: max over the candidates of Var_k log q_k(y_n|x)",
+    "u_cand_mean": "float64: mean over the candidates of Var_k log q_k(y_n|x)",
+    "member_spread": "float64: mean pairwise average displacement between the members' own best plans [m]",
+    "dim_nll": "float64: -log q_DIM(y*|x) under a separate DIM model (null: no DIM model)",
 }
 
 #: the arrow types' LeRobot v3 dtype names, and each column's shape and axis names
@@ -81,11 +94,18 @@ _FEATURE_SHAPES: dict[str, tuple[tuple, "list[str] | None"]] = {
     "proposed_action": ((2,), ["acceleration", "steering"]),
 }
 
+#: the issue-12 diagnostic columns (every one a scalar, so the benchmark writes them all)
+DIAGNOSTIC_COLUMNS: tuple[str, ...] = (
+    "goal_term", "prior_term", "op_single", "op_bcm", "op_ma", "op_wcm", "op_disagree", "goal_argmax_is_choice",
+    "u_cand_max", "u_cand_mean", "member_spread", "dim_nll",
+)  # fmt: skip
+
 #: the benchmark's step table: the scalar columns (plus its job keys method, trial)
 BENCH_COLUMNS: tuple[str, ...] = (
     "task", "frame_index", "timestamp", "ego_x", "ego_y", "ego_heading", "ego_speed", "acceleration", "steering",
     "ego_s", "driver", "decision", "infractions", "u", "loglik_chosen", "score_chosen", "plan_ms",
     "tau", "model_version", "query", "intervention_start", "intervention_end",
+    *DIAGNOSTIC_COLUMNS,
 )  # fmt: skip
 
 
@@ -106,6 +126,10 @@ def _types() -> dict[str, Any]:
         "plan_ms": pa.float64(), "goals": l2, "label_valid": pa.list_(pa.bool_()), "demonstration": pa.bool_(),
         "intervention": pa.bool_(), "pre_intervention": pa.bool_(), "action_source": pa.string(),
         "action": pa.list_(pa.float64()), "proposed_action": pa.list_(pa.float64()),
+        # issue 12 diagnostics
+        "goal_term": pa.float64(), "prior_term": pa.float64(), "op_single": pa.int64(), "op_bcm": pa.int64(),
+        "op_ma": pa.int64(), "op_wcm": pa.int64(), "op_disagree": pa.bool_(), "goal_argmax_is_choice": pa.bool_(),
+        "u_cand_max": pa.float64(), "u_cand_mean": pa.float64(), "member_spread": pa.float64(), "dim_nll": pa.float64(),
     }  # fmt: skip
     assert list(t) == list(COLUMNS)
     return t
@@ -198,10 +222,24 @@ def step_row(record: StepRecord, *, task: str, seed: int, wall_time: float | Non
         "action_source": str(record.source),
         "action": [float(record.acceleration), float(record.steering)],
         "proposed_action": None if record.proposed is None else [float(v) for v in record.proposed],
+        # issue 12 diagnostics (null / -1 without a decision)
+        **{c: None for c in DIAGNOSTIC_COLUMNS},
+        "op_single": -1, "op_bcm": -1, "op_ma": -1, "op_wcm": -1,
     }
     if p is not None:
         row.update(candidates=array_list(p.candidates), loglik=array_list(p.loglik), score=array_list(np.nan_to_num(p.score, nan=-1e9, neginf=-1e9)),
                    chosen=int(p.chosen), plan=array_list(p.plan), u=_finite(p.u))
         if p.has_uncertainty:
             row.update(loglik_chosen=[float(v) for v in np.asarray(p.loglik_chosen).ravel()], score_chosen=p.score_chosen, plan_ms=_finite(p.total_ms))
+        row.update(_diagnostics(p))
     return row
+
+
+def _diagnostics(p: Any) -> dict[str, Any]:
+    """The issue-12 diagnostic columns of one ``PlanResult`` (not computed: null / -1)."""
+    out: dict[str, Any] = {f"op_{k}": int(p.op_choices.get(k, -1)) for k in ("single", "bcm", "ma", "wcm")}
+    out.update(goal_term=_finite(p.goal_term), prior_term=_finite(p.prior_term), u_cand_max=_finite(p.u_cand_max),
+               u_cand_mean=_finite(p.u_cand_mean), member_spread=_finite(p.member_spread), dim_nll=_finite(p.dim_nll),
+               op_disagree=None if p.op_disagree is None else bool(p.op_disagree),
+               goal_argmax_is_choice=None if p.goal_argmax_is_choice is None else bool(p.goal_argmax_is_choice))
+    return out
