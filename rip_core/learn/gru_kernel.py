@@ -18,6 +18,8 @@ gradient: slower, never wrong.
 from __future__ import annotations
 
 import math
+import os
+import warnings
 from typing import TYPE_CHECKING
 
 import torch
@@ -64,8 +66,14 @@ class _Derived:
         return (
             len(key) == len(self.key)
             and all(a is b for a, b in zip(key, self.key))
-            and all(a._version == v for a, v in zip(key, self.versions))
+            and all(_version(a) == v for a, v in zip(key, self.versions))
         )
+
+
+def _version(t: Tensor) -> int:
+    """``t._version``; -1 for an inference tensor (made under ``torch.inference_mode``),
+    which has no version counter (and cannot be changed in place outside that mode)."""
+    return -1 if t.is_inference() else t._version
 
 
 def _derive(params: tuple, gi: Tensor, pos_dim: int) -> _Derived:
@@ -75,7 +83,7 @@ def _derive(params: tuple, gi: Tensor, pos_dim: int) -> _Derived:
     H, D = H3 // 3, pos_dim
     d = _Derived()
     d.key = tuple(params) + (gi,)
-    d.versions = tuple(t._version for t in d.key)
+    d.versions = tuple(_version(t) for t in d.key)
     with torch.no_grad():
         w_pos = w_ih[:, :, :D]  # [K, 3H, D]: position columns of W_ih
         # per position coordinate d, broadcastable over [T, K, B, N, .]: the W_ih columns for
@@ -164,15 +172,87 @@ class _Workspace:
         self.bwd_ready = True
 
 
-#: free workspaces by problem shape, for small problems only (large ones are not bound by
-#: per-op overhead): at most ``_WS_MAX_KEYS`` shapes, one free workspace each
+def _forward_loop(
+    xs: list[Tensor], rzs: list[Tensor], rs: list[Tensor], zs: list[Tensor],
+    ghns: list[Tensor], gins: list[Tensor], hs: list[Tensor], w_hh_t: Tensor,
+) -> None:
+    """The forward recurrence, 4 ops a step in place (per-step views of the workspace)."""
+    for t in range(len(xs)):  # torch.nn.GRU gate order r, z, n
+        xs[t].baddbmm_(hs[t], w_hh_t)
+        rzs[t].sigmoid_()  # X[t] now holds r, z and W_hn h + b_hn
+        n = gins[t].addcmul_(rs[t], ghns[t]).tanh_()  # GIN[t] now holds n_t
+        torch.lerp(n, hs[t], zs[t], out=hs[t + 1])  # (1 - z) * n + z * h
+
+
+def _backward_loop(
+    facs: list[Tensor], dg4s: list[Tensor], dg3s: list[Tensor], dhs: list[Tensor], dhus: list[Tensor],
+    douts: list[Tensor], zs: list[Tensor], dout_last_u: Tensor, w_hh: Tensor,
+) -> None:
+    """The backward recurrence, 3 ops a step (d ll / d h_t and the gate gradients)."""
+    T = len(facs)
+    dh = douts[T - 1]
+    dh_u = dout_last_u
+    for i in range(T):
+        t = T - 1 - i
+        torch.mul(dh_u, facs[t], out=dg4s[t])
+        if t > 0:
+            dh = torch.addcmul(douts[t - 1], dh, zs[t], out=dhs[t])  # h_t = z h_{t-1} + (1 - z) n
+        else:
+            dh = torch.mul(dh, zs[0], out=dhs[0])
+        dh.baddbmm_(dg3s[t], w_hh)
+        dh_u = dhus[t]
+
+
+class _Loops:
+    """The two time loops, compiled by TorchScript when it is available (the same aten
+    ops, so the same numbers; without the Python interpreter between them), else the
+    Python functions above. ``RIP_SCRIPTED_LOOPS=0`` in the environment keeps Python."""
+
+    def __init__(self) -> None:
+        self.forward, self.backward, self.scripted = _forward_loop, _backward_loop, False
+        if os.environ.get("RIP_SCRIPTED_LOOPS", "1") == "0":
+            return
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # torch.jit.script is deprecated (still shipped)
+                fwd, bwd = torch.jit.script(_forward_loop), torch.jit.script(_backward_loop)
+        except Exception:  # no TorchScript in this torch build, or no sources: stay in Python
+            return
+        self.forward, self.backward, self.scripted = fwd, bwd, True
+
+
+_LOOPS: _Loops | None = None
+
+
+def _loops() -> _Loops:
+    global _LOOPS
+    if _LOOPS is None:
+        _LOOPS = _Loops()
+    return _LOOPS
+
+
+#: free workspaces by problem shape: at most ``_WS_MAX_KEYS`` shapes, one free workspace
+#: each, none bigger than ``_WS_MAX_ELEMS`` and all together under ``_WS_POOL_ELEMS``.
+#: The cap once was 1 << 19, which a planner passes at N > 51 restarts (K = 5, T = 8,
+#: H = 64): every forward then allocated ~4 x 2M floats afresh (fresh pages from the
+#: kernel, zeroed on first touch), and the gradient planner's cost grew faster than N.
 _WORKSPACES: dict[tuple, list[_Workspace]] = {}
-_WS_MAX_ELEMS = 1 << 19  # of T * K * B * N * 4H (a workspace holds ~4x that many floats)
+_WS_MAX_ELEMS = 1 << 22  # of T * K * B * N * 4H (a workspace holds ~4x that many floats):
+#                          N = 200 restarts at K = 10, T = 8, H = 64 fit
+_WS_POOL_ELEMS = 1 << 23  # all pooled workspaces together, same measure (~128 MiB of floats)
 _WS_MAX_KEYS = 8
 
 
+def _ws_size(ws: _Workspace) -> int:
+    K, B, N, T, D, H = ws.dims
+    return T * K * B * N * 4 * H
+
+
 def _ws_key(y: Tensor, K: int, B: int, H: int, masked: bool) -> tuple:
-    return (y.dtype, y.device, K, B, y.shape[-3], y.shape[-2], y.shape[-1], H, y.dim(), masked)
+    # a workspace made under inference_mode holds inference tensors, which cannot be
+    # written outside that mode (and normal ones would cost version-counter bumps in it)
+    inference = torch.is_inference_mode_enabled()
+    return (y.dtype, y.device, K, B, y.shape[-3], y.shape[-2], y.shape[-1], H, y.dim(), masked, inference)
 
 
 def _ws_new(y: Tensor, K: int, B: int, H: int, masked: bool) -> _Workspace:
@@ -185,12 +265,13 @@ def _ws_take(key: tuple) -> _Workspace | None:
 
 
 def _ws_give(key: tuple, ws: _Workspace) -> None:
-    K, B, N, T, D, H = ws.dims
-    if T * K * B * N * 4 * H > _WS_MAX_ELEMS:
+    size = _ws_size(ws)
+    if size > _WS_MAX_ELEMS:
         return
     free = _WORKSPACES.get(key)
     if free is None:
-        if len(_WORKSPACES) >= _WS_MAX_KEYS:
+        pooled = sum(_ws_size(w) for f in _WORKSPACES.values() for w in f)
+        if len(_WORKSPACES) >= _WS_MAX_KEYS or pooled + size > _WS_POOL_ELEMS:
             _WORKSPACES.clear()
         free = _WORKSPACES[key] = []
     if not free:
@@ -241,13 +322,7 @@ def _ens_gru_forward(
         ws.X5.addcmul_(s_d[i], d.w3[i])
         ws.GIN5.addcmul_(s_d[i], d.w_n[i])
     ws.h0_5.copy_(h0[:, :, None, :])
-    xs, rzs, rs, zs, ghns, gins, hs = ws.xs, ws.rzs, ws.rs, ws.zs, ws.ghns, ws.gins, ws.hs
-    w_hh_t = d.w_hh_t
-    for t in range(T):  # torch.nn.GRU gate order r, z, n
-        xs[t].baddbmm_(hs[t], w_hh_t)
-        rzs[t].sigmoid_()  # X[t] now holds r, z and W_hn h + b_hn
-        n = gins[t].addcmul_(rs[t], ghns[t]).tanh_()  # GIN[t] now holds n_t
-        torch.lerp(n, hs[t], zs[t], out=hs[t + 1])  # (1 - z) * n + z * h
+    _loops().forward(ws.xs, ws.rzs, ws.rs, ws.zs, ws.ghns, ws.gins, ws.hs, d.w_hh_t)
     out = ws.out
     if head_mask is not None:
         out = torch.mul(ws.Hs5, head_mask[:, None, :, None, :], out=ws.out_m).view(K, T * BN, H)
@@ -342,16 +417,7 @@ def _ens_gru_backward(g, need, ws, small, y, w_ih, w_hh, head_mask, config, d) -
     ws.fac_rz.mul_(torch.addcmul(ws.rz, ws.rz, ws.rz, value=-1.0))  # sigmoid' = s (1 - s)
     torch.mul(a, ws.r, out=ws.fac_n)
     # backward recurrence, 3 ops a step
-    facs, dg4s, dg3s, dhs, dhus, douts, zs = ws.facs, ws.dg4s, ws.dg3s, ws.dhs, ws.dhus, ws.douts, ws.zs
-    dh, dh_u = douts[T - 1], ws.dout_last_u
-    for t in range(T - 1, -1, -1):
-        torch.mul(dh_u, facs[t], out=dg4s[t])
-        if t > 0:
-            dh = torch.addcmul(douts[t - 1], dh, zs[t], out=dhs[t])  # h_t = z h_{t-1} + (1 - z) n
-        else:
-            dh = torch.mul(dh, zs[0], out=dhs[0])
-        dh.baddbmm_(dg3s[t], w_hh)
-        dh_u = dhus[t]
+    _loops().backward(ws.facs, ws.dg4s, ws.dg3s, ws.dhs, ws.dhus, ws.douts, ws.zs, ws.dout_last_u, w_hh)
     DG2 = ws.DG2
     if n_y:
         # s_t enters mu_{t+1} = s_t + delta_{t+1}, the input projection of step t + 1 (DG at

@@ -249,8 +249,8 @@ class Planner:
 
     # The scoring used by every planner: one batched forward over K members x N plans.
     def score(self, model: Any, ctx: Any, y: Tensor, goals: Any, op: Operator, epsilon: float) -> tuple[Tensor, Tensor]:
-        """``y [N,T,2]`` -> ``(loglik [K,N], score [N])`` without gradients."""
-        with torch.no_grad():
+        """``y [N,T,2]`` -> ``(loglik [K,N], score [N])`` without gradients (inference mode)."""
+        with torch.inference_mode():
             ll = _prior(model, ctx, y)
             g = _goals_tensor(goals, y)
             return ll, _objective(op, ll, y, g, epsilon, self.goal_weight, self.goal, self.reach)
@@ -276,6 +276,8 @@ class GradientPlanner(Planner):
         lr: Adam step size in metres (each coordinate moves about ``lr`` per step).
         goal_weight: w_G on log p(G|y) (1 = the paper's objective).
         seed: seeds the initial samples.
+        fast: the autograd-free step of ``rip_core.plan.fast`` for ensemble contexts
+            (default); ``False`` keeps autograd + ``torch.optim.Adam``, the reference.
     """
 
     name = "gradient"
@@ -287,8 +289,10 @@ class GradientPlanner(Planner):
         lr: float = 0.3,
         goal_weight: float = 1.0,
         seed: int = 0,
+        fast: bool = True,
     ) -> None:
         super().__init__(seed, goal_weight)
+        self.fast = bool(fast)
         if num_restarts < 1 or steps < 0 or lr <= 0:
             raise ValueError("GradientPlanner needs num_restarts >= 1, steps >= 0, lr > 0")
         self.num_restarts = int(num_restarts)
@@ -322,6 +326,11 @@ class GradientPlanner(Planner):
         has ``objective_init`` / ``objective_last`` ``[N]`` (score of the first and the
         final iterate) and ``objective_trace`` ``[steps+1]`` (max over N of each iterate).
         """
+        if self.fast:
+            from .fast import fast_supported, optimise_fast
+
+            if fast_supported(model, ctx):
+                return optimise_fast(self, model, ctx, y0, goals, op, epsilon, steps)
         steps = self.steps if steps is None else int(steps)
         y = y0.detach().clone().requires_grad_(True)
         g = _goals_tensor(goals, y)
@@ -380,7 +389,7 @@ class SampleScorePlanner(Planner):
 
     def _search(self, model, ctx, goals, op, epsilon):
         t0 = time.perf_counter()
-        with torch.no_grad():
+        with torch.inference_mode():
             y = _samples(model, ctx, self.samples_per_member, self.generator)  # [K*Q, T, 2]
         t1 = time.perf_counter()
         ll, s = self.score(model, ctx, y, goals, op, epsilon)

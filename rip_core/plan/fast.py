@@ -1,0 +1,322 @@
+"""The gradient planner's fast path: Adam on plans without the autograd engine.
+
+``GradientPlanner.optimise`` (``rip_core.plan.planners``) maximises
+
+    s(y) = ⊕_k log q_k(y|x) + w_G log p(G|y)                 # Eq. (generic-objective)
+
+with ``torch.autograd.grad`` and ``torch.optim.Adam``: that is the REFERENCE path
+(``GradientPlanner(fast=False)``). This module does the same iterations with every
+gradient written out, for an ``EnsembleImitativeModel`` context of one observation:
+
+- the fused ensemble decoder's forward and its hand-written backward
+  (``rip_core.learn.gru_kernel``) called directly, on one workspace kept for the whole
+  decision, asking only for d/dy;
+- the operator's gradient d⊕/d log q_k in closed form (``operator_grad``):
+  ``single`` a one-hot on its member, ``wcm`` / ``bcm`` a one-hot on the argmin /
+  argmax member (ties shared evenly, as autograd's ``amin`` / ``amax`` do), ``ma``
+  1/K, ``cvar(alpha)`` 1/m on the m = ceil(alpha K) lowest members, ``mean_var(lambda)``
+  1/K - 2 lambda (log q_k - mean) / K;
+- the goal term's value and gradient together (``GOAL_GRADIENTS``): ``route`` in closed
+  form (-e / eps^2 for the offset e of each point from its nearest route segment, and
+  -(y_T - g_G) / reach^2 on the end point), ``points`` in closed form (softmax-weighted
+  -(y_T - g) / eps^2); any other goal term falls back to autograd on the goal term alone
+  (``autograd_goal_grad``), and ``register_goal_gradient`` adds a closed form;
+- Adam updated in place with ``torch.optim.Adam``'s single-tensor arithmetic (same
+  operations in the same order);
+- everything under ``torch.inference_mode`` (no version counters, no autograd keys).
+
+The iterates, the best-iterate rule and the returned values are the reference's; the
+two paths differ by float rounding in the gradients only (tests/test_fastpath.py checks
+that both choose the same plans, to 1e-4 m, on recorded Town scenes for every operator).
+Models without the fused decoder (a single ``ImitativeModel``, MC dropout, duck-typed
+stubs) take the reference path.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable
+
+import torch
+
+from ..learn.gru_kernel import _derive, _ens_gru_backward, _ens_gru_forward, _ws_give, _ws_key, _ws_new, _ws_take
+from .aggregate import Operator, goal_term
+
+Tensor = torch.Tensor
+
+__all__ = [
+    "fast_supported",
+    "optimise_fast",
+    "operator_grad",
+    "GOAL_GRADIENTS",
+    "register_goal_gradient",
+    "autograd_goal_grad",
+    "FusedDecoder",
+]
+
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+# ----------------------------------------------------------------------------- the decoder
+
+
+def fast_supported(model: Any, ctx: Any) -> bool:
+    """True when ``ctx`` is an ``EnsembleImitativeModel`` context of ONE observation
+    (the fused decoder's B = 1 layout); anything else takes the reference path."""
+    from ..learn.models import EnsembleImitativeModel, ImitativeContext
+
+    return (
+        isinstance(model, EnsembleImitativeModel)
+        and isinstance(ctx, ImitativeContext)
+        and ctx.gi is not None
+        and ctx.gi.dim() == 3
+        and ctx.gi.shape[1] == 1
+    )
+
+
+class FusedDecoder:
+    """log q_k(y|x) of N plans ``y [N,T,2]`` under all K members and its gradient in y,
+    straight through ``_ens_gru_forward`` / ``_ens_gru_backward`` on one workspace.
+
+    ``forward(y) -> ll [K, N]``; then ``grad_y(g [K, N]) -> [N, T, 2]`` = d(sum g * ll)/dy
+    at the last forward's y. ``close()`` returns the workspace to the pool.
+    """
+
+    def __init__(self, model: Any, ctx: Any, like: Tensor) -> None:
+        mods = model._modules
+        gru, mu, sc = mods["gru"]._parameters, mods["mu_head"]._parameters, mods["scale_head"]._parameters
+        self.params = (gru["weight_ih_l0"], gru["weight_hh_l0"], gru["bias_hh_l0"], mu["weight"], mu["bias"], sc["weight"], sc["bias"])
+        self.config = model.config
+        self.ctx = ctx
+        d = ctx.derived
+        if d is None or not d.valid_for(self.params + (ctx.gi,)):
+            d = _derive(self.params, ctx.gi, self.config.pos_dim)
+        self.d = d
+        K = ctx.gi.shape[0]
+        H = self.params[1].shape[-1]
+        masked = ctx.head_mask is not None
+        self.key = _ws_key(like, K, 1, H, masked)
+        self.ws = _ws_take(self.key) or _ws_new(like, K, 1, H, masked)
+        self.ws.backward_buffers()
+        self.need = [True] + [False] * 9
+        self._y = self._small = None
+
+    def forward(self, y: Tensor) -> Tensor:
+        c = self.ctx
+        ll, self._small = _ens_gru_forward(y, c.gi, c.h0, c.head_mask, self.config, self.d, self.ws)
+        self._y = y
+        return ll
+
+    def grad_y(self, g: Tensor) -> Tensor:
+        w_ih, w_hh = self.params[0], self.params[1]
+        return _ens_gru_backward(g, self.need, self.ws, self._small, self._y, w_ih, w_hh, self.ctx.head_mask, self.config, self.d)[0]
+
+    def close(self) -> None:
+        if self.ws is not None:
+            _ws_give(self.key, self.ws)
+            self.ws = None
+
+
+# ----------------------------------------------------------------------------- operators
+
+
+def operator_grad(op: Operator, ll: Tensor) -> Tensor:
+    """d⊕/d log q_k in closed form: ``ll [K, N]`` -> ``[K, N]`` (see the module docstring)."""
+    K = ll.shape[0]
+    name = op.name
+    if name == "single":
+        g = torch.zeros_like(ll)
+        g[op.member] = 1.0
+        return g
+    if name in ("wcm", "bcm"):
+        ext = ll.amin(dim=0) if name == "wcm" else ll.amax(dim=0)
+        mask = (ll == ext).to(ll.dtype)  # ties share the gradient evenly, as autograd's amin/amax
+        return mask / mask.sum(dim=0)
+    if name == "ma":
+        return torch.full_like(ll, 1.0 / K)
+    if name == "cvar":
+        m = min(K, max(1, math.ceil(op.alpha * K - 1e-9)))  # aggregate._CEIL_EPS
+        idx = ll.sort(dim=0).indices[:m]  # the same sort as Operator.__call__
+        return torch.zeros_like(ll).scatter_(0, idx, 1.0 / m)
+    if name == "mean_var":
+        dev = ll - ll.mean(dim=0)
+        return torch.add(torch.full_like(ll, 1.0 / K), dev, alpha=-2.0 * op.lam / K)
+    raise ValueError(f"no closed-form gradient for operator {op}")
+
+
+# ----------------------------------------------------------------------------- goal terms
+
+
+class _Goal:
+    """What a goal gradient needs: the goals ``[G, 2]``, eps, reach, and a per-decision cache."""
+
+    __slots__ = ("goals", "epsilon", "reach", "cache")
+
+    def __init__(self, goals: Tensor, epsilon: float, reach: float | None) -> None:
+        self.goals, self.epsilon, self.reach, self.cache = goals, float(epsilon), reach, {}
+
+
+def route_value_grad(y: Tensor, g: _Goal) -> tuple[Tensor, Tensor]:
+    """``aggregate.route_loglik`` (same operations, same values) and its gradient in y:
+    ``y [N, T, 2]`` -> ``(value [N], grad [N, T, 2])``."""
+    eps, reach = g.epsilon, g.reach
+    c = g.cache
+    if "a" not in c:
+        goals = g.goals
+        poly = torch.cat([goals[:1] * 0, goals], 0)  # [G+1, 2]: the ego, then the goals
+        a = poly[:-1]
+        ab = poly[1:] - a  # [S, 2]
+        c["a"], c["ab"], c["ab2"] = a, ab, (ab * ab).sum(-1).clamp_min(1e-9)
+        c["far"] = goals[-1:]
+    N, T, _ = y.shape
+    flat = y.reshape(N * T, 2)
+    ap = flat[:, None, :] - c["a"][None]  # [P, S, 2]
+    ab = c["ab"][None]
+    h = ((ap * ab).sum(-1) / c["ab2"][None]).clamp(0.0, 1.0)
+    e = ap - h[..., None] * ab
+    d2s, idx = (e * e).sum(-1).min(-1)  # nearest segment of every point
+    d = torch.sqrt(d2s + 1e-12)
+    log_n = -0.5 * d * d / (eps * eps) - 0.5 * _LOG_2PI - math.log(eps)
+    out = log_n.reshape(N, T).sum(-1)
+    # d/dp of -|e|^2 / (2 eps^2) is -e / eps^2 (e is orthogonal to its segment, or h is clamped)
+    grad = e.gather(1, idx[:, None, None].expand(-1, 1, 2)).reshape(N, T, 2).mul_(-1.0 / (eps * eps))
+    if reach is not None and reach > 0:
+        dT = y[:, -1, :] - c["far"]
+        out = out - 0.5 * (dT * dT).sum(-1) / (reach * reach)
+        grad[:, -1, :].add_(dT, alpha=-1.0 / (reach * reach))
+    return out, grad
+
+
+def points_value_grad(y: Tensor, g: _Goal) -> tuple[Tensor, Tensor]:
+    """``aggregate.goal_loglik`` (uniform weights) and its gradient in y (softmax-weighted
+    -(y_T - g) / eps^2 on the end point)."""
+    eps = g.epsilon
+    goals = g.goals
+    G = goals.shape[0]
+    diff = y[:, -1, None, :] - goals[None]  # [N, G, 2]
+    d2 = (diff * diff).sum(-1)
+    log_n = -0.5 * d2 / (eps * eps) - math.log(2.0 * math.pi) - 2.0 * math.log(eps)
+    z = log_n + (-math.log(G))
+    out = torch.logsumexp(z, dim=-1)
+    w = torch.softmax(z, dim=-1)  # [N, G]
+    grad = torch.zeros_like(y)
+    grad[:, -1, :] = (w[..., None] * diff).sum(1) * (-1.0 / (eps * eps))
+    return out, grad
+
+
+def autograd_goal_grad(kind: str) -> Callable[[Tensor, _Goal], tuple[Tensor, Tensor]]:
+    """Fallback for a goal term without a closed form: ``aggregate.goal_term(kind)`` and
+    autograd on it ALONE (a small graph; the decoder and the operator stay closed-form)."""
+
+    def value_grad(y: Tensor, g: _Goal) -> tuple[Tensor, Tensor]:
+        with torch.inference_mode(False), torch.enable_grad():
+            yy = y.clone().requires_grad_(True)  # a normal tensor (y may be an inference tensor)
+            v = goal_term(yy, g.goals.clone(), g.epsilon, kind, g.reach)
+            (gr,) = torch.autograd.grad(v.sum(), yy)
+        return v.detach(), gr
+
+    return value_grad
+
+
+#: goal term name -> ``(y [N,T,2], goal) -> (value [N], d value / dy [N,T,2])``
+GOAL_GRADIENTS: dict[str, Callable[[Tensor, _Goal], tuple[Tensor, Tensor]]] = {
+    "route": route_value_grad,
+    "points": points_value_grad,
+}
+
+
+def register_goal_gradient(kind: str, fn: Callable[[Tensor, _Goal], tuple[Tensor, Tensor]]) -> None:
+    """Give goal term ``kind`` a closed-form value-and-gradient for the fast path."""
+    GOAL_GRADIENTS[kind] = fn
+
+
+# ----------------------------------------------------------------------------- Adam
+
+
+class _Adam:
+    """``torch.optim.Adam`` (defaults: betas 0.9, 0.999, eps 1e-8, no weight decay) on one
+    tensor, in place, with the single-tensor implementation's operations."""
+
+    def __init__(self, p: Tensor, lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8) -> None:
+        self.lr, (self.b1, self.b2), self.eps = float(lr), betas, eps
+        self.m = torch.zeros_like(p)
+        self.v = torch.zeros_like(p)
+        self.step = 0
+
+    def update(self, p: Tensor, grad: Tensor) -> None:
+        self.step += 1
+        step = float(self.step)
+        self.m.lerp_(grad, 1 - self.b1)
+        self.v.mul_(self.b2).addcmul_(grad, grad, value=1 - self.b2)
+        bias_correction1 = 1 - self.b1**step
+        bias_correction2 = 1 - self.b2**step
+        step_size = self.lr / bias_correction1
+        denom = (self.v.sqrt() / bias_correction2**0.5).add_(self.eps)
+        p.addcdiv_(self.m, denom, value=-step_size)
+
+
+# ----------------------------------------------------------------------------- the loop
+
+
+def optimise_fast(
+    planner: Any,
+    model: Any,
+    ctx: Any,
+    y0: Tensor,
+    goals: Any,
+    op: Operator,
+    epsilon: float,
+    steps: int | None = None,
+) -> tuple[Tensor, Tensor, Tensor, dict]:
+    """``GradientPlanner.optimise`` without autograd (same arguments, same returns):
+    ``(best_y [N,T,2], best_loglik [K,N], best_score [N], info)``."""
+    steps = planner.steps if steps is None else int(steps)
+    w_goal = float(planner.goal_weight)
+    with torch.inference_mode():
+        y = y0.detach().clone()
+        use_goal = goals is not None and w_goal != 0.0
+        if use_goal:
+            gt = torch.as_tensor(goals, dtype=y.dtype, device=y.device).reshape(-1, 2)
+            use_goal = gt.shape[0] > 0
+        if use_goal:
+            kind = planner.goal
+            value_grad = GOAL_GRADIENTS.get(kind) or autograd_goal_grad(kind)
+            goal = _Goal(gt, epsilon, planner.reach)
+        dec = FusedDecoder(model, ctx, y)
+        adam = _Adam(y, planner.lr)
+        best_y = y0.detach().clone()
+        best_s = torch.full(y0.shape[:1], -math.inf, dtype=y0.dtype, device=y0.device)
+        best_ll = None
+        trace: list[float] = []
+        s_init = s_last = None
+        neg_inf = torch.tensor(-math.inf, dtype=y.dtype, device=y.device)
+        try:
+            for i in range(steps + 1):
+                last = i == steps
+                ll = dec.forward(y)  # [K, N]
+                s = op(ll)
+                if use_goal:
+                    gv, gg = value_grad(y, goal)
+                    s = s + w_goal * gv
+                sd = torch.where(torch.isnan(s), neg_inf, s)
+                if best_ll is None:
+                    best_ll = ll.clone()
+                    s_init = sd.clone()
+                better = sd > best_s  # keep the best iterate of every restart
+                best_s = torch.where(better, sd, best_s)
+                best_y = torch.where(better[:, None, None], y, best_y)
+                best_ll = torch.where(better[None, :], ll, best_ll)
+                trace.append(float(sd.max()))
+                if last:
+                    s_last = sd
+                    break
+                # gradient of -s (Adam descends on -s): decoder backward of -d⊕/dll, minus w_G * dgoal/dy
+                grad = dec.grad_y(operator_grad(op, ll).neg_())
+                if use_goal:
+                    grad.add_(gg, alpha=-w_goal)
+                torch.nan_to_num_(grad, nan=0.0, posinf=0.0, neginf=0.0)
+                adam.update(y, grad)
+        finally:
+            dec.close()
+        info = {"steps": steps, "objective_init": s_init.cpu().numpy(), "objective_last": s_last.cpu().numpy(), "objective_trace": trace, "fast": True}
+    return best_y, best_ll, best_s, info
