@@ -1,40 +1,55 @@
-"""Planning time per decision of every planner at K=5 (Filos et al. 2020, Sec. 3.3 and
-the Appendix "Online planning with a trajectory library").
+"""Planning cost per decision of every planner, measured the way the product runs
+(Filos et al. 2020, Sec. 3.3 and the Appendix "Online planning with a trajectory library").
 
-    .venv/bin/python benchmarks/bench_planning.py --decisions 50 --threads 2
+    .venv/bin/python benchmarks/bench_planning.py --decisions 20
 
-Observations are real: the autopilot drives a Town-v0 episode through
-``rip_core.loop.episode.Episode`` with ``record_observations=True``; the trajectory
-library is K-means (k=64) over the autopilot's driven plans from other Town seeds.
-Every planner plans on the same observations, round-robin per observation (so
-machine-load drift hits all rows alike); times are ``agent.plan`` wall ms, encode
-included, after a warm-up. Rows:
+Thread policy: the CLI's. ``OMP_WAIT_POLICY=PASSIVE`` is set before torch is imported
+(as ``rip_core.cli`` does) and torch runs 1 intra-op thread by default (``--threads``).
+Times per decision: wall (``time.perf_counter``) and PROCESS CPU time
+(``time.process_time``: every thread of this process, so a spinning OpenMP worker is
+counted), with the load average before and after; on a shared machine the CPU time is
+the figure that says what an idle core would do, and wall says what the load did to it.
 
-* ``gradient``      the default planner (batched over K and over N restarts)
-* ``gradient-ref``  REFERENCE in the authors' structure: the same GradientPlanner, but
-                    the model is a Python loop over K separate ``ImitativeModel`` members
-                    (``EnsembleImitativeModel.member(k)``), each encoded and scored
-                    separately, log-likelihoods stacked into [K, N]
-* ``gradient-30``   the paper-sized optimisation (30 Adam steps)
-* ``sample``        sample-and-score, 16 samples per member (80 plans)
-* ``library``       Eq. (RIP-Ty), 64 K-means centroids
-* ``hybrid``        library + 2 samples/member scored, top 8 refined by 8 Adam steps
+Observations are real: the autopilot drives Town-v0 episodes
+(``rip_core.loop.episode.Episode``, ``record_observations=True``); the trajectory
+library is K-means (k = 64) over the autopilot's driven plans of other seeds. Every
+planner plans on the same observations, round-robin per observation (load drift hits
+all rows alike); times are ``agent.plan`` (encode included) after a warm-up. Rows:
 
-Ratios: reference / batched (target >= 5x) and gradient / library (paper: 20x).
-``--checkpoint FILE`` plans with a trained ensemble (``rip_core.learn.train``, read by ``rip_core.learn.checkpoint``),
-else a randomly initialised ``EnsembleImitativeModel(ModelConfig(ensemble_size=5))``.
-``--out FILE.json`` keeps the numbers.
+* ``gradient``           the default planner: the autograd-free step (``rip_core.plan.fast``)
+* ``gradient-autograd``  the same GradientPlanner with ``fast=False`` (autograd + torch.optim.Adam)
+* ``gradient-ref``       REFERENCE in the authors' structure: a Python loop over K separate
+                         ``ImitativeModel`` members (``EnsembleImitativeModel.member(k)``),
+                         each encoded and scored separately, stacked into [K, N]
+* ``gradient-30`` / ``gradient-30-autograd``  the paper-sized optimisation (30 Adam steps)
+* ``sample``             sample-and-score, 16 samples per member (80 plans)
+* ``library``            Eq. (RIP-Ty), 64 K-means centroids
+* ``hybrid``             library + 2 samples/member scored, top 8 refined by 8 Adam steps
+
+Then, in the same run: the one-core fp32 matmul peak (1024 x 1024, and the decoder's own
+bmm shape), the achieved GFLOP/s of the gradient rows (matmul/conv FLOPs counted from the
+layer shapes, ``decision_flops``; elementwise work is not counted), the scaling in K
+(1, 2, 5, 10: randomly initialised ensembles) and in N restarts (1 .. 200, the shipped
+ensemble), fast and autograd paths side by side, and whether the fast and autograd
+paths chose the same plans. ``--out FILE.json`` keeps every number.
 """
 
 from __future__ import annotations
 
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as rip_core.cli: must precede torch
+
 import argparse
 import json
-import os
+import math
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
+
+SHIPPED = Path(__file__).resolve().parents[1] / "rip_core" / "assets" / "ensemble.pt"
 
 
 class LoopEnsemble:
@@ -67,7 +82,7 @@ def load_model(checkpoint: str | None):
     """-> (ensemble model, ego_norm, description)."""
     from rip_core.learn.models import EnsembleImitativeModel, ModelConfig
 
-    if checkpoint:
+    if checkpoint and checkpoint != "random":
         from rip_core.learn import checkpoint as ckpt
 
         model, meta = ckpt.load_checkpoint(checkpoint)
@@ -105,23 +120,115 @@ def expert_plans(seeds, task: str) -> np.ndarray:
     return np.concatenate(out)
 
 
+# ----------------------------------------------------------------------------- FLOPs
+
+
+def decision_flops(cfg, K: int, N: int, steps: int) -> dict[str, float]:
+    """Matmul and convolution FLOPs (2 per multiply-add) of one gradient-planner decision,
+    counted from the layer shapes: encode, the initial samples (ceil(N/K) per member),
+    ``steps + 1`` fused decoder forwards and ``steps`` backwards in the plans only."""
+    T, H, D, F, E = cfg.horizon, cfg.hidden, cfg.pos_dim, cfg.feat, cfg.ego_dim
+    side, chans, enc = cfg.raster_size, (cfg.in_channels,) + tuple(cfg.conv_channels), 0
+    for i, (k, s, p) in enumerate(zip(cfg.conv_kernels, cfg.conv_strides, cfg.conv_paddings)):
+        side = (side + 2 * p - k) // s + 1
+        enc += 2 * side * side * chans[i + 1] * chans[i] * k * k
+    enc += 2 * (cfg.flat_dim * F + E * cfg.ego_hidden + (F + cfg.ego_hidden) * F + F * H + F * 3 * H)
+    per = -(-N // K)
+    sample = per * T * (2 * (H + D) * 4 * H + 2 * H * 2 * D)
+    fwd = N * T * (2 * H * 3 * H + 2 * D * 4 * H + 2 * H * 2 * D)  # W_hh, input projection, heads
+    bwd = N * T * (2 * 3 * H * H + 2 * 2 * D * H + 2 * 4 * H * D)  # dh W_hh, heads, d/ds
+    out = {"encode": K * enc, "sample": K * sample, "forward": K * (steps + 1) * fwd, "backward": K * steps * bwd}
+    out["total"] = sum(out.values())
+    return out
+
+
+def matmul_peak(reps: int = 7) -> dict[str, float]:
+    """fp32 matmul rate on this thread count: 1024^3 (the machine's peak) and the fused
+    decoder's step shape [5, 10, 64] x [5, 64, 192]; best of ``reps`` by process CPU time."""
+    a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
+    a @ b
+    best = math.inf
+    for _ in range(reps):
+        t = time.process_time()
+        a @ b
+        best = min(best, time.process_time() - t)
+    x, w, c = torch.randn(5, 10, 64), torch.randn(5, 64, 192), torch.randn(5, 10, 192)
+    n_in = 2000
+    best_s = math.inf
+    for _ in range(reps):
+        t = time.process_time()
+        for _ in range(n_in):
+            torch.baddbmm(c, x, w)
+        best_s = min(best_s, (time.process_time() - t) / n_in)
+    return {"peak_gflops": 2 * 1024**3 / best / 1e9, "decoder_bmm_gflops": 2 * 5 * 10 * 64 * 192 / best_s / 1e9, "decoder_bmm_us": best_s * 1e6}
+
+
+# ----------------------------------------------------------------------------- timing
+
+
+def _time(agent, obs) -> tuple[float, float, object]:
+    t, c = time.perf_counter(), time.process_time()
+    res = agent.plan(obs)
+    return (time.perf_counter() - t) * 1000.0, (time.process_time() - c) * 1000.0, res
+
+
+def _round_robin(rows: dict, observations, warmup: int):
+    """-> (wall ms lists, cpu ms lists, stage lists, results of the last call per row per obs)."""
+    wall = {k: [] for k in rows}
+    cpu = {k: [] for k in rows}
+    stages: dict[str, dict[str, list[float]]] = {k: {} for k in rows}
+    plans: dict[str, list] = {k: [] for k in rows}
+    for agent in rows.values():
+        agent.reset()
+    for i, obs in enumerate(observations):
+        for name, agent in rows.items():
+            ms, cms, res = _time(agent, obs)
+            if i >= warmup:
+                wall[name].append(ms)
+                cpu[name].append(cms)
+                for k, v in res.timings.items():
+                    stages[name].setdefault(k, []).append(v)
+                plans[name].append(res)
+    return wall, cpu, stages, plans
+
+
+def _scaling(make_agent, values, observations, warmup: int) -> dict:
+    """cpu/wall medians for each value, fast and autograd rows round-robin per observation."""
+    out = {}
+    for v in values:
+        rows = {"fast": make_agent(v, True), "autograd": make_agent(v, False)}
+        wall, cpu, _, _ = _round_robin(rows, observations, warmup)
+        out[v] = {k: {"cpu": float(np.median(cpu[k])), "wall": float(np.median(wall[k]))} for k in rows}
+    return out
+
+
+def _linear_fit(ns, ms) -> tuple[float, float, float]:
+    """Least squares ms = a + b N -> (a, b, largest |residual| / value)."""
+    ns, ms = np.asarray(ns, float), np.asarray(ms, float)
+    b, a = np.polyfit(ns, ms, 1)
+    return float(a), float(b), float(np.max(np.abs(a + b * ns - ms) / ms))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--decisions", type=int, default=50)
+    ap.add_argument("--decisions", type=int, default=20, help="timed decisions per planner row (main table)")
     ap.add_argument("--warmup", type=int, default=3)
-    ap.add_argument("--threads", type=int, default=2, help="torch intra-op threads (2 = '2 cores')")
+    ap.add_argument("--scaling-decisions", type=int, default=5, help="timed decisions per point of the K and N scans (0: skip the scans)")
+    ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1, as the CLI, runner and dashboard)")
     ap.add_argument("--task", default="Town-v0")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--library-seeds", type=int, default=6, help="autopilot episodes whose plans build the library")
     ap.add_argument("--operator", default="wcm")
-    ap.add_argument("--checkpoint", default=None)
+    ap.add_argument("--checkpoint", default=str(SHIPPED), help="ensemble checkpoint (default: the shipped one; 'random' for a random init)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
+    from rip_core.learn.models import EnsembleImitativeModel, ModelConfig
     from rip_core.plan.agent import RIPAgent
     from rip_core.plan.planners import GradientPlanner, HybridPlanner, LibraryPlanner, SampleScorePlanner
 
+    load_start = os.getloadavg()
     model, ego_norm, what = load_model(args.checkpoint)
     K = model.num_members
     t0 = time.time()
@@ -129,81 +236,112 @@ def main() -> None:
     plans = expert_plans(range(args.seed + 100, args.seed + 100 + args.library_seeds), args.task)
     library = LibraryPlanner.fit(plans, k=64, seed=0)
     setup_s = time.time() - t0
+    op = args.operator
 
     reference = LoopEnsemble(model)
     rows = {
-        "gradient": RIPAgent(model, args.operator, GradientPlanner(), ego_norm=ego_norm),
-        "gradient-ref": RIPAgent(reference, args.operator, GradientPlanner(), ego_norm=ego_norm),
-        "gradient-30": RIPAgent(model, args.operator, GradientPlanner(steps=30), ego_norm=ego_norm),
-        "gradient-30-ref": RIPAgent(reference, args.operator, GradientPlanner(steps=30), ego_norm=ego_norm),
-        "sample": RIPAgent(model, args.operator, SampleScorePlanner(), ego_norm=ego_norm),
-        "library": RIPAgent(model, args.operator, library, ego_norm=ego_norm),
-        "hybrid": RIPAgent(model, args.operator, HybridPlanner(library=library), ego_norm=ego_norm),
+        "gradient": RIPAgent(model, op, GradientPlanner(), ego_norm=ego_norm),
+        "gradient-autograd": RIPAgent(model, op, GradientPlanner(fast=False), ego_norm=ego_norm),
+        "gradient-ref": RIPAgent(reference, op, GradientPlanner(), ego_norm=ego_norm),
+        "gradient-30": RIPAgent(model, op, GradientPlanner(steps=30), ego_norm=ego_norm),
+        "gradient-30-autograd": RIPAgent(model, op, GradientPlanner(steps=30, fast=False), ego_norm=ego_norm),
+        "sample": RIPAgent(model, op, SampleScorePlanner(), ego_norm=ego_norm),
+        "library": RIPAgent(model, op, library, ego_norm=ego_norm),
+        "hybrid": RIPAgent(model, op, HybridPlanner(library=library), ego_norm=ego_norm),
     }
-    for agent in rows.values():
-        agent.reset()
-    times: dict[str, list[float]] = {k: [] for k in rows}
-    cpu: dict[str, list[float]] = {k: [] for k in rows}  # CPU ms of this thread: robust to other processes' load
-    stages: dict[str, dict[str, list[float]]] = {k: {} for k in rows}
-    ncand: dict[str, int] = {}
-    max_ll_diff = 0.0
-    load0 = os.getloadavg()[0]
-    for i, obs in enumerate(observations):
-        for name, agent in rows.items():  # round-robin: the same load for every row
-            t, c = time.perf_counter(), time.thread_time()
-            res = agent.plan(obs)
-            ms, cms = (time.perf_counter() - t) * 1000.0, (time.thread_time() - c) * 1000.0
-            if i >= args.warmup:
-                times[name].append(ms)
-                cpu[name].append(cms)
-                for k, v in res.timings.items():
-                    stages[name].setdefault(k, []).append(v)
-            ncand[name] = res.num_candidates
-            if name == "gradient" and i < args.warmup + 5:
-                # the reference computes the same log-likelihoods (same members, same plans)
-                from rip_core.plan.planners import encode_observation
+    peak = matmul_peak()
+    load0 = os.getloadavg()
+    wall, cpu, stages, results = _round_robin(rows, observations, args.warmup)
+    load1 = os.getloadavg()
 
-                y = torch.as_tensor(res.candidates)
-                with torch.no_grad():
-                    ll_ref = reference.loglik_from_context(encode_observation(reference, obs, ego_norm), y).numpy()
-                max_ll_diff = max(max_ll_diff, float(np.abs(ll_ref - res.loglik).max()))
-    load1 = os.getloadavg()[0]
+    # the fast and the autograd path choose the same plans (same restarts, same iterates)
+    agree = {}
+    for a, b in (("gradient", "gradient-autograd"), ("gradient-30", "gradient-30-autograd"), ("gradient", "gradient-ref")):
+        same = sum(int(x.chosen == y.chosen) for x, y in zip(results[a], results[b]))
+        dmax = max(float(np.abs(x.plan - y.plan).max()) for x, y in zip(results[a], results[b]))
+        agree[f"{a} vs {b}"] = {"same_choice": same, "of": len(results[a]), "max_plan_diff_m": dmax}
 
-    med = {k: float(np.median(v)) for k, v in times.items()}
-    p90 = {k: float(np.percentile(v, 90)) for k, v in times.items()}
+    med = {k: float(np.median(v)) for k, v in wall.items()}
     cmed = {k: float(np.median(v)) for k, v in cpu.items()}
     cp90 = {k: float(np.percentile(v, 90)) for k, v in cpu.items()}
-    print(f"# {what}; K={K}; operator {args.operator}; torch threads {args.threads}; cpus {os.cpu_count()}; "
-          f"load avg {load0:.1f}->{load1:.1f}; {args.decisions} decisions on {args.task} seed {args.seed}; "
-          f"library from {len(plans)} autopilot plans; setup {setup_s:.1f} s")
-    print(f"# reference vs batched log q_k max |diff| = {max_ll_diff:.2e} nats")
-    print("# wall = agent.plan wall time; cpu = CPU time of the planning thread (what wall would be on an idle")
-    print("# machine with 1 intra-op thread); encode/search = wall ms of the two stages (medians)")
-    print(f"{'planner':16s} {'N':>4s} {'wall med':>9s} {'wall p90':>9s} {'cpu med':>8s} {'cpu p90':>8s} {'encode':>7s} {'search':>7s} {'vs gradient (wall/cpu)':>23s}")
+    ncand = {k: int(results[k][0].candidates.shape[0]) for k in rows}
+    print(f"# {what}; K={K}; operator {op}; torch threads {args.threads}; OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}; "
+          f"cpus {os.cpu_count()}; {args.decisions} decisions on {args.task} seed {args.seed}; library from {len(plans)} plans; setup {setup_s:.1f} s")
+    print(f"# load average (1, 5, 15 min): start {load_start[0]:.1f} {load_start[1]:.1f} {load_start[2]:.1f}; "
+          f"table {load0[0]:.1f} -> {load1[0]:.1f}")
+    print(f"# one-core fp32 matmul peak (1024^3): {peak['peak_gflops']:.1f} GFLOP/s; decoder bmm [5,10,64]x[5,64,192]: "
+          f"{peak['decoder_bmm_gflops']:.1f} GFLOP/s ({peak['decoder_bmm_us']:.1f} us)")
+    print("# wall = agent.plan wall ms; cpu = process CPU ms (all threads); medians over decisions; encode/search = wall ms of the stages")
+    print(f"{'planner':22s} {'N':>4s} {'wall med':>9s} {'cpu med':>8s} {'cpu p90':>8s} {'encode':>7s} {'search':>7s} {'cpu vs gradient':>16s}")
     for k in rows:
         st = stages[k]
-        search = st.get("plan_ms", [0.0])
-        print(f"{k:16s} {ncand[k]:4d} {med[k]:9.1f} {p90[k]:9.1f} {cmed[k]:8.1f} {cp90[k]:8.1f} {np.median(st['encode_ms']):7.1f} "
-              f"{np.median(search):7.1f} {med[k] / med['gradient']:11.2f}x {cmed[k] / cmed['gradient']:8.2f}x")
+        print(f"{k:22s} {ncand[k]:4d} {med[k]:9.1f} {cmed[k]:8.1f} {cp90[k]:8.1f} {np.median(st['encode_ms']):7.1f} "
+              f"{np.median(st['plan_ms']):7.1f} {cmed[k] / cmed['gradient']:15.2f}x")
     pairs = {
-        "reference / batched (gradient, default steps)": ("gradient-ref", "gradient"),
-        "reference / batched (gradient, 30 steps)": ("gradient-30-ref", "gradient-30"),
-        "gradient / library (default steps)": ("gradient", "library"),
+        "reference loop over members / gradient (12 steps)": ("gradient-ref", "gradient"),
+        "autograd path / fast path (12 steps)": ("gradient-autograd", "gradient"),
+        "autograd path / fast path (30 steps)": ("gradient-30-autograd", "gradient-30"),
+        "gradient / library": ("gradient", "library"),
         "gradient-30 / library": ("gradient-30", "library"),
-        "gradient / hybrid": ("gradient", "hybrid"),
     }
     ratios = {}
-    print(f"{'ratio':48s} {'wall':>7s} {'cpu':>7s}")
+    print(f"{'ratio (medians)':52s} {'cpu':>7s} {'wall':>7s}")
     for k, (a, b) in pairs.items():
-        ratios[k] = {"wall": med[a] / med[b], "cpu": cmed[a] / cmed[b]}
-        print(f"{k:48s} {ratios[k]['wall']:6.1f}x {ratios[k]['cpu']:6.1f}x")
-    ok = med["gradient"] <= 50.0
-    print(f"default planner (gradient): wall median {med['gradient']:.1f} ms ({'within' if ok else 'OVER'} the 50 ms budget), "
-          f"cpu median {cmed['gradient']:.1f} ms ({'within' if cmed['gradient'] <= 50.0 else 'OVER'})")
+        ratios[k] = {"cpu": cmed[a] / cmed[b], "wall": med[a] / med[b]}
+        print(f"{k:52s} {ratios[k]['cpu']:6.2f}x {ratios[k]['wall']:6.2f}x")
+    for k, v in agree.items():
+        print(f"# same plan: {k}: {v['same_choice']}/{v['of']} decisions, max |plan diff| {v['max_plan_diff_m']:.1e} m")
+
+    flops = {}
+    print(f"{'achieved FLOP rate':22s} {'MFLOP':>7s} {'cpu ms':>7s} {'GFLOP/s':>8s} {'% of peak':>9s}")
+    for k, steps in (("gradient", 12), ("gradient-autograd", 12), ("gradient-30", 30), ("gradient-30-autograd", 30)):
+        f = decision_flops(model.config, K, 10, steps)["total"]
+        rate = f / (cmed[k] / 1000.0) / 1e9
+        flops[k] = {"mflop": f / 1e6, "gflops": rate, "pct_peak": 100.0 * rate / peak["peak_gflops"]}
+        print(f"{k:22s} {f / 1e6:7.1f} {cmed[k]:7.1f} {rate:8.1f} {flops[k]['pct_peak']:8.1f}%")
+
+    scan_k = scan_n = None
+    if args.scaling_decisions > 0:
+        obs_s = observations[: args.scaling_decisions + 1]
+
+        def agent_k(k, fast):
+            m = EnsembleImitativeModel(ModelConfig(ensemble_size=k), seed=0).eval()
+            return RIPAgent(m, op, GradientPlanner(fast=fast), ego_norm=ego_norm)
+
+        def agent_n(n, fast):
+            return RIPAgent(model, op, GradientPlanner(num_restarts=n, fast=fast), ego_norm=ego_norm)
+
+        scan_k = _scaling(agent_k, (1, 2, 5, 10), obs_s, 1)
+        print("# scaling in K (random-init ensembles, N = 10, 12 steps): process CPU ms per decision, medians")
+        print(f"{'K':>4s} {'fast':>8s} {'autograd':>9s} {'ratio':>6s} {'fast GFLOP/s':>13s} {'% peak':>7s}")
+        for k, v in scan_k.items():
+            rate = decision_flops(model.config, k, 10, 12)["total"] / (v["fast"]["cpu"] / 1000.0) / 1e9
+            print(f"{k:4d} {v['fast']['cpu']:8.1f} {v['autograd']['cpu']:9.1f} {v['autograd']['cpu'] / v['fast']['cpu']:5.2f}x {rate:13.1f} {100 * rate / peak['peak_gflops']:6.1f}%")
+        ns = (1, 2, 5, 10, 20, 50, 100, 200)
+        scan_n = _scaling(agent_n, ns, obs_s, 1)
+        print(f"# scaling in N restarts ({what.split(' (')[0]}, K = {K}, 12 steps): process CPU ms per decision, medians")
+        print(f"{'N':>4s} {'fast':>8s} {'fast/N':>7s} {'autograd':>9s} {'autograd/N':>10s} {'ratio':>6s} {'fast GFLOP/s':>13s}")
+        for n, v in scan_n.items():
+            rate = decision_flops(model.config, K, n, 12)["total"] / (v["fast"]["cpu"] / 1000.0) / 1e9
+            print(f"{n:4d} {v['fast']['cpu']:8.1f} {v['fast']['cpu'] / n:7.2f} {v['autograd']['cpu']:9.1f} {v['autograd']['cpu'] / n:10.2f} "
+                  f"{v['autograd']['cpu'] / v['fast']['cpu']:5.2f}x {rate:13.1f}")
+        for path in ("fast", "autograd"):
+            a, b, res = _linear_fit(ns, [scan_n[n][path]["cpu"] for n in ns])
+            c50, c100, c200 = (scan_n[n][path]["cpu"] for n in (50, 100, 200))
+            print(f"# {path}: least squares cpu = {a:.1f} + {b:.3f} N ms (largest residual {100 * res:.0f} % of the point); "
+                  f"marginal ms per restart 50->100 {(c100 - c50) / 50:.3f}, 100->200 {(c200 - c100) / 100:.3f}")
+    load2 = os.getloadavg()
+    print(f"# load average at the end: {load2[0]:.1f} {load2[1]:.1f} {load2[2]:.1f}")
+    g = cmed["gradient"]
+    print(f"default planner (gradient, K={K}, N=10, 12 steps, {args.threads} thread): cpu median {g:.1f} ms "
+          f"({'within' if g <= 10.0 else 'OVER'} the 10 ms target), wall median {med['gradient']:.1f} ms")
     if args.out:
         with open(args.out, "w") as f:
-            json.dump({"model": what, "threads": args.threads, "load": [load0, load1], "median_ms": med, "p90_ms": p90, "cpu_median_ms": cmed, "cpu_p90_ms": cp90,
-                       "candidates": ncand, "ratios": ratios, "max_ll_diff": max_ll_diff}, f, indent=1)
+            json.dump({"model": what, "threads": args.threads, "load": {"start": load_start, "table": [load0, load1], "end": load2},
+                       "peak": peak, "median_ms": med, "cpu_median_ms": cmed, "cpu_p90_ms": cp90, "candidates": ncand,
+                       "ratios": ratios, "agreement": agree, "flops": flops,
+                       "scaling_k": {str(k): v for k, v in (scan_k or {}).items()},
+                       "scaling_n": {str(k): v for k, v in (scan_n or {}).items()}}, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -48,6 +48,7 @@ __all__ = [
     "fast_supported",
     "optimise_fast",
     "operator_grad",
+    "operator_value_grad",
     "GOAL_GRADIENTS",
     "register_goal_gradient",
     "autograd_goal_grad",
@@ -122,25 +123,30 @@ class FusedDecoder:
 
 def operator_grad(op: Operator, ll: Tensor) -> Tensor:
     """d⊕/d log q_k in closed form: ``ll [K, N]`` -> ``[K, N]`` (see the module docstring)."""
+    return operator_value_grad(op, ll)[1]
+
+
+def operator_value_grad(op: Operator, ll: Tensor) -> tuple[Tensor, Tensor]:
+    """``(op(ll) [N], d op / d ll [K, N])``, sharing the reduction where they can."""
     K = ll.shape[0]
     name = op.name
-    if name == "single":
-        g = torch.zeros_like(ll)
-        g[op.member] = 1.0
-        return g
     if name in ("wcm", "bcm"):
         ext = ll.amin(dim=0) if name == "wcm" else ll.amax(dim=0)
         mask = (ll == ext).to(ll.dtype)  # ties share the gradient evenly, as autograd's amin/amax
-        return mask / mask.sum(dim=0)
+        return ext, mask.div_(mask.sum(dim=0))
+    if name == "single":
+        g = torch.zeros_like(ll)
+        g[op.member] = 1.0
+        return op(ll), g
     if name == "ma":
-        return torch.full_like(ll, 1.0 / K)
+        return op(ll), torch.full_like(ll, 1.0 / K)
     if name == "cvar":
         m = min(K, max(1, math.ceil(op.alpha * K - 1e-9)))  # aggregate._CEIL_EPS
         idx = ll.sort(dim=0).indices[:m]  # the same sort as Operator.__call__
-        return torch.zeros_like(ll).scatter_(0, idx, 1.0 / m)
+        return op(ll), torch.zeros_like(ll).scatter_(0, idx, 1.0 / m)
     if name == "mean_var":
         dev = ll - ll.mean(dim=0)
-        return torch.add(torch.full_like(ll, 1.0 / K), dev, alpha=-2.0 * op.lam / K)
+        return op(ll), torch.add(torch.full_like(ll, 1.0 / K), dev, alpha=-2.0 * op.lam / K)
     raise ValueError(f"no closed-form gradient for operator {op}")
 
 
@@ -157,32 +163,32 @@ class _Goal:
 
 
 def route_value_grad(y: Tensor, g: _Goal) -> tuple[Tensor, Tensor]:
-    """``aggregate.route_loglik`` (same operations, same values) and its gradient in y:
-    ``y [N, T, 2]`` -> ``(value [N], grad [N, T, 2])``."""
+    """``aggregate.route_loglik`` and its gradient in y, in fewer operations than the
+    reference (the constant terms summed over T first, the projection fused): the same
+    value up to float rounding. ``y [N, T, 2]`` -> ``(value [N], grad [N, T, 2])``."""
     eps, reach = g.epsilon, g.reach
     c = g.cache
+    N, T, _ = y.shape
     if "a" not in c:
         goals = g.goals
         poly = torch.cat([goals[:1] * 0, goals], 0)  # [G+1, 2]: the ego, then the goals
         a = poly[:-1]
         ab = poly[1:] - a  # [S, 2]
-        c["a"], c["ab"], c["ab2"] = a, ab, (ab * ab).sum(-1).clamp_min(1e-9)
+        c["a"], c["ab"], c["inv_ab2"] = a, ab, 1.0 / (ab * ab).sum(-1).clamp_min(1e-9)
         c["far"] = goals[-1:]
-    N, T, _ = y.shape
-    flat = y.reshape(N * T, 2)
-    ap = flat[:, None, :] - c["a"][None]  # [P, S, 2]
-    ab = c["ab"][None]
-    h = ((ap * ab).sum(-1) / c["ab2"][None]).clamp(0.0, 1.0)
-    e = ap - h[..., None] * ab
+        # sum_t log N(d_t; 0, eps^2) = -sum_t (d_t^2 + 1e-12) / (2 eps^2) - T (log(2 pi) / 2 + log eps)
+        c["const"] = -T * (0.5 * _LOG_2PI + math.log(eps) + 0.5e-12 / (eps * eps))
+    ap = y.reshape(N * T, 1, 2) - c["a"]  # [P, S, 2]
+    ab = c["ab"]
+    h = (ap * ab).sum(-1).mul_(c["inv_ab2"]).clamp_(0.0, 1.0)
+    e = torch.addcmul(ap, h[..., None], ab, value=-1.0)  # offset of the point from segment s
     d2s, idx = (e * e).sum(-1).min(-1)  # nearest segment of every point
-    d = torch.sqrt(d2s + 1e-12)
-    log_n = -0.5 * d * d / (eps * eps) - 0.5 * _LOG_2PI - math.log(eps)
-    out = log_n.reshape(N, T).sum(-1)
+    out = torch.add(c["const"], d2s.view(N, T).sum(-1), alpha=-0.5 / (eps * eps))
     # d/dp of -|e|^2 / (2 eps^2) is -e / eps^2 (e is orthogonal to its segment, or h is clamped)
-    grad = e.gather(1, idx[:, None, None].expand(-1, 1, 2)).reshape(N, T, 2).mul_(-1.0 / (eps * eps))
+    grad = e.gather(1, idx.view(-1, 1, 1).expand(-1, 1, 2)).view(N, T, 2).mul_(-1.0 / (eps * eps))
     if reach is not None and reach > 0:
         dT = y[:, -1, :] - c["far"]
-        out = out - 0.5 * (dT * dT).sum(-1) / (reach * reach)
+        out.add_((dT * dT).sum(-1), alpha=-0.5 / (reach * reach))
         grad[:, -1, :].add_(dT, alpha=-1.0 / (reach * reach))
     return out, grad
 
@@ -243,7 +249,9 @@ class _Adam:
         self.v = torch.zeros_like(p)
         self.step = 0
 
-    def update(self, p: Tensor, grad: Tensor) -> None:
+    def ascend(self, p: Tensor, grad: Tensor) -> None:
+        """One step UP ``grad`` (d s/dy): Adam on -s, with the sign folded into the update
+        (the moments of -g are -m and v; float negation is exact)."""
         self.step += 1
         step = float(self.step)
         self.m.lerp_(grad, 1 - self.b1)
@@ -251,8 +259,8 @@ class _Adam:
         bias_correction1 = 1 - self.b1**step
         bias_correction2 = 1 - self.b2**step
         step_size = self.lr / bias_correction1
-        denom = (self.v.sqrt() / bias_correction2**0.5).add_(self.eps)
-        p.addcdiv_(self.m, denom, value=-step_size)
+        denom = self.v.sqrt().div_(bias_correction2**0.5).add_(self.eps)
+        p.addcdiv_(self.m, denom, value=step_size)
 
 
 # ----------------------------------------------------------------------------- the loop
@@ -289,16 +297,15 @@ def optimise_fast(
         best_ll = None
         trace: list[float] = []
         s_init = s_last = None
-        neg_inf = torch.tensor(-math.inf, dtype=y.dtype, device=y.device)
         try:
             for i in range(steps + 1):
                 last = i == steps
                 ll = dec.forward(y)  # [K, N]
-                s = op(ll)
+                s, g_op = operator_value_grad(op, ll)
                 if use_goal:
                     gv, gg = value_grad(y, goal)
-                    s = s + w_goal * gv
-                sd = torch.where(torch.isnan(s), neg_inf, s)
+                    s = torch.add(s, gv, alpha=w_goal)
+                sd = torch.nan_to_num(s, nan=-math.inf, posinf=math.inf, neginf=-math.inf)
                 if best_ll is None:
                     best_ll = ll.clone()
                     s_init = sd.clone()
@@ -310,12 +317,12 @@ def optimise_fast(
                 if last:
                     s_last = sd
                     break
-                # gradient of -s (Adam descends on -s): decoder backward of -d⊕/dll, minus w_G * dgoal/dy
-                grad = dec.grad_y(operator_grad(op, ll).neg_())
+                # ds/dy: the decoder's backward of d⊕/dll, plus w_G d goal/dy; Adam ascends on it
+                grad = dec.grad_y(g_op)
                 if use_goal:
-                    grad.add_(gg, alpha=-w_goal)
+                    grad.add_(gg, alpha=w_goal)
                 torch.nan_to_num_(grad, nan=0.0, posinf=0.0, neginf=0.0)
-                adam.update(y, grad)
+                adam.ascend(y, grad)
         finally:
             dec.close()
         info = {"steps": steps, "objective_init": s_init.cpu().numpy(), "objective_last": s_last.cpu().numpy(), "objective_trace": trace, "fast": True}
