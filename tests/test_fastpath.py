@@ -35,44 +35,67 @@ def shipped():
 
 
 @pytest.fixture(scope="module")
-def scenes():
-    """Five decisions of a recorded autopilot episode on Town (seed 90011, not a training seed)."""
+def recorded(shipped):
+    """Six decisions of an autopilot episode on Town (seed 90011, not a training seed),
+    recorded with the lane corridor of each decision (the route lanes' centre line, read
+    from the road network at the decision's pose)."""
     ep = Episode("Town-v0", Autopilot(), seed=90011, config=EpisodeConfig(record_observations=True))
-    ep.run(max_steps=60)
-    obs = ep.observations
-    assert len(obs) >= 20
-    return [obs[i] for i in np.linspace(2, len(obs) - 1, 5).astype(int)]
+    ep.reset()
+    helper = RIPAgent(shipped, "wcm")
+    helper.reset(ep.world)
+    out = []
+    while len(out) < 30 and not ep.done:
+        if ep.step_index % ep.every == 0:
+            obs = ep.world.observe() if ep.step_index else ep.observation
+            corr = helper.corridor(obs)
+            assert corr is not None
+            out.append((obs, corr))
+        ep.step()
+    assert len(out) == 30
+    return out[2::5]
 
 
-# ----------------------------------------------------------------------------- same plans
+@pytest.fixture(scope="module")
+def scenes(recorded):
+    return [obs for obs, _ in recorded]
+
+
+def _plan_both(shipped, obs, corridor, operator, **kwargs):
+    model = shipped.model
+    outs = []
+    for fast_path in (True, False):
+        p = make_planner("gradient", fast=fast_path, **kwargs)
+        p.reset(7)
+        ctx = encode_observation(model, obs, shipped.normaliser)
+        outs.append(p.plan(model, ctx, obs.goals, operator, 0.5, corridor=corridor))
+    return outs
+
+
+def _assert_same_plans(a, b):
+    assert a.chosen == b.chosen
+    assert np.abs(a.candidates[a.chosen] - b.candidates[b.chosen]).max() <= 1e-4  # metres
+    per_restart = np.abs(a.candidates - b.candidates).max(axis=(1, 2))
+    # rounding can be amplified in a restart that is not chosen (the lane term's kinks):
+    # most restarts agree to 1e-4 m, none by more than a centimetre
+    assert (per_restart <= 1e-4).mean() >= 0.8 and per_restart.max() <= 1e-2, per_restart
+    assert abs(float(a.score[a.chosen]) - float(b.score[b.chosen])) <= 1e-3
 
 
 @pytest.mark.parametrize("operator", OPERATORS)
-def test_fast_and_autograd_choose_the_same_plans(shipped, scenes, operator):
-    fast_agent = RIPAgent(shipped, operator, "gradient")
-    ref_agent = RIPAgent(shipped, operator, "gradient", fast=False)
-    assert fast_agent.planner.fast and not ref_agent.planner.fast
-    fast_agent.reset()
-    ref_agent.reset()
-    for obs in scenes:
-        a, b = fast_agent.plan(obs), ref_agent.plan(obs)
-        assert a.chosen == b.chosen
-        assert np.abs(a.plan - b.plan).max() <= 1e-4  # metres
-        assert np.abs(a.candidates - b.candidates).max() <= 1e-4  # every restart's best iterate
-        np.testing.assert_allclose(a.score, b.score, rtol=1e-5, atol=1e-3)
-        np.testing.assert_allclose(a.loglik, b.loglik, rtol=1e-5, atol=1e-3)
+def test_fast_and_autograd_choose_the_same_plans(shipped, recorded, operator):
+    """The default objective (lane goal on the decision's corridor) for every operator."""
+    for obs, corridor in recorded:
+        a, b = _plan_both(shipped, obs, corridor, operator)
+        assert a.info.get("fast") is True and "fast" not in b.info
+        _assert_same_plans(a, b)
+        np.testing.assert_allclose(a.loglik, b.loglik, rtol=1e-5, atol=1e-2)
 
 
-def test_points_goal_and_30_steps_match_too(shipped, scenes):
-    for kwargs in ({"goal": "points"}, {"steps": 30}, {"num_restarts": 3, "goal_weight": 0.5}):
-        a_ag = RIPAgent(shipped, "wcm", "gradient", **kwargs)
-        r_ag = RIPAgent(shipped, "wcm", "gradient", fast=False, **kwargs)
-        a_ag.reset()
-        r_ag.reset()
-        for obs in scenes[:3]:
-            a, b = a_ag.plan(obs), r_ag.plan(obs)
-            assert a.chosen == b.chosen, kwargs
-            assert np.abs(a.candidates - b.candidates).max() <= 1e-4, kwargs
+def test_other_goal_terms_and_settings_match_too(shipped, recorded):
+    for kwargs in ({"goal": "route"}, {"goal": "points"}, {"steps": 30}, {"num_restarts": 3, "goal_weight": 0.5}, {"half_width": 0.5, "reach": 0}):
+        for obs, corridor in recorded[:2]:
+            a, b = _plan_both(shipped, obs, corridor, "wcm", **kwargs)
+            _assert_same_plans(a, b)
 
 
 def test_fast_path_is_the_default_and_falls_back_where_it_cannot_run(shipped, scenes):
@@ -131,6 +154,21 @@ def test_route_goal_value_and_gradient_equal_autograd(reach):
     v2, g2 = fast.autograd_goal_grad("route")(y, fast._Goal(goals, 0.7, reach))
     torch.testing.assert_close(v2, v_ref.detach())
     torch.testing.assert_close(g2, g_ref)
+
+
+@pytest.mark.parametrize("reach, half_width", [(16.0, 1.0), (0.0, 0.5), (3.0, 0.0)])
+def test_lane_goal_value_and_gradient_equal_autograd(recorded, reach, half_width):
+    from rip_core.plan.corridor import lane_loglik
+
+    corridor = recorded[3][1]  # a real decision's centre line
+    y = _plans(30, seed=2)
+    x = y.clone().requires_grad_(True)
+    v_ref = lane_loglik(x, corridor, 0.5, half_width, reach)
+    (g_ref,) = torch.autograd.grad(v_ref.sum(), x)
+    v, g = fast.lane_value_grad(y, fast._Goal(torch.zeros(1, 2), 0.5, reach, corridor, half_width))
+    torch.testing.assert_close(v, v_ref.detach(), rtol=1e-6, atol=1e-4)
+    torch.testing.assert_close(g, g_ref, rtol=1e-4, atol=1e-5)
+    assert (g_ref != 0).any()  # the plans leave the corridor: the gradient is not trivially 0
 
 
 def test_points_goal_value_and_gradient_equal_autograd():

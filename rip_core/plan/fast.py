@@ -16,8 +16,8 @@ gradient written out, for an ``EnsembleImitativeModel`` context of one observati
   argmax member (ties shared evenly, as autograd's ``amin`` / ``amax`` do), ``ma``
   1/K, ``cvar(alpha)`` 1/m on the m = ceil(alpha K) lowest members, ``mean_var(lambda)``
   1/K - 2 lambda (log q_k - mean) / K;
-- the goal term's value and gradient together (``GOAL_GRADIENTS``): ``route`` in closed
-  form (-e / eps^2 for the offset e of each point from its nearest route segment, and
+- the goal term's value and gradient together (``GOAL_GRADIENTS``): ``lane`` (the
+  default) in closed form (``corridor.lane_value_and_grad``), ``route`` in closed form (-e / eps^2 for the offset e of each point from its nearest route segment, and
   -(y_T - g_G) / reach^2 on the end point), ``points`` in closed form (softmax-weighted
   -(y_T - g) / eps^2); any other goal term falls back to autograd on the goal term alone
   (``autograd_goal_grad``), and ``register_goal_gradient`` adds a closed form;
@@ -40,7 +40,7 @@ from typing import Any, Callable
 import torch
 
 from ..learn.gru_kernel import _derive, _ens_gru_backward, _ens_gru_forward, _ws_give, _ws_key, _ws_new, _ws_take
-from .aggregate import Operator, goal_term
+from .aggregate import DEFAULT_REACH, Operator, goal_term
 
 Tensor = torch.Tensor
 
@@ -154,12 +154,15 @@ def operator_value_grad(op: Operator, ll: Tensor) -> tuple[Tensor, Tensor]:
 
 
 class _Goal:
-    """What a goal gradient needs: the goals ``[G, 2]``, eps, reach, and a per-decision cache."""
+    """What a goal gradient needs: the goals ``[G, 2]``, eps, the progress tolerance
+    ``reach`` (already resolved: None = the kind's default, ``aggregate.DEFAULT_REACH``),
+    the decision's ``corridor`` and ``half_width`` (lane goal), and a per-decision cache."""
 
-    __slots__ = ("goals", "epsilon", "reach", "cache")
+    __slots__ = ("goals", "epsilon", "reach", "corridor", "half_width", "cache")
 
-    def __init__(self, goals: Tensor, epsilon: float, reach: float | None) -> None:
+    def __init__(self, goals: Tensor, epsilon: float, reach: float | None, corridor: Any = None, half_width: float | None = None) -> None:
         self.goals, self.epsilon, self.reach, self.cache = goals, float(epsilon), reach, {}
+        self.corridor, self.half_width = corridor, half_width
 
 
 def route_value_grad(y: Tensor, g: _Goal) -> tuple[Tensor, Tensor]:
@@ -210,6 +213,53 @@ def points_value_grad(y: Tensor, g: _Goal) -> tuple[Tensor, Tensor]:
     return out, grad
 
 
+def lane_value_grad(y: Tensor, g: _Goal) -> tuple[Tensor, Tensor]:
+    """``corridor.lane_loglik`` and its gradient in y (the closed form of
+    ``corridor.lane_value_and_grad``) on the decision's corridor (or the chords through the
+    goals without one), in about half its operations: the polyline's segment constants are
+    made once per decision, the offset e = y - foot of the nearest segment is reused for
+    the corridor gradient, and the progress term works on the N end points only. Same
+    value up to float rounding."""
+    c = g.cache
+    N, T, _ = y.shape
+    if "lane" not in c:
+        from .corridor import LANE_HALF_WIDTH, goals_corridor
+
+        corr = g.corridor if g.corridor is not None else goals_corridor(g.goals.cpu().numpy())
+        poly = torch.as_tensor(corr.points, dtype=y.dtype, device=y.device)
+        a, ab = poly[:-1], poly[1:] - poly[:-1]  # [S, 2]
+        L2 = (ab * ab).sum(-1)
+        L = L2.sqrt()
+        s0 = torch.cat([L.new_zeros(1), L.cumsum(0)[:-1]])  # arc length at each segment start
+        unit = ab / L.clamp_min(1e-9)[:, None]
+        hw = LANE_HALF_WIDTH if g.half_width is None else float(g.half_width)
+        c["lane"] = (a, ab, 1.0 / L2.clamp_min(1e-12), L, s0, unit, float(corr.target), hw)
+    a, ab, inv_L2, L, s0, unit, target, hw = c["lane"]
+    eps2 = g.epsilon * g.epsilon
+    ap = y.reshape(N * T, 1, 2) - a  # [P, S, 2]
+    hr = (ap * ab).sum(-1).mul_(inv_L2)  # [P, S] unclamped projection
+    h = hr.clamp(0.0, 1.0)
+    e = torch.addcmul(ap, h[..., None], ab, value=-1.0)  # y - foot on every segment
+    d2, j = (e * e).sum(-1).min(-1)  # nearest segment
+    d = d2.add_(1e-12).sqrt_()
+    over = (d - hw).clamp_min_(0.0)  # [P] distance outside the flat corridor
+    value = (over * over).view(N, T).sum(-1).mul_(-0.5 / eps2)
+    ej = e.gather(1, j.view(-1, 1, 1).expand(-1, 1, 2)).view(N, T, 2)
+    grad = ej.mul_((over / d).mul_(-1.0 / eps2).view(N, T, 1))  # -relu(d - h) / eps^2 (y - foot) / d
+    reach = g.reach
+    if reach is not None and reach > 0:
+        jT = j.view(N, T)[:, -1]  # [N] end points
+        rows = torch.arange(N, device=y.device) * T + (T - 1)
+        hrT = hr[rows, jT]
+        sT = torch.addcmul(s0[jT], hrT.clamp(0.0, 1.0), L[jT])
+        short = (target - sT).clamp_min_(0.0)
+        r2 = reach * reach
+        value.add_(short * short, alpha=-0.5 / r2)
+        inside = ((hrT > 0.0) & (hrT < 1.0)).to(y.dtype)
+        grad[:, -1, :].addcmul_(unit[jT], (short * inside).mul_(1.0 / r2)[:, None])
+    return value, grad
+
+
 def autograd_goal_grad(kind: str) -> Callable[[Tensor, _Goal], tuple[Tensor, Tensor]]:
     """Fallback for a goal term without a closed form: ``aggregate.goal_term(kind)`` and
     autograd on it ALONE (a small graph; the decoder and the operator stay closed-form)."""
@@ -217,7 +267,8 @@ def autograd_goal_grad(kind: str) -> Callable[[Tensor, _Goal], tuple[Tensor, Ten
     def value_grad(y: Tensor, g: _Goal) -> tuple[Tensor, Tensor]:
         with torch.inference_mode(False), torch.enable_grad():
             yy = y.clone().requires_grad_(True)  # a normal tensor (y may be an inference tensor)
-            v = goal_term(yy, g.goals.clone(), g.epsilon, kind, g.reach)
+            reach = 0.0 if g.reach is None else g.reach  # resolved already: None means none here
+            v = goal_term(yy, g.goals.clone(), g.epsilon, kind, reach, g.corridor, g.half_width)
             (gr,) = torch.autograd.grad(v.sum(), yy)
         return v.detach(), gr
 
@@ -226,6 +277,7 @@ def autograd_goal_grad(kind: str) -> Callable[[Tensor, _Goal], tuple[Tensor, Ten
 
 #: goal term name -> ``(y [N,T,2], goal) -> (value [N], d value / dy [N,T,2])``
 GOAL_GRADIENTS: dict[str, Callable[[Tensor, _Goal], tuple[Tensor, Tensor]]] = {
+    "lane": lane_value_grad,
     "route": route_value_grad,
     "points": points_value_grad,
 }
@@ -289,7 +341,8 @@ def optimise_fast(
         if use_goal:
             kind = planner.goal
             value_grad = GOAL_GRADIENTS.get(kind) or autograd_goal_grad(kind)
-            goal = _Goal(gt, epsilon, planner.reach)
+            reach = planner.reach if planner.reach is not None else DEFAULT_REACH.get(kind)
+            goal = _Goal(gt, epsilon, reach, getattr(planner, "_corridor", None), getattr(planner, "half_width", None))
         dec = FusedDecoder(model, ctx, y)
         adam = _Adam(y, planner.lr)
         best_y = y0.detach().clone()
