@@ -98,6 +98,18 @@ def test_other_goal_terms_and_settings_match_too(shipped, recorded):
             _assert_same_plans(a, b)
 
 
+def test_the_product_plans_on_the_fast_path_unless_told_not_to(monkeypatch):
+    from rip_core.agents import AgentSpec, build_agent
+
+    agent, _ = build_agent(AgentSpec("rip-wcm", seed=0))  # what rip drive, the runner and the dashboard build
+    assert agent.planner.name == "gradient" and agent.planner.fast
+    agent, _ = build_agent(AgentSpec("rip-wcm", seed=0, planner_kwargs={"fast": False}))
+    assert not agent.planner.fast
+    monkeypatch.setenv("RIP_FAST_PLANNER", "0")
+    assert not make_planner("gradient").fast and not make_planner("hybrid").fast
+    assert make_planner("gradient", fast=True).fast
+
+
 def test_fast_path_is_the_default_and_falls_back_where_it_cannot_run(shipped, scenes):
     obs = scenes[0]
     model = shipped.model

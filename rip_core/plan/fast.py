@@ -230,33 +230,38 @@ def lane_value_grad(y: Tensor, g: _Goal) -> tuple[Tensor, Tensor]:
         a, ab = poly[:-1], poly[1:] - poly[:-1]  # [S, 2]
         L2 = (ab * ab).sum(-1)
         L = L2.sqrt()
+        inv_L2 = 1.0 / L2.clamp_min(1e-12)
         s0 = torch.cat([L.new_zeros(1), L.cumsum(0)[:-1]])  # arc length at each segment start
         unit = ab / L.clamp_min(1e-9)[:, None]
+        # projection h = (y - a).ab / |ab|^2 = y . (ab / |ab|^2) - a.ab / |ab|^2: one addmm
+        proj_w = (ab * inv_L2[:, None]).t().contiguous()  # [2, S]
+        proj_b = -(a * ab).sum(-1) * inv_L2  # [S]
+        table = torch.cat([s0[:, None], L[:, None], unit], 1)  # [S, 4]: what the end point reads
         hw = LANE_HALF_WIDTH if g.half_width is None else float(g.half_width)
-        c["lane"] = (a, ab, 1.0 / L2.clamp_min(1e-12), L, s0, unit, float(corr.target), hw)
-    a, ab, inv_L2, L, s0, unit, target, hw = c["lane"]
+        c["lane"] = (a, ab, proj_w, proj_b, table, float(corr.target), hw)
+    a, ab, proj_w, proj_b, table, target, hw = c["lane"]
     eps2 = g.epsilon * g.epsilon
-    ap = y.reshape(N * T, 1, 2) - a  # [P, S, 2]
-    hr = (ap * ab).sum(-1).mul_(inv_L2)  # [P, S] unclamped projection
+    flat = y.reshape(N * T, 2)
+    hr = torch.addmm(proj_b, flat, proj_w)  # [P, S] unclamped projection on every segment
     h = hr.clamp(0.0, 1.0)
-    e = torch.addcmul(ap, h[..., None], ab, value=-1.0)  # y - foot on every segment
+    e = torch.addcmul(flat[:, None, :] - a, h[..., None], ab, value=-1.0)  # y - foot on every segment
     d2, j = (e * e).sum(-1).min(-1)  # nearest segment
     d = d2.add_(1e-12).sqrt_()
     over = (d - hw).clamp_min_(0.0)  # [P] distance outside the flat corridor
     value = (over * over).view(N, T).sum(-1).mul_(-0.5 / eps2)
     ej = e.gather(1, j.view(-1, 1, 1).expand(-1, 1, 2)).view(N, T, 2)
-    grad = ej.mul_((over / d).mul_(-1.0 / eps2).view(N, T, 1))  # -relu(d - h) / eps^2 (y - foot) / d
+    grad = ej.mul_(torch.div(over, d).mul_(-1.0 / eps2).view(N, T, 1))  # -relu(d - h) / eps^2 (y - foot) / d
     reach = g.reach
     if reach is not None and reach > 0:
-        jT = j.view(N, T)[:, -1]  # [N] end points
-        rows = torch.arange(N, device=y.device) * T + (T - 1)
-        hrT = hr[rows, jT]
-        sT = torch.addcmul(s0[jT], hrT.clamp(0.0, 1.0), L[jT])
-        short = (target - sT).clamp_min_(0.0)
+        jT = j.view(N, T)[:, -1:]  # [N, 1] end points' segments
+        hrT = hr.view(N, T, -1)[:, -1].gather(1, jT)[:, 0]
+        tab = table[jT[:, 0]]  # [N, 4]: s0, L, unit direction
+        hc = hrT.clamp(0.0, 1.0)
+        short = (target - torch.addcmul(tab[:, 0], hc, tab[:, 1])).clamp_min_(0.0)  # s* - s(y_T), >= 0
         r2 = reach * reach
-        value.add_(short * short, alpha=-0.5 / r2)
-        inside = ((hrT > 0.0) & (hrT < 1.0)).to(y.dtype)
-        grad[:, -1, :].addcmul_(unit[jT], (short * inside).mul_(1.0 / r2)[:, None])
+        value.addcmul_(short, short, value=-0.5 / r2)
+        inside = short * (hc == hrT)  # 0 where the projection is clamped to a segment end
+        grad[:, -1, :].addcmul_(tab[:, 2:], inside[:, None], value=1.0 / r2)
     return value, grad
 
 

@@ -299,6 +299,9 @@ class GradientPlanner(Planner):
         seed: seeds the initial samples.
         fast: the autograd-free step of ``rip_core.plan.fast`` for ensemble contexts
             (default); ``False`` keeps autograd + ``torch.optim.Adam``, the reference.
+            None: ``RIP_FAST_PLANNER`` in the environment decides (``0`` = reference),
+            so ``rip drive``, the benchmark runner and the dashboard can be switched
+            without code (or pass ``planner_kwargs={"fast": False}``).
     """
 
     name = "gradient"
@@ -310,9 +313,13 @@ class GradientPlanner(Planner):
         lr: float = 0.3,
         goal_weight: float = 1.0,
         seed: int = 0,
-        fast: bool = True,
+        fast: bool | None = None,
     ) -> None:
         super().__init__(seed, goal_weight)
+        if fast is None:
+            import os
+
+            fast = os.environ.get("RIP_FAST_PLANNER", "1").strip() not in ("0", "false", "no")
         self.fast = bool(fast)
         if num_restarts < 1 or steps < 0 or lr <= 0:
             raise ValueError("GradientPlanner needs num_restarts >= 1, steps >= 0, lr > 0")
