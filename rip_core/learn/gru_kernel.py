@@ -8,6 +8,14 @@ function: 3 ops per step backward instead of ~20 through the per-step graph. Sam
 numbers as the reference ``ImitativeModel`` loop (tests/test_models.py checks both
 values and gradients).
 
+The two time loops (4 ops a step forward, 3 backward) are compiled by TorchScript
+(``_Loops``: the same aten ops in the same order, so the same numbers; the Python
+interpreter no longer runs between them). ``torch.jit.script`` is deprecated in torch
+2.x but shipped; where it fails, or with ``RIP_SCRIPTED_LOOPS=0``, the Python loops run.
+Workspaces made under ``torch.inference_mode`` are pooled apart from the others, and
+inference tensors (no version counter) are accepted, so the scoring-only planners and
+the gradient planner's fast path (``rip_core.plan.fast``) run in inference mode.
+
 Private torch API: ``_engine_will_execute`` is the ONE place this package uses it
 (``torch._C._will_engine_execute_node``, to skip weight gradients that the running
 backward pass will not use, e.g. in gradient-based planning). If a torch release
