@@ -254,9 +254,11 @@ def main() -> None:
     wall, cpu, stages, results = _round_robin(rows, observations, args.warmup)
     load1 = os.getloadavg()
 
-    # the fast and the autograd path choose the same plans (same restarts, same iterates)
+    # the fast and the autograd path choose the same plans (same restarts, same iterates);
+    # gradient-ref is not compared: its members draw their initial samples one by one, a
+    # different random stream, so its restarts start elsewhere
     agree = {}
-    for a, b in (("gradient", "gradient-autograd"), ("gradient-30", "gradient-30-autograd"), ("gradient", "gradient-ref")):
+    for a, b in (("gradient", "gradient-autograd"), ("gradient-30", "gradient-30-autograd")):
         same = sum(int(x.chosen == y.chosen) for x, y in zip(results[a], results[b]))
         dmax = max(float(np.abs(x.plan - y.plan).max()) for x, y in zip(results[a], results[b]))
         agree[f"{a} vs {b}"] = {"same_choice": same, "of": len(results[a]), "max_plan_diff_m": dmax}
