@@ -229,26 +229,6 @@ def test_fused_decoder_gradient_equals_autograd_through_the_kernel(shipped, scen
 # ----------------------------------------------------------------------------- kernel details
 
 
-def test_scripted_time_loops_give_the_python_loops_numbers(shipped, scenes):
-    model = shipped.model
-    ctx = encode_observation(model, scenes[2], shipped.normaliser)
-    y = _plans(6).requires_grad_(True)
-    saved = gru_kernel._LOOPS
-    try:
-        out = []
-        for loops in ("scripted", "python"):
-            if loops == "python":
-                py = gru_kernel._Loops.__new__(gru_kernel._Loops)
-                py.forward, py.backward, py.scripted = gru_kernel._forward_loop, gru_kernel._backward_loop, False
-                gru_kernel._LOOPS = py
-            ll = model.loglik_from_context(ctx, y)
-            (g,) = torch.autograd.grad(ll.sum(), y)
-            out.append((ll.detach(), g))
-    finally:
-        gru_kernel._LOOPS = saved
-    assert torch.equal(out[0][0], out[1][0]) and torch.equal(out[0][1], out[1][1])
-
-
 def test_workspace_is_reused_at_200_restarts():
     """Past the old 1 << 19 cap (N > 51 at K = 5) every forward allocated its buffers afresh."""
     model = EnsembleImitativeModel(ModelConfig(ensemble_size=5), seed=0).eval()

@@ -8,11 +8,11 @@ function: 3 ops per step backward instead of ~20 through the per-step graph. Sam
 numbers as the reference ``ImitativeModel`` loop (tests/test_models.py checks both
 values and gradients).
 
-The two time loops (4 ops a step forward, 3 backward) are compiled by TorchScript
-(``_Loops``: the same aten ops in the same order, so the same numbers; the Python
-interpreter no longer runs between them). ``torch.jit.script`` is deprecated in torch
-2.x but shipped; where it fails, or with ``RIP_SCRIPTED_LOOPS=0``, the Python loops run.
-Workspaces made under ``torch.inference_mode`` are pooled apart from the others, and
+The two time loops run 5 ops a step forward and 3 backward on per-step views made once
+per workspace (``_forward_loop``, ``_backward_loop``). Compiling them with TorchScript was
+measured (issue 16) and gave no speed-up: 413 us against 392 us for the forward loop at
+K = 5, N = 10, T = 8, because the interpreter then unpacks the lists of views on every
+call; so they stay Python. Workspaces made under ``torch.inference_mode`` are pooled apart from the others, and
 inference tensors (no version counter) are accepted, so the scoring-only planners and
 the gradient planner's fast path (``rip_core.plan.fast``) run in inference mode.
 
@@ -26,8 +26,6 @@ gradient: slower, never wrong.
 from __future__ import annotations
 
 import math
-import os
-import warnings
 from typing import TYPE_CHECKING
 
 import torch
@@ -184,7 +182,7 @@ def _forward_loop(
     xs: list[Tensor], rzs: list[Tensor], rs: list[Tensor], zs: list[Tensor],
     ghns: list[Tensor], gins: list[Tensor], hs: list[Tensor], w_hh_t: Tensor,
 ) -> None:
-    """The forward recurrence, 4 ops a step in place (per-step views of the workspace)."""
+    """The forward recurrence, 5 ops a step in place (per-step views of the workspace)."""
     for t in range(len(xs)):  # torch.nn.GRU gate order r, z, n
         xs[t].baddbmm_(hs[t], w_hh_t)
         rzs[t].sigmoid_()  # X[t] now holds r, z and W_hn h + b_hn
@@ -209,34 +207,6 @@ def _backward_loop(
             dh = torch.mul(dh, zs[0], out=dhs[0])
         dh.baddbmm_(dg3s[t], w_hh)
         dh_u = dhus[t]
-
-
-class _Loops:
-    """The two time loops, compiled by TorchScript when it is available (the same aten
-    ops, so the same numbers; without the Python interpreter between them), else the
-    Python functions above. ``RIP_SCRIPTED_LOOPS=0`` in the environment keeps Python."""
-
-    def __init__(self) -> None:
-        self.forward, self.backward, self.scripted = _forward_loop, _backward_loop, False
-        if os.environ.get("RIP_SCRIPTED_LOOPS", "1") == "0":
-            return
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")  # torch.jit.script is deprecated (still shipped)
-                fwd, bwd = torch.jit.script(_forward_loop), torch.jit.script(_backward_loop)
-        except Exception:  # no TorchScript in this torch build, or no sources: stay in Python
-            return
-        self.forward, self.backward, self.scripted = fwd, bwd, True
-
-
-_LOOPS: _Loops | None = None
-
-
-def _loops() -> _Loops:
-    global _LOOPS
-    if _LOOPS is None:
-        _LOOPS = _Loops()
-    return _LOOPS
 
 
 #: free workspaces by problem shape: at most ``_WS_MAX_KEYS`` shapes, one free workspace
@@ -330,7 +300,7 @@ def _ens_gru_forward(
         ws.X5.addcmul_(s_d[i], d.w3[i])
         ws.GIN5.addcmul_(s_d[i], d.w_n[i])
     ws.h0_5.copy_(h0[:, :, None, :])
-    _loops().forward(ws.xs, ws.rzs, ws.rs, ws.zs, ws.ghns, ws.gins, ws.hs, d.w_hh_t)
+    _forward_loop(ws.xs, ws.rzs, ws.rs, ws.zs, ws.ghns, ws.gins, ws.hs, d.w_hh_t)
     out = ws.out
     if head_mask is not None:
         out = torch.mul(ws.Hs5, head_mask[:, None, :, None, :], out=ws.out_m).view(K, T * BN, H)
@@ -425,7 +395,7 @@ def _ens_gru_backward(g, need, ws, small, y, w_ih, w_hh, head_mask, config, d) -
     ws.fac_rz.mul_(torch.addcmul(ws.rz, ws.rz, ws.rz, value=-1.0))  # sigmoid' = s (1 - s)
     torch.mul(a, ws.r, out=ws.fac_n)
     # backward recurrence, 3 ops a step
-    _loops().backward(ws.facs, ws.dg4s, ws.dg3s, ws.dhs, ws.dhus, ws.douts, ws.zs, ws.dout_last_u, w_hh)
+    _backward_loop(ws.facs, ws.dg4s, ws.dg3s, ws.dhs, ws.dhus, ws.douts, ws.zs, ws.dout_last_u, w_hh)
     DG2 = ws.DG2
     if n_y:
         # s_t enters mu_{t+1} = s_t + delta_{t+1}, the input projection of step t + 1 (DG at
