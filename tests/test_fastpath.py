@@ -1,0 +1,265 @@
+"""The gradient planner's autograd-free fast path (rip_core.plan.fast) against the
+autograd reference (GradientPlanner(fast=False)), the closed-form gradients against
+autograd, inference mode for the scoring planners, and the decoder workspace pool.
+
+Scenes are recorded from a real autopilot episode on Town (the simulator), planned
+with the shipped ensemble (K = 5).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from rip_core.learn import gru_kernel
+from rip_core.learn.checkpoint import load_model
+from rip_core.learn.models import DropoutImitativeModel, EnsembleImitativeModel, ModelConfig
+from rip_core.loop.episode import Episode, EpisodeConfig
+from rip_core.plan import fast
+from rip_core.plan.agent import RIPAgent
+from rip_core.plan.aggregate import goal_loglik, parse_operator, route_loglik
+from rip_core.plan.planners import GradientPlanner, LibraryPlanner, SampleScorePlanner, encode_observation, make_planner
+from rip_core.world.expert import Autopilot
+
+OPERATORS = ["single", "single(3)", "bcm", "ma", "wcm", "cvar(0.4)", "mean_var(1.0)"]
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    return load_model()
+
+
+@pytest.fixture(scope="module")
+def recorded(shipped):
+    """Six decisions of an autopilot episode on Town (seed 90011, not a training seed),
+    recorded with the lane corridor of each decision (the route lanes' centre line, read
+    from the road network at the decision's pose)."""
+    ep = Episode("Town-v0", Autopilot(), seed=90011, config=EpisodeConfig(record_observations=True))
+    ep.reset()
+    helper = RIPAgent(shipped, "wcm")
+    helper.reset(ep.world)
+    out = []
+    while len(out) < 30 and not ep.done:
+        if ep.step_index % ep.every == 0:
+            obs = ep.world.observe() if ep.step_index else ep.observation
+            corr = helper.corridor(obs)
+            assert corr is not None
+            out.append((obs, corr))
+        ep.step()
+    assert len(out) == 30
+    return out[2::5]
+
+
+@pytest.fixture(scope="module")
+def scenes(recorded):
+    return [obs for obs, _ in recorded]
+
+
+def _plan_both(shipped, obs, corridor, operator, **kwargs):
+    model = shipped.model
+    outs = []
+    for fast_path in (True, False):
+        p = make_planner("gradient", fast=fast_path, **kwargs)
+        p.reset(7)
+        ctx = encode_observation(model, obs, shipped.normaliser)
+        outs.append(p.plan(model, ctx, obs.goals, operator, 0.5, corridor=corridor))
+    return outs
+
+
+def _assert_same_plans(a, b):
+    assert a.chosen == b.chosen
+    assert np.abs(a.candidates[a.chosen] - b.candidates[b.chosen]).max() <= 1e-4  # metres
+    per_restart = np.abs(a.candidates - b.candidates).max(axis=(1, 2))
+    # rounding can be amplified in a restart that is not chosen (the lane term's kinks):
+    # most restarts agree to 1e-4 m, none by more than a centimetre
+    assert (per_restart <= 1e-4).mean() >= 0.8 and per_restart.max() <= 1e-2, per_restart
+    assert abs(float(a.score[a.chosen]) - float(b.score[b.chosen])) <= 1e-3
+
+
+@pytest.mark.parametrize("operator", OPERATORS)
+def test_fast_and_autograd_choose_the_same_plans(shipped, recorded, operator):
+    """The default objective (lane goal on the decision's corridor) for every operator."""
+    for obs, corridor in recorded:
+        a, b = _plan_both(shipped, obs, corridor, operator)
+        assert a.info.get("fast") is True and "fast" not in b.info
+        _assert_same_plans(a, b)
+        np.testing.assert_allclose(a.loglik, b.loglik, rtol=1e-5, atol=1e-2)
+
+
+def test_other_goal_terms_and_settings_match_too(shipped, recorded):
+    for kwargs in ({"goal": "route"}, {"goal": "points"}, {"steps": 30}, {"num_restarts": 3, "goal_weight": 0.5}, {"half_width": 0.5, "reach": 0}):
+        for obs, corridor in recorded[:2]:
+            a, b = _plan_both(shipped, obs, corridor, "wcm", **kwargs)
+            _assert_same_plans(a, b)
+
+
+def test_the_product_plans_on_the_fast_path_unless_told_not_to(monkeypatch):
+    from rip_core.agents import AgentSpec, build_agent
+
+    agent, _ = build_agent(AgentSpec("rip-wcm", seed=0))  # what rip drive, the runner and the dashboard build
+    assert agent.planner.name == "gradient" and agent.planner.fast
+    agent, _ = build_agent(AgentSpec("rip-wcm", seed=0, planner_kwargs={"fast": False}))
+    assert not agent.planner.fast
+    monkeypatch.setenv("RIP_FAST_PLANNER", "0")
+    assert not make_planner("gradient").fast and not make_planner("hybrid").fast
+    assert make_planner("gradient", fast=True).fast
+
+
+def test_fast_path_is_the_default_and_falls_back_where_it_cannot_run(shipped, scenes):
+    obs = scenes[0]
+    model = shipped.model
+    ctx = encode_observation(model, obs, shipped.normaliser)
+    p = make_planner("gradient")
+    assert p.fast
+    out = p.plan(model, ctx, obs.goals, "wcm", 0.5)
+    assert out.info.get("fast") is True
+    ref = make_planner("gradient", fast=False).plan(model, ctx, obs.goals, "wcm", 0.5)
+    assert "fast" not in ref.info
+    # MC dropout has no fused ensemble decoder: the reference path runs, and plans
+    mc = DropoutImitativeModel(ModelConfig(dropout=0.1, mc_samples=3), seed=0).eval()
+    mctx = encode_observation(mc, obs, None, torch.Generator().manual_seed(0))
+    out = make_planner("gradient", steps=2).plan(mc, mctx, obs.goals, "wcm", 0.5)
+    assert "fast" not in out.info and np.isfinite(out.score).all()
+
+
+# ----------------------------------------------------------------------------- closed forms
+
+
+@pytest.mark.parametrize("operator", OPERATORS[:1] + OPERATORS[2:])
+def test_operator_gradients_equal_autograd(operator):
+    op = parse_operator(operator)
+    g = torch.Generator().manual_seed(1)
+    ll = torch.randn(5, 12, generator=g) * 10
+    ll[1, 3] = ll[4, 3] = ll[:, 3].min() - 1.0  # a tie for the worst member
+    ll[0, 7] = ll[2, 7] = ll[:, 7].max() + 1.0  # and for the best
+    x = ll.clone().requires_grad_(True)
+    (want,) = torch.autograd.grad(op(x).sum(), x)
+    value, got = fast.operator_value_grad(op, ll)
+    torch.testing.assert_close(value, op(ll))
+    torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-7)
+    if op.name == "wcm":
+        assert got[1, 3] == got[4, 3] == 0.5  # ties share the gradient as autograd's amin does
+
+
+def _plans(n=7, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    base = torch.stack([torch.arange(1, 9, dtype=torch.float32) * 2.0, torch.zeros(8)], -1)
+    return base + torch.randn(n, 8, 2, generator=g) * 2.0
+
+
+@pytest.mark.parametrize("reach", [8.0, None])
+def test_route_goal_value_and_gradient_equal_autograd(reach):
+    y = _plans()
+    goals = torch.tensor([[6.0, 0.5], [12.0, 2.0], [18.0, 6.0]])
+    x = y.clone().requires_grad_(True)
+    v_ref = route_loglik(x, goals, 0.7, reach)
+    (g_ref,) = torch.autograd.grad(v_ref.sum(), x)
+    v, g = fast.route_value_grad(y, fast._Goal(goals, 0.7, reach))
+    torch.testing.assert_close(v, v_ref.detach(), rtol=1e-6, atol=1e-4)
+    torch.testing.assert_close(g, g_ref, rtol=1e-4, atol=1e-4)
+    # the autograd fallback (for goal terms without a closed form) agrees too
+    v2, g2 = fast.autograd_goal_grad("route")(y, fast._Goal(goals, 0.7, reach))
+    torch.testing.assert_close(v2, v_ref.detach())
+    torch.testing.assert_close(g2, g_ref)
+
+
+@pytest.mark.parametrize("reach, half_width", [(16.0, 1.0), (0.0, 0.5), (3.0, 0.0)])
+def test_lane_goal_value_and_gradient_equal_autograd(recorded, reach, half_width):
+    from rip_core.plan.corridor import lane_loglik
+
+    corridor = recorded[3][1]  # a real decision's centre line
+    y = _plans(30, seed=2)
+    x = y.clone().requires_grad_(True)
+    v_ref = lane_loglik(x, corridor, 0.5, half_width, reach)
+    (g_ref,) = torch.autograd.grad(v_ref.sum(), x)
+    v, g = fast.lane_value_grad(y, fast._Goal(torch.zeros(1, 2), 0.5, reach, corridor, half_width))
+    torch.testing.assert_close(v, v_ref.detach(), rtol=1e-6, atol=1e-4)
+    torch.testing.assert_close(g, g_ref, rtol=1e-4, atol=1e-5)
+    assert (g_ref != 0).any()  # the plans leave the corridor: the gradient is not trivially 0
+
+
+def test_points_goal_value_and_gradient_equal_autograd():
+    y = _plans()
+    goals = torch.tensor([[14.0, 0.5], [16.0, -1.0]])
+    x = y.clone().requires_grad_(True)
+    v_ref = goal_loglik(x, goals, 1.5)
+    (g_ref,) = torch.autograd.grad(v_ref.sum(), x)
+    v, g = fast.points_value_grad(y, fast._Goal(goals, 1.5, None))
+    torch.testing.assert_close(v, v_ref.detach(), rtol=1e-6, atol=1e-5)
+    torch.testing.assert_close(g, g_ref, rtol=1e-5, atol=1e-6)
+
+
+def test_in_place_adam_is_torch_adam():
+    g = torch.Generator().manual_seed(3)
+    p_ref = torch.randn(4, 8, 2, generator=g)
+    p = p_ref.clone()
+    p_ref.requires_grad_(True)
+    opt = torch.optim.Adam([p_ref], lr=0.3)
+    adam = fast._Adam(p, 0.3)
+    for _ in range(6):
+        ascent = torch.randn(4, 8, 2, generator=g)
+        p_ref.grad = -ascent  # torch descends on -s
+        opt.step()
+        adam.ascend(p, ascent)
+    assert torch.equal(p, p_ref.detach())  # bitwise
+
+
+def test_fused_decoder_gradient_equals_autograd_through_the_kernel(shipped, scenes):
+    model = shipped.model
+    ctx = encode_observation(model, scenes[1], shipped.normaliser)
+    y = _plans(9)
+    w = torch.randn(model.num_members, 9, generator=torch.Generator().manual_seed(0))
+    x = y.clone().requires_grad_(True)
+    ll_ref = model.loglik_from_context(ctx, x)
+    (g_ref,) = torch.autograd.grad((ll_ref * w).sum(), x)
+    with torch.inference_mode():
+        dec = fast.FusedDecoder(model, ctx, y)
+        ll = dec.forward(y.clone())
+        g = dec.grad_y(w)
+        dec.close()
+    assert torch.equal(ll, ll_ref.detach())  # the same kernel
+    assert torch.equal(g, g_ref)
+
+
+# ----------------------------------------------------------------------------- kernel details
+
+
+def test_workspace_is_reused_at_200_restarts():
+    """Past the old 1 << 19 cap (N > 51 at K = 5) every forward allocated its buffers afresh."""
+    model = EnsembleImitativeModel(ModelConfig(ensemble_size=5), seed=0).eval()
+    ctx = model.encode(torch.zeros(1, 4, 64, 64), torch.zeros(1, 3))
+    y = _plans(200)
+    gru_kernel._WORKSPACES.clear()
+    with torch.no_grad():
+        model.loglik_from_context(ctx, y)
+    key = gru_kernel._ws_key(y, 5, 1, 64, False)
+    assert gru_kernel._WORKSPACES.get(key), "the N = 200 workspace was not kept"
+    ws = gru_kernel._WORKSPACES[key][0]
+    with torch.no_grad():
+        model.loglik_from_context(ctx, y)
+    assert gru_kernel._WORKSPACES[key][0] is ws  # taken and given back, not rebuilt
+
+
+def test_scoring_planners_run_under_inference_mode(shipped, scenes):
+    model = shipped.model
+    obs = scenes[3]
+    lib = LibraryPlanner()
+    for planner in (SampleScorePlanner(seed=4), lib):
+        ctx = encode_observation(model, obs, shipped.normaliser)
+        planner.reset(4)
+        want = planner.plan(model, ctx, obs.goals, "wcm", 0.5)
+        with torch.inference_mode():  # the whole decision, encode included
+            ctx_i = encode_observation(model, obs, shipped.normaliser)
+            planner.reset(4)
+            got = planner.plan(model, ctx_i, obs.goals, "wcm", 0.5)
+        assert got.chosen == want.chosen
+        np.testing.assert_allclose(got.score, want.score, rtol=1e-6, atol=1e-5)
+    # a workspace made in inference mode does not leak into an autograd forward (keys differ)
+    agent = RIPAgent(shipped, "wcm", "gradient", fast=False, steps=2)
+    agent.reset()
+    assert math.isfinite(float(agent.plan(obs).score.max()))
