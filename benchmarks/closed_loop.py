@@ -1,5 +1,5 @@
 """Closed-loop first look (issue 4): success and infractions of learned agents over
-trials on one task per family, with the shipped model and the default planner.
+trials on one task per family, with the shipped models (or ``--ensemble/--dim/--cil FILE``) and the default planner.
 
     .venv/bin/python benchmarks/closed_loop.py --trials 10 --workers 2 --out /tmp/closed_loop.jsonl
 
@@ -27,14 +27,15 @@ TASKS = "Town-v0,AbnormalTurns0-v0,BusyTown0-v0,Hills0-v0,Roundabouts0-v0"
 
 
 def job(a):
-    task, agent, seed = a
+    task, agent, seed, checkpoints = a
     import torch
 
     torch.set_num_threads(1)
     from rip_core.loop.episode import Episode
     from rip_core.agents import AgentSpec, build_agent
 
-    a, tracker = build_agent(AgentSpec(agent, seed=seed))
+    spec = AgentSpec(agent, seed=seed)
+    a, tracker = build_agent(AgentSpec(agent, seed=seed, checkpoint=checkpoints.get(spec.model_kind)))
     ep = Episode(task, a, seed=seed, tracker=tracker)
     s = ep.run()
     us = [r.plan.u for r in ep.records if r.decision and r.plan is not None]
@@ -67,9 +68,13 @@ def main() -> None:
     ap.add_argument("--first-seed", type=int, default=100, help="trial i runs on seed FIRST + i (default %(default)s)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=None, help="JSONL file of episode summaries (appended)")
+    ap.add_argument("--ensemble", default=None, metavar="FILE", help="ensemble checkpoint of the RIP methods (default: the shipped one)")
+    ap.add_argument("--dim", default=None, metavar="FILE", help="DIM checkpoint (default: the shipped one)")
+    ap.add_argument("--cil", default=None, metavar="FILE", help="CIL checkpoint (default: the shipped one)")
     args = ap.parse_args()
     tasks, methods = args.tasks.split(","), args.methods.split(",")
-    jobs = [(t, m, args.first_seed + i) for t in tasks for i in range(args.trials) for m in methods]
+    checkpoints = {k: v for k, v in (("ensemble", args.ensemble), ("dim", args.dim), ("cil", args.cil)) if v}
+    jobs = [(t, m, args.first_seed + i, checkpoints) for t in tasks for i in range(args.trials) for m in methods]
     rows = []
     with get_context("spawn").Pool(args.workers) as pool:
         for s in tqdm(pool.imap_unordered(job, jobs), total=len(jobs), desc="episodes"):

@@ -29,6 +29,9 @@ FLAGS: tuple[Flag, ...] = (
     Flag("dropout", "dropout p for --kind dropout (default %(default)s)"),
     Flag("bootstrap", "what the ensemble's bootstrap resamples: whole episodes or single frames (default %(default)s)", choices=("episode", "frame")),
     Flag("cil_speed_weight", "weight of the CIL speed-prediction loss (default %(default)s)"),
+    Flag("cil_perturb", "share of each CIL batch trained from a shifted and turned ego pose with a plan back to the expert's path (recovery augmentation; default %(default)s; 0 = off)"),
+    Flag("cil_perturb_lateral", "largest lateral shift (m) of that augmentation (default %(default)s)"),
+    Flag("cil_perturb_yaw", "largest turn (degrees) of that augmentation (default %(default)s)"),
     Flag("plan_noise", "std (m) of Gaussian noise added to training plans, so the autoregressive model tolerates off-path prefixes (default %(default)s; 0 = off)"),
 )
 

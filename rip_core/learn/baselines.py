@@ -13,6 +13,16 @@ cloning for autonomous driving", CILRS) in the two ways that matter for closed l
   It makes the perception features carry what the scene says about speed (a leader, a
   junction), so the plan does not lean on the speed input alone (the inertia problem).
 
+- **Recovery augmentation** (``perturb_batch``; not in Codevilla et al., whose data
+  already holds the recoveries of noise injection; here from Bansal et al. 2018,
+  ChauffeurNet). The DART perturbations of our collection are too few for a regressor
+  that sees only the raster: the CIL trained without this kept driving straight along its
+  own heading (2 s ahead it stayed 1.3 m off the lane for a 1.5 m offset, and an 8-degree
+  heading error grew to 1.8 m in 4 s), so it drifted off the road in seconds. Training
+  shifts and turns a share of the samples' ego pose (the raster resampled as the observer
+  would see it from there) and bends their plan back onto the expert's path within a
+  speed-dependent distance.
+
 Everything else is CIL as in Codevilla et al. (2018): a shared encoder over the raster
 and the (selected) ego state, one MLP branch per high-level command (``COMMANDS``),
 deterministic regression of the whole plan ``[T, 2]`` (metres, ego frame). No likelihood.
@@ -21,6 +31,7 @@ deterministic regression of the whole plan ``[T, 2]`` (metres, ego frame). No li
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import torch
 import torch.nn as nn
@@ -31,7 +42,7 @@ from .models import ContextEncoder, ModelConfig, _dropout_mask, _seeded_init
 
 Tensor = torch.Tensor
 
-__all__ = ["COMMANDS", "CILModel", "cil_loss"]
+__all__ = ["COMMANDS", "CILModel", "cil_loss", "perturb_raster", "recovery_plan", "perturb_batch"]
 
 
 class CILModel(nn.Module):
@@ -102,3 +113,91 @@ def cil_loss(
     if speed_weight:
         loss = loss + float(speed_weight) * (speed - ego[:, 0]).abs().mean()
     return loss
+
+
+# ----------------------------------------------------------------------------- recovery augmentation
+
+
+def perturb_raster(raster: Tensor, lateral: Tensor, yaw: Tensor, back: int = 16, res: float = 1.0) -> Tensor:
+    """The raster ``[B, C, H, W]`` as seen from an ego moved ``lateral [B]`` metres to its
+    left and turned ``yaw [B]`` radians (left positive), both in the original ego frame.
+
+    Nearest-cell resampling (the observer samples its layers by nearest cell too), zeros
+    outside the original view. Cell (i, j) has its centre at ego-frame
+    ``x = (H - back - i - 0.5) res``, ``y = (W/2 - j - 0.5) res`` (``ObsConfig.cell_centres``).
+    """
+    B, C, H, W = raster.shape
+    dt = raster.dtype
+    i = torch.arange(H, dtype=dt)
+    j = torch.arange(W, dtype=dt)
+    x = ((H - back - i - 0.5) * res)[:, None].expand(H, W)  # new-frame cell centres
+    y = ((W / 2 - j - 0.5) * res)[None, :].expand(H, W)
+    c, s = torch.cos(yaw).to(dt)[:, None, None], torch.sin(yaw).to(dt)[:, None, None]
+    xo = c * x - s * y  # [B, H, W]: the same points in the original frame
+    yo = s * x + c * y + lateral.to(dt)[:, None, None]
+    gx = -yo / (W / 2 * res)  # grid_sample, align_corners=False: -1/+1 are the outer cell edges
+    gy = 2.0 * (H - back - xo / res) / H - 1.0
+    grid = torch.stack([gx, gy], dim=-1)
+    return F.grid_sample(raster, grid, mode="nearest", padding_mode="zeros", align_corners=False)
+
+
+def recovery_plan(y: Tensor, lateral: Tensor, yaw: Tensor, recover_s: float = 2.5, min_len: float = 12.0, max_len: float = 30.0, dt: float = 0.5) -> Tensor:
+    """The expert's plan ``y [B, T, 2]`` (original ego frame) bent so that it starts from a
+    pose ``lateral [B]`` m to the left, turned ``yaw [B]`` rad (left positive), and rejoins
+    the expert's path: the lateral error e(sigma) along the path's left normal is a cubic
+    Hermite in the arc length sigma with e(0) = lateral, e'(0) = tan(yaw) (the car first
+    keeps its heading) and e = e' = 0 from L = clip(recover_s x v0, min_len, max_len)
+    metres on (v0: the plan's first-step speed). -> ``[B, T, 2]`` in the new ego frame."""
+    B, T, _ = y.shape
+    dt_ = y.dtype
+    pts = torch.cat([torch.zeros(B, 1, 2, dtype=dt_), y], dim=1)  # [B, T+1, 2] with the ego
+    seg = pts[:, 1:] - pts[:, :-1]  # [B, T, 2]
+    seg_len = seg.norm(dim=-1)  # [B, T]
+    sigma = seg_len.cumsum(dim=1)  # arc length at each plan point
+    # the path's direction at each point: the chord through its neighbours (the ego's x axis at the start)
+    nxt = torch.cat([pts[:, 2:], pts[:, -1:] + seg[:, -1:]], dim=1)  # [B, T, 2]
+    tang = nxt - pts[:, :-1]
+    tang = torch.where(tang.norm(dim=-1, keepdim=True) > 1e-3, tang, torch.tensor([1.0, 0.0], dtype=dt_))
+    tang = tang / tang.norm(dim=-1, keepdim=True)
+    normal = torch.stack([-tang[..., 1], tang[..., 0]], dim=-1)  # left normal
+    v0 = seg_len[:, 0] / dt
+    L = (recover_s * v0).clamp(min_len, max_len)[:, None]  # [B, 1]
+    u = (sigma / L).clamp(max=1.0)
+    h00 = 2 * u**3 - 3 * u**2 + 1
+    h10 = u**3 - 2 * u**2 + u
+    e = h00 * lateral[:, None] + h10 * L * torch.tan(yaw)[:, None]  # [B, T]
+    q = y + normal * e[..., None]  # original frame
+    c, s = torch.cos(yaw)[:, None], torch.sin(yaw)[:, None]
+    dx, dy = q[..., 0], q[..., 1] - lateral[:, None]
+    return torch.stack([c * dx + s * dy, -s * dx + c * dy], dim=-1)  # into the new frame
+
+
+def perturb_batch(
+    raster: Tensor,
+    y: Tensor,
+    generator: torch.Generator | None,
+    share: float = 0.5,
+    max_lateral: float = 1.5,
+    max_yaw_deg: float = 10.0,
+    min_plan_m: float = 4.0,
+    back: int = 16,
+    res: float = 1.0,
+) -> tuple[Tensor, Tensor]:
+    """Recovery augmentation of a CIL batch: a ``share`` of the samples (those whose plan
+    moves at least ``min_plan_m`` metres: a stopped car cannot recover sideways) get a pose
+    offset uniform in +-``max_lateral`` m and +-``max_yaw_deg`` degrees; their raster is
+    resampled from there (``perturb_raster``) and their plan bent back onto the expert's
+    path (``recovery_plan``). -> ``(raster, y)``, fresh draws from ``generator``."""
+    B = raster.shape[0]
+    if share <= 0 or B == 0:
+        return raster, y
+    pick = (torch.rand(B, generator=generator) < share) & ((y[:, -1] - 0).norm(dim=-1) >= min_plan_m)
+    lat = (torch.rand(B, generator=generator) * 2 - 1) * max_lateral * pick
+    yaw = (torch.rand(B, generator=generator) * 2 - 1) * math.radians(max_yaw_deg) * pick
+    if not bool(pick.any()):
+        return raster, y
+    idx = pick.nonzero().squeeze(1)
+    r2, y2 = raster.clone(), y.clone()
+    r2[idx] = perturb_raster(raster[idx], lat[idx], yaw[idx], back=back, res=res)
+    y2[idx] = recovery_plan(y[idx], lat[idx].to(y.dtype), yaw[idx].to(y.dtype))
+    return r2, y2

@@ -49,7 +49,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from .baselines import cil_loss
+from .baselines import cil_loss, perturb_batch
 from .checkpoint import KINDS, EgoNormaliser, build_model, plain, save_checkpoint
 from .models import (
     ModelConfig,
@@ -80,6 +80,10 @@ class TrainConfig:
         bootstrap: the ensemble's resampling unit: "episode" (default: whole episodes with
             replacement, ``bootstrap_episode_indices``) or "frame" (frames, i.i.d.).
         cil_speed_weight: weight of the CIL speed-branch L1 loss (standardised speed).
+        cil_perturb: share of each CIL batch whose ego pose is shifted and turned, with the
+            raster resampled and the plan bent back onto the expert's path
+            (``baselines.perturb_batch``; 0 = off).
+        cil_perturb_lateral, cil_perturb_yaw: the largest such shift (m) and turn (degrees).
         epochs: maximum epochs; an epoch is one pass of N samples per member.
         batch_size: samples per member per optimiser step.
         lr: Adam learning rate.
@@ -118,6 +122,9 @@ class TrainConfig:
     plan_noise: float = 0.1  # m, std of the plan-noise augmentation (0 = off); density kinds only
     bootstrap: str = "episode"
     cil_speed_weight: float = 0.05
+    cil_perturb: float = 0.5
+    cil_perturb_lateral: float = 1.5
+    cil_perturb_yaw: float = 10.0
     val_batch_size: int = 256
     model_overrides: dict[str, Any] = field(default_factory=dict)
 
@@ -131,6 +138,10 @@ class TrainConfig:
             raise ValueError(f"bootstrap must be one of {', '.join(BOOTSTRAP_UNITS)}; got {self.bootstrap!r}")
         if self.lr < 0 or self.weight_decay < 0 or self.min_delta < 0 or self.cil_speed_weight < 0:
             raise ValueError("lr, weight_decay, min_delta and cil_speed_weight must be >= 0")
+        if not 0.0 <= self.cil_perturb <= 1.0:
+            raise ValueError(f"cil_perturb is a share of the batch, in [0, 1]; got {self.cil_perturb}")
+        if self.cil_perturb_lateral < 0 or not 0 <= self.cil_perturb_yaw < 45:
+            raise ValueError("cil_perturb_lateral must be >= 0 and cil_perturb_yaw in [0, 45) degrees")
         if self.patience < 0 or self.num_threads < 0:
             raise ValueError("patience and num_threads must be >= 0")
         if not 0.0 <= self.dropout < 1.0:
@@ -323,7 +334,7 @@ def _jitter(y: Tensor, sigma: float, generator: torch.Generator | None) -> Tenso
     return y + sigma * torch.randn(y.shape, generator=generator, dtype=y.dtype)
 
 
-def train_loss(kind: str, model: nn.Module, data: TensorData, idx: Tensor, plan_noise: float = 0.0, generator: torch.Generator | None = None, cil_speed_weight: float = 0.0) -> Tensor:
+def train_loss(kind: str, model: nn.Module, data: TensorData, idx: Tensor, plan_noise: float = 0.0, generator: torch.Generator | None = None, cil_speed_weight: float = 0.0, cil_perturb: tuple[float, float, float] | None = None) -> Tensor:
     """Per-member training objective on batch ``idx [K, b]`` -> ``[K]`` (K = 1 unless ensemble)."""
     if kind in ("ensemble", "dim"):
         raster, ego, _, y = _member_batch(data, idx)
@@ -332,6 +343,9 @@ def train_loss(kind: str, model: nn.Module, data: TensorData, idx: Tensor, plan_
     raster, ego, y = data.raster.index_select(0, i), data.ego.index_select(0, i), data.y.index_select(0, i)
     if kind == "dropout":
         return nll_loss(model, raster, ego, _jitter(y, plan_noise, generator)).reshape(1)  # Eq. mle with dropout masks
+    if cil_perturb is not None and cil_perturb[0] > 0:
+        share, lat, yaw = cil_perturb
+        raster, y = perturb_batch(raster, y, generator, share=share, max_lateral=lat, max_yaw_deg=yaw)
     return cil_loss(model, raster, ego, data.command.index_select(0, i), y, "l1", speed_weight=cil_speed_weight).reshape(1)
 
 
@@ -470,6 +484,7 @@ def _fit(train_demos, val_demos, config: TrainConfig, progress: bool, on_epoch, 
     # to elevation (measured: the ensemble's u on Hills equalled Town's).
     opt = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
     B = int(config.batch_size)
+    cil_perturb = (config.cil_perturb, config.cil_perturb_lateral, config.cil_perturb_yaw) if kind == "cil" else None
     n_batches = math.ceil(N / B)
 
     def val_losses(tr_loss: list[float]) -> list[float]:
@@ -495,7 +510,7 @@ def _fit(train_demos, val_demos, config: TrainConfig, progress: bool, on_epoch, 
         try:
             for bi, s in enumerate(range(0, N, B)):
                 idx = order[:, s : s + B]
-                losses = train_loss(kind, model, train, idx, config.plan_noise, gen, config.cil_speed_weight)  # [K]
+                losses = train_loss(kind, model, train, idx, config.plan_noise, gen, config.cil_speed_weight, cil_perturb)  # [K]
                 opt.zero_grad(set_to_none=True)
                 losses.sum().backward()  # members' losses are independent: one backward for all
                 if config.grad_clip is not None:
