@@ -17,6 +17,13 @@ from ..errors import CLIError
 from ..names import PLANNER_NAMES
 
 DEFAULT_DATA = "data/town"
+#: the Town pool built on first use in DEFAULT_DATA (``ensure_town_pool``): 16 clean
+#: autopilot episodes, 4 of them validation; episode seeds 300009-300024 (``--seed 3``),
+#: apart from the training collection (0-199), the report seeds (100-109, 1000-1009) and
+#: AdaRIP's adaptation / held-out / calibration seed blocks (700000+, 800000+, 900000+)
+POOL_EPISODES = 16
+POOL_SEED = 3
+POOL_VAL_FRACTION = 0.25
 DEFAULT_CAL_TASKS = "Town-v0,AbnormalTurns4-v0,BusyTown2-v0,Hills1-v0,Roundabouts1-v0"
 
 
@@ -51,6 +58,34 @@ def _tasks(text: str) -> list[str]:
     if not ids:
         raise _cli_error(f"no tasks match {text!r} (see `rip tasks`)")
     return ids
+
+
+def ensure_town_pool(data: str, episodes: int = POOL_EPISODES, quiet: bool = False, workers: int = 2) -> str:
+    """Build the Town demonstrations pool on first use: when ``data`` is the default
+    folder (``data/town``, relative to the working directory) and holds no complete
+    collection, let the autopilot collect ``episodes`` Town episodes into it (a progress
+    bar on stderr; an interrupted collection resumes). Any other folder is the user's and
+    is left as it is (a missing one is reported by the caller). -> ``data``."""
+    p = Path(data)
+    if Path(os.path.normpath(data)) != Path(DEFAULT_DATA):
+        return data
+    meta = p / "meta.json"
+    if meta.is_file():
+        try:
+            if json.loads(meta.read_text()).get("complete"):
+                return data
+        except ValueError:
+            pass
+    if episodes < 2:
+        raise _cli_error(f"--pool-episodes must be >= 2 (a train and a validation episode), got {episodes}")
+    from ..learn.data import DataError, collect
+
+    print(f"{data}: no Town demonstrations yet; collecting a pool of {episodes} autopilot episodes (seed {POOL_SEED}; once, about {episodes * 25 // max(1, workers) // 60 + 1} min on 2 quiet cores; an interrupted run resumes)", file=sys.stderr)
+    try:
+        collect(p, episodes, workers=workers, seed=POOL_SEED, val_fraction=POOL_VAL_FRACTION, progress=not quiet)
+    except DataError as e:
+        raise _cli_error(f"{data}: {e} (move the folder away, or pass another --data/--replay)") from None
+    return data
 
 
 def _planner_kwargs(args) -> dict:
@@ -99,6 +134,7 @@ def _add_agent_options(s) -> None:
     s.add_argument("--opt-steps", type=int, default=None, metavar="N", help="gradient/hybrid planner: Adam steps per decision (default 12)")
     s.add_argument("--threads", type=int, default=1, help="torch CPU threads (default %(default)s: the machine is shared)")
     s.add_argument("--seed", type=int, default=0, help="seed of the planner and of the episode seed blocks (default %(default)s)")
+    s.add_argument("--pool-episodes", type=int, default=POOL_EPISODES, metavar="N", help=f"episodes of the Town pool collected into {DEFAULT_DATA} on first use, when that default folder is empty (default %(default)s)")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -141,6 +177,7 @@ def cmd_calibrate(args) -> int:
     if need_id and scores.get("town_val_u") is None:
         from ..learn.data import DataError, load_demonstrations
 
+        ensure_town_pool(args.data, args.pool_episodes, args.quiet)
         try:
             val = load_demonstrations(args.data, "val")
         except DataError as e:
@@ -261,6 +298,7 @@ def cmd_adapt(args) -> int:
     if args.replay != "none" and config.replay_ratio > 0:
         from ..learn.data import DataError
 
+        ensure_town_pool(args.replay, args.pool_episodes, args.quiet)
         try:
             replay = X.load_replay(args.replay, config.replay_pool, seed=args.seed)
         except (DataError, A.AdaRIPError) as e:
