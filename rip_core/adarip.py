@@ -79,26 +79,27 @@ __all__ = [
     "query_rate",
 ]
 
-#: Query threshold on u(y*) for the shipped ensemble (rip_core/assets/ensemble.pt), agent
-#: rip-wcm with the default gradient planner, calibrated as in the paper (a target share of
-#: false negatives): the largest tau such that at most 10 % of the infractions of 20
-#: closed-loop validation episodes (4 seeds each of Town-v0, AbnormalTurns4, BusyTown2,
-#: Hills1, Roundabouts1; seeds 900000-900003) are not preceded by u > tau within 4 s:
-#:   rip calibrate --method both --miss-rate 0.1 --alpha 0.05 --scenes 400 --episodes 4 \
-#:       --save-scores benchmarks/adaptation/calibration_scores.json
-#:   rip calibrate --scores benchmarks/adaptation/calibration_scores.json --method miss --miss-rate 0.1
-#: -> tau = 1.175: miss rate 1 of 14 infractions (7.1 %); query rate 5.4 % of closed-loop Town
-#: decisions (9.7 % over all 20 episodes). The (1 - 0.05) quantile of u on the closed-loop
-#: Town decisions agrees (1.219, --id-source episodes); the offline one on recorded Town
-#: validation scenes (the expert's states) is far lower (0.286) and would query 22 % of
-#: closed-loop Town decisions. See benchmarks/adaptation/README.md.
-DEFAULT_TAU = 1.175
+#: Query threshold on u(y*) for the shipped ensemble (rip_core/assets/ensemble.pt, the
+#: 30-epoch issue-11 one), agent rip-wcm with the default gradient planner, calibrated as in
+#: the paper (a target share of false negatives): the largest tau such that at most 10 % of
+#: the infractions of 10 closed-loop validation episodes (2 seeds each of Town-v0,
+#: AbnormalTurns4, BusyTown2, Hills1, Roundabouts1; seeds 900000-900001, apart from every
+#: reported seed; at most 60 s each) are not preceded by u > tau within 4 s:
+#:   rip calibrate --method miss --miss-rate 0.1 --episodes 2 --max-seconds 60 \
+#:       --save-scores benchmarks/adaptation/calibration_scores_s2.json
+#: -> tau = 7.178: 0 of 6 infractions missed (with 6, one miss would already be 17 %, so
+#: this is the lowest of their window maxima); 7.3 % of the 1475 validation decisions
+#: query, 4.1 % of the closed-loop Town ones. Few infractions: a coarse estimate. Measured
+#: with main's planning objective at c189f45 (before issue 12's objective change, which
+#: changes y* and so u(y*)). The previous ensemble's tau was 1.175 (20 episodes,
+#: benchmarks/adaptation/calibration_scores.json).
+DEFAULT_TAU = 7.178
 
-#: Calibrated tau per planner (same agent, model, episodes and target miss rate as above):
-#: the sample planner's best sample has a far higher u than the gradient planner's
-#: optimised y*.  rip calibrate --planner sample --method both --miss-rate 0.1 --episodes 4 \
-#:   --save-scores benchmarks/adaptation/calibration_scores_sample.json
-#: -> 7.759: miss rate 7.1 % of 14 infractions, 5.0 % of closed-loop Town decisions query.
+#: Calibrated tau per planner (same agent, model, episodes and target miss rate as above).
+#: sample: NOT recalibrated for the 30-epoch ensemble; 7.759 is the previous ensemble's
+#: (rip calibrate --planner sample --method both --miss-rate 0.1 --episodes 4
+#: --save-scores benchmarks/adaptation/calibration_scores_sample.json: miss rate 7.1 % of
+#: 14 infractions, 5.0 % of closed-loop Town decisions query).
 DEFAULT_TAUS = {"gradient": DEFAULT_TAU, "sample": 7.759}
 
 
