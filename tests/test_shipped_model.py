@@ -53,7 +53,10 @@ def test_shipped_dim_and_cil_are_their_own_models(model):
     assert dim.kind == "dim" and dim.num_members == 1 and cil.kind == "cil"
     assert dim.meta["bootstrap"]["bootstrap"] is False  # all of the training data
     assert dim.meta["data_hash"] == cil.meta["data_hash"] == model.meta["data_hash"]
-    assert cil.config.cil_ego_inputs == (0,)  # speed only: no yaw rate, no acceleration
+    # no ego input at all (the speed input made it keep its speed: the inertia problem);
+    # the speed branch still predicts the ego speed from the raster
+    assert cil.config.cil_ego_inputs == ()
+    assert cil.meta["train_config"]["cil_perturb"] > 0  # trained with recovery augmentation
     total = sum(p.stat().st_size for p in default_checkpoint().parent.glob("*.pt"))
     assert total <= 20 * 2**20, f"shipped models take {total / 2**20:.1f} MB"
 

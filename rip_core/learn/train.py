@@ -123,8 +123,8 @@ class TrainConfig:
     bootstrap: str = "episode"
     cil_speed_weight: float = 0.05
     cil_perturb: float = 0.5
-    cil_perturb_lateral: float = 1.5
-    cil_perturb_yaw: float = 10.0
+    cil_perturb_lateral: float = 2.5
+    cil_perturb_yaw: float = 15.0
     val_batch_size: int = 256
     model_overrides: dict[str, Any] = field(default_factory=dict)
 
