@@ -95,12 +95,13 @@ __all__ = [
 #: benchmarks/adaptation/calibration_scores.json).
 DEFAULT_TAU = 7.178
 
-#: Calibrated tau per planner (same agent, model, episodes and target miss rate as above).
-#: sample: NOT recalibrated for the 30-epoch ensemble; 7.759 is the previous ensemble's
-#: (rip calibrate --planner sample --method both --miss-rate 0.1 --episodes 4
-#: --save-scores benchmarks/adaptation/calibration_scores_sample.json: miss rate 7.1 % of
-#: 14 infractions, 5.0 % of closed-loop Town decisions query).
-DEFAULT_TAUS = {"gradient": DEFAULT_TAU, "sample": 7.759}
+#: Calibrated tau per planner (same agent, model, tasks, seeds and target miss rate as above):
+#: the sample planner's best sample has a far higher u than the gradient planner's y*.
+#:   rip calibrate --planner sample --method miss --miss-rate 0.1 --episodes 2 --max-seconds 60 \
+#:       --save-scores benchmarks/adaptation/calibration_scores_s2_sample.json
+#: -> 30.58: 1 of 11 infractions missed (9.1 %); 5.6 % of the validation decisions query,
+#: 9.1 % of the closed-loop Town ones. (The previous ensemble's: 7.759.)
+DEFAULT_TAUS = {"gradient": DEFAULT_TAU, "sample": 30.58}
 
 
 def default_tau(planner: str = "gradient") -> float:

@@ -418,7 +418,7 @@ def register(sub) -> None:
     s.add_argument("--out", required=True, metavar="DIR", help="output folder")
     s.add_argument("--adapt-episodes", type=int, default=20, help="at most this many adaptation episodes per task (default %(default)s)")
     s.add_argument("--max-seconds", type=float, default=None, help="cap on simulated seconds per episode (capped episodes that have not arrived count as failures)")
-    s.add_argument("--tau", type=float, default=None, help="query threshold (default: the planner's calibrated tau, rip_core.adarip.DEFAULT_TAUS: gradient 7.178, sample 7.759)")
+    s.add_argument("--tau", type=float, default=None, help="query threshold (default: the planner's calibrated tau, rip_core.adarip.DEFAULT_TAUS: gradient 7.178, sample 30.58)")
     s.add_argument("--tau-exit", type=float, default=None, help="hand-back threshold (default tau / 2)")
     s.add_argument("--min-handback-s", type=float, default=1.0, help="u must stay below tau-exit this long before RIP drives again (default %(default)s)")
     s.add_argument("--ft-steps", type=int, default=60, help="fine-tune steps per update (default %(default)s)")
