@@ -53,7 +53,10 @@ def test_shipped_dim_and_cil_are_their_own_models(model):
     assert dim.kind == "dim" and dim.num_members == 1 and cil.kind == "cil"
     assert dim.meta["bootstrap"]["bootstrap"] is False  # all of the training data
     assert dim.meta["data_hash"] == cil.meta["data_hash"] == model.meta["data_hash"]
-    assert cil.config.cil_ego_inputs == (0,)  # speed only: no yaw rate, no acceleration
+    # no ego input at all (the speed input made it keep its speed: the inertia problem);
+    # the speed branch still predicts the ego speed from the raster
+    assert cil.config.cil_ego_inputs == ()
+    assert cil.meta["train_config"]["cil_perturb"] > 0  # trained with recovery augmentation
     total = sum(p.stat().st_size for p in default_checkpoint().parent.glob("*.pt"))
     assert total <= 20 * 2**20, f"shipped models take {total / 2**20:.1f} MB"
 
@@ -96,6 +99,7 @@ def test_variance_higher_out_of_distribution(model):
 # Bounds set below what the shipped model measures (benchmarks/README.md, "Issue 11"),
 # so the test fails only if the property is lost. The issue-11 models (0.05 m std floor,
 # town-v2) separate less well on the expert plan than the issue-4 ensemble did (ratio
-# 13.2, AUROC 0.787 then): a regression reported there, not hidden here.
-RATIO_BOUND = 1.3  # measured 1.65
-AUROC_BOUND = 0.60  # measured 0.648
+# 13.2, AUROC 0.787 then): a regression reported there, not hidden here. Measured on the
+# 30-epoch ensemble shipped now: ratio 2.08, AUROC 0.636 (the 12-epoch one: 1.65, 0.648).
+RATIO_BOUND = 1.3  # measured 2.08
+AUROC_BOUND = 0.60  # measured 0.636
