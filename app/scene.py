@@ -15,7 +15,7 @@ line-segments node for all N candidates (coloured by a member's log-likelihood
 or by the ensemble variance, fixed ranges, legend in the panel), the chosen
 plan thick, the expert's/person's latest driven label plan, route goals, the
 follow camera. GUI: colour dropdown, layer toggles, camera follow, an
-uncertainty timeline (uPlot) with tau and markers, the clicked candidate.
+the clicked candidate (the state and the u timeline are the page's sidebar).
 """
 
 from __future__ import annotations
@@ -242,7 +242,6 @@ class SceneConfig:
     chosen_thickness: float = 0.45
     expert_thickness: float = 0.30
     plan_lift: float = 0.35  # plans drawn this high above the road
-    timeline_len: int = 600  # decisions kept in the timeline
     camera_back: float = 22.0
     camera_up: float = 16.0
     pick_radius: float = 3.0  # metres: a click farther from every candidate picks none
@@ -264,10 +263,6 @@ class SessionScene:
         self.last: Frame | None = None
         self.picked: dict | None = None
         self.bytes_sent = 0
-        self._t: list[float] = []
-        self._u: list[float] = []
-        self._tau: list[float] = []
-        self._marks: dict[str, list[float]] = {"query": [], "takeover": [], "infraction": []}
         self._vehicle_cap = 0
         s = server.scene
         s.set_up_direction("+z")
@@ -280,33 +275,22 @@ class SessionScene:
         s.add_light_ambient("/light/ambient", intensity=1.0) if hasattr(s, "add_light_ambient") else None
         gui = server.gui
         gui.configure_theme(control_width="large", dark_mode=True, show_logo=False) if hasattr(gui, "configure_theme") else None
+        # the panel holds the scene's controls only: the state (t, speed, driver, u, tau)
+        # and the u timeline are the page's sidebar, one copy (issue 15: two copies, drawn
+        # over two sockets, disagreed at the same moment)
         self.g_info = gui.add_markdown(f"**{title}**")
         self.g_color = gui.add_dropdown("Colour candidates by", ("variance", "member 0"), initial_value="variance")
         self.g_legend = gui.add_html(self._legend_html("variance"))
         self.g_follow = gui.add_checkbox("Follow ego", True)
         with gui.add_folder("Layers", expand_by_default=False):
             self.g_layers = {name: gui.add_checkbox(name, True) for name in self.LAYERS}
-        self.g_plot = gui.add_uplot(
-            data=(np.zeros(1), np.zeros(1), np.zeros(1), np.full(1, np.nan), np.full(1, np.nan), np.full(1, np.nan)),
-            series=(
-                viser.uplot.Series(label="t [s]"),
-                viser.uplot.Series(label="u(y*)", stroke="#4cc9f0", width=2, points={"show": False}),
-                viser.uplot.Series(label="tau", stroke="#f72585", width=1, dash=[6, 4], points={"show": False}),
-                viser.uplot.Series(label="query", stroke="#ffd166", width=0, points={"show": True, "size": 9, "fill": "#ffd166"}),
-                viser.uplot.Series(label="takeover", stroke="#06d6a0", width=0, points={"show": True, "size": 9, "fill": "#06d6a0"}),
-                viser.uplot.Series(label="infraction", stroke="#ef476f", width=0, points={"show": True, "size": 9, "fill": "#ef476f"}),
-            ),
-            title="uncertainty u(y*) = Var_k log q_k(y*|x)",
-            scales={"x": {"time": False}, "y": {"distr": 3}},
-            aspect=1.6,
-        )
         self.g_pick = gui.add_markdown("Click a candidate in the scene to see its log-likelihoods.")
 
         @self.g_color.on_update
         def _(_ev) -> None:
             self.g_legend.content = self._legend_html(self.g_color.value)
             if self.last is not None:
-                self.draw(self.last, timeline=False)
+                self.draw(self.last)
 
         for name, cb in self.g_layers.items():
             cb.on_update(lambda _ev, name=name: self._apply_layers())
@@ -325,7 +309,6 @@ class SessionScene:
     # -- static ---------------------------------------------------------------------------
     def set_map(self, road_map, num_members: int) -> None:
         """(Re)build the static layers for a task's map; a new episode starts a new timeline."""
-        self.set_timeline([], [], [], [], [], [])
         with self.lock, self.server.atomic():
             self.road_map = road_map
             s = self.server.scene
@@ -349,8 +332,6 @@ class SessionScene:
                 s.remove_by_name("/plans/picked")
             except Exception:
                 pass
-            self._t, self._u, self._tau = [], [], []
-            self._marks = {k: [] for k in self._marks}
             self._apply_layers()
 
     def _legend_html(self, color_by: str) -> str:
@@ -377,7 +358,7 @@ class SessionScene:
         return self.road_map.elevation(xy[..., 0], xy[..., 1])
 
     # -- per frame ------------------------------------------------------------------------
-    def draw(self, f: Frame, timeline: bool = True) -> None:
+    def draw(self, f: Frame) -> None:
         with self.lock, self.server.atomic():
             s, cfg = self.server.scene, self.cfg
             self.last = f
@@ -431,38 +412,10 @@ class SessionScene:
                     d = np.asarray(f.destination, dtype=np.float64)[None]
                     pts = np.vstack([pts, to_scene(d, self._z(d) + 1.0).astype(np.float32)])
                 self._nodes["goals"] = s.add_point_cloud("/goals", pts, colors=(42, 157, 143), point_size=0.8, point_shape="circle", visible=self._vis("goals"))
-            if timeline and f.u is not None:
-                self._timeline(f)
             self._follow(list(self.server.get_clients().values()), f)
-            self._info(f)
 
     def _vis(self, layer: str) -> bool:
         return bool(self.g_layers[layer].value)
-
-    def set_timeline(self, t, u, tau, query, takeover, infraction) -> None:
-        """Replace the whole timeline (a replay seeking): one value per decision ``[D]``;
-        the markers are booleans, drawn at their decision's u."""
-        if not len(t):  # no decision yet: uPlot wants one point
-            t, u, tau, query, takeover, infraction = [0.0], [np.nan], [np.nan], [False], [False], [False]
-        L = self.cfg.timeline_len
-        uu = np.maximum(np.asarray(u, dtype=np.float64), 1e-4)[-L:]
-        self._t, self._u, self._tau = list(np.asarray(t, np.float64)[-L:]), list(uu), list(np.asarray(tau, np.float64)[-L:])
-        for k, m in (("query", query), ("takeover", takeover), ("infraction", infraction)):
-            self._marks[k] = list(np.where(np.asarray(m, bool)[-L:], uu, np.nan))
-        with self.lock:
-            self.g_plot.data = tuple(np.asarray(a, dtype=np.float64) for a in (self._t, self._u, self._tau, self._marks["query"], self._marks["takeover"], self._marks["infraction"]))
-
-    def _timeline(self, f: Frame) -> None:
-        u = max(float(f.u), 1e-4)
-        self._t.append(float(f.t))
-        self._u.append(u)
-        self._tau.append(float(f.tau) if f.tau is not None else np.nan)
-        for k, flag in (("query", f.query), ("takeover", f.takeover), ("infraction", f.infraction)):
-            self._marks[k].append(u if flag else np.nan)
-        L = self.cfg.timeline_len
-        for lst in (self._t, self._u, self._tau, *self._marks.values()):
-            del lst[:-L]
-        self.g_plot.data = tuple(np.asarray(a, dtype=np.float64) for a in (self._t, self._u, self._tau, self._marks["query"], self._marks["takeover"], self._marks["infraction"]))
 
     def _follow(self, clients, f: Frame) -> None:
         if not self.g_follow.value:
@@ -477,12 +430,6 @@ class SessionScene:
                 c.camera.up_direction = (0.0, 0.0, 1.0)
                 c.camera.position = eye
                 c.camera.look_at = look
-
-    def _info(self, f: Frame) -> None:
-        u = "-" if f.u is None else f"{f.u:.3g}"
-        tau = "-" if f.tau is None else f"{f.tau:.3g}"
-        n = 0 if f.candidates is None else len(f.candidates)
-        self.g_info.content = f"**t = {f.t:.1f} s** · speed {f.ego[3]:.1f} m/s · driver **{f.driver}**  \nu(y*) = {u} · tau = {tau} · {n} candidates"
 
     # -- picking --------------------------------------------------------------------------
     def pick_ray(self, origin: np.ndarray, direction: np.ndarray) -> dict | None:

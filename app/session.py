@@ -36,7 +36,7 @@ DEFAULT_PLANNER = "sample"  # 16 samples per member -> 80 candidates at K = 5, ~
 #: update and the same OOD scene again. The scenes are ones where the autopilot is sound:
 #: tests/test_app.py drives each with the autopilot alone, and the whole tour (slow).
 DEMO_TOUR: tuple[dict, ...] = (
-    {"stage": "town", "task": "Town-v0", "seed": 0, "what": "Town, where the models were trained: u stays low"},
+    {"stage": "town", "task": "Town-v0", "seed": 0, "what": "Town, where the models were trained (its u is the baseline)"},
     {"stage": "ood", "task": "AbnormalTurns1-v0", "seed": 0, "what": "an unfamiliar scene (OOD): u rises; above tau RIP asks for help and the autopilot drives"},
     {"stage": "adapted", "task": "AbnormalTurns1-v0", "seed": 0, "what": "the same scene after AdaRIP's update on the autopilot's demonstrations"},
 )
@@ -648,7 +648,7 @@ class Session(Listeners):
     def _draw(self, initial: bool = False) -> None:
         if self.scene is None:
             return
-        self.scene.draw(self.frame(), timeline=not initial)
+        self.scene.draw(self.frame())
         if self._serializer is not None:
             self._serializer.insert_sleep(1.0 / self.episode.cfg.decision_hz)
 
@@ -673,7 +673,7 @@ class Session(Listeners):
             if self.scene is not None:
                 row = step_row(ep.records[k], task=ep.world.task.short_id, seed=int(ep.seed))
                 p0, h0 = ep.pose_before(k)
-                self.scene.draw(frame_from_row(row, row, np.array([p0[0], p0[1], h0]), destination=ep.world.destination), timeline=False)
+                self.scene.draw(frame_from_row(row, row, np.array([p0[0], p0[1], h0]), destination=ep.world.destination))
             self._notify()
 
     def _on_pick(self, info: dict) -> None:
@@ -905,24 +905,8 @@ class ReplaySession(Listeners):
                 if lab is not None and frames[k] + horizon - 1 <= r.frame_index:
                     expert = ego_to_world(np.array([np.asarray(p, dtype=np.float64) for p in lab]), *(lambda p: (p[:2], float(p[2])))(pose_before(int(k))))
                     break
-            # one timeline point per decision, flags over its control steps (as live draws them)
-            grp = np.cumsum(ep.decision.to_numpy(dtype=bool)) - 1
-            t_l, u_l, tau_l, q_l, to_l, inf_l = [], [], [], [], [], []
-            for g in range(int(grp.max()) + 1 if len(grp) else 0):
-                rows = ep[grp == g]
-                u = rows.u.iloc[0]
-                if u is None or not np.isfinite(u):
-                    continue
-                t_l.append(float(rows.timestamp.iloc[-1]))
-                u_l.append(float(u))
-                tau = rows.tau.iloc[-1]
-                tau_l.append(float(tau) if tau is not None and np.isfinite(tau) else np.nan)
-                q_l.append(bool(rows["query"].any()))
-                to_l.append(bool(rows.intervention_start.any()))
-                inf_l.append(any(len(x) for x in rows.infractions))
-            self.scene.set_timeline(t_l, u_l, tau_l, q_l, to_l, inf_l)
             dest = next((e.get("destination") for e in self.info.get("episodes", []) if e.get("episode_index") == int(r.episode_index)), None)
-            self.scene.draw(frame_from_row(r, d, pose, expert_plan=expert, destination=dest), timeline=False)
+            self.scene.draw(frame_from_row(r, d, pose, expert_plan=expert, destination=dest))
             self._decision = d
             self._notify()
 
@@ -1014,7 +998,8 @@ class ReplaySession(Listeners):
                 "t": float(r.timestamp),
                 "speed": float(r.ego_speed),
                 "driver": str(r.driver),
-                "u": None if r.u is None or not np.isfinite(r.u) else float(r.u),
+                # u of the decision whose plans the scene shows (as live shows it)
+                "u": None if d is None or d.u is None or not np.isfinite(d.u) else float(d.u),
                 "tau": None if r.tau is None or not np.isfinite(r.tau) else float(r.tau),
                 "model_version": int(r.model_version),
                 "infractions": int(sum(len(x) for x in ep.infractions if x is not None)),

@@ -252,7 +252,6 @@ def test_replay_draws_the_live_frame_from_the_same_rows(live, client):
     client.post(f"/api/sessions/{sid}/step", json={"n": 4})
     sess = live.app.state.rip.sessions[sid]
     lf = sess.scene.last
-    live_plot = [np.asarray(a, dtype=float) for a in sess.scene.g_plot.data]
     live_state = client.get(f"/api/sessions/{sid}", params={"plan": False}).json()
     client.delete(f"/api/sessions/{sid}")
     rp = client.post("/api/recordings/same-frame/replay").json()
@@ -265,11 +264,14 @@ def test_replay_draws_the_live_frame_from_the_same_rows(live, client):
     for name in ("traffic", "candidates", "loglik", "score", "goals"):  # float32 columns: equal up to their storage
         np.testing.assert_allclose(getattr(rf, name), getattr(lf, name), rtol=1e-6, atol=1e-5, err_msg=name)
     assert rf.u == pytest.approx(lf.u) and rf.tau == pytest.approx(lf.tau)
-    # the timeline: one point per decision with u, tau and the markers, as live drew it
-    rep_plot = [np.asarray(a, dtype=float) for a in live.app.state.rip.sessions[rid].scene.g_plot.data]
-    assert len(rep_plot[0]) == len(live_plot[0]) == 4
-    for a, b in zip(rep_plot, live_plot):
-        np.testing.assert_allclose(a, b, equal_nan=True)
+    # the timeline: one point per decision with u, tau and the markers, as live showed it
+    rep_tl, live_tl = seek["timeline"], live_state["timeline"]
+    assert len(rep_tl["t"]) == len(live_tl["t"]) == 4
+    for k in ("t", "u", "tau", "step"):
+        np.testing.assert_allclose(np.asarray(rep_tl[k], dtype=float), np.asarray(live_tl[k], dtype=float), err_msg=k)
+    assert [(m["kind"], m["step"]) for m in rep_tl["marks"]] == [(m["kind"], m["step"]) for m in live_tl["marks"]]
+    # one state: the sidebar shows the frame the scene drew (same t, driver, u)
+    assert live_state["t"] == pytest.approx(lf.t) and live_state["driver"] == lf.driver and live_state["u"] == pytest.approx(lf.u)
     # the sidebar: candidates and members of the shown decision, the events so far
     assert seek["num_candidates"] == live_state["num_candidates"] == len(lf.candidates) > 0
     assert seek["num_members"] == live_state["num_members"] == 5

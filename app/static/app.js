@@ -523,7 +523,7 @@ function endText(e) {
   if (!e) return "—";
   return `episode ${e.episode_index}: ${END_TEXT[e.why] || e.why}, t = ${Number(e.t).toFixed(1)} s, ${e.driver} driving` + (e.task ? ` (${e.task})` : "");
 }
-const EVENT_TEXT = { query: "RIP asked for help (u > tau)", takeover: "a person took over", intervention: "the autopilot took over", hand_back: "handed back to RIP", infraction: "infraction", episode_end: "episode ended" };
+const EVENT_TEXT = { query: "RIP asked for help (u > tau)", takeover: "a person took over", intervention: "the expert took the wheel (answering a query)", hand_back: "handed back to RIP", infraction: "infraction", episode_end: "episode ended" };
 let eventsKey = "";
 function renderEvents(evs) {
   const key = evs.map((e) => `${e.kind}${e.step}${e.t}`).join("|");

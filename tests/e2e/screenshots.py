@@ -67,6 +67,7 @@ def main(out: Path) -> None:
         page.fill("#f-seed", "0")
         page.fill("#f-tau", "0.5")
         page.dispatch_event("#btn-new", "click")
+        page.click("#new-form summary")  # fold the settings away again
         wait(page, "document.querySelector('#s-step').textContent.startsWith('0')")
         wait(page, BIG_CANVAS)
         page.dispatch_event("#btn-run", "click")
@@ -79,10 +80,13 @@ def main(out: Path) -> None:
         page.keyboard.down("w")
         wait(page, "document.querySelector('#s-driver').textContent === 'person'")
         step = int(page.inner_text("#s-step").split()[0])
-        wait(page, f"parseInt(document.querySelector('#s-step').textContent) >= {step + 45} || document.querySelector('#s-mode').textContent.startsWith('done')")
-        shot(page, out, "takeover", "a person drives (W held): driver 'person', the green line is what was driven after a decision (its label)")
-        page.keyboard.up("w")
+        wait(page, f"parseInt(document.querySelector('#s-step').textContent) >= {step + 8}")
+        page.keyboard.up("w")  # W for about a second, then coast
+        wait(page, f"parseInt(document.querySelector('#s-step').textContent) >= {step + 14}")
+        shot(page, out, "takeover", "a person drives (answering the query with W): driver 'person', the prompt says so, the timeline marks the query")
         page.dispatch_event("#btn-handback", "click")
+        # RIP drives on; the person's decisions become demonstrations once their 4 s horizon is driven
+        wait(page, "!document.querySelector('#s-buffer').textContent.startsWith('0') || document.querySelector('#s-mode').textContent.startsWith('done')")
         page.dispatch_event("#btn-pause", "click")
         wait(page, "/^(paused|done)/.test(document.querySelector('#s-mode').textContent) && !document.querySelector('#btn-adapt').disabled")
 

@@ -91,11 +91,17 @@ def test_page_takeover_with_keys(server, tmp_path):
             page.keyboard.down("w")
             page.dispatch_event("#btn-run", "click")  # (a dispatched click leaves the focus in the scene)
             _wait(page, "document.querySelector('#s-driver').textContent === 'person'", 180)
-            # W held for 10 control steps (1 simulated s), however slow the machine: the
-            # input worker's heartbeat keeps it held while the page is busy drawing
-            step0 = int(page.inner_text("#s-step").split()[0])
-            _wait(page, f"parseInt(document.querySelector('#s-step').textContent) >= {step0 + 10}", 180, "10 steps with W held")
-            speed1 = _num(page.inner_text("#s-speed"))
+            # W held for 10 control steps (1 simulated s), counted on the server (the page's
+            # display lags on a busy machine), however slow the machine: the input worker's
+            # heartbeat keeps it held while the page is busy drawing
+            with sess.lock:
+                step0 = sess.episode.step_index
+            t_w = time.time()
+            while sess.episode.step_index < step0 + 10 and not sess.episode.done and time.time() - t_w < 180:
+                time.sleep(0.01)
+            with sess.lock:
+                speed1 = float(sess.episode.world.ego.speed)
+                assert not sess.episode.done, "the episode ended while W was held"
             hist = list(sess.person.history)
             first_w = next(i for i, h in enumerate(hist) if h[1] == 1.0)
             released = sum(1 for h in hist[first_w:] if h[1] == 0.0)
