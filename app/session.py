@@ -195,6 +195,7 @@ class Session(Listeners):
     # -- episodes -----------------------------------------------------------------------
     def _begin_episode(self) -> None:
         ep = self.episode
+        self._ended = False  # _end_episode() ends this episode once (reset after done must not count it again)
         self.picked = None
         self.last_plan = None
         self.last_label_world = None
@@ -215,6 +216,9 @@ class Session(Listeners):
             self._draw(initial=True)
 
     def _end_episode(self, aborted: bool = False) -> None:
+        if getattr(self, "_ended", False):
+            return  # already ended by _finish_episode (a reset or close after "done")
+        self._ended = True
         ep = self.episode
         summary = ep.summary() if ep.records else {}
         if self.ada is not None:
