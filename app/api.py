@@ -101,14 +101,13 @@ class Guard:
         if origin is not None and not same_origin(origin, headers.get("host")):
             msg = f"cross-origin requests are refused (Origin {origin[:100]!r} is not this server)"
             if ws:
-                return await send({"type": "websocket.close", "code": 4403, "reason": "foreign Origin"})
+                return await _deny_ws(scope, send, 403, msg)
             return await _plain(send, 403, msg)
         if not token_ok(self.state, _token_from(headers, scope.get("query_string", b"").decode("latin-1"))):
-            if ws:
-                await receive()  # websocket.connect
-                await send({"type": "websocket.accept"})
-                await send({"type": "websocket.send", "text": json.dumps({"type": "error", "code": 401, "message": TOKEN_MESSAGE})})
-                return await send({"type": "websocket.close", "code": 4401})
+            if ws:  # refused at the upgrade: the socket never opens
+                return await _deny_ws(scope, send, 401, TOKEN_MESSAGE)
+            if scope.get("path") == "/" and scope.get("method") in ("GET", "HEAD"):
+                return await _plain(send, 401, TOKEN_MESSAGE, html=TOKEN_PAGE)  # a person opened the page
             return await _plain(send, 401, TOKEN_MESSAGE)
         if ws:
             return await self.app(scope, receive, send)
@@ -141,10 +140,32 @@ class Guard:
         return await self.app(scope, receive, send)
 
 
-async def _plain(send, status: int, detail: str) -> None:
-    body = json.dumps({"detail": detail}).encode()
-    await send({"type": "http.response.start", "status": status, "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+async def _plain(send, status: int, detail: str, html: str | None = None) -> None:
+    if html is not None:
+        body, ctype = html.encode(), b"text/html; charset=utf-8"
+    else:
+        body, ctype = json.dumps({"detail": detail}).encode(), b"application/json"
+    await send({"type": "http.response.start", "status": status, "headers": [(b"content-type", ctype), (b"content-length", str(len(body)).encode())]})
     await send({"type": "http.response.body", "body": body})
+
+
+async def _deny_ws(scope, send, status: int, detail: str) -> None:
+    """Refuse a WebSocket upgrade before it is accepted: an HTTP ``status`` answer with
+    ``{"detail"}`` (ASGI's websocket.http.response extension, which uvicorn has), else a
+    close before accept (the server then answers the upgrade with 403)."""
+    if "websocket.http.response" in scope.get("extensions", {}):
+        body = json.dumps({"detail": detail}).encode()
+        await send({"type": "websocket.http.response.start", "status": status, "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+        return await send({"type": "websocket.http.response.body", "body": body})
+    await send({"type": "websocket.close", "code": 1008})
+
+
+TOKEN_PAGE = """<!doctype html><html lang="en"><head><meta charset="utf-8"><title>ripdash: token needed</title></head>
+<body style="font-family:sans-serif;max-width:40em;margin:3em auto">
+<h1>This dashboard needs a token</h1>
+<p>The server was started with <code>--token</code>. Open the URL that <code>rip serve</code> printed
+(it ends in <code>?token=...</code>), or add <code>?token=YOUR_TOKEN</code> to this address.</p>
+<p>API clients send <code>Authorization: Bearer YOUR_TOKEN</code>.</p></body></html>"""
 
 
 def install_routes(app: FastAPI, state) -> None:

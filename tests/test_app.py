@@ -335,9 +335,9 @@ def test_token_guards_control(tmp_path, start_server):
         assert c.post(f"/api/sessions/{sid}/step").status_code == 401
 
         async def ws_checks():
-            async with websockets.connect(f"{srv.ws_url}/ws/sessions/{sid}?role=operator") as ws:
-                m = json.loads(await ws.recv())
-                assert m["type"] == "error" and "token" in m["message"]
+            with pytest.raises(websockets.exceptions.InvalidStatus) as e:  # refused at the upgrade
+                await websockets.connect(f"{srv.ws_url}/ws/sessions/{sid}?role=operator")
+            assert e.value.response.status_code == 401
             async with websockets.connect(f"{srv.ws_url}/ws/sessions/{sid}?role=operator&token=s3cret") as ws:
                 assert json.loads(await ws.recv())["role"] == "operator"
 

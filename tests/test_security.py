@@ -71,13 +71,17 @@ def test_token_needed_on_every_route_socket_and_the_scene(tok_srv):
         sid, vport = st["id"], st["viser_port"]
         # without the token: every route refuses, viewers and the scene's click included
         for method, path, body in (
-            ("GET", "/", None), ("GET", "/api/info", None), ("GET", "/api/sessions", None),
+            ("GET", "/api/info", None), ("GET", "/api/sessions", None),
             ("GET", f"/api/sessions/{sid}", None), ("GET", "/api/recordings", None), ("GET", "/openapi.json", None),
             ("POST", f"/api/sessions/{sid}/pick", {"x": 0.0, "y": 0.0}), ("POST", "/api/sessions/replay-x/seek", {"frame": 0}),
             ("POST", f"/api/sessions/{sid}/step", None), ("GET", "/static/app.js", None),
         ):
             r = c.request(method, path, json=body)
             assert r.status_code == 401 and "token" in r.json()["detail"], (path, r.status_code, r.text)
+        # a person opening the page without ?token= gets a page saying so, not JSON
+        r = c.get("/")
+        assert r.status_code == 401 and r.headers["content-type"].startswith("text/html")
+        assert "needs a token" in r.text and "?token=" in r.text
         # with it: through the header, ?token=, or the cookie that /?token= sets for the page's own loads
         assert c.get(f"/api/sessions/{sid}", headers=auth).status_code == 200
         assert c.post("/api/sessions/replay-x/seek", json={"frame": 0}, headers=auth).status_code == 404
@@ -86,17 +90,20 @@ def test_token_needed_on_every_route_socket_and_the_scene(tok_srv):
             assert browser.get("/static/app.js").status_code == 200 and browser.get(f"/api/sessions/{sid}").status_code == 200
 
         async def sockets():
-            # the session socket, viewer role too
-            m = json.loads(await _first_message(f"{srv.ws_url}/ws/sessions/{sid}?role=viewer"))
-            assert m["type"] == "error" and m["code"] == 401 and "token" in m["message"]
+            # the session socket, viewer role too: refused at the upgrade (HTTP 401), never opened
+            for role in ("viewer", "operator"):
+                with pytest.raises(InvalidStatus) as e:
+                    await _first_message(f"{srv.ws_url}/ws/sessions/{sid}?role={role}")
+                assert e.value.response.status_code == 401 and b"token" in e.value.response.body
             m = json.loads(await _first_message(f"{srv.ws_url}/ws/sessions/{sid}?role=viewer&token={tok}"))
             assert m["type"] == "hello"
             # the raw viser port: closed before it sends a byte of the scene
             got = await _first_message(f"ws://127.0.0.1:{vport}", subprotocols=[VISER_PROTO])
             assert got == ("closed", 4403), got
             # through our origin: no token -> refused; token -> the scene arrives
-            m = json.loads(await _first_message(f"{srv.ws_url}/viser-ws/{vport}", subprotocols=[VISER_PROTO]))
-            assert m["code"] == 401
+            with pytest.raises(InvalidStatus) as e:
+                await _first_message(f"{srv.ws_url}/viser-ws/{vport}", subprotocols=[VISER_PROTO])
+            assert e.value.response.status_code == 401
             got = await _first_message(f"{srv.ws_url}/viser-ws/{vport}?token={tok}", subprotocols=[VISER_PROTO])
             assert isinstance(got, bytes) and len(got) > 100, got
             # a port no session draws on is not proxied
@@ -133,7 +140,7 @@ def test_foreign_origin_refused_with_or_without_token(plain_srv, tok_srv):
         async def ws_origin():
             with pytest.raises(InvalidStatus) as e:
                 await _first_message(f"{srv.ws_url}/ws/sessions/{sid}?role=operator", origin="http://evil.example")
-            assert e.value.response.status_code == 403
+            assert e.value.response.status_code == 403 and b"Origin" in e.value.response.body
             m = json.loads(await _first_message(f"{srv.ws_url}/ws/sessions/{sid}?role=operator", origin=srv.url))
             assert m["type"] == "hello" and m["role"] == "operator"
 
