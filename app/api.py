@@ -536,6 +536,30 @@ async def proxy_viser(ws, port: int, state) -> None:
             pass
 
 
+def state_limits_in_openapi(app: FastAPI, state) -> None:
+    """The OpenAPI says what this server accepts: ``K``'s maximum is the loaded ensemble's
+    size (a larger K is refused with 422), read when the schema is first asked for."""
+    from fastapi.openapi.utils import get_openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+            try:
+                members = int(state.models.get("ensemble").num_members)
+            except Exception:  # a model that does not load: every create says why; the schema keeps 64
+                members = None
+            k = schema.get("components", {}).get("schemas", {}).get("SessionCreate", {}).get("properties", {}).get("K")
+            if members and k:
+                for alt in k.get("anyOf", [k]):
+                    if alt.get("type") == "integer":
+                        alt["maximum"] = members
+                k["description"] = f"ensemble members used, 1..{members} (the loaded ensemble's size; default: all)"
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi
+
+
 class ErrorDetail(BaseModel):
     detail: str
 

@@ -174,9 +174,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(Guard, state=state)
     install_routes(app, state)
     install_ws(app, state)
-    from .api import document_errors
+    from .api import document_errors, state_limits_in_openapi
 
     document_errors(app)
+    state_limits_in_openapi(app, state)
     return app
 
 

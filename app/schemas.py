@@ -14,6 +14,12 @@ PlannerName = Literal[PLANNER_NAMES]
 QueryMode = Literal[QUERY_MODES]
 
 
+#: a recording name, as ``rip_core.recording.safe_child`` accepts it (ASCII letters, digits,
+#: ``. _ -``, a letter or digit first, no ``..``), written without look-around so that the
+#: OpenAPI's pattern is the server's rule (tests/test_bad_input.py checks the two agree)
+NAME_PATTERN = r"^[A-Za-z0-9](?:[A-Za-z0-9_-]|\.[A-Za-z0-9_-])*\.?$"
+
+
 class SessionCreate(BaseModel):
     """A new session. Defaults give the dashboard's standard view (RIP-WCM, 80 sampled
     candidates at K = 5, a person as AdaRIP's expert)."""
@@ -25,13 +31,13 @@ class SessionCreate(BaseModel):
     agent: AgentName = "rip-wcm"
     operator: Optional[str] = Field(None, description="aggregation operator override: single, bcm, ma, wcm, cvar(a), mean_var(l)")
     planner: PlannerName = "sample"
-    K: Optional[int] = Field(None, ge=1, le=64, description="ensemble members used (default: all of the model's)")
+    K: Optional[int] = Field(None, ge=1, le=64, description="ensemble members used (default: all of the model's); at most the loaded ensemble's size, which the OpenAPI states as the maximum")
     tau: Optional[float] = Field(None, ge=0.0, allow_inf_nan=False, description="AdaRIP query threshold on u(y*) (default: calibrated for the planner, rip_core.adarip.DEFAULT_TAUS; the gradient planner's for others)")
     query: QueryMode = "human"
     rate_hz: float = Field(5.0, ge=0.1, le=60.0, allow_inf_nan=False, description="decisions per second when running (5 = real time)")
     samples_per_member: int = Field(16, ge=1, le=256)
     adapt_steps: int = Field(60, ge=1, le=2000)
-    name: Optional[str] = Field(None, description="recording folder name (letters, digits, . _ -)")
+    name: Optional[str] = Field(None, max_length=128, pattern=NAME_PATTERN, description="recording folder name: ASCII letters, digits, '.', '_', '-'; starts with a letter or digit; no '..'")
     record: bool = True
 
     @field_validator("operator")

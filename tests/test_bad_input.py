@@ -176,3 +176,60 @@ def test_sigterm_stops_serve_cleanly(tmp_path, free_port, wait_up):
             proc.kill()
     assert proc.returncode == 0, (proc.returncode, err[-1500:])
     assert "stopped; recordings are in" in err and "Traceback" not in err
+
+
+def test_schema_and_server_agree_on_K_and_names(srv):
+    """The OpenAPI states what the server accepts: K up to the loaded ensemble's size (a
+    larger K the schema already refuses), and a recording name by the server's own rule
+    (a pattern), so a unicode name is refused by the schema and the server alike."""
+    import re
+
+    s, c = srv
+    spec = c.get("/openapi.json").json()
+    props = spec["components"]["schemas"]["SessionCreate"]["properties"]
+    k_max = next(a["maximum"] for a in props["K"].get("anyOf", [props["K"]]) if a.get("type") == "integer")
+    members = s.app.state.rip.models.get("ensemble").num_members
+    assert k_max == members == 5
+    base = {"query": "off", "record": False, "agent": "autopilot"}
+    ok = c.post("/api/sessions", json={**base, "agent": "rip-wcm", "K": k_max})
+    assert ok.status_code == 201, ok.text
+    c.delete(f"/api/sessions/{ok.json()['id']}")
+    r = c.post("/api/sessions", json={**base, "agent": "rip-wcm", "K": k_max + 1})
+    assert r.status_code == 422 and isinstance(r.json()["detail"], list) and "K" in r.json()["detail"][0]["msg"], r.text
+    name = next(a for a in props["name"].get("anyOf", [props["name"]]) if a.get("type") == "string")
+    pat = re.compile(name["pattern"])
+    for bad in ("caf\u00e9", "\u0661\u0662", "a..b", ".hidden", "a/b", "-x", "x" * 129):
+        assert not (pat.search(bad) and len(bad) <= name["maxLength"]), bad
+        r = c.post("/api/sessions", json={**base, "name": bad})
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"][-1] == "name", (bad, r.status_code, r.text)
+    for good in ("run-1", "a.b_c", "x.", "A9" + "z" * 126):
+        assert pat.search(good) and len(good) <= name["maxLength"], good
+        r = c.post("/api/sessions", json={**base, "name": good})
+        assert r.status_code == 201, (good, r.text)
+        c.delete(f"/api/sessions/{r.json()['id']}")
+
+
+def test_name_pattern_is_the_recordings_rule():
+    """The schema's name pattern and ``rip_core.recording.safe_child`` accept the same
+    strings (a property test over ASCII and unicode text)."""
+    import re
+
+    from hypothesis import given, settings, strategies as st
+
+    from app.schemas import NAME_PATTERN
+    from rip_core.recording import RecordingError, safe_child
+
+    pat = re.compile(NAME_PATTERN)
+    alphabet = st.sampled_from(list("aZ09._-/\\ \u00e9\u0661\n"))
+
+    @settings(max_examples=400, deadline=None, derandomize=True)
+    @given(st.one_of(st.text(alphabet, max_size=12), st.text(max_size=8)))
+    def agree(name):
+        try:
+            safe_child("/tmp/ripdash-names", name)
+            server = True
+        except RecordingError:
+            server = False
+        assert bool(pat.fullmatch(name)) == server, name
+
+    agree()
