@@ -428,14 +428,18 @@ def install_routes(app: FastAPI, state) -> None:
     @app.get("/api/recordings", tags=["recordings"])
     def list_recordings() -> list[dict]:
         """Every recording; one that cannot be read is listed with ``damaged`` (the reason)."""
+        from rip_core.recording import partial_frames, recover_partials
+
         out = []
         root = state.settings.recordings
+        recover_partials(root)  # what a crashed writer left becomes a normal episode first
         for d in sorted(root.iterdir()) if root.exists() else []:
             if d.is_symlink() or not (d / "meta" / "info.json").is_file():
                 continue
             try:
                 inf = recording_info(d)
-                frames = sum(int(e.get("length", 0) or 0) for e in inf["episodes"] if isinstance(e.get("length", 0), (int, float)))
+                # finished episodes by their length; one being recorded by its rows so far
+                frames = sum(int(e.get("length", 0) or 0) if e.get("finished") else partial_frames(d / e["file"]) for e in inf["episodes"] if isinstance(e.get("length", 0), (int, float)))
                 out.append({"name": d.name, "episodes": len(inf["episodes"]), "frames": frames, "session": inf.get("session"), "scenes": inf["scenes"]})
             except (RecordingError, OSError, ValueError, TypeError) as e:
                 out.append({"name": d.name, "damaged": str(e)[:200]})

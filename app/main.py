@@ -137,6 +137,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         import torch
 
         torch.set_num_threads(1)  # sessions plan at K x N = 5 x 80: one thread is fastest on a shared CPU
+        from rip_core.recording import recover_partials
+
+        for name, n in recover_partials(settings.recordings):  # what a crash left: normal recordings again
+            log.warning("recording %s: consolidated a partial episode of %d steps left by a crash", name, n)
         # viser listens on loopback only: browsers reach the scene through /viser-ws/PORT (token-checked)
         state.hub = ViserHub("127.0.0.1", settings.viser_port)
         state.hub.start()

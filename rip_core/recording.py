@@ -119,6 +119,7 @@ class RecordingWriter:
         self._next_episode += 1
         path = self.episode_path(i, partial=True)
         fh = open(path, "a", encoding="utf-8")
+        _lock_live(fh)  # "a writer is alive": recover_partials leaves this stream alone
         self.current = _Open(i, path, fh, meta={"start_wall_time": time.time(), **meta})
         return i
 
@@ -309,3 +310,104 @@ def recording_info(root: "str | Path") -> dict:
     scenes = sorted((root / "scene").glob("*.viser")) if (root / "scene").exists() else []
     info["scenes"] = [str(s.relative_to(root)) for s in scenes]
     return info
+
+
+# -- partial episodes a crash left ---------------------------------------------------------
+
+
+def _lock_live(fh) -> bool:
+    """Hold an exclusive ``flock`` on an open partial stream while its writer lives (the
+    OS drops it when the process dies, ``kill -9`` included). False: already held."""
+    try:
+        import fcntl
+    except ImportError:  # no flock (Windows): recovery then runs at server start only
+        return True
+    try:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return True
+    except OSError:
+        return False
+
+
+def partial_frames(path: "str | Path") -> int:
+    """Steps in a partial stream (complete lines that are rows, not label/mark lines)."""
+    n = 0
+    try:
+        with open(path, "rb") as f:
+            for line in f:
+                if line.endswith(b"\n") and not line.startswith(b'{"_'):
+                    n += 1
+    except OSError:
+        return 0
+    return n
+
+
+def consolidate_partial(root: "str | Path", path: "str | Path") -> int | None:
+    """Turn the partial stream ``path`` of recording ``root`` into a normal episode (its
+    parquet, an ``episodes.jsonl`` line marked ``recovered``, the totals in info.json),
+    as ``end_episode`` would have. Returns its frame count, or None if a live writer
+    holds it (or it is not a partial episode of ``root``)."""
+    root, path = Path(root), Path(path)
+    m = re.match(r"^episode_(\d{6})\.partial\.jsonl$", path.name)
+    if not m:
+        return None
+    i = int(m.group(1))
+    try:
+        fh = open(path, "a", encoding="utf-8")
+    except OSError:
+        return None
+    try:
+        if not _lock_live(fh):
+            return None  # a writer is alive (this process or another)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # a garbled line loses only itself
+            rows = _read_partial(path)
+        out = root / "data" / CHUNK / f"episode_{i:06d}.parquet"
+        if rows and not out.exists():
+            _write_parquet(rows, out)
+        finished = {e.get("episode_index") for e in _iter_episode_meta(root) if isinstance(e, dict)}
+        if rows and i not in finished:
+            first = rows[0]
+            meta = {"episode_index": i, "length": len(rows), "task": first.get("task"), "seed": first.get("seed"), "aborted": True,
+                    "recovered": "consolidated after its writer stopped without ending the episode (a crash)", "end_wall_time": time.time()}
+            with open(root / "meta" / "episodes.jsonl", "a", encoding="utf-8") as f:
+                f.write(json.dumps(_jsonable(meta)) + "\n")
+            try:
+                info = json.loads((root / "meta" / "info.json").read_text(encoding="utf-8"))
+                if isinstance(info, dict):
+                    info["total_episodes"] = int(info.get("total_episodes", 0) or 0) + 1
+                    info["total_frames"] = int(info.get("total_frames", 0) or 0) + len(rows)
+                    tmp = root / "meta" / "info.json.tmp"
+                    tmp.write_text(json.dumps(info, indent=1))
+                    os.replace(tmp, root / "meta" / "info.json")
+            except (OSError, ValueError, TypeError):
+                pass  # a damaged info.json stays damaged (the list says so); the episode is saved
+        path.unlink(missing_ok=True)
+        return len(rows)
+    finally:
+        fh.close()
+
+
+def recover_partials(recordings: "str | Path") -> list[tuple[str, int]]:
+    """Every partial episode under the recordings folder that no live writer holds ->
+    a normal episode (``consolidate_partial``). Returns (recording name, frames) each."""
+    done: list[tuple[str, int]] = []
+    recordings = Path(recordings)
+    if not recordings.is_dir():
+        return done
+    for d in sorted(recordings.iterdir()):
+        try:
+            if d.is_symlink() or not (d / "meta" / "info.json").is_file():
+                continue
+            parts = sorted((d / "data" / CHUNK).glob("episode_*.partial.jsonl"))
+        except OSError:
+            continue
+        for p in parts:
+            try:
+                n = consolidate_partial(d, p)
+            except Exception as e:  # one bad stream (rows that fit no table, a full disk) never stops the rest
+                warnings.warn(f"{p}: not consolidated ({str(e)[:120]})", RuntimeWarning, stacklevel=2)
+                continue
+            if n is not None:
+                done.append((d.name, n))
+    return done

@@ -58,3 +58,54 @@ def test_ten_episodes_count_ten(tmp_path, one_thread):
         s.close()
     # closing after "done" does not end the last episode twice either
     assert s.ada.counters["episodes"] - ended0 == 10
+
+
+# ------------------------------------------------------------------ partial recordings
+
+_KILLED_WRITER = r"""
+import os, signal, sys
+from rip_core.loop.episode import Episode
+from rip_core.loop.schema import step_row
+from rip_core.recording import RecordingWriter
+from rip_core.world.expert import Autopilot
+w = RecordingWriter(sys.argv[1], info={"session": {"id": "killed"}})
+ep = Episode("Town-v0", Autopilot(), seed=3)
+w.begin_episode(task="Town-v0", seed=3)
+for _ in range(int(sys.argv[2])):
+    rec = ep.step()
+    w.append(step_row(rec, task="Town-v0", seed=3))
+    for frame, y in rec.labels:
+        w.label(frame, y)
+os.kill(os.getpid(), signal.SIGKILL)  # a crash mid-episode: no end_episode, no clean-up
+"""
+
+
+def test_partial_left_by_a_killed_writer_is_consolidated_on_start(tmp_path, start_server):
+    httpx = pytest.importorskip("httpx")
+    from rip_core.recording import RecordingWriter, read_recording, recover_partials
+
+    rec = tmp_path / "recordings"
+    r = subprocess.run([sys.executable, "-c", _KILLED_WRITER, str(rec / "crashed"), "30"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == -signal.SIGKILL, r.stderr[-2000:]
+    chunk = rec / "crashed" / "data" / "chunk-000"
+    assert [p.name for p in chunk.iterdir()] == ["episode_000000.partial.jsonl"]
+    # a live writer's stream (this process holds it) is left alone
+    live = RecordingWriter(rec / "live")
+    live.begin_episode(task="Town-v0", seed=0)
+    live.append({"task": "Town-v0", "seed": 0})
+    with start_server(rec) as srv, httpx.Client(base_url=srv.url, timeout=60) as c:
+        # consolidated at start-up, before anyone asks for the list
+        assert sorted(p.name for p in chunk.iterdir()) == ["episode_000000.parquet"]
+        by = {x["name"]: x for x in c.get("/api/recordings").json()}
+        assert by["crashed"]["frames"] == 30 and by["crashed"]["episodes"] == 1, by["crashed"]
+        assert by["live"]["frames"] == 1  # the episode being recorded counts its rows so far
+        info = c.get("/api/recordings/crashed").json()
+        ep = info["episodes"][0]
+        assert ep["finished"] and ep["length"] == 30 and ep["aborted"] and "crash" in ep["recovered"]
+        assert info["total_frames"] == 30 and info["total_episodes"] == 1
+    assert sorted(p.name for p in chunk.iterdir()) == ["episode_000000.parquet"]
+    df = read_recording(rec / "crashed")
+    assert len(df) == 30 and list(df.frame_index) == list(range(30)) and set(df.seed) == {3}
+    assert (rec / "live" / "data" / "chunk-000" / "episode_000000.partial.jsonl").exists()  # still live
+    assert recover_partials(rec) == []  # nothing left to do; the live stream is still held
+    live.end_episode()
