@@ -56,6 +56,9 @@ class SessionConfig:
     demo_seconds: float = DEMO_SECONDS  # simulated seconds per demo task
     name: str | None = None  # recording folder name (default: date + id)
     record: bool = True
+    buffer_cap: int | None = None  # AdaRIP buffer cap (None: rip_core.adarip.DEFAULT_BUFFER_CAP); `rip serve --adarip-buffer`
+    buffer_policy: str = "oldest"  # past the cap: oldest | reservoir
+    record_candidates: int | None = None  # candidates kept per recorded step (None: all); `rip serve --record-candidates`
 
 
 class ModelCache:
@@ -88,8 +91,15 @@ def agent_spec(cfg: SessionConfig):
     ada = None
     if name in RIP_AGENT_NAMES:
         tau = cfg.tau if cfg.tau is not None else DEFAULT_TAUS.get(cfg.planner, DEFAULT_TAUS["gradient"])
-        ada = AdaRIPConfig(query=cfg.query, update="manual", steps=cfg.adapt_steps, seed=cfg.seed, tau=tau)
+        ada = AdaRIPConfig(query=cfg.query, update="manual", steps=cfg.adapt_steps, seed=cfg.seed, tau=tau, **buffer_kwargs(cfg))
     return AgentSpec(name, planner=cfg.planner, planner_kwargs=kw, seed=cfg.seed, operator=cfg.operator, K=cfg.K, adarip=ada)
+
+
+def buffer_kwargs(cfg: SessionConfig) -> dict:
+    """The session's AdaRIP buffer cap and policy (``rip serve --adarip-buffer``)."""
+    from rip_core.adarip import DEFAULT_BUFFER_CAP
+
+    return {"buffer_cap": cfg.buffer_cap if cfg.buffer_cap is not None else DEFAULT_BUFFER_CAP, "buffer_policy": cfg.buffer_policy}
 
 
 class Listeners:
@@ -163,7 +173,7 @@ class Session(Listeners):
             name = cfg.name or time.strftime("%Y%m%d-%H%M%S-") + self.id
             self.recording_dir = safe_child(recordings_root, name)
             info = {"session": self.session_meta()}
-            self.writer = RecordingWriter(self.recording_dir, info=info, sim_hz=self.episode.world.config.sim_hz)
+            self.writer = RecordingWriter(self.recording_dir, info=info, sim_hz=self.episode.world.config.sim_hz, max_candidates=cfg.record_candidates)
         # scene
         self.server = viser_server
         self.scene = None
@@ -561,6 +571,8 @@ class Session(Listeners):
                 "waiting": bool(self.ada.waiting) if self.ada else False,
                 "model_version": int(self.ada.model_version) if self.ada else 0,
                 "buffer_size": len(self.ada.buffer) if self.ada else 0,
+                "buffer_cap": self.ada.cfg.buffer_cap if self.ada else None,  # past it: buffer_policy
+                "buffer_policy": self.ada.cfg.buffer_policy if self.ada else None,
                 "counters": dict(self.ada.counters) if self.ada else {},
                 "adapting": self.adapting,
                 "adapt_error": self.adapt_error,

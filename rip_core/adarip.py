@@ -269,6 +269,11 @@ class OperatorOrAutopilot:
 LABEL_RULES = ("driven", "expert")
 
 
+#: the buffer's default cap: 500 demonstrations (~50 MB of rasters); oldest out past it
+DEFAULT_BUFFER_CAP = 500
+BUFFER_POLICIES = ("oldest", "reservoir")
+
+
 @dataclass
 class AdaRIPConfig:
     """One AdaRIP run.
@@ -296,6 +301,10 @@ class AdaRIPConfig:
         grad_clip: per-member gradient norm clip (None: off).
         fallback_decel: m/s2 of braking while a person has not answered.
         seed: seeds bootstraps, batches and the plan noise of every update.
+        buffer_cap: at most this many demonstrations in the buffer B (None: no cap; each
+            holds its raster, ~100 KB at 64 x 64); past it ``buffer_policy`` decides.
+        buffer_policy: "oldest" (the oldest demonstration goes out) or "reservoir" (B stays
+            a uniform sample of every demonstration seen, seeded by ``seed``).
     """
 
     tau: float = DEFAULT_TAU
@@ -315,8 +324,14 @@ class AdaRIPConfig:
     grad_clip: float | None = None
     fallback_decel: float = 3.0
     seed: int = 0
+    buffer_cap: int | None = DEFAULT_BUFFER_CAP
+    buffer_policy: str = "oldest"
 
     def __post_init__(self) -> None:
+        if self.buffer_cap is not None and (isinstance(self.buffer_cap, bool) or not isinstance(self.buffer_cap, int) or self.buffer_cap < 1):
+            raise AdaRIPError(f"buffer_cap must be an int >= 1 or None, got {self.buffer_cap!r}")
+        if self.buffer_policy not in BUFFER_POLICIES:
+            raise AdaRIPError(f"buffer_policy must be one of {', '.join(BUFFER_POLICIES)}; got {self.buffer_policy!r}")
         if not (math.isfinite(self.tau) and self.tau >= 0):
             raise AdaRIPError(f"tau must be a finite number >= 0, got {self.tau}")
         if self.tau_exit is None:
@@ -414,7 +429,7 @@ class AdaRIPAgent:
         self.versions: list[dict[str, Any]] = [{"version": 0, "buffer_size": 0, "what": "as loaded"}]
         self.decisions: list[dict[str, Any]] = []  # one per decision (this episode)
         self.counters: dict[str, Any] = {k: 0 for k in ("queries", "takeovers", "expert_steps", "fallback_steps", "steps", "decisions", "updates", "labels", "episodes")}
-        self.counters.update(intervention_rate=0.0, buffer_size=0)
+        self.counters.update(intervention_rate=0.0, buffer_size=0, buffer_dropped=0)
         self.last_result = None
         self.queried = False  # the last plan() started a query (StepRecord.query)
         self._completed_since_update = 0  # queries completed (labels in) since the last update
@@ -606,10 +621,30 @@ class AdaRIPAgent:
         if not hasattr(obs, "raster") or not hasattr(obs, "ego"):
             raise AdaRIPError("a demonstration needs an Observation (raster, ego) as x")
         with self._lock:
-            self.buffer.append((obs, y))
+            self._buffer_put((obs, y))
             self.counters["labels"] += 1
             self.counters["buffer_size"] = len(self.buffer)
             self._new_since_update = True
+
+    def _buffer_put(self, item) -> None:
+        """Add one demonstration to B within ``cfg.buffer_cap``: past it the oldest goes
+        out, or (``reservoir``) the new one replaces a uniform random slot with
+        probability cap / seen (Vitter's algorithm R), so B samples all seen uniformly."""
+        cap = self.cfg.buffer_cap
+        seen = self.counters.get("labels", 0) + 1  # this demonstration's rank among all seen
+        if cap is None or len(self.buffer) < cap:
+            self.buffer.append(item)
+            return
+        self.counters["buffer_dropped"] = self.counters.get("buffer_dropped", 0) + 1
+        if self.cfg.buffer_policy == "oldest":
+            del self.buffer[0]
+            self.buffer.append(item)
+            return
+        if getattr(self, "_reservoir_rng", None) is None:
+            self._reservoir_rng = np.random.default_rng([int(self.cfg.seed), 4242])
+        j = int(self._reservoir_rng.integers(0, seen))
+        if j < cap:
+            self.buffer[j] = item
 
     def _settle_segments(self) -> None:
         """Ended segments whose labels are all in count as completed (for update='query'/n)."""

@@ -77,8 +77,9 @@ class RecordingWriter:
     ``label(frame, plan)`` when a label is known; ``end_episode(summary)`` consolidates.
     """
 
-    def __init__(self, root: "str | Path", info: dict | None = None, sim_hz: int = 10) -> None:
+    def __init__(self, root: "str | Path", info: dict | None = None, sim_hz: int = 10, max_candidates: int | None = None) -> None:
         self.root = Path(root)
+        self.max_candidates = max_candidates  # candidates kept per step (trim_candidates); None: all
         (self.root / "data" / CHUNK).mkdir(parents=True, exist_ok=True)
         (self.root / "meta").mkdir(parents=True, exist_ok=True)
         self.info = {
@@ -92,6 +93,7 @@ class RecordingWriter:
             "columns": COLUMNS,
             "total_episodes": 0,
             "total_frames": 0,
+            "max_candidates": max_candidates,  # None: every candidate of a decision is stored
             **(info or {}),
         }
         existing = list_episode_files(self.root)
@@ -133,6 +135,8 @@ class RecordingWriter:
         if self.current is None:
             raise RecordingError("append() before begin_episode()")
         c = self.current
+        if self.max_candidates is not None:
+            row = trim_candidates(row, self.max_candidates)
         row = {**row, "episode_index": c.index, "frame_index": c.frames, "index": self._next_index}
         self._write(row)
         c.frames += 1
@@ -168,6 +172,29 @@ class RecordingWriter:
 
     def close(self, summary: dict | None = None) -> None:
         self.end_episode(summary)
+
+
+def trim_candidates(row: dict, n: int) -> dict:
+    """A step row with at most ``n`` candidates: the chosen one and the best-scored others,
+    in their original order (``candidates``, ``score``, ``loglik``'s columns and
+    ``chosen`` kept consistent); ``n >= 1``, so the chosen plan is always kept."""
+    if n < 1:
+        raise RecordingError(f"candidates kept per step must be >= 1 (the chosen one), got {n}")
+    cand = row.get("candidates")
+    if cand is None or len(cand) <= n:
+        return row
+    score = row.get("score") or [0.0] * len(cand)
+    chosen = row.get("chosen", -1)
+    order = sorted(range(len(cand)), key=lambda i: (i != chosen, -float(score[i]) if i < len(score) else 0.0))
+    keep = sorted(order[:n])
+    out = dict(row)
+    out["candidates"] = [cand[i] for i in keep]
+    if row.get("score") is not None:
+        out["score"] = [row["score"][i] for i in keep]
+    if row.get("loglik") is not None:
+        out["loglik"] = [[lk[i] for i in keep] for lk in row["loglik"]]
+    out["chosen"] = keep.index(chosen) if chosen in keep else -1
+    return out
 
 
 def _jsonable(d: dict) -> dict:

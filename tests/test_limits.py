@@ -109,3 +109,63 @@ def test_partial_left_by_a_killed_writer_is_consolidated_on_start(tmp_path, star
     assert (rec / "live" / "data" / "chunk-000" / "episode_000000.partial.jsonl").exists()  # still live
     assert recover_partials(rec) == []  # nothing left to do; the live stream is still held
     live.end_episode()
+
+
+# ------------------------------------------------------------------ AdaRIP buffer cap
+
+
+def test_adarip_buffer_is_capped_oldest_out_and_said_in_the_state(tmp_path, one_thread):
+    """A person drives a long takeover: every driven decision becomes a demonstration,
+    but the buffer holds at most the cap, the newest ones (oldest out); the session's
+    state says the cap and the policy (the page shows them next to the buffer size)."""
+    from app.session import SessionConfig  # noqa: F401
+
+    s = _session(tmp_path, query="human", buffer_cap=6, record=False)
+    try:
+        st = s.state()
+        assert st["buffer_cap"] == 6 and st["buffer_policy"] == "oldest"
+        s.take_over()
+        for i in range(60):  # 12 simulated seconds at 5 decisions per second
+            s.set_input(0.3, 0.0)
+            s.step_decision()
+            if s.mode == "done":
+                break
+        st = s.state()
+        seen = st["counters"]["labels"]
+        assert seen > 6, st["counters"]
+        assert st["buffer_size"] == 6 and st["counters"]["buffer_dropped"] == seen - 6
+    finally:
+        s.close()
+    # the page says it: app.js renders the cap and the policy beside the buffer size
+    js = (ROOT / "app" / "static" / "app.js").read_text()
+    assert "buffer_cap" in js and "oldest out" in js
+
+
+def test_adarip_buffer_reservoir_keeps_a_seeded_uniform_sample(one_thread):
+    import numpy as np
+
+    from rip_core.adarip import AdaRIPAgent, AdaRIPConfig, AdaRIPError
+    from rip_core.agents import AgentSpec, build_agent
+    from rip_core.learn.checkpoint import default_checkpoint, load_model
+    from rip_core.world.env import World
+
+    with pytest.raises(AdaRIPError, match="buffer_policy"):
+        AdaRIPConfig(buffer_policy="newest")
+    with pytest.raises(AdaRIPError, match="buffer_cap"):
+        AdaRIPConfig(buffer_cap=0)
+    model = load_model(default_checkpoint("ensemble"))
+    obs = World("Town-v0").reset(0)
+
+    def fill(policy: str, seed: int) -> list[int]:
+        agent, _ = build_agent(AgentSpec("rip-wcm", planner="sample", seed=0, adarip=AdaRIPConfig(query="off", update="manual", buffer_cap=10, buffer_policy=policy, seed=seed)), model)
+        assert isinstance(agent, AdaRIPAgent)
+        T = model.model.config.horizon
+        for i in range(200):
+            agent.add_demonstration(obs, np.full((T, 2), float(i), np.float32))
+        assert len(agent.buffer) == 10 and agent.counters["labels"] == 200 and agent.counters["buffer_dropped"] == 190
+        return [int(y[0, 0]) for _, y in agent.buffer]
+
+    assert fill("oldest", 0) == list(range(190, 200))
+    a, b, c = fill("reservoir", 0), fill("reservoir", 0), fill("reservoir", 1)
+    assert a == b and a != c  # seeded: same seed, same sample
+    assert min(a) < 100 and len(set(a)) == 10  # not only the newest: early ones stay with p = cap / seen

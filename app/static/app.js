@@ -147,7 +147,7 @@ function render(s) {
   $("s-u").textContent = `${fmt(s.u)} / ${fmt(s.tau)}`;
   $("s-n").textContent = `${s.num_candidates ?? "—"} · ${s.num_members ?? "—"}`;
   $("s-inf").textContent = s.infractions;
-  $("s-buffer").textContent = s.kind === "replay" ? "—" : `${s.buffer_size} demonstrations`;
+  $("s-buffer").textContent = s.kind === "replay" ? "—" : `${s.buffer_size} demonstrations` + (s.buffer_cap ? ` (cap ${s.buffer_cap}, ${s.buffer_policy === "reservoir" ? "a uniform sample past it" : "oldest out past it"})` : "");
   $("s-version").textContent = s.model_version + (s.adapting ? " (adapting…)" : "");
   $("s-rec").textContent = s.recording || "—";
   const t = s.timings || {};
