@@ -6,6 +6,7 @@ import asyncio
 import io
 import json
 import secrets
+import time
 import zipfile
 from http.cookies import SimpleCookie
 from pathlib import Path
@@ -172,6 +173,7 @@ def install_routes(app: FastAPI, state) -> None:
     from rip_core.errors import RipError
     from rip_core.recording import RecordingError
 
+    from .limits import QuotaError, close_session, room_for_a_recording
     from .session import SessionConfig, SessionError
 
     def require_token(request: Request) -> None:
@@ -181,6 +183,7 @@ def install_routes(app: FastAPI, state) -> None:
         s = state.sessions.get(sid)
         if s is None:
             raise HTTPException(404, f"no session {sid!r}; GET /api/sessions lists them")
+        state.seen[sid] = time.time()  # a request naming it: not idle (app.limits)
         return s
 
     def controlled(sid: str, request: Request):
@@ -195,6 +198,10 @@ def install_routes(app: FastAPI, state) -> None:
     @app.exception_handler(SessionError)
     async def _conflict(_req, exc):
         return JSONResponse({"detail": str(exc)}, status_code=409)
+
+    @app.exception_handler(QuotaError)
+    async def _quota(_req, exc):
+        return JSONResponse({"detail": str(exc)}, status_code=507)
 
     @app.exception_handler(RecordingError)
     async def _rec(_req, exc):
@@ -284,12 +291,15 @@ def install_routes(app: FastAPI, state) -> None:
     def _create(body: SessionCreate, demo: bool = False, demo_seconds: float = 25.0) -> dict:
         room_for_one()
         task_or_404(body.task)
-        cfg = SessionConfig(**body.model_dump(), demo=demo, demo_seconds=demo_seconds)
+        st = state.settings
+        cfg = SessionConfig(**body.model_dump(), demo=demo, demo_seconds=demo_seconds, record_candidates=st.record_candidates, buffer_cap=st.adarip_buffer, buffer_policy=st.adarip_buffer_policy)
         if cfg.name is not None:
             from rip_core.recording import safe_child
 
             if safe_child(state.settings.recordings, cfg.name).exists():
                 raise SessionError(f"recording {cfg.name!r} exists already; choose another name")
+        if cfg.record:
+            room_for_a_recording(state)  # the quota: oldest finished recordings out, or 507
         from .session import Session
 
         srv = state.hub.acquire()
@@ -300,6 +310,7 @@ def install_routes(app: FastAPI, state) -> None:
             raise
         with state.lock:
             state.sessions[s.id] = s
+            state.seen[s.id] = time.time()
         return s.state()
 
     @app.post("/api/sessions", status_code=201, tags=["sessions"], dependencies=[Depends(require_token)])
@@ -327,12 +338,9 @@ def install_routes(app: FastAPI, state) -> None:
     @app.delete("/api/sessions/{sid}", tags=["sessions"], dependencies=[Depends(require_token)])
     def delete_session(sid: str) -> dict:
         s = get_session(sid)
-        with state.lock:
-            state.sessions.pop(sid, None)
-        s.close()
-        if s.server is not None:
-            state.hub.release(s.server)
-        return {"deleted": sid, "recording": s.recording_dir.name if getattr(s, "recording_dir", None) else None}
+        rec = s.recording_dir.name if getattr(s, "recording_dir", None) else None
+        close_session(state, sid)  # loop thread, viser server, buffers dropped, memory trimmed
+        return {"deleted": sid, "recording": rec}
 
     @app.post("/api/sessions/{sid}/step", tags=["control"], dependencies=[Depends(require_token)])
     def step(sid: str, request: Request, body: StepRequest | None = None) -> dict:
@@ -482,6 +490,7 @@ def install_routes(app: FastAPI, state) -> None:
             state.hub.release(srv)
             raise
         state.sessions[rs.id] = rs
+        state.seen[rs.id] = time.time()
         return rs.state()
 
 
@@ -591,6 +600,8 @@ def document_errors(app: FastAPI) -> None:
             add(r, 400, "a bad recording name or a damaged recording")
         if r.path in ("/api/sessions", "/api/demo", "/api/recordings/{name}/replay") and "POST" in r.methods:
             add(r, 429, "the session cap is reached")
+        if r.path in ("/api/sessions", "/api/demo") and "POST" in r.methods:
+            add(r, 507, "recordings/ is over its quota and only live sessions' recordings are left")
 
 
 def zip_dir(d: Path) -> bytes:

@@ -75,7 +75,8 @@ def _serve(args, replay: Path | None = None) -> int:
             raise _cli_error(f"--model {args.model}: a {loaded.kind!r} model; the dashboard plans with a density model (kind 'ensemble' or 'dropout', e.g. rip_core/assets/ensemble.pt)")
     if args.max_sessions < 1:
         raise _cli_error(f"--max-sessions must be >= 1, got {args.max_sessions}")
-    settings = Settings(host=host, port=port, viser_port=vport, token=args.token, recordings=rec, model=args.model, replay=replay, max_sessions=args.max_sessions)
+    limits = _limits(args)
+    settings = Settings(host=host, port=port, viser_port=vport, token=args.token, recordings=rec, model=args.model, replay=replay, max_sessions=args.max_sessions, **limits)
     app = create_app(settings)
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
     url = f"http://{shown}:{port}/" + (f"?token={args.token}" if args.token else "")
@@ -93,6 +94,30 @@ def _serve(args, replay: Path | None = None) -> int:
         pass
     print(f"rip {args.command}: stopped; recordings are in {rec}", file=sys.stderr)
     return 0
+
+
+def _limits(args) -> dict:
+    """The long-use flags, checked (one line and exit 2 for a bad one)."""
+    import math
+
+    from rip_core.adarip import BUFFER_POLICIES
+
+    from .limits import parse_size
+
+    if not (math.isfinite(args.idle_timeout) and args.idle_timeout >= 0):
+        raise _cli_error(f"--idle-timeout must be seconds >= 0 (0: never expire), got {args.idle_timeout}")
+    try:
+        quota = parse_size(args.recordings_quota)
+    except ValueError as e:
+        raise _cli_error(f"--recordings-quota: {e}") from None
+    if args.record_candidates is not None and args.record_candidates < 1:
+        raise _cli_error(f"--record-candidates must be >= 1 (the chosen plan is always stored), got {args.record_candidates}")
+    if args.adarip_buffer < 0:
+        raise _cli_error(f"--adarip-buffer must be >= 1, or 0 for no cap; got {args.adarip_buffer}")
+    if args.adarip_buffer_policy not in BUFFER_POLICIES:
+        raise _cli_error(f"--adarip-buffer-policy must be one of {', '.join(BUFFER_POLICIES)}; got {args.adarip_buffer_policy!r}")
+    return {"idle_timeout": float(args.idle_timeout), "recordings_quota": quota, "record_candidates": args.record_candidates,
+            "adarip_buffer": args.adarip_buffer or None, "adarip_buffer_policy": args.adarip_buffer_policy}
 
 
 def cmd_serve(args) -> int:
@@ -179,6 +204,11 @@ def _server_args(p) -> None:
     p.add_argument("--token", default=None, help="require this token for control (REST writes, the operator WebSocket)")
     p.add_argument("--recordings", default="recordings", help="folder for session recordings (default ./recordings)")
     p.add_argument("--max-sessions", type=int, default=16, help="sessions open at once; past it a create gets 429 (default 16)")
+    p.add_argument("--idle-timeout", type=float, default=1800.0, metavar="SECONDS", help="close a session with no client and no request for this long (default 1800; 0: never)")
+    p.add_argument("--recordings-quota", default="2GB", metavar="SIZE", help="most bytes kept in --recordings: past it the oldest finished recordings are DELETED, and a new recorded session is refused (507) if only live ones are left (default 2GB; 0: no quota)")
+    p.add_argument("--record-candidates", type=int, default=None, metavar="N", help="candidates stored per recorded decision: the chosen one and the best-scored others (default: all, 80 at the default planner; ~8.5 kB per step)")
+    p.add_argument("--adarip-buffer", type=int, default=500, metavar="N", help="AdaRIP demonstrations kept per session, ~100 KB each (default 500; 0: no cap)")
+    p.add_argument("--adarip-buffer-policy", default="oldest", metavar="oldest|reservoir", help="past the cap: the oldest goes out, or a seeded uniform sample of all seen is kept (default oldest)")
 
 
 def register(sub) -> None:

@@ -11,6 +11,7 @@ with capture-phase listeners before viser's own camera hotkeys see them.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import io
 import logging
@@ -40,6 +41,11 @@ class Settings:
     replay: Path | None = None  # `rip replay DIR`: open this recording at start
     demo_at_start: bool = False
     max_sessions: int = 16  # live + replay sessions at once; past it a create gets 429
+    idle_timeout: float = 1800.0  # s without a client or a request naming it: the session closes (0: never)
+    recordings_quota: int = 2 * 1024**3  # bytes in recordings/; oldest finished ones rotated out (0: no quota)
+    record_candidates: int | None = None  # candidates stored per recorded step (None: all, 80 by default)
+    adarip_buffer: int | None = None  # AdaRIP buffer cap per session (None: rip_core.adarip.DEFAULT_BUFFER_CAP)
+    adarip_buffer_policy: str = "oldest"  # past the cap: oldest | reservoir
 
 
 class ViserHub:
@@ -120,6 +126,7 @@ class AppState:
     lock: threading.Lock = field(default_factory=threading.Lock)
     hub: ViserHub | None = None
     models: Any = None
+    seen: dict[str, float] = field(default_factory=dict)  # session id -> last request or client (app.limits)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -149,9 +156,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
             rs = ReplaySession(settings.replay, state.hub.acquire())
             state.sessions[rs.id] = rs
+        from .limits import reaper
+
+        reaping = asyncio.create_task(reaper(state))  # idle sessions, the recordings quota
         try:
             yield
         finally:
+            reaping.cancel()
+            with contextlib.suppress(BaseException):
+                await reaping
             with state.lock:
                 sessions = list(state.sessions.values())
                 state.sessions.clear()

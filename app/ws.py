@@ -74,6 +74,9 @@ def install_ws(app: FastAPI, state) -> None:
                 if wait > 0:
                     await asyncio.sleep(wait)
                 last = time.perf_counter()
+                if getattr(s, "_closed", False):  # deleted or expired: say so, let go of it
+                    await ws.close(code=4410, reason="the session was closed")
+                    return
                 st = await asyncio.to_thread(s.state)
                 st["type"] = "state"
                 st["you_operate"] = is_op

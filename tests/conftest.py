@@ -41,13 +41,13 @@ class LiveServer:
     """``app.main.create_app()`` under a real ``uvicorn.Server`` in a thread; a context
     manager (``url``, ``ws_url``, ``app``, ``recordings``)."""
 
-    def __init__(self, recordings: Path, token: str | None = None) -> None:
+    def __init__(self, recordings: Path, token: str | None = None, **settings) -> None:
         import uvicorn
 
         from app.main import Settings, create_app
 
         self.port = _free_port()
-        self.app = create_app(Settings(port=self.port, viser_port=_free_port(), recordings=recordings, token=token))
+        self.app = create_app(Settings(port=self.port, viser_port=_free_port(), recordings=recordings, token=token, **settings))
         self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning"))
         self.thread = threading.Thread(target=self.server.run, daemon=True)
         self.url = f"http://127.0.0.1:{self.port}"
@@ -75,7 +75,7 @@ class LiveServer:
 
 @pytest.fixture(scope="session")
 def start_server():
-    """``start_server(recordings, token=None)`` -> a ``LiveServer`` to use in a ``with``."""
+    """``start_server(recordings, token=None, **Settings)`` -> a ``LiveServer`` to use in a ``with``."""
     pytest.importorskip("uvicorn")
     pytest.importorskip("viser")
     return LiveServer

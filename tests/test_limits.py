@@ -169,3 +169,159 @@ def test_adarip_buffer_reservoir_keeps_a_seeded_uniform_sample(one_thread):
     a, b, c = fill("reservoir", 0), fill("reservoir", 0), fill("reservoir", 1)
     assert a == b and a != c  # seeded: same seed, same sample
     assert min(a) < 100 and len(set(a)) == 10  # not only the newest: early ones stay with p = cap / seen
+
+
+# ------------------------------------------------------------------ recordings: candidates and quota
+
+
+def test_candidates_stored_per_step_is_a_setting(tmp_path, one_thread):
+    """With record_candidates = 5 a recorded decision keeps 5 of its 80 candidates: the
+    chosen one (still ``candidates[chosen] == plan``) and the best-scored others, with
+    their scores and log-likelihoods; the rows are several times smaller."""
+    import numpy as np
+
+    from rip_core.recording import read_recording
+
+    sizes = {}
+    for n in (None, 5):
+        s = _session(tmp_path / str(n), record_candidates=n, agent="rip-wcm")
+        try:
+            for _ in range(6):
+                s.step_decision()
+            full = s.last_plan
+        finally:
+            s.close()
+        df = read_recording(s.recording_dir)
+        dec = df[df.decision]
+        sizes[n] = sum(p.stat().st_size for p in (s.recording_dir / "data").rglob("*.parquet")) / len(df)
+        for r in dec.itertuples():
+            k = len(r.candidates)
+            assert k == (full.num_candidates if n is None else 5)
+            assert len(r.score) == k and all(len(l) == k for l in r.loglik) and len(r.loglik) == 5
+            assert 0 <= r.chosen < k
+            assert np.allclose(np.stack(r.candidates[r.chosen]), np.stack(r.plan), atol=1e-5)
+            if n is not None:  # the kept ones are the best-scored
+                assert r.score[r.chosen] == max(r.score) or s.cfg.agent != "rip-wcm"
+    info = json.loads((s.recording_dir / "meta" / "info.json").read_text())
+    assert info["max_candidates"] == 5
+    assert sizes[5] < sizes[None] / 3, sizes
+
+
+def _fake_recording(root: Path, name: str, nbytes: int, age_s: float) -> Path:
+    """A finished recording of about ``nbytes`` (its scene file), ``age_s`` old."""
+    d = root / name
+    (d / "meta").mkdir(parents=True)
+    (d / "data" / "chunk-000").mkdir(parents=True)
+    (d / "scene").mkdir()
+    (d / "scene" / "episode_000000.viser").write_bytes(os.urandom(nbytes))
+    (d / "meta" / "info.json").write_text(json.dumps({"format": "ripdash-recording-v1", "fps": 10}))
+    t = time.time() - age_s
+    os.utime(d / "meta" / "info.json", (t, t))
+    return d
+
+
+def test_recordings_quota_rotates_the_oldest_then_refuses(tmp_path, start_server):
+    httpx = pytest.importorskip("httpx")
+    rec = tmp_path / "recordings"
+    _fake_recording(rec, "old", 100_000, age_s=3000)
+    _fake_recording(rec, "mid", 100_000, age_s=2000)
+    _fake_recording(rec, "new", 100_000, age_s=1000)
+    (tmp_path / "mine.bin").write_bytes(os.urandom(400_000))
+    (rec / "link").symlink_to(tmp_path / "mine.bin")  # a link is never followed or removed
+    with start_server(rec, recordings_quota=250_000) as srv, httpx.Client(base_url=srv.url, timeout=60) as c:
+        r = c.post("/api/sessions", json={"query": "off", "agent": "autopilot"})
+        assert r.status_code == 201, r.text
+        live = r.json()["recording"]
+        names = {p.name for p in rec.iterdir()}
+        assert "old" not in names and {"mid", "new", "link", live} <= names  # the oldest finished one went
+        assert (tmp_path / "mine.bin").stat().st_size == 400_000
+        # a quota only live recordings exceed: a new recorded session is refused, saying why
+        srv.app.state.rip.settings.recordings_quota = 1000
+        r = c.post("/api/sessions", json={"query": "off", "agent": "autopilot"})
+        assert r.status_code == 507 and "quota" in r.json()["detail"] and "record=false" in r.json()["detail"], r.text
+        assert {p.name for p in rec.iterdir()} == {"link", live}  # every finished one rotated out first
+        assert c.post("/api/sessions", json={"query": "off", "agent": "autopilot", "record": False}).status_code == 201
+
+
+def test_quota_and_limit_flags_are_checked(tmp_path):
+    from app.limits import parse_size
+
+    assert parse_size("2GB") == 2 * 1024**3 and parse_size("500 MB") == 500 * 1024**2 and parse_size("0") == 0
+    for bad in ("lots", "-1GB", "2XB"):
+        with pytest.raises(ValueError):
+            parse_size(bad)
+    for args, what in ((["--recordings-quota", "lots"], "--recordings-quota"), (["--idle-timeout", "-5"], "--idle-timeout"),
+                       (["--record-candidates", "0"], "--record-candidates"), (["--adarip-buffer-policy", "newest"], "--adarip-buffer-policy")):
+        r = subprocess.run([sys.executable, "-m", "rip_core.cli", "serve", "--recordings", str(tmp_path / "r"), *args], capture_output=True, text=True, timeout=120, cwd=ROOT)
+        err = r.stderr.strip()
+        assert r.returncode == 2 and len(err.splitlines()) == 1 and what in err, (args, r.returncode, r.stderr[-800:])
+
+
+# ------------------------------------------------------------------ idle sessions, memory on delete
+
+
+def test_idle_sessions_expire_watched_ones_stay(tmp_path, start_server):
+    """With --idle-timeout 1 s: a session nobody watches or asks about is closed (its
+    recording finished); one with a viewer stays, and goes once the viewer leaves."""
+    import asyncio
+
+    httpx = pytest.importorskip("httpx")
+    websockets = pytest.importorskip("websockets")
+    with start_server(tmp_path / "rec", idle_timeout=1.0) as srv, httpx.Client(base_url=srv.url, timeout=60) as c:
+        a = c.post("/api/sessions", json={"query": "off", "agent": "autopilot"}).json()
+        b = c.post("/api/sessions", json={"query": "off", "agent": "autopilot", "record": False}).json()
+
+        async def watch_b():
+            async with websockets.connect(f"{srv.ws_url}/ws/sessions/{b['id']}?role=viewer") as ws:
+                t0 = time.time()
+                while time.time() - t0 < 3.5:
+                    await asyncio.wait_for(ws.recv(), 5)
+                ids = {s["id"] for s in c.get("/api/sessions").json()}
+                assert a["id"] not in ids and b["id"] in ids, ids
+
+        asyncio.run(watch_b())
+        lines = (srv.recordings / a["recording"] / "meta" / "episodes.jsonl").read_text().splitlines()
+        assert len(lines) == 1 and json.loads(lines[0])["aborted"]  # closed as DELETE closes it
+        t0 = time.time()
+        while b["id"] in {s["id"] for s in c.get("/api/sessions").json()}:
+            assert time.time() - t0 < 20, "the unwatched session did not expire"
+            time.sleep(0.25)
+
+
+def _rss_mib() -> float:
+    for line in open("/proc/self/status"):
+        if line.startswith("VmRSS"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError("no VmRSS")
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads RSS from /proc")
+def test_memory_threads_and_ports_given_back_on_delete(tmp_path, start_server):
+    """Create 8 recorded sessions, step them, delete them, twice: the threads and viser
+    ports go, and the resident memory falls back near where it was (without the trim it
+    stayed at its peak and crept up, 451 -> 472 MiB over 3 rounds of 8)."""
+    import socket
+    import threading
+
+    httpx = pytest.importorskip("httpx")
+    with start_server(tmp_path / "rec") as srv, httpx.Client(base_url=srv.url, timeout=120) as c:
+        def cycle(n: int):
+            made = [c.post("/api/sessions", json={"query": "off", "seed": i}).json() for i in range(n)]
+            for m in made:
+                assert c.post(f"/api/sessions/{m['id']}/step", json={"n": 5}).status_code == 200
+            peak = _rss_mib()
+            for m in made:
+                assert c.delete(f"/api/sessions/{m['id']}").status_code == 200
+            return made, peak
+
+        cycle(1)
+        base, threads0 = _rss_mib(), {t.name for t in threading.enumerate()}
+        for _ in range(2):
+            made, peak = cycle(8)
+            after = _rss_mib()
+            assert after - base <= max(0.5 * (peak - base), 4.0), (base, peak, after)
+        assert not [t.name for t in threading.enumerate() if t.name.startswith("session-")]
+        assert len(threading.enumerate()) <= len(threads0) + 2
+        for m in made:  # the viser servers are stopped: nothing listens on their ports
+            with pytest.raises(OSError):
+                socket.create_connection(("127.0.0.1", m["viser_port"]), timeout=1).close()
