@@ -596,8 +596,8 @@ def document_errors(app: FastAPI) -> None:
             add(r, 409, "refused in the session's present state, or another operator holds its lock")
         if "{sid}" in r.path or "{name}" in r.path or r.path == "/api/sessions":
             add(r, 404, "no such session, recording, task or file")
-        if "/recordings" in r.path or r.path == "/api/sessions":
-            add(r, 400, "a bad recording name or a damaged recording")
+        if "/recordings" in r.path or r.path == "/api/sessions" or "POST" in r.methods:
+            add(r, 400, "a body that does not parse as JSON, a bad recording name or a damaged recording")
         if r.path in ("/api/sessions", "/api/demo", "/api/recordings/{name}/replay") and "POST" in r.methods:
             add(r, 429, "the session cap is reached")
         if r.path in ("/api/sessions", "/api/demo") and "POST" in r.methods:
