@@ -142,6 +142,9 @@ def close_session(state, sid: str, trim: bool = True):
         return None
     try:
         s.close()
+        t = getattr(s, "_thread", None)  # a replay's player thread stops within 0.1 s of close
+        if t is not None and t.is_alive():
+            t.join(timeout=2)
     finally:
         if getattr(s, "server", None) is not None:
             state.hub.release(s.server)

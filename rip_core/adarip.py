@@ -269,7 +269,8 @@ class OperatorOrAutopilot:
 LABEL_RULES = ("driven", "expert")
 
 
-#: the buffer's default cap: 500 demonstrations (~50 MB of rasters); oldest out past it
+#: the dashboard's buffer cap (``rip serve --adarip-buffer``): 500 demonstrations, ~50 MB of
+#: rasters; the library's default stays unbounded, as in the paper (``rip adapt`` needs n of them)
 DEFAULT_BUFFER_CAP = 500
 BUFFER_POLICIES = ("oldest", "reservoir")
 
@@ -301,8 +302,9 @@ class AdaRIPConfig:
         grad_clip: per-member gradient norm clip (None: off).
         fallback_decel: m/s2 of braking while a person has not answered.
         seed: seeds bootstraps, batches and the plan noise of every update.
-        buffer_cap: at most this many demonstrations in the buffer B (None: no cap; each
-            holds its raster, ~100 KB at 64 x 64); past it ``buffer_policy`` decides.
+        buffer_cap: at most this many demonstrations in the buffer B (None, the default: no
+            cap, as in the paper; each holds its raster, ~100 KB at 64 x 64); past it
+            ``buffer_policy`` decides. The dashboard sets ``DEFAULT_BUFFER_CAP``.
         buffer_policy: "oldest" (the oldest demonstration goes out) or "reservoir" (B stays
             a uniform sample of every demonstration seen, seeded by ``seed``).
     """
@@ -324,7 +326,7 @@ class AdaRIPConfig:
     grad_clip: float | None = None
     fallback_decel: float = 3.0
     seed: int = 0
-    buffer_cap: int | None = DEFAULT_BUFFER_CAP
+    buffer_cap: int | None = None  # the paper's B is unbounded; the dashboard caps it (DEFAULT_BUFFER_CAP)
     buffer_policy: str = "oldest"
 
     def __post_init__(self) -> None:

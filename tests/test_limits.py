@@ -325,3 +325,27 @@ def test_memory_threads_and_ports_given_back_on_delete(tmp_path, start_server):
         for m in made:  # the viser servers are stopped: nothing listens on their ports
             with pytest.raises(OSError):
                 socket.create_connection(("127.0.0.1", m["viser_port"]), timeout=1).close()
+
+
+def test_a_deleted_sessions_sockets_are_told_and_let_go(tmp_path, start_server):
+    """A viewer of a session that is deleted gets a close (4410, "closed") instead of a
+    stale state forever (its socket held the whole session in memory)."""
+    import asyncio
+
+    httpx = pytest.importorskip("httpx")
+    websockets = pytest.importorskip("websockets")
+    from websockets.exceptions import ConnectionClosed
+
+    with start_server(tmp_path / "rec") as srv, httpx.Client(base_url=srv.url, timeout=60) as c:
+        sid = c.post("/api/sessions", json={"query": "off", "agent": "autopilot", "record": False}).json()["id"]
+
+        async def watch():
+            async with websockets.connect(f"{srv.ws_url}/ws/sessions/{sid}?role=viewer") as ws:
+                assert json.loads(await ws.recv())["type"] == "hello"
+                await asyncio.to_thread(c.delete, f"/api/sessions/{sid}")
+                with pytest.raises(ConnectionClosed) as e:
+                    while True:
+                        await asyncio.wait_for(ws.recv(), 10)
+                assert e.value.rcvd.code == 4410 and "closed" in e.value.rcvd.reason
+
+        asyncio.run(watch())
