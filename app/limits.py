@@ -8,9 +8,10 @@ memory given back when a session closes.
 - ``--idle-timeout`` (default 1800 s): a session with no client (no session WebSocket,
   no operator, no 3D view) and no request naming it for that long is closed, as a
   DELETE would close it (its recording finished).
-- ``close_session``: one way to close (DELETE, expiry, shutdown): the session's loop
-  thread joined, its viser server stopped, its references dropped, then ``gc`` and
-  glibc's ``malloc_trim`` so the freed memory goes back to the OS.
+- ``close_session``: one way to close (DELETE, expiry): the session's loop thread
+  joined, its viser server stopped, its references dropped, then ``gc`` and glibc's
+  ``malloc_trim`` so the freed memory goes back to the OS; every reaper tick trims too
+  (what an episode's end freed).
 """
 
 from __future__ import annotations
@@ -124,13 +125,19 @@ def room_for_a_recording(state) -> None:
         )
 
 
-def release_memory() -> None:
-    """Collect cycles and hand freed heap pages back to the OS (glibc ``malloc_trim``)."""
-    gc.collect()
+def trim_heap() -> None:
+    """Hand freed heap pages back to the OS (glibc ``malloc_trim``): an episode's end
+    (its scene serialised, its parquet written) frees tens of MB that glibc would keep."""
     try:
         ctypes.CDLL("libc.so.6").malloc_trim(0)
     except (OSError, AttributeError):
         pass  # not glibc: the allocator keeps its pages for reuse
+
+
+def release_memory() -> None:
+    """Collect cycles, then trim the heap."""
+    gc.collect()
+    trim_heap()
 
 
 def close_session(state, sid: str, trim: bool = True):
@@ -199,6 +206,7 @@ async def reaper(state, interval: float | None = None) -> None:
                 await asyncio.to_thread(close_session, state, sid)
             if state.settings.recordings_quota > 0:
                 await asyncio.to_thread(enforce_quota, state.settings.recordings, state.settings.recordings_quota, live_recordings(state))
+            await asyncio.to_thread(trim_heap)
         except asyncio.CancelledError:
             raise
         except Exception:

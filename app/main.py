@@ -15,6 +15,7 @@ import asyncio
 import contextlib
 import io
 import logging
+import os
 import secrets
 import threading
 from contextlib import asynccontextmanager
@@ -25,6 +26,11 @@ from typing import Any
 from fastapi import FastAPI
 
 log = logging.getLogger("ripdash.app")
+
+# Arrow's default pool (mimalloc) keeps what the first parquet write of an episode's end
+# took, ~45 MiB for the life of the process; the system allocator gives it back (with
+# app.limits.trim_heap). Read when pyarrow first loads: `rip serve` loads it after this.
+os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
 
 ROOT = Path(__file__).resolve().parent.parent
 RECORDINGS = ROOT / "recordings"
@@ -148,6 +154,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
         for name, n in recover_partials(settings.recordings):  # what a crash left: normal recordings again
             log.warning("recording %s: consolidated a partial episode of %d steps left by a crash", name, n)
+        # what the first episode end (parquet) and the first replay (pandas) import: here, once,
+        # not on a session's thread under its lock (a ~1 s stall, +67 MiB mid-run)
+        await asyncio.to_thread(_warm_imports)
         # viser listens on loopback only: browsers reach the scene through /viser-ws/PORT (token-checked)
         state.hub = ViserHub("127.0.0.1", settings.viser_port)
         state.hub.start()
@@ -196,6 +205,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     document_errors(app)
     state_limits_in_openapi(app, state)
     return app
+
+
+def _warm_imports() -> None:
+    import pandas  # noqa: F401
+    import pyarrow.parquet  # noqa: F401
 
 
 def make_token() -> str:
