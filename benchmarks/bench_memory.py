@@ -124,7 +124,7 @@ async def main_async(args) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="ripdash-bench-mem-"))
     port, vport = free_port(), free_port()
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "rip_core.cli", "serve", "--port", str(port), "--viser-port", str(vport), "--recordings", str(tmp / "recordings")],
+    proc = subprocess.Popen([sys.executable, "-m", "rip_core.cli", "serve", "--port", str(port), "--viser-port", str(vport), "--recordings", str(tmp / "recordings"), *args.serve_args.split()],
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     base = f"http://127.0.0.1:{port}"
     try:
@@ -149,6 +149,7 @@ async def main_async(args) -> int:
             tasks += [asyncio.create_task(viewer(f"{ws}/ws/sessions/{sid}?role=viewer", stop, counts)) for _ in range(args.viewers)]
             tasks += [asyncio.create_task(scene_client(f"{ws}/viser-ws/{sport}", stop, counts)) for _ in range(args.scene_clients)]
             samples: list[tuple[float, float, int]] = []
+            buf_at: list[tuple[float, int]] = []
             print(f"rip serve pid {proc.pid}; session {sid}; {args.viewers} viewers, {args.scene_clients} 3D clients, operator at {args.control_hz:g} Hz, {args.minutes:g} min")
             print(f"{'t s':>6} {'RSS MiB':>8} {'threads':>7} {'step':>6} {'episode':>7} {'buffer':>6} {'viewer msgs':>11} {'scene MB':>8}")
             t_start = time.time()
@@ -163,6 +164,7 @@ async def main_async(args) -> int:
                 s = (await c.get(f"/api/sessions/{sid}", params={"plan": False})).json()
                 t = time.time() - t_start
                 samples.append((t, rss, th))
+                buf_at.append((t, int(s["buffer_size"])))
                 print(f"{t:6.0f} {rss:8.1f} {th:7d} {s['step']:6d} {s['episode_index']:7d} {s['buffer_size']:6d} {counts['viewer_msgs']:11d} {counts['scene_bytes'] / 1e6:8.1f}", flush=True)
             stop.set()
             for t in tasks:
@@ -175,9 +177,11 @@ async def main_async(args) -> int:
         except subprocess.TimeoutExpired:
             proc.kill()
     at_1 = next((r for t, r, _ in samples if t >= 60), samples[0][1])
+    buf = [next((b for t, b in buf_at if t >= 60), buf_at[0][1]), buf_at[-1][1]]
     end, peak = samples[-1][1], max(r for _, r, _ in samples)
     growth = 100.0 * (end - at_1) / at_1
     print(f"RSS at 1 min {at_1:.1f} MiB, at the end {end:.1f} MiB, peak {peak:.1f} MiB: growth after the first minute {growth:+.1f} % (target <= 10 %)")
+    print(f"AdaRIP buffer {buf[0]} -> {buf[-1]} demonstrations (~{(buf[-1] - buf[0]) * 65.6 / 1024:.1f} MiB of rasters; capped by --adarip-buffer, default 500)")
     print(f"threads {samples[0][2]} -> {samples[-1][2]}; {counts['episodes']} episode resets, {counts['controls']} control messages, {counts['viewer_msgs']} state messages to viewers, {counts['scene_bytes'] / 1e6:.1f} MB of scene")
     return 0
 
@@ -189,6 +193,7 @@ def main() -> int:
     ap.add_argument("--scene-clients", type=int, default=5, help="3D clients on the viser proxy (default 5)")
     ap.add_argument("--control-hz", type=float, default=10.0, help="operator control messages per second (default 10)")
     ap.add_argument("--sample-s", type=float, default=10.0, help="seconds between RSS samples (default 10)")
+    ap.add_argument("--serve-args", default="", help="more `rip serve` flags, e.g. '--adarip-buffer 50' (default none)")
     args = ap.parse_args()
     if args.minutes <= 1 or args.viewers < 0 or args.scene_clients < 0 or args.control_hz <= 0 or args.sample_s <= 0:
         print("--minutes must be > 1 (growth is measured after the first minute); counts >= 0; rates > 0", file=sys.stderr)
