@@ -261,30 +261,36 @@ def test_quota_and_limit_flags_are_checked(tmp_path):
 
 
 def test_idle_sessions_expire_watched_ones_stay(tmp_path, start_server):
-    """With --idle-timeout 1 s: a session nobody watches or asks about is closed (its
+    """With --idle-timeout 2 s: a session nobody watches or asks about is closed (its
     recording finished); one with a viewer stays, and goes once the viewer leaves."""
     import asyncio
 
     httpx = pytest.importorskip("httpx")
     websockets = pytest.importorskip("websockets")
-    with start_server(tmp_path / "rec", idle_timeout=1.0) as srv, httpx.Client(base_url=srv.url, timeout=60) as c:
-        a = c.post("/api/sessions", json={"query": "off", "agent": "autopilot"}).json()
+    with start_server(tmp_path / "rec", idle_timeout=2.0) as srv, httpx.Client(base_url=srv.url, timeout=60) as c:
         b = c.post("/api/sessions", json={"query": "off", "agent": "autopilot", "record": False}).json()
+
+        def ids() -> set:
+            return {s["id"] for s in c.get("/api/sessions").json()}  # the list names no session: not a touch
 
         async def watch_b():
             async with websockets.connect(f"{srv.ws_url}/ws/sessions/{b['id']}?role=viewer") as ws:
+                a = (await asyncio.to_thread(c.post, "/api/sessions", json={"query": "off", "agent": "autopilot"})).json()
                 t0 = time.time()
-                while time.time() - t0 < 3.5:
-                    await asyncio.wait_for(ws.recv(), 5)
-                ids = {s["id"] for s in c.get("/api/sessions").json()}
-                assert a["id"] not in ids and b["id"] in ids, ids
+                while a["id"] in await asyncio.to_thread(ids):
+                    assert time.time() - t0 < 30, "the unwatched session did not expire"
+                    await asyncio.wait_for(ws.recv(), 5)  # keep reading the watched one's states
+                assert time.time() - t0 >= 2.0  # not before its time
+                await asyncio.sleep(2.5)  # past the timeout again: the watched one stays
+                assert b["id"] in await asyncio.to_thread(ids)
+                return a
 
-        asyncio.run(watch_b())
+        a = asyncio.run(watch_b())
         lines = (srv.recordings / a["recording"] / "meta" / "episodes.jsonl").read_text().splitlines()
         assert len(lines) == 1 and json.loads(lines[0])["aborted"]  # closed as DELETE closes it
         t0 = time.time()
-        while b["id"] in {s["id"] for s in c.get("/api/sessions").json()}:
-            assert time.time() - t0 < 20, "the unwatched session did not expire"
+        while b["id"] in ids():
+            assert time.time() - t0 < 30, "the session its viewer left did not expire"
             time.sleep(0.25)
 
 
