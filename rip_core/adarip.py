@@ -299,7 +299,7 @@ class OperatorOrAutopilot:
 LABEL_RULES = ("driven", "expert")
 
 
-#: the dashboard's buffer cap (``rip serve --adarip-buffer``): 500 demonstrations, ~50 MB of
+#: the dashboard's buffer cap (``rip serve --adarip-buffer``): 500 demonstrations, ~32 MB of
 #: rasters; the library's default stays unbounded, as in the paper (``rip adapt`` needs n of them)
 DEFAULT_BUFFER_CAP = 500
 BUFFER_POLICIES = ("oldest", "reservoir")
@@ -333,7 +333,7 @@ class AdaRIPConfig:
         fallback_decel: m/s2 of braking while a person has not answered.
         seed: seeds bootstraps, batches and the plan noise of every update.
         buffer_cap: at most this many demonstrations in the buffer B (None, the default: no
-            cap, as in the paper; each holds its raster, ~100 KB at 64 x 64); past it
+            cap, as in the paper; each holds its raster, 65.6 kB at 4 x 64 x 64); past it
             ``buffer_policy`` decides. The dashboard sets ``DEFAULT_BUFFER_CAP``.
         buffer_policy: "oldest" (the oldest demonstration goes out) or "reservoir" (B stays
             a uniform sample of every demonstration seen, seeded by ``seed``).
