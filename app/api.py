@@ -6,6 +6,7 @@ import asyncio
 import io
 import json
 import secrets
+import time
 import zipfile
 from http.cookies import SimpleCookie
 from pathlib import Path
@@ -101,14 +102,13 @@ class Guard:
         if origin is not None and not same_origin(origin, headers.get("host")):
             msg = f"cross-origin requests are refused (Origin {origin[:100]!r} is not this server)"
             if ws:
-                return await send({"type": "websocket.close", "code": 4403, "reason": "foreign Origin"})
+                return await _deny_ws(scope, send, 403, msg)
             return await _plain(send, 403, msg)
         if not token_ok(self.state, _token_from(headers, scope.get("query_string", b"").decode("latin-1"))):
-            if ws:
-                await receive()  # websocket.connect
-                await send({"type": "websocket.accept"})
-                await send({"type": "websocket.send", "text": json.dumps({"type": "error", "code": 401, "message": TOKEN_MESSAGE})})
-                return await send({"type": "websocket.close", "code": 4401})
+            if ws:  # refused at the upgrade: the socket never opens
+                return await _deny_ws(scope, send, 401, TOKEN_MESSAGE)
+            if scope.get("path") == "/" and scope.get("method") in ("GET", "HEAD"):
+                return await _plain(send, 401, TOKEN_MESSAGE, html=TOKEN_PAGE)  # a person opened the page
             return await _plain(send, 401, TOKEN_MESSAGE)
         if ws:
             return await self.app(scope, receive, send)
@@ -141,16 +141,39 @@ class Guard:
         return await self.app(scope, receive, send)
 
 
-async def _plain(send, status: int, detail: str) -> None:
-    body = json.dumps({"detail": detail}).encode()
-    await send({"type": "http.response.start", "status": status, "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+async def _plain(send, status: int, detail: str, html: str | None = None) -> None:
+    if html is not None:
+        body, ctype = html.encode(), b"text/html; charset=utf-8"
+    else:
+        body, ctype = json.dumps({"detail": detail}).encode(), b"application/json"
+    await send({"type": "http.response.start", "status": status, "headers": [(b"content-type", ctype), (b"content-length", str(len(body)).encode())]})
     await send({"type": "http.response.body", "body": body})
+
+
+async def _deny_ws(scope, send, status: int, detail: str) -> None:
+    """Refuse a WebSocket upgrade before it is accepted: an HTTP ``status`` answer with
+    ``{"detail"}`` (ASGI's websocket.http.response extension, which uvicorn has), else a
+    close before accept (the server then answers the upgrade with 403)."""
+    if "websocket.http.response" in scope.get("extensions", {}):
+        body = json.dumps({"detail": detail}).encode()
+        await send({"type": "websocket.http.response.start", "status": status, "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+        return await send({"type": "websocket.http.response.body", "body": body})
+    await send({"type": "websocket.close", "code": 1008})
+
+
+TOKEN_PAGE = """<!doctype html><html lang="en"><head><meta charset="utf-8"><title>ripdash: token needed</title></head>
+<body style="font-family:sans-serif;max-width:40em;margin:3em auto">
+<h1>This dashboard needs a token</h1>
+<p>The server was started with <code>--token</code>. Open the URL that <code>rip serve</code> printed
+(it ends in <code>?token=...</code>), or add <code>?token=YOUR_TOKEN</code> to this address.</p>
+<p>API clients send <code>Authorization: Bearer YOUR_TOKEN</code>.</p></body></html>"""
 
 
 def install_routes(app: FastAPI, state) -> None:
     from rip_core.errors import RipError
     from rip_core.recording import RecordingError
 
+    from .limits import QuotaError, close_session, room_for_a_recording
     from .session import SessionConfig, SessionError
 
     def require_token(request: Request) -> None:
@@ -160,6 +183,7 @@ def install_routes(app: FastAPI, state) -> None:
         s = state.sessions.get(sid)
         if s is None:
             raise HTTPException(404, f"no session {sid!r}; GET /api/sessions lists them")
+        state.seen[sid] = time.time()  # a request naming it: not idle (app.limits)
         return s
 
     def controlled(sid: str, request: Request):
@@ -174,6 +198,10 @@ def install_routes(app: FastAPI, state) -> None:
     @app.exception_handler(SessionError)
     async def _conflict(_req, exc):
         return JSONResponse({"detail": str(exc)}, status_code=409)
+
+    @app.exception_handler(QuotaError)
+    async def _quota(_req, exc):
+        return JSONResponse({"detail": str(exc)}, status_code=507)
 
     @app.exception_handler(RecordingError)
     async def _rec(_req, exc):
@@ -263,12 +291,15 @@ def install_routes(app: FastAPI, state) -> None:
     def _create(body: SessionCreate, demo: bool = False, demo_seconds: float = 25.0) -> dict:
         room_for_one()
         task_or_404(body.task)
-        cfg = SessionConfig(**body.model_dump(), demo=demo, demo_seconds=demo_seconds)
+        st = state.settings
+        cfg = SessionConfig(**body.model_dump(), demo=demo, demo_seconds=demo_seconds, record_candidates=st.record_candidates, buffer_cap=st.adarip_buffer, buffer_policy=st.adarip_buffer_policy)
         if cfg.name is not None:
             from rip_core.recording import safe_child
 
             if safe_child(state.settings.recordings, cfg.name).exists():
                 raise SessionError(f"recording {cfg.name!r} exists already; choose another name")
+        if cfg.record:
+            room_for_a_recording(state)  # the quota: oldest finished recordings out, or 507
         from .session import Session
 
         srv = state.hub.acquire()
@@ -279,6 +310,7 @@ def install_routes(app: FastAPI, state) -> None:
             raise
         with state.lock:
             state.sessions[s.id] = s
+            state.seen[s.id] = time.time()
         return s.state()
 
     @app.post("/api/sessions", status_code=201, tags=["sessions"], dependencies=[Depends(require_token)])
@@ -306,12 +338,9 @@ def install_routes(app: FastAPI, state) -> None:
     @app.delete("/api/sessions/{sid}", tags=["sessions"], dependencies=[Depends(require_token)])
     def delete_session(sid: str) -> dict:
         s = get_session(sid)
-        with state.lock:
-            state.sessions.pop(sid, None)
-        s.close()
-        if s.server is not None:
-            state.hub.release(s.server)
-        return {"deleted": sid, "recording": s.recording_dir.name if getattr(s, "recording_dir", None) else None}
+        rec = s.recording_dir.name if getattr(s, "recording_dir", None) else None
+        close_session(state, sid)  # loop thread, viser server, buffers dropped, memory trimmed
+        return {"deleted": sid, "recording": rec}
 
     @app.post("/api/sessions/{sid}/step", tags=["control"], dependencies=[Depends(require_token)])
     def step(sid: str, request: Request, body: StepRequest | None = None) -> dict:
@@ -407,14 +436,18 @@ def install_routes(app: FastAPI, state) -> None:
     @app.get("/api/recordings", tags=["recordings"])
     def list_recordings() -> list[dict]:
         """Every recording; one that cannot be read is listed with ``damaged`` (the reason)."""
+        from rip_core.recording import partial_frames, recover_partials
+
         out = []
         root = state.settings.recordings
+        recover_partials(root)  # what a crashed writer left becomes a normal episode first
         for d in sorted(root.iterdir()) if root.exists() else []:
             if d.is_symlink() or not (d / "meta" / "info.json").is_file():
                 continue
             try:
                 inf = recording_info(d)
-                frames = sum(int(e.get("length", 0) or 0) for e in inf["episodes"] if isinstance(e.get("length", 0), (int, float)))
+                # finished episodes by their length; one being recorded by its rows so far
+                frames = sum(int(e.get("length", 0) or 0) if e.get("finished") else partial_frames(d / e["file"]) for e in inf["episodes"] if isinstance(e.get("length", 0), (int, float)))
                 out.append({"name": d.name, "episodes": len(inf["episodes"]), "frames": frames, "session": inf.get("session"), "scenes": inf["scenes"]})
             except (RecordingError, OSError, ValueError, TypeError) as e:
                 out.append({"name": d.name, "damaged": str(e)[:200]})
@@ -457,6 +490,7 @@ def install_routes(app: FastAPI, state) -> None:
             state.hub.release(srv)
             raise
         state.sessions[rs.id] = rs
+        state.seen[rs.id] = time.time()
         return rs.state()
 
 
@@ -515,6 +549,30 @@ async def proxy_viser(ws, port: int, state) -> None:
             pass
 
 
+def state_limits_in_openapi(app: FastAPI, state) -> None:
+    """The OpenAPI says what this server accepts: ``K``'s maximum is the loaded ensemble's
+    size (a larger K is refused with 422), read when the schema is first asked for."""
+    from fastapi.openapi.utils import get_openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is None:
+            schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+            try:
+                members = int(state.models.get("ensemble").num_members)
+            except Exception:  # a model that does not load: every create says why; the schema keeps 64
+                members = None
+            k = schema.get("components", {}).get("schemas", {}).get("SessionCreate", {}).get("properties", {}).get("K")
+            if members and k:
+                for alt in k.get("anyOf", [k]):
+                    if alt.get("type") == "integer":
+                        alt["maximum"] = members
+                k["description"] = f"ensemble members used, 1..{members} (the loaded ensemble's size; default: all)"
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi
+
+
 class ErrorDetail(BaseModel):
     detail: str
 
@@ -538,10 +596,12 @@ def document_errors(app: FastAPI) -> None:
             add(r, 409, "refused in the session's present state, or another operator holds its lock")
         if "{sid}" in r.path or "{name}" in r.path or r.path == "/api/sessions":
             add(r, 404, "no such session, recording, task or file")
-        if "/recordings" in r.path or r.path == "/api/sessions":
-            add(r, 400, "a bad recording name or a damaged recording")
+        if "/recordings" in r.path or r.path == "/api/sessions" or "POST" in r.methods:
+            add(r, 400, "a body that does not parse as JSON, a bad recording name or a damaged recording")
         if r.path in ("/api/sessions", "/api/demo", "/api/recordings/{name}/replay") and "POST" in r.methods:
             add(r, 429, "the session cap is reached")
+        if r.path in ("/api/sessions", "/api/demo") and "POST" in r.methods:
+            add(r, 507, "recordings/ is over its quota and only live sessions' recordings are left")
 
 
 def zip_dir(d: Path) -> bytes:

@@ -11,9 +11,11 @@ with capture-phase listeners before viser's own camera hotkeys see them.
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import io
 import logging
+import os
 import secrets
 import threading
 from contextlib import asynccontextmanager
@@ -24,6 +26,11 @@ from typing import Any
 from fastapi import FastAPI
 
 log = logging.getLogger("ripdash.app")
+
+# Arrow's default pool (mimalloc) keeps what the first parquet write of an episode's end
+# took, ~45 MiB for the life of the process; the system allocator gives it back (with
+# app.limits.trim_heap). Read when pyarrow first loads: `rip serve` loads it after this.
+os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
 
 ROOT = Path(__file__).resolve().parent.parent
 RECORDINGS = ROOT / "recordings"
@@ -40,6 +47,11 @@ class Settings:
     replay: Path | None = None  # `rip replay DIR`: open this recording at start
     demo_at_start: bool = False
     max_sessions: int = 16  # live + replay sessions at once; past it a create gets 429
+    idle_timeout: float = 1800.0  # s without a client or a request naming it: the session closes (0: never)
+    recordings_quota: int = 2 * 1024**3  # bytes in recordings/; oldest finished ones rotated out (0: no quota)
+    record_candidates: int | None = None  # candidates stored per recorded step (None: all, 80 by default)
+    adarip_buffer: int | None = None  # AdaRIP buffer cap per session (None: rip_core.adarip.DEFAULT_BUFFER_CAP)
+    adarip_buffer_policy: str = "oldest"  # past the cap: oldest | reservoir
 
 
 class ViserHub:
@@ -120,6 +132,7 @@ class AppState:
     lock: threading.Lock = field(default_factory=threading.Lock)
     hub: ViserHub | None = None
     models: Any = None
+    seen: dict[str, float] = field(default_factory=dict)  # session id -> last request or client (app.limits)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -137,6 +150,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         import torch
 
         torch.set_num_threads(1)  # sessions plan at K x N = 5 x 80: one thread is fastest on a shared CPU
+        from rip_core.recording import recover_partials
+
+        for name, n in recover_partials(settings.recordings):  # what a crash left: normal recordings again
+            log.warning("recording %s: consolidated a partial episode of %d steps left by a crash", name, n)
+        # what the first episode end (parquet) and the first replay (pandas) import: here, once,
+        # not on a session's thread under its lock (a ~1 s stall, +67 MiB mid-run)
+        await asyncio.to_thread(_warm_imports)
         # viser listens on loopback only: browsers reach the scene through /viser-ws/PORT (token-checked)
         state.hub = ViserHub("127.0.0.1", settings.viser_port)
         state.hub.start()
@@ -145,9 +165,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
             rs = ReplaySession(settings.replay, state.hub.acquire())
             state.sessions[rs.id] = rs
+        from .limits import reaper
+
+        reaping = asyncio.create_task(reaper(state))  # idle sessions, the recordings quota
         try:
             yield
         finally:
+            reaping.cancel()
+            with contextlib.suppress(BaseException):
+                await reaping
             with state.lock:
                 sessions = list(state.sessions.values())
                 state.sessions.clear()
@@ -174,10 +200,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(Guard, state=state)
     install_routes(app, state)
     install_ws(app, state)
-    from .api import document_errors
+    from .api import document_errors, state_limits_in_openapi
 
     document_errors(app)
+    state_limits_in_openapi(app, state)
     return app
+
+
+def _warm_imports() -> None:
+    import pandas  # noqa: F401
+    import pyarrow.parquet  # noqa: F401
 
 
 def make_token() -> str:

@@ -259,7 +259,7 @@ function render(s) {
   $("s-n").textContent = `${s.num_candidates ?? "—"} · ${s.num_members ?? "—"}`;
   $("s-inf").textContent = s.infractions + (s.infractions ? ` (${Object.entries(s.infractions_by_kind || {}).filter(([, n]) => n).map(([k, n]) => `${n} ${k.replace("_", " ")}`).join(", ")})` : "") + (s.kind === "replay" ? " in this episode" : "");
   $("s-end").textContent = endText(s.last_end);
-  $("s-buffer").textContent = s.kind === "replay" ? "—" : `${s.buffer_size} demonstrations`;
+  $("s-buffer").textContent = s.kind === "replay" ? "—" : `${s.buffer_size} demonstrations` + (s.buffer_cap ? ` (cap ${s.buffer_cap}, ${s.buffer_policy === "reservoir" ? "a uniform sample past it" : "oldest out past it"})` : "");
   const sc = Object.entries(s.scores || {});
   $("s-unc").textContent = sc.map(([k, v]) => `${SCORE_NAME[k] || k} ${fmt(v)}`).join(" · ") || "—";
   $("s-unc").title = sc.map(([k]) => `${SCORE_NAME[k] || k}: ${SCORE_MEANING[k] || ""}`).join("\n");
