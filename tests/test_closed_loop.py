@@ -12,9 +12,9 @@ from rip_core.agents import AgentSpec, build_agent
 
 
 def test_rip_wcm_completes_a_town_episode_with_the_shipped_model(one_thread):
-    # shipped ensemble, gradient planner, the previous default goal (route). With the lane
-    # goal (the default since issue 12) rip-wcm collided on this seed (measured at i12-obj);
-    # benchmarks/README.md ("Issue 12") has lane against route on held-out Town seeds (4/5 each).
+    # shipped ensemble, gradient planner, the default goal (route), named explicitly. With the
+    # lane goal rip-wcm collided on this seed (measured at i12-obj); README "Goal likelihood"
+    # has lane against route on held-out Town seeds.
     agent, tracker = build_agent(AgentSpec("rip-wcm", seed=0, planner_kwargs={"goal": "route"}))
     ep = Episode("Town-v0", agent, seed=0, tracker=tracker)
     summary = ep.run()

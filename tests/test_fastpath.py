@@ -83,9 +83,9 @@ def _assert_same_plans(a, b):
 
 @pytest.mark.parametrize("operator", OPERATORS)
 def test_fast_and_autograd_choose_the_same_plans(shipped, recorded, operator):
-    """The default objective (lane goal on the decision's corridor) for every operator."""
+    """The lane goal on the decision's corridor (the fast path's hardest goal term) for every operator."""
     for obs, corridor in recorded:
-        a, b = _plan_both(shipped, obs, corridor, operator)
+        a, b = _plan_both(shipped, obs, corridor, operator, goal="lane")
         assert a.info.get("fast") is True and "fast" not in b.info
         _assert_same_plans(a, b)
         np.testing.assert_allclose(a.loglik, b.loglik, rtol=1e-5, atol=1e-2)

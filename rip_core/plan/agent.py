@@ -107,7 +107,7 @@ class RIPAgent:
             for the ``single`` operator on a K = 1 model, which is its own DIM.
         planner_kwargs: passed to ``make_planner`` when ``planner`` is a name.
 
-    The ``lane`` goal (the default) reads the route's lane centre line from the world
+    The ``lane`` goal reads the route's lane centre line from the world
     the agent was ``reset`` with; an observation that is not the world's current one
     (a different ``t``) is planned against the chords through its goals instead.
     """

@@ -484,7 +484,8 @@ def route_loglik(plans: Any, goals: Any, epsilon: float, reach: float | None = 8
 
 GOAL_LIKELIHOODS = ("lane", "route", "points")
 #: the default goal likelihood of the planners and the CLI
-DEFAULT_GOAL = "lane"
+DEFAULT_GOAL = "route"  # "lane" lets the prior decide, but with the shipped models rip-wcm
+# collided on 4 of 8 held-out Town seeds with it against 1 of 8 with "route" (README, "Goal likelihood")
 #: the progress tolerance (m) of each goal likelihood when none is given
 DEFAULT_REACH = {"lane": 16.0, "route": 8.0, "points": None}
 
@@ -492,7 +493,7 @@ DEFAULT_REACH = {"lane": 16.0, "route": 8.0, "points": None}
 def goal_term(plans: Any, goals: Any, epsilon: float, kind: str = DEFAULT_GOAL, reach: float | None = None, corridor: Any = None, half_width: float | None = None) -> Any:
     """log p(G|y) of the chosen kind, ``[..., N]``:
 
-    - ``lane`` (default): ``corridor.lane_loglik``, a flat corridor around the centre line
+    - ``lane``: ``corridor.lane_loglik``, a flat corridor around the centre line
       of the route's lanes plus a one-sided progress term. ``corridor`` is the decision's
       ``corridor.Corridor`` (from the road network); without one, the chords through
       ``goals`` stand in (``corridor.goals_corridor``). ``half_width`` its flat half width.

@@ -16,8 +16,8 @@ gradient written out, for an ``EnsembleImitativeModel`` context of one observati
   argmax member (ties shared evenly, as autograd's ``amin`` / ``amax`` do), ``ma``
   1/K, ``cvar(alpha)`` 1/m on the m = ceil(alpha K) lowest members, ``mean_var(lambda)``
   1/K - 2 lambda (log q_k - mean) / K;
-- the goal term's value and gradient together (``GOAL_GRADIENTS``): ``lane`` (the
-  default) in closed form (``corridor.lane_value_and_grad``), ``route`` in closed form (-e / eps^2 for the offset e of each point from its nearest route segment, and
+- the goal term's value and gradient together (``GOAL_GRADIENTS``): ``lane`` in closed
+  form (``corridor.lane_value_and_grad``), ``route`` in closed form (-e / eps^2 for the offset e of each point from its nearest route segment, and
   -(y_T - g_G) / reach^2 on the end point), ``points`` in closed form (softmax-weighted
   -(y_T - g) / eps^2); any other goal term falls back to autograd on the goal term alone
   (``autograd_goal_grad``), and ``register_goal_gradient`` adds a closed form;

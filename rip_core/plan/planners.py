@@ -199,7 +199,7 @@ class Planner:
     def __init__(self, seed: int = 0, goal_weight: float = 1.0) -> None:
         self.seed = int(seed)
         self.goal_weight = float(goal_weight)
-        self.goal = DEFAULT_GOAL  # log p(G|y): "lane" (corridor.lane_loglik), "route" or "points"
+        self.goal = DEFAULT_GOAL  # log p(G|y): "route" (default), "lane" (corridor.lane_loglik) or "points"
         self.reach: float | None = None  # progress tolerance (m); None: the goal kind's default
         self.half_width: float | None = None  # lane: flat corridor half width (m); None: default
         self._corridor: Any = None  # the corridor of the decision being planned (plan(corridor=))
@@ -653,7 +653,7 @@ _PLANNERS: dict[str, Callable[..., Planner]] = {
 def make_planner(planner: "str | Planner" = "gradient", **kwargs: Any) -> Planner:
     """``"gradient" | "sample" | "library" | "hybrid"`` (+ constructor kwargs) -> planner;
     a ``Planner`` passes through. ``library=`` for library/hybrid is an array or ``.npz`` path;
-    ``goal=`` picks the goal likelihood (``"lane"``, default, ``"route"`` or ``"points"``,
+    ``goal=`` picks the goal likelihood (``"route"``, default, ``"lane"`` or ``"points"``,
     ``aggregate.goal_term``), ``reach=`` its progress tolerance (m; default 16 for lane, 8
     for route; 0 = none), ``half_width=`` the lane corridor's flat half width (m, default 1)."""
     goal = kwargs.pop("goal", None)
