@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 
 import torch
 import torch.nn as nn
@@ -59,7 +60,10 @@ class CILModel(nn.Module):
         self.config = c = config or ModelConfig()
         enc_cfg = dataclasses.replace(c, ego_dim=len(c.cil_ego_inputs), cil_ego_inputs=tuple(range(len(c.cil_ego_inputs))))
         out = c.horizon * c.pos_dim  # a whole plan per branch
-        with _seeded_init(seed):
+        with _seeded_init(seed), warnings.catch_warnings():
+            # no ego input (cil_ego_inputs=()): the ego layer has zero inputs, and torch
+            # warns that initialising its empty weight is a no-op (it is: its output is the bias)
+            warnings.filterwarnings("ignore", message="Initializing zero-element tensors is a no-op")
             self.encoder = ContextEncoder(enc_cfg)
             l1 = [nn.Linear(c.feat, c.cil_hidden) for _ in range(c.num_commands)]
             l2 = [nn.Linear(c.cil_hidden, out) for _ in range(c.num_commands)]
