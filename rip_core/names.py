@@ -29,3 +29,10 @@ QUERY_MODES: tuple[str, ...] = ("off", "human", "autopilot")
 INFRACTION_KINDS: tuple[str, ...] = ("collision", "offroad", "lane_invasion", "wrong_way")
 #: high-level route commands of an ``Observation`` (``command`` indexes this; CIL's branches)
 COMMANDS: tuple[str, ...] = ("follow", "left", "right", "straight")
+
+#: the planners' goal likelihoods log p(G|y) (``rip_core.plan.aggregate.goal_term``)
+GOAL_LIKELIHOODS: tuple[str, ...] = ("lane", "route", "points")
+#: the default goal likelihood of the planners and the CLI. "lane" lets the prior decide,
+#: but with the shipped models rip-wcm collided on 4 of 8 held-out Town seeds with it
+#: against 1 of 8 with "route" (README, "Goal likelihood")
+DEFAULT_GOAL: str = "route"

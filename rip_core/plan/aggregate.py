@@ -43,6 +43,8 @@ from typing import Any
 
 import numpy as np
 
+from ..names import DEFAULT_GOAL, GOAL_LIKELIHOODS
+
 __all__ = [
     "OPERATOR_NAMES",
     "Operator",
@@ -482,10 +484,6 @@ def route_loglik(plans: Any, goals: Any, epsilon: float, reach: float | None = 8
     return out
 
 
-GOAL_LIKELIHOODS = ("lane", "route", "points")
-#: the default goal likelihood of the planners and the CLI
-DEFAULT_GOAL = "route"  # "lane" lets the prior decide, but with the shipped models rip-wcm
-# collided on 4 of 8 held-out Town seeds with it against 1 of 8 with "route" (README, "Goal likelihood")
 #: the progress tolerance (m) of each goal likelihood when none is given
 DEFAULT_REACH = {"lane": 16.0, "route": 8.0, "points": None}
 
