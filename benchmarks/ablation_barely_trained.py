@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from multiprocessing import get_context
 
 import numpy as np
 
@@ -67,16 +66,14 @@ def main() -> None:
         return
     if not a.barely:
         raise SystemExit("--barely CHECKPOINT is required (see the module docstring to build one)")
+    from rip_core.bench.executors import make_executor
     from rip_core.bench.runner import trial_seed
 
     models = [("shipped", a.shipped), ("barely", a.barely)]
     jobs = [(g, lab, ck, k, trial_seed(a.base_seed, "Town-v0", k), a.method, {}) for g in a.goals for k in range(a.trials) for lab, ck in models]
     t0 = time.perf_counter()
-    if a.workers > 1:
-        with get_context("spawn").Pool(a.workers) as pool:
-            rows = list(pool.imap(run_one, jobs))
-    else:
-        rows = [run_one(j) for j in jobs]
+    order = {(g, lab, k): i for i, (g, lab, _, k, *_) in enumerate(jobs)}
+    rows = sorted(make_executor("process" if a.workers > 1 else "serial", a.workers).run(run_one, jobs), key=lambda r: order[(r["goal"], r["model"], r["trial"])])
     for r in rows:
         if r["status"] != "ok":
             print(f"FAILED {r['goal']} {r['model']} t{r['trial']}: {r['error']}")

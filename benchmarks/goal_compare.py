@@ -13,7 +13,6 @@ import argparse
 import json
 import sys
 import time
-from multiprocessing import get_context
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -28,13 +27,13 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", default=None, help="JSONL file of the episodes (written)")
     a = p.parse_args()
+    from rip_core.bench.executors import make_executor
     from rip_core.bench.runner import trial_seed
 
     methods = [m for m in a.methods.split(",") if m]
     jobs = [(g, m, None, k, trial_seed(a.base_seed, "Town-v0", k), m, {}) for m in methods for g in ("lane", "route") for k in range(a.trials)]
     t0 = time.perf_counter()
-    with get_context("spawn").Pool(a.workers) as pool:
-        rows = list(pool.imap_unordered(run_one, jobs))
+    rows = list(make_executor("process" if a.workers > 1 else "serial", a.workers).run(run_one, jobs))
     for r in rows:
         print(json.dumps(r))
     if a.out:

@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from multiprocessing import get_context
 
 import numpy as np
 
@@ -111,11 +110,10 @@ def main() -> None:
     cfg = {"method": a.method, "max_seconds": a.max_seconds, "planner": a.planner, "planner_kwargs": kw, "checkpoint": a.checkpoint}
     jobs = [(t, g, k, trial_seed(a.base_seed, t, k), cfg) for k in range(a.trials) for t in a.tasks for g in a.goals]
     t0 = time.perf_counter()
-    if a.workers > 1:
-        with get_context("spawn").Pool(a.workers) as pool:
-            rows = list(pool.imap(run_one, jobs))
-    else:
-        rows = [run_one(j) for j in jobs]
+    from rip_core.bench.executors import make_executor
+
+    order = {(t, g, k): i for i, (t, g, k, _, _) in enumerate(jobs)}
+    rows = sorted(make_executor("process" if a.workers > 1 else "serial", a.workers).run(run_one, jobs), key=lambda r: order[(r["task"], r["goal"], r["trial"])])
     bad = [r for r in rows if r["status"] != "ok"]
     for r in bad:
         print(f"FAILED {r['task']} {r['goal']} t{r['trial']}: {r['error']}")
