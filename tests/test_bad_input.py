@@ -69,12 +69,8 @@ def recs(tmp_path_factory):
 @pytest.fixture(scope="module")
 def srv(recs, start_server):
     httpx = pytest.importorskip("httpx")
-    s = start_server(recs).start()
-    try:
-        with httpx.Client(base_url=s.url, timeout=60) as c:
-            yield s, c
-    finally:
-        s.__exit__(None, None, None)
+    with start_server(recs) as s, httpx.Client(base_url=s.url, timeout=60) as c:
+        yield s, c
 
 
 def test_damaged_recordings_are_4xx_never_5xx(srv):

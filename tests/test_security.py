@@ -39,22 +39,14 @@ async def _first_message(uri: str, timeout: float = 20, **kw):
 
 @pytest.fixture(scope="module")
 def tok_srv(tmp_path_factory, start_server):
-    srv = start_server(tmp_path_factory.mktemp("rec-token"), token="s3cret").start()
-    try:
-        with httpx.Client(base_url=srv.url, timeout=60) as c:
-            yield srv, c
-    finally:
-        srv.__exit__(None, None, None)
+    with start_server(tmp_path_factory.mktemp("rec-token"), token="s3cret") as srv, httpx.Client(base_url=srv.url, timeout=60) as c:
+        yield srv, c
 
 
 @pytest.fixture(scope="module")
 def plain_srv(tmp_path_factory, start_server):
-    srv = start_server(tmp_path_factory.mktemp("rec-plain")).start()
-    try:
-        with httpx.Client(base_url=srv.url, timeout=60) as c:
-            yield srv, c
-    finally:
-        srv.__exit__(None, None, None)
+    with start_server(tmp_path_factory.mktemp("rec-plain")) as srv, httpx.Client(base_url=srv.url, timeout=60) as c:
+        yield srv, c
 
 
 # ----------------------------------------------------------------------------- access
