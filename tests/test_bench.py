@@ -115,6 +115,12 @@ def test_cli_bench_process_pool_same_tables_then_report(serial_run, tmp_path):
     assert {(r["method"], r["score"]) for r in summary["retention"]} == {(m, sc) for m in ("dim", "rip-wcm") for sc in ("u", "nll", *beyond)} | {("rip-wcm", "member_spread")}
     assert {r["score"] for r in summary["detection"]["pooled"] if r["method"] == "rip-wcm"} >= {"u", "member_spread", "dim_nll"}
     assert "spread of the members' best plans [m]" in md and "NLL of y* under the DIM model" in md
+    # who decides: the learned planners' operator-disagreement and goal-argmax shares, per family
+    obj = {(r["family"], r["method"]): r for r in summary["objective"]}
+    assert {m for _, m in obj} == {"dim", "rip-wcm"} and "## Who decides between plans" in md
+    for fam, g in eps.groupby("family"):
+        st = steps[(steps["method"] == "rip-wcm") & (steps["task"].isin(g["task"])) & steps["decision"] & steps["op_disagree"].notna()]
+        assert obj[(fam, "rip-wcm")]["op_disagree"] == pytest.approx(st["op_disagree"].astype(bool).mean())
     # Appendix B: the learned method that drove furthest on Hills is bold in Hills' Distance column
     hills = table.loc["Hills"].drop(index="autopilot")
     best = hills["distance"].idxmax()

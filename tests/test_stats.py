@@ -410,6 +410,40 @@ def test_jsonable_turns_nan_into_null():
     assert out == {"t": [{"a": 1.0, "b": 2, "c": None}, {"a": None, "b": 3, "c": 0.5}], "x": 0.25, "v": [0, 1]}
 
 
+# ----------------------------------------------------------------------------- 6. objective diagnostics
+
+
+def test_objective_table_shares_by_hand():
+    """Who decides: shares over the decisions (not the episodes), unknown (null) decisions
+    left out, methods without the columns (the autopilot) left out, medians of the terms."""
+    rows, st = [], []
+    for i, (dis, goal) in enumerate((([1, 1, 0, 0], [1, 0, 0, 0]), ([1, 0, 0, None], [0, 0, 0, 0]))):
+        task = f"Roundabouts{i}-v0"
+        rows += [{"task": task, "method": m, "trial": 0, "success": True} for m in ("rip-wcm", "autopilot")]
+        s = steps(task, "rip-wcm", 0, 4)
+        dec = s["decision"].to_numpy()
+        col = np.full(len(s), None, dtype=object)
+        col[dec] = [None if v is None else bool(v) for v in dis]
+        s["op_disagree"] = col
+        col = np.full(len(s), None, dtype=object)
+        col[dec] = [bool(v) for v in goal]
+        s["goal_argmax_is_choice"] = col
+        s["goal_term"] = np.where(dec, -1.0 - i, np.nan)
+        s["prior_term"] = np.where(dec, 5.0 + i, np.nan)
+        st += [s, steps(task, "autopilot", 0, 4).assign(u=np.nan)]
+    prep = S.prepare(episodes(rows), pd.concat(st, ignore_index=True), scores=[])
+    t = S.objective_table(prep, pd.concat(st, ignore_index=True), n_boot=200)
+    assert list(t["method"]) == ["rip-wcm"]
+    r = t.iloc[0]
+    assert r["tasks"] == 2 and r["decisions"] == 8
+    assert r["op_disagree"] == pytest.approx(3 / 7)  # 3 of the 7 known decisions
+    assert r["goal_argmax_is_choice"] == pytest.approx(1 / 8)
+    assert r["op_disagree_se"] > 0  # the two tasks differ (2/4 against 1/3)
+    assert r["goal_term_median"] == pytest.approx(-1.5) and r["prior_term_median"] == pytest.approx(5.5)
+    # a run without the columns (an older run): an empty table, no error
+    assert S.objective_table(prep, pd.concat(st, ignore_index=True).drop(columns=["op_disagree", "goal_argmax_is_choice"])).empty
+
+
 # ----------------------------------------------------------------------------- rip report on a small run
 
 

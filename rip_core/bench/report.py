@@ -15,7 +15,8 @@ are ``rip_core.bench.stats`` (definitions there). Writes to ``DIR/report`` (or `
   curves on a 101-point grid.
 * ``carnovel.csv`` (per family and method), ``per_task.csv``, ``paired.csv``,
   ``detection.csv`` (pooled), ``detection_within_task.csv``, ``detection_by_kind.csv``,
-  ``crash.csv``, ``retention.csv``, ``recovery.csv``, ``cost.csv``: the same tables as CSV.
+  ``crash.csv``, ``retention.csv``, ``recovery.csv``, ``cost.csv``, ``objective.csv`` (who decides: operator
+  disagreement and goal-argmax shares per family and method): the same tables as CSV.
 * ``detection.png`` (Figure detection), ``retention.png`` and ``success_heatmap.png``.
 
 Infractions per km are the total infractions over the total km driven in a cell (the
@@ -179,10 +180,13 @@ def build_report(run_dir, out=None, n_boot: int = 1000, seed: int = 0, horizon_s
     ret = rank(ret, by_method)
     rec = metrics.recovery_table(episodes, n_boot=n_boot, seed=seed)
     cost = cost_table(episodes, methods)
+    obj = stats.objective_table(prep, steps, n_boot=n_boot, seed=seed)
+    if not obj.empty:
+        obj = rank(obj, {"family": families, "method": methods})
     tables = {
         "carnovel.csv": fam, "per_task.csv": per_task, "paired.csv": paired, "detection.csv": det["pooled"],
         "detection_within_task.csv": det["within_task"], "detection_by_kind.csv": det["by_kind"], "crash.csv": crash,
-        "retention.csv": ret, "recovery.csv": rec, "cost.csv": cost,
+        "retention.csv": ret, "recovery.csv": rec, "cost.csv": cost, "objective.csv": obj,
     }  # fmt: skip
     for name, t in tables.items():
         t.to_csv(out / name, index=False)
@@ -208,14 +212,14 @@ def build_report(run_dir, out=None, n_boot: int = 1000, seed: int = 0, horizon_s
         "detection": {"pooled": det["pooled"], "within_task": det["within_task"], "by_kind": det["by_kind"]},
         "crash_window": crash, "retention": ret,
         "retention_curves": [{"method": m, "score": sc, "share": grid, "success": np.interp(grid, c.share, c.success)} for (m, sc), c in curves.items()],
-        "recovery": rec, "cost": cost,
+        "recovery": rec, "cost": cost, "objective": obj,
         "failed_runs": failed[["task", "method", "trial", "error"]] if len(failed) else [],
     }  # fmt: skip
     (out / "summary.json").write_text(json.dumps(stats.to_jsonable(summary), indent=1, default=str))
     paths["summary.json"] = str(out / "summary.json")
 
     # -- markdown ----------------------------------------------------------------------------
-    md = _markdown(run_dir, meta, episodes, fam, families, methods, det, crash, paired, ret, rec, cost, horizon_s, n_boot, n_boot_det, seed)
+    md = _markdown(run_dir, meta, episodes, fam, families, methods, det, crash, paired, ret, rec, cost, horizon_s, n_boot, n_boot_det, seed, obj)
     (out / "report.md").write_text(md)
     paths["report.md"] = str(out / "report.md")
     return paths
@@ -227,7 +231,7 @@ def _p(v) -> str:
     return f"{v:.3f}" if v >= 0.001 else f"{v:.1e}"
 
 
-def _markdown(run_dir, meta, episodes, fam, families, methods, det, crash, paired, ret, rec, cost, horizon_s, n_boot, n_boot_det, seed) -> str:
+def _markdown(run_dir, meta, episodes, fam, families, methods, det, crash, paired, ret, rec, cost, horizon_s, n_boot, n_boot_det, seed, obj=None) -> str:
     st = meta.get("settings", {})
     inv = meta.get("invocations", [])
     failed = episodes[episodes["status"] != "ok"]
@@ -282,6 +286,23 @@ def _markdown(run_dir, meta, episodes, fam, families, methods, det, crash, paire
         bad = paired[paired["family"] == "all"]["unpaired"].sum() if (paired["family"] == "all").any() else paired["unpaired"].sum()
         if bad:
             L += ["", f"{int(bad)} (task, trial) pairs were left out: their two episodes ran with different seeds."]
+    L.append("")
+    L += ["## Who decides between plans: the operator or the goal term", ""]
+    if obj is None or obj.empty:
+        L.append("The steps table holds no objective diagnostics (a run from before they were recorded, or no learned planner).")
+    else:
+        L.append(
+            "Per decision the planner records, from its final candidate set: whether single, BCM, MA and WCM, each maximising the same objective, "
+            "would not all choose the same plan (operators disagree), and whether the goal term alone would pick y* (goal argmax = y*). "
+            "Shares over decisions, ± task-clustered bootstrap SE (tasks, then episodes). Goal and prior: medians of y*'s goal term w_G log p(G|y*) "
+            "and aggregated prior (+)_k log q_k(y*|x), in nats. Table: `objective.csv`."
+        )
+        L += ["", "| Family | Method | Tasks | Decisions | Operators disagree | Goal argmax = y* | Goal term (median) | Prior term (median) |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+        for r in obj.to_dict("records"):
+            L.append(
+                f"| {r['family']} | {DISPLAY.get(r['method'], r['method'])} | {r['tasks']} | {r['decisions']} | {_fmt(100 * r['op_disagree'], 100 * r['op_disagree_se'], 1)} % | "
+                f"{_fmt(100 * r['goal_argmax_is_choice'], 100 * r['goal_argmax_is_choice_se'], 1)} % | {_num_f(r['goal_term_median'], 2)} | {_num_f(r['prior_term_median'], 2)} |"
+            )
     L.append("")
     L += ["## Detection score (window maximum)", ""]
     L.append(

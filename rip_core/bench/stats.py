@@ -959,6 +959,54 @@ def retention_table(prep: Prepared, expert: str = "autopilot", n_boot: int = 200
     return pd.DataFrame(rows, columns=cols), curves
 
 
+# ----------------------------------------------------------------------------- 6. objective diagnostics
+
+#: per-decision objective diagnostics of the step table (issue 12): bool shares and medians
+OBJECTIVE_SHARES = ("op_disagree", "goal_argmax_is_choice")
+OBJECTIVE_MEDIANS = ("goal_term", "prior_term")
+
+
+def objective_table(prep: Prepared, steps: pd.DataFrame, by: str = "family", n_boot: int = 1000, seed: int = 0, within: bool = True, schema: Schema = SCHEMA) -> pd.DataFrame:
+    """Who decides between plans, per (``by``, method), over the decisions of finished episodes:
+
+    * ``op_disagree``: share of decisions where single, BCM, MA and WCM, each maximising the
+      same objective over the same final candidates, would not all choose the same plan;
+    * ``goal_argmax_is_choice``: share where the goal term alone picks y* (the goal decides);
+    * medians of the chosen plan's goal term and aggregated prior term (nats).
+
+    Shares carry task-clustered SEs (tasks, then episodes). Methods whose steps lack the
+    columns (the autopilot, CIL, an older run) are left out; an empty table if none has them."""
+    c = schema
+    cols = [k for k in OBJECTIVE_SHARES + OBJECTIVE_MEDIANS if k in steps.columns]
+    out_cols = [by, "method", "tasks", "decisions"] + [x for k in OBJECTIVE_SHARES for x in (k, f"{k}_se")] + [f"{k}_median" for k in OBJECTIVE_MEDIANS]
+    if not any(k in steps.columns for k in OBJECTIVE_SHARES):
+        return pd.DataFrame(columns=out_cols)
+    st = steps.rename(columns={c.task: "task", c.method: "method", c.trial: "trial"})
+    st = st[st[c.decision].fillna(False).astype(bool).to_numpy()][KEY + cols]
+    e = prep.episodes
+    st = st.merge(e[KEY + ["ep", "family"]], on=KEY, how="inner")
+    rows = []
+    for (key, method), g in st.groupby([by, "method"], sort=False):
+        shares = {k: g[k] for k in OBJECTIVE_SHARES if k in g}
+        if not shares or all(v.isna().all() for v in shares.values()):
+            continue
+        row: dict[str, Any] = {by: key, "method": method, "tasks": int(g["task"].nunique())}
+        n_dec = 0
+        for k, v in shares.items():
+            known = v.notna().to_numpy()
+            hit = np.where(known, v.fillna(False).astype(bool).to_numpy(), False).astype(float)
+            per_ep = pd.DataFrame({"task": g["task"].to_numpy(), "ep": g["ep"].to_numpy(), "hit": hit, "known": known.astype(float)}).groupby(["task", "ep"], sort=True).sum().reset_index()
+            n_dec = max(n_dec, int(per_ep["known"].sum()))
+            tot = per_ep["known"].sum()
+            row[k] = float(per_ep["hit"].sum() / tot) if tot > 0 else float("nan")
+            row[f"{k}_se"] = cluster_ratio_se(_units(per_ep), per_ep["hit"].to_numpy(), per_ep["known"].to_numpy(), n_boot, seed, within)
+        for k in OBJECTIVE_MEDIANS:
+            row[f"{k}_median"] = float(pd.to_numeric(g[k], errors="coerce").median()) if k in g else float("nan")
+        row["decisions"] = n_dec
+        rows.append(row)
+    return pd.DataFrame(rows, columns=out_cols)
+
+
 # ----------------------------------------------------------------------------- summary.json
 
 
