@@ -18,8 +18,6 @@ from __future__ import annotations
 import argparse
 import collections
 import json
-from multiprocessing import get_context
-
 import numpy as np
 from tqdm import tqdm
 
@@ -75,13 +73,15 @@ def main() -> None:
     tasks, methods = args.tasks.split(","), args.methods.split(",")
     checkpoints = {k: v for k, v in (("ensemble", args.ensemble), ("dim", args.dim), ("cil", args.cil)) if v}
     jobs = [(t, m, args.first_seed + i, checkpoints) for t in tasks for i in range(args.trials) for m in methods]
+    from rip_core.bench.executors import make_executor
+
     rows = []
-    with get_context("spawn").Pool(args.workers) as pool:
-        for s in tqdm(pool.imap_unordered(job, jobs), total=len(jobs), desc="episodes"):
-            rows.append(s)
-            if args.out:
-                with open(args.out, "a") as f:
-                    f.write(json.dumps(s) + "\n")
+    # the benchmark's executors: spawned workers on one torch thread each, results as they finish
+    for s in tqdm(make_executor("process" if args.workers > 1 else "serial", args.workers).run(job, jobs), total=len(jobs), desc="episodes"):
+        rows.append(s)
+        if args.out:
+            with open(args.out, "a") as f:
+                f.write(json.dumps(s) + "\n")
     print(table(rows, tasks))
 
 

@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-from multiprocessing import get_context
-
 import numpy as np
 from tqdm import tqdm
 
@@ -40,7 +38,7 @@ def run_one(job):
                     v10.append(float(ep.world.ego.speed))
         ep.step()
     s = ep.summary()
-    return {"task": s["task"], "seed": seed, "decisions": n, "lead15": n15, "lead10": n10, "speed_lead10": v10, "success": s["success"], "infractions": s["infractions"]}
+    return {"task": s["task"], "job_task": task, "seed": seed, "decisions": n, "lead15": n15, "lead10": n10, "speed_lead10": v10, "success": s["success"], "infractions": s["infractions"]}
 
 
 def table(rows: list[dict]) -> str:
@@ -76,8 +74,6 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default=None, help="write per-episode rows as JSON")
     args = ap.parse_args()
-    from rip_core.loop.episode import Episode  # noqa: F401  (imported before the workers fork)
-    from rip_core.world.expert import Autopilot  # noqa: F401
     from rip_core.world.tasks import FAMILIES, TASKS
 
     fams = FAMILIES if args.families == "all" else tuple(f.strip() for f in args.families.split(","))
@@ -93,8 +89,11 @@ def main() -> None:
             jobs += [(t.short_id, o + k) for k in range(args.trials)]
     if not jobs:
         ap.error("nothing to run: raise --town-seeds or --trials")
-    with get_context("fork").Pool(args.workers) as pool:
-        rows = list(tqdm(pool.imap(run_one, jobs), total=len(jobs), desc="episodes"))
+    from rip_core.bench.executors import make_executor
+
+    rows = list(tqdm(make_executor("process" if args.workers > 1 else "serial", args.workers).run(run_one, jobs), total=len(jobs), desc="episodes"))
+    order = {job: i for i, job in enumerate(jobs)}
+    rows.sort(key=lambda r: order.get((r["job_task"], r["seed"]), len(order)))  # job order, whatever order they finished in
     print(table(rows))
     if args.out:
         with open(args.out, "w") as fh:
