@@ -12,6 +12,8 @@ memory given back when a session closes.
   joined, its viser server stopped, its references dropped, then ``gc`` and glibc's
   ``malloc_trim`` so the freed memory goes back to the OS; every reaper tick trims too
   (what an episode's end freed).
+- ``fix_mmap_threshold``: glibc's mmap threshold held at 4 MiB (not raised as large blocks
+  come and go), so what an episode's end freed in a thread's arena goes back too.
 """
 
 from __future__ import annotations
@@ -123,6 +125,36 @@ def room_for_a_recording(state) -> None:
             f"recordings/ holds {human(held)}, over its quota of {human(quota)} (rip serve --recordings-quota), "
             "and all of it belongs to live sessions: delete a session, start this one with record=false, or raise the quota"
         )
+
+
+#: glibc's mallopt parameter numbers (malloc.h)
+M_MMAP_THRESHOLD = -3
+#: blocks this big or bigger get their own mmap, unmapped (given back) on free
+MMAP_THRESHOLD = 4 * 1024**2
+
+
+def fix_mmap_threshold(threshold: int = MMAP_THRESHOLD) -> bool:
+    """Fix glibc's mmap threshold (``mallopt(M_MMAP_THRESHOLD)``), which also fixes its trim
+    threshold at the default 128 KiB. Returns whether it was set.
+
+    Why (issue 14, recorded sessions that did not give memory back): glibc raises the
+    threshold to the size of each large block it unmaps (up to 32 MiB) and the trim
+    threshold to twice that. Each episode's end serialises its 3D scene (viser: zstd level
+    12 with one worker thread per core, so its multi-MB buffers are freed in short-lived
+    threads' arenas); after the first, blocks of that size come from the arenas' heaps,
+    and a thread arena keeps up to the raised trim threshold at its top, which
+    ``malloc_trim`` never releases (it trims only the main arena's top). With 16 arenas
+    (8 per core) that was ~14 MiB each: 8 recorded sessions created and deleted took RSS
+    418 -> 496 -> 528 -> 538 MiB over 3 rounds; with the threshold fixed, 418 -> 423 ->
+    423 -> 423 MiB (MALLOC_ARENA_MAX=2 did as well; this one holds also in a process that
+    already made its arenas). A ``MALLOC_MMAP_THRESHOLD_`` in the environment (glibc's own
+    setting) is left as it is."""
+    if os.environ.get("MALLOC_MMAP_THRESHOLD_") is not None:
+        return False
+    try:
+        return bool(ctypes.CDLL("libc.so.6").mallopt(M_MMAP_THRESHOLD, int(threshold)))
+    except (OSError, AttributeError):
+        return False  # not glibc
 
 
 def trim_heap() -> None:

@@ -32,6 +32,11 @@ log = logging.getLogger("ripdash.app")
 # app.limits.trim_heap). Read when pyarrow first loads: `rip serve` loads it after this.
 os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
 
+# glibc: large blocks freed in any thread go back to the OS (app.limits.fix_mmap_threshold)
+from .limits import fix_mmap_threshold  # noqa: E402
+
+fix_mmap_threshold()
+
 ROOT = Path(__file__).resolve().parent.parent
 RECORDINGS = ROOT / "recordings"
 

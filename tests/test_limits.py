@@ -340,18 +340,24 @@ def test_memory_threads_and_ports_given_back_on_delete(tmp_path, start_server):
 
 
 @pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="reads RSS from /proc")
-@pytest.mark.xfail(strict=False, reason="since merging issue 15 (main 6885050), closing a RECORDED session leaves native memory behind "
-                   "(8 recorded sessions deleted: RSS 438 -> 484 -> 527 -> 547 MiB over 3 rounds, no Session or ViserServer object alive; "
-                   "unrecorded: 437 -> 410 MiB); before the merge (960b1ca) this passed at 427-429 MiB from a 452 MiB peak")
 def test_memory_given_back_when_recorded_sessions_are_deleted(tmp_path, start_server):
+    """Recorded sessions give their memory back too: each episode's end writes a parquet and
+    serialises the 3D scene (multi-MB buffers, freed in short-lived threads' malloc arenas).
+    With glibc's sliding mmap threshold those arenas kept ~14 MiB each (8 sessions, 3
+    rounds: 418 -> 496 -> 528 -> 538 MiB); app.limits.fix_mmap_threshold holds it, and RSS
+    came back to 423 MiB after every round. Two checks: each round falls back near the
+    base (as the unrecorded test), and the second round leaves no more than the first."""
     httpx = pytest.importorskip("httpx")
     with start_server(tmp_path / "rec") as srv, httpx.Client(base_url=srv.url, timeout=120) as c:
         _churn(c, 1, record=True)
         base = _rss_mib()
+        after = []
         for _ in range(2):
             _, peak = _churn(c, 8, record=True)
-            after = _rss_mib()
-            assert after - base <= max(0.5 * (peak - base), 4.0), (base, peak, after)
+            after.append(_rss_mib())
+            assert after[-1] - base <= max(0.5 * (peak - base), 4.0), (base, peak, after)
+        assert after[1] - after[0] <= 8.0, (base, after)  # the leak added 32 MiB a round
+        assert list((tmp_path / "rec").glob("*/scene/*.viser")), "the sessions recorded their scenes"
 
 
 def test_a_deleted_sessions_sockets_are_told_and_let_go(tmp_path, start_server):
