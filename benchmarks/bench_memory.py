@@ -13,6 +13,7 @@ thread count and the session's step; at the end: RSS at 1 minute, at the end, th
 and the growth after the first minute.
 
     .venv/bin/python benchmarks/bench_memory.py --minutes 3 --viewers 10 --scene-clients 5
+    .venv/bin/python benchmarks/bench_memory.py --episode-ends 12   # what each episode's end keeps
 
 Seeded (session seed 0); the numbers depend on the machine's load (the client runs in
 this process, beside the server).
@@ -54,7 +55,7 @@ def proc_status(pid: int) -> tuple[float, int]:
 async def viewer(url: str, stop: asyncio.Event, counts: dict) -> None:
     import websockets
 
-    async with websockets.connect(url, max_size=None) as ws:
+    async with websockets.connect(url, max_size=None, open_timeout=120) as ws:
         while not stop.is_set():
             try:
                 await asyncio.wait_for(ws.recv(), 2)
@@ -66,7 +67,7 @@ async def viewer(url: str, stop: asyncio.Event, counts: dict) -> None:
 async def scene_client(url: str, stop: asyncio.Event, counts: dict) -> None:
     import websockets
 
-    async with websockets.connect(url, subprotocols=["viser-v1.1.1"], max_size=None) as ws:
+    async with websockets.connect(url, subprotocols=["viser-v1.1.1"], max_size=None, open_timeout=120) as ws:
         while not stop.is_set():
             try:
                 m = await asyncio.wait_for(ws.recv(), 2)
@@ -78,7 +79,7 @@ async def scene_client(url: str, stop: asyncio.Event, counts: dict) -> None:
 async def operator(url: str, stop: asyncio.Event, hz: float, counts: dict) -> None:
     import websockets
 
-    async with websockets.connect(url, max_size=None) as ws:
+    async with websockets.connect(url, max_size=None, open_timeout=120) as ws:
         hello = json.loads(await ws.recv())
         assert hello.get("role") == "operator", hello
         await ws.send(json.dumps({"type": "cmd", "action": "run"}))
@@ -142,6 +143,8 @@ async def main_async(args) -> int:
                 await asyncio.sleep(0.3)
             st = (await c.post("/api/sessions", json={"task": "Town-v0", "seed": 0, "agent": "rip-wcm", "query": "autopilot"})).json()
             sid, sport = st["id"], st["viser_port"]
+            if args.episode_ends:
+                return await episode_ends(c, proc.pid, sid, args)
             ws = f"ws://127.0.0.1:{port}"
             stop = asyncio.Event()
             counts = {"viewer_msgs": 0, "scene_bytes": 0, "controls": 0, "episodes": 0}
@@ -186,6 +189,22 @@ async def main_async(args) -> int:
     return 0
 
 
+async def episode_ends(c, pid: int, sid: str, args) -> int:
+    """``--episode-ends N``: no clients; N recorded episodes of ``--episode-steps`` decisions,
+    each ended by a reset (its parquet written, its 3D scene serialised), RSS after each."""
+    rss = []
+    for e in range(args.episode_ends):
+        for path, body in ((f"/api/sessions/{sid}/step", {"n": args.episode_steps}), (f"/api/sessions/{sid}/reset", {"seed": e + 1})):
+            r = await c.post(path, json=body)
+            if r.status_code != 200:
+                print(f"{path}: {r.status_code} {r.text[:200]}", file=sys.stderr)
+                return 1
+        rss.append(proc_status(pid)[0])
+        print(f"episode {e + 1:3d} ended: RSS {rss[-1]:7.1f} MiB", flush=True)
+    print(f"RSS after episode 1 {rss[0]:.1f} MiB, after episode {len(rss)} {rss[-1]:.1f} MiB: {rss[-1] - rss[0]:+.1f} MiB ({100.0 * (rss[-1] - rss[0]) / rss[0]:+.1f} %)")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--minutes", type=float, default=3.0, help="load duration (default 3)")
@@ -193,8 +212,13 @@ def main() -> int:
     ap.add_argument("--scene-clients", type=int, default=5, help="3D clients on the viser proxy (default 5)")
     ap.add_argument("--control-hz", type=float, default=10.0, help="operator control messages per second (default 10)")
     ap.add_argument("--sample-s", type=float, default=10.0, help="seconds between RSS samples (default 10)")
+    ap.add_argument("--episode-ends", type=int, default=0, help="instead of the load: N recorded episodes ended by a reset, RSS after each (default 0: the load)")
+    ap.add_argument("--episode-steps", type=int, default=15, help="decisions per episode with --episode-ends (default 15)")
     ap.add_argument("--serve-args", default="", help="more `rip serve` flags, e.g. '--adarip-buffer 50' (default none)")
     args = ap.parse_args()
+    if args.episode_ends < 0 or args.episode_steps < 1:
+        print("--episode-ends must be >= 0 and --episode-steps >= 1", file=sys.stderr)
+        return 2
     if args.minutes <= 1 or args.viewers < 0 or args.scene_clients < 0 or args.control_hz <= 0 or args.sample_s <= 0:
         print("--minutes must be > 1 (growth is measured after the first minute); counts >= 0; rates > 0", file=sys.stderr)
         return 2
