@@ -55,7 +55,7 @@ def proc_status(pid: int) -> tuple[float, int]:
 async def viewer(url: str, stop: asyncio.Event, counts: dict) -> None:
     import websockets
 
-    async with websockets.connect(url, max_size=None, open_timeout=120) as ws:
+    async with websockets.connect(url, max_size=None, open_timeout=120, ping_interval=None) as ws:
         while not stop.is_set():
             try:
                 await asyncio.wait_for(ws.recv(), 2)
@@ -67,7 +67,7 @@ async def viewer(url: str, stop: asyncio.Event, counts: dict) -> None:
 async def scene_client(url: str, stop: asyncio.Event, counts: dict) -> None:
     import websockets
 
-    async with websockets.connect(url, subprotocols=["viser-v1.1.1"], max_size=None, open_timeout=120) as ws:
+    async with websockets.connect(url, subprotocols=["viser-v1.1.1"], max_size=None, open_timeout=120, ping_interval=None) as ws:
         while not stop.is_set():
             try:
                 m = await asyncio.wait_for(ws.recv(), 2)
@@ -79,7 +79,7 @@ async def scene_client(url: str, stop: asyncio.Event, counts: dict) -> None:
 async def operator(url: str, stop: asyncio.Event, hz: float, counts: dict) -> None:
     import websockets
 
-    async with websockets.connect(url, max_size=None, open_timeout=120) as ws:
+    async with websockets.connect(url, max_size=None, open_timeout=120, ping_interval=None) as ws:
         hello = json.loads(await ws.recv())
         assert hello.get("role") == "operator", hello
         await ws.send(json.dumps({"type": "cmd", "action": "run"}))
