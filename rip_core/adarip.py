@@ -31,10 +31,11 @@ Reads top to bottom:
 Labels. A demonstration is one decision step x the expert drove, with y = the T ego-frame
 positions actually driven after it, once the horizon has been driven: the record's
 ``StepRecord.labels`` (``Episode.driven_label``, the one rule), read here.
-``AdaRIPConfig.label_rule="expert"`` keeps only
-decisions whose whole horizon the expert drove; the default ``"driven"`` keeps every
-expert-driven decision (after a hand-back the tail of the horizon is RIP's, confident by
-then).
+``AdaRIPConfig.label_rule="expert"`` (the default) keeps only
+decisions whose whole horizon the expert drove, so y is the expert's driving alone (Alg. 2:
+B <- B U (x, y_expert)); ``"driven"`` keeps every expert-driven decision, including the
+last ``horizon`` seconds before a hand-back, whose y ends in RIP's own (confident) driving:
+the model would partly be trained on its own plans.
 
 Drivers per step (``StepRecord.driver``): ``"rip"``, the expert's name (``"autopilot"``,
 ``"person"``), or ``"fallback"``: the expert was asked but has not answered (a person who
@@ -298,7 +299,7 @@ class OperatorOrAutopilot:
 # 2. Config
 # ---------------------------------------------------------------------------------------
 
-LABEL_RULES = ("driven", "expert")
+LABEL_RULES = ("expert", "driven")
 
 
 #: the dashboard's buffer cap (``rip serve --adarip-buffer``): 500 demonstrations, ~32 MB of
@@ -321,8 +322,9 @@ class AdaRIPConfig:
             expert may take time to answer: ``waiting``).
         update: when to fine-tune: "query" (after each query's labels are in), an int n
             (every n queries), "episode" (``end_episode``), "manual" (``update()`` only).
-        label_rule: "driven" (every expert-driven decision, y = what was driven) or
-            "expert" (only decisions whose whole horizon the expert drove).
+        label_rule: "expert" (only decisions whose whole horizon the expert drove; the
+            default) or "driven" (every expert-driven decision, y = what was driven, RIP's
+            driving after a hand-back included).
         steps: optimiser steps per update (each step: one batch per member, all K at once).
         batch_size: samples per member per step.
         lr: AdamW learning rate of the fine-tune.
@@ -347,7 +349,7 @@ class AdaRIPConfig:
     min_query_s: float = 0.0
     query: str = "autopilot"
     update: "str | int" = "episode"
-    label_rule: str = "driven"
+    label_rule: str = "expert"
     steps: int = 60
     batch_size: int = 32
     lr: float = 3e-4

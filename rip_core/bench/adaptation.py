@@ -82,20 +82,36 @@ def load_replay(data_dir, n: int, seed: int = 0, split: str = "train"):
     return out.subset(slice(0, int(n))) if len(out) > n else out
 
 
+#: when the agent fine-tunes while adapting (``AdaptExperiment.update``):
+#:   "query"   after every query, once its labels are in (Algorithm 2; ``AdaRIPConfig.update="query"``)
+#:   "episode" at the end of every adaptation episode with new demonstrations
+#:   "at-n"    exactly when the buffer first holds n (n in ``demos``), on the first n
+UPDATE_MODES = ("query", "episode", "at-n")
+
+
 @dataclass
 class AdaptExperiment:
     """``rip adapt``: the adaptation score of one task (Sec. 6).
 
     A *demonstration* is one labelled expert sample (x, y): a decision step at which AdaRIP
     queried the autopilot (u(y*) > tau) and the autopilot drove, with y its driven 4 s
-    future. AdaRIP (query "autopilot", hand-back hysteresis) drives adaptation episodes
-    (seeds ``ADAPT_SEED_BASE`` block) collecting demonstrations; when the buffer first
-    holds n of them (n in ``demos``), the ensemble is updated on the first n (online: each
-    update starts from the previous one) and that version is evaluated: RIP alone (no
-    queries) drives ``trials`` held-out episodes of the task and of Town (seeds
-    ``EVAL_SEED_BASE`` block, the same seeds for every n). n = 0 is the model as loaded.
-    If the adaptation episodes run out before n demonstrations, that n is reported as
-    not reached (the row carries the count it had).
+    future (with ``label_rule="expert"``, only decisions whose whole 4 s the autopilot
+    drove). AdaRIP (query "autopilot", hand-back hysteresis) drives adaptation episodes
+    (seeds ``ADAPT_SEED_BASE`` block) collecting demonstrations and updating the ensemble
+    online (each update starts from the previous version) on its ``update`` schedule:
+
+    * ``"at-n"``: when the buffer first holds n (n in ``demos``), update on the first n;
+      the point n is that version (trained on exactly n).
+    * ``"query"`` / ``"episode"``: the agent updates on its own schedule (after every
+      query, Algorithm 2; or at every episode's end) on its whole buffer; the point n is
+      the FIRST version trained on a buffer of >= n demonstrations (its actual size is the
+      row's ``buffer_size``; several n may share one version, it is then driven once).
+
+    Each point's version, driving alone (no queries), is scored on ``trials`` held-out
+    episodes of the task and ``town_trials`` of Town (seeds ``EVAL_SEED_BASE`` block, the
+    same seeds for every n and every update mode: scores are paired). n = 0 is the model
+    as loaded. If the adaptation episodes run out before a version reaches n, that n is
+    reported as not reached (the row carries the count it had).
     """
 
     task: str
@@ -105,8 +121,12 @@ class AdaptExperiment:
     adapt_episodes: int = 20  # at most this many adaptation episodes
     max_seconds: float | None = None  # cap on simulated seconds per episode (a capped episode that has not arrived fails)
     seed: int = 0
+    update: str = "query"  # one of UPDATE_MODES
+    town_demos: tuple[int, ...] | None = None  # the n whose version Town evaluates (None: every n)
 
     def __post_init__(self) -> None:
+        if self.update not in UPDATE_MODES:
+            raise AdaRIPError(f"update must be one of {', '.join(UPDATE_MODES)}; got {self.update!r}")
         d = sorted(set(int(x) for x in self.demos))
         if not d or d[0] < 0:
             raise AdaRIPError(f"demos must be counts >= 0, got {self.demos}")
@@ -121,22 +141,41 @@ def run_adaptation(exp: AdaptExperiment, make_rip, config: AdaRIPConfig, replay=
     """Run one ``AdaptExperiment``. ``make_rip()`` -> a fresh ``RIPAgent`` (the base model);
     ``progress(n_episodes)`` is called after each episode. ``base_cache``: a dict shared by
     the experiments of one run, so the unadapted model's (n = 0) Town trials are driven
-    once, not once per task. Returns ``{"rows": [...], "adaptation": [...],
-    "evaluation": [...], "summary": {...}}``: one row per (n, evaluated task)."""
+    once, not once per task. ``config.update`` is overridden by ``exp.update``. Returns
+    ``{"rows": [...], "adaptation": [...], "versions": [...], "evaluation": [...],
+    "summary": {...}}``: one row per (n, evaluated task); ``versions`` is the update
+    schedule (version, buffer size, adaptation episode and step it was made at)."""
     import torch
 
-    from .metrics import bootstrap_se
     from ..loop.episode import Episode
     from ..world.control import Tracker
 
     tick = progress or (lambda k=1: None)
-    cfg = AdaRIPConfig(**{**config.to_dict(), "update": "manual"})
+    at_n = exp.update == "at-n"
+    cfg = AdaRIPConfig(**{**config.to_dict(), "update": "manual" if at_n else exp.update})
     agent = AdaRIPAgent(make_rip(), AutopilotExpert(), cfg, replay=replay)
     snapshots: dict[int, tuple[Any, int, dict]] = {}  # n -> (model, version, adaptation state)
     targets = [n for n in exp.demos]
     if targets and targets[0] == 0:
         snapshots[0] = (agent.rip.model, 0, {"buffer_size": 0, "adapt_episodes": 0})
         targets = targets[1:]
+    schedule: list[dict[str, Any]] = []  # one entry per model version made while adapting
+    seen = [0]
+
+    def new_versions(i: int, step: int | None) -> None:
+        """After a step / an episode's end: log a version the agent made (query/episode
+        modes: at most one per call) and give it every target n its buffer reaches."""
+        if agent.model_version == seen[0]:
+            return
+        if agent.model_version != seen[0] + 1:
+            raise AdaRIPError(f"the agent made {agent.model_version - seen[0]} model versions in one step; expected at most one")
+        seen[0] = agent.model_version
+        info = agent.versions[-1]
+        bs = int(info["buffer_size"])
+        schedule.append({"version": agent.model_version, "buffer_size": bs, "adapt_episode": i, "step": step, "seconds": info.get("seconds")})
+        while targets and bs >= targets[0]:
+            snapshots[targets.pop(0)] = (agent.rip.model, agent.model_version, {"buffer_size": bs, "adapt_episodes": i + 1, "update": info})
+
     adapt_log = []
     for i, s in enumerate(seeds(ADAPT_SEED_BASE, exp.seed, exp.adapt_episodes)):
         if not targets:
@@ -148,11 +187,20 @@ def run_adaptation(exp: AdaptExperiment, make_rip, config: AdaRIPConfig, replay=
         while not ep.done and (max_steps is None or steps < max_steps) and targets:
             ep.step()
             steps += 1
-            while targets and len(agent.buffer) >= targets[0]:
-                n = targets.pop(0)
-                v = agent.update(n)
-                snapshots[n] = (agent.rip.model, v, {"buffer_size": n, "adapt_episodes": i + 1, "update": agent.versions[-1]})
+            if at_n:
+                while targets and len(agent.buffer) >= targets[0]:
+                    n = targets.pop(0)
+                    v = agent.update(n)
+                    seen[0] = v
+                    schedule.append({"version": v, "buffer_size": n, "adapt_episode": i, "step": steps - 1, "seconds": agent.versions[-1].get("seconds")})
+                    snapshots[n] = (agent.rip.model, v, {"buffer_size": n, "adapt_episodes": i + 1, "update": agent.versions[-1]})
+            else:
+                new_versions(i, steps - 1)
+        if not targets and not at_n:
+            agent.cfg.update = "manual"  # every point has its model: no further fine-tune at the episode's end
         agent.end_episode()
+        if not at_n:
+            new_versions(i, None)  # None: made at the episode's end
         c = agent.counters
         d_steps = c["steps"] - c0["steps"]
         adapt_log.append(
@@ -173,49 +221,44 @@ def run_adaptation(exp: AdaptExperiment, make_rip, config: AdaRIPConfig, replay=
     rows = []
     town_trials = exp.trials if exp.town_trials is None else exp.town_trials
     eval_sets = [(exp.task, exp.trials)] + ([("Town-v0", town_trials)] if town_trials and exp.task.split("/")[-1] != "Town-v0" else [])
+    driven: dict[tuple[int, str], list[dict]] = {}  # (version, task) -> its trials (several n may share a version)
     for n in exp.demos:
         if n not in snapshots:
             for task, _ in eval_sets:
-                rows.append({"task": exp.task, "eval_task": task, "demos": n, "reached": False, "demos_collected": len(agent.buffer)})
+                rows.append({"task": exp.task, "eval_task": task, "update": exp.update, "demos": n, "reached": False, "demos_collected": len(agent.buffer)})
             continue
         model, version, st = snapshots[n]
-        rip = make_rip()
-        rip.model = model
+        rip = None
         for task, trials in eval_sets:
+            if task != exp.task and exp.town_demos is not None and n not in exp.town_demos:
+                continue
             res = []
             key = (task, trials, exp.seed, exp.max_seconds)
-            if version == 0 and base_cache is not None and key in base_cache:
+            if (version, task) in driven:
+                res = driven[(version, task)]
+            elif version == 0 and base_cache is not None and key in base_cache:
                 res = [dict(r) for r in base_cache[key]]
                 tick(len(res))
-            for s in seeds(EVAL_SEED_BASE, exp.seed, trials) if not res else ():
-                with torch.no_grad():
-                    out = drive_scores(rip, task, s, exp.max_seconds)
-                u = np.asarray(out["u"])
-                res.append({"task": task, "seed": s, "demos": n, "model_version": version, "success": bool(out["summary"]["success"]), "infractions": out["summary"]["infractions"], "progress": out["summary"]["progress"], "duration_s": out["summary"]["duration_s"], "query_rate": float(np.mean(u > cfg.tau)) if u.size else float("nan"), "u_median": float(np.median(u)) if u.size else float("nan")})
-                tick(1)
-            if version == 0 and base_cache is not None:
-                base_cache[key] = [dict(r) for r in res]
-            evaluations.extend(res)
-            succ = np.array([r["success"] for r in res], dtype=float)
-            rows.append(
-                {
-                    "task": exp.task,
-                    "eval_task": task,
-                    "demos": n,
-                    "reached": True,
-                    "model_version": version,
-                    "adapt_episodes": st["adapt_episodes"],
-                    "trials": len(res),
-                    "success_rate": float(succ.mean()),
-                    "success_se": bootstrap_se(succ, seed=exp.seed),
-                    "infractions_mean": float(np.mean([r["infractions"] for r in res])),
-                    "progress_mean": float(np.mean([r["progress"] for r in res])),
-                    "query_rate": float(np.nanmean([r["query_rate"] for r in res])),
-                    "u_median": float(np.nanmedian([r["u_median"] for r in res])),
-                }
-            )
+            else:
+                if rip is None:
+                    rip = make_rip()
+                    rip.model = model
+                for s in seeds(EVAL_SEED_BASE, exp.seed, trials):
+                    with torch.no_grad():
+                        out = drive_scores(rip, task, s, exp.max_seconds)
+                    u = np.asarray(out["u"])
+                    res.append({"task": task, "seed": s, "model_version": version, "buffer_size": st["buffer_size"], "success": bool(out["summary"]["success"]), "infractions": out["summary"]["infractions"], "progress": out["summary"]["progress"], "duration_s": out["summary"]["duration_s"], "query_rate": float(np.mean(u > cfg.tau)) if u.size else float("nan"), "u_median": float(np.median(u)) if u.size else float("nan")})
+                    tick(1)
+                if version == 0 and base_cache is not None:
+                    base_cache[key] = [dict(r) for r in res]
+            if (version, task) not in driven:
+                driven[(version, task)] = res
+                evaluations.extend(res)
+            rows.append(score_row(exp, task, n, version, st, res))
     total_steps = sum(a["steps"] for a in adapt_log)
     summary = {
+        "update": exp.update,
+        "label_rule": cfg.label_rule,
         "adapt_episodes": len(adapt_log),
         "demos_collected": len(agent.buffer),
         "queries": agent.counters["queries"],
@@ -223,32 +266,114 @@ def run_adaptation(exp: AdaptExperiment, make_rip, config: AdaRIPConfig, replay=
         "updates": agent.counters["updates"],
         "update_seconds": [v.get("seconds") for v in agent.versions[1:]],
     }
-    return {"rows": rows, "adaptation": adapt_log, "evaluation": evaluations, "summary": summary}
+    return {"rows": rows, "adaptation": adapt_log, "versions": schedule, "evaluation": evaluations, "summary": summary}
+
+
+def score_row(exp: AdaptExperiment, task: str, n: int, version: int, state: dict, res: list[dict]) -> dict[str, Any]:
+    """One point of a curve: the success of one model version on one task's trials
+    (``seed_success``: per held-out seed, in seed order, for paired comparisons)."""
+    from .metrics import bootstrap_se
+
+    succ = np.array([r["success"] for r in res], dtype=float)
+    return {
+        "task": exp.task,
+        "eval_task": task,
+        "update": exp.update,
+        "demos": n,
+        "reached": True,
+        "model_version": version,
+        "buffer_size": int(state["buffer_size"]),
+        "adapt_episodes": state["adapt_episodes"],
+        "trials": len(res),
+        "success_rate": float(succ.mean()),
+        "success_se": bootstrap_se(succ, seed=exp.seed),
+        "infractions_mean": float(np.mean([r["infractions"] for r in res])),
+        "progress_mean": float(np.mean([r["progress"] for r in res])),
+        "query_rate": float(np.nanmean([r["query_rate"] for r in res])),
+        "u_median": float(np.nanmedian([r["u_median"] for r in res])),
+        "seeds": [int(r["seed"]) for r in res],
+        "seed_success": [int(bool(r["success"])) for r in res],
+    }
+
+
+def paired_update_difference(rows_a: list[dict], rows_b: list[dict]) -> list[dict[str, Any]]:
+    """Paired difference of success, schedule A minus schedule B (e.g. per-query minus
+    per-episode), per (task, evaluated task, n) reached by both: over the held-out seeds
+    both drove, d_j = success_A(j) - success_B(j) in {-1, 0, 1}; mean, standard error
+    (sample std of d / sqrt(m); 0 for m = 1), and the sign counts (A better, B better, tie)."""
+    def key(r):
+        return (r["task"], r["eval_task"], int(r["demos"]))
+
+    b = {key(r): r for r in rows_b if r.get("reached")}
+    out = []
+    for ra in rows_a:
+        rb = b.get(key(ra))
+        if not ra.get("reached") or rb is None:
+            continue
+        sa = dict(zip(ra["seeds"], ra["seed_success"]))
+        sb = dict(zip(rb["seeds"], rb["seed_success"]))
+        common = [s for s in ra["seeds"] if s in sb]
+        if not common:
+            continue
+        d = np.array([sa[s] - sb[s] for s in common], dtype=float)
+        out.append(
+            {
+                "task": ra["task"],
+                "eval_task": ra["eval_task"],
+                "demos": int(ra["demos"]),
+                "a": ra["update"],
+                "b": rb["update"],
+                "buffer_size_a": ra["buffer_size"],
+                "buffer_size_b": rb["buffer_size"],
+                "success_a": float(np.mean([sa[s] for s in common])),
+                "success_b": float(np.mean([sb[s] for s in common])),
+                "pairs": len(common),
+                "diff": float(d.mean()),
+                "diff_se": float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else 0.0,
+                "a_better": int((d > 0).sum()),
+                "b_better": int((d < 0).sum()),
+                "ties": int((d == 0).sum()),
+            }
+        )
+    return out
+
+
+#: line colours of the update schedules (the task solid, Town dashed in the same colour family)
+_MODE_STYLE = {"query": ("tab:red", "tab:blue", "o"), "episode": ("tab:orange", "tab:cyan", "s"), "at-n": ("tab:purple", "tab:green", "^")}
 
 
 def plot_adaptation(rows: list[dict], path, title: str = "") -> None:
     """Success rate vs online expert demonstrations, one panel per task (Figure
-    adaptation-scores): the task (solid, bootstrap s.e. bars) and Town (dashed: the cost
-    in distribution)."""
+    adaptation-scores): the task (solid, bootstrap s.e. bars over the held-out trials)
+    and Town (dashed: the cost in distribution), one line pair per update schedule. x is
+    the number of demonstrations the evaluated version was trained on (``buffer_size``:
+    n itself for "at-n", the first version's buffer >= n otherwise)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     tasks = list(dict.fromkeys(r["task"] for r in rows))
-    fig, axes = plt.subplots(1, len(tasks), figsize=(3.6 * len(tasks), 3.2), squeeze=False)
+    modes = list(dict.fromkeys(r.get("update", "at-n") for r in rows))
+    fig, axes = plt.subplots(1, len(tasks), figsize=(3.8 * len(tasks), 3.4), squeeze=False)
     for ax, task in zip(axes[0], tasks):
-        for ev, style, colour in ((task, "-o", "tab:red"), ("Town-v0", "--s", "tab:blue")):
-            rr = [r for r in rows if r["task"] == task and r["eval_task"] == ev and r.get("reached")]
-            if not rr:
-                continue
-            x = [r["demos"] for r in rr]
-            ax.errorbar(x, [r["success_rate"] for r in rr], yerr=[r["success_se"] for r in rr], fmt=style, color=colour, capsize=3, label=ev.split("/")[-1])
+        for mode in modes:
+            c_task, c_town, marker = _MODE_STYLE.get(mode, ("tab:gray", "tab:gray", "x"))
+            for ev, ls, colour in ((task, "-", c_task), ("Town-v0", "--", c_town)):
+                rr = [r for r in rows if r["task"] == task and r["eval_task"] == ev and r.get("update", "at-n") == mode and r.get("reached")]
+                pts = {}
+                for r in rr:  # several n may share a version: one point per version
+                    pts.setdefault(int(r.get("buffer_size", r["demos"])), r)
+                if not pts:
+                    continue
+                x = sorted(pts)
+                label = ev.split("/")[-1] + (f" ({mode})" if len(modes) > 1 else "")
+                ax.errorbar(x, [pts[k]["success_rate"] for k in x], yerr=[pts[k]["success_se"] for k in x], fmt=marker, ls=ls, color=colour, capsize=3, label=label)
         ax.set_title(task.split("/")[-1])
-        ax.set_xlabel("online expert demonstrations")
+        ax.set_xlabel("demonstrations trained on")
         ax.set_ylim(-0.05, 1.05)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8, loc="best")
+        ax.legend(fontsize=7, loc="best")
     axes[0][0].set_ylabel("success rate")
     if title:
         fig.suptitle(title, fontsize=9)

@@ -24,6 +24,10 @@ DEFAULT_DATA = "data/town"
 POOL_EPISODES = 16
 POOL_SEED = 3
 POOL_VAL_FRACTION = 0.25
+#: mirrors of rip_core.bench.adaptation.UPDATE_MODES and rip_core.adarip.LABEL_RULES (this
+#: module imports no torch at the top; tests/test_adapt_curves.py checks they agree)
+X_UPDATE_MODES = ("query", "episode", "at-n")
+X_LABEL_RULES = ("expert", "driven")
 DEFAULT_CAL_TASKS = "Town-v0,AbnormalTurns4-v0,BusyTown2-v0,Hills1-v0,Roundabouts1-v0"
 
 
@@ -256,7 +260,7 @@ def cmd_calibrate(args) -> int:
 
 # ----------------------------------------------------------------------------- adapt
 
-ADAPT_FIELDS = ("task", "eval_task", "demos", "reached", "model_version", "adapt_episodes", "trials", "success_rate", "success_se", "infractions_mean", "progress_mean", "query_rate", "u_median", "demos_collected")
+ADAPT_FIELDS = ("task", "eval_task", "update", "demos", "reached", "model_version", "buffer_size", "adapt_episodes", "trials", "success_rate", "success_se", "infractions_mean", "progress_mean", "query_rate", "u_median", "demos_collected")
 
 
 def cmd_adapt(args) -> int:
@@ -269,7 +273,13 @@ def cmd_adapt(args) -> int:
 
     torch.set_num_threads(max(1, args.threads))
     tasks = _tasks(args.task)
+    # checked here, not by argparse choices: a bad value gets one line, not a usage block
+    if args.update not in X.UPDATE_MODES:
+        raise _cli_error(f"--update must be one of {', '.join(X.UPDATE_MODES)}, got {args.update!r}")
+    if args.label_rule not in A.LABEL_RULES:
+        raise _cli_error(f"--label-rule must be one of {', '.join(A.LABEL_RULES)}, got {args.label_rule!r}")
     demos = _ints(args.demos, "--demos")
+    town_demos = None if args.town_demos is None else tuple(_ints(args.town_demos, "--town-demos"))
     if args.trials < 1:
         raise _cli_error(f"--trials must be >= 1, got {args.trials}")
     if args.max_seconds is not None and args.max_seconds <= 0:
@@ -283,14 +293,15 @@ def cmd_adapt(args) -> int:
             tau_exit=args.tau_exit,
             min_handback_s=args.min_handback_s,
             query="autopilot",
-            update="manual",
+            update="manual",  # run_adaptation sets the schedule from --update
+            label_rule=args.label_rule,
             steps=args.ft_steps,
             batch_size=args.ft_batch,
             lr=args.ft_lr,
             replay_ratio=args.replay_ratio if args.replay != "none" else 0.0,
             seed=args.seed,
         )
-        exps = [X.AdaptExperiment(task=t, demos=tuple(demos), trials=args.trials, town_trials=args.town_trials, adapt_episodes=args.adapt_episodes, max_seconds=args.max_seconds, seed=args.seed) for t in tasks]
+        exps = [X.AdaptExperiment(task=t, demos=tuple(demos), trials=args.trials, town_trials=args.town_trials, adapt_episodes=args.adapt_episodes, max_seconds=args.max_seconds, seed=args.seed, update=args.update, town_demos=town_demos) for t in tasks]
     except A.AdaRIPError as e:
         raise _cli_error(str(e)) from None
     make_rip, loaded = _rip_factory(args)
@@ -304,8 +315,11 @@ def cmd_adapt(args) -> int:
         except (DataError, A.AdaRIPError) as e:
             raise _cli_error(f"--replay: {e} (pass --replay none to adapt without replay)") from None
     out.mkdir(parents=True, exist_ok=True)
-    n_eval = sum(len(e.demos) * (e.trials + ((e.trials if e.town_trials is None else e.town_trials) if not e.task.endswith("Town-v0") else 0)) for e in exps)
-    bar = tqdm(total=n_eval + sum(e.adapt_episodes for e in exps), desc="adapt episodes", unit="ep", disable=args.quiet, dynamic_ncols=True)
+    def expected(e) -> int:  # at most this many episodes (fewer when points share a version or adaptation stops early)
+        town = (e.trials if e.town_trials is None else e.town_trials) if not e.task.endswith("Town-v0") else 0
+        return e.adapt_episodes + len(e.demos) * e.trials + town * len([n for n in e.demos if e.town_demos is None or n in e.town_demos])
+
+    bar = tqdm(total=sum(expected(e) for e in exps), desc="adapt episodes", unit="ep", disable=args.quiet, dynamic_ncols=True)
     t0 = time.time()
     results = {}
     rows = []
@@ -313,8 +327,9 @@ def cmd_adapt(args) -> int:
     try:
         for e in exps:
             bar.set_postfix(task=e.task.split("/")[-1])
+            n0 = bar.n
             res = X.run_adaptation(e, make_rip, config, replay=replay, progress=lambda k=1: bar.update(k), base_cache=base_cache)
-            bar.total -= e.adapt_episodes - res["summary"]["adapt_episodes"]  # adaptation stopped early
+            bar.total -= expected(e) - (bar.n - n0)  # adaptation stopped early, or points shared a version
             bar.refresh()
             results[e.task] = res
             rows.extend(res["rows"])
@@ -339,16 +354,16 @@ def cmd_adapt(args) -> int:
         w.writeheader()
         for r in rows:
             w.writerow({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()})
-    X.plot_adaptation(rows, out / "adaptation.png", title=f"AdaRIP ({args.agent}, {args.planner}), tau={config.tau:g}; {args.trials} trials, seed {args.seed}")
+    X.plot_adaptation(rows, out / "adaptation.png", title=f"AdaRIP ({args.agent}, {args.planner}), tau={config.tau:g}, update per {args.update}, labels {args.label_rule}; {args.trials} trials, seed {args.seed}")
     if args.json:
         print(json.dumps({"rows": rows, "out": str(out)}, default=_jsonable))
         return 0
     for task, res in results.items():
         s = res["summary"]
-        print(f"{task.split('/')[-1]}: {s['demos_collected']} demonstrations from {s['queries']} queries in {s['adapt_episodes']} adaptation episodes (intervention rate {100 * s['intervention_rate']:.1f} %)")
+        print(f"{task.split('/')[-1]}: {s['demos_collected']} demonstrations from {s['queries']} queries in {s['adapt_episodes']} adaptation episodes (intervention rate {100 * s['intervention_rate']:.1f} %), {s['updates']} updates (per {args.update})")
         for r in res["rows"]:
             if r["reached"]:
-                print(f"  n={r['demos']:>3}  {r['eval_task'].split('/')[-1]:<20} success {r['success_rate']:.2f} +- {r['success_se']:.2f} ({r['trials']} trials)  query rate {100 * r['query_rate']:.1f} %  infractions/ep {r['infractions_mean']:.2f}")
+                print(f"  n={r['demos']:>3}  {r['eval_task'].split('/')[-1]:<20} v{r['model_version']} on {r['buffer_size']:>3} demos  success {r['success_rate']:.2f} +- {r['success_se']:.2f} ({r['trials']} trials)  query rate {100 * r['query_rate']:.1f} %  infractions/ep {r['infractions_mean']:.2f}")
             else:
                 print(f"  n={r['demos']:>3}  {r['eval_task'].split('/')[-1]:<20} not reached ({r['demos_collected']} demonstrations collected)")
     print(f"wrote {out / 'adaptation.csv'}, {out / 'adaptation.json'}, {out / 'adaptation.png'} in {meta['seconds']:.0f} s")
@@ -415,7 +430,10 @@ def register(sub) -> None:
     s.add_argument("--demos", default="0,5,10,20,50", help="numbers of online demonstrations to score (default %(default)s)")
     s.add_argument("--trials", type=int, default=10, help="held-out episodes of the task per point (default %(default)s)")
     s.add_argument("--town-trials", type=int, default=None, help="held-out Town episodes per point (default: --trials; 0 = skip Town)")
+    s.add_argument("--town-demos", default=None, metavar="N,N", help="evaluate Town only at these n (default: at every n of --demos)")
     s.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    s.add_argument("--update", default="query", metavar="{" + ",".join(X_UPDATE_MODES) + "}", help="when the agent fine-tunes while adapting: 'query' after every query (Algorithm 2), 'episode' at every episode's end, 'at-n' exactly when the buffer first holds n, on those n; for query/episode the point n is the first version trained on >= n demonstrations (default %(default)s)")
+    s.add_argument("--label-rule", default="expert", metavar="{" + ",".join(X_LABEL_RULES) + "}", help="'expert': a demonstration only from a decision whose whole 4 s horizon the expert drove; 'driven': every expert-driven decision, RIP's driving after a hand-back included (default %(default)s)")
     s.add_argument("--adapt-episodes", type=int, default=20, help="at most this many adaptation episodes per task (default %(default)s)")
     s.add_argument("--max-seconds", type=float, default=None, help="cap on simulated seconds per episode (capped episodes that have not arrived count as failures)")
     s.add_argument("--tau", type=float, default=None, help="query threshold (default: the planner's calibrated tau, rip_core.adarip.DEFAULT_TAUS: gradient 7.178, sample 30.58)")
