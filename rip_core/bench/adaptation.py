@@ -137,20 +137,15 @@ class AdaptExperiment:
             raise AdaRIPError(f"max_seconds must be > 0, got {self.max_seconds}")
 
 
-def run_adaptation(exp: AdaptExperiment, make_rip, config: AdaRIPConfig, replay=None, progress=None, base_cache: dict | None = None) -> dict[str, Any]:
-    """Run one ``AdaptExperiment``. ``make_rip()`` -> a fresh ``RIPAgent`` (the base model);
-    ``progress(n_episodes)`` is called after each episode. ``base_cache``: a dict shared by
-    the experiments of one run, so the unadapted model's (n = 0) Town trials are driven
-    once, not once per task. ``config.update`` is overridden by ``exp.update``. Returns
-    ``{"rows": [...], "adaptation": [...], "versions": [...], "evaluation": [...],
-    "summary": {...}}``: one row per (n, evaluated task); ``versions`` is the update
-    schedule (version, buffer size, adaptation episode and step it was made at)."""
-    import torch
-
+def adapt_online(exp: AdaptExperiment, make_rip, config: AdaRIPConfig, replay=None, progress=None) -> dict[str, Any]:
+    """The adaptation half of ``run_adaptation``: AdaRIP drives adaptation episodes,
+    updating on ``exp.update``'s schedule, until every n of ``exp.demos`` has its version.
+    -> ``{"points": {n: (model, version, state)}, "adaptation": [...], "versions": [...],
+    "summary": {...}}`` (``state``: buffer size, adaptation episodes, update info)."""
+    tick = progress or (lambda k=1: None)
     from ..loop.episode import Episode
     from ..world.control import Tracker
 
-    tick = progress or (lambda k=1: None)
     at_n = exp.update == "at-n"
     cfg = AdaRIPConfig(**{**config.to_dict(), "update": "manual" if at_n else exp.update})
     agent = AdaRIPAgent(make_rip(), AutopilotExpert(), cfg, replay=replay)
@@ -217,44 +212,6 @@ def run_adaptation(exp: AdaptExperiment, make_rip, config: AdaRIPConfig, replay=
             }
         )
         tick(1)
-    evaluations = []
-    rows = []
-    town_trials = exp.trials if exp.town_trials is None else exp.town_trials
-    eval_sets = [(exp.task, exp.trials)] + ([("Town-v0", town_trials)] if town_trials and exp.task.split("/")[-1] != "Town-v0" else [])
-    driven: dict[tuple[int, str], list[dict]] = {}  # (version, task) -> its trials (several n may share a version)
-    for n in exp.demos:
-        if n not in snapshots:
-            for task, _ in eval_sets:
-                rows.append({"task": exp.task, "eval_task": task, "update": exp.update, "demos": n, "reached": False, "demos_collected": len(agent.buffer)})
-            continue
-        model, version, st = snapshots[n]
-        rip = None
-        for task, trials in eval_sets:
-            if task != exp.task and exp.town_demos is not None and n not in exp.town_demos:
-                continue
-            res = []
-            key = (task, trials, exp.seed, exp.max_seconds)
-            if (version, task) in driven:
-                res = driven[(version, task)]
-            elif version == 0 and base_cache is not None and key in base_cache:
-                res = [dict(r) for r in base_cache[key]]
-                tick(len(res))
-            else:
-                if rip is None:
-                    rip = make_rip()
-                    rip.model = model
-                for s in seeds(EVAL_SEED_BASE, exp.seed, trials):
-                    with torch.no_grad():
-                        out = drive_scores(rip, task, s, exp.max_seconds)
-                    u = np.asarray(out["u"])
-                    res.append({"task": task, "seed": s, "model_version": version, "buffer_size": st["buffer_size"], "success": bool(out["summary"]["success"]), "infractions": out["summary"]["infractions"], "progress": out["summary"]["progress"], "duration_s": out["summary"]["duration_s"], "query_rate": float(np.mean(u > cfg.tau)) if u.size else float("nan"), "u_median": float(np.median(u)) if u.size else float("nan")})
-                    tick(1)
-                if version == 0 and base_cache is not None:
-                    base_cache[key] = [dict(r) for r in res]
-            if (version, task) not in driven:
-                driven[(version, task)] = res
-                evaluations.extend(res)
-            rows.append(score_row(exp, task, n, version, st, res))
     total_steps = sum(a["steps"] for a in adapt_log)
     summary = {
         "update": exp.update,
@@ -266,7 +223,74 @@ def run_adaptation(exp: AdaptExperiment, make_rip, config: AdaRIPConfig, replay=
         "updates": agent.counters["updates"],
         "update_seconds": [v.get("seconds") for v in agent.versions[1:]],
     }
-    return {"rows": rows, "adaptation": adapt_log, "versions": schedule, "evaluation": evaluations, "summary": summary}
+    return {"points": snapshots, "adaptation": adapt_log, "versions": schedule, "summary": summary}
+
+
+def evaluate_model(make_rip, model, task: str, episode_seeds, max_seconds: float | None, tau: float, version: int = 0, buffer_size: int = 0, progress=None) -> list[dict[str, Any]]:
+    """RIP with ``model``, driving alone (no queries), on held-out episodes of ``task``:
+    one dict per seed (success, infractions, progress, duration, query rate = share of
+    its decisions with u > ``tau``, median u)."""
+    import torch
+
+    tick = progress or (lambda k=1: None)
+    rip = make_rip()
+    rip.model = model
+    res = []
+    for s in episode_seeds:
+        with torch.no_grad():
+            out = drive_scores(rip, task, s, max_seconds)
+        u = np.asarray(out["u"])
+        res.append({"task": task, "seed": int(s), "model_version": int(version), "buffer_size": int(buffer_size), "success": bool(out["summary"]["success"]), "infractions": out["summary"]["infractions"], "progress": out["summary"]["progress"], "duration_s": out["summary"]["duration_s"], "query_rate": float(np.mean(u > tau)) if u.size else float("nan"), "u_median": float(np.median(u)) if u.size else float("nan")})
+        tick(1)
+    return res
+
+
+def eval_sets(exp: AdaptExperiment, n: int) -> list[tuple[str, int]]:
+    """(task, trials) evaluated at point n: the task, and Town unless skipped."""
+    town_trials = exp.trials if exp.town_trials is None else exp.town_trials
+    out = [(exp.task, exp.trials)]
+    if town_trials and exp.task.split("/")[-1] != "Town-v0" and (exp.town_demos is None or n in exp.town_demos):
+        out.append(("Town-v0", town_trials))
+    return out
+
+
+def run_adaptation(exp: AdaptExperiment, make_rip, config: AdaRIPConfig, replay=None, progress=None, base_cache: dict | None = None) -> dict[str, Any]:
+    """Run one ``AdaptExperiment`` (``adapt_online``, then ``evaluate_model`` per point).
+    ``make_rip()`` -> a fresh ``RIPAgent`` (the base model); ``progress(n_episodes)`` is
+    called after each episode. ``base_cache``: a dict shared by the experiments of one
+    run, so the unadapted model's (n = 0) Town trials are driven once, not once per task.
+    ``config.update`` is overridden by ``exp.update``. Returns ``{"rows": [...],
+    "adaptation": [...], "versions": [...], "evaluation": [...], "summary": {...}}``: one
+    row per (n, evaluated task); ``versions`` is the update schedule (version, buffer
+    size, adaptation episode and step it was made at; step None = at the episode's end)."""
+    tick = progress or (lambda k=1: None)
+    ad = adapt_online(exp, make_rip, config, replay=replay, progress=tick)
+    snapshots = ad["points"]
+    evaluations = []
+    rows = []
+    driven: dict[tuple[int, str], list[dict]] = {}  # (version, task) -> its trials (several n may share a version)
+    for n in exp.demos:
+        if n not in snapshots:
+            for task, _ in eval_sets(exp, n):
+                rows.append({"task": exp.task, "eval_task": task, "update": exp.update, "demos": n, "reached": False, "demos_collected": ad["summary"]["demos_collected"]})
+            continue
+        model, version, st = snapshots[n]
+        for task, trials in eval_sets(exp, n):
+            key = (task, trials, exp.seed, exp.max_seconds)
+            if (version, task) in driven:
+                res = driven[(version, task)]
+            else:
+                if version == 0 and base_cache is not None and key in base_cache:
+                    res = [dict(r) for r in base_cache[key]]
+                    tick(len(res))
+                else:
+                    res = evaluate_model(make_rip, model, task, seeds(EVAL_SEED_BASE, exp.seed, trials), exp.max_seconds, config.tau, version, st["buffer_size"], progress=tick)
+                    if version == 0 and base_cache is not None:
+                        base_cache[key] = [dict(r) for r in res]
+                driven[(version, task)] = res
+                evaluations.extend(res)
+            rows.append(score_row(exp, task, n, version, st, res))
+    return {"rows": rows, "adaptation": ad["adaptation"], "versions": ad["versions"], "evaluation": evaluations, "summary": ad["summary"]}
 
 
 def score_row(exp: AdaptExperiment, task: str, n: int, version: int, state: dict, res: list[dict]) -> dict[str, Any]:
