@@ -13,8 +13,9 @@
 
 The work is split into jobs run by ``--workers`` processes with one torch thread each: one
 calibration episode; one task's adaptation under one schedule (its model versions saved);
-one version's held-out trials on one task. The scores that decide the figure (n = 0 and the
-largest n) run first, the intermediate points after them. Every finished job is stored
+one version's held-out trials on one task. Task after task, its adaptations and the
+scores that decide the figure (n = 0 and the largest n, on the task and on Town) run
+first; the intermediate points of every task after them. Every finished job is stored
 under --work, so an interrupted run resumes where it stopped (``--fresh`` starts over), and
 ``--stop-at HH:MM`` starts no job after that time and writes what is done. Every number
 comes from the library functions ``rip calibrate`` / ``rip adapt`` use, with the same
@@ -205,7 +206,8 @@ def _stored(job: dict, args) -> dict | None:
         out = json.loads(p.read_text())
     except ValueError:
         return None
-    same = {k: v for k, v in out.get("job", {}).items() if k != "path"} == {k: v for k, v in job.items() if k != "path"}
+    skip = ("path", "priority", "order")  # where a job stands in the queue is not what it computes
+    same = {k: v for k, v in out.get("job", {}).items() if k not in skip} == {k: v for k, v in job.items() if k not in skip}
     return out if same else None
 
 
@@ -363,8 +365,16 @@ def adapt(args, common: dict, tau: float) -> dict[str, dict]:
     town_seeds = X.seeds(X.EVAL_SEED_BASE, args.seed, args.town_trials)
 
     def ev(task, eval_task, mode, version, buffer_size, model_file, n):
+        # task by task: its adaptations, its n = 0 and n = max trials (and Town's), so a run
+        # stopped early has whole families; the intermediate n of every task after them
         is_town = _short(eval_task) == "Town-v0" and _short(task) != "Town-v0"
-        pri = (2 if is_town else 1) if version == 0 else (3 if n == nmax else 5) + is_town
+        i = tasks.index(task)
+        if version == 0:
+            pri = 15 if is_town else 10 * i + 1
+        elif n == nmax:
+            pri = 10 * i + 2 + is_town
+        else:
+            pri = 100 * (1 + is_town) + 10 * i
         name = f"eval-{_short(eval_task)}-base" if version == 0 else f"eval-{_short(eval_task)}-by-{_short(task)}-{mode}-v{version}"
         return dict(base, kind="eval", name=name, priority=pri, order=-n if version else 0, task=eval_task, episode_seeds=town_seeds if is_town else task_seeds, version=version, buffer_size=buffer_size, model_file=model_file, path=str(args.work / f"{name}.json"))
 
@@ -376,7 +386,7 @@ def adapt(args, common: dict, tau: float) -> dict[str, dict]:
     if pos:
         for i, t in enumerate(tasks):
             for m in args.modes_list:
-                jobs.append(dict(base, kind="adapt", name=f"adapt-{_short(t)}-{m}", priority=0, order=len(jobs), task=t, update=m, demos=pos, label_rule=args.label_rule, ft_steps=args.ft_steps, adapt_episodes=args.adapt_episodes, model_dir=str(args.work / "models"), path=str(args.work / f"adapt-{_short(t)}-{m}.json")))
+                jobs.append(dict(base, kind="adapt", name=f"adapt-{_short(t)}-{m}", priority=10 * i, order=len(jobs), task=t, update=m, demos=pos, label_rule=args.label_rule, ft_steps=args.ft_steps, adapt_episodes=args.adapt_episodes, model_dir=str(args.work / "models"), path=str(args.work / f"adapt-{_short(t)}-{m}.json")))
 
     def expand(job, out):
         if job["kind"] != "adapt":

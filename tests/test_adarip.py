@@ -185,7 +185,9 @@ def test_closed_loop_queries_autopilot_and_collects_its_driving(loaded):
 
     before = state(loaded.model)
     # tau 2.0: the shipped ensemble's u(y*) on this drive has median 1.1 and 90th percentile 6
-    agent = AdaRIPAgent(make_agent("rip-wcm", loaded, seed=0), config=AdaRIPConfig(tau=2.0, tau_exit=1.6, min_handback_s=0.6, update="query", steps=5))
+    # label_rule "driven": every decision the autopilot drove is a demonstration (the
+    # default "expert" keeps only whole expert horizons: tests/test_adapt_curves.py)
+    agent = AdaRIPAgent(make_agent("rip-wcm", loaded, seed=0), config=AdaRIPConfig(tau=2.0, tau_exit=1.6, min_handback_s=0.6, update="query", steps=5, label_rule="driven"))
     ep = Episode("Roundabouts1-v0", agent, seed=11, tracker=Tracker(), config=EpisodeConfig(record_observations=True))
     ep.run(max_steps=120)  # 12 s
     drivers = [r.driver for r in ep.records]

@@ -403,7 +403,7 @@ def register(sub) -> None:
     s.add_argument("--id-source", choices=("scenes", "episodes"), default="scenes", help="in-distribution u for --method quantile: 'scenes' = the agent's chosen plans on recorded Town validation scenes (offline, cheap; the expert's states), 'episodes' = the decisions of closed-loop Town validation episodes (the agent's own states) (default %(default)s)")
     s.add_argument("--data", default=DEFAULT_DATA, metavar="DIR", help="Town demonstrations (its val split; default %(default)s)")
     s.add_argument("--scenes", type=int, default=400, help="Town validation scenes to plan on (a seeded subset; default %(default)s)")
-    s.add_argument("--tasks", default=DEFAULT_CAL_TASKS, help="validation tasks for --method miss/both (default: Town and the paper's hardest task of each family)")
+    s.add_argument("--tasks", default=DEFAULT_CAL_TASKS, help="validation tasks for --method miss/both (default: Town and the paper's hardest task of each family; for adaptation curves pick tasks disjoint from those you adapt on, as benchmarks/adaptation_curves.py does with even-indexed ones)")
     s.add_argument("--episodes", type=int, default=2, help="validation episodes per task (seeds 900000 + 1000 * seed + i; default %(default)s)")
     s.add_argument("--max-seconds", type=float, default=None, help="cap on simulated seconds per validation episode")
     s.add_argument("--scores", default=None, metavar="FILE", help="reuse recorded scores (from --save-scores) instead of planning/driving")
