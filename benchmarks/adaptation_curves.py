@@ -519,8 +519,15 @@ def write_summary(args, cal: dict | None, tau: float, asm: dict, pairs: list[dic
             fams.append(f"{_short(t)} {r0['success_rate']:.2f} -> {r1['success_rate']:.2f}{sig}")
             towns += [r["success_rate"] for r in rows if r["task"] == t and r["update"] == m and r["eval_task"] == "Town-v0" and r.get("evaluated")]
         town_min = min(towns) if towns else None
-        held = rises >= 3 and town_min is not None and town_min >= 0.9
-        L.append(f"- per {m}: success rises on {rises} of {len(tasks)} ({'; '.join(fams)}); lowest Town success {'-' if town_min is None else f'{town_min:.2f}'}. **{'Holds' if held else 'Fails'}**.")
+        scored = sum("no n=" not in f for f in fams)
+        need = min(3, len(tasks))
+        if (town_min is not None and town_min < 0.9) or rises + (len(tasks) - scored) < need:
+            verdict = "Fails"
+        elif scored < len(tasks) or town_min is None:
+            verdict = f"Not decided: {scored} of {len(tasks)} families scored{'' if town_min is not None else ', no Town score'}"
+        else:
+            verdict = "Holds" if rises >= need else "Fails"
+        L.append(f"- per {m}: success rises on {rises} of {scored} scored families ({'; '.join(fams)}); lowest Town success {'-' if town_min is None else f'{town_min:.2f}'}. **{verdict}**.")
     L += ["", "## Run time", "", f"Wall {timings['wall_s'] / 60:.1f} min with {args.workers} worker processes (1 torch thread each; calibration {timings['calibration_wall_s'] / 60:.1f} min); {timings['job_s'] / 60:.1f} min summed over the jobs; {timings['episodes']} episodes.", ""]
     return "\n".join(L)
 
@@ -575,7 +582,8 @@ def main(argv=None) -> int:
             w.writerow({k: (round(v, 4) if isinstance(v, float) else v) for k, v in p.items()})
     (args.out / "paired.json").write_text(json.dumps(pairs, indent=1, default=_jsonable))
     (args.out / "timings.json").write_text(json.dumps(timings, indent=1))
-    plot_adaptation([r for r in rows if r.get("evaluated")], args.out / "adaptation.png", title=f"AdaRIP ({args.agent}, {args.planner}), tau={tau:.4g}, labels {args.label_rule}; {args.trials} task / {args.town_trials} Town trials per point; solid: task, dashed: Town")
+    if any(r.get("evaluated") for r in rows):
+        plot_adaptation([r for r in rows if r.get("evaluated")], args.out / "adaptation.png", title=f"AdaRIP ({args.agent}, {args.planner}), tau={tau:.4g}, labels {args.label_rule}; {args.trials} task / {args.town_trials} Town trials per point; solid: task, dashed: Town")
     cmds = []
     if cal:
         cmds.append(cal["command"])

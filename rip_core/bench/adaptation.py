@@ -379,6 +379,8 @@ def plot_adaptation(rows: list[dict], path, title: str = "") -> None:
 
     tasks = list(dict.fromkeys(r["task"] for r in rows))
     modes = list(dict.fromkeys(r.get("update", "at-n") for r in rows))
+    if not tasks:
+        raise AdaRIPError("no scored points to plot")
     fig, axes = plt.subplots(1, len(tasks), figsize=(3.8 * len(tasks), 3.4), squeeze=False)
     for ax, task in zip(axes[0], tasks):
         for mode in modes:
