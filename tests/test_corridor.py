@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from rip_core.plan.corridor import Corridor, goals_corridor, lane_loglik, lane_value_and_grad, route_centreline
+from rip_core.plan.corridor import Corridor, goals_corridor, lane_constants, lane_loglik, lane_value_and_grad, route_centreline
 from rip_core.world.env import World
 
 
@@ -63,6 +63,13 @@ def test_closed_form_gradient_equals_autograd(reach):
     assert torch.allclose(v.detach(), v2) and torch.allclose(ga, g2, atol=1e-9)
     vn, gn = lane_value_and_grad(y.detach().numpy(), c, epsilon=0.5, half_width=1.0, reach=reach)
     assert np.allclose(vn, v2.numpy()) and np.allclose(gn, g2.numpy())
+    # the segment constants made once (as a planner does per decision) give the same
+    k = lane_constants(c, like=y.detach().numpy())
+    vc, gc = lane_value_and_grad(y.detach().numpy(), None, epsilon=0.5, half_width=1.0, reach=reach, constants=k)
+    assert np.array_equal(vc, vn) and np.array_equal(gc, gn)
+    # and so does float32 (the planners' dtype), to float32 rounding
+    v32, g32 = lane_value_and_grad(y.detach().numpy().astype(np.float32), c, epsilon=0.5, half_width=1.0, reach=reach)
+    assert v32.dtype == np.float32 and np.allclose(v32, vn, atol=1e-3) and np.allclose(g32, gn, atol=1e-4)
 
 
 def test_bad_arguments_are_named():
@@ -86,5 +93,5 @@ def test_corridor_from_a_worlds_road_network_runs_along_the_route():
     # the ego projects at the corridor's start + 4 m (back), near its origin
     from rip_core.plan.corridor import _project
 
-    d, _, s, _, _ = _project(np.zeros((1, 2)), c.points)
+    d, s = _project(np.zeros((1, 2)), c.points)
     assert d[0] < 2.0 and s[0] == pytest.approx(4.0, abs=2.0)

@@ -25,6 +25,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 from ..agents import AgentSpec
 from ..errors import CLIError, RipError
 from ..names import AGENT_NAMES, DEFAULT_GOAL, GOAL_LIKELIHOODS, PLANNER_NAMES
+from ..plan.aggregate import DEFAULT_REACH
 from .flags import Flag, add_config_flags, config_values
 
 
@@ -210,7 +211,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     s.add_argument("--agent", default="autopilot", help=f"{', '.join(AGENT_NAMES)} (default %(default)s)")
     add_config_flags(s, AgentSpec, DRIVE_FLAGS)
     s.add_argument("--goal", default=DEFAULT_GOAL, choices=GOAL_LIKELIHOODS, help="goal likelihood log p(G|y) (default %(default)s): route (a Gaussian tube around the chords between the route goals, plus a pull toward the furthest one), lane (flat inside the route lanes' centre-line corridor, a penalty for leaving it, progress toward the furthest goal; the prior decides more, but rip-wcm collides more on Town with the shipped models) or points (the paper's final position near one of the route goals)")
-    s.add_argument("--reach", type=float, default=None, help="progress tolerance toward the furthest goal, metres (default 16 for lane, 8 for route; 0 = none)")
+    s.add_argument("--reach", type=float, default=None, help="progress tolerance toward the furthest goal, metres (default "
+                   + ", ".join(f"{v:g} for {k}" for k, v in DEFAULT_REACH.items() if v is not None) + "; 0 = none)")
     s.add_argument("--json", action="store_true", help="print the summary as one JSON line")
     s.add_argument("--plot", metavar="FILE", help="draw the driven path over the map to a PNG")
     s.set_defaults(func=cmd_drive)

@@ -20,7 +20,8 @@ log-densities of a flat-topped corridor and a one-sided Gaussian on progress).
 
 ``lane_loglik`` is written with differentiable torch/numpy ops (autograd gives the
 gradient); ``lane_value_and_grad`` gives the same value and its gradient in closed form
-(no autograd), for a fast path:
+(no autograd), for the planners' fast loops (``plan.fast``, ``plan.fast_numpy``), on the
+segment constants ``lane_constants`` makes once per decision:
 
     d/dy_t corridor = -relu(d_t - h) / eps^2 * (y_t - p_t) / d_t        p_t: nearest point of C
     d/dy_T progress = +relu(s* - s_T) / R^2 * e_j                       e_j: unit direction of the
@@ -41,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Corridor", "RouteCentreline", "route_centreline", "goals_corridor", "lane_loglik", "lane_value_and_grad", "LANE_HALF_WIDTH", "LANE_REACH"]
+__all__ = ["Corridor", "RouteCentreline", "route_centreline", "goals_corridor", "lane_loglik", "lane_value_and_grad", "lane_constants", "LANE_HALF_WIDTH", "LANE_REACH"]
 
 #: flat half width of the corridor [m]: a 3.5 m lane less a car's half width (0.9 m) and margin
 LANE_HALF_WIDTH = 1.0
@@ -165,10 +166,8 @@ def _xp(plans: Any):
 
 def _project(points: Any, poly: Any):
     """Nearest points of a polyline: ``points [..., P, 2]``, ``poly [V, 2]`` ->
-    ``(d [..., P], foot [..., P, 2], s [..., P], e [..., P, 2], interior [..., P])``:
-    distance, nearest point, its arc length, the unit direction of its segment and
-    whether the projection lies strictly inside that segment. Numpy or torch (as
-    ``points``); differentiable in ``points`` for torch."""
+    ``(d [..., P], s [..., P])``: the distance to the polyline and the arc length of the
+    nearest point. Numpy or torch (as ``points``); differentiable in ``points`` for torch."""
     t = _xp(points)
     if t:
         import torch
@@ -183,31 +182,20 @@ def _project(points: Any, poly: Any):
     L2c = L2.clamp_min(1e-12) if t else np.maximum(L2, 1e-12)
     s0 = (torch.cat([L.new_zeros(1), L.cumsum(0)[:-1]]) if t else np.concatenate([[0.0], np.cumsum(L)[:-1]]).astype(L.dtype))  # [S]
     ap = points[..., :, None, :] - a  # [..., P, S, 2]
-    hr = (ap * ab).sum(-1) / L2c  # [..., P, S] unclamped
-    h = hr.clamp(0.0, 1.0) if t else np.clip(hr, 0.0, 1.0)
+    h = (ap * ab).sum(-1) / L2c  # [..., P, S]
+    h = h.clamp(0.0, 1.0) if t else np.clip(h, 0.0, 1.0)
     e = ap - h[..., None] * ab  # [..., P, S, 2]
     d2 = (e * e).sum(-1)
     if t:
         j = d2.detach().argmin(-1, keepdim=True)  # [..., P, 1]
         d2j = d2.gather(-1, j)[..., 0]
         hj = h.gather(-1, j)[..., 0]
-        hrj = hr.detach().gather(-1, j)[..., 0]
         jj = j[..., 0]
-        foot = a[jj] + hj[..., None] * ab[jj]
-        s = s0[jj] + hj * L[jj]
-        ej = ab[jj] / L[jj].clamp_min(1e-9)[..., None]
-        d = (d2j + 1e-12).sqrt()
-    else:
-        jj = d2.argmin(-1)
-        d2j = np.take_along_axis(d2, jj[..., None], -1)[..., 0]
-        hj = np.take_along_axis(h, jj[..., None], -1)[..., 0]
-        hrj = np.take_along_axis(hr, jj[..., None], -1)[..., 0]
-        foot = a[jj] + hj[..., None] * ab[jj]
-        s = s0[jj] + hj * L[jj]
-        ej = ab[jj] / np.maximum(L[jj], 1e-9)[..., None]
-        d = np.sqrt(d2j + 1e-12)
-    interior = (hrj > 0.0) & (hrj < 1.0)
-    return d, foot, s, ej, interior
+        return (d2j + 1e-12).sqrt(), s0[jj] + hj * L[jj]
+    jj = d2.argmin(-1)
+    d2j = np.take_along_axis(d2, jj[..., None], -1)[..., 0]
+    hj = np.take_along_axis(h, jj[..., None], -1)[..., 0]
+    return np.sqrt(d2j + 1e-12), s0[jj] + hj * L[jj]
 
 
 def _check(plans: Any, epsilon: float, half_width: float, reach: float | None) -> None:
@@ -248,7 +236,7 @@ def lane_loglik(plans: Any, centreline: Any, epsilon: float = 0.5, half_width: f
     _check(plans, epsilon, half_width, reach)
     poly, tgt = _poly(centreline, target)
     t = _xp(plans)
-    d, _, s, _, _ = _project(plans, poly)  # [..., T]
+    d, s = _project(plans, poly)  # [..., T]
     over = (d - half_width).clamp_min(0.0) if t else np.maximum(d - half_width, 0.0)
     out = -0.5 * (over * over).sum(-1) / (epsilon * epsilon)
     if reach is not None and reach > 0:
@@ -257,35 +245,125 @@ def lane_loglik(plans: Any, centreline: Any, epsilon: float = 0.5, half_width: f
     return out
 
 
-def lane_value_and_grad(plans: Any, centreline: Any, epsilon: float = 0.5, half_width: float = LANE_HALF_WIDTH, reach: float | None = LANE_REACH, target: float | None = None) -> tuple[Any, Any]:
-    """``lane_loglik`` and its gradient with respect to ``plans``, in closed form (no
-    autograd; formulas in the module docstring). Same arguments; returns ``(value [...],
-    grad [..., T, 2])`` as the input's array kind (torch tensors are not tracked)."""
+def lane_constants(centreline: Any, target: float | None = None, like: Any = None) -> dict:
+    """The polyline's segment constants that ``lane_value_and_grad`` reads, made once per
+    decision (a planner evaluates the same corridor at every step): segment starts ``a``
+    and vectors ``ab [S, 2]``, the projection as one affine map (``proj_w [2, S]``,
+    ``proj_b [S]``: h = y . ab / |ab|^2 - a . ab / |ab|^2), ``table [S, 4]`` (arc length
+    at the segment start, length, unit direction) and the ``target`` s*. Arrays like
+    ``like`` (a torch tensor or a numpy array: its kind, dtype and device; default numpy
+    float32)."""
+    poly, tgt = _poly(centreline, target)
+    if like is not None and _xp(like):
+        import torch
+
+        poly = torch.as_tensor(np.asarray(poly) if not _xp(poly) else poly, dtype=like.dtype, device=like.device)
+        a, ab = poly[:-1], poly[1:] - poly[:-1]
+        L2 = (ab * ab).sum(-1)
+        L = L2.sqrt()
+        inv_L2 = 1.0 / L2.clamp_min(1e-12)
+        s0 = torch.cat([L.new_zeros(1), L.cumsum(0)[:-1]])
+        unit = ab / L.clamp_min(1e-9)[:, None]
+        proj_w = (ab * inv_L2[:, None]).t().contiguous()
+        proj_b = -(a * ab).sum(-1) * inv_L2
+        table = torch.cat([s0[:, None], L[:, None], unit], 1)
+    else:
+        dtype = np.float32 if like is None else np.asarray(like).dtype
+        poly = np.asarray(poly, dtype=dtype)
+        a, ab = poly[:-1], poly[1:] - poly[:-1]
+        L2 = (ab * ab).sum(-1)
+        L = np.sqrt(L2)
+        inv_L2 = (1.0 / np.maximum(L2, 1e-12)).astype(dtype)
+        s0 = np.concatenate([np.zeros(1, dtype), np.cumsum(L)[:-1]]).astype(dtype)
+        unit = (ab / np.maximum(L, 1e-9)[:, None]).astype(dtype)
+        proj_w = np.ascontiguousarray((ab * inv_L2[:, None]).T)
+        proj_b = (-(a * ab).sum(-1) * inv_L2).astype(dtype)
+        table = np.concatenate([s0[:, None], L[:, None], unit], 1)
+    return {"a": a, "ab": ab, "proj_w": proj_w, "proj_b": proj_b, "table": table, "target": float(tgt)}
+
+
+def lane_value_and_grad(
+    plans: Any,
+    centreline: Any,
+    epsilon: float = 0.5,
+    half_width: float = LANE_HALF_WIDTH,
+    reach: float | None = LANE_REACH,
+    target: float | None = None,
+    constants: dict | None = None,
+) -> tuple[Any, Any]:
+    """``lane_loglik`` and its gradient with respect to ``plans [N, T, 2]``, in closed
+    form (no autograd; formulas in the module docstring): the same value up to float
+    rounding. Same arguments as ``lane_loglik``, plus ``constants``: ``lane_constants``
+    of the centre line, made once and passed at every call of a decision (then
+    ``centreline`` and ``target`` are not read). Returns ``(value [N], grad [N, T, 2])``
+    as the input's array kind (torch tensors are not tracked).
+
+    The offset e = y - foot of every point from its nearest segment gives the corridor
+    gradient; the progress term reads the N end points' segments only."""
     plans = _as_plans(plans)
     _check(plans, epsilon, half_width, reach)
-    poly, tgt = _poly(centreline, target)
     t = _xp(plans)
+    k = constants if constants is not None else lane_constants(centreline, target, like=plans)
+    a, ab, proj_w, proj_b, table, tgt = k["a"], k["ab"], k["proj_w"], k["proj_b"], k["table"], k["target"]
+    N, T, _ = plans.shape
+    eps2 = float(epsilon) * float(epsilon)
     if t:
         import torch
 
-        ctx = torch.no_grad()
-        ctx.__enter__()
-        plans = plans.detach()
-    try:
-        d, foot, s, e, interior = _project(plans, poly)
-        over = (d - half_width).clamp_min(0.0) if t else np.maximum(d - half_width, 0.0)
-        value = -0.5 * (over * over).sum(-1) / (epsilon * epsilon)
-        grad = -(over / (epsilon * epsilon) / d)[..., None] * (plans - foot)
-        if reach is not None and reach > 0:
-            short = (tgt - s[..., -1]).clamp_min(0.0) if t else np.maximum(tgt - s[..., -1], 0.0)
-            value = value - 0.5 * short * short / (reach * reach)
-            gT = (short / (reach * reach) * interior[..., -1])[..., None] * e[..., -1, :]
-            if t:
-                grad = grad.clone()
-            grad[..., -1, :] = grad[..., -1, :] + gT
-    finally:
-        if t:
-            ctx.__exit__(None, None, None)
+        with torch.no_grad():
+            flat = plans.detach().reshape(N * T, 2)
+            hr = torch.addmm(proj_b, flat, proj_w)  # [P, S] unclamped projection on every segment
+            h = hr.clamp(0.0, 1.0)
+            e = torch.addcmul(flat[:, None, :] - a, h[..., None], ab, value=-1.0)  # y - foot
+            d2, j = (e * e).sum(-1).min(-1)  # nearest segment
+            d = d2.add_(1e-12).sqrt_()
+            over = (d - half_width).clamp_min_(0.0)
+            value = (over * over).view(N, T).sum(-1).mul_(-0.5 / eps2)
+            grad = e.gather(1, j.view(-1, 1, 1).expand(-1, 1, 2)).view(N, T, 2)
+            grad.mul_(torch.div(over, d).mul_(-1.0 / eps2).view(N, T, 1))  # -relu(d - h) / eps^2 (y - foot) / d
+            if reach is not None and reach > 0:
+                jT = j.view(N, T)[:, -1:]
+                hrT = hr.view(N, T, -1)[:, -1].gather(1, jT)[:, 0]
+                tab = table[jT[:, 0]]  # [N, 4]: s0, L, unit direction
+                hc = hrT.clamp(0.0, 1.0)
+                short = (tgt - torch.addcmul(tab[:, 0], hc, tab[:, 1])).clamp_min_(0.0)  # s* - s(y_T) >= 0
+                r2 = float(reach) * float(reach)
+                value.addcmul_(short, short, value=-0.5 / r2)
+                inside = short * (hc == hrT)  # 0 where the projection is clamped to a segment end
+                grad[:, -1, :].addcmul_(tab[:, 2:], inside[:, None], value=1.0 / r2)
+        return value, grad
+    dt = plans.dtype.type
+    flat = plans.reshape(N * T, 2)
+    hr = flat @ proj_w
+    hr += proj_b
+    h = np.clip(hr, 0.0, 1.0)
+    # y - foot on every segment, x and y apart (contiguous [P, S] arrays)
+    ex = flat[:, :1] - a[:, 0]
+    ex -= h * ab[:, 0]
+    ey = flat[:, 1:] - a[:, 1]
+    ey -= h * ab[:, 1]
+    d2s = ex * ex
+    d2s += ey * ey
+    j = d2s.argmin(-1)  # nearest segment
+    rows = np.arange(N * T)
+    d = np.sqrt(d2s[rows, j] + dt(1e-12))
+    over = np.maximum(d - dt(half_width), dt(0.0))
+    value = (over * over).reshape(N, T).sum(-1) * dt(-0.5 / eps2)
+    k = ((over / d) * dt(-1.0 / eps2)).reshape(N, T)  # -relu(d - h) / eps^2 / d
+    grad = np.empty_like(plans)
+    np.multiply(ex[rows, j].reshape(N, T), k, out=grad[..., 0])
+    np.multiply(ey[rows, j].reshape(N, T), k, out=grad[..., 1])
+    if reach is not None and reach > 0:
+        last = rows.reshape(N, T)[:, -1]
+        jT = j[last]
+        hrT = hr[last, jT]
+        tab = table[jT]
+        hc = np.clip(hrT, 0.0, 1.0)
+        short = np.maximum(dt(tgt) - (tab[:, 0] + hc * tab[:, 1]), dt(0.0))
+        r2 = float(reach) * float(reach)
+        value = value - dt(0.5 / r2) * short * short
+        inside = short * (hc == hrT)
+        grad[:, -1, :] += dt(1.0 / r2) * inside[:, None] * tab[:, 2:]
     return value, grad
 
 

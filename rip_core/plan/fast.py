@@ -17,7 +17,8 @@ gradient written out, for an ``EnsembleImitativeModel`` context of one observati
   1/K, ``cvar(alpha)`` 1/m on the m = ceil(alpha K) lowest members, ``mean_var(lambda)``
   1/K - 2 lambda (log q_k - mean) / K;
 - the goal term's value and gradient together (``GOAL_GRADIENTS``): ``lane`` in closed
-  form (``corridor.lane_value_and_grad``), ``route`` in closed form (-e / eps^2 for the offset e of each point from its nearest route segment, and
+  form (``corridor.lane_value_and_grad``), ``route`` in closed form (-e / eps^2 for the
+  offset e of each point from its nearest route segment, and
   -(y_T - g_G) / reach^2 on the end point), ``points`` in closed form (softmax-weighted
   -(y_T - g) / eps^2); any other goal term falls back to autograd on the goal term alone
   (``autograd_goal_grad``), and ``register_goal_gradient`` adds a closed form;
@@ -214,55 +215,17 @@ def points_value_grad(y: Tensor, g: _Goal) -> tuple[Tensor, Tensor]:
 
 
 def lane_value_grad(y: Tensor, g: _Goal) -> tuple[Tensor, Tensor]:
-    """``corridor.lane_loglik`` and its gradient in y (the closed form of
-    ``corridor.lane_value_and_grad``) on the decision's corridor (or the chords through the
-    goals without one), in about half its operations: the polyline's segment constants are
-    made once per decision, the offset e = y - foot of the nearest segment is reused for
-    the corridor gradient, and the progress term works on the N end points only. Same
-    value up to float rounding."""
-    c = g.cache
-    N, T, _ = y.shape
-    if "lane" not in c:
-        from .corridor import LANE_HALF_WIDTH, goals_corridor
+    """``corridor.lane_loglik`` and its gradient in y: ``corridor.lane_value_and_grad`` on
+    the decision's corridor (or the chords through the goals without one), its segment
+    constants (``corridor.lane_constants``) made once per decision."""
+    from .corridor import LANE_HALF_WIDTH, goals_corridor, lane_constants, lane_value_and_grad
 
+    c = g.cache
+    if "lane" not in c:
         corr = g.corridor if g.corridor is not None else goals_corridor(g.goals.cpu().numpy())
-        poly = torch.as_tensor(corr.points, dtype=y.dtype, device=y.device)
-        a, ab = poly[:-1], poly[1:] - poly[:-1]  # [S, 2]
-        L2 = (ab * ab).sum(-1)
-        L = L2.sqrt()
-        inv_L2 = 1.0 / L2.clamp_min(1e-12)
-        s0 = torch.cat([L.new_zeros(1), L.cumsum(0)[:-1]])  # arc length at each segment start
-        unit = ab / L.clamp_min(1e-9)[:, None]
-        # projection h = (y - a).ab / |ab|^2 = y . (ab / |ab|^2) - a.ab / |ab|^2: one addmm
-        proj_w = (ab * inv_L2[:, None]).t().contiguous()  # [2, S]
-        proj_b = -(a * ab).sum(-1) * inv_L2  # [S]
-        table = torch.cat([s0[:, None], L[:, None], unit], 1)  # [S, 4]: what the end point reads
-        hw = LANE_HALF_WIDTH if g.half_width is None else float(g.half_width)
-        c["lane"] = (a, ab, proj_w, proj_b, table, float(corr.target), hw)
-    a, ab, proj_w, proj_b, table, target, hw = c["lane"]
-    eps2 = g.epsilon * g.epsilon
-    flat = y.reshape(N * T, 2)
-    hr = torch.addmm(proj_b, flat, proj_w)  # [P, S] unclamped projection on every segment
-    h = hr.clamp(0.0, 1.0)
-    e = torch.addcmul(flat[:, None, :] - a, h[..., None], ab, value=-1.0)  # y - foot on every segment
-    d2, j = (e * e).sum(-1).min(-1)  # nearest segment
-    d = d2.add_(1e-12).sqrt_()
-    over = (d - hw).clamp_min_(0.0)  # [P] distance outside the flat corridor
-    value = (over * over).view(N, T).sum(-1).mul_(-0.5 / eps2)
-    ej = e.gather(1, j.view(-1, 1, 1).expand(-1, 1, 2)).view(N, T, 2)
-    grad = ej.mul_(torch.div(over, d).mul_(-1.0 / eps2).view(N, T, 1))  # -relu(d - h) / eps^2 (y - foot) / d
-    reach = g.reach
-    if reach is not None and reach > 0:
-        jT = j.view(N, T)[:, -1:]  # [N, 1] end points' segments
-        hrT = hr.view(N, T, -1)[:, -1].gather(1, jT)[:, 0]
-        tab = table[jT[:, 0]]  # [N, 4]: s0, L, unit direction
-        hc = hrT.clamp(0.0, 1.0)
-        short = (target - torch.addcmul(tab[:, 0], hc, tab[:, 1])).clamp_min_(0.0)  # s* - s(y_T), >= 0
-        r2 = reach * reach
-        value.addcmul_(short, short, value=-0.5 / r2)
-        inside = short * (hc == hrT)  # 0 where the projection is clamped to a segment end
-        grad[:, -1, :].addcmul_(tab[:, 2:], inside[:, None], value=1.0 / r2)
-    return value, grad
+        c["lane"] = lane_constants(corr, like=y)
+        c["half_width"] = LANE_HALF_WIDTH if g.half_width is None else float(g.half_width)
+    return lane_value_and_grad(y, None, g.epsilon, c["half_width"], g.reach, constants=c["lane"])
 
 
 def autograd_goal_grad(kind: str) -> Callable[[Tensor, _Goal], tuple[Tensor, Tensor]]:
@@ -383,5 +346,5 @@ def optimise_fast(
                 adam.ascend(y, grad)
         finally:
             dec.close()
-        info = {"steps": steps, "objective_init": s_init.cpu().numpy(), "objective_last": s_last.cpu().numpy(), "objective_trace": trace, "fast": True}
+        info = {"steps": steps, "objective_init": s_init.cpu().numpy(), "objective_last": s_last.cpu().numpy(), "objective_trace": trace, "fast": True, "backend": "torch"}
     return best_y, best_ll, best_s, info
