@@ -16,12 +16,15 @@ library is K-means (k = 64) over the autopilot's driven plans of other seeds. Ev
 planner plans on the same observations, round-robin per observation (load drift hits
 all rows alike); times are ``agent.plan`` (encode included) after a warm-up. Rows:
 
-* ``gradient``           the default planner: the autograd-free step (``rip_core.plan.fast``)
+* ``gradient``           the default planner: the autograd-free Adam loop in torch ops
+                         (``rip_core.plan.fast``, ``fast="torch"``)
+* ``gradient-numpy``     the same loop in NumPy (``rip_core.plan.fast_numpy``, ``fast="numpy"``)
 * ``gradient-autograd``  the same GradientPlanner with ``fast=False`` (autograd + torch.optim.Adam)
 * ``gradient-ref``       REFERENCE in the authors' structure: a Python loop over K separate
                          ``ImitativeModel`` members (``EnsembleImitativeModel.member(k)``),
                          each encoded and scored separately, stacked into [K, N]
-* ``gradient-30`` / ``gradient-30-autograd``  the paper-sized optimisation (30 Adam steps)
+* ``gradient-30`` / ``gradient-30-numpy`` / ``gradient-30-autograd``  the paper-sized
+                         optimisation (30 Adam steps), the three loops
 * ``sample``             sample-and-score, 16 samples per member (80 plans)
 * ``library``            Eq. (RIP-Ty), 64 K-means centroids
 * ``hybrid``             library + 2 samples/member scored, top 8 refined by 8 Adam steps
@@ -30,8 +33,11 @@ Then, in the same run: the one-core fp32 matmul peak (1024 x 1024, and the decod
 bmm shape), the achieved GFLOP/s of the gradient rows (matmul/conv FLOPs counted from the
 layer shapes, ``decision_flops``; elementwise work is not counted), the scaling in K
 (1, 2, 5, 10: randomly initialised ensembles) and in N restarts (1 .. 200, the shipped
-ensemble), fast and autograd paths side by side, and whether the fast and autograd
-paths chose the same plans. ``--out FILE.json`` keeps every number.
+ensemble), the three loops side by side, and whether the fast loops and the autograd
+reference chose the same plans. ``--out FILE.json`` keeps every number.
+
+NumPy's BLAS runs one thread inside the NumPy loop (``fast_numpy._OneBlasThread``);
+``numpy`` and its BLAS are printed in the header.
 """
 
 from __future__ import annotations
@@ -193,10 +199,11 @@ def _round_robin(rows: dict, observations, warmup: int):
 
 
 def _scaling(make_agent, values, observations, warmup: int) -> dict:
-    """cpu/wall medians for each value, fast and autograd rows round-robin per observation."""
+    """cpu/wall medians for each value, the numpy, torch and autograd loops round-robin
+    per observation."""
     out = {}
     for v in values:
-        rows = {"fast": make_agent(v, True), "autograd": make_agent(v, False)}
+        rows = {"numpy": make_agent(v, "numpy"), "torch": make_agent(v, "torch"), "autograd": make_agent(v, False)}
         wall, cpu, _, _ = _round_robin(rows, observations, warmup)
         out[v] = {k: {"cpu": float(np.median(cpu[k])), "wall": float(np.median(wall[k]))} for k in rows}
     return out
@@ -226,6 +233,7 @@ def main() -> None:
 
     from rip_core.learn.models import EnsembleImitativeModel, ModelConfig
     from rip_core.plan.agent import RIPAgent
+    from rip_core.plan import fast_numpy
     from rip_core.plan.planners import GradientPlanner, HybridPlanner, LibraryPlanner, SampleScorePlanner
 
     load_start = os.getloadavg()
@@ -240,10 +248,12 @@ def main() -> None:
 
     reference = LoopEnsemble(model)
     rows = {
-        "gradient": RIPAgent(model, op, GradientPlanner(), ego_norm=ego_norm),
+        "gradient": RIPAgent(model, op, GradientPlanner(fast="torch"), ego_norm=ego_norm),
+        "gradient-numpy": RIPAgent(model, op, GradientPlanner(fast="numpy"), ego_norm=ego_norm),
         "gradient-autograd": RIPAgent(model, op, GradientPlanner(fast=False), ego_norm=ego_norm),
         "gradient-ref": RIPAgent(reference, op, GradientPlanner(), ego_norm=ego_norm),
-        "gradient-30": RIPAgent(model, op, GradientPlanner(steps=30), ego_norm=ego_norm),
+        "gradient-30": RIPAgent(model, op, GradientPlanner(steps=30, fast="torch"), ego_norm=ego_norm),
+        "gradient-30-numpy": RIPAgent(model, op, GradientPlanner(steps=30, fast="numpy"), ego_norm=ego_norm),
         "gradient-30-autograd": RIPAgent(model, op, GradientPlanner(steps=30, fast=False), ego_norm=ego_norm),
         "sample": RIPAgent(model, op, SampleScorePlanner(), ego_norm=ego_norm),
         "library": RIPAgent(model, op, library, ego_norm=ego_norm),
@@ -258,7 +268,7 @@ def main() -> None:
     # gradient-ref is not compared: its members draw their initial samples one by one, a
     # different random stream, so its restarts start elsewhere
     agree = {}
-    for a, b in (("gradient", "gradient-autograd"), ("gradient-30", "gradient-30-autograd")):
+    for a, b in (("gradient", "gradient-autograd"), ("gradient-numpy", "gradient-autograd"), ("gradient-30", "gradient-30-autograd"), ("gradient-30-numpy", "gradient-30-autograd")):
         same = sum(int(x.chosen == y.chosen) for x, y in zip(results[a], results[b]))
         dmax = max(float(np.abs(x.plan - y.plan).max()) for x, y in zip(results[a], results[b]))
         agree[f"{a} vs {b}"] = {"same_choice": same, "of": len(results[a]), "max_plan_diff_m": dmax}
@@ -271,6 +281,9 @@ def main() -> None:
           f"cpus {os.cpu_count()}; {args.decisions} decisions on {args.task} seed {args.seed}; library from {len(plans)} plans; setup {setup_s:.1f} s")
     print(f"# load average (1, 5, 15 min): start {load_start[0]:.1f} {load_start[1]:.1f} {load_start[2]:.1f}; "
           f"table {load0[0]:.1f} -> {load1[0]:.1f}")
+    blas = (fast_numpy._openblas() or (None,))[0]
+    print(f"# numpy {np.__version__}, BLAS {'bundled OpenBLAS' if blas else 'not OpenBLAS'}"
+          f"{f' ({int(blas())} thread(s) outside the planner, 1 inside)' if blas else ''}; torch {torch.__version__}")
     print(f"# one-core fp32 matmul peak (1024^3): {peak['peak_gflops']:.1f} GFLOP/s; decoder bmm [5,10,64]x[5,64,192]: "
           f"{peak['decoder_bmm_gflops']:.1f} GFLOP/s ({peak['decoder_bmm_us']:.1f} us)")
     print("# wall = agent.plan wall ms; cpu = process CPU ms (all threads); medians over decisions; encode/search = wall ms of the stages")
@@ -281,8 +294,12 @@ def main() -> None:
               f"{np.median(st['plan_ms']):7.1f} {cmed[k] / cmed['gradient']:15.2f}x")
     pairs = {
         "reference loop over members / gradient (12 steps)": ("gradient-ref", "gradient"),
-        "autograd path / fast path (12 steps)": ("gradient-autograd", "gradient"),
-        "autograd path / fast path (30 steps)": ("gradient-30-autograd", "gradient-30"),
+        "reference loop over members / gradient-numpy": ("gradient-ref", "gradient-numpy"),
+        "autograd path / torch loop (12 steps)": ("gradient-autograd", "gradient"),
+        "autograd path / numpy loop (12 steps)": ("gradient-autograd", "gradient-numpy"),
+        "torch loop / numpy loop (12 steps)": ("gradient", "gradient-numpy"),
+        "autograd path / torch loop (30 steps)": ("gradient-30-autograd", "gradient-30"),
+        "torch loop / numpy loop (30 steps)": ("gradient-30", "gradient-30-numpy"),
         "gradient / library": ("gradient", "library"),
         "gradient-30 / library": ("gradient-30", "library"),
     }
@@ -296,7 +313,7 @@ def main() -> None:
 
     flops = {}
     print(f"{'achieved FLOP rate':22s} {'MFLOP':>7s} {'cpu ms':>7s} {'GFLOP/s':>8s} {'% of peak':>9s}")
-    for k, steps in (("gradient", 12), ("gradient-autograd", 12), ("gradient-30", 30), ("gradient-30-autograd", 30)):
+    for k, steps in (("gradient", 12), ("gradient-numpy", 12), ("gradient-autograd", 12), ("gradient-30", 30), ("gradient-30-numpy", 30), ("gradient-30-autograd", 30)):
         f = decision_flops(model.config, K, 10, steps)["total"]
         rate = f / (cmed[k] / 1000.0) / 1e9
         flops[k] = {"mflop": f / 1e6, "gflops": rate, "pct_peak": 100.0 * rate / peak["peak_gflops"]}
@@ -315,19 +332,20 @@ def main() -> None:
 
         scan_k = _scaling(agent_k, (1, 2, 5, 10), obs_s, 1)
         print("# scaling in K (random-init ensembles, N = 10, 12 steps): process CPU ms per decision, medians")
-        print(f"{'K':>4s} {'fast':>8s} {'autograd':>9s} {'ratio':>6s} {'fast GFLOP/s':>13s} {'% peak':>7s}")
+        print(f"{'K':>4s} {'numpy':>8s} {'torch':>8s} {'autograd':>9s} {'torch/np':>9s} {'autograd/np':>12s} {'numpy GFLOP/s':>14s} {'% peak':>7s}")
         for k, v in scan_k.items():
-            rate = decision_flops(model.config, k, 10, 12)["total"] / (v["fast"]["cpu"] / 1000.0) / 1e9
-            print(f"{k:4d} {v['fast']['cpu']:8.1f} {v['autograd']['cpu']:9.1f} {v['autograd']['cpu'] / v['fast']['cpu']:5.2f}x {rate:13.1f} {100 * rate / peak['peak_gflops']:6.1f}%")
+            rate = decision_flops(model.config, k, 10, 12)["total"] / (v["numpy"]["cpu"] / 1000.0) / 1e9
+            print(f"{k:4d} {v['numpy']['cpu']:8.1f} {v['torch']['cpu']:8.1f} {v['autograd']['cpu']:9.1f} {v['torch']['cpu'] / v['numpy']['cpu']:8.2f}x "
+                  f"{v['autograd']['cpu'] / v['numpy']['cpu']:11.2f}x {rate:14.1f} {100 * rate / peak['peak_gflops']:6.1f}%")
         ns = (1, 2, 5, 10, 20, 50, 100, 200)
         scan_n = _scaling(agent_n, ns, obs_s, 1)
         print(f"# scaling in N restarts ({what.split(' (')[0]}, K = {K}, 12 steps): process CPU ms per decision, medians")
-        print(f"{'N':>4s} {'fast':>8s} {'fast/N':>7s} {'autograd':>9s} {'autograd/N':>10s} {'ratio':>6s} {'fast GFLOP/s':>13s}")
+        print(f"{'N':>4s} {'numpy':>8s} {'numpy/N':>8s} {'torch':>8s} {'torch/N':>8s} {'autograd':>9s} {'autograd/N':>10s} {'torch/np':>9s} {'numpy GFLOP/s':>14s}")
         for n, v in scan_n.items():
-            rate = decision_flops(model.config, K, n, 12)["total"] / (v["fast"]["cpu"] / 1000.0) / 1e9
-            print(f"{n:4d} {v['fast']['cpu']:8.1f} {v['fast']['cpu'] / n:7.2f} {v['autograd']['cpu']:9.1f} {v['autograd']['cpu'] / n:10.2f} "
-                  f"{v['autograd']['cpu'] / v['fast']['cpu']:5.2f}x {rate:13.1f}")
-        for path in ("fast", "autograd"):
+            rate = decision_flops(model.config, K, n, 12)["total"] / (v["numpy"]["cpu"] / 1000.0) / 1e9
+            print(f"{n:4d} {v['numpy']['cpu']:8.1f} {v['numpy']['cpu'] / n:8.2f} {v['torch']['cpu']:8.1f} {v['torch']['cpu'] / n:8.2f} "
+                  f"{v['autograd']['cpu']:9.1f} {v['autograd']['cpu'] / n:10.2f} {v['torch']['cpu'] / v['numpy']['cpu']:8.2f}x {rate:14.1f}")
+        for path in ("numpy", "torch", "autograd"):
             a, b, res = _linear_fit(ns, [scan_n[n][path]["cpu"] for n in ns])
             c50, c100, c200 = (scan_n[n][path]["cpu"] for n in (50, 100, 200))
             print(f"# {path}: least squares cpu = {a:.1f} + {b:.3f} N ms (largest residual {100 * res:.0f} % of the point); "

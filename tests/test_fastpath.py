@@ -1,6 +1,7 @@
-"""The gradient planner's autograd-free fast path (rip_core.plan.fast) against the
-autograd reference (GradientPlanner(fast=False)), the closed-form gradients against
-autograd, inference mode for the scoring planners, and the decoder workspace pool.
+"""The gradient planner's autograd-free loops, in NumPy (rip_core.plan.fast_numpy, the
+default) and in torch ops (rip_core.plan.fast), against the autograd reference
+(GradientPlanner(fast=False)); the closed-form gradients against autograd, inference
+mode for the scoring planners, and the decoder workspace pool.
 
 Scenes are recorded from a real autopilot episode on Town (the simulator), planned
 with the shipped ensemble (K = 5).
@@ -18,10 +19,10 @@ from rip_core.learn import gru_kernel
 from rip_core.learn.checkpoint import load_model
 from rip_core.learn.models import DropoutImitativeModel, EnsembleImitativeModel, ModelConfig
 from rip_core.loop.episode import Episode, EpisodeConfig
-from rip_core.plan import fast
+from rip_core.plan import fast, fast_numpy
 from rip_core.plan.agent import RIPAgent
 from rip_core.plan.aggregate import goal_loglik, parse_operator, route_loglik
-from rip_core.plan.planners import GradientPlanner, LibraryPlanner, SampleScorePlanner, encode_observation, make_planner
+from rip_core.plan.planners import GradientPlanner, LibraryPlanner, SampleScorePlanner, encode_observation, fast_backend, make_planner
 from rip_core.world.expert import Autopilot
 
 OPERATORS = ["single", "single(3)", "bcm", "ma", "wcm", "cvar(0.4)", "mean_var(1.0)"]
@@ -60,14 +61,18 @@ def scenes(recorded):
     return [obs for obs, _ in recorded]
 
 
-def _plan_both(shipped, obs, corridor, operator, **kwargs):
+BACKENDS = ("numpy", "torch")
+
+
+def _plan_all(shipped, obs, corridor, operator, **kwargs):
+    """-> {"numpy": ..., "torch": ..., "autograd": ...} PlannerOutputs of the same decision."""
     model = shipped.model
-    outs = []
-    for fast_path in (True, False):
+    outs = {}
+    for fast_path in BACKENDS + ("autograd",):
         p = make_planner("gradient", fast=fast_path, **kwargs)
         p.reset(7)
         ctx = encode_observation(model, obs, shipped.normaliser)
-        outs.append(p.plan(model, ctx, obs.goals, operator, 0.5, corridor=corridor))
+        outs[fast_path] = p.plan(model, ctx, obs.goals, operator, 0.5, corridor=corridor)
     return outs
 
 
@@ -82,32 +87,54 @@ def _assert_same_plans(a, b):
 
 
 @pytest.mark.parametrize("operator", OPERATORS)
-def test_fast_and_autograd_choose_the_same_plans(shipped, recorded, operator):
-    """The lane goal on the decision's corridor (the fast path's hardest goal term) for every operator."""
+def test_fast_loops_and_autograd_choose_the_same_plans(shipped, recorded, operator):
+    """The lane goal on the decision's corridor (the fast path's hardest goal term) for
+    every operator, both fast loops against the autograd reference."""
     for obs, corridor in recorded:
-        a, b = _plan_both(shipped, obs, corridor, operator, goal="lane")
-        assert a.info.get("fast") is True and "fast" not in b.info
-        _assert_same_plans(a, b)
-        np.testing.assert_allclose(a.loglik, b.loglik, rtol=1e-5, atol=1e-2)
+        outs = _plan_all(shipped, obs, corridor, operator, goal="lane")
+        b = outs["autograd"]
+        assert "fast" not in b.info
+        for backend in BACKENDS:
+            a = outs[backend]
+            assert a.info.get("fast") is True and a.info.get("backend") == backend
+            _assert_same_plans(a, b)
+            if backend == "torch":  # the fused kernel's own forward: every restart's prior agrees
+                np.testing.assert_allclose(a.loglik, b.loglik, rtol=1e-5, atol=1e-2)
+            else:  # another BLAS and other exp/tanh: where a restart's rounding was amplified
+                # (a near tie at cvar's cut), its plan differs by up to 1e-2 m (checked above),
+                # so the priors are compared where the plans agree, the chosen one included
+                same = np.abs(a.candidates - b.candidates).max(axis=(1, 2)) <= 1e-4
+                assert same[a.chosen]
+                np.testing.assert_allclose(a.loglik[:, same], b.loglik[:, same], rtol=1e-5, atol=1e-2)
 
 
 def test_other_goal_terms_and_settings_match_too(shipped, recorded):
-    for kwargs in ({"goal": "route"}, {"goal": "points"}, {"steps": 30}, {"num_restarts": 3, "goal_weight": 0.5}, {"half_width": 0.5, "reach": 0}):
+    for kwargs in ({"goal": "route"}, {"goal": "points"}, {"steps": 30}, {"num_restarts": 3, "goal_weight": 0.5}, {"half_width": 0.5, "reach": 0}, {"num_restarts": 40}):
         for obs, corridor in recorded[:2]:
-            a, b = _plan_both(shipped, obs, corridor, "wcm", **kwargs)
-            _assert_same_plans(a, b)
+            outs = _plan_all(shipped, obs, corridor, "wcm", **kwargs)
+            for backend in BACKENDS:
+                _assert_same_plans(outs[backend], outs["autograd"])
 
 
 def test_the_product_plans_on_the_fast_path_unless_told_not_to(monkeypatch):
     from rip_core.agents import AgentSpec, build_agent
 
     agent, _ = build_agent(AgentSpec("rip-wcm", seed=0))  # what rip drive, the runner and the dashboard build
-    assert agent.planner.name == "gradient" and agent.planner.fast
+    assert agent.planner.name == "gradient" and agent.planner.fast and agent.planner.fast_backend == "torch"
     agent, _ = build_agent(AgentSpec("rip-wcm", seed=0, planner_kwargs={"fast": False}))
     assert not agent.planner.fast
+    agent, _ = build_agent(AgentSpec("rip-wcm", seed=0, planner_kwargs={"fast": "numpy"}))
+    assert agent.planner.fast_backend == "numpy"
     monkeypatch.setenv("RIP_FAST_PLANNER", "0")
     assert not make_planner("gradient").fast and not make_planner("hybrid").fast
-    assert make_planner("gradient", fast=True).fast
+    assert make_planner("gradient", fast=True).fast_backend == "torch"
+    monkeypatch.setenv("RIP_FAST_PLANNER", "numpy")
+    assert make_planner("gradient").fast_backend == "numpy" and make_planner("hybrid").fast_backend == "numpy"
+    monkeypatch.setenv("RIP_FAST_PLANNER", "fastest")
+    with pytest.raises(ValueError, match="RIP_FAST_PLANNER"):
+        make_planner("gradient")
+    with pytest.raises(ValueError, match="numpy"):
+        fast_backend("jax")
 
 
 def test_fast_path_is_the_default_and_falls_back_where_it_cannot_run(shipped, scenes):
@@ -117,7 +144,7 @@ def test_fast_path_is_the_default_and_falls_back_where_it_cannot_run(shipped, sc
     p = make_planner("gradient")
     assert p.fast
     out = p.plan(model, ctx, obs.goals, "wcm", 0.5)
-    assert out.info.get("fast") is True
+    assert out.info.get("fast") is True and out.info["backend"] == "torch"
     ref = make_planner("gradient", fast=False).plan(model, ctx, obs.goals, "wcm", 0.5)
     assert "fast" not in ref.info
     # MC dropout has no fused ensemble decoder: the reference path runs, and plans
@@ -224,6 +251,121 @@ def test_fused_decoder_gradient_equals_autograd_through_the_kernel(shipped, scen
         dec.close()
     assert torch.equal(ll, ll_ref.detach())  # the same kernel
     assert torch.equal(g, g_ref)
+
+
+# ----------------------------------------------------------------------------- the NumPy loop's parts
+
+
+def test_numpy_decoder_equals_the_fused_kernel_and_autograd(shipped, scenes):
+    model = shipped.model
+    ctx = encode_observation(model, scenes[1], shipped.normaliser)
+    for n in (9, 1, 60):
+        y = _plans(n, seed=n)
+        w = torch.randn(model.num_members, n, generator=torch.Generator().manual_seed(n))
+        x = y.clone().requires_grad_(True)
+        ll_ref = model.loglik_from_context(ctx, x)
+        (g_ref,) = torch.autograd.grad((ll_ref * w).sum(), x)
+        dec = fast_numpy.NumpyDecoder(model, ctx, n)
+        ll = dec.forward(y.numpy().copy())
+        g = dec.grad_y(w.numpy())
+        np.testing.assert_allclose(ll, ll_ref.detach().numpy(), rtol=2e-6, atol=2e-3)
+        np.testing.assert_allclose(g, g_ref.numpy(), rtol=1e-4, atol=2e-3)
+        assert np.abs(g_ref.numpy()).max() > 10.0  # not a trivially small gradient
+
+
+def test_numpy_decoder_reads_the_dropout_mask_and_follows_weight_updates():
+    """MC-dropout-style head masks (a training-mode ensemble), and weights changed in
+    place after the layouts were cached (AdaRIP's fine-tune does that)."""
+    model = EnsembleImitativeModel(ModelConfig(ensemble_size=3, dropout=0.3), seed=4).train()
+    ctx = model.encode(torch.rand(1, 4, 64, 64), torch.rand(1, 3))
+    assert ctx.head_mask is not None
+    y = _plans(6, seed=5)
+    w = torch.randn(3, 6, generator=torch.Generator().manual_seed(6))
+    for round_ in range(2):
+        x = y.clone().requires_grad_(True)
+        ll_ref = model.loglik_from_context(ctx, x)
+        (g_ref,) = torch.autograd.grad((ll_ref * w).sum(), x)
+        dec = fast_numpy.NumpyDecoder(model, ctx, 6)
+        np.testing.assert_allclose(dec.forward(y.numpy().copy()), ll_ref.detach().numpy(), rtol=2e-6, atol=2e-3)
+        np.testing.assert_allclose(dec.grad_y(w.numpy()), g_ref.numpy(), rtol=1e-4, atol=2e-3)
+        with torch.no_grad():  # an optimiser step on the decoder's weights
+            for name, p in model.named_parameters():
+                if name.startswith(("gru.", "mu_head.", "scale_head.")):
+                    p.add_(0.05 * torch.randn(p.shape, generator=torch.Generator().manual_seed(round_)))
+        ctx = model.encode(torch.rand(1, 4, 64, 64), torch.rand(1, 3))
+
+
+@pytest.mark.parametrize("operator", OPERATORS[:1] + OPERATORS[2:])
+def test_numpy_operator_gradients_equal_autograd(operator):
+    op = parse_operator(operator)
+    g = torch.Generator().manual_seed(1)
+    ll = torch.randn(5, 12, generator=g) * 10
+    ll[1, 3] = ll[4, 3] = ll[:, 3].min() - 1.0
+    ll[0, 7] = ll[2, 7] = ll[:, 7].max() + 1.0
+    x = ll.clone().requires_grad_(True)
+    (want,) = torch.autograd.grad(op(x).sum(), x)
+    value, got = fast_numpy.operator_value_grad_np(op, ll.numpy())
+    np.testing.assert_allclose(value, op(ll).numpy(), rtol=1e-6, atol=1e-5)
+    np.testing.assert_allclose(got, want.numpy(), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("kind, reach", [("route", 8.0), ("route", None), ("points", None)])
+def test_numpy_route_and_points_goal_gradients_equal_autograd(kind, reach):
+    y = _plans()
+    goals = torch.tensor([[6.0, 0.5], [12.0, 2.0], [18.0, 6.0]])
+    x = y.clone().requires_grad_(True)
+    v_ref = route_loglik(x, goals, 0.7, reach) if kind == "route" else goal_loglik(x, goals, 0.7)
+    (g_ref,) = torch.autograd.grad(v_ref.sum(), x)
+    v, g = fast_numpy.GOAL_GRADIENTS_NP[kind](y.numpy(), fast_numpy._GoalNP(goals.numpy(), 0.7, reach))
+    np.testing.assert_allclose(v, v_ref.detach().numpy(), rtol=1e-6, atol=1e-4)
+    np.testing.assert_allclose(g, g_ref.numpy(), rtol=1e-4, atol=1e-4)
+    assert np.abs(g).max() > 0.1
+
+
+def test_numpy_lane_goal_gradient_equals_autograd(recorded):
+    from rip_core.plan.corridor import lane_loglik
+
+    corridor = recorded[3][1]
+    y = _plans(30, seed=2)
+    x = y.clone().requires_grad_(True)
+    v_ref = lane_loglik(x, corridor, 0.5, 1.0, 16.0)
+    (g_ref,) = torch.autograd.grad(v_ref.sum(), x)
+    goal = fast_numpy._GoalNP(np.zeros((1, 2), np.float32), 0.5, 16.0, corridor, 1.0)
+    for _ in range(2):  # the second call reads the cached segment constants
+        v, g = fast_numpy.GOAL_GRADIENTS_NP["lane"](y.numpy(), goal)
+        np.testing.assert_allclose(v, v_ref.detach().numpy(), rtol=1e-6, atol=1e-4)
+        np.testing.assert_allclose(g, g_ref.numpy(), rtol=1e-4, atol=1e-5)
+    assert (g_ref != 0).any()
+
+
+def test_numpy_adam_is_torch_adam():
+    g = torch.Generator().manual_seed(3)
+    p_ref = torch.randn(4, 8, 2, generator=g)
+    p = p_ref.numpy().copy()
+    p_ref.requires_grad_(True)
+    opt = torch.optim.Adam([p_ref], lr=0.3)
+    adam = fast_numpy._AdamNP(p, 0.3)
+    for _ in range(6):
+        ascent = torch.randn(4, 8, 2, generator=g)
+        p_ref.grad = -ascent
+        opt.step()
+        adam.ascend(p, ascent.numpy())
+    np.testing.assert_allclose(p, p_ref.detach().numpy(), rtol=1e-6, atol=1e-6)
+
+
+def test_numpy_blas_runs_one_thread_in_the_loop_and_is_restored():
+    lib = fast_numpy._openblas()
+    if lib is None:
+        pytest.skip("NumPy's BLAS is not its bundled OpenBLAS here")
+    get, set_ = lib
+    before = int(get())
+    set_(2)
+    try:
+        with fast_numpy._OneBlasThread():
+            assert int(get()) == 1
+        assert int(get()) == 2
+    finally:
+        set_(before)
 
 
 # ----------------------------------------------------------------------------- kernel details

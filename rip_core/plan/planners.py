@@ -279,6 +279,32 @@ class Planner:
 
 # ----------------------------------------------------------------------------- 1. gradient
 
+#: ``GradientPlanner(fast=...)`` / ``RIP_FAST_PLANNER`` values -> the loop that runs
+_FAST_BACKENDS = {
+    "torch": "torch", "1": "torch", "true": "torch", "yes": "torch", "on": "torch",
+    "numpy": "numpy",
+    "autograd": None, "0": None, "false": None, "no": None, "off": None, "reference": None,
+}  # fmt: skip
+
+
+def fast_backend(fast: "bool | str | None") -> str | None:
+    """``GradientPlanner``'s ``fast`` argument -> ``"torch"``, ``"numpy"`` or None (the
+    autograd reference); None reads ``RIP_FAST_PLANNER`` (default ``torch``)."""
+    if fast is None:
+        import os
+
+        env = os.environ.get("RIP_FAST_PLANNER", "torch").strip().lower() or "torch"
+        if env not in _FAST_BACKENDS:
+            raise ValueError(f"RIP_FAST_PLANNER={env!r}: use torch, numpy or autograd (1 / 0)")
+        return _FAST_BACKENDS[env]
+    if isinstance(fast, (bool, np.bool_)):
+        return "torch" if fast else None
+    key = str(fast).strip().lower()
+    if key not in _FAST_BACKENDS:
+        raise ValueError(f"fast={fast!r}: use 'torch', 'numpy' or 'autograd' (True / False)")
+    return _FAST_BACKENDS[key]
+
+
 
 class GradientPlanner(Planner):
     """Online gradient ascent on plans with Adam (Sec. 3.3, "solved with online
@@ -297,11 +323,15 @@ class GradientPlanner(Planner):
         lr: Adam step size in metres (each coordinate moves about ``lr`` per step).
         goal_weight: w_G on log p(G|y) (1 = the paper's objective).
         seed: seeds the initial samples.
-        fast: the autograd-free step of ``rip_core.plan.fast`` for ensemble contexts
-            (default); ``False`` keeps autograd + ``torch.optim.Adam``, the reference.
-            None: ``RIP_FAST_PLANNER`` in the environment decides (``0`` = reference),
-            so ``rip drive``, the benchmark runner and the dashboard can be switched
-            without code (or pass ``planner_kwargs={"fast": False}``).
+        fast: which implementation of the Adam loop runs for ensemble contexts:
+            ``"torch"`` (or True, the default) the autograd-free loop in torch ops
+            (``rip_core.plan.fast``), ``"numpy"`` the same loop in NumPy
+            (``rip_core.plan.fast_numpy``), ``"autograd"`` (or False) autograd +
+            ``torch.optim.Adam``, the reference. None: ``RIP_FAST_PLANNER`` in the
+            environment decides (``torch`` / ``1``, ``numpy``, ``autograd`` / ``0``), so
+            ``rip drive``, the benchmark runner and the dashboard can be switched
+            without code (or pass ``planner_kwargs={"fast": False}``). The NumPy loop
+            runs float32 CPU models; others take the torch loop.
     """
 
     name = "gradient"
@@ -313,14 +343,12 @@ class GradientPlanner(Planner):
         lr: float = 0.3,
         goal_weight: float = 1.0,
         seed: int = 0,
-        fast: bool | None = None,
+        fast: bool | str | None = None,
     ) -> None:
         super().__init__(seed, goal_weight)
-        if fast is None:
-            import os
-
-            fast = os.environ.get("RIP_FAST_PLANNER", "1").strip() not in ("0", "false", "no")
-        self.fast = bool(fast)
+        #: "numpy", "torch" or None (the autograd reference)
+        self.fast_backend = fast_backend(fast)
+        self.fast = self.fast_backend is not None
         if num_restarts < 1 or steps < 0 or lr <= 0:
             raise ValueError("GradientPlanner needs num_restarts >= 1, steps >= 0, lr > 0")
         self.num_restarts = int(num_restarts)
@@ -358,6 +386,10 @@ class GradientPlanner(Planner):
             from .fast import fast_supported, optimise_fast
 
             if fast_supported(model, ctx):
+                if self.fast_backend == "numpy" and ctx.gi.device.type == "cpu" and ctx.gi.dtype == torch.float32:
+                    from .fast_numpy import optimise_numpy
+
+                    return optimise_numpy(self, model, ctx, y0, goals, op, epsilon, steps)
                 return optimise_fast(self, model, ctx, y0, goals, op, epsilon, steps)
         steps = self.steps if steps is None else int(steps)
         y = y0.detach().clone().requires_grad_(True)
