@@ -171,13 +171,10 @@ def run_job(job: dict) -> dict:
 
 
 def _jsonable(x):
-    import numpy as np
+    """The JSON fallback of ``rip adapt``'s files (one rule for both)."""
+    from rip_core.cli.adarip import _jsonable as f
 
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    return str(x)
+    return f(x)
 
 
 # ----------------------------------------------------------------------------- driver
