@@ -58,7 +58,7 @@ from typing import Any, Protocol, Sequence, runtime_checkable
 import numpy as np
 
 from .errors import RipError
-from .names import QUERY_MODES
+from .names import LABEL_RULES, QUERY_MODES
 from .loop.episode import fill_label
 
 __all__ = [
@@ -299,7 +299,6 @@ class OperatorOrAutopilot:
 # 2. Config
 # ---------------------------------------------------------------------------------------
 
-LABEL_RULES = ("expert", "driven")
 
 
 #: the dashboard's buffer cap (``rip serve --adarip-buffer``): 500 demonstrations, ~32 MB of

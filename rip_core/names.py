@@ -25,6 +25,12 @@ AGENT_NAMES: tuple[str, ...] = RIP_AGENT_NAMES + ("cil", "autopilot")
 PLANNER_NAMES: tuple[str, ...] = ("gradient", "sample", "library", "hybrid")
 #: who answers AdaRIP's queries: nobody (off), a person (human), the autopilot
 QUERY_MODES: tuple[str, ...] = ("off", "human", "autopilot")
+#: which expert-driven decisions become AdaRIP demonstrations (``AdaRIPConfig.label_rule``;
+#: the first is the default): only those whose whole horizon the expert drove, or every one
+LABEL_RULES: tuple[str, ...] = ("expert", "driven")
+#: when ``rip adapt`` fine-tunes while adapting (``AdaptExperiment.update``): after every
+#: query (Algorithm 2), at every episode's end, or exactly when the buffer first holds n
+ADAPT_UPDATE_MODES: tuple[str, ...] = ("query", "episode", "at-n")
 #: infraction kinds of ``rip_core.world.monitor``
 INFRACTION_KINDS: tuple[str, ...] = ("collision", "offroad", "lane_invasion", "wrong_way")
 #: high-level route commands of an ``Observation`` (``command`` indexes this; CIL's branches)

@@ -36,10 +36,10 @@ def fast_rip(loaded, seed: int = 0):
     return lambda: make_agent("rip-wcm", loaded, seed=seed, planner="sample", samples_per_member=4)
 
 
-def test_the_cli_mirrors_of_the_modes_agree_with_the_library():
+def test_the_cli_modes_are_the_library_modes():
     from rip_core.cli import adarip as C
 
-    assert C.X_UPDATE_MODES == X.UPDATE_MODES and C.X_LABEL_RULES == LABEL_RULES
+    assert C.ADAPT_UPDATE_MODES is X.UPDATE_MODES and C.LABEL_RULES is LABEL_RULES  # one definition (rip_core.names)
     assert AdaRIPConfig().label_rule == "expert"  # labels from expert-driven horizons by default
     with pytest.raises(AdaRIPError, match="update must be one of"):
         X.AdaptExperiment(task="Hills1-v0", update="sometimes")

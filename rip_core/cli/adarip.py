@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from ..errors import CLIError
-from ..names import PLANNER_NAMES
+from ..names import ADAPT_UPDATE_MODES, LABEL_RULES, PLANNER_NAMES
 
 DEFAULT_DATA = "data/town"
 #: the Town pool built on first use in DEFAULT_DATA (``ensure_town_pool``): 16 clean
@@ -24,10 +24,6 @@ DEFAULT_DATA = "data/town"
 POOL_EPISODES = 16
 POOL_SEED = 3
 POOL_VAL_FRACTION = 0.25
-#: mirrors of rip_core.bench.adaptation.UPDATE_MODES and rip_core.adarip.LABEL_RULES (this
-#: module imports no torch at the top; tests/test_adapt_curves.py checks they agree)
-X_UPDATE_MODES = ("query", "episode", "at-n")
-X_LABEL_RULES = ("expert", "driven")
 DEFAULT_CAL_TASKS = "Town-v0,AbnormalTurns4-v0,BusyTown2-v0,Hills1-v0,Roundabouts1-v0"
 
 
@@ -274,10 +270,10 @@ def cmd_adapt(args) -> int:
     torch.set_num_threads(max(1, args.threads))
     tasks = _tasks(args.task)
     # checked here, not by argparse choices: a bad value gets one line, not a usage block
-    if args.update not in X.UPDATE_MODES:
-        raise _cli_error(f"--update must be one of {', '.join(X.UPDATE_MODES)}, got {args.update!r}")
-    if args.label_rule not in A.LABEL_RULES:
-        raise _cli_error(f"--label-rule must be one of {', '.join(A.LABEL_RULES)}, got {args.label_rule!r}")
+    if args.update not in ADAPT_UPDATE_MODES:
+        raise _cli_error(f"--update must be one of {', '.join(ADAPT_UPDATE_MODES)}, got {args.update!r}")
+    if args.label_rule not in LABEL_RULES:
+        raise _cli_error(f"--label-rule must be one of {', '.join(LABEL_RULES)}, got {args.label_rule!r}")
     demos = _ints(args.demos, "--demos")
     town_demos = None if args.town_demos is None else tuple(_ints(args.town_demos, "--town-demos"))
     if args.trials < 1:
@@ -432,8 +428,8 @@ def register(sub) -> None:
     s.add_argument("--town-trials", type=int, default=None, help="held-out Town episodes per point (default: --trials; 0 = skip Town)")
     s.add_argument("--town-demos", default=None, metavar="N,N", help="evaluate Town only at these n (default: at every n of --demos)")
     s.add_argument("--out", required=True, metavar="DIR", help="output folder")
-    s.add_argument("--update", default="query", metavar="{" + ",".join(X_UPDATE_MODES) + "}", help="when the agent fine-tunes while adapting: 'query' after every query (Algorithm 2), 'episode' at every episode's end, 'at-n' exactly when the buffer first holds n, on those n; for query/episode the point n is the first version trained on >= n demonstrations (default %(default)s)")
-    s.add_argument("--label-rule", default="expert", metavar="{" + ",".join(X_LABEL_RULES) + "}", help="'expert': a demonstration only from a decision whose whole 4 s horizon the expert drove; 'driven': every expert-driven decision, RIP's driving after a hand-back included (default %(default)s)")
+    s.add_argument("--update", default=ADAPT_UPDATE_MODES[0], metavar="{" + ",".join(ADAPT_UPDATE_MODES) + "}", help="when the agent fine-tunes while adapting: 'query' after every query (Algorithm 2), 'episode' at every episode's end, 'at-n' exactly when the buffer first holds n, on those n; for query/episode the point n is the first version trained on >= n demonstrations (default %(default)s)")
+    s.add_argument("--label-rule", default=LABEL_RULES[0], metavar="{" + ",".join(LABEL_RULES) + "}", help="'expert': a demonstration only from a decision whose whole 4 s horizon the expert drove; 'driven': every expert-driven decision, RIP's driving after a hand-back included (default %(default)s)")
     s.add_argument("--adapt-episodes", type=int, default=20, help="at most this many adaptation episodes per task (default %(default)s)")
     s.add_argument("--max-seconds", type=float, default=None, help="cap on simulated seconds per episode (capped episodes that have not arrived count as failures)")
     s.add_argument("--tau", type=float, default=None, help="query threshold (default: the planner's calibrated tau, rip_core.adarip.DEFAULT_TAUS: gradient 7.178, sample 30.58)")
