@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from ..adarip import AdaRIPAgent, AdaRIPConfig, AdaRIPError, AutopilotExpert
+from ..names import ADAPT_UPDATE_MODES
 
 #: Seed blocks (disjoint from `rip collect`'s ``seed * 100003 + i`` for the shipped data):
 #: calibration episodes, adaptation episodes and held-out evaluation trials.
@@ -86,7 +87,7 @@ def load_replay(data_dir, n: int, seed: int = 0, split: str = "train"):
 #:   "query"   after every query, once its labels are in (Algorithm 2; ``AdaRIPConfig.update="query"``)
 #:   "episode" at the end of every adaptation episode with new demonstrations
 #:   "at-n"    exactly when the buffer first holds n (n in ``demos``), on the first n
-UPDATE_MODES = ("query", "episode", "at-n")
+UPDATE_MODES = ADAPT_UPDATE_MODES
 
 
 @dataclass
@@ -182,20 +183,14 @@ def adapt_online(exp: AdaptExperiment, make_rip, config: AdaRIPConfig, replay=No
         while not ep.done and (max_steps is None or steps < max_steps) and targets:
             ep.step()
             steps += 1
-            if at_n:
-                while targets and len(agent.buffer) >= targets[0]:
-                    n = targets.pop(0)
-                    v = agent.update(n)
-                    seen[0] = v
-                    schedule.append({"version": v, "buffer_size": n, "adapt_episode": i, "step": steps - 1, "seconds": agent.versions[-1].get("seconds")})
-                    snapshots[n] = (agent.rip.model, v, {"buffer_size": n, "adapt_episodes": i + 1, "update": agent.versions[-1]})
-            else:
+            while at_n and targets and len(agent.buffer) >= targets[0]:
+                agent.update(targets[0])  # on the first n: the version's buffer_size is n, so new_versions gives it point n
                 new_versions(i, steps - 1)
-        if not targets and not at_n:
+            new_versions(i, steps - 1)  # query mode: a version the agent made at this step
+        if not targets:
             agent.cfg.update = "manual"  # every point has its model: no further fine-tune at the episode's end
         agent.end_episode()
-        if not at_n:
-            new_versions(i, None)  # None: made at the episode's end
+        new_versions(i, None)  # episode mode: the version made at the episode's end (None)
         c = agent.counters
         d_steps = c["steps"] - c0["steps"]
         adapt_log.append(
