@@ -62,7 +62,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--modes", default="query,episode", help="update schedules, comma-separated, of query/episode/at-n (default %(default)s)")
     p.add_argument("--label-rule", default="expert", choices=("expert", "driven"), help="default %(default)s")
     p.add_argument("--max-seconds", type=float, default=None, help="cap on simulated seconds of adaptation and evaluation episodes (default: none, the task's own time limit)")
-    p.add_argument("--adapt-episodes", type=int, default=20, help="at most this many adaptation episodes per task and schedule (default %(default)s)")
+    p.add_argument("--adapt-episodes", type=int, default=40, help="at most this many adaptation episodes per task and schedule (default %(default)s; adaptation stops once the buffer holds the largest n)")
+    p.add_argument("--min-query-s", type=float, default=4.0, help="a query lasts at least this long (simulated s). The default, the 4 s label horizon, makes every query yield at least one expert-labelled demonstration unless the episode ends first; with 0 the expert hands back as soon as u has been below tau/2 for 1 s, and on BusyTown1 49 queries gave no demonstration at all (default %(default)s)")
     p.add_argument("--ft-steps", type=int, default=60, help="fine-tune steps per update (default %(default)s)")
     p.add_argument("--agent", default="rip-wcm")
     p.add_argument("--planner", default="gradient")
@@ -144,7 +145,7 @@ def run_job(job: dict) -> dict:
         if tick:
             tick(1)
     elif job["kind"] == "adapt":
-        cfg = AdaRIPConfig(tau=job["tau"], query="autopilot", update="manual", label_rule=job["label_rule"], steps=job["ft_steps"], seed=job["seed"])
+        cfg = AdaRIPConfig(tau=job["tau"], query="autopilot", update="manual", label_rule=job["label_rule"], steps=job["ft_steps"], seed=job["seed"], min_query_s=job.get("min_query_s", 0.0))
         if "replay" not in _CACHE:
             _CACHE["replay"] = X.load_replay("data/town", cfg.replay_pool, seed=job["seed"])
         exp = X.AdaptExperiment(task=job["task"], demos=tuple(job["demos"]), trials=1, adapt_episodes=job["adapt_episodes"], max_seconds=job["max_seconds"], seed=job["seed"], update=job["update"])
@@ -383,7 +384,7 @@ def adapt(args, common: dict, tau: float) -> dict[str, dict]:
     if pos:
         for i, t in enumerate(tasks):
             for m in args.modes_list:
-                jobs.append(dict(base, kind="adapt", name=f"adapt-{_short(t)}-{m}", priority=10 * i, order=len(jobs), task=t, update=m, demos=pos, label_rule=args.label_rule, ft_steps=args.ft_steps, adapt_episodes=args.adapt_episodes, model_dir=str(args.work / "models"), path=str(args.work / f"adapt-{_short(t)}-{m}.json")))
+                jobs.append(dict(base, kind="adapt", name=f"adapt-{_short(t)}-{m}", priority=10 * i, order=len(jobs), task=t, update=m, demos=pos, label_rule=args.label_rule, ft_steps=args.ft_steps, adapt_episodes=args.adapt_episodes, **({"min_query_s": args.min_query_s} if args.min_query_s else {}), model_dir=str(args.work / "models"), path=str(args.work / f"adapt-{_short(t)}-{m}.json")))
 
     def expand(job, out):
         if job["kind"] != "adapt":
@@ -481,8 +482,8 @@ def write_summary(args, cal: dict | None, tau: float, asm: dict, pairs: list[dic
     L = []
     if cal:
         L += ["## Calibration", "", f"`{cal['command']}` (then `{cal['recompute']}`)", "",
-              f"tau = **{tau:.4g}**: {cal['infractions']} infractions in {cal['episodes']} episodes, miss rate {pct(cal['miss_rate'])} (target {pct(args.miss_rate)}); query rate {pct(cal['query_rate_validation_episodes'])} of the validation decisions, {pct(cal['query_rate_town_episodes'])} of the Town ones. Wall time {cal['seconds_wall']:.0f} s.", ""]
-    L += ["## Curves", "", f"Success over {args.trials} held-out task trials and {args.town_trials} Town trials (bootstrap s.e.); `buffer (v)`: demonstrations the evaluated model version v was trained on.", ""]
+              f"tau = **{tau:.4g}**: {cal['infractions']} infractions in {cal['episodes']} episodes, miss rate {pct(cal['miss_rate'])} (target {pct(args.miss_rate)}); query rate {pct(cal['query_rate_validation_episodes'])} of the validation decisions, {pct(cal['query_rate_town_episodes'])} of the Town ones. Wall time {cal['seconds_wall']:.0f} s" + (" (an earlier invocation, stored in calibration.json; this one took tau from --tau)." if cal.get("reused") else "."), ""]
+    L += ["## Curves", "", f"Design: labels `{args.label_rule}`, every query lasts >= {args.min_query_s:g} s, at most {args.adapt_episodes} adaptation episodes per task and schedule, {args.ft_steps} fine-tune steps per update.", "", f"Success over {args.trials} held-out task trials and {args.town_trials} Town trials (bootstrap s.e.); `buffer (v)`: demonstrations the evaluated model version v was trained on; a point n whose buffer never reached n is left out.", ""]
     L += ["| task | schedule | n | buffer (v) | task success | task query rate | Town success | Town query rate |", "|---|---|---:|---:|---:|---:|---:|---:|"]
     for t in tasks:
         for m in args.modes_list:
@@ -546,6 +547,14 @@ def main(argv=None) -> int:
         print(f"tau = {tau:.4g} (miss rate {pct(cal['miss_rate'])} of {cal['infractions']} infractions; query rate {pct(cal['query_rate_validation_episodes'])} of validation decisions, {pct(cal['query_rate_town_episodes'])} on Town)", file=sys.stderr)
     else:
         tau = float(args.tau)
+        stored = args.out / "calibration.json"  # a stored calibration of this very tau: report it (not rerun)
+        if stored.exists():
+            try:
+                prev = json.loads(stored.read_text())
+            except ValueError:
+                prev = None
+            if prev and prev.get("tau") == tau:
+                cal = dict(prev, reused=True)
     t1 = time.time()
     done = adapt(args, common, tau)
     asm = assemble(args, done)
@@ -558,13 +567,13 @@ def main(argv=None) -> int:
         "wall_s": round(time.time() - t0, 1),
         "calibration_wall_s": round(t1 - t0, 1),
         "adaptation_wall_s": round(time.time() - t1, 1),
-        "job_s": round(sum(o["seconds"] for o in done.values()) + (cal["seconds_cpu"] if cal else 0), 1),
-        "episodes": sum(_episodes(o) for o in done.values()) + (cal["episodes"] if cal else 0),
+        "job_s": round(sum(o["seconds"] for o in done.values()) + (cal["seconds_cpu"] if cal and not cal.get("reused") else 0), 1),
+        "episodes": sum(_episodes(o) for o in done.values()) + (cal["episodes"] if cal and not cal.get("reused") else 0),
         "workers": args.workers,
         "jobs": {k: {"seconds": o["seconds"], "episodes": _episodes(o)} for k, o in done.items()},
         "note": "wall time of this invocation; a resumed run counts the stored jobs' seconds as measured then",
     }
-    meta = {"argv": sys.argv[1:], "tau": tau, "calibration": cal, "label_rule": args.label_rule, "modes": args.modes_list, "demos": args.demos_list, "trials": args.trials, "town_trials": args.town_trials, "town_demos": args.town_demos_list, "max_seconds": args.max_seconds, "agent": args.agent, "planner": args.planner, "seed": args.seed, "timings": timings}
+    meta = {"argv": sys.argv[1:], "tau": tau, "calibration": cal, "label_rule": args.label_rule, "min_query_s": args.min_query_s, "adapt_episodes": args.adapt_episodes, "modes": args.modes_list, "demos": args.demos_list, "trials": args.trials, "town_trials": args.town_trials, "town_demos": args.town_demos_list, "max_seconds": args.max_seconds, "agent": args.agent, "planner": args.planner, "seed": args.seed, "timings": timings}
     (args.out / "adaptation.json").write_text(json.dumps({"meta": meta, "rows": rows, "results": asm["results"], "paired": pairs}, indent=1, default=_jsonable))
     with open(args.out / "adaptation.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(ADAPT_FIELDS) + ["evaluated"], extrasaction="ignore")
@@ -580,13 +589,13 @@ def main(argv=None) -> int:
     (args.out / "paired.json").write_text(json.dumps(pairs, indent=1, default=_jsonable))
     (args.out / "timings.json").write_text(json.dumps(timings, indent=1))
     if any(r.get("evaluated") for r in rows):
-        plot_adaptation([r for r in rows if r.get("evaluated")], args.out / "adaptation.png", title=f"AdaRIP ({args.agent}, {args.planner}), tau={tau:.4g}, labels {args.label_rule}; {args.trials} task / {args.town_trials} Town trials per point; solid: task, dashed: Town")
+        plot_adaptation([r for r in rows if r.get("evaluated")], args.out / "adaptation.png", title=f"AdaRIP ({args.agent}, {args.planner}), tau={tau:.4g}, labels {args.label_rule}, queries >= {args.min_query_s:g} s; {args.trials} task / {args.town_trials} Town trials per point; solid: task, dashed: Town")
     cmds = []
     if cal:
         cmds.append(cal["command"])
     tl = ",".join(t.strip() for t in args.tasks.split(",") if t.strip())
     for m in args.modes_list:
-        cmds.append(f"rip adapt --task {tl} --demos {args.demos} --trials {args.trials} --town-trials {args.town_trials} --tau {tau!r} --update {m} --label-rule {args.label_rule} --adapt-episodes {args.adapt_episodes} --ft-steps {args.ft_steps} --seed {args.seed}" + (f" --max-seconds {args.max_seconds:g}" if args.max_seconds else "") + (f" --town-demos {args.town_demos}" if args.town_demos else "") + f" --out out/adapt-{m}")
+        cmds.append(f"rip adapt --task {tl} --demos {args.demos} --trials {args.trials} --town-trials {args.town_trials} --tau {tau!r} --update {m} --label-rule {args.label_rule} --adapt-episodes {args.adapt_episodes} --min-query-s {args.min_query_s:g} --ft-steps {args.ft_steps} --seed {args.seed}" + (f" --max-seconds {args.max_seconds:g}" if args.max_seconds else "") + (f" --town-demos {args.town_demos}" if args.town_demos else "") + f" --out out/adapt-{m}")
     (args.out / "commands.txt").write_text("# the same numbers, one process each (benchmarks/adaptation_curves.py runs these episodes as parallel jobs)\n" + "\n".join(cmds) + "\n")
     md = write_summary(args, cal, tau, asm, pairs, timings)
     (args.out / "summary.md").write_text(md + "\n")

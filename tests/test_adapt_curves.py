@@ -83,6 +83,47 @@ def test_expert_label_rule_drops_horizons_that_rip_partly_drove(loaded, one_thre
     assert sorted(buffers["expert"]) == sorted(t_of(s) for s in whole)  # exactly the partly-RIP ones are dropped
 
 
+def _queries(agent) -> list[tuple[float, float]]:
+    """(start, end) of every query from the agent's decision log; end = the first RIP
+    decision after it (None while it still runs)."""
+    spans, cur = [], None
+    for d in agent.decisions:
+        if d["mode"] == "query" and cur is None:
+            cur = [d["t"], None]
+        elif d["mode"] == "rip" and cur is not None:
+            cur[1] = d["t"]
+            spans.append(tuple(cur))
+            cur = None
+    return spans + ([tuple(cur)] if cur else [])
+
+
+def test_a_minimum_query_length_turns_every_query_into_a_demonstration(loaded, one_thread):
+    """With the expert label rule, a query handed back within 4 s gives no demonstration
+    (its decisions' horizons end in RIP's driving). min_query_s = 4 (the label horizon;
+    ``rip adapt --min-query-s``, the curves script's default) keeps the expert on for at
+    least that long, so every query that ends before the episode gives one or more."""
+    from rip_core.loop.episode import Episode
+    from rip_core.world.control import Tracker
+
+    got = {}
+    for mq in (0.0, 4.0):
+        # tau = the median u of this planner on this drive: many queries, short ones
+        cfg = AdaRIPConfig(tau=3.3, tau_exit=3.3, min_handback_s=0.2, min_query_s=mq, query="autopilot", update="manual", label_rule="expert")
+        agent = AdaRIPAgent(fast_rip(loaded)(), AutopilotExpert(), cfg)
+        ep = Episode("Roundabouts1-v0", agent, seed=5, tracker=Tracker())
+        for _ in range(160):  # 16 s
+            if ep.done:
+                break
+            ep.step()
+        got[mq] = (_queries(agent), len(agent.buffer))
+    short = [q for q in got[0.0][0] if q[1] is not None and q[1] - q[0] < 4.0 - 1e-6]
+    assert short, f"the drive must have queries shorter than the horizon: {got[0.0][0]}"
+    ended = [q for q in got[4.0][0] if q[1] is not None]
+    assert ended and all(e - s >= 4.0 - 1e-6 for s, e in ended), got[4.0][0]
+    assert got[4.0][1] >= len(ended) > 0  # at least one demonstration per finished query
+    assert got[4.0][1] > got[0.0][1]
+
+
 # ----------------------------------------------------------------------------- update schedules
 
 
@@ -147,7 +188,7 @@ def test_paired_difference_of_two_schedules_on_shared_seeds():
 def test_rip_adapt_refuses_bad_schedules_and_label_rules(tmp_path, capsys):
     from rip_core.cli import main
 
-    for bad in (["--update", "sometimes"], ["--label-rule", "mine"], ["--town-demos", "x"]):
+    for bad in (["--update", "sometimes"], ["--label-rule", "mine"], ["--town-demos", "x"], ["--min-query-s", "-1"]):
         code = main(["adapt", "--task", "Hills1-v0", "--out", str(tmp_path / "x"), *bad])
         err = capsys.readouterr().err
         assert code == 2 and err.strip().count("\n") == 0 and err.startswith("rip adapt: error:"), (bad, err)

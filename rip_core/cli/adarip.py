@@ -280,6 +280,8 @@ def cmd_adapt(args) -> int:
         raise _cli_error(f"--trials must be >= 1, got {args.trials}")
     if args.max_seconds is not None and args.max_seconds <= 0:
         raise _cli_error(f"--max-seconds must be > 0, got {args.max_seconds}")
+    if not args.min_query_s >= 0:
+        raise _cli_error(f"--min-query-s must be >= 0 seconds, got {args.min_query_s}")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise _cli_error(f"--out {out}: exists and is not a folder")
@@ -288,6 +290,7 @@ def cmd_adapt(args) -> int:
             tau=args.tau if args.tau is not None else A.default_tau(args.planner),
             tau_exit=args.tau_exit,
             min_handback_s=args.min_handback_s,
+            min_query_s=args.min_query_s,
             query="autopilot",
             update="manual",  # run_adaptation sets the schedule from --update
             label_rule=args.label_rule,
@@ -435,6 +438,7 @@ def register(sub) -> None:
     s.add_argument("--tau", type=float, default=None, help="query threshold (default: the planner's calibrated tau, rip_core.adarip.DEFAULT_TAUS: gradient 7.178, sample 30.58)")
     s.add_argument("--tau-exit", type=float, default=None, help="hand-back threshold (default tau / 2)")
     s.add_argument("--min-handback-s", type=float, default=1.0, help="u must stay below tau-exit this long before RIP drives again (default %(default)s)")
+    s.add_argument("--min-query-s", type=float, default=0.0, help="a query lasts at least this long, whatever u does (simulated s; 4 = the label horizon, so that with --label-rule expert every query yields a demonstration unless the episode ends first; default %(default)s)")
     s.add_argument("--ft-steps", type=int, default=60, help="fine-tune steps per update (default %(default)s)")
     s.add_argument("--ft-batch", type=int, default=32, help="fine-tune samples per member per step (default %(default)s)")
     s.add_argument("--ft-lr", type=float, default=3e-4, help="fine-tune learning rate (default %(default)s)")
