@@ -1,5 +1,5 @@
-"""The gradient planner's autograd-free loops, in NumPy (rip_core.plan.fast_numpy, the
-default) and in torch ops (rip_core.plan.fast), against the autograd reference
+"""The gradient planner's autograd-free loops, compiled with numba (rip_core.plan.fast_numba),
+in NumPy (rip_core.plan.fast_numpy) and in torch ops (rip_core.plan.fast), against the autograd reference
 (GradientPlanner(fast=False)); the closed-form gradients against autograd, inference
 mode for the scoring planners, and the decoder workspace pool.
 
@@ -22,7 +22,7 @@ from rip_core.loop.episode import Episode, EpisodeConfig
 from rip_core.plan import fast, fast_numpy
 from rip_core.plan.agent import RIPAgent
 from rip_core.plan.aggregate import goal_loglik, parse_operator, route_loglik
-from rip_core.plan.planners import GradientPlanner, LibraryPlanner, SampleScorePlanner, encode_observation, fast_backend, make_planner
+from rip_core.plan.planners import GradientPlanner, LibraryPlanner, SampleScorePlanner, encode_observation, fast_backend, make_planner, numba_available
 from rip_core.world.expert import Autopilot
 
 OPERATORS = ["single", "single(3)", "bcm", "ma", "wcm", "cvar(0.4)", "mean_var(1.0)"]
@@ -61,7 +61,10 @@ def scenes(recorded):
     return [obs for obs, _ in recorded]
 
 
-BACKENDS = ("numpy", "torch")
+#: the loops checked against autograd; the numba loop where numba imports (else its
+#: own tests below are skipped, saying so)
+BACKENDS = (("numba",) if numba_available() else ()) + ("numpy", "torch")
+needs_numba = pytest.mark.skipif(not numba_available(), reason="numba is not installed here: the compiled planner loop cannot run")
 
 
 def _plan_all(shipped, obs, corridor, operator, **kwargs):
@@ -405,3 +408,169 @@ def test_scoring_planners_run_under_inference_mode(shipped, scenes):
     agent = RIPAgent(shipped, "wcm", "gradient", fast=False, steps=2)
     agent.reset()
     assert math.isfinite(float(agent.plan(obs).score.max()))
+
+
+# ----------------------------------------------------------------------------- the numba loop's parts
+
+
+@needs_numba
+def test_numba_decoder_equals_autograd_through_the_model(shipped, scenes):
+    from rip_core.plan import fast_numba
+
+    model = shipped.model
+    ctx = encode_observation(model, scenes[1], shipped.normaliser)
+    for n in (9, 1, 60, 13):  # 5-plan blocks, the single-plan remainder, both
+        y = _plans(n, seed=n)
+        w = torch.randn(model.num_members, n, generator=torch.Generator().manual_seed(n))
+        x = y.clone().requires_grad_(True)
+        ll_ref = model.loglik_from_context(ctx, x)
+        (g_ref,) = torch.autograd.grad((ll_ref * w).sum(), x)
+        dec = fast_numba.NumbaDecoder(model, ctx, n)
+        ll = dec.forward(y.numpy().copy()).copy()
+        g = dec.grad_y(w.numpy())
+        np.testing.assert_allclose(ll, ll_ref.detach().numpy(), rtol=2e-6, atol=2e-3)
+        np.testing.assert_allclose(g, g_ref.numpy(), rtol=1e-4, atol=2e-3)
+        assert np.abs(g_ref.numpy()).max() > 10.0
+
+
+@needs_numba
+def test_numba_decoder_reads_the_dropout_mask_and_follows_weight_updates():
+    from rip_core.plan import fast_numba
+
+    model = EnsembleImitativeModel(ModelConfig(ensemble_size=3, dropout=0.3), seed=4).train()
+    ctx = model.encode(torch.rand(1, 4, 64, 64), torch.rand(1, 3))
+    assert ctx.head_mask is not None
+    y = _plans(6, seed=5)
+    w = torch.randn(3, 6, generator=torch.Generator().manual_seed(6))
+    for round_ in range(2):
+        x = y.clone().requires_grad_(True)
+        ll_ref = model.loglik_from_context(ctx, x)
+        (g_ref,) = torch.autograd.grad((ll_ref * w).sum(), x)
+        dec = fast_numba.NumbaDecoder(model, ctx, 6)
+        np.testing.assert_allclose(dec.forward(y.numpy().copy()), ll_ref.detach().numpy(), rtol=2e-6, atol=2e-3)
+        np.testing.assert_allclose(dec.grad_y(w.numpy()), g_ref.numpy(), rtol=1e-4, atol=2e-3)
+        with torch.no_grad():
+            for name, p in model.named_parameters():
+                if name.startswith(("gru.", "mu_head.", "scale_head.")):
+                    p.add_(0.05 * torch.randn(p.shape, generator=torch.Generator().manual_seed(round_)))
+        ctx = model.encode(torch.rand(1, 4, 64, 64), torch.rand(1, 3))
+
+
+@needs_numba
+@pytest.mark.parametrize("operator", OPERATORS)
+def test_numba_operator_gradients_equal_autograd(operator):
+    from rip_core.plan import fast_numba
+
+    op = parse_operator(operator)
+    g = torch.Generator().manual_seed(1)
+    ll = torch.randn(5, 12, generator=g) * 10
+    ll[1, 3] = ll[4, 3] = ll[:, 3].min() - 1.0
+    ll[0, 7] = ll[2, 7] = ll[:, 7].max() + 1.0
+    x = ll.clone().requires_grad_(True)
+    (want,) = torch.autograd.grad(op(x).sum(), x)
+    code, member, m, lam = fast_numba._operator_args(op, 5)
+    value, got = np.empty(12, np.float32), np.empty((5, 12), np.float32)
+    fast_numba._operator(code, member, m, lam, ll.numpy(), value, got)
+    # the kernel sums in float64: against the float64 value (mean_var's float32 one
+    # cancels to ~3e-5 relative here)
+    np.testing.assert_allclose(value, op(ll.double()).numpy(), rtol=1e-6, atol=1e-5)
+    np.testing.assert_allclose(got, want.numpy(), rtol=1e-5, atol=1e-6)
+    if op.name == "wcm":
+        assert got[1, 3] == got[4, 3] == 0.5
+
+
+def _numba_goal(kind, y, goals, eps, reach, corridor=None, half_width=None):
+    from rip_core.plan import fast_numba
+
+    N, T, _ = y.shape
+    consts = fast_numba._goal_constants(kind, np.asarray(goals, np.float32), eps, reach, corridor, half_width, T)
+    gv, gg = np.zeros(N), np.zeros((N, T, 2))
+    fast_numba._goal(fast_numba.GOAL_CODES[kind], y.numpy().copy(), *consts, np.empty(consts[2].shape[1], np.float32), gv, gg)
+    return gv, gg
+
+
+@needs_numba
+@pytest.mark.parametrize("kind, reach", [("route", 8.0), ("route", None), ("points", None)])
+def test_numba_route_and_points_goal_gradients_equal_autograd(kind, reach):
+    y = _plans()
+    goals = torch.tensor([[6.0, 0.5], [12.0, 2.0], [18.0, 6.0]])
+    x = y.clone().requires_grad_(True)
+    v_ref = route_loglik(x, goals, 0.7, reach) if kind == "route" else goal_loglik(x, goals, 0.7)
+    (g_ref,) = torch.autograd.grad(v_ref.sum(), x)
+    v, g = _numba_goal(kind, y, goals.numpy(), 0.7, reach)
+    np.testing.assert_allclose(v, v_ref.detach().numpy(), rtol=1e-6, atol=1e-4)
+    np.testing.assert_allclose(g, g_ref.numpy(), rtol=1e-4, atol=1e-4)
+    assert np.abs(g).max() > 0.1
+
+
+@needs_numba
+@pytest.mark.parametrize("reach, half_width", [(16.0, 1.0), (0.0, 0.5), (3.0, 0.0)])
+def test_numba_lane_goal_gradient_equals_autograd(recorded, reach, half_width):
+    from rip_core.plan.corridor import lane_loglik
+
+    corridor = recorded[3][1]
+    y = _plans(30, seed=2)
+    x = y.clone().requires_grad_(True)
+    v_ref = lane_loglik(x, corridor, 0.5, half_width, reach)
+    (g_ref,) = torch.autograd.grad(v_ref.sum(), x)
+    v, g = _numba_goal("lane", y, np.zeros((1, 2)), 0.5, reach, corridor, half_width)
+    np.testing.assert_allclose(v, v_ref.detach().numpy(), rtol=1e-6, atol=1e-4)
+    np.testing.assert_allclose(g, g_ref.numpy(), rtol=1e-4, atol=1e-5)
+    assert (g_ref != 0).any()
+
+
+@needs_numba
+def test_numba_adam_is_torch_adam():
+    from rip_core.plan import fast_numba
+
+    g = torch.Generator().manual_seed(3)
+    p_ref = torch.randn(4, 8, 2, generator=g)
+    p = p_ref.numpy().copy()
+    m, v = np.zeros_like(p), np.zeros_like(p)
+    p_ref.requires_grad_(True)
+    opt = torch.optim.Adam([p_ref], lr=0.3)
+    for step in range(1, 7):
+        ascent = torch.randn(4, 8, 2, generator=g)
+        p_ref.grad = -ascent
+        opt.step()
+        fast_numba._adam(p, ascent.numpy().copy(), m, v, step, 0.3, 0.9, 0.999, 1e-8)
+    np.testing.assert_allclose(p, p_ref.detach().numpy(), rtol=1e-6, atol=1e-6)
+
+
+@needs_numba
+def test_numba_loop_runs_a_python_goal_gradient_between_compiled_iterations(shipped, recorded, monkeypatch):
+    """A goal term whose closed form was replaced (register_goal_gradient_np) cannot run
+    inside the compiled loop: the iterations then go one compiled call at a time, with
+    the Python function between them, and plan as the compiled loop does."""
+    obs, corridor = recorded[1]
+    model = shipped.model
+    ctx = encode_observation(model, obs, shipped.normaliser)
+    p = make_planner("gradient", fast="numba", goal="route")
+    p.reset(7)
+    want = p.plan(model, ctx, obs.goals, "cvar(0.4)", 0.5)
+    calls = []
+
+    def route(y, g):
+        calls.append(1)
+        return fast_numpy.route_value_grad_np(y, g)
+
+    monkeypatch.setitem(fast_numpy.GOAL_GRADIENTS_NP, "route", route)
+    p.reset(7)
+    got = p.plan(model, ctx, obs.goals, "cvar(0.4)", 0.5)
+    assert len(calls) == p.steps + 1 and got.info["backend"] == "numba"
+    _assert_same_plans(got, want)
+    np.testing.assert_allclose(got.info["objective_trace"], want.info["objective_trace"], rtol=1e-5, atol=1e-3)  # float32 goal values there
+
+
+def test_numba_is_asked_for_clearly_and_the_default_does_without_it(monkeypatch):
+    from rip_core.plan import planners
+
+    monkeypatch.setattr(planners, "_NUMBA", [ImportError("No module named 'numba'")])
+    with pytest.raises(ImportError, match="numba"):
+        make_planner("gradient", fast="numba")
+    monkeypatch.setenv("RIP_FAST_PLANNER", "numba")
+    with pytest.raises(ImportError, match="RIP_FAST_PLANNER"):
+        make_planner("gradient")
+    monkeypatch.delenv("RIP_FAST_PLANNER")
+    assert make_planner("gradient").fast_backend == "torch"  # the default without numba
+    assert make_planner("gradient", fast=True).fast_backend == "torch"

@@ -283,27 +283,61 @@ class Planner:
 _FAST_BACKENDS = {
     "torch": "torch", "1": "torch", "true": "torch", "yes": "torch", "on": "torch",
     "numpy": "numpy",
+    "numba": "numba",
     "autograd": None, "0": None, "false": None, "no": None, "off": None, "reference": None,
 }  # fmt: skip
 
+_NUMBA: list = []  # [error or None] once numba's import was tried
+
+
+def numba_available() -> bool:
+    """True when numba imports here (the compiled loop, ``rip_core.plan.fast_numba``, can run)."""
+    if not _NUMBA:
+        try:
+            import numba  # noqa: F401
+
+            _NUMBA.append(None)
+        except Exception as e:  # ImportError, or a broken llvmlite
+            _NUMBA.append(e)
+    return _NUMBA[0] is None
+
+
+def _default_backend() -> str:
+    return "torch"
+
+
+def _need_numba(what: str) -> str:
+    if not numba_available():
+        raise ImportError(f"{what} asks for the numba planner loop, but numba cannot be imported here ({_NUMBA[0]!r}); "
+                          "pip install numba, or use fast='torch' / RIP_FAST_PLANNER=torch")
+    return "numba"
+
 
 def fast_backend(fast: "bool | str | None") -> str | None:
-    """``GradientPlanner``'s ``fast`` argument -> ``"torch"``, ``"numpy"`` or None (the
-    autograd reference); None reads ``RIP_FAST_PLANNER`` (default ``torch``)."""
+    """``GradientPlanner``'s ``fast`` argument -> ``"numba"``, ``"torch"``, ``"numpy"`` or
+    None (the autograd reference); None reads ``RIP_FAST_PLANNER`` (default: see
+    ``_default_backend``). ``"numba"`` without numba raises ``ImportError``."""
     if fast is None:
         import os
 
-        env = os.environ.get("RIP_FAST_PLANNER", "torch").strip().lower() or "torch"
+        env = os.environ.get("RIP_FAST_PLANNER", "").strip().lower()
+        if not env:
+            return _default_backend()
         if env not in _FAST_BACKENDS:
-            raise ValueError(f"RIP_FAST_PLANNER={env!r}: use torch, numpy or autograd (1 / 0)")
-        return _FAST_BACKENDS[env]
+            raise ValueError(f"RIP_FAST_PLANNER={env!r}: use numba, torch, numpy or autograd (1 / 0)")
+        b = _FAST_BACKENDS[env]
+        return _need_numba(f"RIP_FAST_PLANNER={env}") if b == "numba" else b
     if isinstance(fast, (bool, np.bool_)):
-        return "torch" if fast else None
+        return _default_backend() if fast else None
     key = str(fast).strip().lower()
     if key not in _FAST_BACKENDS:
-        raise ValueError(f"fast={fast!r}: use 'torch', 'numpy' or 'autograd' (True / False)")
-    return _FAST_BACKENDS[key]
+        raise ValueError(f"fast={fast!r}: use 'numba', 'torch', 'numpy' or 'autograd' (True / False)")
+    b = _FAST_BACKENDS[key]
+    return _need_numba(f"fast={fast!r}") if b == "numba" else b
 
+
+#: operators the numba loop has closed forms for (the others take the torch loop)
+_NUMBA_OPERATORS = ("single", "bcm", "ma", "wcm", "cvar", "mean_var")
 
 
 class GradientPlanner(Planner):
@@ -386,7 +420,12 @@ class GradientPlanner(Planner):
             from .fast import fast_supported, optimise_fast
 
             if fast_supported(model, ctx):
-                if self.fast_backend == "numpy" and ctx.gi.device.type == "cpu" and ctx.gi.dtype == torch.float32:
+                cpu32 = ctx.gi.device.type == "cpu" and ctx.gi.dtype == torch.float32
+                if self.fast_backend == "numba" and cpu32 and model.config.pos_dim == 2 and op.name in _NUMBA_OPERATORS:
+                    from .fast_numba import optimise_numba
+
+                    return optimise_numba(self, model, ctx, y0, goals, op, epsilon, steps)
+                if self.fast_backend == "numpy" and cpu32:
                     from .fast_numpy import optimise_numpy
 
                     return optimise_numpy(self, model, ctx, y0, goals, op, epsilon, steps)
