@@ -16,15 +16,17 @@ library is K-means (k = 64) over the autopilot's driven plans of other seeds. Ev
 planner plans on the same observations, round-robin per observation (load drift hits
 all rows alike); times are ``agent.plan`` (encode included) after a warm-up. Rows:
 
-* ``gradient``           the default planner: the autograd-free Adam loop in torch ops
-                         (``rip_core.plan.fast``, ``fast="torch"``)
+* ``gradient``           the autograd-free Adam loop in torch ops (``rip_core.plan.fast``,
+                         ``fast="torch"``; the ratios' baseline)
+* ``gradient-numba``     the same loop compiled with numba, one call a decision
+                         (``rip_core.plan.fast_numba``, ``fast="numba"``)
 * ``gradient-numpy``     the same loop in NumPy (``rip_core.plan.fast_numpy``, ``fast="numpy"``)
 * ``gradient-autograd``  the same GradientPlanner with ``fast=False`` (autograd + torch.optim.Adam)
 * ``gradient-ref``       REFERENCE in the authors' structure: a Python loop over K separate
                          ``ImitativeModel`` members (``EnsembleImitativeModel.member(k)``),
                          each encoded and scored separately, stacked into [K, N]
-* ``gradient-30`` / ``gradient-30-numpy`` / ``gradient-30-autograd``  the paper-sized
-                         optimisation (30 Adam steps), the three loops
+* ``gradient-30`` / ``gradient-30-numba`` / ``gradient-30-numpy`` / ``gradient-30-autograd``
+                         the paper-sized optimisation (30 Adam steps), the four loops
 * ``sample``             sample-and-score, 16 samples per member (80 plans)
 * ``library``            Eq. (RIP-Ty), 64 K-means centroids
 * ``hybrid``             library + 2 samples/member scored, top 8 refined by 8 Adam steps
@@ -33,8 +35,10 @@ Then, in the same run: the one-core fp32 matmul peak (1024 x 1024, and the decod
 bmm shape), the achieved GFLOP/s of the gradient rows (matmul/conv FLOPs counted from the
 layer shapes, ``decision_flops``; elementwise work is not counted), the scaling in K
 (1, 2, 5, 10: randomly initialised ensembles) and in N restarts (1 .. 200, the shipped
-ensemble), the three loops side by side, and whether the fast loops and the autograd
-reference chose the same plans. ``--out FILE.json`` keeps every number.
+ensemble), the four loops side by side, whether the fast loops and the autograd
+reference chose the same plans, and the numba loop's first decision in a fresh process
+with an empty and with a warm compilation cache (``--compile-check``, on by default).
+``--out FILE.json`` keeps every number.
 
 NumPy's BLAS runs one thread inside the NumPy loop (``fast_numpy._OneBlasThread``);
 ``numpy`` and its BLAS are printed in the header.
@@ -169,6 +173,48 @@ def matmul_peak(reps: int = 7) -> dict[str, float]:
     return {"peak_gflops": 2 * 1024**3 / best / 1e9, "decoder_bmm_gflops": 2 * 5 * 10 * 64 * 192 / best_s / 1e9, "decoder_bmm_us": best_s * 1e6}
 
 
+# ----------------------------------------------------------------------------- compile cost
+
+
+_FIRST_DECISION = r"""
+import os, sys, time, json
+t0, c0 = time.perf_counter(), time.process_time()
+import numpy as np, torch
+torch.set_num_threads(1)
+from rip_core.learn.models import EnsembleImitativeModel, ModelConfig
+from rip_core.plan.planners import GradientPlanner
+model = EnsembleImitativeModel(ModelConfig(ensemble_size=5), seed=0).eval()
+ctx = model.encode(torch.zeros(1, 4, 64, 64), torch.zeros(1, 3))
+goals = np.array([[8.0, 0.0], [16.0, 1.0]], np.float32)
+p = GradientPlanner(fast="numba")
+t1, c1 = time.perf_counter(), time.process_time()
+out = p.plan(model, ctx, goals, "wcm", 0.5)
+assert out.info["backend"] == "numba"
+t2, c2 = time.perf_counter(), time.process_time()
+p.plan(model, ctx, goals, "wcm", 0.5)
+t3, c3 = time.perf_counter(), time.process_time()
+print(json.dumps({"setup_s": t1 - t0, "first_s": t2 - t1, "first_cpu_s": c2 - c1, "second_ms": 1000 * (t3 - t2)}))
+"""
+
+
+def compile_check() -> dict:
+    """The numba loop's first decision in fresh processes: an empty compilation cache
+    (``NUMBA_CACHE_DIR`` a new folder: everything compiles) and then the same, now warm
+    cache (the kernels load from disk)."""
+    import subprocess
+    import sys
+    import tempfile
+
+    out = {}
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache, OMP_NUM_THREADS="1")
+        root = Path(__file__).resolve().parents[1]
+        for label in ("cold", "warm"):
+            r = subprocess.run([sys.executable, "-c", _FIRST_DECISION], env=env, cwd=root, capture_output=True, text=True, check=True)
+            out[label] = json.loads(r.stdout.strip().splitlines()[-1])
+    return out
+
+
 # ----------------------------------------------------------------------------- timing
 
 
@@ -199,11 +245,11 @@ def _round_robin(rows: dict, observations, warmup: int):
 
 
 def _scaling(make_agent, values, observations, warmup: int) -> dict:
-    """cpu/wall medians for each value, the numpy, torch and autograd loops round-robin
-    per observation."""
+    """cpu/wall medians for each value, the numba, numpy, torch and autograd loops
+    round-robin per observation."""
     out = {}
     for v in values:
-        rows = {"numpy": make_agent(v, "numpy"), "torch": make_agent(v, "torch"), "autograd": make_agent(v, False)}
+        rows = {"numba": make_agent(v, "numba"), "numpy": make_agent(v, "numpy"), "torch": make_agent(v, "torch"), "autograd": make_agent(v, False)}
         wall, cpu, _, _ = _round_robin(rows, observations, warmup)
         out[v] = {k: {"cpu": float(np.median(cpu[k])), "wall": float(np.median(wall[k]))} for k in rows}
     return out
@@ -227,6 +273,7 @@ def main() -> None:
     ap.add_argument("--library-seeds", type=int, default=6, help="autopilot episodes whose plans build the library")
     ap.add_argument("--operator", default="wcm")
     ap.add_argument("--checkpoint", default=str(SHIPPED), help="ensemble checkpoint (default: the shipped one; 'random' for a random init)")
+    ap.add_argument("--no-compile-check", action="store_true", help="skip the numba loop's first-decision compile timing (two fresh processes)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -234,7 +281,7 @@ def main() -> None:
     from rip_core.learn.models import EnsembleImitativeModel, ModelConfig
     from rip_core.plan.agent import RIPAgent
     from rip_core.plan import fast_numpy
-    from rip_core.plan.planners import GradientPlanner, HybridPlanner, LibraryPlanner, SampleScorePlanner
+    from rip_core.plan.planners import GradientPlanner, HybridPlanner, LibraryPlanner, SampleScorePlanner, fast_backend
 
     load_start = os.getloadavg()
     model, ego_norm, what = load_model(args.checkpoint)
@@ -249,10 +296,12 @@ def main() -> None:
     reference = LoopEnsemble(model)
     rows = {
         "gradient": RIPAgent(model, op, GradientPlanner(fast="torch"), ego_norm=ego_norm),
+        "gradient-numba": RIPAgent(model, op, GradientPlanner(fast="numba"), ego_norm=ego_norm),
         "gradient-numpy": RIPAgent(model, op, GradientPlanner(fast="numpy"), ego_norm=ego_norm),
         "gradient-autograd": RIPAgent(model, op, GradientPlanner(fast=False), ego_norm=ego_norm),
         "gradient-ref": RIPAgent(reference, op, GradientPlanner(), ego_norm=ego_norm),
         "gradient-30": RIPAgent(model, op, GradientPlanner(steps=30, fast="torch"), ego_norm=ego_norm),
+        "gradient-30-numba": RIPAgent(model, op, GradientPlanner(steps=30, fast="numba"), ego_norm=ego_norm),
         "gradient-30-numpy": RIPAgent(model, op, GradientPlanner(steps=30, fast="numpy"), ego_norm=ego_norm),
         "gradient-30-autograd": RIPAgent(model, op, GradientPlanner(steps=30, fast=False), ego_norm=ego_norm),
         "sample": RIPAgent(model, op, SampleScorePlanner(), ego_norm=ego_norm),
@@ -268,7 +317,8 @@ def main() -> None:
     # gradient-ref is not compared: its members draw their initial samples one by one, a
     # different random stream, so its restarts start elsewhere
     agree = {}
-    for a, b in (("gradient", "gradient-autograd"), ("gradient-numpy", "gradient-autograd"), ("gradient-30", "gradient-30-autograd"), ("gradient-30-numpy", "gradient-30-autograd")):
+    for a, b in (("gradient", "gradient-autograd"), ("gradient-numba", "gradient-autograd"), ("gradient-numpy", "gradient-autograd"),
+                 ("gradient-30", "gradient-30-autograd"), ("gradient-30-numba", "gradient-30-autograd"), ("gradient-30-numpy", "gradient-30-autograd")):
         same = sum(int(x.chosen == y.chosen) for x, y in zip(results[a], results[b]))
         dmax = max(float(np.abs(x.plan - y.plan).max()) for x, y in zip(results[a], results[b]))
         agree[f"{a} vs {b}"] = {"same_choice": same, "of": len(results[a]), "max_plan_diff_m": dmax}
@@ -294,6 +344,11 @@ def main() -> None:
               f"{np.median(st['plan_ms']):7.1f} {cmed[k] / cmed['gradient']:15.2f}x")
     pairs = {
         "reference loop over members / gradient (12 steps)": ("gradient-ref", "gradient"),
+        "reference loop over members / gradient-numba": ("gradient-ref", "gradient-numba"),
+        "torch loop / numba loop (12 steps)": ("gradient", "gradient-numba"),
+        "numpy loop / numba loop (12 steps)": ("gradient-numpy", "gradient-numba"),
+        "autograd path / numba loop (12 steps)": ("gradient-autograd", "gradient-numba"),
+        "torch loop / numba loop (30 steps)": ("gradient-30", "gradient-30-numba"),
         "reference loop over members / gradient-numpy": ("gradient-ref", "gradient-numpy"),
         "autograd path / torch loop (12 steps)": ("gradient-autograd", "gradient"),
         "autograd path / numpy loop (12 steps)": ("gradient-autograd", "gradient-numpy"),
@@ -313,7 +368,8 @@ def main() -> None:
 
     flops = {}
     print(f"{'achieved FLOP rate':22s} {'MFLOP':>7s} {'cpu ms':>7s} {'GFLOP/s':>8s} {'% of peak':>9s}")
-    for k, steps in (("gradient", 12), ("gradient-numpy", 12), ("gradient-autograd", 12), ("gradient-30", 30), ("gradient-30-numpy", 30), ("gradient-30-autograd", 30)):
+    for k, steps in (("gradient", 12), ("gradient-numba", 12), ("gradient-numpy", 12), ("gradient-autograd", 12),
+                     ("gradient-30", 30), ("gradient-30-numba", 30), ("gradient-30-numpy", 30), ("gradient-30-autograd", 30)):
         f = decision_flops(model.config, K, 10, steps)["total"]
         rate = f / (cmed[k] / 1000.0) / 1e9
         flops[k] = {"mflop": f / 1e6, "gflops": rate, "pct_peak": 100.0 * rate / peak["peak_gflops"]}
@@ -332,36 +388,44 @@ def main() -> None:
 
         scan_k = _scaling(agent_k, (1, 2, 5, 10), obs_s, 1)
         print("# scaling in K (random-init ensembles, N = 10, 12 steps): process CPU ms per decision, medians")
-        print(f"{'K':>4s} {'numpy':>8s} {'torch':>8s} {'autograd':>9s} {'torch/np':>9s} {'autograd/np':>12s} {'numpy GFLOP/s':>14s} {'% peak':>7s}")
+        print(f"{'K':>4s} {'numba':>8s} {'numpy':>8s} {'torch':>8s} {'autograd':>9s} {'torch/numba':>12s} {'autograd/numba':>15s} {'numba GFLOP/s':>14s} {'% peak':>7s}")
         for k, v in scan_k.items():
-            rate = decision_flops(model.config, k, 10, 12)["total"] / (v["numpy"]["cpu"] / 1000.0) / 1e9
-            print(f"{k:4d} {v['numpy']['cpu']:8.1f} {v['torch']['cpu']:8.1f} {v['autograd']['cpu']:9.1f} {v['torch']['cpu'] / v['numpy']['cpu']:8.2f}x "
-                  f"{v['autograd']['cpu'] / v['numpy']['cpu']:11.2f}x {rate:14.1f} {100 * rate / peak['peak_gflops']:6.1f}%")
+            rate = decision_flops(model.config, k, 10, 12)["total"] / (v["numba"]["cpu"] / 1000.0) / 1e9
+            print(f"{k:4d} {v['numba']['cpu']:8.1f} {v['numpy']['cpu']:8.1f} {v['torch']['cpu']:8.1f} {v['autograd']['cpu']:9.1f} {v['torch']['cpu'] / v['numba']['cpu']:11.2f}x "
+                  f"{v['autograd']['cpu'] / v['numba']['cpu']:14.2f}x {rate:14.1f} {100 * rate / peak['peak_gflops']:6.1f}%")
         ns = (1, 2, 5, 10, 20, 50, 100, 200)
         scan_n = _scaling(agent_n, ns, obs_s, 1)
         print(f"# scaling in N restarts ({what.split(' (')[0]}, K = {K}, 12 steps): process CPU ms per decision, medians")
-        print(f"{'N':>4s} {'numpy':>8s} {'numpy/N':>8s} {'torch':>8s} {'torch/N':>8s} {'autograd':>9s} {'autograd/N':>10s} {'torch/np':>9s} {'numpy GFLOP/s':>14s}")
+        print(f"{'N':>4s} {'numba':>8s} {'numba/N':>8s} {'numpy':>8s} {'torch':>8s} {'torch/N':>8s} {'autograd':>9s} {'torch/numba':>12s} {'numba GFLOP/s':>14s}")
         for n, v in scan_n.items():
-            rate = decision_flops(model.config, K, n, 12)["total"] / (v["numpy"]["cpu"] / 1000.0) / 1e9
-            print(f"{n:4d} {v['numpy']['cpu']:8.1f} {v['numpy']['cpu'] / n:8.2f} {v['torch']['cpu']:8.1f} {v['torch']['cpu'] / n:8.2f} "
-                  f"{v['autograd']['cpu']:9.1f} {v['autograd']['cpu'] / n:10.2f} {v['torch']['cpu'] / v['numpy']['cpu']:8.2f}x {rate:14.1f}")
-        for path in ("numpy", "torch", "autograd"):
+            rate = decision_flops(model.config, K, n, 12)["total"] / (v["numba"]["cpu"] / 1000.0) / 1e9
+            print(f"{n:4d} {v['numba']['cpu']:8.1f} {v['numba']['cpu'] / n:8.2f} {v['numpy']['cpu']:8.1f} {v['torch']['cpu']:8.1f} {v['torch']['cpu'] / n:8.2f} "
+                  f"{v['autograd']['cpu']:9.1f} {v['torch']['cpu'] / v['numba']['cpu']:11.2f}x {rate:14.1f}")
+        for path in ("numba", "numpy", "torch", "autograd"):
             a, b, res = _linear_fit(ns, [scan_n[n][path]["cpu"] for n in ns])
             c50, c100, c200 = (scan_n[n][path]["cpu"] for n in (50, 100, 200))
             print(f"# {path}: least squares cpu = {a:.1f} + {b:.3f} N ms (largest residual {100 * res:.0f} % of the point); "
                   f"marginal ms per restart 50->100 {(c100 - c50) / 50:.3f}, 100->200 {(c200 - c100) / 100:.3f}")
+    compiled = None
+    if not args.no_compile_check:
+        compiled = compile_check()
+        for label, v in compiled.items():
+            print(f"# numba loop, first decision in a fresh process, {label} cache: {v['first_s']:.2f} s wall "
+                  f"({v['first_cpu_s']:.2f} s CPU; imports and model {v['setup_s']:.2f} s before it), second decision {v['second_ms']:.1f} ms")
     load2 = os.getloadavg()
     print(f"# load average at the end: {load2[0]:.1f} {load2[1]:.1f} {load2[2]:.1f}")
-    g = cmed["gradient"]
-    print(f"default planner (gradient, K={K}, N=10, 12 steps, {args.threads} thread): cpu median {g:.1f} ms "
-          f"({'within' if g <= 10.0 else 'OVER'} the 10 ms target), wall median {med['gradient']:.1f} ms")
+    default = fast_backend(None)
+    row = {"torch": "gradient", "numba": "gradient-numba", "numpy": "gradient-numpy", None: "gradient-autograd"}[default]
+    g = cmed[row]
+    print(f"default planner (gradient, the {default} loop: row {row}, K={K}, N=10, 12 steps, {args.threads} thread): cpu median {g:.1f} ms "
+          f"({'within' if g <= 10.0 else 'OVER'} the 10 ms target), wall median {med[row]:.1f} ms")
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"model": what, "threads": args.threads, "load": {"start": load_start, "table": [load0, load1], "end": load2},
                        "peak": peak, "median_ms": med, "cpu_median_ms": cmed, "cpu_p90_ms": cp90, "candidates": ncand,
                        "ratios": ratios, "agreement": agree, "flops": flops,
                        "scaling_k": {str(k): v for k, v in (scan_k or {}).items()},
-                       "scaling_n": {str(k): v for k, v in (scan_n or {}).items()}}, f, indent=1)
+                       "scaling_n": {str(k): v for k, v in (scan_n or {}).items()}, "compile": compiled, "default": default}, f, indent=1)
 
 
 if __name__ == "__main__":
