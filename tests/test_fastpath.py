@@ -122,15 +122,17 @@ def test_other_goal_terms_and_settings_match_too(shipped, recorded):
 def test_the_product_plans_on_the_fast_path_unless_told_not_to(monkeypatch):
     from rip_core.agents import AgentSpec, build_agent
 
+    default = "numba" if numba_available() else "torch"
     agent, _ = build_agent(AgentSpec("rip-wcm", seed=0))  # what rip drive, the runner and the dashboard build
-    assert agent.planner.name == "gradient" and agent.planner.fast and agent.planner.fast_backend == "torch"
+    assert agent.planner.name == "gradient" and agent.planner.fast and agent.planner.fast_backend == default
     agent, _ = build_agent(AgentSpec("rip-wcm", seed=0, planner_kwargs={"fast": False}))
     assert not agent.planner.fast
     agent, _ = build_agent(AgentSpec("rip-wcm", seed=0, planner_kwargs={"fast": "numpy"}))
     assert agent.planner.fast_backend == "numpy"
     monkeypatch.setenv("RIP_FAST_PLANNER", "0")
     assert not make_planner("gradient").fast and not make_planner("hybrid").fast
-    assert make_planner("gradient", fast=True).fast_backend == "torch"
+    assert make_planner("gradient", fast=True).fast_backend == default
+    assert make_planner("gradient", fast="torch").fast_backend == "torch"
     monkeypatch.setenv("RIP_FAST_PLANNER", "numpy")
     assert make_planner("gradient").fast_backend == "numpy" and make_planner("hybrid").fast_backend == "numpy"
     monkeypatch.setenv("RIP_FAST_PLANNER", "fastest")
@@ -147,7 +149,7 @@ def test_fast_path_is_the_default_and_falls_back_where_it_cannot_run(shipped, sc
     p = make_planner("gradient")
     assert p.fast
     out = p.plan(model, ctx, obs.goals, "wcm", 0.5)
-    assert out.info.get("fast") is True and out.info["backend"] == "torch"
+    assert out.info.get("fast") is True and out.info["backend"] == ("numba" if numba_available() else "torch")
     ref = make_planner("gradient", fast=False).plan(model, ctx, obs.goals, "wcm", 0.5)
     assert "fast" not in ref.info
     # MC dropout has no fused ensemble decoder: the reference path runs, and plans

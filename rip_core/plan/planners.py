@@ -303,7 +303,10 @@ def numba_available() -> bool:
 
 
 def _default_backend() -> str:
-    return "torch"
+    """The loop ``fast=None`` (``RIP_FAST_PLANNER`` unset) and ``fast=True`` run: the
+    numba loop where numba imports (1.7x the torch loop per decision, same plans:
+    benchmarks/README.md), else the torch loop."""
+    return "numba" if numba_available() else "torch"
 
 
 def _need_numba(what: str) -> str:
@@ -358,14 +361,18 @@ class GradientPlanner(Planner):
         goal_weight: w_G on log p(G|y) (1 = the paper's objective).
         seed: seeds the initial samples.
         fast: which implementation of the Adam loop runs for ensemble contexts:
-            ``"torch"`` (or True, the default) the autograd-free loop in torch ops
-            (``rip_core.plan.fast``), ``"numpy"`` the same loop in NumPy
+            ``"numba"`` (the default where numba imports; True means the default) the
+            whole loop compiled, one call a decision (``rip_core.plan.fast_numba``),
+            ``"torch"`` (the default without numba) the autograd-free loop in torch
+            ops (``rip_core.plan.fast``), ``"numpy"`` the same loop in NumPy
             (``rip_core.plan.fast_numpy``), ``"autograd"`` (or False) autograd +
             ``torch.optim.Adam``, the reference. None: ``RIP_FAST_PLANNER`` in the
-            environment decides (``torch`` / ``1``, ``numpy``, ``autograd`` / ``0``), so
-            ``rip drive``, the benchmark runner and the dashboard can be switched
-            without code (or pass ``planner_kwargs={"fast": False}``). The NumPy loop
-            runs float32 CPU models; others take the torch loop.
+            environment decides (``numba``, ``torch`` / ``1``, ``numpy``,
+            ``autograd`` / ``0``; unset: the default), so ``rip drive``, the benchmark
+            runner and the dashboard can be switched without code (or pass
+            ``planner_kwargs={"fast": False}``). ``"numba"`` without numba raises
+            ``ImportError``. The numba and NumPy loops run float32 CPU models (the
+            numba loop: 2-D plans); others take the torch loop.
     """
 
     name = "gradient"
