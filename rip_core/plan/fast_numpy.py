@@ -9,8 +9,9 @@ is cheaper per op; but NumPy needs about twice the elementwise passes (no fused
 addcmul / lerp / sigmoid) and its OpenBLAS runs these thin gemms slower than the fused
 torch kernel's, so the decision as a whole gained 1.1-1.25x over the torch loop in the
 same run (benchmarks/README.md, planner section). It is selectable
-(``GradientPlanner(fast="numpy")``, ``RIP_FAST_PLANNER=numpy``); the torch loop stays
-the default and the autograd reference stays ``fast=False``.
+(``GradientPlanner(fast="numpy")``, ``RIP_FAST_PLANNER=numpy``); the default is the
+numba loop (``rip_core.plan.fast_numba``; the torch loop without numba) and the
+autograd reference stays ``fast=False``.
 
 What runs per iteration, all float32, on buffers made once per decision:
 
