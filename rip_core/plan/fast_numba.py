@@ -30,8 +30,12 @@ fast-math flag; exp, tanh and the sums round differently from torch's):
 tests/test_fastpath.py checks that it chooses the same plans as the autograd path, to
 1e-4 m, on recorded Town scenes for every operator and goal term. The weight layouts
 are cached per model and rebuilt when a density parameter changes (as
-``fast_numpy.decoder_weights``). Selected with ``GradientPlanner(fast="numba")`` /
-``RIP_FAST_PLANNER=numba``; this module needs numba (``import`` fails without it).
+``fast_numpy.decoder_weights``). It is the gradient planner's default where numba
+imports (``planners.fast_backend``; ``GradientPlanner(fast="numba")`` /
+``RIP_FAST_PLANNER=numba`` ask for it explicitly); this module needs numba
+(``import`` fails without it). The first decision of a process with an empty
+compilation cache compiles the kernels (~30 s of CPU here); later processes load them
+from the cache (~0.5 s).
 """
 
 from __future__ import annotations
@@ -40,7 +44,6 @@ import math
 import weakref
 from typing import Any
 
-import numba
 import numpy as np
 import torch
 from llvmlite import ir as _ir
@@ -278,7 +281,15 @@ def _forward(y, ps, min_scale, const, WF, WT, BF, WN, GN, H0, INP, X, NS, HT, Z,
             for i in range(1, T + 1):
                 for d in range(D):
                     INP[k, i, n, H + d] = SS[n, i, d]
-        for i in range(T):
+        # step 0 reads h_0 and s_0 = 0 only: the same for every plan, so plan 0's is
+        # computed and copied (the same arithmetic, 1/T of the forward saved)
+        _gemm(INP[k, 0, :1], Wk, Bk, X[k, 0, :1], CP, RFP)
+        _gates(X[k, 0, 0], INP[k, 0, 0], INP[k, 1, 0], NS[k, 0, 0], WNk[0], WNk[1], GNk, H, hd)
+        for n in range(1, N):
+            X[k, 0, n] = X[k, 0, 0]
+            NS[k, 0, n] = NS[k, 0, 0]
+            INP[k, 1, n, :H] = INP[k, 1, 0, :H]
+        for i in range(1, T):
             Xi = X[k, i]
             _gemm(INP[k, i], Wk, Bk, Xi, CP, RFP)  # (the padding columns come out 0)
             for n in range(N):
