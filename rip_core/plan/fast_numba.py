@@ -214,9 +214,7 @@ def _gates(x, hin, hout, ns, wn0, wn1, gn, H, hd):
     r, z, ghn = x[hd : hd + H], x[hd + H : hd + 2 * H], x[hd + 2 * H : hd + 3 * H]
     s0, s1 = hin[H], hin[H + 1]
     for j in range(H):
-        ns[j] = gn[j] + s0 * wn0[j] + s1 * wn1[j] + r[j] * ghn[j]
-    for j in range(H):
-        ns[j] = _tanhf(ns[j])
+        ns[j] = _tanhf(gn[j] + s0 * wn0[j] + s1 * wn1[j] + r[j] * ghn[j])
     for j in range(H):  # (1 - z) n + z h
         hout[j] = ns[j] + z[j] * (hin[j] - ns[j])
 
