@@ -261,26 +261,45 @@ def test_fused_decoder_gradient_equals_autograd_through_the_kernel(shipped, scen
 # ----------------------------------------------------------------------------- the NumPy loop's parts
 
 
-def test_numpy_decoder_equals_the_fused_kernel_and_autograd(shipped, scenes):
+def _array_decoder(backend: str):
+    """The decoder class of the NumPy or the numba loop (the same interface)."""
+    if backend == "numba":
+        from rip_core.plan import fast_numba
+
+        return fast_numba.NumbaDecoder
+    return fast_numpy.NumpyDecoder
+
+
+ARRAY_BACKENDS = ["numpy", pytest.param("numba", marks=needs_numba)]
+
+
+@pytest.mark.parametrize("backend", ARRAY_BACKENDS)
+def test_array_decoders_equal_autograd_through_the_model(backend, shipped, scenes):
+    """The NumPy and the numba loops' decoders: log q and its plan gradient against
+    autograd through the model, at plan counts that exercise the numba kernel's 5-plan
+    blocks, the single-plan remainder and both."""
+    Decoder = _array_decoder(backend)
     model = shipped.model
     ctx = encode_observation(model, scenes[1], shipped.normaliser)
-    for n in (9, 1, 60):
+    for n in (9, 1, 60, 13):
         y = _plans(n, seed=n)
         w = torch.randn(model.num_members, n, generator=torch.Generator().manual_seed(n))
         x = y.clone().requires_grad_(True)
         ll_ref = model.loglik_from_context(ctx, x)
         (g_ref,) = torch.autograd.grad((ll_ref * w).sum(), x)
-        dec = fast_numpy.NumpyDecoder(model, ctx, n)
-        ll = dec.forward(y.numpy().copy())
+        dec = Decoder(model, ctx, n)
+        ll = dec.forward(y.numpy().copy()).copy()
         g = dec.grad_y(w.numpy())
         np.testing.assert_allclose(ll, ll_ref.detach().numpy(), rtol=2e-6, atol=2e-3)
         np.testing.assert_allclose(g, g_ref.numpy(), rtol=1e-4, atol=2e-3)
         assert np.abs(g_ref.numpy()).max() > 10.0  # not a trivially small gradient
 
 
-def test_numpy_decoder_reads_the_dropout_mask_and_follows_weight_updates():
+@pytest.mark.parametrize("backend", ARRAY_BACKENDS)
+def test_array_decoders_read_the_dropout_mask_and_follow_weight_updates(backend):
     """MC-dropout-style head masks (a training-mode ensemble), and weights changed in
     place after the layouts were cached (AdaRIP's fine-tune does that)."""
+    Decoder = _array_decoder(backend)
     model = EnsembleImitativeModel(ModelConfig(ensemble_size=3, dropout=0.3), seed=4).train()
     ctx = model.encode(torch.rand(1, 4, 64, 64), torch.rand(1, 3))
     assert ctx.head_mask is not None
@@ -290,7 +309,7 @@ def test_numpy_decoder_reads_the_dropout_mask_and_follows_weight_updates():
         x = y.clone().requires_grad_(True)
         ll_ref = model.loglik_from_context(ctx, x)
         (g_ref,) = torch.autograd.grad((ll_ref * w).sum(), x)
-        dec = fast_numpy.NumpyDecoder(model, ctx, 6)
+        dec = Decoder(model, ctx, 6)
         np.testing.assert_allclose(dec.forward(y.numpy().copy()), ll_ref.detach().numpy(), rtol=2e-6, atol=2e-3)
         np.testing.assert_allclose(dec.grad_y(w.numpy()), g_ref.numpy(), rtol=1e-4, atol=2e-3)
         with torch.no_grad():  # an optimiser step on the decoder's weights
@@ -413,49 +432,6 @@ def test_scoring_planners_run_under_inference_mode(shipped, scenes):
 
 
 # ----------------------------------------------------------------------------- the numba loop's parts
-
-
-@needs_numba
-def test_numba_decoder_equals_autograd_through_the_model(shipped, scenes):
-    from rip_core.plan import fast_numba
-
-    model = shipped.model
-    ctx = encode_observation(model, scenes[1], shipped.normaliser)
-    for n in (9, 1, 60, 13):  # 5-plan blocks, the single-plan remainder, both
-        y = _plans(n, seed=n)
-        w = torch.randn(model.num_members, n, generator=torch.Generator().manual_seed(n))
-        x = y.clone().requires_grad_(True)
-        ll_ref = model.loglik_from_context(ctx, x)
-        (g_ref,) = torch.autograd.grad((ll_ref * w).sum(), x)
-        dec = fast_numba.NumbaDecoder(model, ctx, n)
-        ll = dec.forward(y.numpy().copy()).copy()
-        g = dec.grad_y(w.numpy())
-        np.testing.assert_allclose(ll, ll_ref.detach().numpy(), rtol=2e-6, atol=2e-3)
-        np.testing.assert_allclose(g, g_ref.numpy(), rtol=1e-4, atol=2e-3)
-        assert np.abs(g_ref.numpy()).max() > 10.0
-
-
-@needs_numba
-def test_numba_decoder_reads_the_dropout_mask_and_follows_weight_updates():
-    from rip_core.plan import fast_numba
-
-    model = EnsembleImitativeModel(ModelConfig(ensemble_size=3, dropout=0.3), seed=4).train()
-    ctx = model.encode(torch.rand(1, 4, 64, 64), torch.rand(1, 3))
-    assert ctx.head_mask is not None
-    y = _plans(6, seed=5)
-    w = torch.randn(3, 6, generator=torch.Generator().manual_seed(6))
-    for round_ in range(2):
-        x = y.clone().requires_grad_(True)
-        ll_ref = model.loglik_from_context(ctx, x)
-        (g_ref,) = torch.autograd.grad((ll_ref * w).sum(), x)
-        dec = fast_numba.NumbaDecoder(model, ctx, 6)
-        np.testing.assert_allclose(dec.forward(y.numpy().copy()), ll_ref.detach().numpy(), rtol=2e-6, atol=2e-3)
-        np.testing.assert_allclose(dec.grad_y(w.numpy()), g_ref.numpy(), rtol=1e-4, atol=2e-3)
-        with torch.no_grad():
-            for name, p in model.named_parameters():
-                if name.startswith(("gru.", "mu_head.", "scale_head.")):
-                    p.add_(0.05 * torch.randn(p.shape, generator=torch.Generator().manual_seed(round_)))
-        ctx = model.encode(torch.rand(1, 4, 64, 64), torch.rand(1, 3))
 
 
 @needs_numba

@@ -799,14 +799,9 @@ def optimise_numba(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
     """``GradientPlanner.optimise`` compiled (same arguments, same returns, torch tensors
     out): ``(best_y [N,T,2], best_loglik [K,N], best_score [N], info)``."""
-    steps = planner.steps if steps is None else int(steps)
-    w_goal = float(planner.goal_weight)
-    y = y0.detach().cpu().numpy().astype(_F32, copy=True)
+    steps, w_goal, y, gt = _fnp.decision_arrays(planner, y0, goals, steps)
     N, T, _ = y.shape
-    use_goal = goals is not None and w_goal != 0.0
-    if use_goal:
-        gt = np.asarray(goals, dtype=_F32).reshape(-1, 2)
-        use_goal = gt.shape[0] > 0
+    use_goal = gt is not None
     kind = planner.goal if use_goal else None
     w = numba_weights(model)
     K = w.K

@@ -51,7 +51,7 @@ import torch
 
 from .aggregate import DEFAULT_REACH, Operator, goal_term
 
-__all__ = ["optimise_numpy", "NumpyDecoder", "operator_value_grad_np", "GOAL_GRADIENTS_NP", "register_goal_gradient_np", "decoder_weights"]
+__all__ = ["optimise_numpy", "decision_arrays", "NumpyDecoder", "operator_value_grad_np", "GOAL_GRADIENTS_NP", "register_goal_gradient_np", "decoder_weights"]
 
 _F32 = np.float32
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -557,6 +557,21 @@ class _AdamNP:
 # ----------------------------------------------------------------------------- the loop
 
 
+def decision_arrays(planner: Any, y0: torch.Tensor, goals: Any, steps: int | None) -> tuple[int, float, np.ndarray, "np.ndarray | None"]:
+    """What the NumPy and the numba loops start a decision from: the Adam steps, the
+    goal weight, the initial plans as a float32 copy ``[N, T, 2]`` and the goals
+    ``[G, 2]`` (None when the goal term is off: no goals, or weight 0)."""
+    steps = planner.steps if steps is None else int(steps)
+    w_goal = float(planner.goal_weight)
+    y = y0.detach().cpu().numpy().astype(_F32, copy=True)
+    gt = None
+    if goals is not None and w_goal != 0.0:
+        gt = np.asarray(goals, dtype=_F32).reshape(-1, 2)
+        if gt.shape[0] == 0:
+            gt = None
+    return steps, w_goal, y, gt
+
+
 def optimise_numpy(
     planner: Any,
     model: Any,
@@ -569,13 +584,8 @@ def optimise_numpy(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
     """``GradientPlanner.optimise`` in NumPy (same arguments, same returns, torch tensors
     out): ``(best_y [N,T,2], best_loglik [K,N], best_score [N], info)``."""
-    steps = planner.steps if steps is None else int(steps)
-    w_goal = float(planner.goal_weight)
-    y = y0.detach().cpu().numpy().astype(_F32, copy=True)
-    use_goal = goals is not None and w_goal != 0.0
-    if use_goal:
-        gt = np.asarray(goals, dtype=_F32).reshape(-1, 2)
-        use_goal = gt.shape[0] > 0
+    steps, w_goal, y, gt = decision_arrays(planner, y0, goals, steps)
+    use_goal = gt is not None
     if use_goal:
         kind = planner.goal
         value_grad = GOAL_GRADIENTS_NP.get(kind) or autograd_goal_grad_np(kind)
