@@ -319,15 +319,22 @@ def test_array_decoders_read_the_dropout_mask_and_follow_weight_updates(backend)
         ctx = model.encode(torch.rand(1, 4, 64, 64), torch.rand(1, 3))
 
 
-@pytest.mark.parametrize("operator", OPERATORS[:1] + OPERATORS[2:])
-def test_numpy_operator_gradients_equal_autograd(operator):
-    op = parse_operator(operator)
+def _tied_loglik_and_autograd(op):
+    """A [5, 12] log q with ties (plan 3: two members share the minimum; plan 7: two share
+    the maximum) and the autograd gradient of the operator's sum over plans."""
     g = torch.Generator().manual_seed(1)
     ll = torch.randn(5, 12, generator=g) * 10
     ll[1, 3] = ll[4, 3] = ll[:, 3].min() - 1.0
     ll[0, 7] = ll[2, 7] = ll[:, 7].max() + 1.0
     x = ll.clone().requires_grad_(True)
     (want,) = torch.autograd.grad(op(x).sum(), x)
+    return ll, want
+
+
+@pytest.mark.parametrize("operator", OPERATORS[:1] + OPERATORS[2:])
+def test_numpy_operator_gradients_equal_autograd(operator):
+    op = parse_operator(operator)
+    ll, want = _tied_loglik_and_autograd(op)
     value, got = fast_numpy.operator_value_grad_np(op, ll.numpy())
     np.testing.assert_allclose(value, op(ll).numpy(), rtol=1e-6, atol=1e-5)
     np.testing.assert_allclose(got, want.numpy(), rtol=1e-5, atol=1e-6)
@@ -440,12 +447,7 @@ def test_numba_operator_gradients_equal_autograd(operator):
     from rip_core.plan import fast_numba
 
     op = parse_operator(operator)
-    g = torch.Generator().manual_seed(1)
-    ll = torch.randn(5, 12, generator=g) * 10
-    ll[1, 3] = ll[4, 3] = ll[:, 3].min() - 1.0
-    ll[0, 7] = ll[2, 7] = ll[:, 7].max() + 1.0
-    x = ll.clone().requires_grad_(True)
-    (want,) = torch.autograd.grad(op(x).sum(), x)
+    ll, want = _tied_loglik_and_autograd(op)
     code, member, m, lam = fast_numba._operator_args(op, 5)
     value, got = np.empty(12, np.float32), np.empty((5, 12), np.float32)
     fast_numba._operator(code, member, m, lam, ll.numpy(), value, got)
