@@ -331,7 +331,7 @@ def test_memory_threads_and_ports_given_back_on_delete(tmp_path, start_server):
             after = _rss_mib()
             assert after - base <= max(0.5 * (peak - base), 4.0), (base, peak, after)
         gc.collect()
-        assert not [o for o in gc.get_objects() if isinstance(o, Session)]
+        assert not [o for o in gc.get_objects() if issubclass(type(o), Session)]  # type(): a dead weakref proxy in the heap raises on isinstance
         assert not [t.name for t in threading.enumerate() if t.name.startswith("session-")]
         assert len(threading.enumerate()) <= len(threads0) + 2
         for m in made:  # the viser servers are stopped: nothing listens on their ports
