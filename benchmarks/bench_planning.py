@@ -244,6 +244,24 @@ def _round_robin(rows: dict, observations, warmup: int):
     return wall, cpu, stages, plans
 
 
+def _back_to_back(rows: dict, observations, warmup: int, passes: int = 2) -> dict:
+    """Each agent alone over all the observations, one decision after another as ``rip
+    drive`` runs it (the round-robin table interleaves nine planners, so every decision
+    there starts with the others' data in the caches); agents alternate per pass, so load
+    drifts hit them alike. -> {name: {"cpu": median ms, "wall": median ms}}."""
+    cpu = {k: [] for k in rows}
+    wall = {k: [] for k in rows}
+    for _ in range(passes):
+        for name, agent in rows.items():
+            agent.reset()
+            for i, obs in enumerate(observations):
+                ms, cms, _ = _time(agent, obs)
+                if i >= warmup:
+                    wall[name].append(ms)
+                    cpu[name].append(cms)
+    return {k: {"cpu": float(np.median(cpu[k])), "wall": float(np.median(wall[k]))} for k in rows}
+
+
 def _scaling(make_agent, values, observations, warmup: int) -> dict:
     """cpu/wall medians for each value, the numba, numpy, torch and autograd loops
     round-robin per observation."""
@@ -375,6 +393,13 @@ def main() -> None:
         flops[k] = {"mflop": f / 1e6, "gflops": rate, "pct_peak": 100.0 * rate / peak["peak_gflops"]}
         print(f"{k:22s} {f / 1e6:7.1f} {cmed[k]:7.1f} {rate:8.1f} {flops[k]['pct_peak']:8.1f}%")
 
+    solo_rows = {k: rows[k] for k in ("gradient-numba", "gradient", "gradient-numpy", "gradient-autograd")}
+    solo = _back_to_back(solo_rows, observations, args.warmup)
+    print("# one planner at a time (each alone over the same decisions, as rip drive runs it; 2 passes): process CPU ms per decision, medians")
+    print(f"{'planner':22s} {'cpu med':>8s} {'wall med':>9s} {'vs numba':>9s} {'round-robin cpu':>16s}")
+    for k, v in solo.items():
+        print(f"{k:22s} {v['cpu']:8.1f} {v['wall']:9.1f} {v['cpu'] / solo['gradient-numba']['cpu']:8.2f}x {cmed[k]:16.1f}")
+
     scan_k = scan_n = None
     if args.scaling_decisions > 0:
         obs_s = observations[: args.scaling_decisions + 1]
@@ -418,12 +443,13 @@ def main() -> None:
     row = {"torch": "gradient", "numba": "gradient-numba", "numpy": "gradient-numpy", None: "gradient-autograd"}[default]
     g = cmed[row]
     print(f"default planner (gradient, the {default} loop: row {row}, K={K}, N=10, 12 steps, {args.threads} thread): cpu median {g:.1f} ms "
-          f"({'within' if g <= 10.0 else 'OVER'} the 10 ms target), wall median {med[row]:.1f} ms")
+          f"({'within' if g <= 10.0 else 'OVER'} the 10 ms target), wall median {med[row]:.1f} ms; alone: cpu median {solo[row]['cpu']:.1f} ms "
+          f"({'within' if solo[row]['cpu'] <= 10.0 else 'OVER'} the target)")
     if args.out:
         with open(args.out, "w") as f:
             json.dump({"model": what, "threads": args.threads, "load": {"start": load_start, "table": [load0, load1], "end": load2},
                        "peak": peak, "median_ms": med, "cpu_median_ms": cmed, "cpu_p90_ms": cp90, "candidates": ncand,
-                       "ratios": ratios, "agreement": agree, "flops": flops,
+                       "ratios": ratios, "agreement": agree, "flops": flops, "back_to_back": solo,
                        "scaling_k": {str(k): v for k, v in (scan_k or {}).items()},
                        "scaling_n": {str(k): v for k, v in (scan_n or {}).items()}, "compile": compiled, "default": default}, f, indent=1)
 
