@@ -45,6 +45,14 @@ def _argmax(x: np.ndarray) -> int:
     return int(np.argmax(x))
 
 
+_DIAGNOSTIC_OPS = tuple(parse_operator(name) for name in DIAGNOSTIC_OPERATORS)
+
+
+def _argmax_rows(x: np.ndarray) -> np.ndarray:
+    """``_argmax`` of every row of ``x [R, N]`` -> ``[R]`` int."""
+    return np.argmax(np.where(np.isnan(x), -np.inf, x), axis=-1)
+
+
 def decision_diagnostics(candidates: np.ndarray, loglik: np.ndarray, goal: np.ndarray, operator: Operator, chosen: int) -> dict[str, Any]:
     """The issue-12 diagnostics of one decision (the ``PlanResult`` fields of that name).
 
@@ -56,11 +64,13 @@ def decision_diagnostics(candidates: np.ndarray, loglik: np.ndarray, goal: np.nd
     g = np.asarray(goal, dtype=np.float64)
     K, N = ll.shape
     prior = np.asarray(operator(ll), dtype=np.float64)
-    choices = {name: _argmax(np.asarray(parse_operator(name)(ll)) + g) for name in DIAGNOSTIC_OPERATORS}
+    by_op = np.stack([np.asarray(op(ll), dtype=np.float64) for op in _DIAGNOSTIC_OPS]) + g  # [4, N]
+    picks = _argmax_rows(by_op)
+    choices = {name: int(i) for name, i in zip(DIAGNOSTIC_OPERATORS, picks)}
     var = ll.var(axis=0) if K else np.full(N, np.nan)  # Eq. (var) of every candidate
     spread = float("nan")
     if K >= 2:
-        best = [_argmax(ll[k] + g) for k in range(K)]
+        best = _argmax_rows(ll + g)  # each member's own best plan
         y = np.asarray(candidates, dtype=np.float64)[best]  # [K, T, 2]
         ade = np.linalg.norm(y[:, None] - y[None, :], axis=-1).mean(-1)  # [K, K]
         spread = float(ade[np.triu_indices(K, 1)].mean())
