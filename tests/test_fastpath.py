@@ -112,7 +112,7 @@ def test_fast_loops_and_autograd_choose_the_same_plans(shipped, recorded, operat
 
 
 def test_other_goal_terms_and_settings_match_too(shipped, recorded):
-    for kwargs in ({"goal": "route"}, {"goal": "points"}, {"steps": 30}, {"num_restarts": 3, "goal_weight": 0.5}, {"half_width": 0.5, "reach": 0}, {"num_restarts": 40}):
+    for kwargs in ({"goal": "route"}, {"goal": "points"}, {"steps": 30}, {"num_restarts": 3, "goal_weight": 0.5}, {"half_width": 0.5, "reach": 0}, {"num_restarts": 40}, {"num_restarts": 23}):
         for obs, corridor in recorded[:2]:
             outs = _plan_all(shipped, obs, corridor, "wcm", **kwargs)
             for backend in BACKENDS:
@@ -554,3 +554,96 @@ def test_numba_is_asked_for_clearly_and_the_default_does_without_it(monkeypatch)
     monkeypatch.delenv("RIP_FAST_PLANNER")
     assert make_planner("gradient").fast_backend == "torch"  # the default without numba
     assert make_planner("gradient", fast=True).fast_backend == "torch"
+
+
+# ----------------------------------------------------------------------------- the numba sampler, gemm and goal values
+
+
+@needs_numba
+@pytest.mark.parametrize("per", [1, 2, 7])
+def test_numba_sampler_draws_the_torch_samplers_plans_from_the_same_stream(shipped, scenes, per):
+    """The compiled ancestral sampler (the gradient planner's restarts under numba) gives
+    the torch sampler's plans for the same seed, and leaves the generator where torch
+    leaves it (the next decision's normals are the same too)."""
+    from rip_core.plan import fast_numba
+
+    model = shipped.model
+    for obs in scenes[:2]:
+        ctx = encode_observation(model, obs, shipped.normaliser)
+        g_t, g_n = torch.Generator().manual_seed(11), torch.Generator().manual_seed(11)
+        with torch.no_grad():
+            want = model.sample_from_context(ctx, per, g_t)
+        got = fast_numba.sample_numba(model, ctx, per, g_n)
+        assert got.shape == want.shape == (5, 1, per, 8, 2)
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-4)  # metres, after 8 steps of float rounding
+        assert torch.equal(torch.randn(3, generator=g_t), torch.randn(3, generator=g_n))
+
+
+@needs_numba
+@pytest.mark.parametrize("shape", [(10, 68, 200), (10, 196, 72), (7, 12, 20), (3, 8, 16), (5, 4, 13)])
+def test_numba_gemm_register_blocks_equal_a_float64_matmul(shape):
+    """``_gemm``: the 5-plan register blocks (16 and 8 columns), the columns past the last
+    multiple of 8 and the single-plan tail rows all give bias + A W."""
+    from rip_core.plan import fast_numba
+
+    N, C, R = shape
+    rng = np.random.default_rng(N * 1000 + C + R)
+    A = rng.standard_normal((N, C)).astype(np.float32)
+    W = rng.standard_normal((C, R)).astype(np.float32)
+    B = rng.standard_normal(R).astype(np.float32)
+    O = np.full((N, R), np.nan, np.float32)
+    fast_numba._gemm(A, W, B, O, C, R)
+    np.testing.assert_allclose(O, A.astype(np.float64) @ W + B, rtol=1e-5, atol=1e-4 * np.sqrt(C))
+
+
+@needs_numba
+def test_numba_logf_is_log_to_float32_precision():
+    from numba import njit
+
+    from rip_core.plan import fast_numba
+
+    @njit
+    def logs(x, out):
+        for i in range(x.shape[0]):
+            out[i] = fast_numba._logf(x[i])
+
+    x = np.concatenate([np.geomspace(1e-30, 1e30, 20001), np.linspace(0.5, 2.0, 1001)]).astype(np.float32)
+    out = np.empty_like(x)
+    logs(x, out)
+    np.testing.assert_allclose(out, np.log(x.astype(np.float64)), rtol=2e-7, atol=2e-7)
+
+
+@needs_numba
+@pytest.mark.parametrize("kind", ["route", "lane", "points"])
+def test_numba_goal_values_equal_the_torch_goal_term(shipped, recorded, kind):
+    """``Planner.goal_values`` under the numba backend (the step record's goal term) is
+    the torch goal term of the same plans."""
+    p_n = make_planner("gradient", fast="numba", goal=kind)
+    p_t = make_planner("gradient", fast="torch", goal=kind)
+    for obs, corridor in recorded[:3]:
+        y = p_n.plan(shipped.model, obs, ego_norm=shipped.normaliser).candidates
+        got = p_n.goal_values(y, obs.goals, 0.5, corridor)
+        want = p_t.goal_values(y, obs.goals, 0.5, corridor)
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-3)
+        assert np.ptp(want) > 0  # the plans differ in their goal term: the check means something
+
+
+@needs_numba
+def test_numba_loop_in_chunks_keeps_every_restart_and_the_trace(shipped, recorded):
+    """``_decide`` runs the restarts in chunks of ``CHUNK`` plans (23 = two full chunks and
+    a remainder of 3, which takes the gemm's single-plan rows): every restart's best
+    iterate and the per-iterate max are those of the torch loop, which plans all N at once."""
+    from rip_core.plan import fast_numba
+
+    assert fast_numba.CHUNK == 10
+    obs, corridor = recorded[1]
+    outs = {}
+    for backend in ("numba", "torch"):
+        p = make_planner("gradient", fast=backend, num_restarts=23, goal="route")
+        p.reset(3)
+        outs[backend] = p.plan(shipped.model, obs, ego_norm=shipped.normaliser, corridor=corridor)
+    a, b = outs["numba"], outs["torch"]
+    assert a.candidates.shape == (23, 8, 2)
+    np.testing.assert_allclose(a.candidates, b.candidates, rtol=0, atol=1e-3)
+    np.testing.assert_allclose(a.info["objective_trace"], b.info["objective_trace"], rtol=1e-5, atol=1e-3)
+    assert a.chosen == b.chosen

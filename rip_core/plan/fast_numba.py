@@ -9,16 +9,22 @@ runs every iteration,
 
 - the fused ensemble decoder's forward, member by member and step by step: a step's
   ``[h_i; s_i] -> [mu head, scale head, -r, -z, W_hn h + b_hn]`` product is a small gemm
-  written as loops (``_gemm``: the output row contiguous, blocked over 5 plans and 4
-  input rows, so LLVM vectorises the inner loop with AVX FMAs), then the gates in a
-  few passes a plan (sigmoid and tanh through ``_expf``, a Cephes-style float32 exp
-  that vectorises, instead of libm's scalar one);
+  (``_gemm``: 5 plans x 16 or 8 output columns held in AVX registers over the whole
+  sum, a micro-kernel emitted as LLVM IR by ``_make_block``, since LLVM's loop
+  vectoriser keeps the accumulators in memory), then the gates in a few passes a plan
+  (sigmoid and tanh through ``_expf``, a Cephes-style float32 exp that vectorises,
+  instead of libm's scalar one), and the Gaussian terms (softplus, log sigma through
+  ``_logf``) in one vectorised pass a plan;
 - its backward in the plans only, one gemm a step against the transposed weights;
 - the operator's gradient in closed form (``single``, ``bcm``, ``ma``, ``wcm``,
   ``cvar``, ``mean_var``: the formulas of ``fast.operator_value_grad``);
 - the goal term's value and gradient in closed form (``route``, ``lane``, ``points``,
   the formulas of ``fast.GOAL_GRADIENTS``);
 - Adam (``torch.optim.Adam``'s single-tensor arithmetic) and the best-iterate rule.
+
+Beside the loop: ``sample_numba``, the restarts' ancestral sampling (the same torch
+normals, so the same plans as the torch sampler), and ``goal_values_numba``, the step
+record's goal term of the final candidates.
 
 A goal term without a numba closed form (one registered with
 ``fast_numpy.register_goal_gradient_np``, or a replaced built-in) runs the same
@@ -48,12 +54,13 @@ import numpy as np
 import torch
 from llvmlite import ir as _ir
 from numba import njit, types
+from numba.core import cgutils
 from numba.extending import intrinsic
 
 from .aggregate import DEFAULT_REACH, Operator
 from . import fast_numpy as _fnp
 
-__all__ = ["optimise_numba", "NumbaDecoder", "numba_weights", "OPERATOR_CODES", "GOAL_CODES"]
+__all__ = ["optimise_numba", "sample_numba", "goal_values_numba", "NumbaDecoder", "numba_weights", "OPERATOR_CODES", "GOAL_CODES"]
 
 _F32 = np.float32
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -75,6 +82,8 @@ _E0, _E1, _E2, _E3, _E4, _E5 = (_F32(v) for v in (1.9875691500e-4, 1.3981999507e
 _EXP_HI, _EXP_LO = _F32(88.0), _F32(-87.0)
 _T0, _T1, _T2, _T3, _T4 = (_F32(v) for v in (-5.70498872745e-3, 2.06390887954e-2, -5.37397155531e-2, 1.33314422036e-1, -3.33332819422e-1))
 _TANH_SMALL = _F32(0.625)
+_SQRTHF = _F32(0.707106781186547524)
+_L0, _L1, _L2, _L3, _L4, _L5, _L6, _L7, _L8 = (_F32(v) for v in (7.0376836292e-2, -1.1514610310e-1, 1.1676998740e-1, -1.2420140846e-1, 1.4249322787e-1, -1.6668057665e-1, 2.0000714765e-1, -2.4999993993e-1, 3.3333331174e-1))
 _SOFTPLUS_T = _F32(20.0)
 
 
@@ -90,6 +99,43 @@ def _i2f(typingctx, x):
         return builder.bitcast(args[0], _ir.FloatType())
 
     return sig, codegen
+
+
+@intrinsic
+def _f2i(typingctx, x):
+    """The int32 with the bits of float32 ``x`` (a bitcast)."""
+    sig = types.int32(types.float32)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], _ir.IntType(32))
+
+    return sig, codegen
+
+
+@njit(inline="always", **_JIT)
+def _logf(x):
+    """log x in float32 for normal x > 0 (Cephes logf: |rel. error| < 2e-7; vectorises)."""
+    bits = _f2i(x)
+    e = (bits >> np.int32(23)) - np.int32(126)
+    m = _i2f((bits & np.int32(0x007FFFFF)) | np.int32(0x3F000000))  # x = m 2^e, m in [0.5, 1)
+    if m < _SQRTHF:
+        e = e - np.int32(1)
+        m = m + m - _ONE
+    else:
+        m = m - _ONE
+    ef = np.float32(e)
+    z = m * m
+    p = _L0
+    p = p * m + _L1
+    p = p * m + _L2
+    p = p * m + _L3
+    p = p * m + _L4
+    p = p * m + _L5
+    p = p * m + _L6
+    p = p * m + _L7
+    p = p * m + _L8
+    y = p * m * z + ef * _C2 - _HALF * z
+    return m + y + ef * _C1
 
 
 @njit(inline="always", **_JIT)
@@ -129,41 +175,112 @@ def _tanhf(x):
 # ----------------------------------------------------------------------------- gemm
 
 
+def _make_block(ROWS: int, VECS: int):
+    """An intrinsic ``block(O, W, A, B, n, jb, C)``: ``O[n:n+ROWS, jb:jb+8 VECS] =
+    B[jb:...] + sum_{c < C} A[n:n+ROWS, c] W[c, jb:...]`` with the ROWS x VECS
+    accumulators held in AVX registers over the whole sum (``<8 x float>`` and
+    ``llvm.fma``: the register blocking LLVM's loop vectoriser does not find for the
+    loop form; the sum runs over c in order, as ``_gemm``'s loop form). No bounds checks:
+    the caller keeps the block inside the arrays (2-D, C-contiguous, float32)."""
+
+    @intrinsic
+    def block(typingctx, O, W, A, B, n, jb, C):
+        for a in (O, W, A):
+            if not (isinstance(a, types.Array) and a.ndim == 2 and a.layout == "C" and a.dtype == types.float32):
+                raise TypeError(f"the gemm block needs 2-D C-contiguous float32 arrays, got {a}")
+        if not (isinstance(B, types.Array) and B.ndim == 1 and B.layout == "C" and B.dtype == types.float32):
+            raise TypeError(f"the gemm block needs a 1-D C-contiguous float32 bias, got {B}")
+        sig = types.void(O, W, A, B, n, jb, C)
+        def codegen(context, builder, signature, args):
+            Ov, Wv, Av, Bv, nv, jbv, Cv = args
+            Ot, Wt, At, Bt = signature.args[:4]
+            oa = context.make_array(Ot)(context, builder, Ov)
+            wa = context.make_array(Wt)(context, builder, Wv)
+            aa = context.make_array(At)(context, builder, Av)
+            ba = context.make_array(Bt)(context, builder, Bv)
+            i64 = _ir.IntType(64)
+            f32 = _ir.FloatType()
+            vt = _ir.VectorType(f32, 8)
+            vp = vt.as_pointer()
+            four = _ir.Constant(i64, 4)
+            def row_stride(arr):  # elements
+                st = cgutils.unpack_tuple(builder, arr.strides)
+                return builder.sdiv(st[0], four)
+            ldo, ldw, lda = row_stride(oa), row_stride(wa), row_stride(aa)
+            nv = builder.sext(nv, i64) if nv.type.width < 64 else nv
+            jbv = builder.sext(jbv, i64) if jbv.type.width < 64 else jbv
+            Cv = builder.sext(Cv, i64) if Cv.type.width < 64 else Cv
+            fma = cgutils.get_or_insert_function(builder.module, _ir.FunctionType(vt, [vt, vt, vt]), "llvm.fma.v8f32")
+            bptr = builder.gep(ba.data, [jbv])
+            init = [builder.load(builder.bitcast(builder.gep(bptr, [_ir.Constant(i64, 8 * v)]), vp), align=4) for v in range(VECS)]
+            a_rows = [builder.gep(aa.data, [builder.mul(builder.add(nv, _ir.Constant(i64, r)), lda)]) for r in range(ROWS)]
+            wbase = builder.gep(wa.data, [jbv])
+            pre = builder.block
+            fn = builder.function
+            hdr = fn.append_basic_block("blk_hdr"); body = fn.append_basic_block("blk_body"); done = fn.append_basic_block("blk_done")
+            builder.branch(hdr)
+            builder.position_at_end(hdr)
+            cphi = builder.phi(i64)
+            cphi.add_incoming(_ir.Constant(i64, 0), pre)
+            acc = [[builder.phi(vt) for v in range(VECS)] for r in range(ROWS)]
+            for r in range(ROWS):
+                for v in range(VECS):
+                    acc[r][v].add_incoming(init[v], pre)
+            builder.cbranch(builder.icmp_signed("<", cphi, Cv), body, done)
+            builder.position_at_end(body)
+            wrow = builder.gep(wbase, [builder.mul(cphi, ldw)])
+            ws = [builder.load(builder.bitcast(builder.gep(wrow, [_ir.Constant(i64, 8 * v)]), vp), align=4) for v in range(VECS)]
+            undef = _ir.Constant(vt, _ir.Undefined)
+            zmask = _ir.Constant(_ir.VectorType(_ir.IntType(32), 8), [0] * 8)
+            new = []
+            for r in range(ROWS):
+                a = builder.load(builder.gep(a_rows[r], [cphi]))
+                splat = builder.shuffle_vector(builder.insert_element(undef, a, _ir.Constant(_ir.IntType(32), 0)), undef, zmask)
+                new.append([builder.call(fma, [splat, ws[v], acc[r][v]]) for v in range(VECS)])
+            cn = builder.add(cphi, _ir.Constant(i64, 1))
+            endb = builder.block
+            cphi.add_incoming(cn, endb)
+            for r in range(ROWS):
+                for v in range(VECS):
+                    acc[r][v].add_incoming(new[r][v], endb)
+            builder.branch(hdr)
+            builder.position_at_end(done)
+            for r in range(ROWS):
+                orow = builder.gep(oa.data, [builder.add(builder.mul(builder.add(nv, _ir.Constant(i64, r)), ldo), jbv)])
+                for v in range(VECS):
+                    builder.store(acc[r][v], builder.bitcast(builder.gep(orow, [_ir.Constant(i64, 8 * v)]), vp), align=4)
+            return context.get_dummy_value()
+        return sig, codegen
+
+    return block
+
+
+_block5x16 = _make_block(5, 2)
+_block5x8 = _make_block(5, 1)
+
+
 @njit(**_JIT)
 def _gemm(A, W, B, O, C, R):
-    """``O[n, :R] = B[:R] + sum_{c < C} A[n, c] W[c, :R]`` for every row n of A (C a
-    multiple of 4): 5 plans at a time, 4 input rows an inner pass, the output row
-    contiguous (the inner loop vectorises: 4 rows of W and 5 output rows a pass, 20
-    FMAs per 9 loads and 5 stores; the fastest blocking measured here for the
-    decoder's [10 x 68] x [68 x 196] and [10 x 196] x [196 x 72])."""
+    """``O[n, :R] = B[:R] + sum_{c < C} A[n, c] W[c, :R]`` for every row n of A: 5 plans
+    at a time in register blocks of 16 and 8 output columns (``_make_block``: R a
+    multiple of 8), the last rows in the loop form (1 plan, 4 input rows a pass, the
+    output row contiguous, C a multiple of 4: the inner loop vectorises)."""
     N = A.shape[0]
     n = 0
     while n + 4 < N:
-        o0, o1, o2, o3, o4 = O[n], O[n + 1], O[n + 2], O[n + 3], O[n + 4]
-        for j in range(R):
-            b = B[j]
-            o0[j] = b
-            o1[j] = b
-            o2[j] = b
-            o3[j] = b
-            o4[j] = b
-        for c in range(0, C, 4):
-            a00, a01, a02, a03 = A[n, c], A[n, c + 1], A[n, c + 2], A[n, c + 3]
-            a10, a11, a12, a13 = A[n + 1, c], A[n + 1, c + 1], A[n + 1, c + 2], A[n + 1, c + 3]
-            a20, a21, a22, a23 = A[n + 2, c], A[n + 2, c + 1], A[n + 2, c + 2], A[n + 2, c + 3]
-            a30, a31, a32, a33 = A[n + 3, c], A[n + 3, c + 1], A[n + 3, c + 2], A[n + 3, c + 3]
-            a40, a41, a42, a43 = A[n + 4, c], A[n + 4, c + 1], A[n + 4, c + 2], A[n + 4, c + 3]
-            w0, w1, w2, w3 = W[c], W[c + 1], W[c + 2], W[c + 3]
-            for j in range(R):
-                x0 = w0[j]
-                x1 = w1[j]
-                x2 = w2[j]
-                x3 = w3[j]
-                o0[j] = o0[j] + a00 * x0 + a01 * x1 + a02 * x2 + a03 * x3
-                o1[j] = o1[j] + a10 * x0 + a11 * x1 + a12 * x2 + a13 * x3
-                o2[j] = o2[j] + a20 * x0 + a21 * x1 + a22 * x2 + a23 * x3
-                o3[j] = o3[j] + a30 * x0 + a31 * x1 + a32 * x2 + a33 * x3
-                o4[j] = o4[j] + a40 * x0 + a41 * x1 + a42 * x2 + a43 * x3
+        jb = 0
+        while jb + 16 <= R:
+            _block5x16(O, W, A, B, n, jb, C)
+            jb += 16
+        while jb + 8 <= R:
+            _block5x8(O, W, A, B, n, jb, C)
+            jb += 8
+        for r in range(n, n + 5):  # columns past the last multiple of 8 (none in the planner's layouts)
+            for j in range(jb, R):
+                acc = B[j]
+                for c in range(C):
+                    acc += A[r, c] * W[c, j]
+                O[r, j] = acc
         n += 5
     while n < N:
         o0 = O[n]
@@ -266,7 +383,7 @@ def _forward(y, ps, min_scale, const, WF, WT, BF, WN, GN, H0, INP, X, NS, HT, Z,
     N, T, D = y.shape
     H = H0.shape[1]
     hd = 2 * D
-    RF = hd + 3 * H
+    TERM = np.empty(T * D, np.float32)  # log sigma + z^2 / 2 of one plan's steps
     for n in range(N):
         for t in range(T):
             for d in range(D):
@@ -297,24 +414,29 @@ def _forward(y, ps, min_scale, const, WF, WT, BF, WN, GN, H0, INP, X, NS, HT, Z,
             for e in range(hd):
                 HT[k, n, e] = Bk[e] + _dot8(hT, WT[k, e], H)
         for n in range(N):
-            nll = 0.0
+            zk, sk, gk = Z[k, n], SIG[k, n], SG[k, n]
             for t in range(T):  # the Gaussian of step t + 1 reads the heads of h_{t+1}
                 heads = X[k, t + 1, n] if t + 1 < T else HT[k, n]
-                for d in range(D):
-                    raw = heads[D + d]
-                    if raw > _SOFTPLUS_T:  # torch's softplus threshold
-                        sp = raw
-                        sg = _ONE
-                    else:
-                        e = np.float32(math.exp(raw))
-                        sp = np.float32(math.log1p(e))
-                        sg = e / (_ONE + e)
-                    sigma = sp + min_scale
-                    z = (SS[n, t + 1, d] - (SS[n, t, d] + heads[d])) / sigma
-                    Z[k, n, t, d] = z
-                    SIG[k, n, t, d] = sigma
-                    SG[k, n, t, d] = sg
-                    nll += math.log(sigma) + 0.5 * z * z
+                for d in range(D):  # gathered: raw scale -> SG, the residual of the mean -> Z
+                    gk[t, d] = heads[D + d]
+                    zk[t, d] = SS[n, t + 1, d] - (SS[n, t, d] + heads[d])
+            zf, sf, gf = zk.reshape(-1), sk.reshape(-1), gk.reshape(-1)
+            for j in range(T * D):  # one vectorised pass: softplus, its slope, log sigma
+                raw = gf[j]
+                e = _expf(raw)
+                u = _ONE + e
+                lu = _logf(u)
+                sp = e if u == _ONE else lu * (e / (u - _ONE))  # log1p(e), accurate for small e
+                big = raw > _SOFTPLUS_T  # torch's softplus threshold
+                sigma = (raw if big else sp) + min_scale
+                z = zf[j] / sigma
+                zf[j] = z
+                sf[j] = sigma
+                gf[j] = _ONE if big else e / u
+                TERM[j] = _logf(sigma) + _HALF * z * z
+            nll = 0.0
+            for j in range(T * D):  # (a sum in its written order: not vectorised, kept apart)
+                nll += TERM[j]
             ll[k, n] = np.float32(const - nll)
 
 
@@ -607,11 +729,44 @@ def _best(y, ll, s, best_y, best_ll, best_s, first):
 def _decide(y, steps, lr, w_goal, op_code, member, m, lam, goal_code, gf, GL, LA, LAB, PW, PB, TAB,
             ps, min_scale, const, WF, BF, WB, WN, GN, H0, best_y, best_ll, best_s, s_init, s_last, trace):
     """The whole decision: ``steps`` Adam steps on ``y [N, T, D]`` (in place), the
-    objective at every iterate; the best iterate of every restart into ``best_*``."""
+    objective at every iterate; the best iterate of every restart into ``best_*``.
+
+    The restarts are independent (the operator and the goal term act plan by plan, Adam
+    elementwise), so they run in chunks of ``CHUNK`` plans, every iteration of one chunk
+    before the next: the work arrays stay the size of one chunk (in L2 here), and the
+    cost is linear in N (one array for all N spills to memory at N ~ 100 and beyond).
+    ``trace`` is the max over all plans of each iterate, as one pass over N gives it."""
+    N, T, D = y.shape
+    K, CP, RFP = WF.shape
+    H = H0.shape[1]
+    trace[:] = -np.inf
+    ctrace = np.empty(trace.shape[0], np.float64)
+    full = _buffers(K, min(N, CHUNK), T, H, D, CP, RFP, WB.shape[2])  # made once, reused by every full chunk
+    rest = _buffers(K, max(N % CHUNK, 1), T, H, D, CP, RFP, WB.shape[2])
+    for a in range(0, N, CHUNK):
+        b = min(N, a + CHUNK)
+        bll = np.empty((K, b - a), np.float32)
+        bufs = full if b - a == min(N, CHUNK) else rest
+        _decide_chunk(y[a:b], steps, lr, w_goal, op_code, member, m, lam, goal_code, gf, GL, LA, LAB, PW, PB, TAB,
+                      ps, min_scale, const, WF, BF, WB, WN, GN, H0, best_y[a:b], bll, best_s[a:b], s_init[a:b], s_last[a:b], ctrace, bufs)
+        best_ll[:, a:b] = bll
+        for i in range(trace.shape[0]):
+            trace[i] = max(trace[i], ctrace[i])
+
+
+#: plans per chunk of ``_decide`` (two 5-plan gemm blocks)
+CHUNK = 10
+
+
+@njit(**_JIT)
+def _decide_chunk(y, steps, lr, w_goal, op_code, member, m, lam, goal_code, gf, GL, LA, LAB, PW, PB, TAB,
+                  ps, min_scale, const, WF, BF, WB, WN, GN, H0, best_y, best_ll, best_s, s_init, s_last, trace, bufs):
+    """``_decide`` on one chunk of plans (all arrays the chunk's, C-contiguous; ``bufs``
+    the work arrays of ``_buffers`` for this chunk's size)."""
     K, CP, RFP = WF.shape
     N, T, D = y.shape
     H = H0.shape[1]
-    INP, X, NS, HT, Z, SIG, SG, SS, DG, DGIN, DIN, DHD, DH, DS, ZB = _buffers(K, N, T, H, D, CP, RFP, WB.shape[2])
+    INP, X, NS, HT, Z, SIG, SG, SS, DG, DGIN, DIN, DHD, DH, DS, ZB = bufs
     ll = np.empty((K, N), np.float32)
     s = np.empty(N, np.float32)
     gop = np.empty((K, N), np.float32)
@@ -642,6 +797,59 @@ def _decide(y, steps, lr, w_goal, op_code, member, m, lam, goal_code, gf, GL, LA
                     for d in range(D):
                         grad[n, t, d] = grad[n, t, d] + wg * np.float32(gg[n, t, d])
         _adam(y, grad, m1, v2, i + 1, lr, 0.9, 0.999, 1e-8)
+
+
+# ----------------------------------------------------------------------------- sampling
+
+
+@njit(**_JIT)
+def _sample(eps, ps, min_scale, WF, BF, WB, WN, GN, H0, out):
+    """Ancestral sampling (Eq. r2p2) of ``M`` plans per member: ``eps [T, K, M, D]``
+    standard normals (the torch stream, drawn outside) -> ``out [K, M, T, D]`` metres.
+    The step-t Gaussian reads the heads of h_{t+1}, whose gates read [h_t; s_t]: the
+    heads come first (the scale and mean head columns read h only), then s_{t+1}."""
+    K, CP, RFP = WF.shape
+    T, _, M, D = eps.shape
+    H = H0.shape[1]
+    hd = 2 * D
+    INP = np.zeros((2, M, CP), np.float32)  # [h; s; 0 pad] of this step and the next
+    X = np.zeros((M, RFP), np.float32)
+    NS = np.zeros(H, np.float32)
+    for k in range(K):
+        Wk, Bk, WNk, GNk, WBk = WF[k], BF[k], WN[k], GN[k], WB[k]
+        for n in range(M):
+            for j in range(CP):
+                INP[0, n, j] = H0[k, j] if j < H else _ZERO
+        for t in range(T):
+            a, b = t % 2, (t + 1) % 2
+            _gemm(INP[a], Wk, Bk, X, CP, RFP)
+            for n in range(M):
+                _gates(X[n], INP[a, n], INP[b, n], NS, WNk[0], WNk[1], GNk, H, hd)
+                hn = INP[b, n]
+                for d in range(D):
+                    delta = Bk[d] + _dot8(hn, WBk[d], H)
+                    raw = Bk[D + d] + _dot8(hn, WBk[D + d], H)
+                    sp = raw if raw > _SOFTPLUS_T else np.float32(math.log1p(math.exp(raw)))
+                    st = INP[a, n, H + d] + delta + (sp + min_scale) * eps[t, k, n, d]
+                    INP[b, n, H + d] = st
+                    out[k, n, t, d] = st * ps
+
+
+def sample_numba(model: Any, ctx: Any, n: int, generator: "torch.Generator | None") -> torch.Tensor:
+    """``EnsembleImitativeModel.sample_from_context`` of a one-observation context
+    through the compiled kernels -> ``[K, 1, n, T, D]`` metres. The normals are drawn
+    as ``_sample_fast`` draws them (one ``torch.randn((K, n, D))`` a step, the same
+    generator), so the same seed gives the same plans up to float rounding."""
+    dec = NumbaDecoder.__new__(NumbaDecoder)
+    _layouts(dec, model, ctx, numba_weights(model))
+    K, H, D, T, _ = dec.dims
+    n = int(n)
+    eps = np.empty((T, K, n, D), _F32)
+    for t in range(T):
+        eps[t] = torch.randn((K, n, D), generator=generator, dtype=torch.float32).numpy()
+    out = np.empty((K, n, T, D), _F32)
+    _sample(eps, dec.ps, dec.min_scale, dec.WF, dec.BF, dec.WB, dec.WN, dec.GN, dec.H0, out)
+    return torch.from_numpy(out).reshape(K, 1, n, T, D)
 
 
 # ----------------------------------------------------------------------------- weights
@@ -775,6 +983,22 @@ def _numba_goal(kind: str) -> bool:
 
 
 # ----------------------------------------------------------------------------- entry
+
+
+def goal_values_numba(planner: Any, y: np.ndarray, goals: np.ndarray, epsilon: float, corridor: Any = None) -> "np.ndarray | None":
+    """log p(G|y) of plans ``y [N, T, 2]`` (float32) under ``planner``'s goal kind through
+    the compiled goal kernels -> ``[N]`` float64, or None for a kind without a compiled
+    closed form (the caller scores it with torch)."""
+    kind = planner.goal
+    if not _numba_goal(kind):
+        return None
+    y = np.ascontiguousarray(y, dtype=_F32)
+    N, T, _ = y.shape
+    reach = planner.reach if planner.reach is not None else DEFAULT_REACH.get(kind)
+    consts = _goal_constants(kind, np.asarray(goals, _F32).reshape(-1, 2), epsilon, reach, corridor, getattr(planner, "half_width", None), T)
+    gv, gg = np.zeros(N, np.float64), np.zeros((N, T, 2), np.float64)
+    _goal(GOAL_CODES[kind], y, *consts, np.empty(consts[2].shape[1], _F32), gv, gg)
+    return gv
 
 
 def _operator_args(op: Operator, K: int) -> tuple[int, int, int, float]:

@@ -272,6 +272,12 @@ class Planner:
         g = _goals_tensor(goals, y)
         if g is None or g.shape[0] == 0 or self.goal_weight == 0.0:
             return np.zeros(y.shape[0])
+        if getattr(self, "fast_backend", None) == "numba" and y.shape[-1] == 2:  # the compiled goal kernels
+            from .fast_numba import goal_values_numba
+
+            v = goal_values_numba(self, y.numpy(), g.numpy(), epsilon, corridor)
+            if v is not None:
+                return self.goal_weight * v
         with torch.no_grad():
             v = goal_term(y, g, epsilon, self.goal, self.reach, corridor, self.half_width)
         return self.goal_weight * v.double().numpy()
@@ -396,12 +402,26 @@ class GradientPlanner(Planner):
         self.steps = int(steps)
         self.lr = float(lr)
 
+    def _numba_ok(self, model: Any, ctx: Any) -> bool:
+        """True when the numba loop runs this decision: the numba backend, a float32 CPU
+        ensemble context of one observation (``fast.fast_supported``), 2-D plans."""
+        if self.fast_backend != "numba":
+            return False
+        from .fast import fast_supported
+
+        return bool(fast_supported(model, ctx) and ctx.gi.device.type == "cpu" and ctx.gi.dtype == torch.float32 and model.config.pos_dim == 2)
+
     def initial_plans(self, model: Any, ctx: Any) -> Tensor:
         """N restarts from the members' samples: ``ceil(N/K)`` per member, first N kept -> ``[N,T,2]``."""
         K = int(getattr(model, "num_members", 1))
         per = -(-self.num_restarts // K)
-        with torch.no_grad():
-            y0 = _samples(model, ctx, per, self.generator)  # [K*per, T, 2], member-major
+        if self._numba_ok(model, ctx):  # the compiled sampler: the same normals, the same plans
+            from .fast_numba import sample_numba
+
+            y0 = sample_numba(model, ctx, per, self.generator)[:, 0].reshape(-1, int(model.config.horizon), 2)
+        else:
+            with torch.no_grad():
+                y0 = _samples(model, ctx, per, self.generator)  # [K*per, T, 2], member-major
         if per * K > self.num_restarts:
             # interleave members so the first N keep as many members as possible
             y0 = y0.reshape(K, per, *y0.shape[1:]).transpose(0, 1).reshape(-1, *y0.shape[1:])
@@ -428,7 +448,7 @@ class GradientPlanner(Planner):
 
             if fast_supported(model, ctx):
                 cpu32 = ctx.gi.device.type == "cpu" and ctx.gi.dtype == torch.float32
-                if self.fast_backend == "numba" and cpu32 and model.config.pos_dim == 2 and op.name in _NUMBA_OPERATORS:
+                if self._numba_ok(model, ctx) and op.name in _NUMBA_OPERATORS:
                     from .fast_numba import optimise_numba
 
                     return optimise_numba(self, model, ctx, y0, goals, op, epsilon, steps)
