@@ -170,8 +170,9 @@ class ImitativeContext:
         gi: ``[*L, B, 3H]`` context part of the GRU input projection incl. bias (ensemble only).
         head_mask: ``[*L, B, H]`` dropout mask on the GRU outputs, shared over plans and time
             steps (one theta-sample per context), or None when dropout is off.
-        derived: ensemble only: the decoder's parameter layouts (``_derive``), made once per
-            encode and re-made when the parameters are no longer the same tensors/versions.
+        derived: ensemble only: the decoder's parameter layouts (``_derive``), made on the
+            context's first torch decode and re-made when the parameters are no longer the
+            same tensors/versions.
     """
 
     feat: Tensor
@@ -565,8 +566,9 @@ class EnsembleImitativeModel(nn.Module):
         h0 = torch.tanh(_blinear(feat, P["h0_fc.weight"], P["h0_fc.bias"]))
         w_ctx = P["gru.weight_ih_l0"][:, :, c.pos_dim :]  # [K, 3H, F]: context columns of W_ih
         gi = _blinear(feat, w_ctx, P["gru.bias_ih_l0"])  # [K, B, 3H], computed once per context
-        derived = _derive(tuple(P[n] for n in _DENSITY_PARAMS), gi, c.pos_dim)
-        return ImitativeContext(feat=feat, h0=h0, gi=gi, head_mask=head_mask, derived=derived)
+        # the decoder's layouts (``derived``) are made on first use by the torch decoder and
+        # kept on the context: the compiled planner (plan/fast_numba.py) never needs them
+        return ImitativeContext(feat=feat, h0=h0, gi=gi, head_mask=head_mask)
 
     def encode(self, raster: Tensor, ego: Tensor) -> ImitativeContext:
         """Encode each context once for all K members -> context with leading ``[K, B]``."""
@@ -628,7 +630,7 @@ class EnsembleImitativeModel(nn.Module):
         gi = ctx.gi
         d = ctx.derived
         if d is None or not d.valid_for(params + (gi,)):
-            d = _derive(params, gi, self.config.pos_dim)
+            d = ctx.derived = _derive(params, gi, self.config.pos_dim)
         args = (y, gi, ctx.h0) + params
         if torch.is_grad_enabled() and any(a.requires_grad for a in args):
             # leaves get an alias with a grad_fn: backward asks the engine which grads are used
@@ -727,7 +729,7 @@ class EnsembleImitativeModel(nn.Module):
         )
         d = ctx.derived
         if d is None or not d.valid_for(params + (ctx.gi,)):
-            d = _derive(params, ctx.gi, D)
+            d = ctx.derived = _derive(params, ctx.gi, D)
         if d.sampling is None:
             w_ih, w_hh, b_hh = params[:3]
             w_pos = w_ih[:, :, :D]

@@ -92,7 +92,7 @@ class FusedDecoder:
         self.ctx = ctx
         d = ctx.derived
         if d is None or not d.valid_for(self.params + (ctx.gi,)):
-            d = _derive(self.params, ctx.gi, self.config.pos_dim)
+            d = ctx.derived = _derive(self.params, ctx.gi, self.config.pos_dim)
         self.d = d
         K = ctx.gi.shape[0]
         H = self.params[1].shape[-1]
