@@ -39,17 +39,12 @@ __all__ = ["AGENT_NAMES", "RIP_AGENT_NAMES", "RIPAgent", "CILAgent", "make_agent
 DIAGNOSTIC_OPERATORS = ("single", "bcm", "ma", "wcm")
 
 
-def _argmax(x: np.ndarray) -> int:
-    """argmax, NaN never chosen, ties to the lowest index (``aggregate.select``'s rule)."""
-    x = np.where(np.isnan(x), -np.inf, x)
-    return int(np.argmax(x))
-
-
 _DIAGNOSTIC_OPS = tuple(parse_operator(name) for name in DIAGNOSTIC_OPERATORS)
 
 
-def _argmax_rows(x: np.ndarray) -> np.ndarray:
-    """``_argmax`` of every row of ``x [R, N]`` -> ``[R]`` int."""
+def _argmax(x: np.ndarray) -> Any:
+    """argmax over the last axis, NaN never chosen, ties to the lowest index
+    (``aggregate.select``'s rule): ``[N]`` -> an index, ``[R, N]`` -> ``[R]`` indices."""
     return np.argmax(np.where(np.isnan(x), -np.inf, x), axis=-1)
 
 
@@ -65,12 +60,12 @@ def decision_diagnostics(candidates: np.ndarray, loglik: np.ndarray, goal: np.nd
     K, N = ll.shape
     prior = np.asarray(operator(ll), dtype=np.float64)
     by_op = np.stack([np.asarray(op(ll), dtype=np.float64) for op in _DIAGNOSTIC_OPS]) + g  # [4, N]
-    picks = _argmax_rows(by_op)
+    picks = _argmax(by_op)
     choices = {name: int(i) for name, i in zip(DIAGNOSTIC_OPERATORS, picks)}
     var = ll.var(axis=0) if K else np.full(N, np.nan)  # Eq. (var) of every candidate
     spread = float("nan")
     if K >= 2:
-        best = _argmax_rows(ll + g)  # each member's own best plan
+        best = _argmax(ll + g)  # each member's own best plan
         y = np.asarray(candidates, dtype=np.float64)[best]  # [K, T, 2]
         ade = np.linalg.norm(y[:, None] - y[None, :], axis=-1).mean(-1)  # [K, K]
         spread = float(ade[np.triu_indices(K, 1)].mean())
@@ -79,7 +74,7 @@ def decision_diagnostics(candidates: np.ndarray, loglik: np.ndarray, goal: np.nd
         "prior_term": float(prior[chosen]),
         "op_choices": choices,
         "op_disagree": len(set(choices.values())) > 1,
-        "goal_argmax_is_choice": _argmax(g) == int(chosen),
+        "goal_argmax_is_choice": int(_argmax(g)) == int(chosen),
         "u_cand_max": float(np.nanmax(var)) if np.isfinite(var).any() else float("nan"),
         "u_cand_mean": float(np.nanmean(var)) if np.isfinite(var).any() else float("nan"),
         "member_spread": spread,
