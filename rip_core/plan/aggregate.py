@@ -488,6 +488,12 @@ def route_loglik(plans: Any, goals: Any, epsilon: float, reach: float | None = 8
 DEFAULT_REACH = {"lane": 16.0, "route": 8.0, "points": None}
 
 
+def planner_reach(planner: Any, kind: str) -> float | None:
+    """The progress tolerance a planner's goal term uses: its own ``reach``, else the
+    kind's default (``DEFAULT_REACH``)."""
+    return planner.reach if planner.reach is not None else DEFAULT_REACH.get(kind)
+
+
 def goal_term(plans: Any, goals: Any, epsilon: float, kind: str = DEFAULT_GOAL, reach: float | None = None, corridor: Any = None, half_width: float | None = None) -> Any:
     """log p(G|y) of the chosen kind, ``[..., N]``:
 

@@ -41,7 +41,7 @@ from typing import Any, Callable
 import torch
 
 from ..learn.gru_kernel import _derive, _ens_gru_backward, _ens_gru_forward, _ws_give, _ws_key, _ws_new, _ws_take
-from .aggregate import DEFAULT_REACH, Operator, goal_term
+from .aggregate import Operator, goal_term, planner_reach
 
 Tensor = torch.Tensor
 
@@ -309,7 +309,7 @@ def optimise_fast(
         if use_goal:
             kind = planner.goal
             value_grad = GOAL_GRADIENTS.get(kind) or autograd_goal_grad(kind)
-            reach = planner.reach if planner.reach is not None else DEFAULT_REACH.get(kind)
+            reach = planner_reach(planner, kind)
             goal = _Goal(gt, epsilon, reach, getattr(planner, "_corridor", None), getattr(planner, "half_width", None))
         dec = FusedDecoder(model, ctx, y)
         adam = _Adam(y, planner.lr)

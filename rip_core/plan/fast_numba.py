@@ -57,7 +57,7 @@ from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-from .aggregate import DEFAULT_REACH, Operator
+from .aggregate import Operator, planner_reach
 from . import fast_numpy as _fnp
 
 __all__ = ["optimise_numba", "sample_numba", "goal_values_numba", "NumbaDecoder", "numba_weights", "OPERATOR_CODES", "GOAL_CODES"]
@@ -994,7 +994,7 @@ def goal_values_numba(planner: Any, y: np.ndarray, goals: np.ndarray, epsilon: f
         return None
     y = np.ascontiguousarray(y, dtype=_F32)
     N, T, _ = y.shape
-    reach = planner.reach if planner.reach is not None else DEFAULT_REACH.get(kind)
+    reach = planner_reach(planner, kind)
     consts = _goal_constants(kind, np.asarray(goals, _F32).reshape(-1, 2), epsilon, reach, corridor, getattr(planner, "half_width", None), T)
     gv, gg = np.zeros(N, np.float64), np.zeros((N, T, 2), np.float64)
     _goal(GOAL_CODES[kind], y, *consts, np.empty(consts[2].shape[1], _F32), gv, gg)
@@ -1037,7 +1037,7 @@ def optimise_numba(
     trace = np.empty(steps + 1, np.float64)
     reach = None
     if use_goal:
-        reach = planner.reach if planner.reach is not None else DEFAULT_REACH.get(kind)
+        reach = planner_reach(planner, kind)
     compiled = not use_goal or _numba_goal(kind)
     if compiled:
         if use_goal:

@@ -49,7 +49,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from .aggregate import DEFAULT_REACH, Operator, goal_term
+from .aggregate import Operator, goal_term, planner_reach
 
 __all__ = ["optimise_numpy", "decision_arrays", "NumpyDecoder", "operator_value_grad_np", "GOAL_GRADIENTS_NP", "register_goal_gradient_np", "decoder_weights"]
 
@@ -589,7 +589,7 @@ def optimise_numpy(
     if use_goal:
         kind = planner.goal
         value_grad = GOAL_GRADIENTS_NP.get(kind) or autograd_goal_grad_np(kind)
-        reach = planner.reach if planner.reach is not None else DEFAULT_REACH.get(kind)
+        reach = planner_reach(planner, kind)
         goal = _GoalNP(gt, epsilon, reach, getattr(planner, "_corridor", None), getattr(planner, "half_width", None))
     N = y.shape[0]
     with _OneBlasThread(), np.errstate(over="ignore", invalid="ignore", divide="ignore"):
