@@ -742,7 +742,7 @@ def _decide(y, steps, lr, w_goal, op_code, member, m, lam, goal_code, gf, GL, LA
     trace[:] = -np.inf
     ctrace = np.empty(trace.shape[0], np.float64)
     full = _buffers(K, min(N, CHUNK), T, H, D, CP, RFP, WB.shape[2])  # made once, reused by every full chunk
-    rest = _buffers(K, max(N % CHUNK, 1), T, H, D, CP, RFP, WB.shape[2])
+    rest = full if N % CHUNK == 0 else _buffers(K, N % CHUNK, T, H, D, CP, RFP, WB.shape[2])  # the last, shorter chunk's
     for a in range(0, N, CHUNK):
         b = min(N, a + CHUNK)
         bll = np.empty((K, b - a), np.float32)
