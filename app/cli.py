@@ -216,7 +216,7 @@ def _server_args(p) -> None:
     p.add_argument("--idle-timeout", type=float, default=1800.0, metavar="SECONDS", help="close a session with no client and no request for this long (default 1800; 0: never)")
     p.add_argument("--recordings-quota", default="2GB", metavar="SIZE", help="most bytes kept in --recordings: past it the oldest finished recordings are DELETED, and a new recorded session is refused (507) if only live ones are left (default 2GB; 0: no quota)")
     p.add_argument("--record-candidates", type=int, default=None, metavar="N", help="candidates stored per recorded decision: the chosen one and the best-scored others (default: all, 80 at the default planner; ~8.5 kB per step)")
-    p.add_argument("--adarip-buffer", type=int, default=500, metavar="N", help="AdaRIP demonstrations kept per session, ~65 KB of raster each (default 500; 0: no cap)")
+    p.add_argument("--adarip-buffer", type=int, default=500, metavar="N", help="AdaRIP demonstrations kept per session, ~82 KB of raster each (default 500; 0: no cap)")
     p.add_argument("--adarip-buffer-policy", default="oldest", metavar="oldest|reservoir", help="past the cap: the oldest goes out, or a seeded uniform sample of all seen is kept (default oldest)")
 
 

@@ -184,7 +184,7 @@ async def main_async(args) -> int:
     end, peak = samples[-1][1], max(r for _, r, _ in samples)
     growth = 100.0 * (end - at_1) / at_1
     print(f"RSS at 1 min {at_1:.1f} MiB, at the end {end:.1f} MiB, peak {peak:.1f} MiB: growth after the first minute {growth:+.1f} % (target <= 10 %)")
-    print(f"AdaRIP buffer {buf[0]} -> {buf[-1]} demonstrations (~{(buf[-1] - buf[0]) * 65.6 / 1024:.1f} MiB of rasters; capped by --adarip-buffer, default 500)")
+    print(f"AdaRIP buffer {buf[0]} -> {buf[-1]} demonstrations (~{(buf[-1] - buf[0]) * 81.9 / 1024:.1f} MiB of rasters; capped by --adarip-buffer, default 500)")
     print(f"threads {samples[0][2]} -> {samples[-1][2]}; {counts['episodes']} episode resets, {counts['controls']} control messages, {counts['viewer_msgs']} state messages to viewers, {counts['scene_bytes'] / 1e6:.1f} MB of scene")
     return 0
 

@@ -83,28 +83,26 @@ __all__ = [
 ]
 
 #: Query threshold on u(y*) for the shipped ensemble (rip_core/assets/ensemble.pt, the
-#: 30-epoch issue-11 one), agent rip-wcm with the default gradient planner, calibrated as in
-#: the paper (a target share of false negatives): the largest tau such that at most 10 % of
-#: the infractions of 10 closed-loop validation episodes (2 seeds each of Town-v0,
-#: AbnormalTurns4, BusyTown2, Hills1, Roundabouts1; seeds 900000-900001, apart from every
-#: reported seed; at most 60 s each) are not preceded by u > tau within 4 s:
+#: issue-11 sixth-session one, with the raster's motion channel), agent rip-wcm with the
+#: default gradient planner, calibrated as in the paper (a target share of false
+#: negatives): the largest tau such that at most 10 % of the infractions of 10 closed-loop
+#: validation episodes (2 seeds each of Town-v0, AbnormalTurns4, BusyTown2, Hills1,
+#: Roundabouts1; seeds 900000-900001, apart from every reported seed; at most 60 s each)
+#: are not preceded by u > tau within 4 s:
 #:   rip calibrate --method miss --miss-rate 0.1 --episodes 2 --max-seconds 60 \
-#:       --save-scores benchmarks/adaptation/calibration_scores_s2.json
-#: -> tau = 7.178: 0 of 6 infractions missed (with 6, one miss would already be 17 %, so
-#: this is the lowest of their window maxima); 7.3 % of the 1475 validation decisions
-#: query, 4.1 % of the closed-loop Town ones. Few infractions: a coarse estimate. Measured
-#: with main's planning objective at c189f45 (before issue 12's objective change, which
-#: changes y* and so u(y*)). The previous ensemble's tau was 1.175 (20 episodes,
-#: benchmarks/adaptation/calibration_scores.json).
-DEFAULT_TAU = 7.178
+#:       --save-scores benchmarks/adaptation/calibration_scores_s6.json
+#: -> tau = 23.84: 0 of 7 infractions missed (the lowest of their window maxima); 1.4 % of
+#: the 1538 validation decisions query, 1.3 % of the Town ones. Few infractions: a coarse
+#: estimate. The previous (4-channel) ensemble's tau was 7.178
+#: (benchmarks/adaptation/calibration_scores_s2.json), the one before it 1.175.
+DEFAULT_TAU = 23.84
 
 #: Calibrated tau per planner (same agent, model, tasks, seeds and target miss rate as above):
-#: the sample planner's best sample has a far higher u than the gradient planner's y*.
 #:   rip calibrate --planner sample --method miss --miss-rate 0.1 --episodes 2 --max-seconds 60 \
-#:       --save-scores benchmarks/adaptation/calibration_scores_s2_sample.json
-#: -> 30.58: 1 of 11 infractions missed (9.1 %); 5.6 % of the validation decisions query,
-#: 9.1 % of the closed-loop Town ones. (The previous ensemble's: 7.759.)
-DEFAULT_TAUS = {"gradient": DEFAULT_TAU, "sample": 30.58}
+#:       --save-scores benchmarks/adaptation/calibration_scores_s6_sample.json
+#: -> 21.62: 0 of 6 infractions missed; 5.2 % of the validation decisions query, 4.1 % of
+#: the Town ones. (The previous ensemble's: 30.58.)
+DEFAULT_TAUS = {"gradient": DEFAULT_TAU, "sample": 21.62}
 
 
 def default_tau(planner: str = "gradient") -> float:
@@ -336,7 +334,7 @@ class AdaRIPConfig:
         fallback_decel: m/s2 of braking while a person has not answered.
         seed: seeds bootstraps, batches and the plan noise of every update.
         buffer_cap: at most this many demonstrations in the buffer B (None, the default: no
-            cap, as in the paper; each holds its raster, 65.6 kB at 4 x 64 x 64); past it
+            cap, as in the paper; each holds its raster, 81.9 kB at 5 x 64 x 64); past it
             ``buffer_policy`` decides. The dashboard sets ``DEFAULT_BUFFER_CAP``.
         buffer_policy: "oldest" (the oldest demonstration goes out) or "reservoir" (B stays
             a uniform sample of every demonstration seen, seeded by ``seed``).

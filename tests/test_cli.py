@@ -63,6 +63,7 @@ def test_drive_json_summary_and_plot(tmp_path: Path):
         (("drive", "--task", "Town-v0", "--agent", "teleport"), "unknown agent"),
         (("render", "Town-v0", "--out", "map.jpg"), ".png"),
         (("collect", "--episodes", "0", "--out", "x"), "--episodes"),
+        (("collect", "--episodes", "2", "--out", "x", "--perturb-accel", "-1"), "--perturb-accel"),
         (("drive", "--task", "Town-v0", "--agent", "rip-wcm", "--model", "/no/such.pt"), "no such file"),
     ],
 )

@@ -83,7 +83,7 @@ def test_load_shapes(base):
     for d, split in ((tr, "train"), (va, "val")):
         n = meta["counts"][split]["samples"]
         assert len(d) == n > 0
-        assert d.raster.shape == (n, 4, 64, 64) and d.raster.dtype == np.float32
+        assert d.raster.shape == (n, 5, 64, 64) and d.raster.dtype == np.float32
         assert d.ego.shape == (n, 3) and d.goals.shape == (n, 5, 2) and d.y.shape == (n, 8, 2)
         assert d.command.shape == d.episode.shape == d.task.shape == (n,)
         assert set(np.unique(d.raster[:, :3])) <= {0.0, 1.0}
@@ -94,7 +94,7 @@ def test_load_shapes(base):
     assert len(sub) == (len(tr) + 1) // 2
     np.testing.assert_array_equal(sub.y, tr.y[::2])
     obs = tr.observation(3)
-    assert obs.raster.shape == (4, 64, 64) and obs.goals.shape == (5, 2)
+    assert obs.raster.shape == (5, 64, 64) and obs.goals.shape == (5, 2)
     shards = list(iter_shards(out, "train"))
     assert [s.path.name for s in shards] == ["shard-00000.npz", "shard-00001.npz"]
     assert sum(len(s.demos) for s in shards) == len(tr)
@@ -114,8 +114,27 @@ def test_stored_sample_matches_episode(base):
     ras = np.stack([ep.observations[d].raster for d in keep])
     np.testing.assert_array_equal(va.raster[:, :3], ras[:, :3])
     np.testing.assert_allclose(va.raster[:, 3], ras[:, 3], atol=1e-3)
+    np.testing.assert_array_equal(va.raster[:, 4], ras[:, 4])  # the motion channel
     np.testing.assert_array_equal(va.command, [ep.observations[d].command for d in keep])
     np.testing.assert_array_equal(va.step, [ep.decision_steps[d] for d in keep])
+
+
+def test_a_collection_without_the_motion_channel_stores_four(tmp_path):
+    """``obs.history_s = 0``: the 4-channel raster of the collections made before the
+    motion channel is stored and read back as 4 channels, equal to the episode's."""
+    from dataclasses import replace
+
+    from rip_core.world.observe import ObsConfig
+
+    wc = replace(WC, obs=ObsConfig(history_s=0.0))
+    collect(tmp_path / "d4", episodes=1, seed=7, val_fraction=0.0, progress=False, world_config=wc)
+    tr = load_demonstrations(tmp_path / "d4", "train")
+    ep = Episode("ripdash/Town-v0", Autopilot(), seed=int(tr.seed[0]), world_config=wc, config=EpisodeConfig(record_observations=True))
+    ep.run()
+    keep, _ = ep.driven_plans()
+    ras = np.stack([ep.observations[d].raster for d in keep])
+    assert tr.raster.shape[1] == ras.shape[1] == 4
+    np.testing.assert_array_equal(tr.raster[:, :3], ras[:, :3])
 
 
 def test_determinism_and_workers(base, tmp_path):
@@ -227,3 +246,40 @@ def test_split_is_deterministic():
     # an episode's split depends on its seed, not on its position
     b = split_episodes(seeds[::-1], 0.1)[::-1]
     assert a == b
+
+
+def test_throttle_perturbations_push_forward_and_stay_out_of_the_labels():
+    """``--perturb-accel``: on the perturbed steps the autopilot accelerates 1-2 m/s2 more
+    than the clean expert would in the same state (and nowhere else), and a collected
+    sample is kept only when the clean expert drove its whole 4 s future."""
+    import copy
+    from dataclasses import replace
+
+    from rip_core.learn.data import _encode_episode
+    from rip_core.world.expert import AutopilotConfig
+
+    cfg = AutopilotConfig(perturb_accel_rate=0.15)
+    agent = Autopilot(cfg)
+    ep = Episode("Town-v0", agent, seed=3, world_config=WorldConfig(town_route=(120.0, 200.0), time_limit=30.0), config=EpisodeConfig(record_observations=True))
+    extra = {}
+    while not ep.done:
+        clean = copy.deepcopy(agent)
+        clean.cfg = replace(cfg, perturb_accel_rate=0.0)
+        a_clean, s_clean = clean.control(copy.deepcopy(ep.world))
+        step = agent._step
+        r = ep.step()
+        extra[step] = (r.acceleration - a_clean, r.steering - s_clean)
+    pushed = sorted(agent.perturbed)
+    assert len(pushed) >= 10, "no throttle perturbation in 30 s at 0.15 per second"
+    for k, (da, ds) in extra.items():
+        assert abs(ds) < 1e-9
+        if k in agent.perturbed:
+            assert 1.0 - 1e-5 <= da <= 2.0 + 1e-5, (k, da)
+        else:
+            assert abs(da) < 1e-9, (k, da)
+    arrays = _encode_episode(ep, 0, "ripdash/Town-v0")
+    span = int(round(ep.cfg.horizon_s * ep.world.config.sim_hz))
+    kept = arrays["step"]
+    assert 0 < len(kept) < len(ep.decision_steps)
+    for k in kept:
+        assert not any(j in agent.perturbed for j in range(k, k + span))

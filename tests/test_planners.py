@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -24,14 +25,14 @@ from rip_core.plan.planners import (
 )
 from rip_core.world.env import Observation
 
-# A small model on the real observation shape (4 x 64 x 64 raster, T = 8).
+# A small model on the real observation shape (5 x 64 x 64 raster, T = 8).
 SMALL = ModelConfig(hidden=16, feat=16, conv_channels=(8, 8, 8), ego_hidden=8, ensemble_size=3, mc_samples=3, cil_hidden=16)
 OPERATORS = ["single", "bcm", "ma", "wcm", "cvar(0.4)", "mean_var(1.0)"]
 
 
 def make_obs(seed: int = 0, goals=None) -> Observation:
     rng = np.random.default_rng(seed)
-    raster = (rng.random((4, 64, 64)) > 0.8).astype(np.float32)
+    raster = (rng.random((5, 64, 64)) > 0.8).astype(np.float32)
     if goals is None:
         goals = np.array([[8.0 * i, 0.0] for i in range(1, 6)], np.float32)
     return Observation(raster, np.array([6.0, 0.0, 0.0], np.float32), np.asarray(goals, np.float32), 0, 0.0)
@@ -313,3 +314,11 @@ def test_rip_agent_drives_an_episode(ensemble):
     plans = [r.plan for r in ep.records if r.decision]
     assert plans and all(isinstance(p, PlanResult) for p in plans)
     assert rec.driver == "rip-wcm"
+
+
+def test_a_model_of_another_raster_width_is_refused_in_one_line():
+    """A checkpoint trained on 4-channel rasters (before the motion channel) meets the
+    world's 5-channel observation: a ValueError that says what to do, not a conv error."""
+    old = EnsembleImitativeModel(dataclasses.replace(SMALL, in_channels=4), seed=0).eval()
+    with pytest.raises(ValueError, match="4-channel rasters but the observation has 5: .*retrain"):
+        encode_observation(old, make_obs())

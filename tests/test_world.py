@@ -214,6 +214,36 @@ def test_raster_car_ahead():
     assert veh[CFG.to_cell((10.0, 3.5))] == 0.0 and veh[CFG.to_cell((20.0, 0.0))] == 0.0
 
 
+def _centre_row(layer: np.ndarray) -> float:
+    rows, _ = np.nonzero(layer)
+    assert len(rows), "empty layer"
+    return float(rows.mean())
+
+
+def test_motion_channel_shows_where_cars_were_one_second_ago():
+    """Channel 4 is the other cars' footprints ``history_s`` (1 s) ago in the current ego
+    frame: a parked car's coincides with its footprint now; a car driving at 5 m/s is
+    drawn about 5 m behind itself, also at the episode's start (extrapolated back)."""
+    w = quiet_world()
+    park_car(w, (10.0, 0.0))
+    o = w.observe()
+    assert o.raster.shape[0] == 5
+    assert np.array_equal(o.raster[4], o.raster[2])
+    w.reset(w.seed)
+    car = park_car(w, (14.0, 0.0))
+    car.speed = car.target_speed = 5.0
+    o = w.observe()  # no history yet: extrapolated back at its speed
+    assert abs((_centre_row(o.raster[4]) - _centre_row(o.raster[2])) * CFG.res - 5.0) <= 1.0
+    for _ in range(15):
+        w.step(-3.0, 0.0)  # the ego brakes, the car drives on
+    o = w.observe()
+    moved = (_centre_row(o.raster[4]) - _centre_row(o.raster[2])) * CFG.res  # rows grow backwards
+    assert 3.5 <= moved <= 6.5, moved
+    # without a look back the raster has the four channels of the earlier collections
+    w4 = quiet_world(obs=ObsConfig(history_s=0.0))
+    assert w4.observe().raster.shape[0] == 4
+
+
 def test_raster_rotation_left_right_behind():
     w = quiet_world()
     assert abs(np.cos(w.ego.heading)) < 0.99 or np.cos(w.ego.heading) < 0  # not heading +x: rotation matters
@@ -543,7 +573,7 @@ def test_a_new_task_with_a_callable_builder_drives_without_touching_the_library(
         assert get_task("Dogleg-v0") is spec
         env = gym.make("ripdash/Dogleg-v0")
         obs, info = env.reset(seed=3)
-        assert obs["raster"].shape[0] == 4
+        assert obs["raster"].shape[0] == 5
         env.close()
         with pytest.raises(ValueError, match="registered already"):
             register_task(spec)

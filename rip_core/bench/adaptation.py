@@ -61,7 +61,7 @@ def chosen_plan_u(agent, demos, scenes: int | None = None, seed: int = 0, progre
 
 def load_replay(data_dir, n: int, seed: int = 0, split: str = "train"):
     """A seeded random subset of about ``n`` demonstrations of ``data_dir``'s split, read
-    shard by shard (the whole Town set as float32 rasters would be ~850 MB)."""
+    shard by shard (the whole Town set as float32 rasters would be ~1.06 GB)."""
     from ..learn.data import Demonstrations, iter_shards, load_meta
 
     meta = load_meta(data_dir)

@@ -147,7 +147,9 @@ def cmd_collect(args) -> int:
 
     if args.perturb < 0:
         raise CLIError("--perturb must be >= 0")
-    meta = collect(args.out, args.episodes, workers=args.workers, seed=args.seed, tasks=tuple(tasks), val_fraction=args.val_fraction, progress=not args.quiet, autopilot=AutopilotConfig(perturb_rate=args.perturb))
+    if args.perturb_accel < 0:
+        raise CLIError("--perturb-accel must be >= 0")
+    meta = collect(args.out, args.episodes, workers=args.workers, seed=args.seed, tasks=tuple(tasks), val_fraction=args.val_fraction, progress=not args.quiet, autopilot=AutopilotConfig(perturb_rate=args.perturb, perturb_accel_rate=args.perturb_accel))
     counts = meta.get("counts", {})
     print(f"wrote {args.out}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
     return 0
@@ -225,6 +227,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     s.add_argument("--tasks", default="Town-v0", help="tasks to drive (default Town-v0; OOD tasks are for evaluation only)")
     s.add_argument("--val-fraction", type=float, default=0.1, help="share of episodes held out for validation")
     s.add_argument("--perturb", type=float, default=0.0, help="steering perturbations per second (DART-style recovery data; samples keep only clean-expert futures; default 0)")
+    s.add_argument("--perturb-accel", type=float, default=0.0, metavar="RATE", help="throttle perturbations per second: 1-2.5 s of +1-2 m/s2 on the expert's acceleration, so the car closes in on leaders too fast and the clean expert's braking is recorded (samples keep only clean-expert futures; default 0)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_collect)
 

@@ -58,7 +58,14 @@ class CILModel(nn.Module):
     def __init__(self, config: ModelConfig | None = None, seed: int | None = None) -> None:
         super().__init__()
         self.config = c = config or ModelConfig()
-        enc_cfg = dataclasses.replace(c, ego_dim=len(c.cil_ego_inputs), cil_ego_inputs=tuple(range(len(c.cil_ego_inputs))))
+        chans = c.cil_raster_channels
+        enc_cfg = dataclasses.replace(
+            c,
+            ego_dim=len(c.cil_ego_inputs),
+            cil_ego_inputs=tuple(range(len(c.cil_ego_inputs))),
+            in_channels=len(chans) if chans is not None else c.in_channels,
+            cil_raster_channels=None,
+        )
         out = c.horizon * c.pos_dim  # a whole plan per branch
         with _seeded_init(seed), warnings.catch_warnings():
             # no ego input (cil_ego_inputs=()): the ego layer has zero inputs, and torch
@@ -74,6 +81,7 @@ class CILModel(nn.Module):
         self.branch_w2 = nn.Parameter(torch.stack([l.weight.detach() for l in l2]))  # [4, T*D, h]
         self.branch_b2 = nn.Parameter(torch.stack([l.bias.detach() for l in l2]))  # [4, T*D]
         self.register_buffer("ego_index", torch.tensor(c.cil_ego_inputs, dtype=torch.long), persistent=False)
+        self.register_buffer("raster_index", torch.tensor(chans if chans is not None else (), dtype=torch.long), persistent=False)
 
     def forward_with_speed(self, raster: Tensor, ego: Tensor, command: Tensor) -> tuple[Tensor, Tensor]:
         """-> ``(plan [B, T, D] metres, predicted standardised speed [B])``."""
@@ -82,6 +90,8 @@ class CILModel(nn.Module):
         mask = None
         if self.training and c.dropout > 0:
             mask = _dropout_mask((raster.shape[0], c.feat), c.dropout, raster, None)
+        if c.cil_raster_channels is not None:
+            raster = raster.index_select(1, self.raster_index)
         xr = F.relu(enc.raster_fc(enc.trunk(raster)))  # [B, F]: what the raster says
         speed = self.speed_fc2(F.relu(self.speed_fc1(xr))).squeeze(-1)  # from the scene alone
         if mask is not None:

@@ -25,8 +25,10 @@ Shard format (``np.savez_compressed``, no pickles; format version 1), N samples:
   ``header``       uint8 [B]: UTF-8 JSON (format_version, split, shard index,
                    episode indices/seeds/tasks, per-episode summaries, counts,
                    config_hash, content_hash)
-  ``raster_bits``  uint8 [N, ceil(3*H*W/8)]: channels 0-2 (0/1 masks) packed
-                   with ``np.packbits`` over the flattened [3, H, W]
+  ``raster_bits``  uint8 [N, ceil((C-1)*H*W/8)]: every channel but the
+                   elevation (0/1 masks: 0-2, and 4, the motion channel, when the
+                   config's ``obs.history_s > 0``), packed with ``np.packbits`` over
+                   the flattened [C-1, H, W]; C from ``observe.num_channels``
   ``elevation``    float16 [N, H, W]: channel 3, in [-1, 1]
   ``ego``          float32 [N, 3];  ``goals`` float32 [N, G, 2];  ``command`` int8 [N]
   ``y``            float32 [N, T, 2] driven future, ego frame
@@ -65,6 +67,7 @@ import numpy as np
 
 from ..loop.episode import Episode, EpisodeConfig
 from ..world.env import Observation, WorldConfig
+from ..world.observe import ELEVATION, num_channels
 from ..world.expert import Autopilot, AutopilotConfig
 from ..world.tasks import get_task, task_ids
 
@@ -88,7 +91,7 @@ class DataError(RipError):
 class Demonstrations:
     """N demonstrations (x, y) as numpy arrays (index i is one sample)."""
 
-    raster: np.ndarray  # [N, 4, H, W] float32
+    raster: np.ndarray  # [N, C, H, W] float32 (C = 5 with the motion channel, 4 without)
     ego: np.ndarray  # [N, 3] float32: speed, yaw rate, acceleration
     goals: np.ndarray  # [N, G, 2] float32 route goals, ego frame
     command: np.ndarray  # [N] int64 index into world.env.COMMANDS
@@ -158,18 +161,18 @@ def _encode_episode(ep: Episode, episode_index: int, task: str) -> dict[str, np.
     obs = [ep.observations[d] for d in keep]
     n = len(obs)
     if n:
-        r = np.stack([o.raster for o in obs])  # [D, 4, H, W]
-        masks = r[:, :3]
+        r = np.stack([o.raster for o in obs])  # [D, C, H, W]
+        masks = np.delete(r, ELEVATION, axis=1)
         if not np.all((masks == 0.0) | (masks == 1.0)):
-            raise ValueError("raster channels 0-2 must be 0/1 masks to be bit-packed")
+            raise ValueError("raster channels other than the elevation must be 0/1 masks to be bit-packed")
         bits = np.packbits(masks.reshape(n, -1).astype(np.uint8), axis=1)
-        elev = r[:, 3].astype(np.float16)
+        elev = r[:, ELEVATION].astype(np.float16)
         ego = np.stack([o.ego for o in obs]).astype(np.float32)
         goals = np.stack([o.goals for o in obs]).astype(np.float32)
     else:
         size = ep.world.config.obs.size
         g = ep.world.config.obs.n_goals
-        bits = np.zeros((0, (3 * size * size + 7) // 8), np.uint8)
+        bits = np.zeros((0, ((num_channels(ep.world.config.obs) - 1) * size * size + 7) // 8), np.uint8)
         elev = np.zeros((0, size, size), np.float16)
         ego = np.zeros((0, 3), np.float32)
         goals = np.zeros((0, g, 2), np.float32)
@@ -188,13 +191,17 @@ def _encode_episode(ep: Episode, episode_index: int, task: str) -> dict[str, np.
     }
 
 
-def _decode_raster(bits: np.ndarray, elev: np.ndarray) -> np.ndarray:
-    """[N, B] packed masks + [N, H, W] float16 elevation -> [N, 4, H, W] float32."""
+def _decode_raster(bits: np.ndarray, elev: np.ndarray, channels: int = 4) -> np.ndarray:
+    """[N, B] packed masks + [N, H, W] float16 elevation -> [N, C, H, W] float32
+    (the masks are every channel but ``ELEVATION``, in channel order)."""
     n, h, w = elev.shape
-    out = np.empty((n, 4, h, w), dtype=np.float32)
+    out = np.empty((n, channels, h, w), dtype=np.float32)
     if n:
-        out[:, :3] = np.unpackbits(bits, axis=1, count=3 * h * w).reshape(n, 3, h, w)
-        out[:, 3] = elev
+        m = channels - 1
+        masks = np.unpackbits(bits, axis=1, count=m * h * w).reshape(n, m, h, w)
+        out[:, :ELEVATION] = masks[:, :ELEVATION]
+        out[:, ELEVATION + 1 :] = masks[:, ELEVATION:]
+        out[:, ELEVATION] = elev
     return out
 
 
@@ -272,10 +279,11 @@ def _arrays_to_demos(parts: list[dict[str, np.ndarray]], obs_cfg: dict, horizon:
         xs = [p[k] for p in parts]
         return np.concatenate(xs) if xs else np.zeros(empty_shape, dtype)
 
-    bits = cat("raster_bits", (0, (3 * size * size + 7) // 8), np.uint8)
+    C = num_channels(obs_cfg)
+    bits = cat("raster_bits", (0, ((C - 1) * size * size + 7) // 8), np.uint8)
     elev = cat("elevation", (0, size, size), np.float16)
     return Demonstrations(
-        raster=_decode_raster(bits, elev),
+        raster=_decode_raster(bits, elev, C),
         ego=cat("ego", (0, 3), np.float32).astype(np.float32),
         goals=cat("goals", (0, g, 2), np.float32).astype(np.float32),
         command=cat("command", (0,), np.int8).astype(np.int64),

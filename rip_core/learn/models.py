@@ -61,7 +61,7 @@ _LOG_2PI = math.log(2.0 * math.pi)
 
 @dataclass
 class ModelConfig:
-    """Hyper-parameters of every model in this module (defaults work for 4x64x64 rasters).
+    """Hyper-parameters of every model in this module (defaults work for 5x64x64 rasters, the world's).
 
     Attributes:
         in_channels: raster channels C.
@@ -83,9 +83,11 @@ class ModelConfig:
         num_commands: number of CIL branches (4: follow, left, right, straight).
         cil_ego_inputs: indices of the ego state CIL reads (default (0,): speed only; no yaw
             rate, no acceleration; see ``rip_core.learn.baselines``).
+        cil_raster_channels: indices of the raster channels CIL reads (None, the default:
+            all ``in_channels``; ``(0, 1, 2, 3)``: not the motion channel).
     """
 
-    in_channels: int = 4
+    in_channels: int = 5
     raster_size: int = 64
     ego_dim: int = 3
     horizon: int = 8
@@ -104,9 +106,15 @@ class ModelConfig:
     cil_hidden: int = 64
     num_commands: int = 4
     cil_ego_inputs: tuple[int, ...] = (0,)
+    cil_raster_channels: tuple[int, ...] | None = None
 
     def __post_init__(self) -> None:
         self.cil_ego_inputs = tuple(int(i) for i in self.cil_ego_inputs)
+        if self.cil_raster_channels is not None:
+            self.cil_raster_channels = tuple(int(i) for i in self.cil_raster_channels)
+            ch = self.cil_raster_channels
+            if not ch or any(not 0 <= i < self.in_channels for i in ch) or len(set(ch)) != len(ch):
+                raise ValueError(f"cil_raster_channels must be distinct indices into the raster channels [0, {self.in_channels}), got {ch}")
         if any(not 0 <= i < self.ego_dim for i in self.cil_ego_inputs) or len(set(self.cil_ego_inputs)) != len(self.cil_ego_inputs):
             raise ValueError(f"cil_ego_inputs must be distinct indices into the ego state [0, {self.ego_dim}), got {self.cil_ego_inputs}")
         self.conv_channels = tuple(int(c) for c in self.conv_channels)

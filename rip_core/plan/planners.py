@@ -130,6 +130,12 @@ def encode_observation(model: Any, obs: Any, ego_norm: Any = None, generator: to
     raster = torch.as_tensor(np.asarray(obs.raster, dtype=np.float32), device=device, dtype=dtype)
     if raster.dim() == 3:
         raster = raster.unsqueeze(0)  # [1, C, H, W]
+    cfg = getattr(model, "config", None) or getattr(getattr(model, "model", None), "config", None)
+    if cfg is not None and raster.shape[1] != cfg.in_channels:
+        raise ValueError(
+            f"the model reads {cfg.in_channels}-channel rasters but the observation has {raster.shape[1]}"
+            + (": a checkpoint from before the motion channel; retrain it on data collected with this version" if cfg.in_channels == 4 and raster.shape[1] == 5 else "")
+        )
     ego = torch.as_tensor(normalize_ego(obs.ego, ego_norm), device=device, dtype=dtype)
     if ego.dim() == 1:
         ego = ego.unsqueeze(0)  # [1, E]

@@ -9,6 +9,8 @@ control step (``sim_hz``, default 10 Hz); agents decide at ``decision_hz``
 
 from __future__ import annotations
 
+import collections
+
 from dataclasses import dataclass, field
 
 import gymnasium as gym
@@ -17,7 +19,7 @@ from highway_env.road.road import Road
 
 from ..names import COMMANDS
 from .monitor import Infraction, Monitor, MonitorConfig
-from .observe import Observer, ObsConfig
+from .observe import Observer, ObsConfig, num_channels
 from .roads import RoadMap
 from .tasks import TaskSpec, build_task_map, get_task
 from .traffic import DriverParams, EgoVehicle, RouteDriver, RoutePath, TrafficVehicle
@@ -101,6 +103,9 @@ class World:
         self.destination = self.route.position_at(self.dest_s)
         self._prev_speed = self.ego.speed
         self._prev_heading = self.ego.heading
+        self._history_steps = int(round(self.config.obs.history_s * self.config.sim_hz))
+        self._past: collections.deque = collections.deque(maxlen=self._history_steps + 1)
+        self._snapshot()
         return self.observe()
 
     def _make_route(self):
@@ -231,6 +236,7 @@ class World:
         for v in finished:
             self.road.vehicles.remove(v)
             self._spawn_one(ego_clear=45.0)
+        self._snapshot()
         new = self.monitor.update(ego, self.t)
         at_goal = ego.s >= self.dest_s - 1.0 and np.linalg.norm(ego.position - self.destination) < self.config.success_radius
         if at_goal and not self.monitor.infractions:
@@ -260,9 +266,41 @@ class World:
                 return 1 if turn > 0.5 else 2 if turn < -0.5 else 3
         return 0
 
+    def _snapshot(self) -> None:
+        """Keep every other car's pose of this step (the motion channel's history)."""
+        if self._history_steps > 0:
+            self._past.append({id(v): (v, v.position.copy(), float(v.heading), float(v.speed)) for v in self.road.vehicles if v is not self.ego})
+
+    def past_poses(self) -> dict:
+        """``id(car) -> (position, heading)`` ``history_s`` ago for the cars on the road
+        now (the raster's channel 4). A car seen for less than that (the episode's
+        start, a new spawn) is extrapolated back along its heading at its speed when
+        first seen, as if it had been driving; the snapshots hold the cars themselves,
+        so an ``id`` is never reused while it is in the history."""
+        if self._history_steps <= 0:
+            return {}
+        out = {}
+        snaps = list(self._past)
+        L = len(snaps)
+        for v in self.road.vehicles:
+            if v is self.ego:
+                continue
+            k = id(v)
+            h = float(v.heading)
+            out[k] = (v.position - self._history_steps * self.dt * max(float(v.speed), 0.0) * np.array([np.cos(h), np.sin(h)]), h)  # never seen before now
+            for i, snap in enumerate(snaps):
+                if k in snap and snap[k][0] is v:
+                    _, p, h, speed = snap[k]
+                    missing = (self._history_steps - (L - 1 - i)) * self.dt
+                    if missing > 1e-9:
+                        p = p - missing * max(speed, 0.0) * np.array([np.cos(h), np.sin(h)])
+                    out[k] = (p, h)
+                    break
+        return out
+
     def observe(self) -> Observation:
         ego = self.ego
-        raster = self.observer.raster(ego.position, ego.heading, self.road.vehicles, ego)
+        raster = self.observer.raster(ego.position, ego.heading, self.road.vehicles, ego, self.past_poses())
         goals = self.observer.goals(self.route, ego.s, ego.position, ego.heading)
         return Observation(raster, self.ego_state(), goals, self.command(), self.t)
 
@@ -315,7 +353,7 @@ class RipDriveEnv(gym.Env):
         self.action_space = gym.spaces.Box(np.array([lo, -EgoVehicle.MAX_STEERING], np.float32), np.array([hi, EgoVehicle.MAX_STEERING], np.float32))
         self.observation_space = gym.spaces.Dict(
             {
-                "raster": gym.spaces.Box(-1.0, 1.0, (4, cfg.size, cfg.size), np.float32),
+                "raster": gym.spaces.Box(-1.0, 1.0, (num_channels(cfg), cfg.size, cfg.size), np.float32),
                 "ego": gym.spaces.Box(-np.inf, np.inf, (3,), np.float32),
                 "goals": gym.spaces.Box(-np.inf, np.inf, (cfg.n_goals, 2), np.float32),
                 "command": gym.spaces.Discrete(len(COMMANDS)),

@@ -32,6 +32,16 @@ class AutopilotConfig:
     perturb_rate: float = 0.0  # perturbations started per second
     perturb_steer: float = 0.12  # rad, largest steering offset
     perturb_duration: tuple[float, float] = (0.4, 0.9)  # s
+    # Longitudinal recovery data: with this rate per second a throttle perturbation starts
+    # that adds ``perturb_accel`` x U(0.5, 1) m/s2 to the expert's acceleration for
+    # ``perturb_accel_duration`` seconds, so the car closes in on leaders and stops
+    # faster than the expert would; the clean expert's braking afterwards is the label.
+    # Only forward pushes: the learned planners' failure is keeping their speed into a
+    # slower car, not slowing down too much. Its own random stream: rate 0 leaves the
+    # steering perturbations (and so earlier collections) exactly as they were.
+    perturb_accel_rate: float = 0.0  # perturbations started per second
+    perturb_accel: float = 2.0  # m/s2, largest acceleration offset
+    perturb_accel_duration: tuple[float, float] = (1.0, 2.5)  # s
 
 
 class Autopilot:
@@ -50,6 +60,9 @@ class Autopilot:
         self._rng = np.random.default_rng([seed, 7919])
         self._noise_left = 0
         self._noise = 0.0
+        self._rng_acc = np.random.default_rng([seed, 7927])
+        self._acc_left = 0
+        self._acc_noise = 0.0
         self._step = 0
         self.perturbed: set[int] = set()  # control-step indices driven with a perturbation
 
@@ -89,8 +102,23 @@ class Autopilot:
         steer = RouteDriver.steering(ego)
         if self.cfg.perturb_rate > 0:
             steer = self._perturb(steer, world.dt)
+        if self.cfg.perturb_accel_rate > 0:
+            acc = self._perturb_accel(acc, world.dt)
         self._step += 1
         return float(acc), float(steer)
+
+    def _perturb_accel(self, acc: float, dt: float) -> float:
+        if getattr(self, "_rng_acc", None) is None:
+            self.reset()
+        rng, cfg = self._rng_acc, self.cfg
+        if self._acc_left <= 0 and rng.random() < cfg.perturb_accel_rate * dt:
+            self._acc_left = int(round(rng.uniform(*cfg.perturb_accel_duration) / dt))
+            self._acc_noise = float(rng.uniform(0.5, 1.0) * cfg.perturb_accel)
+        if self._acc_left > 0:
+            self._acc_left -= 1
+            self.perturbed.add(self._step)
+            return acc + self._acc_noise
+        return acc
 
     def _perturb(self, steer: float, dt: float) -> float:
         rng = getattr(self, "_rng", None)

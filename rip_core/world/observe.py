@@ -1,6 +1,6 @@
 """The observation x: an ego-centred bird's-eye raster plus the ego state.
 
-Raster ``[C, H, W]`` float32, default 4 x 64 x 64 at 1.0 m per cell, the ego at
+Raster ``[C, H, W]`` float32, default 5 x 64 x 64 at 1.0 m per cell, the ego at
 the centre column, ``back`` cells above the bottom row, looking up:
 
 * row ``i`` (0 = top) is ``x_fwd = (H - back - i - 0.5) * res`` metres ahead,
@@ -15,6 +15,15 @@ Channels:
     is left out, so a crest hides what lies beyond it
   3 elevation relative to the ego, (z - z_ego) / ``elev_scale`` clipped to [-1, 1];
     exactly zero everywhere on flat maps (Town), so Hills is a true covariate shift.
+  4 other vehicles ``history_s`` (1 s) ago, 0/1: the footprints where the cars of
+    channel 2 were then, drawn in the CURRENT ego frame (a second sensor frame, as
+    DIM's and R2P2's past inputs). A parked car's two footprints coincide; a car
+    driving at v m/s is drawn v metres behind itself, so a single observation
+    carries the others' motion, which the autopilot's gap keeping reads (its leader's
+    speed) and a one-frame raster cannot show. A car seen for less than ``history_s``
+    (the episode's start, a new spawn) is extrapolated back at its speed then.
+    Present when ``history_s > 0`` (the default); ``history_s = 0`` gives the
+    4-channel raster of the collections made before the motion channel.
 
 Static layers are drawn once per map into a world-aligned raster (0.5 m cells,
 PIL polygon and line fills); each observation samples it at the rotated ego
@@ -33,7 +42,16 @@ from PIL import Image, ImageDraw
 
 from .geometry import ego_to_world, lane_quads, world_to_ego
 
-CHANNELS = ("drivable", "markings", "vehicles", "elevation")
+CHANNELS = ("drivable", "markings", "vehicles", "elevation", "vehicles_past")
+#: the raster channel of the relative elevation (the only one that is not a 0/1 mask)
+ELEVATION = 3
+
+
+def num_channels(obs: "ObsConfig | dict") -> int:
+    """Raster channels C of an observation config (or its ``to_dict``): 5 with the
+    motion channel (``history_s > 0``), 4 without (and for configs written before it)."""
+    h = obs.get("history_s", 0.0) if isinstance(obs, dict) else obs.history_s
+    return 5 if h and h > 0 else 4
 
 
 @dataclass(frozen=True)
@@ -46,6 +64,7 @@ class ObsConfig:
     goal_spacing: float = 8.0  # metres between route goals
     eye_height: float = 1.3  # m: the ego's eye above the road (line of sight over crests)
     vehicle_height: float = 1.4  # m: other cars' roofs (hidden when no part of the roof is in sight)
+    history_s: float = 1.0  # s: the motion channel's look back (0: no motion channel, 4 channels)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -128,15 +147,19 @@ class Observer:
         self.static = map_raster(road_map)
         self.cells = self.cfg.cell_centres()  # [H, W, 2]
 
-    def raster(self, position: np.ndarray, heading: float, vehicles=(), ego=None) -> np.ndarray:
+    def raster(self, position: np.ndarray, heading: float, vehicles=(), ego=None, past: dict | None = None) -> np.ndarray:
+        """The ``[C, H, W]`` raster at an ego pose. ``past`` maps ``id(vehicle)`` to its
+        ``(position, heading)`` ``history_s`` ago (channel 4; a vehicle missing from it is
+        drawn where it is now, i.e. as if parked)."""
         cfg = self.cfg
         H = W = cfg.size
-        out = np.zeros((4, H, W), dtype=np.float32)
+        out = np.zeros((num_channels(cfg), H, W), dtype=np.float32)
         world = ego_to_world(self.cells, position, heading)  # [H, W, 2]
         drv, mk = self.static.sample(world)
         out[0] = drv
         out[1] = mk
         radius = cfg.size * cfg.res
+        motion = out.shape[0] > 4
         for v in vehicles:
             if v is ego:
                 continue
@@ -145,20 +168,26 @@ class Observer:
                 continue
             if not self.road_map.flat and not self.in_sight(position, v):
                 continue
-            h = v.heading - heading
-            c, s = np.cos(h), np.sin(h)
-            dx = self.cells[..., 0] - rel[0]
-            dy = self.cells[..., 1] - rel[1]
-            lon = c * dx + s * dy
-            lat = -s * dx + c * dy
-            # a cell is occupied if its centre lies in the footprint (grown by a quarter cell)
-            g = cfg.res / 2
-            out[2][(np.abs(lon) <= v.LENGTH / 2 + g * 0.5) & (np.abs(lat) <= v.WIDTH / 2 + g * 0.5)] = 1.0
+            self._footprint(out[2], rel, v.heading - heading, v)
+            if motion:
+                p, h = (past or {}).get(id(v), (v.position, v.heading))
+                self._footprint(out[4], world_to_ego(np.asarray(p), position, heading), h - heading, v)
         if not self.road_map.flat:
             z = self.road_map.elevation(world[..., 0], world[..., 1])
             z0 = float(self.road_map.elevation(position[0], position[1]))
-            out[3] = np.clip((z - z0) / cfg.elev_scale, -1.0, 1.0)
+            out[ELEVATION] = np.clip((z - z0) / cfg.elev_scale, -1.0, 1.0)
         return out
+
+    def _footprint(self, layer: np.ndarray, rel: np.ndarray, h: float, v) -> None:
+        """Mark vehicle ``v``'s footprint at ego-frame centre ``rel`` and relative heading ``h``."""
+        c, s = np.cos(h), np.sin(h)
+        dx = self.cells[..., 0] - rel[0]
+        dy = self.cells[..., 1] - rel[1]
+        lon = c * dx + s * dy
+        lat = -s * dx + c * dy
+        # a cell is occupied if its centre lies in the footprint (grown by a quarter cell)
+        g = self.cfg.res / 2
+        layer[(np.abs(lon) <= v.LENGTH / 2 + g * 0.5) & (np.abs(lat) <= v.WIDTH / 2 + g * 0.5)] = 1.0
 
     def in_sight(self, eye_xy: np.ndarray, vehicle, step: float = 0.5) -> bool:
         """True if any of the vehicle's roof points (front, centre, rear) can be seen
