@@ -41,6 +41,8 @@ DEMO_TOUR: tuple[dict, ...] = (
     {"stage": "adapted", "task": "AbnormalTurns1-v0", "seed": 0, "what": "the same scene after AdaRIP's update on the autopilot's demonstrations"},
 )
 DEMO_TASKS = tuple(dict.fromkeys(st["task"] for st in DEMO_TOUR))  # the tasks it visits
+#: the Demo's shortest query (simulated s): one plan horizon, the span a demonstration's label needs
+DEMO_MIN_QUERY_S = 4.0
 #: uncertainty scores beyond u(y*) that the step table may carry (issue 12's columns): the
 #: page shows those a row has, with a one-line meaning each
 EXTRA_SCORES = {
@@ -108,7 +110,11 @@ def agent_spec(cfg: SessionConfig):
     ada = None
     if name in RIP_AGENT_NAMES:
         tau = cfg.tau if cfg.tau is not None else DEFAULT_TAUS.get(cfg.planner, DEFAULT_TAUS["gradient"])
-        ada = AdaRIPConfig(query=cfg.query, update="manual", steps=cfg.adapt_steps, seed=cfg.seed, tau=tau, **buffer_kwargs(cfg))
+        # the Demo's queries last at least one plan horizon (4 s), so that each one leaves
+        # demonstrations for the tour's update: with the sixth-session ensemble its OOD
+        # stage's queries all ended sooner, and the "adapted" stage had nothing to adapt on
+        min_query = DEMO_MIN_QUERY_S if cfg.demo else 0.0
+        ada = AdaRIPConfig(query=cfg.query, update="manual", steps=cfg.adapt_steps, seed=cfg.seed, tau=tau, min_query_s=min_query, **buffer_kwargs(cfg))
     return AgentSpec(name, planner=cfg.planner, planner_kwargs=kw, seed=cfg.seed, operator=cfg.operator, K=cfg.K, adarip=ada)
 
 
