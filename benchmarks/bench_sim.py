@@ -43,11 +43,19 @@ def _clock():
     return time.perf_counter(), time.process_time()
 
 
-def bench_ours(task: str, obs_hz: int, seconds: float, seed: int) -> dict:
-    from rip_core.world.env import World
+def _world(task: str, history_s: float):
+    """Our World with traffic (the default config), its raster's motion channel looking
+    back ``history_s`` seconds (0: the 4-channel raster without it)."""
+    from rip_core.world.env import World, WorldConfig
+    from rip_core.world.observe import ObsConfig
+
+    return World(task, WorldConfig(obs=ObsConfig(history_s=history_s)))
+
+
+def bench_ours(task: str, obs_hz: int, seconds: float, seed: int, history_s: float = 1.0) -> dict:
     from rip_core.world.expert import Autopilot
 
-    world = World(task)  # traffic on (WorldConfig default)
+    world = _world(task, history_s)
     hz = world.config.sim_hz
     if obs_hz and hz % obs_hz:
         raise ValueError(f"obs rate {obs_hz} Hz must divide sim_hz={hz}")
@@ -82,7 +90,7 @@ def bench_ours(task: str, obs_hz: int, seconds: float, seed: int) -> dict:
     w1, c1 = _clock()
     wall += w1 - w0
     cpu += c1 - c0
-    return _row(task, obs_hz, n_steps / hz, wall, cpu, episodes, reset_wall, len(world.road.vehicles))
+    return {**_row(task, obs_hz, n_steps / hz, wall, cpu, episodes, reset_wall, len(world.road.vehicles)), "history_s": history_s}
 
 
 def _row(env: str, obs_hz, sim: float, wall: float, cpu: float, episodes: int, reset_wall: float, vehicles: int) -> dict:
@@ -146,12 +154,11 @@ def bench_stock(seconds: float, seed: int) -> dict:
     }
 
 
-def time_observation(task: str, seed: int, n: int = 200) -> dict:
+def time_observation(task: str, seed: int, n: int = 200, history_s: float = 1.0) -> dict:
     """Mean cost of one ``World.observe()`` (and of the raster alone) mid-episode."""
-    from rip_core.world.env import World
     from rip_core.world.expert import Autopilot
 
-    world = World(task)
+    world = _world(task, history_s)
     world.reset(seed)
     agent = Autopilot()
     agent.reset(world)
@@ -169,7 +176,7 @@ def time_observation(task: str, seed: int, n: int = 200) -> dict:
     for _ in range(n):
         world.observer.raster(ego.position, ego.heading, world.road.vehicles, ego)
     raster_ms = (time.perf_counter() - t0) * 1000 / n
-    return {"env": task, "observe_ms": obs_ms, "raster_ms": raster_ms, "vehicles": len(world.road.vehicles)}
+    return {"env": task, "observe_ms": obs_ms, "raster_ms": raster_ms, "vehicles": len(world.road.vehicles), "channels": int(world.observe().raster.shape[0])}
 
 
 def best(run, repeat: int) -> dict:
@@ -189,10 +196,17 @@ def main() -> None:
     ap.add_argument("--no-stock", action="store_true", help="skip highway-v0")
     ap.add_argument("--cpu", type=int, default=None, help="pin this process to one CPU core")
     ap.add_argument("--json", default=None, help="also write the rows to this file")
+    ap.add_argument("--history-s", default="1.0", help="comma list of the raster's motion-channel look-back (s); 0 = the 4-channel raster without it; '1,0' measures both in one run (default %(default)s, the world's)")
     args = ap.parse_args()
     if args.cpu is not None:
         os.sched_setaffinity(0, {args.cpu})
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    try:
+        looks = [float(h) for h in args.history_s.split(",") if h.strip()]
+    except ValueError:
+        ap.error("--history-s takes a comma list of seconds, e.g. 1,0")
+    if not looks or any(h < 0 for h in looks):
+        ap.error("--history-s takes seconds >= 0, e.g. 1,0")
 
     import highway_env
 
@@ -205,10 +219,11 @@ def main() -> None:
         print(f"  stock highway-v0: {stock['rate_wall']:.2f} sim s/wall s (policy_frequency {stock['policy_frequency']} Hz, simulation_frequency {stock['simulation_frequency']} Hz)", flush=True)
     for task in tasks:
         for obs_hz in OBS_MODES:
-            r = best(lambda: bench_ours(task, obs_hz, args.seconds, args.seed), args.repeat)
-            rows.append(r)
-            print(f"  {task} obs {obs_hz} Hz: {r['rate_wall']:.1f} sim s/wall s", flush=True)
-    obs_rows = [time_observation(t, args.seed) for t in tasks]
+            for h in looks if obs_hz else looks[:1]:  # no observations: the look-back costs nothing
+                r = best(lambda: bench_ours(task, obs_hz, args.seconds, args.seed, h), args.repeat)
+                rows.append(r)
+                print(f"  {task} obs {obs_hz} Hz, look-back {h:g} s: {r['rate_wall']:.1f} sim s/wall s", flush=True)
+    obs_rows = [time_observation(t, args.seed, history_s=h) for t in tasks for h in looks]
 
     def ratio(r, key):
         return f"{r[key] / stock[key]:.1f}x" if stock and r is not stock else "-"
@@ -216,20 +231,21 @@ def main() -> None:
     print()
     print("| env | observations | sim s | wall s | sim s / wall s | sim s / CPU s | ours/stock (wall) | ours/stock (CPU) | episodes | vehicles | reset ms |")
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    # (a raster row's observations say its channels: 5 with the motion channel, 4 without)
     for r in rows:
         reset = "-" if r["episodes"] == 1 else f"{r['reset_ms']:.0f}"
-        obs = f"Kinematics @ {r['obs_hz']} Hz" if r is stock else (f"raster @ {r['obs_hz']} Hz" if r["obs_hz"] else "none")
+        obs = f"Kinematics @ {r['obs_hz']} Hz" if r is stock else (f"{5 if r.get('history_s', 1.0) > 0 else 4}-channel raster @ {r['obs_hz']} Hz" if r["obs_hz"] else "none")
         print(
             f"| {r['env']} | {obs} | {r['sim_s']:.0f} | {r['wall_s']:.2f} | {r['rate_wall']:.1f} | {r['rate_cpu']:.1f} | {ratio(r, 'rate_wall')} | {ratio(r, 'rate_cpu')} | {r['episodes']} | {r['vehicles']} | {reset} |"
         )
     print()
-    print("| env | one World.observe() ms | raster alone ms | vehicles |")
-    print("|---|---:|---:|---:|")
+    print("| env | raster channels | one World.observe() ms | raster alone ms | vehicles |")
+    print("|---|---:|---:|---:|---:|")
     for o in obs_rows:
-        print(f"| {o['env']} | {o['observe_ms']:.2f} | {o['raster_ms']:.2f} | {o['vehicles']} |")
+        print(f"| {o['env']} | {o['channels']} | {o['observe_ms']:.2f} | {o['raster_ms']:.2f} | {o['vehicles']} |")
     if stock:
-        print(f"| highway-v0 (stock Kinematics) | {stock['obs_ms']:.2f} | - | {stock['vehicles']} |")
-    town = [r for r in rows if r["env"] == "Town-v0" and r["obs_hz"] == 5]
+        print(f"| highway-v0 (stock Kinematics) | - | {stock['obs_ms']:.2f} | - | {stock['vehicles']} |")
+    town = [r for r in rows if r["env"] == "Town-v0" and r["obs_hz"] == 5 and r.get("history_s", 1.0) == looks[0]]
     if town:
         ok = town[0]["rate_wall"] >= 10.0
         print(f"\ntarget Town-v0 (obs 5 Hz) >= 10 sim s per wall s: {'met' if ok else 'NOT met'} ({town[0]['rate_wall']:.1f})")
