@@ -172,7 +172,7 @@ def _encode_episode(ep: Episode, episode_index: int, task: str) -> dict[str, np.
     else:
         size = ep.world.config.obs.size
         g = ep.world.config.obs.n_goals
-        bits = np.zeros((0, ((num_channels(ep.world.config.obs) - 1) * size * size + 7) // 8), np.uint8)
+        bits = np.zeros((0, _packed_width(num_channels(ep.world.config.obs), size)), np.uint8)
         elev = np.zeros((0, size, size), np.float16)
         ego = np.zeros((0, 3), np.float32)
         goals = np.zeros((0, g, 2), np.float32)
@@ -189,6 +189,11 @@ def _encode_episode(ep: Episode, episode_index: int, task: str) -> dict[str, np.
         "step": np.array([ep.decision_steps[d] for d in keep], dtype=np.int32),
         "t": np.array([o.t for o in obs], dtype=np.float32),
     }
+
+
+def _packed_width(channels: int, size: int) -> int:
+    """Bytes per sample of ``raster_bits``: every channel but the elevation, one bit a cell."""
+    return ((channels - 1) * size * size + 7) // 8
 
 
 def _decode_raster(bits: np.ndarray, elev: np.ndarray, channels: int = 4) -> np.ndarray:
@@ -280,7 +285,7 @@ def _arrays_to_demos(parts: list[dict[str, np.ndarray]], obs_cfg: dict, horizon:
         return np.concatenate(xs) if xs else np.zeros(empty_shape, dtype)
 
     C = num_channels(obs_cfg)
-    bits = cat("raster_bits", (0, ((C - 1) * size * size + 7) // 8), np.uint8)
+    bits = cat("raster_bits", (0, _packed_width(C, size)), np.uint8)
     elev = cat("elevation", (0, size, size), np.float16)
     return Demonstrations(
         raster=_decode_raster(bits, elev, C),

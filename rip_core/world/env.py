@@ -279,23 +279,23 @@ class World:
         so an ``id`` is never reused while it is in the history."""
         if self._history_steps <= 0:
             return {}
+        snaps = list(self._past)  # oldest first; the last one is this step's
         out = {}
-        snaps = list(self._past)
-        L = len(snaps)
         for v in self.road.vehicles:
             if v is self.ego:
                 continue
             k = id(v)
-            h = float(v.heading)
-            out[k] = (v.position - self._history_steps * self.dt * max(float(v.speed), 0.0) * np.array([np.cos(h), np.sin(h)]), h)  # never seen before now
+            # the oldest pose kept of this car, and how long ago it was; a car not in any
+            # snapshot (added since this step's) is seen now
+            age, (p, h, speed) = 0, (v.position, float(v.heading), float(v.speed))
             for i, snap in enumerate(snaps):
                 if k in snap and snap[k][0] is v:
-                    _, p, h, speed = snap[k]
-                    missing = (self._history_steps - (L - 1 - i)) * self.dt
-                    if missing > 1e-9:
-                        p = p - missing * max(speed, 0.0) * np.array([np.cos(h), np.sin(h)])
-                    out[k] = (p, h)
+                    age, (p, h, speed) = len(snaps) - 1 - i, snap[k][1:]
                     break
+            missing = (self._history_steps - age) * self.dt  # seconds before it was first seen
+            if missing > 1e-9:
+                p = p - missing * max(speed, 0.0) * np.array([np.cos(h), np.sin(h)])
+            out[k] = (p, h)
         return out
 
     def observe(self) -> Observation:

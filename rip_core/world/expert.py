@@ -44,6 +44,26 @@ class AutopilotConfig:
     perturb_accel_duration: tuple[float, float] = (1.0, 2.5)  # s
 
 
+class _Pulse:
+    """One kind of DART-style perturbation: with ``rate`` per second a pulse starts that
+    lasts U(``duration``) seconds at an offset of U(``low``, 1) x ``scale``; ``__call__``
+    -> this control step's offset, or None outside a pulse."""
+
+    def __init__(self, rng: np.random.Generator) -> None:
+        self.rng = rng
+        self.left = 0  # control steps the current pulse still lasts
+        self.value = 0.0
+
+    def __call__(self, rate: float, duration: tuple[float, float], low: float, scale: float, dt: float) -> float | None:
+        if self.left <= 0 and self.rng.random() < rate * dt:
+            self.left = int(round(self.rng.uniform(*duration) / dt))
+            self.value = float(self.rng.uniform(low, 1.0) * scale)
+        if self.left > 0:
+            self.left -= 1
+            return self.value
+        return None
+
+
 class Autopilot:
     """``act(world) -> (acceleration, steering)`` with privileged world state."""
 
@@ -53,16 +73,14 @@ class Autopilot:
     def __init__(self, config: AutopilotConfig | None = None):
         self.cfg = config or AutopilotConfig()
         self.driver = RouteDriver(DriverParams(time_wanted=self.cfg.time_wanted, lat_acc=self.cfg.lat_acc, stop_offset=2.0, yield_margin=2.0))
+        self.reset()  # drivable before an episode's reset(world), as after reset(None)
 
     def reset(self, world=None) -> None:
         self.driver = RouteDriver(self.driver.p)
         seed = 0 if world is None or world.seed is None else int(world.seed)
-        self._rng = np.random.default_rng([seed, 7919])
-        self._noise_left = 0
-        self._noise = 0.0
-        self._rng_acc = np.random.default_rng([seed, 7927])
-        self._acc_left = 0
-        self._acc_noise = 0.0
+        # each perturbation kind draws from its own stream, so one's rate leaves the other's draws as they were
+        self._steer_pulse = _Pulse(np.random.default_rng([seed, 7919]))
+        self._accel_pulse = _Pulse(np.random.default_rng([seed, 7927]))
         self._step = 0
         self.perturbed: set[int] = set()  # control-step indices driven with a perturbation
 
@@ -100,36 +118,19 @@ class Autopilot:
         if not world.road_map.flat:
             acc += GRAVITY * world.road_map.grade(ego.position, ego.heading)
         steer = RouteDriver.steering(ego)
-        if self.cfg.perturb_rate > 0:
-            steer = self._perturb(steer, world.dt)
-        if self.cfg.perturb_accel_rate > 0:
-            acc = self._perturb_accel(acc, world.dt)
+        cfg = self.cfg
+        if cfg.perturb_rate > 0:
+            steer += self._perturb(self._steer_pulse, cfg.perturb_rate, cfg.perturb_duration, -1.0, cfg.perturb_steer, world.dt)
+        if cfg.perturb_accel_rate > 0:
+            acc += self._perturb(self._accel_pulse, cfg.perturb_accel_rate, cfg.perturb_accel_duration, 0.5, cfg.perturb_accel, world.dt)
         self._step += 1
         return float(acc), float(steer)
 
-    def _perturb_accel(self, acc: float, dt: float) -> float:
-        if getattr(self, "_rng_acc", None) is None:
-            self.reset()
-        rng, cfg = self._rng_acc, self.cfg
-        if self._acc_left <= 0 and rng.random() < cfg.perturb_accel_rate * dt:
-            self._acc_left = int(round(rng.uniform(*cfg.perturb_accel_duration) / dt))
-            self._acc_noise = float(rng.uniform(0.5, 1.0) * cfg.perturb_accel)
-        if self._acc_left > 0:
-            self._acc_left -= 1
-            self.perturbed.add(self._step)
-            return acc + self._acc_noise
-        return acc
-
-    def _perturb(self, steer: float, dt: float) -> float:
-        rng = getattr(self, "_rng", None)
-        if rng is None:
-            self.reset()
-            rng = self._rng
-        if self._noise_left <= 0 and rng.random() < self.cfg.perturb_rate * dt:
-            self._noise_left = int(round(rng.uniform(*self.cfg.perturb_duration) / dt))
-            self._noise = float(rng.uniform(-1.0, 1.0) * self.cfg.perturb_steer)
-        if self._noise_left > 0:
-            self._noise_left -= 1
-            self.perturbed.add(self._step)
-            return steer + self._noise
-        return steer
+    def _perturb(self, pulse: "_Pulse", rate: float, duration: tuple[float, float], low: float, scale: float, dt: float) -> float:
+        """This control step's offset from the perturbation stream ``pulse`` (0 outside a
+        perturbation); a perturbed step goes into ``perturbed``."""
+        offset = pulse(rate, duration, low, scale, dt)
+        if offset is None:
+            return 0.0
+        self.perturbed.add(self._step)
+        return offset

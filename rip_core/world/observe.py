@@ -159,7 +159,7 @@ class Observer:
         out[0] = drv
         out[1] = mk
         radius = cfg.size * cfg.res
-        motion = out.shape[0] > 4
+        past = (past or {}) if out.shape[0] > 4 else None  # None: no motion channel
         for v in vehicles:
             if v is ego:
                 continue
@@ -169,8 +169,8 @@ class Observer:
             if not self.road_map.flat and not self.in_sight(position, v):
                 continue
             self._footprint(out[2], rel, v.heading - heading, v)
-            if motion:
-                p, h = (past or {}).get(id(v), (v.position, v.heading))
+            if past is not None:
+                p, h = past.get(id(v), (v.position, v.heading))
                 self._footprint(out[4], world_to_ego(np.asarray(p), position, heading), h - heading, v)
         if not self.road_map.flat:
             z = self.road_map.elevation(world[..., 0], world[..., 1])
