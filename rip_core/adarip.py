@@ -635,7 +635,7 @@ class AdaRIPAgent:
                 keep.append(p)
                 continue
             if self.cfg.label_rule == "expert":
-                span = episode.records[p.step : p.step + self._horizon_steps(episode)]
+                span = episode.records[p.step : p.step + episode.label_horizon]
                 if any(not r.expert for r in span):
                     continue
             # at the episode's end a label is driven only partly: the recording keeps the
@@ -643,10 +643,6 @@ class AdaRIPAgent:
             y, _valid = fill_label(y)
             self.add_demonstration(p.obs, y)
         self._pending = keep
-
-    @staticmethod
-    def _horizon_steps(episode) -> int:
-        return int(round(episode.cfg.horizon_s * episode.world.config.sim_hz))
 
     def add_demonstration(self, obs, plan) -> None:
         """Put (x, y) into the buffer B: ``obs`` an Observation, ``plan [T, 2]`` ego frame."""

@@ -146,14 +146,17 @@ class RecordingWriter:
 
     def label(self, frame_index: int, label_plan: Any) -> None:
         """Attach a label plan ``[T, 2]`` to an earlier frame of the current episode: that
-        frame becomes a ``demonstration``. NaN rows (driven past the episode's end) are
-        filled and masked by ``rip_core.loop.episode.fill_label`` (``label_valid``)."""
+        frame becomes a ``demonstration``, its label known at the last appended frame (the
+        step whose ``StepRecord.labels`` carried it: ``label_frame``). NaN rows (driven
+        past the episode's end) are filled and masked by
+        ``rip_core.loop.episode.fill_label`` (``label_valid``)."""
         from .loop.episode import fill_label
 
         if self.current is None:
             raise RecordingError("label() before begin_episode()")
         y, valid = fill_label(label_plan)
-        self._write({"_label": int(frame_index), "label_plan": array_list(y), "label_valid": [bool(v) for v in valid], "demonstration": True})
+        self._write({"_label": int(frame_index), "label_plan": array_list(y), "label_valid": [bool(v) for v in valid],
+                     "label_frame": self.current.frames - 1, "demonstration": True})
 
     def mark(self, frame_indices: Iterable[int], **flags: bool) -> None:
         """Set boolean columns (e.g. ``pre_intervention=True``) on earlier frames of the
@@ -296,9 +299,56 @@ def _write_parquet(rows: list[dict], out: Path) -> None:
     os.replace(tmp, out)
 
 
-def read_episode(path: "str | Path"):
-    """One episode file (parquet or partial stream) -> ``pandas.DataFrame`` with ``COLUMNS``."""
-    import pandas as pd
+#: step-table columns that recordings of the first format lack; the reader derives them
+#: from the columns such a recording has, by the rules the loop applies
+DERIVED_COLUMNS: tuple[str, ...] = ("events", "decision_pose", "label_frame")
+
+
+def _derive(table, missing: "list[str]", fps: "int | None", start_pose: "Any | None"):
+    """``table`` (one episode, rows in order) with the ``DERIVED_COLUMNS`` it lacks added:
+    ``events`` by ``event_kinds``, ``decision_pose`` as ``Episode.pose_before`` (the row
+    before; for the first row the episode's recorded ``start_pose``, else its own pose),
+    ``label_frame`` the step at whose end the label was known (frame + the label horizon
+    - 1, or the episode's last recorded step)."""
+    import pyarrow as pa
+
+    from .loop.episode import EpisodeConfig
+    from .loop.schema import COLUMN, arrow_type
+    from .loop.types import event_kinds
+
+    col = {n: table.column(n).to_pylist() for n in table.column_names}
+    n = table.num_rows
+    out: dict[str, list] = {}
+    if "events" in missing:
+        out["events"] = [event_kinds(bool(q), bool(s), bool(e), str(d)) for q, s, e, d in zip(col["query"], col["intervention_start"], col["intervention_end"], col["driver"])]
+    if "decision_pose" in missing:
+        pose = [[float(x), float(y), float(h)] for x, y, h in zip(col["ego_x"], col["ego_y"], col["ego_heading"])]
+        first = [float(v) for v in start_pose] if start_pose is not None else (pose[0] if n else None)
+        out["decision_pose"] = [(pose[i - 1] if i else first) if col["decision"][i] else None for i in range(n)]
+    if "label_frame" in missing:
+        horizon = int(round(EpisodeConfig().horizon_s * int(fps or 10)))
+        last = max(col["frame_index"], default=-1)
+        out["label_frame"] = [min(int(f) + horizon - 1, last) if y is not None else -1 for f, y in zip(col["frame_index"], col["label_plan"])]
+    for name, values in out.items():
+        table = table.append_column(pa.field(name, arrow_type(COLUMN[name])), pa.array(values, type=arrow_type(COLUMN[name])))
+    return table
+
+
+def _pose3(v: Any) -> "list[float] | None":
+    """A recorded ``[x, y, heading]``, or None where it is not three finite numbers."""
+    try:
+        p = [float(x) for x in v]
+    except (TypeError, ValueError):
+        return None
+    return p if len(p) == 3 and all(x == x and abs(x) != float("inf") for x in p) else None
+
+
+def read_episode(path: "str | Path", *, fps: "int | None" = None, start_pose: "Any | None" = None):
+    """One episode file (parquet or partial stream) -> ``pandas.DataFrame`` with ``COLUMNS``.
+
+    A file of the first format lacks the ``DERIVED_COLUMNS``; they are derived (``fps``:
+    the recording's control rate, ``start_pose``: the episode's ``[x, y, heading]`` before
+    its first step, both from the recording's meta; ``read_recording`` passes them)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -310,22 +360,28 @@ def read_episode(path: "str | Path"):
         except (OSError, pa.ArrowException) as e:
             raise RecordingError(f"{path}: damaged episode file ({str(e)[:120]})") from None
         missing = [n for n in schema.names if n not in table.column_names]
-        if missing:
-            raise RecordingError(f"{path}: not a ripdash episode (missing columns {', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''})")
+        absent = [n for n in missing if n not in DERIVED_COLUMNS]
+        if absent:
+            raise RecordingError(f"{path}: not a ripdash episode (missing columns {', '.join(absent[:5])}{' ...' if len(absent) > 5 else ''})")
         try:
-            return table.select(schema.names).cast(schema).to_pandas()
+            table = table.select([n for n in schema.names if n not in missing]).cast(pa.schema([schema.field(n) for n in schema.names if n not in missing]))
         except (pa.ArrowException, ValueError) as e:
             raise RecordingError(f"{path}: columns of the wrong type ({str(e)[:120]})") from None
-    try:
-        rows = _read_partial(path)
-    except OSError as e:
-        raise RecordingError(f"{path}: unreadable ({e.strerror or e})") from None
-    if not rows:
-        return schema.empty_table().to_pandas()
-    try:
-        return pa.table({f.name: pa.array([r.get(f.name) for r in rows], type=f.type) for f in schema}, schema=schema).to_pandas()
-    except (pa.ArrowException, ValueError, TypeError) as e:
-        raise RecordingError(f"{path}: rows that do not fit the step table ({str(e)[:120]})") from None
+    else:
+        try:
+            rows = _read_partial(path)
+        except OSError as e:
+            raise RecordingError(f"{path}: unreadable ({e.strerror or e})") from None
+        if not rows:
+            return schema.empty_table().to_pandas()
+        missing = [n for n in DERIVED_COLUMNS if n not in rows[0]]
+        try:
+            table = pa.table({f.name: pa.array([r.get(f.name) for r in rows], type=f.type) for f in schema if f.name not in missing})
+        except (pa.ArrowException, ValueError, TypeError) as e:
+            raise RecordingError(f"{path}: rows that do not fit the step table ({str(e)[:120]})") from None
+    if missing:
+        table = _derive(table, missing, fps, start_pose)
+    return table.select(schema.names).to_pandas()
 
 
 def read_recording(root: "str | Path"):
@@ -335,8 +391,15 @@ def read_recording(root: "str | Path"):
     root = Path(root)
     if not (root / "meta" / "info.json").exists():
         raise RecordingError(f"{root}: not a recording (no meta/info.json)")
+    fps, start = None, {}
+    try:  # what a first-format episode's derived columns need (a damaged meta: defaults)
+        info = recording_info(root)
+        fps = info.get("fps") if isinstance(info.get("fps"), int) else None
+        start = {e["episode_index"]: _pose3(e.get("start_pose")) for e in info["episodes"]}
+    except RecordingError:
+        pass
     files = list_episode_files(root)
-    frames = [read_episode(files[i]) for i in sorted(files)]
+    frames = [read_episode(files[i], fps=fps, start_pose=start.get(i)) for i in sorted(files)]
     if not frames:
         return step_schema().empty_table().to_pandas()
     return pd.concat(frames, ignore_index=True)

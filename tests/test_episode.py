@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from rip_core.loop.episode import Episode
-from rip_core.loop.schema import BENCH_COLUMNS, COLUMNS, step_row
+from rip_core.loop.schema import BENCH_COLUMNS, COLUMNS, STEP_TABLE, features, step_row, step_schema
 from rip_core.loop.types import PlanResult, StepRecord
 from rip_core.world.expert import Autopilot
 
@@ -76,6 +76,8 @@ def test_one_schema_for_the_recorder_and_the_benchmark(autopilot_episode):
     row = step_row(r, task="Town-v0", seed=0, wall_time=1.0)
     # every column of the schema but the recorder's own counters, nothing else
     assert set(row) == set(COLUMNS) - {"episode_index", "index"}
+    # one declaration: the arrow schema, the descriptions and LeRobot's features are the table's
+    assert step_schema().names == list(COLUMNS) == list(features()) == [c.name for c in STEP_TABLE]
     assert set(BENCH_COLUMNS) <= set(row)
     assert (row["ego_x"], row["ego_y"]) == r.position and row["frame_index"] == 12 and row["timestamp"] == r.t
     assert row["driver"] == "autopilot" and row["chosen"] == -1 and row["u"] is None and row["tau"] is None

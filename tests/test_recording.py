@@ -187,3 +187,85 @@ def test_takeover_driven_to_the_episode_end_is_labelled_through_the_end(tmp_path
     assert feats["action"] == {"dtype": "float64", "shape": [2], "names": ["acceleration", "steering"], "description": COLUMNS["action"].split(": ", 1)[1]}
     assert feats["demonstration"]["dtype"] == "bool" and feats["demonstration"]["shape"] == [1]
     assert all({"dtype", "shape", "names", "description"} <= set(f) for f in feats.values())
+
+
+def _takeover_recording(root: Path) -> tuple[Episode, Path]:
+    """RIP drives, a person takes over unasked (the fallback brakes until their first
+    key), drives, hands back: every new column has something to say."""
+    from rip_core.adarip import AdaRIPAgent, AdaRIPConfig, PersonConfig, PersonExpert
+    from rip_core.agents import AgentSpec, load_agent
+    from rip_core.world.control import Tracker
+
+    person = PersonExpert(PersonConfig(release_s=None))  # a held key holds: no wall-clock release
+    rip = load_agent(AgentSpec("rip-wcm", planner="sample", planner_kwargs={"samples_per_member": 2}, seed=0))
+    agent = AdaRIPAgent(rip, expert=person, config=AdaRIPConfig(query="off", update="manual"))
+    ep = Episode("Town-v0", agent, seed=0, tracker=Tracker())
+    w = RecordingWriter(root)
+    p0, h0 = ep.pose_before(0)
+    w.begin_episode(task="Town-v0", seed=0, start_pose=[float(p0[0]), float(p0[1]), float(h0)])
+    for i in range(70):
+        if i == 6:
+            agent.take_over()
+        if i == 10:
+            person.set_input(0.3, 0.0)
+        if i == 50:
+            agent.hand_back()
+        rec = ep.step()
+        w.append(step_row(rec, task="Town-v0", seed=0))
+        for frame, y in rec.labels:
+            w.label(frame, y)
+    return ep, w.end_episode()
+
+
+def test_the_record_says_the_pose_the_events_and_when_a_label_was_known(tmp_path, one_thread):
+    ep, out = _takeover_recording(tmp_path / "rec")
+    df = read_recording(tmp_path / "rec")
+    recs = ep.records
+    # the decision pose is Episode.pose_before, on decision steps only
+    for r, pose in zip(recs, df.decision_pose):
+        if r.decision:
+            p, h = ep.pose_before(r.step)
+            assert r.decision_pose == (p[0], p[1], h) and list(pose) == list(r.decision_pose)
+        else:
+            assert r.decision_pose is None and pose is None
+    # the takeover starts with the fallback braking (no key yet): a takeover, not an intervention
+    start = next(r for r in recs if r.intervention_start)
+    assert start.driver == "fallback" and not start.query and start.events == ["takeover"]
+    assert [k for r in recs for k in r.events] == ["takeover", "hand_back"]
+    assert [list(e) for e in df.events] == [r.events for r in recs]
+    # a label is known at the end of its horizon (Episode.label_horizon), as the record carried it
+    carried = {k: r.step for r in recs for k, _ in r.labels}
+    assert carried and all(at == k + ep.label_horizon - 1 for k, at in carried.items())
+    lab = df[df.demonstration]
+    assert dict(zip(lab.frame_index, lab.label_frame)) == carried
+    assert (df.label_frame[~df.demonstration] == -1).all()
+
+
+def test_recordings_of_the_first_format_read_with_the_new_columns_derived(tmp_path, one_thread):
+    """A recording written before ``events``, ``decision_pose`` and ``label_frame`` existed
+    (parquet or a crash-left stream) reads with them derived by the loop's own rules."""
+    import pyarrow.parquet as pq
+
+    from rip_core.recording import DERIVED_COLUMNS
+
+    _ep, out = _takeover_recording(tmp_path / "rec")
+    new = read_recording(tmp_path / "rec")
+    pq.write_table(pq.read_table(out).drop_columns(list(DERIVED_COLUMNS)), out)  # the first format
+    old = read_recording(tmp_path / "rec")
+    assert list(old.columns) == list(COLUMNS)
+    # a partial stream of the first format: rows and label lines without the new keys
+    stream = out.with_name("episode_000001.partial.jsonl")
+    with open(stream, "w") as f:
+        for r in pq.read_table(out).to_pylist():
+            f.write(json.dumps({k: v for k, v in r.items() if k not in ("label_plan", "label_valid", "demonstration")}) + "\n")
+            if r["label_plan"] is not None:
+                f.write(json.dumps({"_label": r["frame_index"], "label_plan": r["label_plan"], "label_valid": r["label_valid"], "demonstration": True}) + "\n")
+    both = read_recording(tmp_path / "rec")
+    meta = json.loads((tmp_path / "rec" / "meta" / "episodes.jsonl").read_text().splitlines()[0])
+    with open(tmp_path / "rec" / "meta" / "episodes.jsonl", "a") as f:
+        f.write(json.dumps({**meta, "episode_index": 1}) + "\n")  # the same start pose
+    both = read_recording(tmp_path / "rec")
+    for name in DERIVED_COLUMNS:
+        want = [None if v is None else list(v) if not np.isscalar(v) else v for v in new[name]]
+        for got in (old[name], both[name][: len(new)], both[name][len(new):]):
+            assert [None if v is None else list(v) if not np.isscalar(v) else v for v in got] == want, name

@@ -37,7 +37,7 @@ from ..world.env import Observation, World, WorldConfig
 from ..world.geometry import world_to_ego
 from ..world.control import Tracker
 from ..world.tasks import TaskSpec
-from .types import Agent, PlanResult, StepRecord, agent_kind
+from .types import Agent, PlanResult, StepRecord, agent_kind, event_kinds
 
 __all__ = ["Episode", "EpisodeConfig", "StepRecord", "PlanResult", "fill_label", "PRE_INTERVENTION_S"]
 
@@ -123,6 +123,13 @@ class Episode:
         spacing = self.cfg.horizon_s / self.cfg.plan_steps
         return np.round(np.arange(1, self.cfg.plan_steps + 1) * spacing / dt).astype(int)
 
+    @property
+    def label_horizon(self) -> int:
+        """Control steps from a decision to its label's last position: the label of a
+        decision at step k is known at the end of step ``k + label_horizon - 1`` (or at
+        the episode's last step, when it ends first)."""
+        return int(self.label_offsets[-1])
+
     def pose_before(self, step: int) -> tuple[np.ndarray, float]:
         """The ego pose ((x, y) world [m], heading [rad]) before control step ``step``:
         the frame a decision at ``step`` planned in."""
@@ -130,6 +137,11 @@ class Episode:
             return self._start[0].copy(), self._start[1]
         r = self.records[step - 1]
         return np.asarray(r.position, dtype=float), float(r.heading)
+
+    def _decision_pose(self) -> tuple[float, float, float]:
+        """``pose_before`` of the step being recorded, as the record's (x, y, heading)."""
+        p, h = self.pose_before(self.step_index)
+        return float(p[0]), float(p[1]), float(h)
 
     def driven_label(self, step: int, partial: bool = False) -> np.ndarray | None:
         """The T ego-frame positions actually driven after decision step ``step`` ->
@@ -228,6 +240,8 @@ class Episode:
             source=source,
             proposed=proposed,
             goals=self.observation.goals if decision else None,
+            decision_pose=self._decision_pose() if decision else None,
+            events=event_kinds(query, start, end, driver),
         )
         self.records.append(rec)
         self.step_index += 1

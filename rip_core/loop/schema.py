@@ -1,100 +1,134 @@
-"""The one step table: column names, types and ``step_row(record)``.
+"""The one step table: ``STEP_TABLE`` declares every column once (name, type, shape,
+meaning), and ``step_row(record)`` fills one row from one ``StepRecord``.
 
-A row is one ``StepRecord`` (one control step). The recorder
+``COLUMNS`` (meta/info.json's descriptions), the arrow schema (``step_schema``), the
+LeRobot ``features`` and ``step_row``'s keys all come from the table. The recorder
 (``rip_core.recording``) writes every column; the benchmark's step table
-(``rip_core.bench.runner``) writes ``BENCH_COLUMNS``, the scalar ones (the arrays
-of every candidate would make a 1620-episode run's table hundreds of MB), next to
-its job keys ``method`` and ``trial``. Either way a column has one name, one type
-and one meaning. Array columns hold nested lists; ``null`` where a step has no such
-value (no decision at this control step, no label, no uncertainty).
+(``rip_core.bench.runner``) writes ``BENCH_COLUMNS``, the scalar ones (the arrays of
+every candidate would make a 1620-episode run's table hundreds of MB), next to its job
+keys ``method`` and ``trial``. Either way a column has one name, one type and one
+meaning. Array columns hold nested lists; ``null`` where a step has no such value (no
+decision at this control step, no label, no uncertainty).
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from .types import StepRecord
 
-#: column -> "arrow type: description"
-COLUMNS: dict[str, str] = {
-    "episode_index": "int64: episode number within the recording (0, 1, ...)",
-    "frame_index": "int64: control step within the episode (0, 1, ...)",
-    "index": "int64: row number over the whole recording",
-    "timestamp": "float64: simulated time after the step [s]",
-    "wall_time": "float64: unix time the step was recorded [s]",
-    "task": "string: task id (e.g. Town-v0)",
-    "seed": "int64: episode seed",
-    "model_version": "int64: AdaRIP model version that planned this step (0 = as loaded)",
-    "decision": "bool: the agent decided (planned) at this step",
-    "ego_x": "float64: ego x after the step, world frame [m]",
-    "ego_y": "float64: ego y after the step, world frame [m]",
-    "ego_heading": "float64: ego heading after the step [rad]",
-    "ego_speed": "float64: ego speed after the step [m/s]",
-    "ego_s": "float64: progress along the route [m]",
-    "acceleration": "float64: commanded acceleration [m/s^2]",
-    "steering": "float64: commanded steering [rad]",
-    "traffic": "list<list<float32>> [M, 4]: other vehicles after the step (x, y, heading, speed)",
-    "candidates": "list<list<list<float32>>> [N, T, 2]: ego-frame candidate plans (decision steps)",
-    "loglik": "list<list<float32>> [K, N]: log q_k(y_n|x) of every candidate under every member",
-    "score": "list<float32> [N]: aggregated objective of every candidate",
-    "chosen": "int64: index of the chosen plan y* in candidates (-1: no decision)",
-    "plan": "list<list<float32>> [T, 2]: the chosen plan y*, ego frame",
-    "u": "float64: Var_k log q_k(y*|x), Eq. (var) (null: no decision, or no uncertainty)",
-    "tau": "float64: AdaRIP query threshold in force (null: none)",
-    "driver": "string: who drove this step: rip, person, autopilot, fallback, or the agent's name",
-    "query": "bool: AdaRIP queried the expert at this step (u > tau)",
-    "intervention_start": "bool: an expert or person took control at this step",
-    "intervention_end": "bool: control returned to the agent at this step (hand-back)",
-    "label_plan": "list<list<float32>> [T, 2]: the expert's/person's driven future from this decision step, ego frame (demonstration label y)",
-    "infractions": "list<string>: infractions new at this step (collision, offroad, lane_invasion, wrong_way)",
-    "loglik_chosen": "list<float64> [K]: log q_k(y*|x) of the chosen plan under every member (decision steps)",
-    "score_chosen": "float64: the aggregated objective of y*",
-    "plan_ms": "float64: wall ms of the decision (PlanResult.timings total_ms)",
-    "goals": "list<list<float32>> [G, 2]: the decision's route goals, ego frame (decision steps)",
-    "label_valid": "list<bool> [T]: which positions of label_plan were driven (False: past the episode's end, the last driven position held)",
-    "demonstration": "bool: this decision is a labelled demonstration (x, label_plan); AdaRIP's buffer holds the same ones",
-    "intervention": "bool: an expert or person drove instead of the agent's plan (LeRobot's is_intervention)",
-    "pre_intervention": "bool: an agent decision in the PRE_INTERVENTION_S (2 s) before a person took over (Sirius)",
-    "action_source": "string: who produced the executed action: rip (the agent's plan), autopilot, person, fallback",
-    "action": "list<float64> [2]: the executed command (acceleration [m/s^2], steering [rad])",
-    "proposed_action": "list<float64> [2]: the command the agent's plan proposed at this step (acceleration, steering); null: no plan",
-    # -- issue 12: objective and uncertainty diagnostics of the decision (PlanResult fields)
-    "goal_term": "float64: w_G log p(G|y*), the goal term of the chosen plan [nats]",
-    "prior_term": "float64: the aggregated prior of the chosen plan, (+)_k log q_k(y*|x) [nats]",
-    "op_single": "int64: the candidate single (DIM) would choose from the same final candidates and goal term (-1: none)",
-    "op_bcm": "int64: the candidate BCM would choose (-1: none)",
-    "op_ma": "int64: the candidate MA would choose (-1: none)",
-    "op_wcm": "int64: the candidate WCM would choose (-1: none)",
-    "op_disagree": "bool: single, BCM, MA and WCM do not all choose the same candidate (null: not computed)",
-    "goal_argmax_is_choice": "bool: the argmax of the goal term alone is y* (null: not computed)",
-    "u_cand_max": "float64: max over the candidates of Var_k log q_k(y_n|x)",
-    "u_cand_mean": "float64: mean over the candidates of Var_k log q_k(y_n|x)",
-    "member_spread": "float64: mean pairwise average displacement between the members' own best plans [m]",
-    "dim_nll": "float64: -log q_DIM(y*|x) under a separate DIM model (null: no DIM model)",
-}
+@dataclass(frozen=True)
+class Column:
+    """One column of the step table.
 
-#: the arrow types' LeRobot v3 dtype names, and each column's shape and axis names
-#: (``features`` of meta/info.json). Variable sizes: M vehicles, N candidates, K members,
-#: T plan positions, G goals -> ``null`` in the shape.
-_FEATURE_SHAPES: dict[str, tuple[tuple, "list[str] | None"]] = {
-    "traffic": ((None, 4), ["vehicle", "x, y, heading, speed"]),
-    "candidates": ((None, None, 2), ["candidate", "t", "x, y"]),
-    "loglik": ((None, None), ["member", "candidate"]),
-    "score": ((None,), ["candidate"]),
-    "plan": ((None, 2), ["t", "x, y"]),
-    "label_plan": ((None, 2), ["t", "x, y"]),
-    "label_valid": ((None,), ["t"]),
-    "infractions": ((None,), ["infraction"]),
-    "loglik_chosen": ((None,), ["member"]),
-    "goals": ((None, 2), ["goal", "x, y"]),
-    "action": ((2,), ["acceleration", "steering"]),
-    "proposed_action": ((2,), ["acceleration", "steering"]),
-}
+    ``dtype`` is the innermost element's type (``int64``, ``float64``, ``float32``, ``bool``,
+    ``string``); ``shape`` has one entry per list axis: an int where the size is fixed, a
+    letter where it varies per row (M vehicles, N candidates, K members, T plan positions,
+    G goals, I infractions, E events); ``()`` is a scalar. ``axes`` names the axes (LeRobot's
+    ``names``), ``empty`` is the value of a step that has none (no decision, no label), and
+    ``recorder`` marks the recorder's own counters, which ``step_row`` leaves out."""
 
-#: the issue-12 diagnostic columns (every one a scalar, so the benchmark writes them all)
+    name: str
+    dtype: str
+    shape: tuple = ()
+    doc: str = ""
+    axes: "tuple[str, ...] | None" = None
+    empty: Any = None
+    recorder: bool = False
+
+    @property
+    def type_name(self) -> str:
+        """The arrow type spelled out: ``list<list<float32>>`` for ``float32`` of shape ``(T, 2)``."""
+        t = self.dtype
+        for _ in self.shape:
+            t = f"list<{t}>"
+        return t
+
+
+_XY = ("x, y",)
+
+#: THE step table: every column once, in file order (name, dtype, shape, meaning, axis names,
+#: empty value). Everything else here is derived from it.
+STEP_TABLE: tuple[Column, ...] = (
+    Column("episode_index", "int64", (), "episode number within the recording (0, 1, ...)", recorder=True),
+    Column("frame_index", "int64", (), "control step within the episode (0, 1, ...)"),
+    Column("index", "int64", (), "row number over the whole recording", recorder=True),
+    Column("timestamp", "float64", (), "simulated time after the step [s]"),
+    Column("wall_time", "float64", (), "unix time the step was recorded [s]"),
+    Column("task", "string", (), "task id (e.g. Town-v0)"),
+    Column("seed", "int64", (), "episode seed"),
+    Column("model_version", "int64", (), "AdaRIP model version that planned this step (0 = as loaded)"),
+    Column("decision", "bool", (), "the agent decided (planned) at this step"),
+    Column("ego_x", "float64", (), "ego x after the step, world frame [m]"),
+    Column("ego_y", "float64", (), "ego y after the step, world frame [m]"),
+    Column("ego_heading", "float64", (), "ego heading after the step [rad]"),
+    Column("ego_speed", "float64", (), "ego speed after the step [m/s]"),
+    Column("ego_s", "float64", (), "progress along the route [m]"),
+    Column("acceleration", "float64", (), "commanded acceleration [m/s^2]"),
+    Column("steering", "float64", (), "commanded steering [rad]"),
+    Column("traffic", "float32", ("M", 4), "other vehicles after the step (x, y, heading, speed)", ("vehicle", "x, y, heading, speed"), []),
+    Column("candidates", "float32", ("N", "T", 2), "ego-frame candidate plans (decision steps)", ("candidate", "t", *_XY)),
+    Column("loglik", "float32", ("K", "N"), "log q_k(y_n|x) of every candidate under every member", ("member", "candidate")),
+    Column("score", "float32", ("N",), "aggregated objective of every candidate", ("candidate",)),
+    Column("chosen", "int64", (), "index of the chosen plan y* in candidates (-1: no decision)", empty=-1),
+    Column("plan", "float32", ("T", 2), "the chosen plan y*, ego frame", ("t", *_XY)),
+    Column("u", "float64", (), "Var_k log q_k(y*|x), Eq. (var) (null: no decision, or no uncertainty)"),
+    Column("tau", "float64", (), "AdaRIP query threshold in force (null: none)"),
+    Column("driver", "string", (), "who drove this step: rip, person, autopilot, fallback, or the agent's name"),
+    Column("query", "bool", (), "AdaRIP queried the expert at this step (u > tau)", empty=False),
+    Column("intervention_start", "bool", (), "an expert or person took control at this step", empty=False),
+    Column("intervention_end", "bool", (), "control returned to the agent at this step (hand-back)", empty=False),
+    Column("events", "string", ("E",), "the step's events by name (StepRecord.events): query, takeover (a person took the wheel), intervention (an expert did), hand_back", ("event",), []),
+    Column("label_plan", "float32", ("T", 2), "the expert's/person's driven future from this decision step, ego frame (demonstration label y)", ("t", *_XY)),
+    Column("infractions", "string", ("I",), "infractions new at this step (collision, offroad, lane_invasion, wrong_way)", ("infraction",), []),
+    Column("loglik_chosen", "float64", ("K",), "log q_k(y*|x) of the chosen plan under every member (decision steps)", ("member",)),
+    Column("score_chosen", "float64", (), "the aggregated objective of y*"),
+    Column("plan_ms", "float64", (), "wall ms of the decision (PlanResult.timings total_ms)"),
+    Column("goals", "float32", ("G", 2), "the decision's route goals, ego frame (decision steps)", ("goal", *_XY)),
+    Column("decision_pose", "float64", (3,), "the ego pose before a decision step (StepRecord.decision_pose): the frame of its plans, goals and label (null between decisions)", ("x", "y", "heading")),
+    Column("label_valid", "bool", ("T",), "which positions of label_plan were driven (False: past the episode's end, the last driven position held)", ("t",)),
+    Column("label_frame", "int64", (), "the control step at whose end this decision's label became known: its horizon driven (frame + Episode.label_horizon - 1), or the episode's last step (-1: no label)", empty=-1),
+    Column("demonstration", "bool", (), "this decision is a labelled demonstration (x, label_plan); AdaRIP's buffer holds the same ones", empty=False),
+    Column("intervention", "bool", (), "an expert or person drove instead of the agent's plan (LeRobot's is_intervention)", empty=False),
+    Column("pre_intervention", "bool", (), "an agent decision in the PRE_INTERVENTION_S (2 s) before a person took over (Sirius)", empty=False),
+    Column("action_source", "string", (), "who produced the executed action: rip (the agent's plan), autopilot, person, fallback"),
+    Column("action", "float64", (2,), "the executed command (acceleration [m/s^2], steering [rad])", ("acceleration", "steering")),
+    Column("proposed_action", "float64", (2,), "the command the agent's plan proposed at this step (acceleration, steering); null: no plan", ("acceleration", "steering")),
+    # the decision's objective and uncertainty diagnostics (PlanResult fields)
+    Column("goal_term", "float64", (), "w_G log p(G|y*), the goal term of the chosen plan [nats]"),
+    Column("prior_term", "float64", (), "the aggregated prior of the chosen plan, (+)_k log q_k(y*|x) [nats]"),
+    Column("op_single", "int64", (), "the candidate single (DIM) would choose from the same final candidates and goal term (-1: none)", empty=-1),
+    Column("op_bcm", "int64", (), "the candidate BCM would choose (-1: none)", empty=-1),
+    Column("op_ma", "int64", (), "the candidate MA would choose (-1: none)", empty=-1),
+    Column("op_wcm", "int64", (), "the candidate WCM would choose (-1: none)", empty=-1),
+    Column("op_disagree", "bool", (), "single, BCM, MA and WCM do not all choose the same candidate (null: not computed)"),
+    Column("goal_argmax_is_choice", "bool", (), "the argmax of the goal term alone is y* (null: not computed)"),
+    Column("u_cand_max", "float64", (), "max over the candidates of Var_k log q_k(y_n|x)"),
+    Column("u_cand_mean", "float64", (), "mean over the candidates of Var_k log q_k(y_n|x)"),
+    Column("member_spread", "float64", (), "mean pairwise average displacement between the members' own best plans [m]"),
+    Column("dim_nll", "float64", (), "-log q_DIM(y*|x) under a separate DIM model (null: no DIM model)"),
+)  # fmt: skip
+
+#: column -> its table entry
+COLUMN: dict[str, Column] = {c.name: c for c in STEP_TABLE}
+
+
+def _describe(c: Column) -> str:
+    shape = f" [{', '.join(str(s) for s in c.shape)}]" if c.shape else ""
+    return f"{c.type_name}{shape}: {c.doc}"
+
+
+#: column -> "arrow type [shape]: meaning" (meta/info.json's ``columns``)
+COLUMNS: dict[str, str] = {c.name: _describe(c) for c in STEP_TABLE}
+
+#: the columns ``step_row`` fills (all but the recorder's counters), each at its empty value
+_EMPTY_ROW: dict[str, Any] = {c.name: c.empty for c in STEP_TABLE if not c.recorder}
+
+#: the decision's objective and uncertainty diagnostics (every one a scalar, so the benchmark writes them all)
 DIAGNOSTIC_COLUMNS: tuple[str, ...] = (
     "goal_term", "prior_term", "op_single", "op_bcm", "op_ma", "op_wcm", "op_disagree", "goal_argmax_is_choice",
     "u_cand_max", "u_cand_mean", "member_spread", "dim_nll",
@@ -109,30 +143,18 @@ BENCH_COLUMNS: tuple[str, ...] = (
 )  # fmt: skip
 
 
-def _types() -> dict[str, Any]:
+def arrow_type(c: Column) -> Any:
+    """The pyarrow type of column ``c``: its dtype, one ``list_`` per axis."""
     import pyarrow as pa
 
-    f32 = pa.float32()
-    l1, l2, l3 = pa.list_(f32), pa.list_(pa.list_(f32)), pa.list_(pa.list_(pa.list_(f32)))
-    t = {
-        "episode_index": pa.int64(), "frame_index": pa.int64(), "index": pa.int64(), "timestamp": pa.float64(),
-        "wall_time": pa.float64(), "task": pa.string(), "seed": pa.int64(), "model_version": pa.int64(),
-        "decision": pa.bool_(), "ego_x": pa.float64(), "ego_y": pa.float64(), "ego_heading": pa.float64(),
-        "ego_speed": pa.float64(), "ego_s": pa.float64(), "acceleration": pa.float64(), "steering": pa.float64(),
-        "traffic": l2, "candidates": l3, "loglik": l2, "score": l1, "chosen": pa.int64(), "plan": l2,
-        "u": pa.float64(), "tau": pa.float64(), "driver": pa.string(), "query": pa.bool_(),
-        "intervention_start": pa.bool_(), "intervention_end": pa.bool_(), "label_plan": l2,
-        "infractions": pa.list_(pa.string()), "loglik_chosen": pa.list_(pa.float64()), "score_chosen": pa.float64(),
-        "plan_ms": pa.float64(), "goals": l2, "label_valid": pa.list_(pa.bool_()), "demonstration": pa.bool_(),
-        "intervention": pa.bool_(), "pre_intervention": pa.bool_(), "action_source": pa.string(),
-        "action": pa.list_(pa.float64()), "proposed_action": pa.list_(pa.float64()),
-        # issue 12 diagnostics
-        "goal_term": pa.float64(), "prior_term": pa.float64(), "op_single": pa.int64(), "op_bcm": pa.int64(),
-        "op_ma": pa.int64(), "op_wcm": pa.int64(), "op_disagree": pa.bool_(), "goal_argmax_is_choice": pa.bool_(),
-        "u_cand_max": pa.float64(), "u_cand_mean": pa.float64(), "member_spread": pa.float64(), "dim_nll": pa.float64(),
-    }  # fmt: skip
-    assert list(t) == list(COLUMNS)
+    t = {"int64": pa.int64(), "float64": pa.float64(), "float32": pa.float32(), "bool": pa.bool_(), "string": pa.string()}[c.dtype]
+    for _ in c.shape:
+        t = pa.list_(t)
     return t
+
+
+def _types() -> dict[str, Any]:
+    return {c.name: arrow_type(c) for c in STEP_TABLE}
 
 
 def step_schema(columns: "tuple[str, ...] | list[str] | None" = None, prefix: "list[tuple[str, Any]] | None" = None):
@@ -148,17 +170,11 @@ def features() -> dict[str, dict[str, Any]]:
     """Every column as LeRobot v3 declares its ``features``: ``{name: {"dtype", "shape",
     "names", "description"}}`` (dtype of the innermost element; shape ``[1]`` for a
     scalar, ``null`` for a size that varies per row)."""
-    import pyarrow as pa
-
-    out = {}
-    for name, t in _types().items():
-        inner = t
-        while pa.types.is_list(inner):
-            inner = inner.value_type
-        dtype = {"float": "float32", "double": "float64"}.get(str(inner), str(inner))
-        shape, names = _FEATURE_SHAPES.get(name, ((1,), None))
-        out[name] = {"dtype": dtype, "shape": list(shape), "names": names, "description": COLUMNS[name].split(": ", 1)[1]}
-    return out
+    return {
+        c.name: {"dtype": c.dtype, "shape": [s if isinstance(s, int) else None for s in c.shape] or [1],
+                 "names": None if c.axes is None else list(c.axes), "description": c.doc}
+        for c in STEP_TABLE
+    }
 
 
 def array_list(a: Any) -> Any:
@@ -176,13 +192,14 @@ def _finite(x: Any) -> float | None:
 
 
 def step_row(record: StepRecord, *, task: str, seed: int, wall_time: float | None = None) -> dict[str, Any]:
-    """One row of the step table from one ``StepRecord`` (every column but the recorder's
-    ``episode_index`` and ``index``; ``label_plan`` stays null: a label is known only T
-    steps later and is attached to its frame then). A decision's ``PlanResult`` fills the
-    plan columns."""
+    """One row of the step table from one ``StepRecord``: every column of ``STEP_TABLE``
+    but the recorder's ``episode_index`` and ``index``, at its empty value where the step
+    has none. ``label_plan`` and its companions stay empty: a label is known only later
+    and is attached to its frame then. A decision's ``PlanResult`` fills the plan columns."""
     p = record.plan
     tr = record.traffic
-    row: dict[str, Any] = {
+    row = dict(_EMPTY_ROW)
+    values: dict[str, Any] = {
         "frame_index": int(record.step),
         "timestamp": float(record.t),
         "wall_time": time.time() if wall_time is None else float(wall_time),
@@ -198,45 +215,35 @@ def step_row(record: StepRecord, *, task: str, seed: int, wall_time: float | Non
         "acceleration": record.acceleration,
         "steering": record.steering,
         "traffic": array_list(tr) if len(tr) else [],
-        "candidates": None,
-        "loglik": None,
-        "score": None,
-        "chosen": -1,
-        "plan": None,
-        "u": None,
         "tau": _finite(record.tau),
         "driver": str(record.driver),
         "query": bool(record.query),
         "intervention_start": bool(record.intervention_start),
         "intervention_end": bool(record.intervention_end),
-        "label_plan": None,
+        "events": list(record.events),
         "infractions": list(record.infractions),
-        "loglik_chosen": None,
-        "score_chosen": None,
-        "plan_ms": None,
         "goals": None if record.goals is None else array_list(record.goals),
-        "label_valid": None,
-        "demonstration": False,  # set with the label, known T steps later
+        "decision_pose": None if record.decision_pose is None else [float(v) for v in record.decision_pose],
         "intervention": bool(record.intervention),
-        "pre_intervention": False,  # set when a person takes over within PRE_INTERVENTION_S
         "action_source": str(record.source),
         "action": [float(record.acceleration), float(record.steering)],
         "proposed_action": None if record.proposed is None else [float(v) for v in record.proposed],
-        # issue 12 diagnostics (null / -1 without a decision)
-        **{c: None for c in DIAGNOSTIC_COLUMNS},
-        "op_single": -1, "op_bcm": -1, "op_ma": -1, "op_wcm": -1,
     }
     if p is not None:
-        row.update(candidates=array_list(p.candidates), loglik=array_list(p.loglik), score=array_list(np.nan_to_num(p.score, nan=-1e9, neginf=-1e9)),
-                   chosen=int(p.chosen), plan=array_list(p.plan), u=_finite(p.u))
+        values.update(candidates=array_list(p.candidates), loglik=array_list(p.loglik), score=array_list(np.nan_to_num(p.score, nan=-1e9, neginf=-1e9)),
+                      chosen=int(p.chosen), plan=array_list(p.plan), u=_finite(p.u))
         if p.has_uncertainty:
-            row.update(loglik_chosen=[float(v) for v in np.asarray(p.loglik_chosen).ravel()], score_chosen=p.score_chosen, plan_ms=_finite(p.total_ms))
-        row.update(_diagnostics(p))
+            values.update(loglik_chosen=[float(v) for v in np.asarray(p.loglik_chosen).ravel()], score_chosen=p.score_chosen, plan_ms=_finite(p.total_ms))
+        values.update(_diagnostics(p))
+    unknown = values.keys() - row.keys()
+    if unknown:
+        raise KeyError(f"step_row: {sorted(unknown)} are not step-table columns (add them to STEP_TABLE)")
+    row.update(values)
     return row
 
 
 def _diagnostics(p: Any) -> dict[str, Any]:
-    """The issue-12 diagnostic columns of one ``PlanResult`` (not computed: null / -1)."""
+    """The diagnostic columns of one ``PlanResult`` (not computed: null / -1)."""
     out: dict[str, Any] = {f"op_{k}": int(p.op_choices.get(k, -1)) for k in ("single", "bcm", "ma", "wcm")}
     out.update(goal_term=_finite(p.goal_term), prior_term=_finite(p.prior_term), u_cand_max=_finite(p.u_cand_max),
                u_cand_mean=_finite(p.u_cand_mean), member_spread=_finite(p.member_spread), dim_nll=_finite(p.dim_nll),

@@ -145,12 +145,16 @@ EVENT_KINDS: tuple[str, ...] = ("query", "takeover", "intervention", "hand_back"
 
 
 def event_kinds(query: bool, intervention_start: bool, intervention_end: bool, driver: str) -> list[str]:
-    """A step's events by name from its flags (a record's, or a recorded row's):
-    ``query``, ``takeover`` (a person took the wheel), ``intervention`` (an expert did),
-    ``hand_back``."""
+    """A step's events by name from its flags: ``query``; at an intervention's start
+    ``takeover`` (a person took the wheel: the person drives, or the fallback brakes while
+    the car waits for the first input of a person who took over unasked) or
+    ``intervention`` (an expert was queried, or took the wheel); ``hand_back``. The loop
+    applies it once per step (``StepRecord.events``); the reader applies it to rows
+    recorded before the table had an ``events`` column."""
     out = ["query"] if query else []
     if intervention_start:
-        out.append("takeover" if driver == "person" else "intervention")
+        person = driver == "person" or (driver == "fallback" and not query)
+        out.append("takeover" if person else "intervention")
     if intervention_end:
         out.append("hand_back")
     return out
@@ -160,8 +164,8 @@ def event_kinds(query: bool, intervention_start: bool, intervention_end: bool, d
 class StepRecord:
     """What happened in one control step, complete: every consumer reads it as is.
 
-    Pose fields are the ego's *after* the step (``Episode.pose_before(step)`` gives the
-    pose the step started from, the frame of a decision's plans).
+    Pose fields are the ego's *after* the step; ``decision_pose`` is the pose a decision
+    step started from (``Episode.pose_before``), the frame of its plans, goals and label.
 
     Attributes:
         step:          control step index in the episode (0, 1, ...).
@@ -198,6 +202,12 @@ class StepRecord:
                        on the episode's last step also every pending one, ``y`` NaN beyond
                        the end (``rip_core.loop.episode.fill_label`` -> filled y + mask).
         goals:         ``[G, 2]`` the decision's route goals, ego frame (decision steps only).
+        decision_pose: ``(x, y, heading)`` world [m, rad], the ego pose before a decision
+                       step: the frame of ``plan``, ``goals`` and the decision's label (None
+                       between decisions).
+        events:        the step's events by name, decided once (``event_kinds``): ``query``,
+                       ``takeover`` (a person took the wheel), ``intervention`` (an expert
+                       did), ``hand_back``.
     """
 
     step: int
@@ -224,12 +234,8 @@ class StepRecord:
     proposed: tuple[float, float] | None = None
     labels: list[tuple[int, np.ndarray]] = field(default_factory=list)
     goals: np.ndarray | None = None
-
-    @property
-    def events(self) -> list[str]:
-        """The step's events by name: ``query``, ``takeover`` (a person took the wheel),
-        ``intervention`` (an expert did), ``hand_back``."""
-        return event_kinds(self.query, self.intervention_start, self.intervention_end, self.driver)
+    decision_pose: tuple[float, float, float] | None = None
+    events: list[str] = field(default_factory=list)
 
     @property
     def u(self) -> float | None:
