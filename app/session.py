@@ -103,7 +103,8 @@ def agent_spec(cfg: SessionConfig):
     (a person, or the autopilot, as expert), with tau calibrated per planner
     (``rip_core.adarip.DEFAULT_TAUS``) unless the session sets one."""
     from rip_core.adarip import DEFAULT_TAUS, AdaRIPConfig
-    from rip_core.agents import RIP_AGENT_NAMES, AgentSpec
+    from rip_core.agents import AgentSpec
+    from rip_core.names import RIP_AGENT_NAMES
 
     name = cfg.agent.strip().lower()
     kw = {"samples_per_member": cfg.samples_per_member} if cfg.planner in ("sample", "hybrid") else {}

@@ -173,9 +173,9 @@ def run_job(job: dict) -> dict:
 
 def _jsonable(x):
     """The JSON fallback of ``rip adapt``'s files (one rule for both)."""
-    from rip_core.cli.adarip import _jsonable as f
+    from rip_core.cli.adarip import json_default
 
-    return f(x)
+    return json_default(x)
 
 
 # ----------------------------------------------------------------------------- driver
@@ -230,7 +230,7 @@ def schedule(jobs: list[dict], args, desc: str, expand=None) -> dict[str, dict]:
 
     from tqdm.auto import tqdm
 
-    from rip_core.bench.executors import _init_worker
+    from rip_core.bench.executors import init_worker
 
     expand = expand or (lambda j, o: [])
     pending = list(jobs)
@@ -281,7 +281,7 @@ def schedule(jobs: list[dict], args, desc: str, expand=None) -> dict[str, dict]:
         th.start()
         running = {}
         try:
-            with ProcessPoolExecutor(max_workers=args.workers, mp_context=ctx, initializer=_init_worker) as pool:
+            with ProcessPoolExecutor(max_workers=args.workers, mp_context=ctx, initializer=init_worker) as pool:
                 while pending or running:
                     while pending and len(running) < args.workers and (stop is None or time.time() < stop):
                         pending.sort(key=lambda j: (j["priority"], j["order"]))

@@ -349,7 +349,7 @@ def main() -> None:
           f"cpus {os.cpu_count()}; {args.decisions} decisions on {args.task} seed {args.seed}; library from {len(plans)} plans; setup {setup_s:.1f} s")
     print(f"# load average (1, 5, 15 min): start {load_start[0]:.1f} {load_start[1]:.1f} {load_start[2]:.1f}; "
           f"table {load0[0]:.1f} -> {load1[0]:.1f}")
-    blas = (fast_numpy._openblas() or (None,))[0]
+    blas = (fast_numpy.openblas() or (None,))[0]
     print(f"# numpy {np.__version__}, BLAS {'bundled OpenBLAS' if blas else 'not OpenBLAS'}"
           f"{f' ({int(blas())} thread(s) outside the planner, 1 inside)' if blas else ''}; torch {torch.__version__}")
     print(f"# one-core fp32 matmul peak (1024^3): {peak['peak_gflops']:.1f} GFLOP/s; decoder bmm [5,10,64]x[5,64,192]: "

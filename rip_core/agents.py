@@ -18,9 +18,9 @@ from typing import Any
 
 from .errors import RipError
 from .loop.types import agent_kind
-from .names import AGENT_NAMES, QUERY_MODES, RIP_AGENT_NAMES
+from .names import AGENT_NAMES, RIP_AGENT_NAMES
 
-__all__ = ["AgentSpec", "AgentError", "build_agent", "load_agent", "AGENT_NAMES", "RIP_AGENT_NAMES", "QUERY_MODES"]
+__all__ = ["AgentSpec", "AgentError", "build_agent", "load_agent"]
 
 
 class AgentError(RipError, ValueError):

@@ -13,8 +13,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from rip_core.adarip import LABEL_RULES, AdaRIPAgent, AdaRIPConfig, AdaRIPError, AutopilotExpert
+from rip_core.adarip import AdaRIPAgent, AdaRIPConfig, AdaRIPError, AutopilotExpert
 from rip_core.bench import adaptation as X
+from rip_core.names import ADAPT_UPDATE_MODES, LABEL_RULES
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -37,10 +38,9 @@ def fast_rip(loaded, seed: int = 0):
 
 
 def test_the_cli_modes_are_the_library_modes():
-    from rip_core.cli import adarip as C
-
-    assert C.ADAPT_UPDATE_MODES is X.UPDATE_MODES and C.LABEL_RULES is LABEL_RULES  # one definition (rip_core.names)
-    assert AdaRIPConfig().label_rule == "expert"  # labels from expert-driven horizons by default
+    assert AdaRIPConfig().label_rule == LABEL_RULES[0] == "expert"  # labels from expert-driven horizons by default
+    for mode in ADAPT_UPDATE_MODES:  # every mode the CLI offers (rip_core.names) the library takes
+        X.AdaptExperiment(task="Hills1-v0", update=mode)
     with pytest.raises(AdaRIPError, match="update must be one of"):
         X.AdaptExperiment(task="Hills1-v0", update="sometimes")
 
@@ -140,7 +140,7 @@ def schedules(loaded):
     import torch
 
     torch.set_num_threads(1)
-    return {m: schedule_run(loaded, m) for m in X.UPDATE_MODES}
+    return {m: schedule_run(loaded, m) for m in ADAPT_UPDATE_MODES}
 
 
 def test_update_modes_give_different_version_schedules(schedules):

@@ -8,6 +8,7 @@ import pandas as pd
 import pytest
 
 from rip_core.bench import metrics as M
+from rip_core.bench.stats import auroc as stats_auroc
 
 
 def brute_auroc(s, y):
@@ -19,7 +20,7 @@ def brute_auroc(s, y):
 
 def test_auroc_known_values_and_ties():
     assert M.auroc([0.1, 0.4, 0.35, 0.8], [0, 0, 1, 1]) == 0.75
-    assert M._fast_auroc(np.array([0.1, 0.4, 0.35, 0.8]), np.array([0, 0, 1, 1], bool)) == 0.75
+    assert stats_auroc(np.array([0.1, 0.4, 0.35, 0.8]), np.array([0, 0, 1, 1], bool)) == 0.75
     assert M.auroc([1, 2, 3, 4], [0, 0, 1, 1]) == 1.0 and M.auroc([4, 3, 2, 1], [0, 0, 1, 1]) == 0.0
     assert M.auroc([5, 5, 5, 5], [0, 1, 0, 1]) == 0.5  # all tied: chance
     assert np.isnan(M.auroc([1, 2], [1, 1]))
@@ -27,7 +28,7 @@ def test_auroc_known_values_and_ties():
     for _ in range(5):
         s = rng.integers(0, 6, 300).astype(float)  # many ties
         y = rng.random(300) < 0.3
-        assert M._fast_auroc(s, y) == pytest.approx(brute_auroc(s, y), abs=1e-12)
+        assert stats_auroc(s, y) == pytest.approx(brute_auroc(s, y), abs=1e-12)
         assert M.auroc(s, y) == pytest.approx(brute_auroc(s, y), abs=1e-12)
 
 

@@ -257,7 +257,7 @@ def test_fused_decoder_gradient_equals_autograd_through_the_kernel(shipped, scen
     ll_ref = model.loglik_from_context(ctx, x)
     (g_ref,) = torch.autograd.grad((ll_ref * w).sum(), x)
     with torch.inference_mode():
-        dec = fast.FusedDecoder(model, ctx, y)
+        dec = model.fused_decoder(ctx, y)
         ll = dec.forward(y.clone())
         g = dec.grad_y(w)
         dec.close()
@@ -354,7 +354,7 @@ def test_numpy_route_and_points_goal_gradients_equal_autograd(kind, reach):
     x = y.clone().requires_grad_(True)
     v_ref = route_loglik(x, goals, 0.7, reach) if kind == "route" else goal_loglik(x, goals, 0.7)
     (g_ref,) = torch.autograd.grad(v_ref.sum(), x)
-    v, g = fast_numpy.GOAL_GRADIENTS_NP[kind](y.numpy(), fast_numpy._GoalNP(goals.numpy(), 0.7, reach))
+    v, g = fast_numpy.GOAL_GRADIENTS_NP[kind](y.numpy(), fast_numpy.GoalNP(goals.numpy(), 0.7, reach))
     np.testing.assert_allclose(v, v_ref.detach().numpy(), rtol=1e-6, atol=1e-4)
     np.testing.assert_allclose(g, g_ref.numpy(), rtol=1e-4, atol=1e-4)
     assert np.abs(g).max() > 0.1
@@ -368,7 +368,7 @@ def test_numpy_lane_goal_gradient_equals_autograd(recorded):
     x = y.clone().requires_grad_(True)
     v_ref = lane_loglik(x, corridor, 0.5, 1.0, 16.0)
     (g_ref,) = torch.autograd.grad(v_ref.sum(), x)
-    goal = fast_numpy._GoalNP(np.zeros((1, 2), np.float32), 0.5, 16.0, corridor, 1.0)
+    goal = fast_numpy.GoalNP(np.zeros((1, 2), np.float32), 0.5, 16.0, corridor, 1.0)
     for _ in range(2):  # the second call reads the cached segment constants
         v, g = fast_numpy.GOAL_GRADIENTS_NP["lane"](y.numpy(), goal)
         np.testing.assert_allclose(v, v_ref.detach().numpy(), rtol=1e-6, atol=1e-4)
@@ -392,7 +392,7 @@ def test_numpy_adam_is_torch_adam():
 
 
 def test_numpy_blas_runs_one_thread_in_the_loop_and_is_restored():
-    lib = fast_numpy._openblas()
+    lib = fast_numpy.openblas()
     if lib is None:
         pytest.skip("NumPy's BLAS is not its bundled OpenBLAS here")
     get, set_ = lib

@@ -12,7 +12,8 @@ import torch
 from rip_core.learn.baselines import CILModel
 from rip_core.learn.models import DropoutImitativeModel, EnsembleImitativeModel, ImitativeModel, ModelConfig
 from rip_core.loop.types import PlanResult
-from rip_core.plan.agent import AGENT_NAMES, CILAgent, RIPAgent, make_agent
+from rip_core.names import AGENT_NAMES
+from rip_core.plan.agent import CILAgent, RIPAgent, make_agent
 from rip_core.plan.planners import (
     GradientPlanner,
     HybridPlanner,

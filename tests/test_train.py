@@ -449,7 +449,7 @@ def test_eval_offline_reports_both_u_the_floor_and_member_correlation(trained, d
     """`rip eval-offline` per family: u on the expert plan and on the planner's own y*,
     the share of steps at the std floor, the members' log q correlation, NLL/minADE/minFDE;
     DIM from its own model (u = 0 on its own y*)."""
-    from rip_core.learn.evaluate import OfflineConfig, eval_offline
+    from rip_core.bench.offline import OfflineConfig, eval_offline
 
     n_threads = torch.get_num_threads()
     torch.set_num_threads(1)  # tiny matmuls: more threads only wait on each other
@@ -492,7 +492,7 @@ def _eval_offline_checks(trained, demos, tmp_path, OfflineConfig, eval_offline):
     assert dens["Town"]["member_corr"] == pytest.approx(np.mean(c[np.triu_indices(3, 1)]))
     for e in s["forecasting"]:
         assert {"nll", "minade1", "minade5", "minfde1"} <= set(e) and e["minade5"] <= e["minade1"]
-    text = __import__("rip_core.learn.evaluate", fromlist=["format_tables"]).format_tables(s)
+    text = __import__("rip_core.bench.offline", fromlist=["format_tables"]).format_tables(s)
     assert "u(y_E)" in text and "u(y*)" in text and "at floor" in text and "member r" in text
     # with every std at the floor, every step counts as at the floor
     with torch.no_grad():

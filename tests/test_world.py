@@ -21,7 +21,8 @@ import pytest
 
 import rip_core.world  # noqa: F401  (registers the gymnasium ids)
 from rip_core.loop.episode import Episode
-from rip_core.world.env import COMMANDS, RipDriveEnv, World, WorldConfig, find_road_lane
+from rip_core.names import COMMANDS
+from rip_core.world.env import RipDriveEnv, World, WorldConfig, find_road_lane
 from rip_core.world.expert import Autopilot
 from rip_core.world.geometry import point_segment_distance, unit, wrap
 from rip_core.world.geometry import world_to_ego

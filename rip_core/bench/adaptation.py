@@ -83,11 +83,10 @@ def load_replay(data_dir, n: int, seed: int = 0, split: str = "train"):
     return out.subset(slice(0, int(n))) if len(out) > n else out
 
 
-#: when the agent fine-tunes while adapting (``AdaptExperiment.update``):
+#: when the agent fine-tunes while adapting (``AdaptExperiment.update``, one of ``ADAPT_UPDATE_MODES``):
 #:   "query"   after every query, once its labels are in (Algorithm 2; ``AdaRIPConfig.update="query"``)
 #:   "episode" at the end of every adaptation episode with new demonstrations
 #:   "at-n"    exactly when the buffer first holds n (n in ``demos``), on the first n
-UPDATE_MODES = ADAPT_UPDATE_MODES
 
 
 @dataclass
@@ -122,12 +121,12 @@ class AdaptExperiment:
     adapt_episodes: int = 20  # at most this many adaptation episodes
     max_seconds: float | None = None  # cap on simulated seconds per episode (a capped episode that has not arrived fails)
     seed: int = 0
-    update: str = "query"  # one of UPDATE_MODES
+    update: str = "query"  # one of ADAPT_UPDATE_MODES
     town_demos: tuple[int, ...] | None = None  # the n whose version Town evaluates (None: every n)
 
     def __post_init__(self) -> None:
-        if self.update not in UPDATE_MODES:
-            raise AdaRIPError(f"update must be one of {', '.join(UPDATE_MODES)}; got {self.update!r}")
+        if self.update not in ADAPT_UPDATE_MODES:
+            raise AdaRIPError(f"update must be one of {', '.join(ADAPT_UPDATE_MODES)}; got {self.update!r}")
         d = sorted(set(int(x) for x in self.demos))
         if not d or d[0] < 0:
             raise AdaRIPError(f"demos must be counts >= 0, got {self.demos}")

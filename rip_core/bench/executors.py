@@ -32,7 +32,7 @@ class ExecutorError(RipError):
     """Bad executor settings (unknown name, ray missing, cluster unreachable)."""
 
 
-def _init_worker() -> None:
+def init_worker() -> None:
     """Worker start-up: one thread for torch and OpenMP (before torch is imported)."""
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[var] = "1"
@@ -89,7 +89,7 @@ class ProcessExecutor(Executor):
 
         if not jobs:
             return
-        pool = ProcessPoolExecutor(max_workers=min(self.workers, len(jobs)), mp_context=mp.get_context(self.start_method), initializer=_init_worker)
+        pool = ProcessPoolExecutor(max_workers=min(self.workers, len(jobs)), mp_context=mp.get_context(self.start_method), initializer=init_worker)
         try:
             futures = {pool.submit(fn, job): job for job in jobs}
             for fut in as_completed(futures):

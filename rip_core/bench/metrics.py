@@ -99,18 +99,6 @@ def r_auc(uncertainty, error, fractions=None) -> float:
 
 
 
-def _fast_auroc(s: np.ndarray, y: np.ndarray) -> float:
-    """``auroc`` without the Python tie loop (average ranks by ``np.unique``)."""
-    n_pos = int(y.sum())
-    n_neg = len(y) - n_pos
-    if n_pos == 0 or n_neg == 0:
-        return float("nan")
-    _, inv, counts = np.unique(s, return_inverse=True, return_counts=True)
-    upper = np.cumsum(counts)  # rank of the last member of each tie group
-    avg = upper - (counts - 1) / 2.0  # average rank of each group
-    return float((avg[inv][y].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
-
-
 def roc_curve(scores, labels) -> tuple[np.ndarray, np.ndarray]:
     """(false positive rate, true positive rate) at every distinct threshold, from the
     highest score down, starting at (0, 0); empty arrays if a class is empty."""

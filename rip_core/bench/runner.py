@@ -46,7 +46,7 @@ import numpy as np
 
 from ..errors import RipError
 from ..loop.schema import BENCH_COLUMNS, step_row, step_schema
-from ..names import INFRACTION_KINDS
+from ..names import AGENT_NAMES, INFRACTION_KINDS
 
 #: the six methods of the paper's online experiments
 DEFAULT_METHODS: tuple[str, ...] = ("cil", "dim", "rip-bcm", "rip-ma", "rip-wcm", "autopilot")
@@ -124,8 +124,6 @@ class BenchConfig:
         methods = [m.strip().lower() for m in self.methods if m.strip()]
         if not methods:
             raise BenchError("no methods selected")
-        from ..plan.agent import AGENT_NAMES
-
         for m in methods:
             if m not in AGENT_NAMES:
                 raise BenchError(f"unknown method {m!r}; valid methods: {', '.join(AGENT_NAMES)}")

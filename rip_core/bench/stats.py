@@ -40,7 +40,6 @@ import pandas as pd
 
 from ..names import INFRACTION_KINDS
 from ..world.monitor import TERMINAL_KINDS
-from .metrics import _fast_auroc
 
 # ----------------------------------------------------------------------------- schema
 
@@ -494,6 +493,18 @@ def paired_differences(prep: Prepared, pairs: Iterable[tuple[str, str]] = DEFAUL
 
 
 # ----------------------------------------------------------------------------- 3. window samples
+
+
+def _fast_auroc(s: np.ndarray, y: np.ndarray) -> float:
+    """``auroc`` without the Python tie loop (average ranks by ``np.unique``)."""
+    n_pos = int(y.sum())
+    n_neg = len(y) - n_pos
+    if n_pos == 0 or n_neg == 0:
+        return float("nan")
+    _, inv, counts = np.unique(s, return_inverse=True, return_counts=True)
+    upper = np.cumsum(counts)  # rank of the last member of each tie group
+    avg = upper - (counts - 1) / 2.0  # average rank of each group
+    return float((avg[inv][y].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
 
 
 def average_precision(scores, labels) -> float:

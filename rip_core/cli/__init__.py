@@ -162,7 +162,7 @@ def cmd_train(args) -> int:
 
 
 def cmd_eval_offline(args) -> int:
-    from ..learn.evaluate import OfflineConfig, eval_offline, format_tables
+    from ..bench.offline import OfflineConfig, eval_offline, format_tables
 
     if not Path(args.model).exists():
         raise CLIError(f"--model {args.model}: no such file")

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from ..errors import CLIError
-from ..names import ADAPT_UPDATE_MODES, LABEL_RULES, PLANNER_NAMES
+from ..names import ADAPT_UPDATE_MODES, LABEL_RULES, PLANNER_NAMES, RIP_AGENT_NAMES
 
 DEFAULT_DATA = "data/town"
 #: the Town pool built on first use in DEFAULT_DATA (``ensure_town_pool``): 16 clean
@@ -102,7 +102,7 @@ def _planner_kwargs(args) -> dict:
 
 def _rip_factory(args):
     """-> (make_rip() building a fresh RIPAgent on the loaded model, LoadedModel)."""
-    from ..agents import RIP_AGENT_NAMES, AgentSpec, load_agent
+    from ..agents import AgentSpec, load_agent
     from ..learn.checkpoint import CheckpointError, default_checkpoint, load_model
 
     if args.agent not in RIP_AGENT_NAMES:
@@ -347,7 +347,7 @@ def cmd_adapt(args) -> int:
         "threads": args.threads,
         "demonstration": "one labelled expert sample (x, y): a decision step the queried autopilot drove, y = its driven 4 s future",
     }
-    (out / "adaptation.json").write_text(json.dumps({"meta": meta, "rows": rows, "results": results}, indent=1, default=_jsonable))
+    (out / "adaptation.json").write_text(json.dumps({"meta": meta, "rows": rows, "results": results}, indent=1, default=json_default))
     with open(out / "adaptation.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=ADAPT_FIELDS, extrasaction="ignore")
         w.writeheader()
@@ -355,7 +355,7 @@ def cmd_adapt(args) -> int:
             w.writerow({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()})
     X.plot_adaptation(rows, out / "adaptation.png", title=f"AdaRIP ({args.agent}, {args.planner}), tau={config.tau:g}, update per {args.update}, labels {args.label_rule}; {args.trials} trials, seed {args.seed}")
     if args.json:
-        print(json.dumps({"rows": rows, "out": str(out)}, default=_jsonable))
+        print(json.dumps({"rows": rows, "out": str(out)}, default=json_default))
         return 0
     for task, res in results.items():
         s = res["summary"]
@@ -369,7 +369,8 @@ def cmd_adapt(args) -> int:
     return 0
 
 
-def _jsonable(x):
+def json_default(x):
+    """``json.dumps``' fallback for the adapt files: numpy scalars and arrays as numbers, the rest as text."""
     import numpy as np
 
     if isinstance(x, np.generic):

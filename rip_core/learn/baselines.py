@@ -39,7 +39,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from ..names import COMMANDS
-from .models import ContextEncoder, ModelConfig, _dropout_mask, _seeded_init
+from .models import ContextEncoder, ModelConfig, dropout_mask, seeded_init
 
 Tensor = torch.Tensor
 
@@ -67,7 +67,7 @@ class CILModel(nn.Module):
             cil_raster_channels=None,
         )
         out = c.horizon * c.pos_dim  # a whole plan per branch
-        with _seeded_init(seed), warnings.catch_warnings():
+        with seeded_init(seed), warnings.catch_warnings():
             # no ego input (cil_ego_inputs=()): the ego layer has zero inputs, and torch
             # warns that initialising its empty weight is a no-op (it is: its output is the bias)
             warnings.filterwarnings("ignore", message="Initializing zero-element tensors is a no-op")
@@ -89,7 +89,7 @@ class CILModel(nn.Module):
         enc = self.encoder
         mask = None
         if self.training and c.dropout > 0:
-            mask = _dropout_mask((raster.shape[0], c.feat), c.dropout, raster, None)
+            mask = dropout_mask((raster.shape[0], c.feat), c.dropout, raster, None)
         if c.cil_raster_channels is not None:
             raster = raster.index_select(1, self.raster_index)
         xr = F.relu(enc.raster_fc(enc.trunk(raster)))  # [B, F]: what the raster says

@@ -1,20 +1,28 @@
 """The fused ensemble GRU decoder: log q_k(y|x) of N plans under K members in one pass,
-with a hand-written backward (moved out of ``learn/models.py``; ``EnsembleImitativeModel``
-calls it).
+with a hand-written backward. ``EnsembleImitativeModel`` (``rip_core.learn.models``)
+builds on it; this module knows tensors only, not the model.
 
-The forward runs the K x B x N recurrences as batched matmuls in preallocated
-workspaces (a small pool keyed by shape); ``_EnsembleLogProb`` is its autograd
-function: 3 ops per step backward instead of ~20 through the per-step graph. Same
-numbers as the reference ``ImitativeModel`` loop (tests/test_models.py checks both
-values and gradients).
+Its public face:
 
-The two time loops run 5 ops a step forward and 3 backward on per-step views made once
-per workspace (``_forward_loop``, ``_backward_loop``). Compiling them with TorchScript was
-measured (issue 16) and gave no speed-up: 413 us against 392 us for the forward loop at
-K = 5, N = 10, T = 8, because the interpreter then unpacks the lists of views on every
-call; so they stay Python. Workspaces made under ``torch.inference_mode`` are pooled apart from the others, and
+- ``DENSITY_PARAMS``: the parameters a plan's density depends on, given the context;
+- ``derive_layout(params, gi, ...) -> DecoderLayout``: those parameters (and the
+  context's input projection) in the layouts the loops want, made once per context;
+- ``Workspace``, ``take_workspace`` / ``give_workspace``: the scratch buffers of one
+  problem shape, from a small pool;
+- ``fused_forward`` / ``fused_backward``: log q_k(y|x) and its gradients on a workspace;
+- ``EnsembleLogProb``: the two as a torch autograd function (3 ops per step backward
+  instead of ~20 through the per-step graph);
+- ``FusedDecoder``: one context's forward and its gradient in the plans alone, on one
+  workspace kept for a whole decision (the gradient planner's fast path,
+  ``rip_core.plan.fast``).
+
+Same numbers as the reference ``ImitativeModel`` loop (tests/test_models.py checks both
+values and gradients). The two time loops run 5 ops a step forward and 3 backward on
+per-step views made once per workspace (``_forward_loop``, ``_backward_loop``); they stay
+plain Python (benchmarks/README.md, planner section, has what compiling them gave).
+Workspaces made under ``torch.inference_mode`` are pooled apart from the others, and
 inference tensors (no version counter) are accepted, so the scoring-only planners and
-the gradient planner's fast path (``rip_core.plan.fast``) run in inference mode.
+the fast path run in inference mode.
 
 Private torch API: ``_engine_will_execute`` is the ONE place this package uses it
 (``torch._C._will_engine_execute_node``, to skip weight gradients that the running
@@ -26,13 +34,14 @@ gradient: slower, never wrong.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
 
-if TYPE_CHECKING:  # pragma: no cover
-    from .models import ModelConfig
+__all__ = [
+    "DENSITY_PARAMS", "DecoderLayout", "derive_layout", "Workspace", "take_workspace", "give_workspace",
+    "fused_forward", "fused_backward", "EnsembleLogProb", "FusedDecoder",
+]  # fmt: skip
 
 Tensor = torch.Tensor
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -47,8 +56,9 @@ def _engine_will_execute(fn) -> bool:
         return True
 
 
-#: ``ImitativeModel`` parameters that the density of a plan depends on, given the context.
-_DENSITY_PARAMS = (
+#: ``ImitativeModel`` parameters that the density of a plan depends on, given the context
+#: (``EnsembleImitativeModel.density_params()`` gives them stacked over K, in this order).
+DENSITY_PARAMS = (
     "gru.weight_ih_l0",
     "gru.weight_hh_l0",
     "gru.bias_hh_l0",
@@ -59,14 +69,17 @@ _DENSITY_PARAMS = (
 )
 
 
-class _Derived:
+class DecoderLayout:
     """Constant layouts of the ensemble decoder's parameters (and of the context's input
-    projection), made once per ``encode``: the matmul operands in the order the fused
-    decoder wants them. Valid while ``key`` holds the same tensors at the same versions."""
+    projection), made once per context: the matmul operands in the order the fused
+    decoder wants them, with the density's units (``plan_scale`` [m], ``min_scale``,
+    ``pos_dim``). ``params`` are the ``DENSITY_PARAMS`` tensors it was made from.
+    Valid while ``key`` holds the same tensors at the same versions."""
 
     __slots__ = (
-        "key", "versions", "w3", "w_n", "w_hh_t", "w_head", "w_head_bwd", "b_head", "bias3", "w4_t", "sampling",
-    )
+        "key", "versions", "params", "plan_scale", "min_scale", "pos_dim",
+        "w3", "w_n", "w_hh_t", "w_head", "w_head_bwd", "b_head", "bias3", "w4_t", "sampling",
+    )  # fmt: skip
 
     def valid_for(self, key: tuple) -> bool:
         return (
@@ -82,14 +95,17 @@ def _version(t: Tensor) -> int:
     return -1 if t.is_inference() else t._version
 
 
-def _derive(params: tuple, gi: Tensor, pos_dim: int) -> _Derived:
-    """``params`` = the ``_DENSITY_PARAMS`` tensors ``[K, ...]``, ``gi [K, B, 3H]`` -> ``_Derived``."""
+def derive_layout(params: tuple, gi: Tensor, pos_dim: int, plan_scale: float, min_scale: float) -> DecoderLayout:
+    """``params`` = the ``DENSITY_PARAMS`` tensors ``[K, ...]``, ``gi [K, B, 3H]`` (the
+    context part of the GRU input projection) -> ``DecoderLayout``."""
     w_ih, w_hh, b_hh, mu_w, mu_b, sc_w, sc_b = params
     K, H3 = w_ih.shape[:2]
     H, D = H3 // 3, pos_dim
-    d = _Derived()
+    d = DecoderLayout()
     d.key = tuple(params) + (gi,)
     d.versions = tuple(_version(t) for t in d.key)
+    d.params = tuple(params)
+    d.plan_scale, d.min_scale, d.pos_dim = float(plan_scale), float(min_scale), int(pos_dim)
     with torch.no_grad():
         w_pos = w_ih[:, :, :D]  # [K, 3H, D]: position columns of W_ih
         # per position coordinate d, broadcastable over [T, K, B, N, .]: the W_ih columns for
@@ -109,13 +125,15 @@ def _derive(params: tuple, gi: Tensor, pos_dim: int) -> _Derived:
     return d
 
 
-class _Workspace:
+class Workspace:
     """Scratch buffers of the fused decoder for one problem shape, with the per-step views
-    the time loops use (made once, not on every call). Taken from ``_WORKSPACES`` for a
-    forward and put back after its backward (or at once when no backward can follow)."""
+    the time loops use (made once, not on every call). ``take_workspace`` hands one out
+    for a forward; ``give_workspace`` puts it back after its backward (or at once when no
+    backward can follow). ``key`` is its shape's key in the pool."""
 
     def __init__(self, like: Tensor, K: int, B: int, N: int, T: int, D: int, H: int, shared: bool, masked: bool) -> None:
         BN, H2, H3 = B * N, 2 * H, 3 * H
+        self.key: tuple = ()
         new = like.new_empty
         self.X = X = new(T, K, BN, H3)  # [r, z | n] pre-activations, then [r, z, W_hn h + b_hn]
         self.GIN = G = new(T, K, BN, H)  # n input projection, then the candidate states n_t
@@ -214,14 +232,14 @@ def _backward_loop(
 #: The cap once was 1 << 19, which a planner passes at N > 51 restarts (K = 5, T = 8,
 #: H = 64): every forward then allocated ~4 x 2M floats afresh (fresh pages from the
 #: kernel, zeroed on first touch), and the gradient planner's cost grew faster than N.
-_WORKSPACES: dict[tuple, list[_Workspace]] = {}
+_WORKSPACES: dict[tuple, list[Workspace]] = {}
 _WS_MAX_ELEMS = 1 << 22  # of T * K * B * N * 4H (a workspace holds ~4x that many floats):
 #                          N = 200 restarts at K = 10, T = 8, H = 64 fit
 _WS_POOL_ELEMS = 1 << 23  # all pooled workspaces together, same measure (~128 MiB of floats)
 _WS_MAX_KEYS = 8
 
 
-def _ws_size(ws: _Workspace) -> int:
+def _ws_size(ws: Workspace) -> int:
     K, B, N, T, D, H = ws.dims
     return T * K * B * N * 4 * H
 
@@ -233,16 +251,22 @@ def _ws_key(y: Tensor, K: int, B: int, H: int, masked: bool) -> tuple:
     return (y.dtype, y.device, K, B, y.shape[-3], y.shape[-2], y.shape[-1], H, y.dim(), masked, inference)
 
 
-def _ws_new(y: Tensor, K: int, B: int, H: int, masked: bool) -> _Workspace:
-    return _Workspace(y, K, B, *y.shape[-3:], H, y.dim() != 5, masked)
-
-
-def _ws_take(key: tuple) -> _Workspace | None:
+def take_workspace(y: Tensor, K: int, B: int, H: int, masked: bool) -> Workspace:
+    """A workspace for plans shaped like ``y`` (``[N, T, D]``, ``[B, N, T, D]`` or
+    ``[K, B, N, T, D]``) under K members, B contexts, H hidden units, with or without a
+    head mask: a pooled one of that shape, else a new one."""
+    key = _ws_key(y, K, B, H, masked)
     free = _WORKSPACES.get(key)
-    return free.pop() if free else None
+    if free:
+        return free.pop()
+    ws = Workspace(y, K, B, *y.shape[-3:], H, y.dim() != 5, masked)
+    ws.key = key
+    return ws
 
 
-def _ws_give(key: tuple, ws: _Workspace) -> None:
+def give_workspace(ws: Workspace) -> None:
+    """Put ``ws`` back in the pool (kept when it fits the pool's caps)."""
+    key = ws.key
     size = _ws_size(ws)
     if size > _WS_MAX_ELEMS:
         return
@@ -256,20 +280,19 @@ def _ws_give(key: tuple, ws: _Workspace) -> None:
         free.append(ws)
 
 
-def _ens_gru_forward(
+def fused_forward(
     y: Tensor,
     gi_ctx: Tensor,
     h0: Tensor,
     head_mask: Tensor | None,
-    config: ModelConfig,
-    d: _Derived,
-    ws: _Workspace,
+    d: DecoderLayout,
+    ws: Workspace,
 ) -> tuple[Tensor, tuple[Tensor, ...]]:
     """log q_k(y|x) of all K members in metres (Eq. r2p2, teacher forcing), without autograd.
 
     ``y [B, N, T, D]`` (shared by the members; ``[N, T, D]`` for B = 1, then ``ll [K, N]``)
     or ``[K, B, N, T, D]``; the context part of the GRU input projection ``gi_ctx [K, B, 3H]``
-    (incl. ``b_ih``), ``h0 [K, B, H]``, the parameter layouts ``d`` (``_derive``) and the
+    (incl. ``b_ih``), ``h0 [K, B, H]``, the parameter layouts ``d`` (``derive_layout``) and the
     buffers ``ws`` -> ``(ll [K, B, N], (s_prev, raw, sigma, z))``; the rest of what the
     backward pass needs stays in ``ws``.
 
@@ -281,7 +304,6 @@ def _ens_gru_forward(
     and the heads (they do not feed back) are one batched matmul after it. The per-step
     Gaussians are laid out ``[K, D, T, B*N]`` (long contiguous rows for the elementwise math).
     """
-    c = config
     K, B, N, T, D, H = ws.dims
     BN, H2 = B * N, 2 * H
     shared = y.dim() != 5
@@ -289,7 +311,7 @@ def _ens_gru_forward(
     if y.dim() == 3:
         y = y.unsqueeze(0)
     # s = y / plan_scale (normalised units), laid out [D, T, BN] after a zero column s_0
-    torch.div(y.permute(3, 2, 0, 1) if shared else y.permute(0, 4, 3, 1, 2), c.plan_scale, out=ws.s_in)
+    torch.div(y.permute(3, 2, 0, 1) if shared else y.permute(0, 4, 3, 1, 2), d.plan_scale, out=ws.s_in)
     s_prev, sD = ws.s_prev, ws.s_cur
     # X[t] = [gi_rz + b_hz, b_hn] + W_hh h_{t-1}: the r, z pre-activations and W_hn h + b_hn;
     # the input projection is D = 2 rank-one updates (cheaper than a matmul this thin)
@@ -307,16 +329,16 @@ def _ens_gru_forward(
     hd = torch.baddbmm(d.b_head, d.w_head, out.transpose(1, 2)).view(K, 2 * D, T, BN)
     raw = hd[:, D:]
     mu = s_prev + hd[:, :D]  # mu_t = s_{t-1} + delta_t
-    sigma = F.softplus(raw).add_(c.min_scale)
+    sigma = F.softplus(raw).add_(d.min_scale)
     z = (sD - mu).div_(sigma)
     nll = torch.addcmul(torch.log(sigma), z, z, value=0.5).sum(dim=(1, 2))  # [K, BN]
     # Eq. r2p2 per member, then the change of units s -> y (metres)
-    ll = torch.rsub(nll, -T * D * (0.5 * _LOG_2PI + math.log(c.plan_scale))).view(out_shape)
+    ll = torch.rsub(nll, -T * D * (0.5 * _LOG_2PI + math.log(d.plan_scale))).view(out_shape)
     return ll, (s_prev, raw, sigma, z)
 
 
-class _EnsembleLogProb(torch.autograd.Function):
-    """``_ens_gru_forward`` with a hand-written backward pass.
+class EnsembleLogProb(torch.autograd.Function):
+    """``fused_forward`` with a hand-written backward pass (``fused_backward``).
 
     Autograd through the per-step GRU graph runs ~20 small ops per step (plus zero-filled
     gradients for every slice); this backward runs 3 per step: the gate-gradient factors
@@ -327,13 +349,12 @@ class _EnsembleLogProb(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, y, gi_ctx, h0, w_ih, w_hh, b_hh, mu_w, mu_b, sc_w, sc_b, head_mask, config, derived):
+    def forward(ctx, y, gi_ctx, h0, w_ih, w_hh, b_hh, mu_w, mu_b, sc_w, sc_b, head_mask, layout):
         K, B = gi_ctx.shape[:2]
-        key = _ws_key(y, K, B, w_hh.shape[-1], head_mask is not None)
-        ws = _ws_take(key) or _ws_new(y, K, B, w_hh.shape[-1], head_mask is not None)
-        ll, small = _ens_gru_forward(y, gi_ctx, h0, head_mask, config, derived, ws)
+        ws = take_workspace(y, K, B, w_hh.shape[-1], head_mask is not None)
+        ll, small = fused_forward(y, gi_ctx, h0, head_mask, layout, ws)
         ctx.save_for_backward(y, gi_ctx, h0, w_ih, w_hh)
-        ctx.ws, ctx.small, ctx.key, ctx.rest = ws, small, key, (head_mask, config, derived)
+        ctx.ws, ctx.small, ctx.rest = ws, small, (head_mask, layout)
         return ll
 
     @staticmethod
@@ -344,32 +365,34 @@ class _EnsembleLogProb(torch.autograd.Function):
             if need[i]:
                 need[i] = _engine_will_execute(fn)
         y, gi_ctx, h0, w_ih, w_hh = ctx.saved_tensors
-        head_mask, config, d = ctx.rest
-        ws, key, small = ctx.ws, ctx.key, ctx.small
+        head_mask, d = ctx.rest
+        ws, small = ctx.ws, ctx.small
         ctx.ws = ctx.small = None  # the workspace goes back to the pool below
-        grads: list[Tensor | None] = [None] * 13
+        grads: list[Tensor | None] = [None] * 12
         if not any(need):
             if ws is not None:
-                _ws_give(key, ws)
+                give_workspace(ws)
             return tuple(grads)
         if ws is None:  # a second backward through the same graph (retain_graph): redo the forward
-            ws = _ws_take(key) or _ws_new(y, *gi_ctx.shape[:2], w_hh.shape[-1], head_mask is not None)
-            _, small = _ens_gru_forward(y, gi_ctx, h0, head_mask, config, d, ws)
+            ws = take_workspace(y, *gi_ctx.shape[:2], w_hh.shape[-1], head_mask is not None)
+            _, small = fused_forward(y, gi_ctx, h0, head_mask, d, ws)
         ws.backward_buffers()
-        grads = _ens_gru_backward(g, need, ws, small, y, w_ih, w_hh, head_mask, config, d)
-        _ws_give(key, ws)
-        return tuple(grads) + (None, None, None)
+        grads = fused_backward(g, need, ws, small, y, w_ih, w_hh, head_mask, d)
+        give_workspace(ws)
+        return tuple(grads) + (None, None)
 
 
-def _ens_gru_backward(g, need, ws, small, y, w_ih, w_hh, head_mask, config, d) -> list:
-    """Gradients of ``_ens_gru_forward``'s ``ll`` w.r.t. (y, gi_ctx, h0, w_ih, w_hh, b_hh,
-    mu_w, mu_b, sc_w, sc_b), those flagged in ``need`` (others None), given ``g = d/d ll``."""
+def fused_backward(g, need, ws, small, y, w_ih, w_hh, head_mask, d) -> list:
+    """Gradients of ``fused_forward``'s ``ll`` w.r.t. (y, gi_ctx, h0, w_ih, w_hh, b_hh,
+    mu_w, mu_b, sc_w, sc_b), those flagged in ``need`` (others None), given ``g = d/d ll``
+    and what that forward left (``small``, and the rest in ``ws``, whose
+    ``backward_buffers()`` must have been made)."""
     n_y, n_gi, n_h0, n_wih, n_whh, n_bhh, n_muw, n_mub, n_scw, n_scb = need
     grads: list[Tensor | None] = [None] * 10
     s_prev, raw, sigma, z = small
     K, B, N, T, D, H = ws.dims
     BN, H2, H3, TB = B * N, 2 * H, 3 * H, T * B * N
-    ps = config.plan_scale
+    ps = d.plan_scale
     rs = g.reshape(K, 1, 1, BN) / sigma
     dmu = torch.mul(z, rs, out=ws.dhd_mu)  # d ll / d mu = z / sigma * g
     q = torch.addcmul(rs, z, dmu, value=-1.0)  # -(z^2 - 1) / sigma * g = -d ll / d sigma
@@ -425,3 +448,36 @@ def _ens_gru_backward(g, need, ws, small, y, w_ih, w_hh, head_mask, config, d) -
     if n_bhh:
         grads[5] = DG2[..., :H3].sum(dim=1)
     return grads
+
+
+class FusedDecoder:
+    """log q_k(y|x) of N plans ``y [N, T, 2]`` under all K members of ONE context, and its
+    gradient in y alone, straight through ``fused_forward`` / ``fused_backward`` on one
+    workspace kept until ``close()`` (no autograd: run it under ``torch.inference_mode``).
+
+    ``forward(y) -> ll [K, N]``; then ``grad_y(g [K, N]) -> [N, T, 2]`` = d(sum g * ll)/dy
+    at the last forward's y. ``close()`` returns the workspace to the pool.
+    ``EnsembleImitativeModel.fused_decoder(ctx, like)`` builds one for a context.
+    """
+
+    def __init__(self, layout: DecoderLayout, gi: Tensor, h0: Tensor, head_mask: Tensor | None, like: Tensor) -> None:
+        self.layout, self.gi, self.h0, self.head_mask = layout, gi, h0, head_mask
+        self.ws: Workspace | None = take_workspace(like, gi.shape[0], 1, layout.params[1].shape[-1], head_mask is not None)
+        self.ws.backward_buffers()
+        self._need = [True] + [False] * 9  # d/dy only
+        self._y: Tensor | None = None
+        self._small: tuple | None = None
+
+    def forward(self, y: Tensor) -> Tensor:
+        ll, self._small = fused_forward(y, self.gi, self.h0, self.head_mask, self.layout, self.ws)
+        self._y = y
+        return ll
+
+    def grad_y(self, g: Tensor) -> Tensor:
+        w_ih, w_hh = self.layout.params[0], self.layout.params[1]
+        return fused_backward(g, self._need, self.ws, self._small, self._y, w_ih, w_hh, self.head_mask, self.layout)[0]
+
+    def close(self) -> None:
+        if self.ws is not None:
+            give_workspace(self.ws)
+            self.ws = None

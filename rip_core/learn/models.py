@@ -46,7 +46,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .gru_kernel import _DENSITY_PARAMS, _derive, _ens_gru_forward, _EnsembleLogProb, _ws_give, _ws_key, _ws_new, _ws_take
+from .gru_kernel import DENSITY_PARAMS, DecoderLayout, EnsembleLogProb, FusedDecoder, derive_layout, fused_forward, give_workspace, take_workspace
 
 Tensor = torch.Tensor
 
@@ -178,16 +178,16 @@ class ImitativeContext:
         gi: ``[*L, B, 3H]`` context part of the GRU input projection incl. bias (ensemble only).
         head_mask: ``[*L, B, H]`` dropout mask on the GRU outputs, shared over plans and time
             steps (one theta-sample per context), or None when dropout is off.
-        derived: ensemble only: the decoder's parameter layouts (``_derive``), made on the
-            context's first torch decode and re-made when the parameters are no longer the
-            same tensors/versions.
+        layout: ensemble only: the fused decoder's parameter layouts
+            (``EnsembleImitativeModel.decoder_layout``), made on the context's first torch
+            decode and re-made when the parameters are no longer the same tensors/versions.
     """
 
     feat: Tensor
     h0: Tensor
     gi: Tensor | None = None
     head_mask: Tensor | None = None
-    derived: Any = dataclasses.field(default=None, repr=False, compare=False)
+    layout: Any = dataclasses.field(default=None, repr=False, compare=False)
 
     @property
     def batch_size(self) -> int:
@@ -210,7 +210,7 @@ class MCContext:
     batch: int
 
 
-def _dropout_mask(shape: Sequence[int], p: float, like: Tensor, generator: torch.Generator | None) -> Tensor:
+def dropout_mask(shape: Sequence[int], p: float, like: Tensor, generator: torch.Generator | None) -> Tensor:
     """Inverted-dropout mask ``[*shape]`` with entries 0 or 1/(1-p), drawn from ``generator``."""
     keep = torch.rand(tuple(shape), generator=generator, device=like.device, dtype=like.dtype) >= p
     return keep.to(like.dtype) / (1.0 - p)
@@ -238,7 +238,7 @@ def _as_single_context(raster: Tensor, ego: Tensor) -> tuple[Tensor, Tensor]:
     return raster, ego
 
 
-def _seeded_init(seed: int | None):
+def seeded_init(seed: int | None):
     """Context manager: deterministic parameter init for ``seed`` without touching global RNG."""
     if seed is None:
         import contextlib
@@ -314,7 +314,7 @@ class ImitativeModel(nn.Module):
     def __init__(self, config: ModelConfig | None = None, seed: int | None = None) -> None:
         super().__init__()
         self.config = c = config or ModelConfig()
-        with _seeded_init(seed):
+        with seeded_init(seed):
             self.encoder = ContextEncoder(c)
             self.h0_fc = nn.Linear(c.feat, c.hidden)
             self.gru = nn.GRU(c.pos_dim + c.feat, c.hidden, batch_first=True)
@@ -345,8 +345,8 @@ class ImitativeModel(nn.Module):
             ego = ego.unsqueeze(0).expand(passes, *ego.shape).reshape(-1, ego.shape[-1])
         bp = flat.shape[0]
         active = c.dropout > 0 and (self.training or mc)
-        feat_mask = _dropout_mask((bp, c.feat), c.dropout, flat, generator) if active else None
-        head_mask = _dropout_mask((bp, c.hidden), c.dropout, flat, generator) if active else None
+        feat_mask = dropout_mask((bp, c.feat), c.dropout, flat, generator) if active else None
+        head_mask = dropout_mask((bp, c.hidden), c.dropout, flat, generator) if active else None
         feat = self.encoder.head(flat, ego, feat_mask)
         h0 = torch.tanh(self.h0_fc(feat))
         return ImitativeContext(feat=feat, h0=h0, head_mask=head_mask)
@@ -470,7 +470,7 @@ class EnsembleImitativeModel(nn.Module):
     convolutions as grouped convolutions (groups = K) on channel-stacked inputs, linear
     layers and the GRU as batched matmuls. The plan density (``log_prob_from_context``,
     ``loglik_from_context``, ``nll_loss``) is the fused teacher-forced decoder
-    ``_ens_gru_forward`` with the hand-written backward of ``_EnsembleLogProb`` (gradient-
+    ``gru_kernel.fused_forward`` with the hand-written backward of ``EnsembleLogProb`` (gradient-
     based planning differentiates it w.r.t. the plans ~12 times per decision);
     ``sample_from_context`` without autograd is ``_sample_fast``.
 
@@ -566,15 +566,15 @@ class EnsembleImitativeModel(nn.Module):
         xr = F.relu(_blinear(flat, P["encoder.raster_fc.weight"], P["encoder.raster_fc.bias"]))
         feat_mask = head_mask = None
         if active:
-            feat_mask = _dropout_mask((K, B, c.feat), c.dropout, xr, generator)
-            head_mask = _dropout_mask((K, B, c.hidden), c.dropout, xr, generator)
+            feat_mask = dropout_mask((K, B, c.feat), c.dropout, xr, generator)
+            head_mask = dropout_mask((K, B, c.hidden), c.dropout, xr, generator)
             xr = xr * feat_mask
         e = F.relu(_blinear(ego, P["encoder.ego_fc.weight"], P["encoder.ego_fc.bias"]))
         feat = F.relu(_blinear(torch.cat([xr, e], -1), P["encoder.fuse.weight"], P["encoder.fuse.bias"]))
         h0 = torch.tanh(_blinear(feat, P["h0_fc.weight"], P["h0_fc.bias"]))
         w_ctx = P["gru.weight_ih_l0"][:, :, c.pos_dim :]  # [K, 3H, F]: context columns of W_ih
         gi = _blinear(feat, w_ctx, P["gru.bias_ih_l0"])  # [K, B, 3H], computed once per context
-        # the decoder's layouts (``derived``) are made on first use by the torch decoder and
+        # the decoder's layouts (``layout``) are made on first use by the torch decoder and
         # kept on the context: the compiled planner (plan/fast_numba.py) never needs them
         return ImitativeContext(feat=feat, h0=h0, gi=gi, head_mask=head_mask)
 
@@ -624,35 +624,51 @@ class EnsembleImitativeModel(nn.Module):
 
     def _log_prob(self, ctx: ImitativeContext, y: Tensor, P: dict[str, Tensor] | None = None) -> Tensor:
         """log q_k(y|x) in metres, ``y [B, N, T, D] | [K, B, N, T, D]`` -> ``[K, B, N]``: all
-        members in one fused pass (``_ens_gru_forward``), differentiable in y, the context
+        members in one fused pass (``gru_kernel.fused_forward``), differentiable in y, the context
         and the parameters ``P`` (default: this module's)."""
-        if P is None:
-            mods = self._modules
-            gru, mu_head, scale_head = mods["gru"]._parameters, mods["mu_head"]._parameters, mods["scale_head"]._parameters
-            params = (
-                gru["weight_ih_l0"], gru["weight_hh_l0"], gru["bias_hh_l0"],
-                mu_head["weight"], mu_head["bias"], scale_head["weight"], scale_head["bias"],
-            )  # fmt: skip
-        else:
-            params = tuple(P[n] for n in _DENSITY_PARAMS)
+        params = self.density_params() if P is None else tuple(P[n] for n in DENSITY_PARAMS)
         gi = ctx.gi
-        d = ctx.derived
-        if d is None or not d.valid_for(params + (gi,)):
-            d = ctx.derived = _derive(params, gi, self.config.pos_dim)
+        d = self._layout(ctx, params)
         args = (y, gi, ctx.h0) + params
         if torch.is_grad_enabled() and any(a.requires_grad for a in args):
             # leaves get an alias with a grad_fn: backward asks the engine which grads are used
             # (y's own leaf is left alone: its gradient is what a caller wants)
             args = args[:1] + tuple(a.view_as(a) if a.requires_grad and a.grad_fn is None else a for a in args[1:])
-            return _EnsembleLogProb.apply(*args, ctx.head_mask, self.config, d)
+            return EnsembleLogProb.apply(*args, ctx.head_mask, d)
         K, B = gi.shape[:2]
-        H = params[1].shape[-1]
-        key = _ws_key(y, K, B, H, ctx.head_mask is not None)
         with torch.no_grad():  # nothing requires grad (the workspace's views are no-grad views)
-            ws = _ws_take(key) or _ws_new(y, K, B, H, ctx.head_mask is not None)
-            ll = _ens_gru_forward(y, gi, ctx.h0, ctx.head_mask, self.config, d, ws)[0]
-        _ws_give(key, ws)
+            ws = take_workspace(y, K, B, params[1].shape[-1], ctx.head_mask is not None)
+            ll = fused_forward(y, gi, ctx.h0, ctx.head_mask, d, ws)[0]
+        give_workspace(ws)
         return ll
+
+    def density_params(self) -> tuple[Tensor, ...]:
+        """The ``gru_kernel.DENSITY_PARAMS`` tensors ``[K, ...]`` (this module's own, in
+        that order): what a plan's density depends on, given the context."""
+        mods = self._modules  # direct: this runs on every decode, named_parameters() is slow
+        gru, mu_head, scale_head = mods["gru"]._parameters, mods["mu_head"]._parameters, mods["scale_head"]._parameters
+        return (
+            gru["weight_ih_l0"], gru["weight_hh_l0"], gru["bias_hh_l0"],
+            mu_head["weight"], mu_head["bias"], scale_head["weight"], scale_head["bias"],
+        )  # fmt: skip
+
+    def _layout(self, ctx: ImitativeContext, params: tuple[Tensor, ...]) -> DecoderLayout:
+        d = ctx.layout
+        if d is None or not d.valid_for(params + (ctx.gi,)):
+            c = self.config
+            d = ctx.layout = derive_layout(params, ctx.gi, c.pos_dim, c.plan_scale, c.min_scale)
+        return d
+
+    def decoder_layout(self, ctx: ImitativeContext) -> DecoderLayout:
+        """The fused decoder's layouts of this model's parameters for context ``ctx`` (kept
+        on the context; re-made when a parameter changed since)."""
+        return self._layout(ctx, self.density_params())
+
+    def fused_decoder(self, ctx: ImitativeContext, like: Tensor) -> FusedDecoder:
+        """log q_k(y|x) of context ``ctx`` (ONE observation) and its gradient in the plans,
+        for plans shaped like ``like [N, T, 2]``, on one workspace (``FusedDecoder``; call
+        its ``close()``)."""
+        return FusedDecoder(self.decoder_layout(ctx), ctx.gi, ctx.h0, ctx.head_mask, like)
 
     def log_prob_from_context(self, ctx: ImitativeContext, y: Tensor) -> Tensor:
         """log q_k(y|x) for all k.  ``y [B, N, T, D] | [K, B, N, T, D]`` -> ``[K, B, N]``."""
@@ -730,14 +746,8 @@ class EnsembleImitativeModel(nn.Module):
         H, D, T = c.hidden, c.pos_dim, c.horizon
         H2, H3 = 2 * H, 3 * H
         M = B * n
-        mods = self._modules
-        gru = mods["gru"]._parameters
-        params = (gru["weight_ih_l0"], gru["weight_hh_l0"], gru["bias_hh_l0"]) + tuple(
-            mods[m]._parameters[p] for m in ("mu_head", "scale_head") for p in ("weight", "bias")
-        )
-        d = ctx.derived
-        if d is None or not d.valid_for(params + (ctx.gi,)):
-            d = ctx.derived = _derive(params, ctx.gi, D)
+        params = self.density_params()
+        d = self._layout(ctx, params)
         if d.sampling is None:
             w_ih, w_hh, b_hh = params[:3]
             w_pos = w_ih[:, :, :D]
@@ -957,6 +967,8 @@ __all__ = [
     "DropoutImitativeModel",
     "member_seed",
     "bootstrap_indices",
+    "dropout_mask",
+    "seeded_init",
     "bootstrap_episode_indices",
     "nll_loss",
 ]

@@ -33,7 +33,7 @@ from .aggregate import Operator, parse_operator
 from .corridor import route_centreline
 from .planners import Planner, encode_observation, make_planner, normalize_ego
 
-__all__ = ["AGENT_NAMES", "RIP_AGENT_NAMES", "RIPAgent", "CILAgent", "make_agent", "decision_diagnostics", "DIAGNOSTIC_OPERATORS"]
+__all__ = ["RIPAgent", "CILAgent", "make_agent", "decision_diagnostics", "DIAGNOSTIC_OPERATORS"]
 
 #: the operators compared on every decision's final candidates (``op_choices``)
 DIAGNOSTIC_OPERATORS = ("single", "bcm", "ma", "wcm")

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Corridor", "RouteCentreline", "route_centreline", "goals_corridor", "lane_loglik", "lane_value_and_grad", "lane_constants", "LANE_HALF_WIDTH", "LANE_REACH"]
+__all__ = ["Corridor", "RouteCentreline", "route_centreline", "goals_corridor", "lane_loglik", "lane_value_and_grad", "lane_constants", "check_lane_args", "LANE_HALF_WIDTH", "LANE_REACH"]
 
 #: flat half width of the corridor [m]: a 3.5 m lane less a car's half width (0.9 m) and margin
 LANE_HALF_WIDTH = 1.0
@@ -198,7 +198,8 @@ def _project(points: Any, poly: Any):
     return np.sqrt(d2j + 1e-12), s0[jj] + hj * L[jj]
 
 
-def _check(plans: Any, epsilon: float, half_width: float, reach: float | None) -> None:
+def check_lane_args(plans: Any, epsilon: float, half_width: float, reach: float | None) -> None:
+    """``ValueError`` unless ``plans [..., T, 2]`` and the lane term's tolerances are usable."""
     if plans.ndim < 2 or plans.shape[-1] != 2 or plans.shape[-2] < 1:
         raise ValueError(f"plans must have shape [..., T>=1, 2], got {tuple(plans.shape)}")
     if not (float(epsilon) > 0 and math.isfinite(float(epsilon))):
@@ -233,7 +234,7 @@ def lane_loglik(plans: Any, centreline: Any, epsilon: float = 0.5, half_width: f
         ``plans``) if ``plans`` is a torch tensor, else numpy.
     """
     plans = _as_plans(plans)
-    _check(plans, epsilon, half_width, reach)
+    check_lane_args(plans, epsilon, half_width, reach)
     poly, tgt = _poly(centreline, target)
     t = _xp(plans)
     d, s = _project(plans, poly)  # [..., T]
@@ -301,7 +302,7 @@ def lane_value_and_grad(
     The offset e = y - foot of every point from its nearest segment gives the corridor
     gradient; the progress term reads the N end points' segments only."""
     plans = _as_plans(plans)
-    _check(plans, epsilon, half_width, reach)
+    check_lane_args(plans, epsilon, half_width, reach)
     t = _xp(plans)
     k = constants if constants is not None else lane_constants(centreline, target, like=plans)
     a, ab, proj_w, proj_b, table, tgt = k["a"], k["ab"], k["proj_w"], k["proj_b"], k["table"], k["target"]

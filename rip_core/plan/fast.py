@@ -8,9 +8,9 @@ with ``torch.autograd.grad`` and ``torch.optim.Adam``: that is the REFERENCE pat
 (``GradientPlanner(fast=False)``). This module does the same iterations with every
 gradient written out, for an ``EnsembleImitativeModel`` context of one observation:
 
-- the fused ensemble decoder's forward and its hand-written backward
-  (``rip_core.learn.gru_kernel``) called directly, on one workspace kept for the whole
-  decision, asking only for d/dy;
+- the fused ensemble decoder's forward and its hand-written backward called directly
+  (``model.fused_decoder``: a ``rip_core.learn.gru_kernel.FusedDecoder``), on one
+  workspace kept for the whole decision, asking only for d/dy;
 - the operator's gradient d⊕/d log q_k in closed form (``operator_grad``):
   ``single`` a one-hot on its member, ``wcm`` / ``bcm`` a one-hot on the argmin /
   argmax member (ties shared evenly, as autograd's ``amin`` / ``amax`` do), ``ma``
@@ -40,7 +40,6 @@ from typing import Any, Callable
 
 import torch
 
-from ..learn.gru_kernel import _derive, _ens_gru_backward, _ens_gru_forward, _ws_give, _ws_key, _ws_new, _ws_take
 from .aggregate import Operator, goal_term, planner_reach
 
 Tensor = torch.Tensor
@@ -53,7 +52,6 @@ __all__ = [
     "GOAL_GRADIENTS",
     "register_goal_gradient",
     "autograd_goal_grad",
-    "FusedDecoder",
 ]
 
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -74,49 +72,6 @@ def fast_supported(model: Any, ctx: Any) -> bool:
         and ctx.gi.dim() == 3
         and ctx.gi.shape[1] == 1
     )
-
-
-class FusedDecoder:
-    """log q_k(y|x) of N plans ``y [N,T,2]`` under all K members and its gradient in y,
-    straight through ``_ens_gru_forward`` / ``_ens_gru_backward`` on one workspace.
-
-    ``forward(y) -> ll [K, N]``; then ``grad_y(g [K, N]) -> [N, T, 2]`` = d(sum g * ll)/dy
-    at the last forward's y. ``close()`` returns the workspace to the pool.
-    """
-
-    def __init__(self, model: Any, ctx: Any, like: Tensor) -> None:
-        mods = model._modules
-        gru, mu, sc = mods["gru"]._parameters, mods["mu_head"]._parameters, mods["scale_head"]._parameters
-        self.params = (gru["weight_ih_l0"], gru["weight_hh_l0"], gru["bias_hh_l0"], mu["weight"], mu["bias"], sc["weight"], sc["bias"])
-        self.config = model.config
-        self.ctx = ctx
-        d = ctx.derived
-        if d is None or not d.valid_for(self.params + (ctx.gi,)):
-            d = ctx.derived = _derive(self.params, ctx.gi, self.config.pos_dim)
-        self.d = d
-        K = ctx.gi.shape[0]
-        H = self.params[1].shape[-1]
-        masked = ctx.head_mask is not None
-        self.key = _ws_key(like, K, 1, H, masked)
-        self.ws = _ws_take(self.key) or _ws_new(like, K, 1, H, masked)
-        self.ws.backward_buffers()
-        self.need = [True] + [False] * 9
-        self._y = self._small = None
-
-    def forward(self, y: Tensor) -> Tensor:
-        c = self.ctx
-        ll, self._small = _ens_gru_forward(y, c.gi, c.h0, c.head_mask, self.config, self.d, self.ws)
-        self._y = y
-        return ll
-
-    def grad_y(self, g: Tensor) -> Tensor:
-        w_ih, w_hh = self.params[0], self.params[1]
-        return _ens_gru_backward(g, self.need, self.ws, self._small, self._y, w_ih, w_hh, self.ctx.head_mask, self.config, self.d)[0]
-
-    def close(self) -> None:
-        if self.ws is not None:
-            _ws_give(self.key, self.ws)
-            self.ws = None
 
 
 # ----------------------------------------------------------------------------- operators
@@ -311,7 +266,7 @@ def optimise_fast(
             value_grad = GOAL_GRADIENTS.get(kind) or autograd_goal_grad(kind)
             reach = planner_reach(planner, kind)
             goal = _Goal(gt, epsilon, reach, getattr(planner, "_corridor", None), getattr(planner, "half_width", None))
-        dec = FusedDecoder(model, ctx, y)
+        dec = model.fused_decoder(ctx, y)
         adam = _Adam(y, planner.lr)
         best_y = y0.detach().clone()
         best_s = torch.full(y0.shape[:1], -math.inf, dtype=y0.dtype, device=y0.device)

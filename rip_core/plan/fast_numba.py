@@ -877,8 +877,8 @@ def _round_up(x: int, m: int) -> int:
 def numba_weights(model: Any) -> _Weights:
     """The cached ``_Weights`` of an ``EnsembleImitativeModel`` (rebuilt when a density
     parameter was changed in place or replaced since: ``fast_numpy``'s key)."""
-    params = _fnp._params(model)
-    key = _fnp._key(params)
+    params = model.density_params()
+    key = _fnp.weights_key(params)
     w = _CACHE.get(model)
     if w is not None and w.key == key:
         return w
@@ -960,10 +960,10 @@ def _goal_constants(kind: str, goals: np.ndarray, epsilon: float, reach: float |
         gf[4:6] = g[-1]
         return gf, GL, LA, LAB, PW, PB, TAB
     if kind == "lane":
-        from .corridor import LANE_HALF_WIDTH, _check, goals_corridor, lane_constants
+        from .corridor import LANE_HALF_WIDTH, check_lane_args, goals_corridor, lane_constants
 
         hw = LANE_HALF_WIDTH if half_width is None else float(half_width)
-        _check(np.zeros((1, 1, 2), _F32), eps, hw, reach)
+        check_lane_args(np.zeros((1, 1, 2), _F32), eps, hw, reach)
         corr = corridor if corridor is not None else goals_corridor(goals)
         c = lane_constants(corr, like=np.zeros(1, _F32))
         LA, LAB = np.ascontiguousarray(c["a"].T), np.ascontiguousarray(c["ab"].T)
@@ -1053,7 +1053,7 @@ def optimise_numba(
                 best_y, best_ll, best_s, s_init, s_last, trace)
     else:  # a goal term with a Python closed form (or autograd): one compiled iteration at a time
         value_grad = _fnp.GOAL_GRADIENTS_NP.get(kind) or _fnp.autograd_goal_grad_np(kind)
-        goal = _fnp._GoalNP(gt, epsilon, reach, getattr(planner, "_corridor", None), getattr(planner, "half_width", None))
+        goal = _fnp.GoalNP(gt, epsilon, reach, getattr(planner, "_corridor", None), getattr(planner, "half_width", None))
         dec = NumbaDecoder(model, ctx, N)
         s = np.empty(N, _F32)
         gop = np.empty((K, N), _F32)

@@ -76,21 +76,17 @@ class _Weights:
 _CACHE: "weakref.WeakKeyDictionary[Any, _Weights]" = weakref.WeakKeyDictionary()
 
 
-def _params(model: Any) -> tuple[torch.Tensor, ...]:
-    mods = model._modules
-    gru, mu, sc = mods["gru"]._parameters, mods["mu_head"]._parameters, mods["scale_head"]._parameters
-    return (gru["weight_ih_l0"], gru["weight_hh_l0"], gru["bias_hh_l0"], mu["weight"], mu["bias"], sc["weight"], sc["bias"])
-
-
-def _key(params: tuple[torch.Tensor, ...]) -> tuple:
+def weights_key(params: tuple[torch.Tensor, ...]) -> tuple:
+    """What identifies a model's density parameters as they are now (identity, storage,
+    version): a cache of their layouts is valid while the key is the same."""
     return tuple((id(p), p.data_ptr(), -1 if p.is_inference() else p._version) for p in params)
 
 
 def decoder_weights(model: Any) -> _Weights:
     """The cached ``_Weights`` of an ``EnsembleImitativeModel``, rebuilt when a density
     parameter was changed in place (its ``_version``) or replaced since."""
-    params = _params(model)
-    key = _key(params)
+    params = model.density_params()
+    key = weights_key(params)
     w = _CACHE.get(model)
     if w is not None and w.key == key:
         return w
@@ -117,7 +113,7 @@ def decoder_weights(model: Any) -> _Weights:
 # ----------------------------------------------------------------------------- threads
 
 
-def _openblas() -> Any:
+def openblas() -> Any:
     """NumPy's bundled OpenBLAS as a ctypes library with ``(get, set)`` of its thread
     count, or None (another BLAS, or symbols not found)."""
     global _BLAS
@@ -149,7 +145,7 @@ class _OneBlasThread:
     thread for the larger gemms, N >~ 30 restarts, and spin it on the other core)."""
 
     def __enter__(self) -> None:
-        lib = _openblas()
+        lib = openblas()
         self.old = None
         if lib is not None:
             self.old = int(lib[0]())
@@ -157,7 +153,7 @@ class _OneBlasThread:
                 lib[1](1)
 
     def __exit__(self, *exc: Any) -> None:
-        lib = _openblas()
+        lib = openblas()
         if lib is not None and self.old not in (None, 1):
             lib[1](self.old)
 
@@ -403,7 +399,7 @@ def operator_value_grad_np(op: Operator, ll: np.ndarray) -> tuple[np.ndarray, np
 # ----------------------------------------------------------------------------- goal terms
 
 
-class _GoalNP:
+class GoalNP:
     """A goal term's constants for one decision: goals ``[G, 2]``, eps, the resolved
     ``reach``, the corridor and half width (lane goal), and a cache."""
 
@@ -414,7 +410,7 @@ class _GoalNP:
         self.corridor, self.half_width = corridor, half_width
 
 
-def route_value_grad_np(y: np.ndarray, g: _GoalNP) -> tuple[np.ndarray, np.ndarray]:
+def route_value_grad_np(y: np.ndarray, g: GoalNP) -> tuple[np.ndarray, np.ndarray]:
     """``aggregate.route_loglik`` and its gradient in y (``fast.route_value_grad`` in
     NumPy, x and y components apart: every op runs on contiguous ``[P, S]`` arrays)."""
     eps, reach = g.epsilon, g.reach
@@ -458,7 +454,7 @@ def route_value_grad_np(y: np.ndarray, g: _GoalNP) -> tuple[np.ndarray, np.ndarr
     return out, grad
 
 
-def points_value_grad_np(y: np.ndarray, g: _GoalNP) -> tuple[np.ndarray, np.ndarray]:
+def points_value_grad_np(y: np.ndarray, g: GoalNP) -> tuple[np.ndarray, np.ndarray]:
     """``aggregate.goal_loglik`` (uniform weights) and its gradient in y."""
     eps = g.epsilon
     goals = g.goals
@@ -476,7 +472,7 @@ def points_value_grad_np(y: np.ndarray, g: _GoalNP) -> tuple[np.ndarray, np.ndar
     return out, grad
 
 
-def lane_value_grad_np(y: np.ndarray, g: _GoalNP) -> tuple[np.ndarray, np.ndarray]:
+def lane_value_grad_np(y: np.ndarray, g: GoalNP) -> tuple[np.ndarray, np.ndarray]:
     """``corridor.lane_loglik`` and its gradient in y: ``corridor.lane_value_and_grad`` on
     the decision's corridor (or the chords through the goals without one), its segment
     constants made once per decision."""
@@ -490,11 +486,11 @@ def lane_value_grad_np(y: np.ndarray, g: _GoalNP) -> tuple[np.ndarray, np.ndarra
     return lane_value_and_grad(y, None, g.epsilon, c["half_width"], g.reach, constants=c["lane"])
 
 
-def autograd_goal_grad_np(kind: str) -> Callable[[np.ndarray, _GoalNP], tuple[np.ndarray, np.ndarray]]:
+def autograd_goal_grad_np(kind: str) -> Callable[[np.ndarray, GoalNP], tuple[np.ndarray, np.ndarray]]:
     """Fallback for a goal term without a closed form: ``aggregate.goal_term(kind)`` in
     torch with autograd on it alone."""
 
-    def value_grad(y: np.ndarray, g: _GoalNP) -> tuple[np.ndarray, np.ndarray]:
+    def value_grad(y: np.ndarray, g: GoalNP) -> tuple[np.ndarray, np.ndarray]:
         with torch.inference_mode(False), torch.enable_grad():
             yy = torch.tensor(y, requires_grad=True)
             reach = 0.0 if g.reach is None else g.reach
@@ -506,14 +502,14 @@ def autograd_goal_grad_np(kind: str) -> Callable[[np.ndarray, _GoalNP], tuple[np
 
 
 #: goal term name -> ``(y [N,T,2] float32, goal) -> (value [N], d value / dy [N,T,2])``
-GOAL_GRADIENTS_NP: dict[str, Callable[[np.ndarray, _GoalNP], tuple[np.ndarray, np.ndarray]]] = {
+GOAL_GRADIENTS_NP: dict[str, Callable[[np.ndarray, GoalNP], tuple[np.ndarray, np.ndarray]]] = {
     "lane": lane_value_grad_np,
     "route": route_value_grad_np,
     "points": points_value_grad_np,
 }
 
 
-def register_goal_gradient_np(kind: str, fn: Callable[[np.ndarray, _GoalNP], tuple[np.ndarray, np.ndarray]]) -> None:
+def register_goal_gradient_np(kind: str, fn: Callable[[np.ndarray, GoalNP], tuple[np.ndarray, np.ndarray]]) -> None:
     """Give goal term ``kind`` a closed-form value-and-gradient for the NumPy fast path."""
     GOAL_GRADIENTS_NP[kind] = fn
 
@@ -590,7 +586,7 @@ def optimise_numpy(
         kind = planner.goal
         value_grad = GOAL_GRADIENTS_NP.get(kind) or autograd_goal_grad_np(kind)
         reach = planner_reach(planner, kind)
-        goal = _GoalNP(gt, epsilon, reach, getattr(planner, "_corridor", None), getattr(planner, "half_width", None))
+        goal = GoalNP(gt, epsilon, reach, getattr(planner, "_corridor", None), getattr(planner, "half_width", None))
     N = y.shape[0]
     with _OneBlasThread(), np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         dec = NumpyDecoder(model, ctx, N)

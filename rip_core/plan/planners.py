@@ -40,8 +40,8 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from ..names import PLANNER_NAMES
-from .aggregate import DEFAULT_GOAL, GOAL_LIKELIHOODS, Operator, goal_term, parse_operator
+from ..names import DEFAULT_GOAL, GOAL_LIKELIHOODS, PLANNER_NAMES
+from .aggregate import Operator, goal_term, parse_operator
 
 Tensor = torch.Tensor
 

@@ -1,5 +1,5 @@
-"""Figures of the offline evaluation (moved out of ``learn/evaluate.py``, which computes
-the numbers; this draws them)."""
+"""Figures of the offline evaluation (``rip_core.bench.offline`` computes the numbers;
+this draws them)."""
 
 from __future__ import annotations
 

@@ -37,8 +37,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..bench.metrics import ade, auroc, bootstrap_se, fde, r_auc, retention_curve
 from ..plan.aggregate import aggregate, parse_operator
+from .metrics import ade, auroc, bootstrap_se, fde, r_auc, retention_curve
 
 METHODS = {"dim": "single", "rip-bcm": "bcm", "rip-ma": "ma", "rip-wcm": "wcm"}
 
@@ -230,8 +230,8 @@ def format_tables(summary: dict) -> str:
 def eval_offline(model_path, town_data, ood_data=(), out_dir=None, config: OfflineConfig | None = None, progress: bool = True, dim_model=None) -> dict:
     """Run the offline evaluation; returns the summary (and writes CSV/JSON/plots to ``out_dir``).
     ``dim_model``: the DIM baseline's checkpoint (or ``LoadedModel``); None: member 0."""
-    from .data import load_demonstrations
-    from .checkpoint import LoadedModel
+    from ..learn.checkpoint import LoadedModel
+    from ..learn.data import load_demonstrations
 
     cfg = config or OfflineConfig()
     loaded = LoadedModel.from_checkpoint(model_path) if not hasattr(model_path, "model") else model_path
@@ -276,7 +276,7 @@ def eval_offline(model_path, town_data, ood_data=(), out_dir=None, config: Offli
             w.writeheader()
             w.writerows(summary["density"])
         (out / "summary.json").write_text(json.dumps(summary, indent=1))
-        from .plots import plot_offline
+        from .offline_plots import plot_offline
 
         summary["plots"] = [str(p) for p in plot_offline(summary, rows, out)]
     return summary
