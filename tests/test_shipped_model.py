@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from rip_core.bench.metrics import auroc
+from rip_core.bench.stats import auroc
 from rip_core.loop.episode import Episode, EpisodeConfig
 from rip_core.learn.checkpoint import default_checkpoint, load_model
 from rip_core.world.expert import Autopilot
@@ -96,10 +96,7 @@ def test_variance_higher_out_of_distribution(model):
     assert a > AUROC_BOUND, f"AUROC OOD vs Town by u = {a:.3f}"
 
 
-# Bounds set below what the shipped model measures (benchmarks/README.md, "Issue 11"),
-# so the test fails only if the property is lost. The issue-11 models (0.05 m std floor,
-# town-v2) separate less well on the expert plan than the issue-4 ensemble did (ratio
-# 13.2, AUROC 0.787 then): a regression reported there, not hidden here. Measured on the
-# 30-epoch ensemble shipped now: ratio 2.08, AUROC 0.636 (the 12-epoch one: 1.65, 0.648).
-RATIO_BOUND = 1.3  # measured 2.08
-AUROC_BOUND = 0.60  # measured 0.636
+# Bounds set below what the shipped model measures (benchmarks/README.md has the figures
+# and how they compare with earlier models), so the test fails only if the property is lost.
+RATIO_BOUND = 1.3
+AUROC_BOUND = 0.60

@@ -1,8 +1,9 @@
 """`rip_core.bench.stats` on constructed tables with known answers: the task-clustered
 bootstrap against its closed form, the exact sign test against binomial sums, paired
-differences counted by hand, window-maximum detection samples and AUROC/AUPRC worked out
-by hand, the crash window against the old single point, and a retention curve whose area
-is computed by hand."""
+differences counted by hand, window-maximum detection samples, AUROC, average precision
+and the offline error retention against their definitions, the crash window against the
+old single point, a closed-loop retention curve whose area is computed by hand, and the
+recovery score."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from rip_core.bench import stats as S
+from rip_core.bench import stats
 
 # ----------------------------------------------------------------------------- builders
 
@@ -47,7 +48,7 @@ def steps(task, method, trial, n_dec, infractions=None, u=None, every=2, dt=0.1,
 def outcome_run(success: dict, method="m", family="Roundabouts"):
     """Episodes only (no steps): ``success`` = {task: [0/1 per trial]}."""
     rows = [{"task": t, "family": family, "method": method, "trial": k, "success": bool(v)} for t, vals in success.items() for k, v in enumerate(vals)]
-    return S.prepare(episodes(rows), pd.DataFrame(columns=EMPTY_STEPS + ["u"]), scores=[])
+    return stats.prepare(episodes(rows), pd.DataFrame(columns=EMPTY_STEPS + ["u"]), scores=[])
 
 
 # ----------------------------------------------------------------------------- 1. clustered SEs
@@ -57,7 +58,7 @@ def test_clustered_se_exceeds_episode_se_when_tasks_differ():
     # 5 tasks x 10 trials: three tasks always succeed, two always fail. Episodes look
     # like 50 draws (episode SE = 100 sqrt(.24 / 50) = 6.9) but there are 5 (tasks: 21.9).
     prep = outcome_run({f"Roundabouts{i}-v0": [i < 3] * 10 for i in range(5)})
-    t = S.family_table(prep, n_boot=4000, seed=0).iloc[0]
+    t = stats.family_table(prep, n_boot=4000, seed=0).iloc[0]
     assert (t["tasks"], t["n"], t["success"]) == (5, 50, 60.0)
     assert t["success_se_episode"] == pytest.approx(100 * math.sqrt(0.24 / 50), rel=0.05)
     assert t["success_se"] == pytest.approx(100 * math.sqrt(0.24 / 5), rel=0.05)
@@ -68,10 +69,10 @@ def test_clustered_se_equals_episode_se_when_tasks_are_alike():
     # every task 6 of 10: nothing varies between tasks, so the two-stage bootstrap is the
     # within-task (episode) bootstrap, and the tasks-only bootstrap sees no spread at all
     prep = outcome_run({f"Roundabouts{i}-v0": [1] * 6 + [0] * 4 for i in range(5)})
-    t = S.family_table(prep, n_boot=4000, seed=0).iloc[0]
+    t = stats.family_table(prep, n_boot=4000, seed=0).iloc[0]
     assert t["success_se"] == pytest.approx(100 * math.sqrt(0.24 / 50), rel=0.07)
     assert t["success_se"] == pytest.approx(t["success_se_episode"], rel=0.07)
-    assert S.family_table(prep, n_boot=500, seed=0, within=False).iloc[0]["success_se"] == 0.0
+    assert stats.family_table(prep, n_boot=500, seed=0, within=False).iloc[0]["success_se"] == 0.0
 
 
 def test_clustered_ratio_se_and_seeding():
@@ -80,24 +81,24 @@ def test_clustered_ratio_se_and_seeding():
     for i, rate in enumerate([1.0, 1.0, 20.0, 20.0]):
         for k in range(8):
             rows.append({"task": f"AbnormalTurns{i}-v0", "family": "AbnormalTurns", "method": "m", "trial": k, "success": True, "infractions": int(rate), "distance_m": 1000.0})
-    prep = S.prepare(episodes(rows), pd.DataFrame(columns=EMPTY_STEPS), scores=[])
-    a = S.family_table(prep, n_boot=2000, seed=3).iloc[0]
+    prep = stats.prepare(episodes(rows), pd.DataFrame(columns=EMPTY_STEPS), scores=[])
+    a = stats.family_table(prep, n_boot=2000, seed=3).iloc[0]
     assert a["infra_km"] == pytest.approx(10.5)
     # within tasks every episode has the same rate: the SE is the tasks' (rates 1,1,20,20): 9.5 / sqrt(4)
     assert a["infra_km_se"] == pytest.approx(9.5 / 2, rel=0.07)
     assert a["infra_km_se_episode"] == pytest.approx(9.5 / math.sqrt(32), rel=0.07)  # as if 32 independent episodes
-    b = S.family_table(prep, n_boot=2000, seed=3).iloc[0]
-    c = S.family_table(prep, n_boot=2000, seed=4).iloc[0]
+    b = stats.family_table(prep, n_boot=2000, seed=3).iloc[0]
+    c = stats.family_table(prep, n_boot=2000, seed=4).iloc[0]
     assert a["infra_km_se"] == b["infra_km_se"] and a["infra_km_se"] != c["infra_km_se"]
 
 
 def test_cluster_bootstrap_edge_cases():
-    assert np.isnan(S.cluster_bootstrap([], lambda i: 0.0))
+    assert np.isnan(stats.cluster_bootstrap([], lambda i: 0.0))
     one_task = [[np.array([0]), np.array([1]), np.array([2]), np.array([3])]]
     x = np.array([0.0, 0.0, 1.0, 1.0])
     # one task: the episode bootstrap of its four values, sqrt(.25 / 4) = 0.25
-    assert S.cluster_bootstrap(one_task, lambda i: x[i].mean(), n_boot=4000) == pytest.approx(0.25, rel=0.07)
-    assert S.cluster_bootstrap(one_task, lambda i: x[i].mean(), within=False) == 0.0
+    assert stats.cluster_bootstrap(one_task, lambda i: x[i].mean(), n_boot=4000) == pytest.approx(0.25, rel=0.07)
+    assert stats.cluster_bootstrap(one_task, lambda i: x[i].mean(), within=False) == 0.0
 
 
 # ----------------------------------------------------------------------------- 2. paired differences
@@ -111,16 +112,16 @@ def binom_two_sided(k, n):
 
 
 def test_sign_test_exact_values():
-    assert S.sign_test(9, 1) == pytest.approx(22 / 1024)  # 2 (1 + 10) / 2^10
-    assert S.sign_test(1, 9) == S.sign_test(9, 1)
-    assert S.sign_test(0, 6) == pytest.approx(2 / 64)
-    assert S.sign_test(3, 0) == pytest.approx(0.25)
-    assert S.sign_test(7, 3) == pytest.approx(2 * (1 + 10 + 45 + 120) / 1024)
-    assert S.sign_test(5, 5) == 1.0 and S.sign_test(1, 0) == 1.0
-    assert np.isnan(S.sign_test(0, 0))
+    assert stats.sign_test(9, 1) == pytest.approx(22 / 1024)  # 2 (1 + 10) / 2^10
+    assert stats.sign_test(1, 9) == stats.sign_test(9, 1)
+    assert stats.sign_test(0, 6) == pytest.approx(2 / 64)
+    assert stats.sign_test(3, 0) == pytest.approx(0.25)
+    assert stats.sign_test(7, 3) == pytest.approx(2 * (1 + 10 + 45 + 120) / 1024)
+    assert stats.sign_test(5, 5) == 1.0 and stats.sign_test(1, 0) == 1.0
+    assert np.isnan(stats.sign_test(0, 0))
     for n in range(1, 16):
         for k in range(n + 1):
-            assert S.sign_test(k, n - k) == pytest.approx(binom_two_sided(k, n), rel=1e-9), (k, n)
+            assert stats.sign_test(k, n - k) == pytest.approx(binom_two_sided(k, n), rel=1e-9), (k, n)
 
 
 def test_paired_differences_by_hand():
@@ -132,8 +133,8 @@ def test_paired_differences_by_hand():
         for t, vals in res.items():
             for k, v in enumerate(vals):
                 rows.append({"task": f"Roundabouts{t[1]}-v0", "family": "Roundabouts", "method": m, "trial": k, "success": bool(v), "infractions": 1 - v, "distance_m": 200.0})
-    prep = S.prepare(episodes(rows), pd.DataFrame(columns=EMPTY_STEPS), scores=[])
-    p = S.paired_differences(prep, n_boot=2000, seed=0)
+    prep = stats.prepare(episodes(rows), pd.DataFrame(columns=EMPTY_STEPS), scores=[])
+    p = stats.paired_differences(prep, n_boot=2000, seed=0)
     assert len(p) == 1  # only rip-wcm - dim has both methods in the run
     r = p.iloc[0]
     assert (r["method"], r["reference"], r["tasks"], r["pairs"]) == ("rip-wcm", "dim", 4, 16)
@@ -147,7 +148,7 @@ def test_paired_differences_by_hand():
     # the pair SE: the pair differences d (in points) are 100 on 3 pairs, -100 on 1 (task 3
     # has +100 and -100), 0 elsewhere; the two-stage bootstrap SE exceeds the task-only one
     assert 0 < r["success_diff_se"] < 20
-    only_tasks = S.paired_differences(prep, n_boot=2000, seed=0, within=False).iloc[0]
+    only_tasks = stats.paired_differences(prep, n_boot=2000, seed=0, within=False).iloc[0]
     td = np.array([25.0, 25.0, 25.0, 0.0])  # the task means of d
     assert only_tasks["success_diff_se"] == pytest.approx(td.std() / 2, rel=0.1)  # plug-in sd / sqrt(4)
     assert r["success_diff_se"] > only_tasks["success_diff_se"]
@@ -165,9 +166,9 @@ def test_pairing_removes_scene_difficulty():
             ok_a = ok_b or k == int(np.argmax(hard))  # A rescues the first hard scene
             rows.append({"task": f"AbnormalTurns{i}-v0", "family": "AbnormalTurns", "method": "rip-ma", "trial": k, "success": ok_a})
             rows.append({"task": f"AbnormalTurns{i}-v0", "family": "AbnormalTurns", "method": "dim", "trial": k, "success": ok_b})
-    prep = S.prepare(episodes(rows), pd.DataFrame(columns=EMPTY_STEPS), scores=[])
-    r = S.paired_differences(prep, n_boot=2000, seed=0).iloc[0]
-    fam = S.family_table(prep, n_boot=2000, seed=0).set_index("method")
+    prep = stats.prepare(episodes(rows), pd.DataFrame(columns=EMPTY_STEPS), scores=[])
+    r = stats.paired_differences(prep, n_boot=2000, seed=0).iloc[0]
+    fam = stats.family_table(prep, n_boot=2000, seed=0).set_index("method")
     unpaired = math.hypot(fam.loc["rip-ma", "success_se"], fam.loc["dim", "success_se"])
     assert r["success_diff"] == pytest.approx(fam.loc["rip-ma", "success"] - fam.loc["dim", "success"])
     assert r["tasks_better"] == 6 and r["sign_p"] == pytest.approx(2 / 64)
@@ -182,17 +183,77 @@ def brute_auroc(pos, neg):
     return float(((d > 0) + 0.5 * (d == 0)).mean())
 
 
+def brute_average_precision(scores, labels):
+    """The definition (scikit-learn's ``average_precision_score``): over the distinct
+    thresholds t, highest first, sum (recall at t - recall before) x precision at t,
+    where a score >= t is called positive."""
+    s, y = np.asarray(scores, float), np.asarray(labels, bool)
+    ap, recall_before = 0.0, 0.0
+    for t in sorted(set(s.tolist()), reverse=True):
+        called = s >= t
+        recall = (called & y).sum() / y.sum()
+        ap += (recall - recall_before) * (called & y).sum() / called.sum()
+        recall_before = recall
+    return ap
+
+
 def test_auroc_and_average_precision_by_hand():
     y = np.array([1, 0, 1, 0, 0], bool)
     s = np.array([3.0, 2.0, 1.0, 0.0, 0.0])
-    assert S.auroc(s, y) == pytest.approx(5 / 6)  # 3 beats all three, 1 beats two zeros
-    assert S.average_precision(s, y) == pytest.approx((1 + 2 / 3) / 2)  # precision 1 at 3, 2/3 at 1
+    assert stats.auroc(s, y) == pytest.approx(5 / 6)  # 3 beats all three, 1 beats two zeros
+    assert stats.average_precision(s, y) == pytest.approx((1 + 2 / 3) / 2)  # precision 1 at 3, 2/3 at 1
     # ties form one threshold: all tied -> AP = the base rate, AUROC 1/2, in either order
     for yy in (np.array([1, 0, 0, 1]), np.array([0, 1, 1, 0])):
-        assert S.average_precision(np.ones(4), yy.astype(bool)) == 0.5 and S.auroc(np.ones(4), yy) == 0.5
+        assert stats.average_precision(np.ones(4), yy.astype(bool)) == 0.5 and stats.auroc(np.ones(4), yy) == 0.5
     # a positive tied with a negative at the top: precision 1/2 there
-    assert S.average_precision([2.0, 2.0, 1.0], [True, False, True]) == pytest.approx(0.5 * 0.5 + 0.5 * (2 / 3))
-    assert np.isnan(S.average_precision([1.0, 2.0], [False, False]))
+    assert stats.average_precision([2.0, 2.0, 1.0], [True, False, True]) == pytest.approx(0.5 * 0.5 + 0.5 * (2 / 3))
+    # three tied in the middle, two of them negative: (1 + 1/2 + 3/5) / 3, whatever their order
+    assert stats.average_precision([0.9, 0.5, 0.5, 0.5, 0.1], [1, 0, 1, 0, 1]) == pytest.approx(0.7, abs=1e-12)
+    assert stats.average_precision([0.9, 0.5, 0.5, 0.5, 0.1], [1, 1, 0, 0, 1]) == pytest.approx(0.7, abs=1e-12)
+    assert np.isnan(stats.average_precision([1.0, 2.0], [False, False]))
+    assert stats.auroc([1, 2, 3, 4], [0, 0, 1, 1]) == 1.0 and stats.auroc([4, 3, 2, 1], [0, 0, 1, 1]) == 0.0
+    assert np.isnan(stats.auroc([1, 2], [1, 1]))
+
+
+def test_auroc_and_average_precision_equal_their_definitions():
+    rng = np.random.default_rng(0)
+    for n, levels in ((7, 3), (60, 6), (300, 1000)):  # many ties, some, almost none
+        for _ in range(5):
+            s = rng.integers(0, levels, n).astype(float)
+            y = rng.random(n) < 0.3
+            if y.all() or not y.any():
+                continue
+            assert stats.auroc(s, y) == pytest.approx(brute_auroc(s[y], s[~y]), abs=1e-12)
+            assert stats.average_precision(s, y) == pytest.approx(brute_average_precision(s, y), abs=1e-12)
+    y = rng.random(20000) < 0.1
+    assert stats.average_precision(rng.random(20000), y) == pytest.approx(y.mean(), abs=0.02)  # random ranking -> base rate
+
+
+def test_roc_curve_steps_and_its_area_is_the_auroc():
+    fpr, tpr = stats.roc_curve([0.9, 0.8, 0.7, 0.1], [1, 0, 1, 0])
+    assert fpr.tolist() == [0, 0, 0.5, 0.5, 1.0] and tpr.tolist() == [0, 0.5, 0.5, 1.0, 1.0]
+    assert np.trapezoid(tpr, fpr) == pytest.approx(stats.auroc([0.9, 0.8, 0.7, 0.1], [1, 0, 1, 0]))
+    s = np.random.default_rng(3).integers(0, 5, 40).astype(float)
+    y = np.arange(40) % 3 == 0
+    fpr, tpr = stats.roc_curve(s, y)
+    assert np.trapezoid(tpr, fpr) == pytest.approx(stats.auroc(s, y), abs=1e-12)  # ties: the diagonal step
+
+
+def test_episode_bootstrap_matches_binomial_theory_and_is_seeded():
+    rng = np.random.default_rng(2)
+    for n in (40, 160):
+        x = (rng.random(n) < 0.3).astype(float) * 100
+        p = x.mean() / 100
+        theory = 100 * np.sqrt(p * (1 - p) / n)
+        se = stats.bootstrap_se(x, n_boot=4000, seed=0)
+        assert se == pytest.approx(theory, rel=0.1)
+        assert stats.bootstrap_se(x, n_boot=4000, seed=0) == se  # same seed, same number
+        assert stats.bootstrap_se(x, n_boot=4000, seed=1) != se
+    assert stats.bootstrap_se(np.full(30, 70.0)) == 0.0  # no spread, no error
+    # the ratio estimator: infractions exactly proportional to km -> no error; else > 0
+    km = rng.uniform(0.1, 0.5, 50)
+    assert stats.bootstrap_ratio_se(3 * km, km) == pytest.approx(0.0, abs=1e-12)
+    assert stats.bootstrap_ratio_se(rng.poisson(1.0, 50), km) > 0
 
 
 def test_window_samples_by_hand():
@@ -202,19 +263,19 @@ def test_window_samples_by_hand():
     # 4-s windows that the run fills: [0.1, 4.1) -> max 19; [10.1, 14.1) -> 69, [14.1, 18.1) -> 89.
     st = steps("Roundabouts1-v0", "rip-wcm", 0, 100, infractions={99: "lane_invasion"}, u=np.arange(100))
     eps = episodes([{"task": "Roundabouts1-v0", "method": "rip-wcm", "trial": 0, "success": True, "infractions": 1}])
-    w = S.window_samples(S.prepare(eps, st), "u", 4.0)
+    w = stats.window_samples(stats.prepare(eps, st), "u", 4.0)
     pos, neg = w[w["label"]], w[~w["label"]]
     assert pos["value"].tolist() == [49.0] and pos["kind"].tolist() == ["lane_invasion"] and not pos["short"].any()
     assert neg["value"].tolist() == [19.0, 69.0, 89.0]
     assert neg["t"].tolist() == pytest.approx([0.1, 10.1, 14.1])
-    assert S.auroc(w["value"], w["label"]) == pytest.approx(1 / 3)  # 49 beats only 19
+    assert stats.auroc(w["value"], w["label"]) == pytest.approx(1 / 3)  # 49 beats only 19
     # a run cut at 20 s (truncated): decisions whose 4 s were not seen (t > 16) are not clear
     eps_cut = eps.assign(truncated=True, success=False)
-    w2 = S.window_samples(S.prepare(eps_cut, st), "u", 4.0)
+    w2 = stats.window_samples(stats.prepare(eps_cut, st), "u", 4.0)
     assert w2[~w2["label"]]["value"].tolist() == [19.0, 69.0]
     # DIM's NLL is a score too (derived from loglik_chosen member 0)
     st3 = steps("Roundabouts1-v0", "dim", 0, 100, infractions={99: "lane_invasion"}, nll=100 - np.arange(100))
-    w3 = S.window_samples(S.prepare(eps.assign(method="dim"), st3), "nll", 4.0)
+    w3 = stats.window_samples(stats.prepare(eps.assign(method="dim"), st3), "nll", 4.0)
     assert w3[w3["label"]]["value"].tolist() == [70.0] and w3[~w3["label"]]["value"].tolist() == [100.0, 50.0, 30.0]
 
 
@@ -223,7 +284,7 @@ def test_window_samples_short_and_shared_time():
     # (both kinds), its window reaches back before the first decision (short)
     st = steps("Roundabouts0-v0", "rip-wcm", 0, 10, infractions={19: "collision,offroad"}, u=np.arange(10))
     eps = episodes([{"task": "Roundabouts0-v0", "method": "rip-wcm", "trial": 0, "success": False, "infractions": 2}])
-    w = S.window_samples(S.prepare(eps, st), "u", 4.0)
+    w = stats.window_samples(stats.prepare(eps, st), "u", 4.0)
     assert len(w) == 1 and w["label"].all() and w["short"].all()
     assert w.iloc[0]["kinds"] == ["collision", "offroad"] and w.iloc[0]["value"] == 9.0
 
@@ -243,14 +304,14 @@ def _detection_run():
             st.append(steps(task, "dim", trial, 100, infractions={inf_step: kind}, u=np.full(100, 0.3)))
             for m in ("rip-wcm", "dim"):
                 rows.append({"task": task, "method": m, "trial": trial, "success": trial != 0, "infractions": 1})
-    return S.prepare(episodes(rows), pd.concat(st, ignore_index=True), scores=["u"])
+    return stats.prepare(episodes(rows), pd.concat(st, ignore_index=True), scores=["u"])
 
 
 def test_detection_tables_pooled_within_task_and_by_kind():
     prep = _detection_run()
-    t = S.detection_tables(prep, 4.0, n_boot=100, seed=0)
+    t = stats.detection_tables(prep, 4.0, n_boot=100, seed=0)
     pooled = t["pooled"].set_index("method")
-    w = S.window_samples(prep, "u", 4.0)
+    w = stats.window_samples(prep, "u", 4.0)
     ww = w[w["method"] == "rip-wcm"]
     assert pooled.loc["rip-wcm", "positives"] == 6 == ww["label"].sum()
     assert pooled.loc["rip-wcm", "negatives"] == (~ww["label"]).sum() > 6
@@ -273,8 +334,8 @@ def test_within_task_average_differs_from_pooled():
         u[30:50] += 1.0  # before the infraction at t = 10
         st.append(steps(task, "rip-wcm", 0, 100, infractions={99: "lane_invasion"}, u=u))
         rows.append({"task": task, "method": "rip-wcm", "trial": 0, "success": True, "infractions": 1})
-    prep = S.prepare(episodes(rows), pd.concat(st, ignore_index=True), scores=["u"])
-    t = S.detection_tables(prep, 4.0, n_boot=50)
+    prep = stats.prepare(episodes(rows), pd.concat(st, ignore_index=True), scores=["u"])
+    t = stats.detection_tables(prep, 4.0, n_boot=50)
     assert t["within_task"].iloc[0]["auroc"] == 1.0
     # pooled: positives 11 and 1; negatives 10,10,10 and 0,0,0 -> (6 + 3) / 12
     assert t["pooled"].iloc[0]["auroc"] == pytest.approx(9 / 12)
@@ -284,7 +345,7 @@ def test_within_task_average_differs_from_pooled():
 
 
 def test_crash_window_sees_the_rise_the_single_point_misses():
-    # crash at t = 8.0 (step 79): u is low at t = 3.9 (the old point) and high at 6.1 .. 7.9
+    # crash at t = 8.0 (step 79): u is low at t = 3.9 (the single point) and high at 6.1 .. 7.9
     u = np.full(40, 0.1)
     u[30:40] = 5.0
     crash = steps("Roundabouts1-v0", "rip-wcm", 0, 40, infractions={79: "collision"}, u=u)
@@ -295,8 +356,8 @@ def test_crash_window_sees_the_rise_the_single_point_misses():
             {"task": "Roundabouts1-v0", "method": "rip-wcm", "trial": 1, "success": True},
         ]
     )
-    prep = S.prepare(eps, pd.concat([crash, safe], ignore_index=True), scores=["u"])
-    c = S.crash_window_table(prep, 4.0, n_boot=50).iloc[0]
+    prep = stats.prepare(eps, pd.concat([crash, safe], ignore_index=True), scores=["u"])
+    c = stats.crash_window_table(prep, 4.0, n_boot=50).iloc[0]
     assert c["crashes"] == 1 and c["short"] == 0
     assert c["median_crash"] == 5.0 and c["auroc"] == 1.0
     assert c["point_median"] == pytest.approx(0.1) and c["point_auroc"] < 0.2
@@ -326,13 +387,13 @@ def _retention_prep(expert_fails_on_a=False, b_crash_step=7):
         {"task": "Roundabouts0-v0", "method": "rip-wcm", "trial": 2, "success": False, "infractions": 1},
     ] + [{"task": "Roundabouts0-v0", "method": "autopilot", "trial": k, "success": not (expert_fails_on_a and k == 0)} for k in range(3)]
     st_ap = pd.concat([steps("Roundabouts0-v0", "autopilot", k, 4) for k in range(3)], ignore_index=True).assign(u=np.nan, loglik_chosen=None)
-    return S.prepare(episodes(rows), pd.concat([st, st_ap], ignore_index=True), scores=["u"])
+    return stats.prepare(episodes(rows), pd.concat([st, st_ap], ignore_index=True), scores=["u"])
 
 
 def test_retention_curve_by_hand():
     # thresholds 4, 3, 2, 1, 0 hand over 4, 1, 3, 1, 3 more of the 12 decisions:
     # C rescued at 4 (2/3), B rescued at 3 (its trigger at 0.7 < its crash at 0.8) -> 1
-    r = S.retention_curve(_retention_prep(), "rip-wcm", "u")
+    r = stats.retention_curve(_retention_prep(), "rip-wcm", "u")
     assert r.share.tolist() == pytest.approx([0, 4 / 12, 5 / 12, 8 / 12, 9 / 12, 1])
     assert r.success.tolist() == pytest.approx([100 / 3, 200 / 3, 100, 100, 100, 100])
     assert r.r_auc == pytest.approx(100 * 59 / 72)
@@ -342,22 +403,22 @@ def test_retention_curve_by_hand():
 def test_retention_too_late_and_failing_expert():
     # B crashes at t = 0.6, before its u = 3 at t = 0.7: that trigger is too late; only the
     # last threshold (0, its first decision) rescues it
-    r = S.retention_curve(_retention_prep(b_crash_step=5), "rip-wcm", "u")
+    r = stats.retention_curve(_retention_prep(b_crash_step=5), "rip-wcm", "u")
     assert r.success.tolist() == pytest.approx([100 / 3, 200 / 3, 200 / 3, 200 / 3, 200 / 3, 100])
     assert r.r_auc == pytest.approx(100 * 47 / 72)
     # the expert fails A's scene: handing A over (thresholds 2 and below) costs its success
-    r2 = S.retention_curve(_retention_prep(expert_fails_on_a=True), "rip-wcm", "u")
+    r2 = stats.retention_curve(_retention_prep(expert_fails_on_a=True), "rip-wcm", "u")
     assert r2.success.tolist() == pytest.approx([100 / 3, 200 / 3, 100, 200 / 3, 200 / 3, 200 / 3])
     assert r2.expert == pytest.approx(200 / 3)
 
 
 def test_retention_table_informative_score_beats_random():
     prep = _detection_run()  # rip-wcm's u rises before infractions (the collision episodes fail)
-    t, curves = S.retention_table(prep, n_boot=50, seed=0, n_random=10)
+    t, curves = stats.retention_table(prep, n_boot=50, seed=0, n_random=10)
     r = t.set_index("method").loc["rip-wcm"]
     assert r["success_own"] == pytest.approx(100 * 4 / 6) and r["expert"].startswith("autopilot (missing")  # no autopilot run
     assert r["r_auc"] > r["r_auc_random"] and curves[("rip-wcm", "u")].share[-1] == 1.0
-    assert S.retention_table(prep, n_boot=50, seed=0, n_random=10)[0].equals(t)  # seeded
+    assert stats.retention_table(prep, n_boot=50, seed=0, n_random=10)[0].equals(t)  # seeded
 
 
 # ----------------------------------------------------------------------------- schema, summary
@@ -373,19 +434,55 @@ def _detection_steps(prep):
     return st
 
 
+def test_error_retention_equals_its_definition():
+    """Offline retention: at fraction f, the mean error of the round(f n) (at least one)
+    scenes of lowest uncertainty, ties in input order."""
+    rng = np.random.default_rng(4)
+    u, err = rng.integers(0, 10, 37).astype(float), rng.random(37)
+    f, curve = stats.error_retention_curve(u, err)
+    assert len(f) == 50 and f[0] == pytest.approx(0.02) and f[-1] == 1.0
+    order = sorted(range(37), key=lambda i: (u[i], i))
+    for fk, ck in zip(f, curve):
+        k = max(int(round(fk * 37)), 1)
+        assert ck == pytest.approx(np.mean(err[order[:k]]), abs=1e-12)
+    assert curve[-1] == pytest.approx(err.mean())
+    # the oracle (ordered by the error itself) keeps the smallest errors first: the lowest area
+    assert stats.error_r_auc(err, err) < stats.error_r_auc(u, err) and stats.error_r_auc(-err, err) > stats.error_r_auc(u, err)
+    assert stats.error_r_auc(u, err) == pytest.approx(np.trapezoid(curve, f) / (f[-1] - f[0]))
+
+
+def test_recovery_score():
+    rows = []
+    outcome = {  # (task, trial): {method: success}
+        ("Hills0-v0", 0): {"dim": False, "rip-wcm": True, "cil": False},
+        ("Hills0-v0", 1): {"dim": True, "rip-wcm": False, "cil": True},  # dim succeeded: not counted
+        ("Hills1-v0", 0): {"dim": False, "rip-wcm": False, "cil": True},
+        ("Roundabouts0-v0", 0): {"dim": False, "rip-wcm": True, "cil": False},
+    }
+    for (task, trial), res in outcome.items():
+        for m, s in res.items():
+            rows.append({"task": task, "family": task.rstrip("-v0").rstrip("0123456789"), "method": m, "trial": trial, "success": s})
+    table = episodes(rows).assign(duration_s=20.0)
+    rec = stats.recovery_table(table, n_boot=200).set_index(["family", "method"])
+    assert rec.loc[("all", "rip-wcm"), "pairs"] == 3 and rec.loc[("all", "rip-wcm"), "recovery"] == pytest.approx(200 / 3)
+    assert rec.loc[("all", "dim"), "recovery"] == 0.0  # oblivious by construction
+    assert rec.loc[("Hills", "cil"), "recovery"] == 50.0 and rec.loc[("Roundabouts", "rip-wcm"), "recovery"] == 100.0
+    assert stats.recovery_table(table, reference="rip-bcm").empty  # reference not run
+
+
 def test_renamed_columns_and_list_infractions_give_the_same_numbers():
     prep = _detection_run()
-    base = S.detection_tables(prep, 4.0, n_boot=30)
+    base = stats.detection_tables(prep, 4.0, n_boot=30)
     eps = prep.episodes.assign(status="ok", distance_m=prep.episodes["km"] * 1000)
     st = _detection_steps(prep)
-    assert S.detection_tables(S.prepare(eps, st, scores=["u"]), 4.0, n_boot=30)["pooled"].equals(base["pooled"])
-    # other column names (one Schema) and infractions as comma-joined strings (the step table before issue 13)
-    schema = S.Schema(task="task_id", trial="trial_k", success="ok", status="state", ok="done", step="step", time="t", step_infractions="events")
+    assert stats.detection_tables(stats.prepare(eps, st, scores=["u"]), 4.0, n_boot=30)["pooled"].equals(base["pooled"])
+    # other column names (one Schema) and infractions as comma-joined strings (as older step tables hold them)
+    schema = stats.Schema(task="task_id", trial="trial_k", success="ok", status="state", ok="done", step="step", time="t", step_infractions="events")
     eps2 = eps.assign(status="done").rename(columns={"task": "task_id", "trial": "trial_k", "success": "ok", "status": "state"})
     st2 = st.rename(columns={"task": "task_id", "trial": "trial_k", "frame_index": "step", "timestamp": "t", "infractions": "events"})
     st2["events"] = [",".join(c) for c in st2["events"]]
-    prep2 = S.prepare(eps2, st2, scores=["u"], schema=schema)
-    for name, table in S.detection_tables(prep2, 4.0, n_boot=30).items():
+    prep2 = stats.prepare(eps2, st2, scores=["u"], schema=schema)
+    for name, table in stats.detection_tables(prep2, 4.0, n_boot=30).items():
         pd.testing.assert_frame_equal(table, base[name])
 
 
@@ -394,19 +491,19 @@ def test_new_score_columns_by_name():
     st = _detection_steps(prep)
     st["plan_spread_m"] = np.where(st["decision"], -st["timestamp"], np.nan)  # a score item 2 might add
     eps = prep.episodes.assign(status="ok", distance_m=100.0)
-    p2 = S.prepare(eps, st, scores=["u", "plan_spread_m"])
-    assert p2.scores == ["u", "plan_spread_m"] and S.score_label("plan_spread_m") == "plan_spread_m"
-    assert set(S.detection_tables(p2, 4.0, n_boot=10)["pooled"]["score"]) == {"u", "plan_spread_m"}
+    p2 = stats.prepare(eps, st, scores=["u", "plan_spread_m"])
+    assert p2.scores == ["u", "plan_spread_m"] and stats.score_label("plan_spread_m") == "plan_spread_m"
+    assert set(stats.detection_tables(p2, 4.0, n_boot=10)["pooled"]["score"]) == {"u", "plan_spread_m"}
     with pytest.raises(KeyError, match="no column 'nope'"):
-        S.prepare(eps, st, scores=["nope"])
-    assert S.prepare(eps, st).scores == ["u", "nll"]  # the known scores the table can give
+        stats.prepare(eps, st, scores=["nope"])
+    assert stats.prepare(eps, st).scores == ["u", "nll"]  # the known scores the table can give
 
 
 def test_jsonable_turns_nan_into_null():
     import json
 
     t = pd.DataFrame({"a": [1.0, np.nan], "b": [np.int64(2), np.int64(3)], "c": [np.inf, 0.5]})
-    out = json.loads(json.dumps(S.to_jsonable({"t": t, "x": np.float32(0.25), "v": np.arange(2)})))
+    out = json.loads(json.dumps(stats.to_jsonable({"t": t, "x": np.float32(0.25), "v": np.arange(2)})))
     assert out == {"t": [{"a": 1.0, "b": 2, "c": None}, {"a": None, "b": 3, "c": 0.5}], "x": 0.25, "v": [0, 1]}
 
 
@@ -431,8 +528,8 @@ def test_objective_table_shares_by_hand():
         s["goal_term"] = np.where(dec, -1.0 - i, np.nan)
         s["prior_term"] = np.where(dec, 5.0 + i, np.nan)
         st += [s, steps(task, "autopilot", 0, 4).assign(u=np.nan)]
-    prep = S.prepare(episodes(rows), pd.concat(st, ignore_index=True), scores=[])
-    t = S.objective_table(prep, pd.concat(st, ignore_index=True), n_boot=200)
+    prep = stats.prepare(episodes(rows), pd.concat(st, ignore_index=True), scores=[])
+    t = stats.objective_table(prep, pd.concat(st, ignore_index=True), n_boot=200)
     assert list(t["method"]) == ["rip-wcm"]
     r = t.iloc[0]
     assert r["tasks"] == 2 and r["decisions"] == 8
@@ -441,7 +538,7 @@ def test_objective_table_shares_by_hand():
     assert r["op_disagree_se"] > 0  # the two tasks differ (2/4 against 1/3)
     assert r["goal_term_median"] == pytest.approx(-1.5) and r["prior_term_median"] == pytest.approx(5.5)
     # a run without the columns (an older run): an empty table, no error
-    assert S.objective_table(prep, pd.concat(st, ignore_index=True).drop(columns=["op_disagree", "goal_argmax_is_choice"])).empty
+    assert stats.objective_table(prep, pd.concat(st, ignore_index=True).drop(columns=["op_disagree", "goal_argmax_is_choice"])).empty
 
 
 # ----------------------------------------------------------------------------- rip report on a small run
@@ -532,36 +629,36 @@ def test_vectorised_bootstrap_matches_the_replicates_it_stands_for():
     y = rng.random(60) < 0.3
     W = rng.integers(0, 3, size=(25, 60))
     W[0] = 1
-    wa, wp = S.weighted_auroc(s, y, W), S.weighted_average_precision(s, y, W)
+    wa, wp = stats.weighted_auroc(s, y, W), stats.weighted_average_precision(s, y, W)
     for b in range(25):
         idx = np.repeat(np.arange(60), W[b])
-        assert wa[b] == pytest.approx(S.auroc(s[idx], y[idx]), abs=1e-12)
-        assert wp[b] == pytest.approx(S.average_precision(s[idx], y[idx]), abs=1e-12)
+        assert wa[b] == pytest.approx(stats.auroc(s[idx], y[idx]), abs=1e-12)
+        assert wp[b] == pytest.approx(stats.average_precision(s[idx], y[idx]), abs=1e-12)
     # the ratio fast path and the generic bootstrap draw the same replicates
     tasks = [[np.array([i * 5 + j]) for j in range(5)] for i in range(4)]
     x, km = rng.poisson(2.0, 20).astype(float), rng.uniform(0.1, 1.0, 20)
-    fast = S.cluster_ratio_se(tasks, x, km, n_boot=300, seed=2)
-    slow = S.cluster_bootstrap(tasks, lambda i: x[i].sum() / km[i].sum(), n_boot=300, seed=2)
+    fast = stats.cluster_ratio_se(tasks, x, km, n_boot=300, seed=2)
+    slow = stats.cluster_bootstrap(tasks, lambda i: x[i].sum() / km[i].sum(), n_boot=300, seed=2)
     assert fast == pytest.approx(slow, rel=1e-9)
     # two-row units (a pair's episodes) move together
     pairs = [[np.array([2 * (i * 3 + j), 2 * (i * 3 + j) + 1]) for j in range(3)] for i in range(3)]
     v = np.tile([1.0, -1.0], 9)  # each unit sums to 0: every replicate's sum is 0
-    assert S.cluster_bootstrap(pairs, lambda i: v[i].sum(), n_boot=200) == 0.0
-    C = S.bootstrap_counts(pairs, n_boot=100, seed=0)
+    assert stats.cluster_bootstrap(pairs, lambda i: v[i].sum(), n_boot=200) == 0.0
+    C = stats.bootstrap_counts(pairs, n_boot=100, seed=0)
     assert C.shape == (100, 9) and (C.sum(axis=1) == 9).all()
 
 
 def test_vectorised_retention_bootstrap_matches_the_curve():
     prep = _detection_run()
-    ex, _ = S.expert_outcomes(prep)
-    recs = S._retention_records(prep, "rip-wcm", "u", ex)
+    ex, _ = stats.expert_outcomes(prep)
+    recs = stats._retention_records(prep, "rip-wcm", "u", ex)
     C = np.random.default_rng(0).integers(0, 3, size=(20, len(recs)))
     C[0] = 1
-    fast = S._r_auc_replicates(recs, C)
+    fast = stats._r_auc_replicates(recs, C)
     for b in range(20):
         idx = np.repeat(np.arange(len(recs)), C[b])
-        assert fast[b] == pytest.approx(S._curve_from_records(recs, idx).r_auc, abs=1e-9)
-    assert fast[0] == pytest.approx(S.retention_curve(prep, "rip-wcm", "u").r_auc)
+        assert fast[b] == pytest.approx(stats._curve_from_records(recs, idx).r_auc, abs=1e-9)
+    assert fast[0] == pytest.approx(stats.retention_curve(prep, "rip-wcm", "u").r_auc)
 
 
 def test_failed_runs_and_seed_mismatches_are_left_out():
@@ -573,9 +670,9 @@ def test_failed_runs_and_seed_mismatches_are_left_out():
         {"task": "Hills0-v0", "family": "Hills", "method": "rip-wcm", "trial": 1, "seed": 99, "success": True, "infractions": 0, "distance_m": 300.0},
         {"task": "Hills0-v0", "family": "Hills", "method": "rip-wcm", "trial": 2, "seed": 13, "success": True, "infractions": 0, "distance_m": 300.0},
     ]
-    prep = S.prepare(episodes(rows), pd.DataFrame(columns=EMPTY_STEPS), scores=[])
-    t = S.family_table(prep, n_boot=200).set_index("method")
+    prep = stats.prepare(episodes(rows), pd.DataFrame(columns=EMPTY_STEPS), scores=[])
+    t = stats.family_table(prep, n_boot=200).set_index("method")
     assert (t.loc["dim", "n"], t.loc["dim", "success"], t.loc["dim", "infra_km"]) == (2, 50.0, pytest.approx(2 / 0.25))
     # pairs: trial 0 only (trial 1 has two seeds, trial 2 a failed dim run)
-    p = S.paired_differences(prep, n_boot=200).iloc[0]
+    p = stats.paired_differences(prep, n_boot=200).iloc[0]
     assert (p["pairs"], p["unpaired"], p["success_diff"]) == (1, 1, 0.0)

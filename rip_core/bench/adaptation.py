@@ -1,6 +1,6 @@
 """AdaRIP's experiments (``rip adapt``, ``rip calibrate``): validation scores, replay
 data, the adaptation score of a task and its plot. The algorithm is ``rip_core.adarip``;
-this is the harness that measures it (moved out of ``adarip.py`` section 6)."""
+this is the harness that measures it."""
 
 from __future__ import annotations
 
@@ -290,7 +290,7 @@ def run_adaptation(exp: AdaptExperiment, make_rip, config: AdaRIPConfig, replay=
 def score_row(exp: AdaptExperiment, task: str, n: int, version: int, state: dict, res: list[dict]) -> dict[str, Any]:
     """One point of a curve: the success of one model version on one task's trials
     (``seed_success``: per held-out seed, in seed order, for paired comparisons)."""
-    from .metrics import bootstrap_se
+    from .stats import bootstrap_se
 
     succ = np.array([r["success"] for r in res], dtype=float)
     return {

@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 from ..plan.aggregate import aggregate, parse_operator
-from .metrics import ade, auroc, bootstrap_se, fde, r_auc, retention_curve
+from .stats import ade, auroc, bootstrap_se, error_r_auc, error_retention_curve, fde
 
 METHODS = {"dim": "single", "rip-bcm": "bcm", "rip-ma": "ma", "rip-wcm": "wcm"}
 
@@ -184,16 +184,16 @@ def summarise(rows: list[dict], methods) -> dict:
     rng = np.random.default_rng(0)
     for m in methods:
         err = np.array([r[f"minade1_{m}"] for r in rows])
-        f, curve = retention_curve(u_all, err)
-        _, oracle = retention_curve(err, err)
-        rand = np.mean([retention_curve(rng.random(len(err)), err)[1] for _ in range(20)], axis=0)
+        f, curve = error_retention_curve(u_all, err)
+        _, oracle = error_retention_curve(err, err)
+        rand = np.mean([error_retention_curve(rng.random(len(err)), err)[1] for _ in range(20)], axis=0)
         out["retention"][m] = {
             "fractions": f.tolist(),
             "by_u": curve.tolist(),
             "oracle": oracle.tolist(),
             "random": rand.tolist(),
-            "r_auc": r_auc(u_all, err),
-            "r_auc_oracle": r_auc(err, err),
+            "r_auc": error_r_auc(u_all, err),
+            "r_auc_oracle": error_r_auc(err, err),
             "r_auc_random": float(np.trapezoid(rand, f) / (f[-1] - f[0])),
         }
     return out

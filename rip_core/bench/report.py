@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from ..names import RIP_AGENT_NAMES
-from . import metrics, stats
+from . import stats
 from .runner import BenchError, load_tables
 
 METHOD_ORDER = ("cil", *RIP_AGENT_NAMES, "autopilot")  # the paper's table order: CIL, DIM, the RIP operators, the expert
@@ -178,7 +178,7 @@ def build_report(run_dir, out=None, n_boot: int = 1000, seed: int = 0, horizon_s
     crash = rank(stats.crash_window_table(prep, horizon_s, n_boot=n_boot_det, seed=seed, samples=samples), by_method)
     ret, curves = stats.retention_table(prep, n_boot=n_boot_det, seed=seed)
     ret = rank(ret, by_method)
-    rec = metrics.recovery_table(episodes, n_boot=n_boot, seed=seed)
+    rec = stats.recovery_table(episodes, n_boot=n_boot, seed=seed)
     cost = cost_table(episodes, methods)
     obj = stats.objective_table(prep, steps, n_boot=n_boot, seed=seed)
     if not obj.empty:
@@ -450,7 +450,7 @@ def detection_figure(samples: dict, crash, methods, path: Path, horizon_s: float
             continue
         g = w_u[w_u["method"] == me]
         y = g["label"].to_numpy(bool)
-        fpr, tpr = metrics.roc_curve(g["value"].to_numpy(float), y)
+        fpr, tpr = stats.roc_curve(g["value"].to_numpy(float), y)
         if len(fpr):
             ax.plot(fpr, tpr, lw=1.5, label=f"{DISPLAY.get(me, me)} (AUROC {stats.auroc(g['value'], y):.2f})")
             drew = True

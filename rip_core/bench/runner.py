@@ -6,7 +6,7 @@ infractions by kind, distance, duration) and one row per control step (position,
 speed, driver, the infractions and events of that step and, at decision steps, the
 chosen plan's u(y*), loglik_chosen [K] and aggregated score: the scalar columns of the
 one step schema, ``rip_core.loop.schema``, filled by ``step_row(record)``). Any metric can be recomputed from them
-later (``rip_core.bench.metrics``, ``rip report``).
+later (``rip_core.bench.stats``, ``rip report``).
 
 Seeds: trial k of a task uses ``trial_seed(seed, task, k)`` for the world (traffic) and
 the agent (planner samples), the same for every method, so methods are compared on the

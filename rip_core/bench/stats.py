@@ -1,5 +1,8 @@
-"""Statistics for ``rip report``: task-clustered errors, paired differences, window-maximum
-detection, the crash window and closed-loop retention (numpy + pandas, no plotting).
+"""The project's statistics, in one module (numpy + pandas, no plotting): for ``rip
+report``, task-clustered errors, paired differences, window-maximum detection, the crash
+window, closed-loop retention and the recovery score; for ``rip eval-offline``,
+displacement errors and the retention of error by uncertainty; under both, one AUROC,
+one average precision and the bootstraps.
 
 Every function is pure and seeded: the same tables and the same ``seed`` give the same
 numbers. They read the benchmark's two stored tables (``rip_core.bench.runner``) through
@@ -13,7 +16,7 @@ tasks of a family differ far more from each other than the trials of a task do, 
 episodes of a family are not independent draws. Every standard error here is a
 *task-clustered two-stage bootstrap* (:func:`cluster_bootstrap`): draw the family's tasks
 with replacement, then, inside every drawn task, its units (episodes, or (trial) pairs)
-with replacement, and recompute the statistic on the union. The old episode-level
+with replacement, and recompute the statistic on the union. The episode-level
 bootstrap (all episodes of a family as one pool) is kept beside it as ``*_se_episode``.
 With one task the two-stage bootstrap is the episode bootstrap of that task. The second
 stage adds the within-task noise once more on top of the spread of the observed task
@@ -108,7 +111,7 @@ def _member0_nll(steps: pd.DataFrame, schema: Schema = SCHEMA) -> np.ndarray:
 SCORES: dict[str, Score] = {
     "u": Score("variance u(y*) = Var_k log q_k(y*|x)", column="u"),
     "nll": Score("DIM's NLL -log q_1(y*|x)", derive=_member0_nll, requires=("loglik",)),
-    # issue 12: scores beyond the paper (rip_core.plan.agent.decision_diagnostics)
+    # scores beyond the paper (rip_core.plan.agent.decision_diagnostics)
     "u_cand_max": Score("max over candidates of Var_k log q_k(y|x)", column="u_cand_max"),
     "u_cand_mean": Score("mean over candidates of Var_k log q_k(y|x)", column="u_cand_mean"),
     "member_spread": Score("spread of the members' best plans [m]", column="member_spread"),
@@ -207,7 +210,113 @@ def prepare(episodes: pd.DataFrame, steps: pd.DataFrame, scores: Sequence[str] |
     return Prepared(eps, dec.reset_index(drop=True), events, scores)
 
 
+# ----------------------------------------------------------------------------- ranking scores
+#
+# One AUROC and one average precision, each for a sample repeated ``W[b]`` times for every
+# row b of ``W`` at once (the bootstrap's replicates without a loop); the plain statistic
+# is the same code with every weight 1. Tied scores are one threshold throughout.
+
+
+def weighted_auroc(scores, labels, W) -> np.ndarray:
+    """Area under the ROC curve, P(score of a positive > score of a negative) with ties
+    counted half (the Mann-Whitney U over n_pos n_neg), of the sample repeated ``W[b]``
+    times, for every row b of ``W``. NaN where a class has no weight."""
+    s = np.asarray(scores, float)
+    y = np.asarray(labels).astype(bool)
+    W = np.atleast_2d(np.asarray(W, float))
+    order = np.argsort(s, kind="mergesort")
+    s, y, W = s[order], y[order], W[:, order]
+    starts = np.r_[0, np.nonzero(np.diff(s))[0] + 1] if len(s) else np.zeros(0, int)
+    if len(s) == 0:
+        return np.full(len(W), np.nan)
+    P = np.add.reduceat(W * y, starts, axis=1)
+    N = np.add.reduceat(W * ~y, starts, axis=1)
+    below = np.cumsum(N, axis=1) - N
+    tp, tn = P.sum(axis=1), N.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where((tp > 0) & (tn > 0), (P * (below + 0.5 * N)).sum(axis=1) / (tp * tn), np.nan)
+
+
+def auroc(scores, labels) -> float:
+    """Area under the ROC curve (:func:`weighted_auroc` with every weight 1): ``labels``
+    1 = positive; NaN if a class is empty."""
+    s = np.asarray(scores, dtype=float)
+    return float(weighted_auroc(s, labels, np.ones((1, len(s))))[0])
+
+
+def weighted_average_precision(scores, labels, W) -> np.ndarray:
+    """Average precision of the sample repeated ``W[b]`` times, for every row b of ``W``:
+    AP = sum over the distinct thresholds, from the highest score down, of (the recall
+    gained there) x (the precision at that threshold), tied scores one threshold
+    (scikit-learn's ``average_precision_score``). NaN with no positive weight."""
+    s = np.asarray(scores, float)
+    y = np.asarray(labels).astype(bool)
+    W = np.atleast_2d(np.asarray(W, float))
+    if len(s) == 0:
+        return np.full(len(W), np.nan)
+    order = np.argsort(-s, kind="mergesort")
+    s, y, W = s[order], y[order], W[:, order]
+    starts = np.r_[0, np.nonzero(np.diff(s))[0] + 1]
+    P = np.add.reduceat(W * y, starts, axis=1)
+    N = np.add.reduceat(W * ~y, starts, axis=1)
+    tp = np.cumsum(P, axis=1)
+    seen = tp + np.cumsum(N, axis=1)
+    total = tp[:, -1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        precision = np.where(seen > 0, tp / np.where(seen > 0, seen, 1.0), 0.0)
+        gain = P / np.where(total > 0, total, 1.0)[:, None]
+        return np.where(total > 0, (gain * precision).sum(axis=1), np.nan)
+
+
+def average_precision(scores, labels) -> float:
+    """Average precision (:func:`weighted_average_precision` with every weight 1); NaN
+    with no positive."""
+    s = np.asarray(scores, dtype=float)
+    return float(weighted_average_precision(s, labels, np.ones((1, len(s))))[0])
+
+
+def roc_curve(scores, labels) -> tuple[np.ndarray, np.ndarray]:
+    """(false positive rate, true positive rate) at every distinct threshold, from the
+    highest score down, starting at (0, 0); empty arrays if a class is empty."""
+    s = np.asarray(scores, dtype=float)
+    y = np.asarray(labels).astype(bool)
+    n_pos, n_neg = int(y.sum()), int((~y).sum())
+    if n_pos == 0 or n_neg == 0:
+        return np.zeros(0), np.zeros(0)
+    order = np.argsort(-s, kind="mergesort")
+    s, y = s[order], y[order]
+    last = np.r_[np.nonzero(np.diff(s))[0], len(s) - 1]  # last index of each threshold
+    tp = np.cumsum(y)[last]
+    fp = (last + 1) - tp
+    return np.r_[0.0, fp / n_neg], np.r_[0.0, tp / n_pos]
+
+
 # ----------------------------------------------------------------------------- bootstrap
+
+
+def bootstrap_se(values, n_boot: int = 1000, seed: int = 0, stat=np.mean) -> float:
+    """Standard error of ``stat`` by resampling the values (episodes as one pool, the
+    paper's tables; ``*_se_episode`` beside the task-clustered SEs)."""
+    v = np.asarray(values, dtype=float)
+    if len(v) < 2:
+        return 0.0
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(v), size=(n_boot, len(v)))
+    return float(np.std(stat(v[idx], axis=1), ddof=1))
+
+
+def bootstrap_ratio_se(numerator, denominator, n_boot: int = 1000, seed: int = 0) -> float:
+    """Bootstrap s.e. of ``sum(numerator) / sum(denominator)`` resampling the rows
+    (e.g. infractions per km over episodes: the total infractions over the total km)."""
+    a = np.asarray(numerator, dtype=float)
+    b = np.asarray(denominator, dtype=float)
+    if len(a) < 2:
+        return 0.0
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(a), size=(n_boot, len(a)))
+    den = b[idx].sum(axis=1)
+    ratio = np.where(den > 0, a[idx].sum(axis=1) / np.where(den > 0, den, 1.0), 0.0)
+    return float(np.std(ratio, ddof=1))
 
 
 def bootstrap_counts(tasks: Sequence[Sequence[np.ndarray]], n_boot: int = 1000, seed: int = 0, within: bool = True) -> np.ndarray:
@@ -299,45 +408,6 @@ def _row_weights(tasks, n_boot: int, seed: int, within: bool, n_rows: int) -> np
     return W
 
 
-def weighted_auroc(scores, labels, W) -> np.ndarray:
-    """:func:`auroc` of the sample repeated ``W[b]`` times, for every row b of ``W``
-    at once (ties half). NaN where a class has no weight."""
-    s = np.asarray(scores, float)
-    y = np.asarray(labels).astype(bool)
-    W = np.atleast_2d(np.asarray(W, float))
-    order = np.argsort(s, kind="mergesort")
-    s, y, W = s[order], y[order], W[:, order]
-    starts = np.r_[0, np.nonzero(np.diff(s))[0] + 1] if len(s) else np.zeros(0, int)
-    if len(s) == 0:
-        return np.full(len(W), np.nan)
-    P = np.add.reduceat(W * y, starts, axis=1)
-    N = np.add.reduceat(W * ~y, starts, axis=1)
-    below = np.cumsum(N, axis=1) - N
-    tp, tn = P.sum(axis=1), N.sum(axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where((tp > 0) & (tn > 0), (P * (below + 0.5 * N)).sum(axis=1) / (tp * tn), np.nan)
-
-
-def weighted_average_precision(scores, labels, W) -> np.ndarray:
-    """:func:`average_precision` of the sample repeated ``W[b]`` times, for every row b."""
-    s = np.asarray(scores, float)
-    y = np.asarray(labels).astype(bool)
-    W = np.atleast_2d(np.asarray(W, float))
-    if len(s) == 0:
-        return np.full(len(W), np.nan)
-    order = np.argsort(-s, kind="mergesort")
-    s, y, W = s[order], y[order], W[:, order]
-    starts = np.r_[0, np.nonzero(np.diff(s))[0] + 1]
-    P = np.add.reduceat(W * y, starts, axis=1)
-    N = np.add.reduceat(W * ~y, starts, axis=1)
-    tp = np.cumsum(P, axis=1)
-    seen = tp + np.cumsum(N, axis=1)
-    total = tp[:, -1]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        precision = np.where(seen > 0, tp / np.where(seen > 0, seen, 1.0), 0.0)
-        return np.where(total > 0, (P * precision).sum(axis=1) / total, np.nan)
-
-
 def _units(frame: pd.DataFrame, unit_col: str | None = None) -> list[list[np.ndarray]]:
     """Row positions of ``frame`` grouped by task (sorted), then by ``unit_col`` (sorted;
     None: one row per unit)."""
@@ -373,12 +443,10 @@ def _ratio(num: np.ndarray, den: np.ndarray) -> Callable[[np.ndarray], float]:
 
 def family_table(prep: Prepared, by: str = "family", n_boot: int = 1000, seed: int = 0, within: bool = True) -> pd.DataFrame:
     """Success (%), infractions per km and distance (m) per (``by``, method), with
-    task-clustered SEs (``*_se``) and the old episode-level SEs (``*_se_episode``).
+    task-clustered SEs (``*_se``) and the episode-level SEs (``*_se_episode``).
 
     success = mean over the cell's episodes; infra_km = total infractions / total km;
     distance = mean metres. ``tasks`` and ``n`` (finished episodes) per cell."""
-    from .metrics import bootstrap_ratio_se, bootstrap_se
-
     rows = []
     e = prep.episodes
     for (key, method), g in e.groupby([by, "method"], sort=False):
@@ -493,43 +561,6 @@ def paired_differences(prep: Prepared, pairs: Iterable[tuple[str, str]] = DEFAUL
 
 
 # ----------------------------------------------------------------------------- 3. window samples
-
-
-def _fast_auroc(s: np.ndarray, y: np.ndarray) -> float:
-    """``auroc`` without the Python tie loop (average ranks by ``np.unique``)."""
-    n_pos = int(y.sum())
-    n_neg = len(y) - n_pos
-    if n_pos == 0 or n_neg == 0:
-        return float("nan")
-    _, inv, counts = np.unique(s, return_inverse=True, return_counts=True)
-    upper = np.cumsum(counts)  # rank of the last member of each tie group
-    avg = upper - (counts - 1) / 2.0  # average rank of each group
-    return float((avg[inv][y].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
-
-
-def average_precision(scores, labels) -> float:
-    """Average precision (area under the step-wise precision-recall curve) with tied
-    scores handled as one threshold: AP = sum over distinct thresholds, from the highest
-    down, of (recall gain) x (precision at that threshold). NaN with no positive."""
-    s = np.asarray(scores, dtype=float)
-    y = np.asarray(labels).astype(bool)
-    n_pos = int(y.sum())
-    if n_pos == 0 or len(s) == 0:
-        return float("nan")
-    order = np.argsort(-s, kind="mergesort")
-    s, y = s[order], y[order]
-    last = np.r_[np.nonzero(np.diff(s))[0], len(s) - 1]
-    tp = np.cumsum(y)[last].astype(float)
-    precision = tp / (last + 1)
-    gain = np.diff(np.r_[0.0, tp]) / n_pos
-    return float(np.sum(gain * precision))
-
-
-def auroc(scores, labels) -> float:
-    """P(score of a positive > score of a negative), ties half (Mann-Whitney); NaN if a
-    class is empty."""
-    return _fast_auroc(np.asarray(scores, dtype=float), np.asarray(labels).astype(bool))
-
 
 def window_samples(prep: Prepared, score: str, horizon_s: float = 4.0) -> pd.DataFrame:
     """The samples of the window-maximum detection score for one per-decision ``score``.
@@ -716,7 +747,7 @@ def crash_window_table(prep: Prepared, horizon_s: float = 4.0, n_boot: int = 200
     (t_c - H, t_c], ``median_negative`` = median of the negative windows' maxima
     (:func:`window_samples`), ``median_episode`` = median over crashes of the crash
     episode's median score over all its decisions, ``auroc`` (crash windows vs negative
-    windows, task-clustered SE). For comparison, the old single point: ``point_median``
+    windows, task-clustered SE). For comparison, a single point: ``point_median``
     and ``point_auroc`` = the score of the last decision at or before t_c - H against
     every clear decision (``point_early``: crashes with no decision that early)."""
     samples = {} if samples is None else samples
@@ -970,9 +1001,31 @@ def retention_table(prep: Prepared, expert: str = "autopilot", n_boot: int = 200
     return pd.DataFrame(rows, columns=cols), curves
 
 
-# ----------------------------------------------------------------------------- 6. objective diagnostics
+# ----------------------------------------------------------------------------- 6. recovery
 
-#: per-decision objective diagnostics of the step table (issue 12): bool shares and medians
+
+def recovery_table(episodes, reference: str = "dim", n_boot: int = 1000, seed: int = 0, by: str = "family"):
+    """Recovery score: among the (task, trial) pairs where ``reference`` (the
+    uncertainty-unaware DIM) finished without success, the share (%) each method
+    completes, per ``by`` group and ``all``; bootstrap s.e. over those pairs.
+    Empty when the reference was not run."""
+    cols = [by, "method", "pairs", "recovered", "recovery", "recovery_se"]
+    ok = episodes[episodes[SCHEMA.status] == SCHEMA.ok]
+    ref = ok[(ok["method"] == reference) & (~ok["success"].astype(bool))][["task", "trial"]]
+    if ref.empty:
+        return pd.DataFrame(columns=cols)
+    sub = ok.merge(ref, on=["task", "trial"], how="inner")
+    rows = []
+    for key, g0 in list(sub.groupby(by, sort=False)) + [("all", sub)]:
+        for method, g in g0.groupby("method", sort=False):
+            s = g["success"].to_numpy(dtype=float) * 100.0
+            rows.append({by: key, "method": method, "pairs": len(g), "recovered": int(g["success"].sum()), "recovery": float(s.mean()), "recovery_se": bootstrap_se(s, n_boot, seed)})
+    return pd.DataFrame(rows, columns=cols)
+
+
+# ----------------------------------------------------------------------------- 7. objective diagnostics
+
+#: per-decision objective diagnostics of the step table: bool shares and medians
 OBJECTIVE_SHARES = ("op_disagree", "goal_argmax_is_choice")
 OBJECTIVE_MEDIANS = ("goal_term", "prior_term")
 
@@ -1016,6 +1069,47 @@ def objective_table(prep: Prepared, steps: pd.DataFrame, by: str = "family", n_b
         row["decisions"] = n_dec
         rows.append(row)
     return pd.DataFrame(rows, columns=out_cols)
+
+
+# ----------------------------------------------------------------------------- 8. offline evaluation
+#
+# ``rip eval-offline`` (``rip_core.bench.offline``) scores held-out scenes, not episodes:
+# displacement errors of the planner's plans against the expert's, and the retention of
+# the scenes' error by uncertainty.
+
+
+def ade(plans, truth) -> np.ndarray:
+    """Average displacement error: ``plans [..., T, 2]`` vs ``truth [T, 2]`` -> ``[...]``."""
+    return np.linalg.norm(np.asarray(plans) - np.asarray(truth), axis=-1).mean(axis=-1)
+
+
+def fde(plans, truth) -> np.ndarray:
+    """Final displacement error -> ``[...]``."""
+    return np.linalg.norm(np.asarray(plans)[..., -1, :] - np.asarray(truth)[..., -1, :], axis=-1)
+
+
+def error_retention_curve(uncertainty, error, fractions=None) -> tuple[np.ndarray, np.ndarray]:
+    """The error kept by uncertainty (Shifts-style, offline): keep the ``f`` most certain
+    scenes (lowest uncertainty, ties in input order; at least one) and report their mean
+    error, for each retention fraction ``f`` (default 0.02, 0.04, ..., 1) ->
+    (fractions, errors). Not the closed-loop :func:`retention_curve`, which hands
+    decisions to an expert and measures success."""
+    u = np.asarray(uncertainty, dtype=float)
+    e = np.asarray(error, dtype=float)
+    if fractions is None:
+        fractions = np.linspace(0.02, 1.0, 50)
+    order = np.argsort(u, kind="mergesort")
+    cum = np.cumsum(e[order])
+    n = len(e)
+    keep = np.maximum(np.round(np.asarray(fractions) * n).astype(int), 1)
+    return np.asarray(fractions), cum[keep - 1] / keep
+
+
+def error_r_auc(uncertainty, error, fractions=None) -> float:
+    """Area under :func:`error_retention_curve` (lower is better), normalised by the span
+    of the fraction grid."""
+    f, err = error_retention_curve(uncertainty, error, fractions)
+    return float(np.trapezoid(err, f) / (f[-1] - f[0])) if len(f) > 1 else float(err[0])
 
 
 # ----------------------------------------------------------------------------- summary.json
