@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from rip_core.adarip import OperatorOrAutopilot
+from rip_core.adarip import PersonOrAutopilot
 from rip_core.errors import RipError
 
 log = logging.getLogger("ripdash.session")
@@ -383,7 +383,7 @@ class Session(Listeners):
             tl["marks"].append({"kind": kind, "t": round(float(rec.t), 3), "step": int(rec.step), "driver": rec.driver, **({"what": ",".join(rec.infractions)} if kind == "infraction" else {})})
         for kind in kinds:
             self._event(kind, rec)
-        if rec.intervention_end and isinstance(getattr(self.ada, "expert", None), OperatorOrAutopilot):
+        if rec.intervention_end and isinstance(getattr(self.ada, "expert", None), PersonOrAutopilot):
             self.ada.expert.person_active = False
         for k in rec.infractions:
             self._event("infraction", rec, what=k)
@@ -580,7 +580,7 @@ class Session(Listeners):
                 raise SessionError(f"agent {self.cfg.agent!r} cannot hand over: takeover needs a learned (RIP/DIM) agent")
             if self.episode.done:
                 raise SessionError("the episode is over: reset first")
-            if isinstance(self.ada.expert, OperatorOrAutopilot):
+            if isinstance(self.ada.expert, PersonOrAutopilot):
                 if self.ada.intervening and not self.ada.expert.person_active:
                     # the autopilot is answering a query: the person takes its place
                     self.ada.expert.person_active = True

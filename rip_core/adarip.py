@@ -43,6 +43,9 @@ has not touched the controls yet); the car then brakes gently along its route an
 session is expected to pause (``agent.waiting``). Fallback steps are never labels.
 Model versions: ``agent.model_version`` (0 = as loaded, +1 per update) and the per-decision
 log ``agent.decisions`` (step, t, u, driver, model_version, ...) say what drove each step.
+
+It imports ``plan``, ``learn``, ``loop`` and ``world`` (and names, errors); its experiments
+(``rip adapt``, ``rip calibrate``) live in ``rip_core.bench.adaptation``.
 """
 
 from __future__ import annotations
@@ -67,7 +70,7 @@ __all__ = [
     "AutopilotExpert",
     "PersonExpert",
     "PersonConfig",
-    "OperatorOrAutopilot",
+    "PersonOrAutopilot",
     "AdaRIPConfig",
     "AdaRIPAgent",
     "DEFAULT_TAU",
@@ -82,9 +85,8 @@ __all__ = [
     "query_rate",
 ]
 
-#: Query threshold on u(y*) for the shipped ensemble (rip_core/assets/ensemble.pt, the
-#: issue-11 sixth-session one, with the raster's motion channel), agent rip-wcm with the
-#: default gradient planner, calibrated as in the paper (a target share of false
+#: Query threshold on u(y*) for the shipped ensemble (rip_core/assets/ensemble.pt, with
+#: the raster's motion channel), agent rip-wcm with the default gradient planner, calibrated as in the paper (a target share of false
 #: negatives): the largest tau such that at most 10 % of the infractions of 10 closed-loop
 #: validation episodes (2 seeds each of Town-v0, AbnormalTurns4, BusyTown2, Hills1,
 #: Roundabouts1; seeds 900000-900001, apart from every reported seed; at most 60 s each)
@@ -93,15 +95,14 @@ __all__ = [
 #:       --save-scores benchmarks/adaptation/calibration_scores_s6.json
 #: -> tau = 23.84: 0 of 7 infractions missed (the lowest of their window maxima); 1.4 % of
 #: the 1538 validation decisions query, 1.3 % of the Town ones. Few infractions: a coarse
-#: estimate. The previous (4-channel) ensemble's tau was 7.178
-#: (benchmarks/adaptation/calibration_scores_s2.json), the one before it 1.175.
+#: estimate. A new model needs its own calibration (benchmarks/adaptation/README.md).
 DEFAULT_TAU = 23.84
 
 #: Calibrated tau per planner (same agent, model, tasks, seeds and target miss rate as above):
 #:   rip calibrate --planner sample --method miss --miss-rate 0.1 --episodes 2 --max-seconds 60 \
 #:       --save-scores benchmarks/adaptation/calibration_scores_s6_sample.json
 #: -> 21.62: 0 of 6 infractions missed; 5.2 % of the validation decisions query, 4.1 % of
-#: the Town ones. (The previous ensemble's: 30.58.)
+#: the Town ones.
 DEFAULT_TAUS = {"gradient": DEFAULT_TAU, "sample": 21.62}
 
 
@@ -262,7 +263,7 @@ class PersonExpert:
         return float(acc), float(s * cfg.steer_max)
 
 
-class OperatorOrAutopilot:
+class PersonOrAutopilot:
     """AdaRIP's expert when queries go to the autopilot but a person may still take
     over: delegates to the person while ``person_active`` (set by a takeover)."""
 

@@ -9,6 +9,9 @@ PID ``Tracker``, a direct driver none.
     spec = AgentSpec("rip-wcm", planner="sample", seed=3)
     agent, tracker = build_agent(spec)
     Episode("Town-v0", agent, seed=3, tracker=tracker).run()
+
+It imports ``adarip``, ``plan``, ``learn`` and the rooms below them; the benchmark, the
+CLI and the dashboard import it.
 """
 
 from __future__ import annotations
@@ -126,10 +129,10 @@ def build_agent(spec: AgentSpec, model: Any = None):
     if spec.adarip is not None:
         if spec.key not in RIP_AGENT_NAMES:
             raise AgentError(f"AdaRIP needs a learned (RIP/DIM) agent, got {spec.name!r}")
-        from .adarip import AdaRIPAgent, AutopilotExpert, OperatorOrAutopilot, PersonExpert
+        from .adarip import AdaRIPAgent, AutopilotExpert, PersonOrAutopilot, PersonExpert
 
         person = PersonExpert()
-        expert = person if spec.adarip.query in ("human", "off") else OperatorOrAutopilot(person, AutopilotExpert())
+        expert = person if spec.adarip.query in ("human", "off") else PersonOrAutopilot(person, AutopilotExpert())
         agent = AdaRIPAgent(agent, expert=expert, config=spec.adarip)
     if agent_kind(agent) == "direct":
         return agent, None

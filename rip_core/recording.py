@@ -1,5 +1,8 @@
 """Labelled recordings: one row per control step, one parquet file per episode.
 
+It imports the loop's step table (``rip_core.loop.schema``) and the rooms below; the
+dashboard (``app``) writes and replays recordings through it.
+
 Layout of a recording directory (LeRobot-like)::
 
     <dir>/meta/info.json                    what the recording is: format, fps, columns

@@ -1,4 +1,4 @@
-"""AdaRIP curves (issue 12 item 5): update schedules (per query = Algorithm 2, per episode,
+"""AdaRIP curves: update schedules (per query = Algorithm 2, per episode,
 at n), labels from expert-driven horizons only, the paired per-query vs per-episode
 comparison, and the command-line refusals. Small versions of what
 benchmarks/adaptation_curves.py publishes; real simulator, shipped ensemble, autopilot."""
@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from rip_core.adarip import AdaRIPAgent, AdaRIPConfig, AdaRIPError, AutopilotExpert
-from rip_core.bench import adaptation as X
+from rip_core.bench import adaptation
 from rip_core.names import ADAPT_UPDATE_MODES, LABEL_RULES
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -40,9 +40,9 @@ def fast_rip(loaded, seed: int = 0):
 def test_the_cli_modes_are_the_library_modes():
     assert AdaRIPConfig().label_rule == LABEL_RULES[0] == "expert"  # labels from expert-driven horizons by default
     for mode in ADAPT_UPDATE_MODES:  # every mode the CLI offers (rip_core.names) the library takes
-        X.AdaptExperiment(task="Hills1-v0", update=mode)
+        adaptation.AdaptExperiment(task="Hills1-v0", update=mode)
     with pytest.raises(AdaRIPError, match="update must be one of"):
-        X.AdaptExperiment(task="Hills1-v0", update="sometimes")
+        adaptation.AdaptExperiment(task="Hills1-v0", update="sometimes")
 
 
 # ----------------------------------------------------------------------------- labels
@@ -128,11 +128,11 @@ def test_a_minimum_query_length_turns_every_query_into_a_demonstration(loaded, o
 
 
 def schedule_run(loaded, update: str, demos=(3, 8)):
-    exp = X.AdaptExperiment(task="Roundabouts1-v0", demos=demos, trials=1, town_trials=0, adapt_episodes=2, max_seconds=9.0, update=update)
+    exp = adaptation.AdaptExperiment(task="Roundabouts1-v0", demos=demos, trials=1, town_trials=0, adapt_episodes=2, max_seconds=9.0, update=update)
     # tau = the median u of this planner on this drive (measured 3.3; quartiles 1.6, 7.7):
     # many short queries, each handed back after two decisions below tau
     cfg = AdaRIPConfig(tau=3.3, tau_exit=3.3, min_handback_s=0.2, query="autopilot", update="manual", label_rule="driven", steps=2, replay_ratio=0.0)
-    return X.run_adaptation(exp, fast_rip(loaded), cfg)
+    return adaptation.run_adaptation(exp, fast_rip(loaded), cfg)
 
 
 @pytest.fixture(scope="module")
@@ -164,7 +164,7 @@ def test_update_modes_give_different_version_schedules(schedules):
         # points sharing a version were driven once: one evaluation per (version, seed)
         assert len(res["evaluation"]) == len({r["model_version"] for r in res["rows"] if r["reached"]})
     # every schedule scores on the same held-out seed
-    assert {r["seeds"][0] for s in schedules.values() for r in s["rows"] if r["reached"]} == {X.EVAL_SEED_BASE}
+    assert {r["seeds"][0] for s in schedules.values() for r in s["rows"] if r["reached"]} == {adaptation.EVAL_SEED_BASE}
 
 
 def test_paired_difference_of_two_schedules_on_shared_seeds():
@@ -173,7 +173,7 @@ def test_paired_difference_of_two_schedules_on_shared_seeds():
 
     q = [row("query", 10, [1, 1, 0, 1]), row("query", 20, [0, 0, 0, 0]), {"task": "T", "eval_task": "T", "update": "query", "demos": 50, "reached": False}]
     e = [row("episode", 10, [0, 1, 1, 0]), row("episode", 20, [0, 0, 0, 0], seeds=(9,)), row("episode", 50, [1, 1, 1, 1])]
-    out = X.paired_update_difference(q, e)
+    out = adaptation.paired_update_difference(q, e)
     assert len(out) == 1  # n = 20 shares no seed, n = 50 not reached by per-query
     d = out[0]
     assert (d["demos"], d["a"], d["b"], d["pairs"]) == (10, "query", "episode", 4)

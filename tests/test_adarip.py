@@ -256,9 +256,9 @@ def test_adaptation_lowers_ood_u_and_keeps_town_nll(loaded, tmp_path):
     assert agent.update() == 1 and agent.model_version == 1
     base, adapted = agent.base_model, agent.rip.model
     u0, u1 = np.median(expert_u(base, ood_va)), np.median(expert_u(adapted, ood_va))
-    assert u1 < 0.5 * u0, f"held-out OOD median u {u0:.3f} -> {u1:.3f}"  # measured 0.368 -> 0.015
+    assert u1 < 0.5 * u0, f"held-out OOD median u {u0:.3f} -> {u1:.3f}"
     n0, n1 = town_nll(base), town_nll(adapted)
-    assert n1 <= n0 + TOWN_NLL_BOUND, f"Town val NLL {n0:.3f} -> {n1:.3f}"  # measured -4.104 -> -2.036 (sixth-session ensemble)
+    assert n1 <= n0 + TOWN_NLL_BOUND, f"Town val NLL {n0:.3f} -> {n1:.3f}"
     # the members stay distinct (own bootstraps): u on Town is not collapsed to zero
     assert np.median(expert_u(adapted, town_va)) > 1e-4
     # same seed, same data -> the same weights
@@ -276,10 +276,10 @@ def test_adaptation_lowers_ood_u_and_keeps_town_nll(loaded, tmp_path):
     np.testing.assert_allclose(expert_u(back.model, ood_va), expert_u(adapted, ood_va), rtol=1e-4, atol=1e-6)
 
 
-TOWN_NLL_BOUND = 2.5  # nats per plan; the sixth-session ensemble (motion channel) shipped now
-# loses 2.07 here, the 30-epoch issue-11 one lost 1.58, the 12-epoch one 0.74 (sharper
-# densities move more under the same 60 fine-tune steps), the issue-4 one (0.5 m floor)
-# gained 0.06. The forgetting grows with each retraining; the bound follows it only so far.
+#: nats per plan of Town validation NLL the update may lose (forgetting). Sharper densities
+#: move more under the same 60 fine-tune steps, so a sharper model forgets more; the bound
+#: sits above what the shipped ensemble loses, and follows a retraining only so far.
+TOWN_NLL_BOUND = 2.5
 
 
 def test_update_needs_data_and_config_errors():

@@ -310,8 +310,7 @@ def test_demo_tour_goes_town_ood_adapted_and_ends_with_a_summary(client):
 
 
 def test_demo_scenes_are_sound_for_the_autopilot(one_thread):
-    """Issue 15: in the old Demo's AbnormalTurns0 scene the autopilot collided at t = 14.3 s
-    in every loop. The tour's scenes are ones the autopilot drives for the demo's time
+    """The tour's scenes are ones the autopilot drives for the demo's time
     without a collision or leaving the road (the whole tour, RIP asking and the autopilot
     answering, is the slow test below)."""
     from app.session import DEMO_SECONDS, DEMO_TOUR
@@ -420,7 +419,7 @@ def test_token_guards_control(tmp_path, start_server):
         r = c.post("/api/sessions", json={"query": "off", "record": False}, headers={"Authorization": "Bearer s3cret"})
         assert r.status_code == 201
         sid = r.json()["id"]
-        assert c.get(f"/api/sessions/{sid}").status_code == 401  # with a token set, viewing needs it too (issue 14)
+        assert c.get(f"/api/sessions/{sid}").status_code == 401  # with a token set, viewing needs it too
         assert c.get(f"/api/sessions/{sid}", headers={"Authorization": "Bearer s3cret"}).status_code == 200
         assert c.post(f"/api/sessions/{sid}/step").status_code == 401
 

@@ -1,4 +1,4 @@
-"""Bad input never gives a 5xx or a traceback (issue 14): damaged recordings on the
+"""Bad input never gives a 5xx or a traceback: damaged recordings on the
 live server, a wrong or corrupt model at `rip serve`, corrupt checkpoints, a garbled
 JSONL line, and the CLI slips (a real uvicorn / real subprocesses, no mocks)."""
 

@@ -61,7 +61,7 @@ def test_smoke_tables_hold_every_episode_and_step(serial_run):
             assert all(len(v) == K for v in dec["loglik_chosen"])
             assert np.isclose(dec["u"], [np.var(v) for v in dec["loglik_chosen"]]).all()  # Eq. (var)
             assert dec["score_chosen"].notna().all() and st[~st["decision"]]["u"].isna().all()
-            # issue 12: the objective of y* splits into its prior and goal terms; scores beside u
+            # the objective of y* splits into its prior and goal terms; scores beside u
             assert np.allclose(dec["prior_term"] + dec["goal_term"], dec["score_chosen"], rtol=1e-4, atol=1e-2)
             assert (dec[["op_single", "op_bcm", "op_ma", "op_wcm"]] >= 0).all().all() and dec["op_disagree"].notna().all()
             assert dec["goal_argmax_is_choice"].notna().all() and (st[~st["decision"]]["op_wcm"] == -1).all()
@@ -111,7 +111,7 @@ def test_cli_bench_process_pool_same_tables_then_report(serial_run, tmp_path):
         st = steps[(steps["method"] == m) & (steps["infractions"].map(len) > 0)]
         assert det[(m, "u")]["positives"] == st.groupby(["task", "trial"])["timestamp"].nunique().sum()
         assert det[(m, "u")]["negatives"] > 0
-    beyond = ("u_cand_max", "u_cand_mean", "dim_nll")  # issue 12's scores beyond the paper (K = 1: no member spread)
+    beyond = ("u_cand_max", "u_cand_mean", "dim_nll")  # the scores beyond the paper (K = 1: no member spread)
     assert {(r["method"], r["score"]) for r in summary["retention"]} == {(m, sc) for m in ("dim", "rip-wcm") for sc in ("u", "nll", *beyond)} | {("rip-wcm", "member_spread")}
     assert {r["score"] for r in summary["detection"]["pooled"] if r["method"] == "rip-wcm"} >= {"u", "member_spread", "dim_nll"}
     assert "spread of the members' best plans [m]" in md and "NLL of y* under the DIM model" in md

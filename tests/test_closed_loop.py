@@ -1,6 +1,6 @@
 """Closed loop with the shipped models: RIP plans, the PID tracker drives, the world
-judges (issue 4: "a closed-loop episode on Town with the shipped model completes");
-DIM (its own single model) and CIL complete a Town episode too (issue 11)."""
+judges (a closed-loop episode on Town with the shipped model completes); DIM (its own
+single model) and CIL complete a Town episode too."""
 
 from __future__ import annotations
 
@@ -48,7 +48,7 @@ def test_closed_loop_replays_identically(one_thread):
 @pytest.mark.parametrize("name", ["dim"])
 def test_baselines_complete_a_town_episode(name, one_thread):
     """A tuning seed, not one of the benchmark's report seeds, chosen under the route goal
-    (the default before issue 12; with the lane goal DIM collided on this seed)."""
+    (with the lane goal DIM collides on this seed)."""
     agent, tracker = build_agent(AgentSpec(name, seed=SEEDS[name], planner_kwargs={"goal": "route"}))
     ep = Episode("Town-v0", agent, seed=SEEDS[name], tracker=tracker)
     summary = ep.run()
@@ -59,8 +59,8 @@ def test_baselines_complete_a_town_episode(name, one_thread):
 
 
 #: Town seeds on which each baseline is checked (tuning seeds 0-9, never the report seeds 1000-1009)
-#: dim: seed 7 completes under the numba, torch and autograd loops alike (measured at
-#: issue 16's register-blocked kernels). Seed 1, the earlier choice, completed only by a
-#: hair: the new kernels' float rounding turned it into a collision (so did the torch
-#: loop's on seeds 2 and 3); DIM's Town success rate is the benchmark's to report.
+#: dim: seed 7 completes under the numba, torch and autograd loops alike; on some seeds a
+#: float-rounding difference between the loops turns a near miss into a collision, so
+#: the seed is one that none of them makes marginal. DIM's Town success rate is the
+#: benchmark's to report.
 SEEDS = {"dim": 7}

@@ -1,4 +1,4 @@
-"""A bounded property-based fuzz of the dashboard's OpenAPI (issue 14, "Done when"):
+"""A bounded property-based fuzz of the dashboard's OpenAPI:
 schemathesis (hypothesis underneath) generates requests from /openapi.json, valid ones
 and invalid ones, and sends them to a real uvicorn on 127.0.0.1 (loopback, no token).
 Every answer must be no 5xx, a status code the schema documents, of the documented

@@ -1,4 +1,4 @@
-"""Long use of the dashboard (issue 14, "Limits and long use"): counters that count each
+"""Long use of the dashboard: counters that count each
 episode once, the AdaRIP buffer cap, the recordings quota and the candidates kept per
 step, partial recordings consolidated on the next start, idle sessions expired and
 memory given back on delete. Real sessions (simulator, shipped model, viser) and a real

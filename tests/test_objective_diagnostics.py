@@ -1,4 +1,4 @@
-"""The per-decision diagnostics of issue 12 (rip_core.plan.agent.decision_diagnostics) by
+"""The per-decision objective and uncertainty diagnostics (rip_core.plan.agent.decision_diagnostics) by
 hand, and the lane goal of a real agent in a real world."""
 
 import numpy as np

@@ -1,4 +1,4 @@
-"""The dashboard as a hostile or careless client meets it (issue 14), against a real
+"""The dashboard as a hostile or careless client meets it, against a real
 uvicorn on 127.0.0.1 with real HTTP and WebSocket clients: the token on every route,
 socket and the 3D scene; foreign Origins; the operator lock on REST; the operator
 WebSocket validating like REST; strict request types; body limits."""

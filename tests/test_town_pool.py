@@ -1,4 +1,4 @@
-"""Issue 12 item 5: `rip calibrate` and `rip adapt` run as the README writes them on a
+"""`rip calibrate` and `rip adapt` run as the README writes them on a
 fresh clone. There is no data/town there; the first run collects a small Town pool into
 it (with a progress bar) and later runs reuse it. Small version: a 2-episode pool."""
 

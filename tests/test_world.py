@@ -326,7 +326,7 @@ def test_raster_elevation_town_zero_hills_nonzero():
             assert np.all(ep.world.observe().raster[3] == 0.0)
     ep = Episode("Hills1-v0", Autopilot(), seed=0)
     o = ep.world.observe()
-    # elevation is relative to the ego (0 at its cell); the issue-11 Hills start on a near-flat
+    # elevation is relative to the ego (0 at its cell); the Hills tasks start on a near-flat
     # stretch (0.1 m of relief in view), so the relief is checked along the drive below
     assert abs(o.raster[3][CFG.to_cell((0.0, 0.0))]) < 0.02
     peak = 0.0

@@ -124,8 +124,7 @@ class RayExecutor(Executor):
                     ray.init(address=self.address, log_to_driver=False)
                 else:
                     # Ray renices its workers to 15 by default: on a busy machine they then get a
-                    # fraction of the CPU the process pool's workers get (measured here: a pure-Python
-                    # loop 26x slower, torch's import 39 s instead of 3). Episodes are the workload.
+                    # small fraction of the CPU the process pool's workers get. Episodes are the workload.
                     os.environ.setdefault("RAY_worker_niceness", "0")
                     ray.init(num_cpus=self.workers, include_dashboard=False, log_to_driver=False)
             except Exception as e:  # noqa: BLE001

@@ -1,5 +1,5 @@
-"""Measurement tools for the PID ``Tracker`` (moved from ``world/control.py``, which
-keeps the tracker only): how closely does it execute the expert's own plans
+"""Measurement tools for the PID ``Tracker`` (``world/control.py`` holds the tracker
+itself): how closely does it execute the expert's own plans
 (``tracking_error``, the paper's Assumption 2 measured), and the autopilot as a
 planner driven through it (``ExpertPlanAgent``). ``benchmarks/bench_tracker.py``
 prints the figures."""
@@ -17,7 +17,7 @@ from ..world.geometry import world_to_ego
 
 def copy_world(world):
     """Deep copy of a World that shares its static parts (map, network, observer):
-    replays identically, ~2-5 ms instead of ~15-20 ms for a full copy."""
+    replays identically, at a fraction of a full copy's cost."""
     memo = {id(world.road_map): world.road_map, id(world.observer): world.observer}
     net = getattr(world.road_map, "network", None)
     if net is not None:

@@ -5,6 +5,9 @@ come from ``app.cli`` through the "ripdash.commands" entry point.
 
 Every sub-command has ``--help``. Bad input exits with code 2 and one line
 saying what to fix (``rip_core.errors.CLIError``, a ``RipError``).
+
+The top floor of the library: it may import every room of ``rip_core``, never
+``app`` (whose commands it finds through the entry point only).
 """
 
 from __future__ import annotations
@@ -18,8 +21,8 @@ import numpy as np
 import sys
 from pathlib import Path
 
-# OpenMP threads that spin-wait are ruinous when processes outnumber cores (measured:
-# a 2-thread training epoch 10x slower on a loaded 2-core machine); must precede torch.
+# OpenMP threads that spin-wait are ruinous when processes outnumber cores (a training
+# epoch many times slower on a loaded machine); must precede torch.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from ..agents import AgentSpec

@@ -146,8 +146,8 @@ def cmd_calibrate(args) -> int:
     import torch
     from tqdm.auto import tqdm
 
-    from .. import adarip as A
-    from ..bench import adaptation as X
+    from .. import adarip
+    from ..bench import adaptation
 
     torch.set_num_threads(max(1, args.threads))
     if not 0.0 <= args.alpha <= 1.0:
@@ -183,24 +183,24 @@ def cmd_calibrate(args) -> int:
         except DataError as e:
             raise _cli_error(f"--data: {e} (collect Town demonstrations with `rip collect --episodes 20 --out {args.data}`)") from None
         with torch.no_grad():
-            u = X.chosen_plan_u(make_rip(), val, scenes=args.scenes, seed=args.seed, progress=not args.quiet)
+            u = adaptation.chosen_plan_u(make_rip(), val, scenes=args.scenes, seed=args.seed, progress=not args.quiet)
         scores["town_val_u"] = u.tolist()
         scores["town_val"] = {"data": str(args.data), "scenes": len(u)}
     if need_ep and not scores["episodes"]:
         if args.scores:
             raise _cli_error(f"--scores {args.scores}: holds no validation episodes for --method {args.method}")
         tasks = _tasks(args.tasks)
-        jobs = [(t, s) for t in tasks for s in X.seeds(X.CALIBRATION_SEED_BASE, args.seed, args.episodes)]
+        jobs = [(t, s) for t in tasks for s in adaptation.seeds(adaptation.CALIBRATION_SEED_BASE, args.seed, args.episodes)]
         rip = make_rip()
         for task, s in tqdm(jobs, desc="validation episodes", unit="ep", disable=args.quiet, dynamic_ncols=True):
             with torch.no_grad():
-                scores["episodes"].append(X.drive_scores(rip, task, s, args.max_seconds))
+                scores["episodes"].append(adaptation.drive_scores(rip, task, s, args.max_seconds))
     if args.save_scores:
         Path(args.save_scores).parent.mkdir(parents=True, exist_ok=True)
         Path(args.save_scores).write_text(json.dumps(scores))
     out: dict = {"method": args.method}
     id_u = np.asarray(scores.get("town_val_u") or [], dtype=float)
-    inf_scores = np.concatenate([A.infraction_scores(e["t"], e["u"], [i["t"] for i in e["infractions"]], args.window) for e in scores["episodes"]]) if scores["episodes"] else np.zeros(0)
+    inf_scores = np.concatenate([adarip.infraction_scores(e["t"], e["u"], [i["t"] for i in e["infractions"]], args.window) for e in scores["episodes"]]) if scores["episodes"] else np.zeros(0)
     ep_u = np.concatenate([np.asarray(e["u"], float) for e in scores["episodes"]]) if scores["episodes"] else np.zeros(0)
     town_ep_u = np.concatenate([np.asarray(e["u"], float) for e in scores["episodes"] if e["task"].startswith("Town")] or [np.zeros(0)])
     taus = {}
@@ -209,21 +209,21 @@ def cmd_calibrate(args) -> int:
         if id_u.size == 0:
             raise _cli_error("--id-source episodes: no Town episodes among the validation episodes")
     if args.method in ("quantile", "both"):
-        taus["quantile"] = A.tau_for_query_rate(id_u, args.alpha)
+        taus["quantile"] = adarip.tau_for_query_rate(id_u, args.alpha)
     if args.method in ("miss", "both"):
         if inf_scores.size == 0:
             raise _cli_error(f"no infractions in {len(scores['episodes'])} validation episodes: nothing to calibrate a miss rate on (add --tasks, --episodes, or use --method quantile)")
-        taus["miss"] = A.tau_for_miss_rate(inf_scores, args.miss_rate)
+        taus["miss"] = adarip.tau_for_miss_rate(inf_scores, args.miss_rate)
     tau = min(taus.values())
     out.update(
         tau=tau,
         taus=taus,
         alpha=args.alpha,
         target_miss_rate=args.miss_rate,
-        expected_query_rate_in_distribution=A.query_rate(id_u, tau) if id_u.size else None,
-        query_rate_validation_episodes=A.query_rate(ep_u, tau) if ep_u.size else None,
-        query_rate_town_episodes=A.query_rate(town_ep_u, tau) if town_ep_u.size else None,
-        miss_rate=A.miss_rate(inf_scores, tau) if inf_scores.size else None,
+        expected_query_rate_in_distribution=adarip.query_rate(id_u, tau) if id_u.size else None,
+        query_rate_validation_episodes=adarip.query_rate(ep_u, tau) if ep_u.size else None,
+        query_rate_town_episodes=adarip.query_rate(town_ep_u, tau) if town_ep_u.size else None,
+        miss_rate=adarip.miss_rate(inf_scores, tau) if inf_scores.size else None,
         infractions=int(inf_scores.size),
         episodes=len(scores["episodes"]),
         id_source=args.id_source,
@@ -264,8 +264,8 @@ def cmd_adapt(args) -> int:
     import torch
     from tqdm.auto import tqdm
 
-    from .. import adarip as A
-    from ..bench import adaptation as X
+    from .. import adarip
+    from ..bench import adaptation
 
     torch.set_num_threads(max(1, args.threads))
     tasks = _tasks(args.task)
@@ -286,8 +286,8 @@ def cmd_adapt(args) -> int:
     if out.exists() and not out.is_dir():
         raise _cli_error(f"--out {out}: exists and is not a folder")
     try:
-        config = A.AdaRIPConfig(
-            tau=args.tau if args.tau is not None else A.default_tau(args.planner),
+        config = adarip.AdaRIPConfig(
+            tau=args.tau if args.tau is not None else adarip.default_tau(args.planner),
             tau_exit=args.tau_exit,
             min_handback_s=args.min_handback_s,
             min_query_s=args.min_query_s,
@@ -300,8 +300,8 @@ def cmd_adapt(args) -> int:
             replay_ratio=args.replay_ratio if args.replay != "none" else 0.0,
             seed=args.seed,
         )
-        exps = [X.AdaptExperiment(task=t, demos=tuple(demos), trials=args.trials, town_trials=args.town_trials, adapt_episodes=args.adapt_episodes, max_seconds=args.max_seconds, seed=args.seed, update=args.update, town_demos=town_demos) for t in tasks]
-    except A.AdaRIPError as e:
+        exps = [adaptation.AdaptExperiment(task=t, demos=tuple(demos), trials=args.trials, town_trials=args.town_trials, adapt_episodes=args.adapt_episodes, max_seconds=args.max_seconds, seed=args.seed, update=args.update, town_demos=town_demos) for t in tasks]
+    except adarip.AdaRIPError as e:
         raise _cli_error(str(e)) from None
     make_rip, loaded = _rip_factory(args)
     replay = None
@@ -310,8 +310,8 @@ def cmd_adapt(args) -> int:
 
         ensure_town_pool(args.replay, args.pool_episodes, args.quiet)
         try:
-            replay = X.load_replay(args.replay, config.replay_pool, seed=args.seed)
-        except (DataError, A.AdaRIPError) as e:
+            replay = adaptation.load_replay(args.replay, config.replay_pool, seed=args.seed)
+        except (DataError, adarip.AdaRIPError) as e:
             raise _cli_error(f"--replay: {e} (pass --replay none to adapt without replay)") from None
     out.mkdir(parents=True, exist_ok=True)
     def expected(e) -> int:  # at most this many episodes (fewer when points share a version or adaptation stops early)
@@ -327,7 +327,7 @@ def cmd_adapt(args) -> int:
         for e in exps:
             bar.set_postfix(task=e.task.split("/")[-1])
             n0 = bar.n
-            res = X.run_adaptation(e, make_rip, config, replay=replay, progress=lambda k=1: bar.update(k), base_cache=base_cache)
+            res = adaptation.run_adaptation(e, make_rip, config, replay=replay, progress=lambda k=1: bar.update(k), base_cache=base_cache)
             bar.total -= expected(e) - (bar.n - n0)  # adaptation stopped early, or points shared a version
             bar.refresh()
             results[e.task] = res
@@ -353,7 +353,7 @@ def cmd_adapt(args) -> int:
         w.writeheader()
         for r in rows:
             w.writerow({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()})
-    X.plot_adaptation(rows, out / "adaptation.png", title=f"AdaRIP ({args.agent}, {args.planner}), tau={config.tau:g}, update per {args.update}, labels {args.label_rule}; {args.trials} trials, seed {args.seed}")
+    adaptation.plot_adaptation(rows, out / "adaptation.png", title=f"AdaRIP ({args.agent}, {args.planner}), tau={config.tau:g}, update per {args.update}, labels {args.label_rule}; {args.trials} trials, seed {args.seed}")
     if args.json:
         print(json.dumps({"rows": rows, "out": str(out)}, default=json_default))
         return 0

@@ -229,9 +229,9 @@ def _backward_loop(
 
 #: free workspaces by problem shape: at most ``_WS_MAX_KEYS`` shapes, one free workspace
 #: each, none bigger than ``_WS_MAX_ELEMS`` and all together under ``_WS_POOL_ELEMS``.
-#: The cap once was 1 << 19, which a planner passes at N > 51 restarts (K = 5, T = 8,
-#: H = 64): every forward then allocated ~4 x 2M floats afresh (fresh pages from the
-#: kernel, zeroed on first touch), and the gradient planner's cost grew faster than N.
+#: The caps must exceed the planners' problems: a shape over them gets a fresh workspace
+#: on every forward (fresh pages from the kernel, zeroed on first touch), and the
+#: gradient planner's cost would then grow faster than its restarts N.
 _WORKSPACES: dict[tuple, list[Workspace]] = {}
 _WS_MAX_ELEMS = 1 << 22  # of T * K * B * N * 4H (a workspace holds ~4x that many floats):
 #                          N = 200 restarts at K = 10, T = 8, H = 64 fit

@@ -22,8 +22,8 @@ log-likelihoods are densities of ``y`` in METRES, i.e.
 ``log q(y|x) = log q_s(y / plan_scale | x) - T * pos_dim * log(plan_scale)``.
 ``min_scale`` is in normalised units (0.005 * 10 m = 0.05 m by default: a floor that keeps
 the density finite, set well below the per-step spread of the data so that it does not
-bind; the old 0.5 m floor held every member's sigma at the same value along expert plans,
-so members could disagree only through their means).
+bind: a floor that binds holds every member's sigma at the same value along expert plans,
+and the members could then disagree only through their means).
 
 Planning interface shared by the three density models (a planner can duck-type them):
 

@@ -38,7 +38,7 @@ class PlanResult:
         operator:      the operator's canonical spec (``"wcm"``, ``"cvar(0.4)"``; ``"none"`` for CIL).
         planner:       the planner's name (``gradient``, ``sample``, ``library``, ``hybrid``, ``cil``).
 
-    Objective and uncertainty diagnostics (issue 12; NaN / None / empty where the agent
+    Objective and uncertainty diagnostics (NaN / None / empty where the agent
     does not compute them, e.g. CIL or the autopilot as a planner):
 
         goal_term:     w_G log p(G|y*), the goal term of the chosen plan (nats).
@@ -64,7 +64,7 @@ class PlanResult:
     timings: dict[str, float] = field(default_factory=dict)
     operator: str = ""
     planner: str = ""
-    # -- issue 12: objective and uncertainty diagnostics (one block, see the docstring)
+    # -- objective and uncertainty diagnostics (one block, see the docstring)
     goal_term: float = float("nan")
     prior_term: float = float("nan")
     op_choices: dict[str, int] = field(default_factory=dict)
@@ -125,7 +125,7 @@ class PlanResult:
             "timings": {k: float(v) for k, v in self.timings.items()},
             "operator": str(self.operator),
             "planner": str(self.planner),
-            # issue 12 diagnostics
+            # objective and uncertainty diagnostics
             "goal_term": float(self.goal_term),
             "prior_term": float(self.prior_term),
             "op_choices": {k: int(v) for k, v in self.op_choices.items()},

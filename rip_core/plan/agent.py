@@ -49,7 +49,7 @@ def _argmax(x: np.ndarray) -> Any:
 
 
 def decision_diagnostics(candidates: np.ndarray, loglik: np.ndarray, goal: np.ndarray, operator: Operator, chosen: int) -> dict[str, Any]:
-    """The issue-12 diagnostics of one decision (the ``PlanResult`` fields of that name).
+    """The objective and uncertainty diagnostics of one decision (the ``PlanResult`` fields of that name).
 
     ``candidates [N, T, 2]``, ``loglik [K, N]``, ``goal [N]`` = w_G log p(G|y_n) (as the
     planner scored them), the agent's ``operator`` and its ``chosen`` index. Every

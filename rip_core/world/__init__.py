@@ -1,6 +1,9 @@
 """The driving world: CARNOVEL-HE tasks on highway-env (roads, traffic, expert,
 observation, tracker, monitor). Importing this package registers every task as
-a gymnasium id (``gym.make("ripdash/Roundabouts1-v0")``)."""
+a gymnasium id (``gym.make("ripdash/Roundabouts1-v0")``).
+
+It stands on ``rip_core.names`` and ``rip_core.errors`` alone: nothing here knows the
+loop, a model or a planner."""
 
 from __future__ import annotations
 

@@ -6,8 +6,8 @@ its path corridor, curve- and limit-aware speed, and explicit yielding at
 junction crossings, merges and roundabout entries (the same right-of-way rules
 as traffic, ``RouteDriver``). Its safety look-ahead is analytic: it predicts the
 cars around it at constant velocity over the next seconds and brakes if its own
-path would meet one, instead of deep-copying the simulator (160-300 ms per
-decision, measured).
+path would meet one, instead of deep-copying the simulator to look ahead (too slow
+for every decision).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""One picture per dashboard state, for docs/screenshots/ (issue 15): empty, demo, query,
+"""One picture per dashboard state, for docs/screenshots/: empty, demo, query,
 takeover, adapt, replay. Real server (127.0.0.1, a free port), real headless Debian
 Chromium (software WebGL), real sessions; nothing is staged in the page.
 
