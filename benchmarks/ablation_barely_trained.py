@@ -29,11 +29,11 @@ import numpy as np
 
 
 def run_one(args):
-    goal, label, ckpt, trial, seed, method, planner_kwargs = args
+    goal, label, ckpt, trial, seed, method, planner_kwargs, max_seconds = args
     from rip_core.bench.runner import Job, run_job
 
     kw = dict(planner_kwargs, goal=goal)
-    res = run_job(Job("Town-v0", method, trial, seed, None, "gradient", tuple(sorted(kw.items())), ckpt))
+    res = run_job(Job("Town-v0", method, trial, seed, max_seconds, "gradient", tuple(sorted(kw.items())), ckpt))
     e = res["episode"]
     return {
         "goal": goal, "model": label, "trial": trial, "seed": seed, "status": e["status"], "error": e["error"],
@@ -57,6 +57,7 @@ def main() -> None:
     p.add_argument("--trials", type=int, default=5)
     p.add_argument("--base-seed", type=int, default=1000)
     p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--max-seconds", type=float, default=None, help="cut episodes after this many simulated seconds (default: none, full episodes)")
     p.add_argument("--out", default=None)
     p.add_argument("--from-json", nargs="+", default=None, help="print the tables of saved --out files (no driving)")
     a = p.parse_args()
@@ -70,7 +71,7 @@ def main() -> None:
     from rip_core.bench.runner import trial_seed
 
     models = [("shipped", a.shipped), ("barely", a.barely)]
-    jobs = [(g, lab, ck, k, trial_seed(a.base_seed, "Town-v0", k), a.method, {}) for g in a.goals for k in range(a.trials) for lab, ck in models]
+    jobs = [(g, lab, ck, k, trial_seed(a.base_seed, "Town-v0", k), a.method, {}, a.max_seconds) for g in a.goals for k in range(a.trials) for lab, ck in models]
     t0 = time.perf_counter()
     order = {(g, lab, k): i for i, (g, lab, _, k, *_) in enumerate(jobs)}
     rows = sorted(make_executor("process" if a.workers > 1 else "serial", a.workers).run(run_one, jobs), key=lambda r: order[(r["goal"], r["model"], r["trial"])])

@@ -40,7 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 CAL_TASKS = "Town-v0,AbnormalTurns4-v0,BusyTown2-v0,Hills0-v0,Roundabouts2-v0"  # even indices
 ADAPT_TASKS = "Roundabouts1-v0,AbnormalTurns1-v0,BusyTown1-v0,Hills1-v0"  # odd indices, one per OOD family (jobs run in this order)
-SMALL = dict(cal_tasks="Town-v0,Roundabouts2-v0", cal_episodes=1, cal_max_seconds=15.0, tasks="Roundabouts1-v0", demos="0,3,6", trials=2, town_trials=1, max_seconds=12.0, ft_steps=5, adapt_episodes=2)
+SMALL = dict(cal_method="quantile", cal_tasks="Town-v0,Roundabouts2-v0", cal_episodes=1, cal_max_seconds=15.0, tasks="Roundabouts1-v0", demos="0,3,6", trials=2, town_trials=1, max_seconds=12.0, ft_steps=5, adapt_episodes=2)
 
 
 def parse(argv=None) -> argparse.Namespace:
@@ -53,6 +53,7 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--cal-episodes", type=int, default=2, help="calibration episodes per task, seeds 900000 + 1000 * seed + i (default %(default)s)")
     p.add_argument("--cal-max-seconds", type=float, default=60.0, help="cap on simulated seconds per calibration episode (default %(default)s)")
     p.add_argument("--miss-rate", type=float, default=0.1, help="target miss rate of tau (default %(default)s)")
+    p.add_argument("--cal-method", default="miss", choices=("miss", "quantile"), help="miss: the largest tau missing at most --miss-rate of the calibration episodes' infractions; quantile: the 95 %% quantile of u on their Town decisions (--small: a few short episodes may have no infraction) (default %(default)s)")
     p.add_argument("--tau", type=float, default=None, help="skip the calibration and use this tau")
     p.add_argument("--tasks", default=ADAPT_TASKS, help="adaptation tasks (default: odd-indexed, %(default)s)")
     p.add_argument("--demos", default="0,10,20,50", help="numbers of online demonstrations (default %(default)s)")
@@ -328,7 +329,8 @@ def calibrate(args, common: dict) -> dict:
     scores = {"episodes": [o["result"] for o in outs], "town_val_u": None, "agent": args.agent, "planner": args.planner, "model": "shipped", "seed": args.seed}
     sf = args.out / "calibration_scores.json"
     sf.write_text(json.dumps(scores, default=_jsonable))
-    r = subprocess.run([sys.executable, "-m", "rip_core.cli", "calibrate", "--scores", str(sf), "--method", "miss", "--miss-rate", str(args.miss_rate), "--json"], capture_output=True, text=True, cwd=ROOT)
+    rule = ["--method", "miss", "--miss-rate", str(args.miss_rate)] if args.cal_method == "miss" else ["--method", "quantile", "--id-source", "episodes"]
+    r = subprocess.run([sys.executable, "-m", "rip_core.cli", "calibrate", "--scores", str(sf), *rule, "--json"], capture_output=True, text=True, cwd=ROOT)
     if r.returncode != 0:
         raise SystemExit(f"rip calibrate failed: {r.stderr.strip()}")
     cal = json.loads(r.stdout)
@@ -339,8 +341,8 @@ def calibrate(args, common: dict) -> dict:
         seeds=X.seeds(X.CALIBRATION_SEED_BASE, args.seed, args.cal_episodes),
         infraction_list=[{"task": e["task"], "seed": e["seed"], **i} for e in scores["episodes"] for i in e["infractions"]],
         successes={f"{_short(e['task'])}/{e['seed']}": bool(e["summary"]["success"]) for e in scores["episodes"]},
-        command=f"rip calibrate --tasks {','.join(tasks)} --method miss --miss-rate {args.miss_rate} --episodes {args.cal_episodes} --max-seconds {args.cal_max_seconds:g} --seed {args.seed} --save-scores {sf.name}",
-        recompute=f"rip calibrate --scores {sf.name} --method miss --miss-rate {args.miss_rate}",
+        command=f"rip calibrate --tasks {','.join(tasks)} {' '.join(rule)} --episodes {args.cal_episodes} --max-seconds {args.cal_max_seconds:g} --seed {args.seed} --save-scores {sf.name}",
+        recompute=f"rip calibrate --scores {sf.name} {' '.join(rule)}",
         seconds_wall=round(time.time() - t0, 1),
         seconds_cpu=round(sum(o["seconds"] for o in outs), 1),
     )

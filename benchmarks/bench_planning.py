@@ -184,7 +184,7 @@ torch.set_num_threads(1)
 from rip_core.learn.models import EnsembleImitativeModel, ModelConfig
 from rip_core.plan.planners import GradientPlanner
 model = EnsembleImitativeModel(ModelConfig(ensemble_size=5), seed=0).eval()
-ctx = model.encode(torch.zeros(1, 4, 64, 64), torch.zeros(1, 3))
+ctx = model.encode(torch.zeros(1, model.config.in_channels, 64, 64), torch.zeros(1, 3))
 goals = np.array([[8.0, 0.0], [16.0, 1.0]], np.float32)
 p = GradientPlanner(fast="numba")
 t1, c1 = time.perf_counter(), time.process_time()
@@ -210,7 +210,9 @@ def compile_check() -> dict:
         env = dict(os.environ, NUMBA_CACHE_DIR=cache, OMP_NUM_THREADS="1")
         root = Path(__file__).resolve().parents[1]
         for label in ("cold", "warm"):
-            r = subprocess.run([sys.executable, "-c", _FIRST_DECISION], env=env, cwd=root, capture_output=True, text=True, check=True)
+            r = subprocess.run([sys.executable, "-c", _FIRST_DECISION], env=env, cwd=root, capture_output=True, text=True)
+            if r.returncode:
+                raise SystemExit(f"the compile check's {label} process failed:\n{r.stderr.strip()}")
             out[label] = json.loads(r.stdout.strip().splitlines()[-1])
     return out
 

@@ -84,7 +84,7 @@ def closed_loop(tasks_seeds, cfg: TrackerConfig) -> list[dict]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, default=10, help="Town seeds for the open-loop table")
-    ap.add_argument("--ood-seeds", type=int, default=3, help="seeds per OOD task")
+    ap.add_argument("--ood-seeds", type=int, default=3, help="seeds per OOD task (0: no OOD task, open or closed loop)")
     ap.add_argument("--closed-seeds", type=int, default=5, help="Town seeds for the closed-loop check")
     ap.add_argument("--every", type=int, default=5, help="sample every N-th decision step")
     ap.add_argument("--quick", action="store_true", help="3 Town seeds, 1 per OOD task, 2 closed-loop seeds")
@@ -96,9 +96,9 @@ def main() -> None:
     print(f"TrackerConfig: {cfg}\n")
     print("## Open loop: expert plans executed by the tracker (metres)\n")
     t0 = time.time()
-    opened = open_loop([("Town-v0", list(range(a.seeds)))] + [(t, list(range(a.ood_seeds))) for t in OOD], a.every, cfg)
+    opened = open_loop([("Town-v0", list(range(a.seeds)))] + [(t, list(range(a.ood_seeds))) for t in OOD if a.ood_seeds], a.every, cfg)
     print("\n## Closed loop: plan->tracker expert vs direct autopilot\n")
-    closed_tasks = [("Town-v0", list(range(a.closed_seeds)))] + ([] if a.quick else [(t, [0]) for t in OOD])
+    closed_tasks = [("Town-v0", list(range(a.closed_seeds)))] + ([] if a.quick or not a.ood_seeds else [(t, [0]) for t in OOD])
     closed = closed_loop(closed_tasks, cfg)
     print(f"\ntotal wall {time.time() - t0:.0f} s")
     if a.out:

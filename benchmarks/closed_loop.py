@@ -37,7 +37,8 @@ def job(a):
     ep = Episode(task, a, seed=seed, tracker=tracker)
     s = ep.run()
     us = [r.plan.u for r in ep.records if r.decision and r.plan is not None]
-    s["u_mean"], s["u_max"] = float(np.mean(us)), float(np.max(us))
+    # a direct driver (the autopilot) plans nothing: no u
+    s["u_mean"], s["u_max"] = (float(np.mean(us)), float(np.max(us))) if us else (float("nan"), float("nan"))
     return s
 
 

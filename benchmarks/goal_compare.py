@@ -25,13 +25,14 @@ def main() -> None:
     p.add_argument("--trials", type=int, default=8)
     p.add_argument("--base-seed", type=int, default=1000)
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--max-seconds", type=float, default=None, help="cut episodes after this many simulated seconds (default: none, full episodes)")
     p.add_argument("--out", default=None, help="JSONL file of the episodes (written)")
     a = p.parse_args()
     from rip_core.bench.executors import make_executor
     from rip_core.bench.runner import trial_seed
 
     methods = [m for m in a.methods.split(",") if m]
-    jobs = [(g, m, None, k, trial_seed(a.base_seed, "Town-v0", k), m, {}) for m in methods for g in ("lane", "route") for k in range(a.trials)]
+    jobs = [(g, m, None, k, trial_seed(a.base_seed, "Town-v0", k), m, {}, a.max_seconds) for m in methods for g in ("lane", "route") for k in range(a.trials)]
     t0 = time.perf_counter()
     rows = list(make_executor("process" if a.workers > 1 else "serial", a.workers).run(run_one, jobs))
     for r in rows:

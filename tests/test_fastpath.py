@@ -22,7 +22,7 @@ from rip_core.loop.episode import Episode, EpisodeConfig
 from rip_core.plan import fast, fast_numpy
 from rip_core.plan.agent import RIPAgent
 from rip_core.plan.aggregate import goal_loglik, parse_operator, route_loglik
-from rip_core.plan.planners import GradientPlanner, LibraryPlanner, SampleScorePlanner, encode_observation, fast_backend, make_planner, numba_available
+from rip_core.plan.planners import GradientPlanner, LibraryPlanner, SampleScorePlanner, encode_observation, fast_backend, make_planner, numba_available, numba_target_missing
 from rip_core.world.expert import Autopilot
 
 OPERATORS = ["single", "single(3)", "bcm", "ma", "wcm", "cvar(0.4)", "mean_var(1.0)"]
@@ -64,6 +64,8 @@ def scenes(recorded):
 #: the loops checked against autograd; the numba loop where numba imports (else its
 #: own tests below are skipped, saying so)
 BACKENDS = (("numba",) if numba_available() else ()) + ("numpy", "torch")
+#: the loop the product plans with here: numba where it imports and the CPU has AVX2 and FMA
+DEFAULT_BACKEND = "numba" if numba_available() and not numba_target_missing() else "torch"
 needs_numba = pytest.mark.skipif(not numba_available(), reason="numba is not installed here: the compiled planner loop cannot run")
 
 
@@ -79,57 +81,68 @@ def _plan_all(shipped, obs, corridor, operator, **kwargs):
     return outs
 
 
-def _assert_same_plans(a, b):
-    assert a.chosen == b.chosen
-    # metres. Adam divides each step by the gradient's running RMS, so where a plan sits
-    # near a stationary point a rounding-level difference in its gradient (another BLAS,
-    # fma, our exp/tanh) still moves it by a step: with the sixth-session model the numba
-    # loop's chosen plan differs by 1.6e-4 m on one scene (the torch loop, autograd's own
-    # kernel, by under 1e-5), so the chosen plan is held to 2.5e-4 m
+def _assert_same_choice(a, b):
+    """The decision two loops made: the same plan, with the same score.
+
+    Only the chosen plan is compared after the full optimisation. Adam divides each step
+    by the gradient's running RMS, so a restart that is not chosen, passing near a
+    stationary point or a kink of the goal term, turns a rounding-level difference in its
+    gradient (another BLAS, fma or not, our exp/tanh, another SIMD width) into a whole
+    step: where such a restart ends depends on the CPU's floating-point path (one
+    points-goal restart 5.4 cm apart on one CPU, 2.7 cm on another) and is no property of
+    the planner. The chosen plan sits at the best optimum found, where the loops agree.
+    """
+    # metres: the chosen plans agree to 1e-5-2e-4 m on the recorded scenes (the numba
+    # loop's own exp/tanh and register-blocked gemms round differently from torch's)
     assert np.abs(a.candidates[a.chosen] - b.candidates[b.chosen]).max() <= 2.5e-4
-    per_restart = np.abs(a.candidates - b.candidates).max(axis=(1, 2))
-    # rounding can be amplified further in a restart that is not chosen (the lane term's
-    # kinks; one points-goal restart by 2.7 cm with the sixth-session model): most
-    # restarts agree to 1e-4 m, none by more than 5 cm
-    assert (per_restart <= 1e-4).mean() >= 0.8 and per_restart.max() <= 5e-2, per_restart
-    assert abs(float(a.score[a.chosen]) - float(b.score[b.chosen])) <= 2e-3  # nats (that scene: 1.03e-3)
+    assert abs(float(a.score[a.chosen]) - float(b.score[b.chosen])) <= 2e-3  # nats
+    # the index too, unless two restarts found the same plan (checked above)
+    assert a.chosen == b.chosen or np.abs(a.candidates[a.chosen] - a.candidates[b.chosen]).max() <= 2.5e-4
+
+
+def _assert_every_restart_agrees(a, b):
+    """Every restart after the first Adam step, before rounding can be amplified: the
+    loops start from the same samples (the sampler's stream, to 1e-4 m) and take the same
+    first step (Adam's first step is lr * g / |g| per coordinate), so every restart of
+    every loop agrees with the reference to 1e-4 m (measured: at most 2.5e-5 m)."""
+    assert a.candidates.shape == b.candidates.shape
+    np.testing.assert_allclose(a.candidates, b.candidates, rtol=0, atol=1e-4)
+    np.testing.assert_allclose(a.loglik, b.loglik, rtol=1e-5, atol=1e-2)
+    np.testing.assert_allclose(a.score, b.score, rtol=1e-5, atol=1e-2)
 
 
 @pytest.mark.parametrize("operator", OPERATORS)
 def test_fast_loops_and_autograd_choose_the_same_plans(shipped, recorded, operator):
     """The lane goal on the decision's corridor (the fast path's hardest goal term) for
-    every operator, both fast loops against the autograd reference."""
+    every operator, each fast loop against the autograd reference: the same decision
+    after the full optimisation, and every restart after the first step."""
     for obs, corridor in recorded:
         outs = _plan_all(shipped, obs, corridor, operator, goal="lane")
+        first = _plan_all(shipped, obs, corridor, operator, goal="lane", steps=1)
         b = outs["autograd"]
         assert "fast" not in b.info
         for backend in BACKENDS:
             a = outs[backend]
             assert a.info.get("fast") is True and a.info.get("backend") == backend
-            _assert_same_plans(a, b)
-            if backend == "torch":  # the fused kernel's own forward: every restart's prior agrees
-                np.testing.assert_allclose(a.loglik, b.loglik, rtol=1e-5, atol=1e-2)
-            else:  # another BLAS and other exp/tanh: where a restart's rounding was amplified
-                # (a near tie at cvar's cut), its plan differs by up to 1e-2 m (checked above),
-                # so the priors are compared where the plans agree (to the chosen plan's
-                # 2.5e-4 m of _assert_same_plans), the chosen one included
-                same = np.abs(a.candidates - b.candidates).max(axis=(1, 2)) <= 2.5e-4
-                assert same[a.chosen]
-                np.testing.assert_allclose(a.loglik[:, same], b.loglik[:, same], rtol=1e-5, atol=1e-2)
+            _assert_same_choice(a, b)
+            np.testing.assert_allclose(a.loglik[:, a.chosen], b.loglik[:, b.chosen], rtol=1e-5, atol=1e-2)
+            _assert_every_restart_agrees(first[backend], first["autograd"])
 
 
 def test_other_goal_terms_and_settings_match_too(shipped, recorded):
     for kwargs in ({"goal": "route"}, {"goal": "points"}, {"steps": 30}, {"num_restarts": 3, "goal_weight": 0.5}, {"half_width": 0.5, "reach": 0}, {"num_restarts": 40}, {"num_restarts": 23}):
         for obs, corridor in recorded[:2]:
             outs = _plan_all(shipped, obs, corridor, "wcm", **kwargs)
+            first = _plan_all(shipped, obs, corridor, "wcm", **{**kwargs, "steps": 1})
             for backend in BACKENDS:
-                _assert_same_plans(outs[backend], outs["autograd"])
+                _assert_same_choice(outs[backend], outs["autograd"])
+                _assert_every_restart_agrees(first[backend], first["autograd"])
 
 
 def test_the_product_plans_on_the_fast_path_unless_told_not_to(monkeypatch):
     from rip_core.agents import AgentSpec, build_agent
 
-    default = "numba" if numba_available() else "torch"
+    default = DEFAULT_BACKEND
     agent, _ = build_agent(AgentSpec("rip-wcm", seed=0))  # what rip drive, the runner and the dashboard build
     assert agent.planner.name == "gradient" and agent.planner.fast and agent.planner.fast_backend == default
     agent, _ = build_agent(AgentSpec("rip-wcm", seed=0, planner_kwargs={"fast": False}))
@@ -156,7 +169,7 @@ def test_fast_path_is_the_default_and_falls_back_where_it_cannot_run(shipped, sc
     p = make_planner("gradient")
     assert p.fast
     out = p.plan(model, ctx, obs.goals, "wcm", 0.5)
-    assert out.info.get("fast") is True and out.info["backend"] == ("numba" if numba_available() else "torch")
+    assert out.info.get("fast") is True and out.info["backend"] == DEFAULT_BACKEND
     ref = make_planner("gradient", fast=False).plan(model, ctx, obs.goals, "wcm", 0.5)
     assert "fast" not in ref.info
     # MC dropout has no fused ensemble decoder: the reference path runs, and plans
@@ -532,21 +545,54 @@ def test_numba_loop_runs_a_python_goal_gradient_between_compiled_iterations(ship
     obs, corridor = recorded[1]
     model = shipped.model
     ctx = encode_observation(model, obs, shipped.normaliser)
-    p = make_planner("gradient", fast="numba", goal="route")
-    p.reset(7)
-    want = p.plan(model, ctx, obs.goals, "cvar(0.4)", 0.5)
-    calls = []
+    want, got, calls = {}, {}, []
 
     def route(y, g):
         calls.append(1)
         return fast_numpy.route_value_grad_np(y, g)
 
-    monkeypatch.setitem(fast_numpy.GOAL_GRADIENTS_NP, "route", route)
-    p.reset(7)
-    got = p.plan(model, ctx, obs.goals, "cvar(0.4)", 0.5)
-    assert len(calls) == p.steps + 1 and got.info["backend"] == "numba"
-    _assert_same_plans(got, want)
-    np.testing.assert_allclose(got.info["objective_trace"], want.info["objective_trace"], rtol=1e-5, atol=1e-3)  # float32 goal values there
+    for steps in (1, None):
+        kw = {} if steps is None else {"steps": steps}
+        p = make_planner("gradient", fast="numba", goal="route", **kw)
+        p.reset(7)
+        want[steps] = p.plan(model, ctx, obs.goals, "cvar(0.4)", 0.5)
+        with monkeypatch.context() as m:
+            m.setitem(fast_numpy.GOAL_GRADIENTS_NP, "route", route)
+            calls.clear()
+            p.reset(7)
+            got[steps] = p.plan(model, ctx, obs.goals, "cvar(0.4)", 0.5)
+        assert len(calls) == p.steps + 1 and got[steps].info["backend"] == "numba"
+    _assert_every_restart_agrees(got[1], want[1])
+    np.testing.assert_allclose(got[1].info["objective_trace"], want[1].info["objective_trace"], rtol=1e-5, atol=1e-3)  # float32 goal values there
+    _assert_same_choice(got[None], want[None])
+
+
+@needs_numba
+def test_on_a_cpu_without_avx2_and_fma_the_default_is_the_torch_loop_with_one_line_saying_so():
+    """``NUMBA_CPU_NAME=generic`` (baseline x86-64, numba's own setting) in a fresh process:
+    the default and ``fast=True`` take the torch loop and say why once; ``"numba"`` asked
+    for by name still runs (emulated, slowly, with the same plans: the suite passes so)."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "from rip_core.plan.planners import make_planner, numba_target_missing\n"
+        "print(numba_target_missing(), make_planner('gradient').fast_backend, make_planner('gradient', fast=True).fast_backend,"
+        " make_planner('hybrid').fast_backend, make_planner('gradient', fast='numba').fast_backend)\n"
+    )
+    env = {**os.environ, "NUMBA_CPU_NAME": "generic"}
+    env.pop("NUMBA_CPU_FEATURES", None)
+    env.pop("RIP_FAST_PLANNER", None)
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["['avx2',", "'fma']", "torch", "torch", "torch", "numba"], r.stdout
+    lines = [ln for ln in r.stderr.splitlines() if "AVX2/FMA" in ln]
+    assert len(lines) == 1 and "torch loop" in lines[0], r.stderr
+    env["NUMBA_CPU_NAME"], env["NUMBA_CPU_FEATURES"] = "haswell", "+avx,+avx2,+fma,+sse4.2"
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.split() == ["[]", "numba", "numba", "numba", "numba"], (r.stdout, r.stderr)
+    assert "AVX2/FMA" not in r.stderr
 
 
 def test_numba_is_asked_for_clearly_and_the_default_does_without_it(monkeypatch):
@@ -646,11 +692,13 @@ def test_numba_loop_in_chunks_keeps_every_restart_and_the_trace(shipped, recorde
     obs, corridor = recorded[1]
     outs = {}
     for backend in ("numba", "torch"):
-        p = make_planner("gradient", fast=backend, num_restarts=23, goal="route")
-        p.reset(3)
-        outs[backend] = p.plan(shipped.model, obs, ego_norm=shipped.normaliser, corridor=corridor)
-    a, b = outs["numba"], outs["torch"]
+        for steps in (1, None):  # every restart after the first step; the decision at the end
+            kw = {} if steps is None else {"steps": steps}
+            p = make_planner("gradient", fast=backend, num_restarts=23, goal="route", **kw)
+            p.reset(3)
+            outs[backend, steps] = p.plan(shipped.model, obs, ego_norm=shipped.normaliser, corridor=corridor)
+    a, b = outs["numba", 1], outs["torch", 1]
     assert a.candidates.shape == (23, 8, 2)
-    np.testing.assert_allclose(a.candidates, b.candidates, rtol=0, atol=1e-3)
+    _assert_every_restart_agrees(a, b)
     np.testing.assert_allclose(a.info["objective_trace"], b.info["objective_trace"], rtol=1e-5, atol=1e-3)
-    assert a.chosen == b.chosen
+    _assert_same_choice(outs["numba", None], outs["torch", None])

@@ -31,6 +31,7 @@ candidates ``[N,T,2]``, loglik ``[K,N]``, score ``[N]``, chosen index, timings (
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -314,11 +315,47 @@ def numba_available() -> bool:
     return _NUMBA[0] is None
 
 
+#: CPU features the numba loop's register-blocked gemms are written for: 8-wide float32
+#: vectors (AVX2) and fused multiply-adds (FMA). Without them LLVM emulates both, the
+#: plans stay the same and a decision costs several times the torch loop's.
+NUMBA_CPU_FEATURES = ("avx2", "fma")
+
+_CPU_CHECK: list = []  # [missing features] once the numba target was read
+
+
+def numba_target_missing() -> list[str]:
+    """The ``NUMBA_CPU_FEATURES`` the numba loop would be compiled without: numba's
+    target is the host CPU, or ``NUMBA_CPU_NAME`` / ``NUMBA_CPU_FEATURES`` where they are
+    set (``NUMBA_CPU_NAME=generic`` is baseline x86-64)."""
+    if not _CPU_CHECK:
+        from numba.core import config
+
+        feats = config.CPU_FEATURES
+        if feats is None:
+            import llvmlite.binding as llvm
+
+            feats = llvm.get_host_cpu_features().flatten()
+        have = {f[1:] for f in str(feats).split(",") if f.startswith("+")}
+        _CPU_CHECK.append([f for f in NUMBA_CPU_FEATURES if f not in have])
+    return _CPU_CHECK[0]
+
+
 def _default_backend() -> str:
     """The loop ``fast=None`` (``RIP_FAST_PLANNER`` unset) and ``fast=True`` run: the
-    numba loop where numba imports (1.7x the torch loop per decision, same plans:
-    benchmarks/README.md), else the torch loop."""
-    return "numba" if numba_available() else "torch"
+    numba loop where numba imports and its target has ``NUMBA_CPU_FEATURES`` (same
+    plans as the torch loop, faster: benchmarks/README.md), else the torch loop. Asking
+    for ``"numba"`` by name runs it on any CPU."""
+    if not numba_available():
+        return "torch"
+    missing = numba_target_missing()
+    if missing:
+        if len(_CPU_CHECK) == 1:  # one line per process
+            _CPU_CHECK.append("logged")
+            logging.getLogger(__name__).warning(
+                "the CPU has no %s: the gradient planner runs the torch loop (the numba loop would emulate them; "
+                "RIP_FAST_PLANNER=numba forces it)", "/".join(f.upper() for f in missing))
+        return "torch"
+    return "numba"
 
 
 def _need_numba(what: str) -> str:
