@@ -131,7 +131,7 @@ def run_job(job: dict) -> dict:
 
     from rip_core.adarip import AdaRIPConfig
     from rip_core.agents import load_agent
-    from rip_core.bench import adaptation as X
+    from rip_core.bench import adaptation
 
     os.chdir(job["root"])
     torch.set_num_threads(1)
@@ -142,15 +142,15 @@ def run_job(job: dict) -> dict:
     make_rip = lambda: load_agent(spec, loaded)  # noqa: E731
     if job["kind"] == "cal":
         with torch.no_grad():
-            result = X.drive_scores(make_rip(), job["task"], job["episode_seed"], job["max_seconds"])
+            result = adaptation.drive_scores(make_rip(), job["task"], job["episode_seed"], job["max_seconds"])
         if tick:
             tick(1)
     elif job["kind"] == "adapt":
         cfg = AdaRIPConfig(tau=job["tau"], query="autopilot", update="manual", label_rule=job["label_rule"], steps=job["ft_steps"], seed=job["seed"], min_query_s=job.get("min_query_s", 0.0))
         if "replay" not in _CACHE:
-            _CACHE["replay"] = X.load_replay("data/town", cfg.replay_pool, seed=job["seed"])
-        exp = X.AdaptExperiment(task=job["task"], demos=tuple(job["demos"]), trials=1, adapt_episodes=job["adapt_episodes"], max_seconds=job["max_seconds"], seed=job["seed"], update=job["update"])
-        ad = X.adapt_online(exp, make_rip, cfg, replay=_CACHE["replay"], progress=tick)
+            _CACHE["replay"] = adaptation.load_replay("data/town", cfg.replay_pool, seed=job["seed"])
+        exp = adaptation.AdaptExperiment(task=job["task"], demos=tuple(job["demos"]), trials=1, adapt_episodes=job["adapt_episodes"], max_seconds=job["max_seconds"], seed=job["seed"], update=job["update"])
+        ad = adaptation.adapt_online(exp, make_rip, cfg, replay=_CACHE["replay"], progress=tick)
         points = {}
         for n, (model, version, st) in ad["points"].items():
             f = Path(job["model_dir"]) / f"{_short(job['task'])}-{job['update']}-v{version}.pt"
@@ -164,7 +164,7 @@ def run_job(job: dict) -> dict:
             model = copy.deepcopy(loaded.model)
             model.load_state_dict(torch.load(job["model_file"], weights_only=True))
             model.eval()
-        result = X.evaluate_model(make_rip, model, job["task"], job["episode_seeds"], job["max_seconds"], job["tau"], job["version"], job["buffer_size"], progress=tick)
+        result = adaptation.evaluate_model(make_rip, model, job["task"], job["episode_seeds"], job["max_seconds"], job["tau"], job["version"], job["buffer_size"], progress=tick)
     out = {"job": job, "result": result, "seconds": round(time.time() - t0, 1), "pid": os.getpid()}
     tmp = Path(job["path"] + ".tmp")
     tmp.write_text(json.dumps(out, default=_jsonable))
@@ -311,7 +311,7 @@ def schedule(jobs: list[dict], args, desc: str, expand=None) -> dict[str, dict]:
 def calibrate(args, common: dict) -> dict:
     import subprocess
 
-    from rip_core.bench import adaptation as X
+    from rip_core.bench import adaptation
 
     tasks = [t.strip() for t in args.cal_tasks.split(",") if t.strip()]
     overlap = {_short(t) for t in tasks} & {_short(t) for t in args.tasks.split(",")}
@@ -319,7 +319,7 @@ def calibrate(args, common: dict) -> dict:
         print(f"warning: calibration and adaptation tasks overlap: {', '.join(sorted(overlap))}", file=sys.stderr)
     jobs = []
     for t in tasks:
-        for s in X.seeds(X.CALIBRATION_SEED_BASE, args.seed, args.cal_episodes):
+        for s in adaptation.seeds(adaptation.CALIBRATION_SEED_BASE, args.seed, args.cal_episodes):
             jobs.append(dict(common, kind="cal", name=f"cal-{_short(t)}-{s}", priority=0, order=len(jobs), task=t, episode_seed=s, max_seconds=args.cal_max_seconds, path=str(args.work / f"cal-{_short(t)}-{s}.json")))
     t0 = time.time()
     done = schedule(jobs, args, "calibration episodes")
@@ -338,7 +338,7 @@ def calibrate(args, common: dict) -> dict:
         tasks=tasks,
         episodes_per_task=args.cal_episodes,
         max_seconds=args.cal_max_seconds,
-        seeds=X.seeds(X.CALIBRATION_SEED_BASE, args.seed, args.cal_episodes),
+        seeds=adaptation.seeds(adaptation.CALIBRATION_SEED_BASE, args.seed, args.cal_episodes),
         infraction_list=[{"task": e["task"], "seed": e["seed"], **i} for e in scores["episodes"] for i in e["infractions"]],
         successes={f"{_short(e['task'])}/{e['seed']}": bool(e["summary"]["success"]) for e in scores["episodes"]},
         command=f"rip calibrate --tasks {','.join(tasks)} {' '.join(rule)} --episodes {args.cal_episodes} --max-seconds {args.cal_max_seconds:g} --seed {args.seed} --save-scores {sf.name}",
@@ -354,15 +354,15 @@ def adapt(args, common: dict, tau: float) -> dict[str, dict]:
     """Adaptation jobs (one per task and schedule) and eval jobs (the shipped model's
     n = 0 trials at once; each adapted version's when its adaptation job is done), by
     priority: the n = 0 and n = max points (the figure's claim) before the others."""
-    from rip_core.bench import adaptation as X
+    from rip_core.bench import adaptation
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     pos = [n for n in args.demos_list if n > 0]
     nmax = max(args.demos_list)
     base = dict(common, tau=tau, max_seconds=args.max_seconds)
     jobs: list[dict] = []
-    task_seeds = X.seeds(X.EVAL_SEED_BASE, args.seed, args.trials)
-    town_seeds = X.seeds(X.EVAL_SEED_BASE, args.seed, args.town_trials)
+    task_seeds = adaptation.seeds(adaptation.EVAL_SEED_BASE, args.seed, args.trials)
+    town_seeds = adaptation.seeds(adaptation.EVAL_SEED_BASE, args.seed, args.town_trials)
 
     def ev(task, eval_task, mode, version, buffer_size, model_file, n):
         # task by task: its adaptations, its n = 0 and n = max trials (and Town's), so a run

@@ -20,13 +20,12 @@ all rows alike); times are ``agent.plan`` (encode included) after a warm-up. Row
                          ``fast="torch"``; the ratios' baseline)
 * ``gradient-numba``     the same loop compiled with numba, one call a decision
                          (``rip_core.plan.fast_numba``, ``fast="numba"``)
-* ``gradient-numpy``     the same loop in NumPy (``rip_core.plan.fast_numpy``, ``fast="numpy"``)
 * ``gradient-autograd``  the same GradientPlanner with ``fast=False`` (autograd + torch.optim.Adam)
 * ``gradient-ref``       REFERENCE in the authors' structure: a Python loop over K separate
                          ``ImitativeModel`` members (``EnsembleImitativeModel.member(k)``),
                          each encoded and scored separately, stacked into [K, N]
-* ``gradient-30`` / ``gradient-30-numba`` / ``gradient-30-numpy`` / ``gradient-30-autograd``
-                         the paper-sized optimisation (30 Adam steps), the four loops
+* ``gradient-30`` / ``gradient-30-numba`` / ``gradient-30-autograd``
+                         the paper-sized optimisation (30 Adam steps), the three loops
 * ``sample``             sample-and-score, 16 samples per member (80 plans)
 * ``library``            Eq. (RIP-Ty), 64 K-means centroids
 * ``hybrid``             library + 2 samples/member scored, top 8 refined by 8 Adam steps
@@ -35,13 +34,10 @@ Then, in the same run: the one-core fp32 matmul peak (1024 x 1024, and the decod
 bmm shape), the achieved GFLOP/s of the gradient rows (matmul/conv FLOPs counted from the
 layer shapes, ``decision_flops``; elementwise work is not counted), the scaling in K
 (1, 2, 5, 10: randomly initialised ensembles) and in N restarts (1 .. 200, the shipped
-ensemble), the four loops side by side, whether the fast loops and the autograd
+ensemble), the three loops side by side, whether the fast loops and the autograd
 reference chose the same plans, and the numba loop's first decision in a fresh process
 with an empty and with a warm compilation cache (``--compile-check``, on by default).
 ``--out FILE.json`` keeps every number.
-
-NumPy's BLAS runs one thread inside the NumPy loop (``fast_numpy._OneBlasThread``);
-``numpy`` and its BLAS are printed in the header.
 """
 
 from __future__ import annotations
@@ -189,7 +185,7 @@ goals = np.array([[8.0, 0.0], [16.0, 1.0]], np.float32)
 p = GradientPlanner(fast="numba")
 t1, c1 = time.perf_counter(), time.process_time()
 out = p.plan(model, ctx, goals, "wcm", 0.5)
-assert out.info["backend"] == "numba"
+assert out.info["loop"] == "numba"
 t2, c2 = time.perf_counter(), time.process_time()
 p.plan(model, ctx, goals, "wcm", 0.5)
 t3, c3 = time.perf_counter(), time.process_time()
@@ -265,11 +261,11 @@ def _back_to_back(rows: dict, observations, warmup: int, passes: int = 2) -> dic
 
 
 def _scaling(make_agent, values, observations, warmup: int) -> dict:
-    """cpu/wall medians for each value, the numba, numpy, torch and autograd loops
+    """cpu/wall medians for each value, the numba, torch and autograd loops
     round-robin per observation."""
     out = {}
     for v in values:
-        rows = {"numba": make_agent(v, "numba"), "numpy": make_agent(v, "numpy"), "torch": make_agent(v, "torch"), "autograd": make_agent(v, False)}
+        rows = {"numba": make_agent(v, "numba"), "torch": make_agent(v, "torch"), "autograd": make_agent(v, False)}
         wall, cpu, _, _ = _round_robin(rows, observations, warmup)
         out[v] = {k: {"cpu": float(np.median(cpu[k])), "wall": float(np.median(wall[k]))} for k in rows}
     return out
@@ -300,8 +296,7 @@ def main() -> None:
 
     from rip_core.learn.models import EnsembleImitativeModel, ModelConfig
     from rip_core.plan.agent import RIPAgent
-    from rip_core.plan import fast_numpy
-    from rip_core.plan.planners import GradientPlanner, HybridPlanner, LibraryPlanner, SampleScorePlanner, fast_backend
+    from rip_core.plan.planners import GradientPlanner, HybridPlanner, LibraryPlanner, SampleScorePlanner, planner_loop
 
     load_start = os.getloadavg()
     model, ego_norm, what = load_model(args.checkpoint)
@@ -317,12 +312,10 @@ def main() -> None:
     rows = {
         "gradient": RIPAgent(model, op, GradientPlanner(fast="torch"), ego_norm=ego_norm),
         "gradient-numba": RIPAgent(model, op, GradientPlanner(fast="numba"), ego_norm=ego_norm),
-        "gradient-numpy": RIPAgent(model, op, GradientPlanner(fast="numpy"), ego_norm=ego_norm),
         "gradient-autograd": RIPAgent(model, op, GradientPlanner(fast=False), ego_norm=ego_norm),
         "gradient-ref": RIPAgent(reference, op, GradientPlanner(), ego_norm=ego_norm),
         "gradient-30": RIPAgent(model, op, GradientPlanner(steps=30, fast="torch"), ego_norm=ego_norm),
         "gradient-30-numba": RIPAgent(model, op, GradientPlanner(steps=30, fast="numba"), ego_norm=ego_norm),
-        "gradient-30-numpy": RIPAgent(model, op, GradientPlanner(steps=30, fast="numpy"), ego_norm=ego_norm),
         "gradient-30-autograd": RIPAgent(model, op, GradientPlanner(steps=30, fast=False), ego_norm=ego_norm),
         "sample": RIPAgent(model, op, SampleScorePlanner(), ego_norm=ego_norm),
         "library": RIPAgent(model, op, library, ego_norm=ego_norm),
@@ -337,8 +330,8 @@ def main() -> None:
     # gradient-ref is not compared: its members draw their initial samples one by one, a
     # different random stream, so its restarts start elsewhere
     agree = {}
-    for a, b in (("gradient", "gradient-autograd"), ("gradient-numba", "gradient-autograd"), ("gradient-numpy", "gradient-autograd"),
-                 ("gradient-30", "gradient-30-autograd"), ("gradient-30-numba", "gradient-30-autograd"), ("gradient-30-numpy", "gradient-30-autograd")):
+    for a, b in (("gradient", "gradient-autograd"), ("gradient-numba", "gradient-autograd"),
+                 ("gradient-30", "gradient-30-autograd"), ("gradient-30-numba", "gradient-30-autograd")):
         same = sum(int(x.chosen == y.chosen) for x, y in zip(results[a], results[b]))
         dmax = max(float(np.abs(x.plan - y.plan).max()) for x, y in zip(results[a], results[b]))
         agree[f"{a} vs {b}"] = {"same_choice": same, "of": len(results[a]), "max_plan_diff_m": dmax}
@@ -351,9 +344,7 @@ def main() -> None:
           f"cpus {os.cpu_count()}; {args.decisions} decisions on {args.task} seed {args.seed}; library from {len(plans)} plans; setup {setup_s:.1f} s")
     print(f"# load average (1, 5, 15 min): start {load_start[0]:.1f} {load_start[1]:.1f} {load_start[2]:.1f}; "
           f"table {load0[0]:.1f} -> {load1[0]:.1f}")
-    blas = (fast_numpy.openblas() or (None,))[0]
-    print(f"# numpy {np.__version__}, BLAS {'bundled OpenBLAS' if blas else 'not OpenBLAS'}"
-          f"{f' ({int(blas())} thread(s) outside the planner, 1 inside)' if blas else ''}; torch {torch.__version__}")
+    print(f"# numpy {np.__version__}; torch {torch.__version__}")
     print(f"# one-core fp32 matmul peak (1024^3): {peak['peak_gflops']:.1f} GFLOP/s; decoder bmm [5,10,64]x[5,64,192]: "
           f"{peak['decoder_bmm_gflops']:.1f} GFLOP/s ({peak['decoder_bmm_us']:.1f} us)")
     print("# wall = agent.plan wall ms; cpu = process CPU ms (all threads); medians over decisions; encode/search = wall ms of the stages")
@@ -366,15 +357,10 @@ def main() -> None:
         "reference loop over members / gradient (12 steps)": ("gradient-ref", "gradient"),
         "reference loop over members / gradient-numba": ("gradient-ref", "gradient-numba"),
         "torch loop / numba loop (12 steps)": ("gradient", "gradient-numba"),
-        "numpy loop / numba loop (12 steps)": ("gradient-numpy", "gradient-numba"),
         "autograd path / numba loop (12 steps)": ("gradient-autograd", "gradient-numba"),
         "torch loop / numba loop (30 steps)": ("gradient-30", "gradient-30-numba"),
-        "reference loop over members / gradient-numpy": ("gradient-ref", "gradient-numpy"),
         "autograd path / torch loop (12 steps)": ("gradient-autograd", "gradient"),
-        "autograd path / numpy loop (12 steps)": ("gradient-autograd", "gradient-numpy"),
-        "torch loop / numpy loop (12 steps)": ("gradient", "gradient-numpy"),
         "autograd path / torch loop (30 steps)": ("gradient-30-autograd", "gradient-30"),
-        "torch loop / numpy loop (30 steps)": ("gradient-30", "gradient-30-numpy"),
         "gradient / library": ("gradient", "library"),
         "gradient-30 / library": ("gradient-30", "library"),
     }
@@ -388,14 +374,14 @@ def main() -> None:
 
     flops = {}
     print(f"{'achieved FLOP rate':22s} {'MFLOP':>7s} {'cpu ms':>7s} {'GFLOP/s':>8s} {'% of peak':>9s}")
-    for k, steps in (("gradient", 12), ("gradient-numba", 12), ("gradient-numpy", 12), ("gradient-autograd", 12),
-                     ("gradient-30", 30), ("gradient-30-numba", 30), ("gradient-30-numpy", 30), ("gradient-30-autograd", 30)):
+    for k, steps in (("gradient", 12), ("gradient-numba", 12), ("gradient-autograd", 12),
+                     ("gradient-30", 30), ("gradient-30-numba", 30), ("gradient-30-autograd", 30)):
         f = decision_flops(model.config, K, 10, steps)["total"]
         rate = f / (cmed[k] / 1000.0) / 1e9
         flops[k] = {"mflop": f / 1e6, "gflops": rate, "pct_peak": 100.0 * rate / peak["peak_gflops"]}
         print(f"{k:22s} {f / 1e6:7.1f} {cmed[k]:7.1f} {rate:8.1f} {flops[k]['pct_peak']:8.1f}%")
 
-    solo_rows = {k: rows[k] for k in ("gradient-numba", "gradient", "gradient-numpy", "gradient-autograd")}
+    solo_rows = {k: rows[k] for k in ("gradient-numba", "gradient", "gradient-autograd")}
     solo = _back_to_back(solo_rows, observations, args.warmup)
     print("# one planner at a time (each alone over the same decisions, as rip drive runs it; 2 passes): process CPU ms per decision, medians")
     print(f"{'planner':22s} {'cpu med':>8s} {'wall med':>9s} {'vs numba':>9s} {'round-robin cpu':>16s}")
@@ -415,20 +401,20 @@ def main() -> None:
 
         scan_k = _scaling(agent_k, (1, 2, 5, 10), obs_s, 1)
         print("# scaling in K (random-init ensembles, N = 10, 12 steps): process CPU ms per decision, medians")
-        print(f"{'K':>4s} {'numba':>8s} {'numpy':>8s} {'torch':>8s} {'autograd':>9s} {'torch/numba':>12s} {'autograd/numba':>15s} {'numba GFLOP/s':>14s} {'% peak':>7s}")
+        print(f"{'K':>4s} {'numba':>8s} {'torch':>8s} {'autograd':>9s} {'torch/numba':>12s} {'autograd/numba':>15s} {'numba GFLOP/s':>14s} {'% peak':>7s}")
         for k, v in scan_k.items():
             rate = decision_flops(model.config, k, 10, 12)["total"] / (v["numba"]["cpu"] / 1000.0) / 1e9
-            print(f"{k:4d} {v['numba']['cpu']:8.1f} {v['numpy']['cpu']:8.1f} {v['torch']['cpu']:8.1f} {v['autograd']['cpu']:9.1f} {v['torch']['cpu'] / v['numba']['cpu']:11.2f}x "
+            print(f"{k:4d} {v['numba']['cpu']:8.1f} {v['torch']['cpu']:8.1f} {v['autograd']['cpu']:9.1f} {v['torch']['cpu'] / v['numba']['cpu']:11.2f}x "
                   f"{v['autograd']['cpu'] / v['numba']['cpu']:14.2f}x {rate:14.1f} {100 * rate / peak['peak_gflops']:6.1f}%")
         ns = (1, 2, 5, 10, 20, 50, 100, 200)
         scan_n = _scaling(agent_n, ns, obs_s, 1)
         print(f"# scaling in N restarts ({what.split(' (')[0]}, K = {K}, 12 steps): process CPU ms per decision, medians")
-        print(f"{'N':>4s} {'numba':>8s} {'numba/N':>8s} {'numpy':>8s} {'torch':>8s} {'torch/N':>8s} {'autograd':>9s} {'torch/numba':>12s} {'numba GFLOP/s':>14s}")
+        print(f"{'N':>4s} {'numba':>8s} {'numba/N':>8s} {'torch':>8s} {'torch/N':>8s} {'autograd':>9s} {'torch/numba':>12s} {'numba GFLOP/s':>14s}")
         for n, v in scan_n.items():
             rate = decision_flops(model.config, K, n, 12)["total"] / (v["numba"]["cpu"] / 1000.0) / 1e9
-            print(f"{n:4d} {v['numba']['cpu']:8.1f} {v['numba']['cpu'] / n:8.2f} {v['numpy']['cpu']:8.1f} {v['torch']['cpu']:8.1f} {v['torch']['cpu'] / n:8.2f} "
+            print(f"{n:4d} {v['numba']['cpu']:8.1f} {v['numba']['cpu'] / n:8.2f} {v['torch']['cpu']:8.1f} {v['torch']['cpu'] / n:8.2f} "
                   f"{v['autograd']['cpu']:9.1f} {v['torch']['cpu'] / v['numba']['cpu']:11.2f}x {rate:14.1f}")
-        for path in ("numba", "numpy", "torch", "autograd"):
+        for path in ("numba", "torch", "autograd"):
             a, b, res = _linear_fit(ns, [scan_n[n][path]["cpu"] for n in ns])
             c50, c100, c200 = (scan_n[n][path]["cpu"] for n in (50, 100, 200))
             print(f"# {path}: least squares cpu = {a:.1f} + {b:.3f} N ms (largest residual {100 * res:.0f} % of the point); "
@@ -441,8 +427,8 @@ def main() -> None:
                   f"({v['first_cpu_s']:.2f} s CPU; imports and model {v['setup_s']:.2f} s before it), second decision {v['second_ms']:.1f} ms")
     load2 = os.getloadavg()
     print(f"# load average at the end: {load2[0]:.1f} {load2[1]:.1f} {load2[2]:.1f}")
-    default = fast_backend(None)
-    row = {"torch": "gradient", "numba": "gradient-numba", "numpy": "gradient-numpy", None: "gradient-autograd"}[default]
+    default = planner_loop(None)
+    row = {"torch": "gradient", "numba": "gradient-numba", "autograd": "gradient-autograd"}[default]
     g = cmed[row]
     print(f"default planner (gradient, the {default} loop: row {row}, K={K}, N=10, 12 steps, {args.threads} thread): cpu median {g:.1f} ms "
           f"({'within' if g <= 10.0 else 'OVER'} the 10 ms target), wall median {med[row]:.1f} ms; alone: cpu median {solo[row]['cpu']:.1f} ms "

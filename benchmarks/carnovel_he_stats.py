@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from rip_core.bench import stats as S
+from rip_core.bench import stats
 from rip_core.world.tasks import get_task
 
 ROOT = Path(__file__).resolve().parent
@@ -62,13 +62,13 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     pt = pd.read_csv(a.per_task)
     old = pd.read_csv(a.carnovel).set_index(["family", "method"])
-    c = S.SCHEMA
+    c = stats.SCHEMA
     empty = pd.DataFrame(columns=[c.task, c.method, c.trial, c.step, c.time, c.decision, c.step_infractions])
-    trials = S.prepare(trial_rows(pt), empty, scores=[])
-    totals = S.prepare(task_rows(pt), empty, scores=[])
-    fam = S.family_table(trials, n_boot=a.n_boot, seed=a.seed)
-    fam_t = S.family_table(trials, n_boot=a.n_boot, seed=a.seed, within=False).set_index(["family", "method"])
-    inf_t = S.family_table(totals, n_boot=a.n_boot, seed=a.seed, within=False).set_index(["family", "method"])
+    trials = stats.prepare(trial_rows(pt), empty, scores=[])
+    totals = stats.prepare(task_rows(pt), empty, scores=[])
+    fam = stats.family_table(trials, n_boot=a.n_boot, seed=a.seed)
+    fam_t = stats.family_table(trials, n_boot=a.n_boot, seed=a.seed, within=False).set_index(["family", "method"])
+    inf_t = stats.family_table(totals, n_boot=a.n_boot, seed=a.seed, within=False).set_index(["family", "method"])
     fam["success_se_tasks_only"] = [fam_t.loc[(f, m), "success_se"] for f, m in zip(fam["family"], fam["method"])]
     fam["success_se_committed"] = [old.loc[(f, m), "success_se"] for f, m in zip(fam["family"], fam["method"])]
     fam["infra_km_se_tasks_only"] = [inf_t.loc[(f, m), "infra_km_se"] for f, m in zip(fam["family"], fam["method"])]
@@ -76,7 +76,7 @@ def main(argv=None) -> int:
     fam = fam.drop(columns=["infra_km", "infra_km_se", "infra_km_se_episode", "distance", "distance_se", "success_se_episode"])
     fam["infra_km"] = [old.loc[(f, m), "infra_km"] for f, m in zip(fam["family"], fam["method"])]
     pairs = (("rip-bcm", "dim"), ("rip-ma", "dim"), ("rip-wcm", "dim"), ("rip-wcm", "rip-bcm"), ("rip-ma", "rip-bcm"))
-    pd_ = S.paired_differences(trials, pairs, n_boot=a.n_boot, seed=a.seed, within=False)
+    pd_ = stats.paired_differences(trials, pairs, n_boot=a.n_boot, seed=a.seed, within=False)
     pd_ = pd_.rename(columns={"success_diff_se": "success_diff_se_tasks_only"})[["family", "method", "reference", "tasks", "pairs", "success_diff", "success_diff_se_tasks_only", "tasks_better", "tasks_worse", "tasks_tied", "sign_p"]]
     with pd.option_context("display.width", 200, "display.max_columns", 30):
         print(f"# family success (%) and infra/km from {a.per_task}: task-clustered SEs ({a.n_boot} resamples, seed {a.seed})")
@@ -84,7 +84,7 @@ def main(argv=None) -> int:
         print("\n# paired differences (pp) on the shared scenes; SE over tasks only; exact sign test over tasks (ties dropped)")
         print(pd_.round(3).to_string(index=False))
     if a.json:
-        Path(a.json).write_text(json.dumps(S.to_jsonable({"family": fam, "paired": pd_}), indent=1))
+        Path(a.json).write_text(json.dumps(stats.to_jsonable({"family": fam, "paired": pd_}), indent=1))
     return 0
 
 

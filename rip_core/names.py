@@ -23,6 +23,10 @@ RIP_AGENT_NAMES: tuple[str, ...] = tuple(AGENT_OPERATORS)
 AGENT_NAMES: tuple[str, ...] = RIP_AGENT_NAMES + ("cil", "autopilot")
 #: the planners of ``rip_core.plan.planners.make_planner``
 PLANNER_NAMES: tuple[str, ...] = ("gradient", "sample", "library", "hybrid")
+#: the gradient planner's Adam loops (``GradientPlanner(fast=...)``, ``RIP_FAST_PLANNER``;
+#: ``rip_core.plan.planners.planner_loop`` picks one): compiled with numba, torch ops with
+#: closed-form gradients, and autograd with ``torch.optim.Adam`` (the reference)
+PLANNER_LOOPS: tuple[str, ...] = ("numba", "torch", "autograd")
 #: who answers AdaRIP's queries: nobody (off), a person (human), the autopilot
 QUERY_MODES: tuple[str, ...] = ("off", "human", "autopilot")
 #: which expert-driven decisions become AdaRIP demonstrations (``AdaRIPConfig.label_rule``;

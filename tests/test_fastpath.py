@@ -1,7 +1,7 @@
-"""The gradient planner's autograd-free loops, compiled with numba (rip_core.plan.fast_numba),
-in NumPy (rip_core.plan.fast_numpy) and in torch ops (rip_core.plan.fast), against the autograd reference
-(GradientPlanner(fast=False)); the closed-form gradients against autograd, inference
-mode for the scoring planners, and the decoder workspace pool.
+"""The gradient planner's two loops: compiled with numba (rip_core.plan.fast_numba), and in
+torch, with closed-form gradients (rip_core.plan.fast) against the autograd reference
+(GradientPlanner(fast=False)); the one choice of the loop; the closed-form gradients
+against autograd, inference mode for the scoring planners, and the decoder workspace pool.
 
 Scenes are recorded from a real autopilot episode on Town (the simulator), planned
 with the shipped ensemble (K = 5).
@@ -19,10 +19,11 @@ from rip_core.learn import gru_kernel
 from rip_core.learn.checkpoint import load_model
 from rip_core.learn.models import DropoutImitativeModel, EnsembleImitativeModel, ModelConfig
 from rip_core.loop.episode import Episode, EpisodeConfig
-from rip_core.plan import fast, fast_numpy
+from rip_core.names import GOAL_LIKELIHOODS, PLANNER_LOOPS
+from rip_core.plan import fast
 from rip_core.plan.agent import RIPAgent
-from rip_core.plan.aggregate import goal_loglik, parse_operator, route_loglik
-from rip_core.plan.planners import GradientPlanner, LibraryPlanner, SampleScorePlanner, encode_observation, fast_backend, make_planner, numba_available, numba_target_missing
+from rip_core.plan.aggregate import OPERATOR_NAMES, goal_loglik, parse_operator, route_loglik
+from rip_core.plan.planners import GradientPlanner, LibraryPlanner, SampleScorePlanner, encode_observation, make_planner, numba_available, numba_target_missing, planner_loop
 from rip_core.world.expert import Autopilot
 
 OPERATORS = ["single", "single(3)", "bcm", "ma", "wcm", "cvar(0.4)", "mean_var(1.0)"]
@@ -63,14 +64,14 @@ def scenes(recorded):
 
 #: the loops checked against autograd; the numba loop where numba imports (else its
 #: own tests below are skipped, saying so)
-BACKENDS = (("numba",) if numba_available() else ()) + ("numpy", "torch")
+BACKENDS = (("numba",) if numba_available() else ()) + ("torch",)
 #: the loop the product plans with here: numba where it imports and the CPU has AVX2 and FMA
 DEFAULT_BACKEND = "numba" if numba_available() and not numba_target_missing() else "torch"
 needs_numba = pytest.mark.skipif(not numba_available(), reason="numba is not installed here: the compiled planner loop cannot run")
 
 
 def _plan_all(shipped, obs, corridor, operator, **kwargs):
-    """-> {"numpy": ..., "torch": ..., "autograd": ...} PlannerOutputs of the same decision."""
+    """-> {"numba": ..., "torch": ..., "autograd": ...} PlannerOutputs of the same decision."""
     model = shipped.model
     outs = {}
     for fast_path in BACKENDS + ("autograd",):
@@ -120,10 +121,10 @@ def test_fast_loops_and_autograd_choose_the_same_plans(shipped, recorded, operat
         outs = _plan_all(shipped, obs, corridor, operator, goal="lane")
         first = _plan_all(shipped, obs, corridor, operator, goal="lane", steps=1)
         b = outs["autograd"]
-        assert "fast" not in b.info
+        assert b.info["loop"] == "autograd"
         for backend in BACKENDS:
             a = outs[backend]
-            assert a.info.get("fast") is True and a.info.get("backend") == backend
+            assert a.info["loop"] == backend
             _assert_same_choice(a, b)
             np.testing.assert_allclose(a.loglik[:, a.chosen], b.loglik[:, b.chosen], rtol=1e-5, atol=1e-2)
             _assert_every_restart_agrees(first[backend], first["autograd"])
@@ -144,22 +145,25 @@ def test_the_product_plans_on_the_fast_path_unless_told_not_to(monkeypatch):
 
     default = DEFAULT_BACKEND
     agent, _ = build_agent(AgentSpec("rip-wcm", seed=0))  # what rip drive, the runner and the dashboard build
-    assert agent.planner.name == "gradient" and agent.planner.fast and agent.planner.fast_backend == default
+    assert agent.planner.name == "gradient" and agent.planner.loop == default
     agent, _ = build_agent(AgentSpec("rip-wcm", seed=0, planner_kwargs={"fast": False}))
-    assert not agent.planner.fast
-    agent, _ = build_agent(AgentSpec("rip-wcm", seed=0, planner_kwargs={"fast": "numpy"}))
-    assert agent.planner.fast_backend == "numpy"
-    monkeypatch.setenv("RIP_FAST_PLANNER", "0")
-    assert not make_planner("gradient").fast and not make_planner("hybrid").fast
-    assert make_planner("gradient", fast=True).fast_backend == default
-    assert make_planner("gradient", fast="torch").fast_backend == "torch"
-    monkeypatch.setenv("RIP_FAST_PLANNER", "numpy")
-    assert make_planner("gradient").fast_backend == "numpy" and make_planner("hybrid").fast_backend == "numpy"
-    monkeypatch.setenv("RIP_FAST_PLANNER", "fastest")
-    with pytest.raises(ValueError, match="RIP_FAST_PLANNER"):
-        make_planner("gradient")
-    with pytest.raises(ValueError, match="numpy"):
-        fast_backend("jax")
+    assert agent.planner.loop == "autograd"
+    agent, _ = build_agent(AgentSpec("rip-wcm", seed=0, planner_kwargs={"fast": "torch"}))
+    assert agent.planner.loop == "torch"
+    monkeypatch.setenv("RIP_FAST_PLANNER", "autograd")
+    assert make_planner("gradient").loop == "autograd" and make_planner("hybrid").loop == "autograd"
+    assert make_planner("gradient", fast=True).loop == default  # an argument wins over the environment
+    assert make_planner("gradient", fast="Torch").loop == "torch"
+    monkeypatch.setenv("RIP_FAST_PLANNER", "torch")
+    assert make_planner("gradient").loop == "torch" and make_planner("hybrid").loop == "torch"
+    # the loops are named in one place; anything else is refused, saying which exist
+    assert PLANNER_LOOPS == ("numba", "torch", "autograd")
+    for bad in ("fastest", "numpy", "1"):
+        monkeypatch.setenv("RIP_FAST_PLANNER", bad)
+        with pytest.raises(ValueError, match=f"RIP_FAST_PLANNER={bad}: the gradient planner's loops are numba, torch, autograd"):
+            make_planner("gradient")
+    with pytest.raises(ValueError, match="fast='jax'"):
+        planner_loop("jax")
 
 
 def test_fast_path_is_the_default_and_falls_back_where_it_cannot_run(shipped, scenes):
@@ -167,16 +171,27 @@ def test_fast_path_is_the_default_and_falls_back_where_it_cannot_run(shipped, sc
     model = shipped.model
     ctx = encode_observation(model, obs, shipped.normaliser)
     p = make_planner("gradient")
-    assert p.fast
+    assert p.loop == DEFAULT_BACKEND
     out = p.plan(model, ctx, obs.goals, "wcm", 0.5)
-    assert out.info.get("fast") is True and out.info["backend"] == DEFAULT_BACKEND
+    assert out.info["loop"] == DEFAULT_BACKEND
     ref = make_planner("gradient", fast=False).plan(model, ctx, obs.goals, "wcm", 0.5)
-    assert "fast" not in ref.info
-    # MC dropout has no fused ensemble decoder: the reference path runs, and plans
+    assert ref.info["loop"] == "autograd"
+    # MC dropout has no fused ensemble decoder: the reference loop runs it, and plans
     mc = DropoutImitativeModel(ModelConfig(dropout=0.1, mc_samples=3), seed=0).eval()
     mctx = encode_observation(mc, obs, None, torch.Generator().manual_seed(0))
-    out = make_planner("gradient", steps=2).plan(mc, mctx, obs.goals, "wcm", 0.5)
-    assert "fast" not in out.info and np.isfinite(out.score).all()
+    p = make_planner("gradient", steps=2)
+    out = p.plan(mc, mctx, obs.goals, "wcm", 0.5)
+    assert p.loop_for(mc, mctx) == "autograd" and out.info["loop"] == "autograd" and np.isfinite(out.score).all()
+
+
+def test_both_loops_have_a_closed_form_for_every_operator_and_goal_term():
+    """Nothing falls back silently: the torch loop's goal gradients and the numba loop's
+    kernel codes cover every goal likelihood and every operator there is."""
+    assert set(fast.GOAL_GRADIENTS) == set(GOAL_LIKELIHOODS)
+    if numba_available():
+        from rip_core.plan import fast_numba
+
+        assert set(fast_numba.GOAL_CODES) == set(GOAL_LIKELIHOODS) and set(fast_numba.OPERATOR_CODES) == set(OPERATOR_NAMES)
 
 
 # ----------------------------------------------------------------------------- closed forms
@@ -214,10 +229,6 @@ def test_route_goal_value_and_gradient_equal_autograd(reach):
     v, g = fast.route_value_grad(y, fast._Goal(goals, 0.7, reach))
     torch.testing.assert_close(v, v_ref.detach(), rtol=1e-6, atol=1e-4)
     torch.testing.assert_close(g, g_ref, rtol=1e-4, atol=1e-4)
-    # the autograd fallback (for goal terms without a closed form) agrees too
-    v2, g2 = fast.autograd_goal_grad("route")(y, fast._Goal(goals, 0.7, reach))
-    torch.testing.assert_close(v2, v_ref.detach())
-    torch.testing.assert_close(g2, g_ref)
 
 
 @pytest.mark.parametrize("reach, half_width", [(16.0, 1.0), (0.0, 0.5), (3.0, 0.0)])
@@ -278,27 +289,16 @@ def test_fused_decoder_gradient_equals_autograd_through_the_kernel(shipped, scen
     assert torch.equal(g, g_ref)
 
 
-# ----------------------------------------------------------------------------- the NumPy loop's parts
+# ----------------------------------------------------------------------------- the numba decoder
 
 
-def _array_decoder(backend: str):
-    """The decoder class of the NumPy or the numba loop (the same interface)."""
-    if backend == "numba":
-        from rip_core.plan import fast_numba
+@needs_numba
+def test_numba_decoder_equals_autograd_through_the_model(shipped, scenes):
+    """The numba loop's decoder: log q and its plan gradient against autograd through the
+    model, at plan counts that exercise the kernel's 5-plan blocks, the single-plan
+    remainder and both."""
+    from rip_core.plan.fast_numba import NumbaDecoder as Decoder
 
-        return fast_numba.NumbaDecoder
-    return fast_numpy.NumpyDecoder
-
-
-ARRAY_BACKENDS = ["numpy", pytest.param("numba", marks=needs_numba)]
-
-
-@pytest.mark.parametrize("backend", ARRAY_BACKENDS)
-def test_array_decoders_equal_autograd_through_the_model(backend, shipped, scenes):
-    """The NumPy and the numba loops' decoders: log q and its plan gradient against
-    autograd through the model, at plan counts that exercise the numba kernel's 5-plan
-    blocks, the single-plan remainder and both."""
-    Decoder = _array_decoder(backend)
     model = shipped.model
     ctx = encode_observation(model, scenes[1], shipped.normaliser)
     for n in (9, 1, 60, 13):
@@ -315,11 +315,12 @@ def test_array_decoders_equal_autograd_through_the_model(backend, shipped, scene
         assert np.abs(g_ref.numpy()).max() > 10.0  # not a trivially small gradient
 
 
-@pytest.mark.parametrize("backend", ARRAY_BACKENDS)
-def test_array_decoders_read_the_dropout_mask_and_follow_weight_updates(backend):
+@needs_numba
+def test_numba_decoder_reads_the_dropout_mask_and_follows_weight_updates():
     """MC-dropout-style head masks (a training-mode ensemble), and weights changed in
     place after the layouts were cached (AdaRIP's fine-tune does that)."""
-    Decoder = _array_decoder(backend)
+    from rip_core.plan.fast_numba import NumbaDecoder as Decoder
+
     model = EnsembleImitativeModel(ModelConfig(ensemble_size=3, dropout=0.3), seed=4).train()
     ctx = model.encode(torch.rand(1, 5, 64, 64), torch.rand(1, 3))
     assert ctx.head_mask is not None
@@ -351,79 +352,12 @@ def _tied_loglik_and_autograd(op):
     return ll, want
 
 
-@pytest.mark.parametrize("operator", OPERATORS[:1] + OPERATORS[2:])
-def test_numpy_operator_gradients_equal_autograd(operator):
-    op = parse_operator(operator)
-    ll, want = _tied_loglik_and_autograd(op)
-    value, got = fast_numpy.operator_value_grad_np(op, ll.numpy())
-    np.testing.assert_allclose(value, op(ll).numpy(), rtol=1e-6, atol=1e-5)
-    np.testing.assert_allclose(got, want.numpy(), rtol=1e-5, atol=1e-6)
-
-
-@pytest.mark.parametrize("kind, reach", [("route", 8.0), ("route", None), ("points", None)])
-def test_numpy_route_and_points_goal_gradients_equal_autograd(kind, reach):
-    y = _plans()
-    goals = torch.tensor([[6.0, 0.5], [12.0, 2.0], [18.0, 6.0]])
-    x = y.clone().requires_grad_(True)
-    v_ref = route_loglik(x, goals, 0.7, reach) if kind == "route" else goal_loglik(x, goals, 0.7)
-    (g_ref,) = torch.autograd.grad(v_ref.sum(), x)
-    v, g = fast_numpy.GOAL_GRADIENTS_NP[kind](y.numpy(), fast_numpy.GoalNP(goals.numpy(), 0.7, reach))
-    np.testing.assert_allclose(v, v_ref.detach().numpy(), rtol=1e-6, atol=1e-4)
-    np.testing.assert_allclose(g, g_ref.numpy(), rtol=1e-4, atol=1e-4)
-    assert np.abs(g).max() > 0.1
-
-
-def test_numpy_lane_goal_gradient_equals_autograd(recorded):
-    from rip_core.plan.corridor import lane_loglik
-
-    corridor = recorded[3][1]
-    y = _plans(30, seed=2)
-    x = y.clone().requires_grad_(True)
-    v_ref = lane_loglik(x, corridor, 0.5, 1.0, 16.0)
-    (g_ref,) = torch.autograd.grad(v_ref.sum(), x)
-    goal = fast_numpy.GoalNP(np.zeros((1, 2), np.float32), 0.5, 16.0, corridor, 1.0)
-    for _ in range(2):  # the second call reads the cached segment constants
-        v, g = fast_numpy.GOAL_GRADIENTS_NP["lane"](y.numpy(), goal)
-        np.testing.assert_allclose(v, v_ref.detach().numpy(), rtol=1e-6, atol=1e-4)
-        np.testing.assert_allclose(g, g_ref.numpy(), rtol=1e-4, atol=1e-5)
-    assert (g_ref != 0).any()
-
-
-def test_numpy_adam_is_torch_adam():
-    g = torch.Generator().manual_seed(3)
-    p_ref = torch.randn(4, 8, 2, generator=g)
-    p = p_ref.numpy().copy()
-    p_ref.requires_grad_(True)
-    opt = torch.optim.Adam([p_ref], lr=0.3)
-    adam = fast_numpy._AdamNP(p, 0.3)
-    for _ in range(6):
-        ascent = torch.randn(4, 8, 2, generator=g)
-        p_ref.grad = -ascent
-        opt.step()
-        adam.ascend(p, ascent.numpy())
-    np.testing.assert_allclose(p, p_ref.detach().numpy(), rtol=1e-6, atol=1e-6)
-
-
-def test_numpy_blas_runs_one_thread_in_the_loop_and_is_restored():
-    lib = fast_numpy.openblas()
-    if lib is None:
-        pytest.skip("NumPy's BLAS is not its bundled OpenBLAS here")
-    get, set_ = lib
-    before = int(get())
-    set_(2)
-    try:
-        with fast_numpy._OneBlasThread():
-            assert int(get()) == 1
-        assert int(get()) == 2
-    finally:
-        set_(before)
-
-
 # ----------------------------------------------------------------------------- kernel details
 
 
 def test_workspace_is_reused_at_200_restarts():
-    """Past the old 1 << 19 cap (N > 51 at K = 5) every forward allocated its buffers afresh."""
+    """A planner's largest problems (N = 200 restarts at K = 5) fit the pool's caps: the
+    workspace is taken and given back, not allocated afresh on every forward."""
     model = EnsembleImitativeModel(ModelConfig(ensemble_size=5), seed=0).eval()
     ctx = model.encode(torch.zeros(1, 5, 64, 64), torch.zeros(1, 3))
     y = _plans(200)
@@ -468,9 +402,8 @@ def test_numba_operator_gradients_equal_autograd(operator):
 
     op = parse_operator(operator)
     ll, want = _tied_loglik_and_autograd(op)
-    code, member, m, lam = fast_numba._operator_args(op, 5)
     value, got = np.empty(12, np.float32), np.empty((5, 12), np.float32)
-    fast_numba._operator(code, member, m, lam, ll.numpy(), value, got)
+    fast_numba._operator(fast_numba._operator_args(op, 5), ll.numpy(), value, got)
     # the kernel sums in float64: against the float64 value (mean_var's float32 one
     # cancels to ~3e-5 relative here)
     np.testing.assert_allclose(value, op(ll.double()).numpy(), rtol=1e-6, atol=1e-5)
@@ -483,9 +416,9 @@ def _numba_goal(kind, y, goals, eps, reach, corridor=None, half_width=None):
     from rip_core.plan import fast_numba
 
     N, T, _ = y.shape
-    consts = fast_numba._goal_constants(kind, np.asarray(goals, np.float32), eps, reach, corridor, half_width, T)
+    goal = fast_numba._goal_constants(kind, np.asarray(goals, np.float32), eps, reach, corridor, half_width, T)
     gv, gg = np.zeros(N), np.zeros((N, T, 2))
-    fast_numba._goal(fast_numba.GOAL_CODES[kind], y.numpy().copy(), *consts, np.empty(consts[2].shape[1], np.float32), gv, gg)
+    fast_numba._goal(goal, y.numpy().copy(), np.empty(goal.LA.shape[1], np.float32), gv, gg)
     return gv, gg
 
 
@@ -538,36 +471,6 @@ def test_numba_adam_is_torch_adam():
 
 
 @needs_numba
-def test_numba_loop_runs_a_python_goal_gradient_between_compiled_iterations(shipped, recorded, monkeypatch):
-    """A goal term whose closed form was replaced (register_goal_gradient_np) cannot run
-    inside the compiled loop: the iterations then go one compiled call at a time, with
-    the Python function between them, and plan as the compiled loop does."""
-    obs, corridor = recorded[1]
-    model = shipped.model
-    ctx = encode_observation(model, obs, shipped.normaliser)
-    want, got, calls = {}, {}, []
-
-    def route(y, g):
-        calls.append(1)
-        return fast_numpy.route_value_grad_np(y, g)
-
-    for steps in (1, None):
-        kw = {} if steps is None else {"steps": steps}
-        p = make_planner("gradient", fast="numba", goal="route", **kw)
-        p.reset(7)
-        want[steps] = p.plan(model, ctx, obs.goals, "cvar(0.4)", 0.5)
-        with monkeypatch.context() as m:
-            m.setitem(fast_numpy.GOAL_GRADIENTS_NP, "route", route)
-            calls.clear()
-            p.reset(7)
-            got[steps] = p.plan(model, ctx, obs.goals, "cvar(0.4)", 0.5)
-        assert len(calls) == p.steps + 1 and got[steps].info["backend"] == "numba"
-    _assert_every_restart_agrees(got[1], want[1])
-    np.testing.assert_allclose(got[1].info["objective_trace"], want[1].info["objective_trace"], rtol=1e-5, atol=1e-3)  # float32 goal values there
-    _assert_same_choice(got[None], want[None])
-
-
-@needs_numba
 def test_on_a_cpu_without_avx2_and_fma_the_default_is_the_torch_loop_with_one_line_saying_so():
     """``NUMBA_CPU_NAME=generic`` (baseline x86-64, numba's own setting) in a fresh process:
     the default and ``fast=True`` take the torch loop and say why once; ``"numba"`` asked
@@ -578,8 +481,8 @@ def test_on_a_cpu_without_avx2_and_fma_the_default_is_the_torch_loop_with_one_li
 
     code = (
         "from rip_core.plan.planners import make_planner, numba_target_missing\n"
-        "print(numba_target_missing(), make_planner('gradient').fast_backend, make_planner('gradient', fast=True).fast_backend,"
-        " make_planner('hybrid').fast_backend, make_planner('gradient', fast='numba').fast_backend)\n"
+        "print(numba_target_missing(), make_planner('gradient').loop, make_planner('gradient', fast=True).loop,"
+        " make_planner('hybrid').loop, make_planner('gradient', fast='numba').loop)\n"
     )
     env = {**os.environ, "NUMBA_CPU_NAME": "generic"}
     env.pop("NUMBA_CPU_FEATURES", None)
@@ -605,8 +508,8 @@ def test_numba_is_asked_for_clearly_and_the_default_does_without_it(monkeypatch)
     with pytest.raises(ImportError, match="RIP_FAST_PLANNER"):
         make_planner("gradient")
     monkeypatch.delenv("RIP_FAST_PLANNER")
-    assert make_planner("gradient").fast_backend == "torch"  # the default without numba
-    assert make_planner("gradient", fast=True).fast_backend == "torch"
+    assert make_planner("gradient").loop == "torch"  # the default without numba
+    assert make_planner("gradient", fast=True).loop == "torch"
 
 
 # ----------------------------------------------------------------------------- the numba sampler, gemm and goal values

@@ -20,7 +20,7 @@ log-densities of a flat-topped corridor and a one-sided Gaussian on progress).
 
 ``lane_loglik`` is written with differentiable torch/numpy ops (autograd gives the
 gradient); ``lane_value_and_grad`` gives the same value and its gradient in closed form
-(no autograd), for the planners' fast loops (``plan.fast``, ``plan.fast_numpy``), on the
+(no autograd), for the planners' closed-form loops (``plan.fast``, ``plan.fast_numba``), on the
 segment constants ``lane_constants`` makes once per decision:
 
     d/dy_t corridor = -relu(d_t - h) / eps^2 * (y_t - p_t) / d_t        p_t: nearest point of C

@@ -1,12 +1,13 @@
-"""The gradient planner's fast path: Adam on plans without the autograd engine.
+"""The gradient planner's torch loop without the autograd engine: closed-form gradients.
 
 ``GradientPlanner.optimise`` (``rip_core.plan.planners``) maximises
 
     s(y) = ⊕_k log q_k(y|x) + w_G log p(G|y)                 # Eq. (generic-objective)
 
-with ``torch.autograd.grad`` and ``torch.optim.Adam``: that is the REFERENCE path
-(``GradientPlanner(fast=False)``). This module does the same iterations with every
-gradient written out, for an ``EnsembleImitativeModel`` context of one observation:
+in one torch Adam loop (``planners._adam_loop``). Its reference iterate takes the
+gradient through ``torch.autograd`` and steps ``torch.optim.Adam`` (``fast="autograd"``);
+``ClosedFormAscent`` here gives the same iterates with every gradient written out, for an
+``EnsembleImitativeModel`` context of one observation (``fast="torch"``):
 
 - the fused ensemble decoder's forward and its hand-written backward called directly
   (``model.fused_decoder``: a ``rip_core.learn.gru_kernel.FusedDecoder``), on one
@@ -16,21 +17,19 @@ gradient written out, for an ``EnsembleImitativeModel`` context of one observati
   argmax member (ties shared evenly, as autograd's ``amin`` / ``amax`` do), ``ma``
   1/K, ``cvar(alpha)`` 1/m on the m = ceil(alpha K) lowest members, ``mean_var(lambda)``
   1/K - 2 lambda (log q_k - mean) / K;
-- the goal term's value and gradient together (``GOAL_GRADIENTS``): ``lane`` in closed
-  form (``corridor.lane_value_and_grad``), ``route`` in closed form (-e / eps^2 for the
-  offset e of each point from its nearest route segment, and
-  -(y_T - g_G) / reach^2 on the end point), ``points`` in closed form (softmax-weighted
-  -(y_T - g) / eps^2); any other goal term falls back to autograd on the goal term alone
-  (``autograd_goal_grad``), and ``register_goal_gradient`` adds a closed form;
+- the goal term's value and gradient together (``GOAL_GRADIENTS``, one closed form for
+  each of ``rip_core.names.GOAL_LIKELIHOODS``): ``lane`` (``corridor.lane_value_and_grad``),
+  ``route`` (-e / eps^2 for the offset e of each point from its nearest route segment,
+  and -(y_T - g_G) / reach^2 on the end point), ``points`` (softmax-weighted
+  -(y_T - g) / eps^2);
 - Adam updated in place with ``torch.optim.Adam``'s single-tensor arithmetic (same
   operations in the same order);
 - everything under ``torch.inference_mode`` (no version counters, no autograd keys).
 
 The iterates, the best-iterate rule and the returned values are the reference's; the
-two paths differ by float rounding in the gradients only (tests/test_fastpath.py checks
-that both choose the same plans, to 1e-4 m, on recorded Town scenes for every operator).
-Models without the fused decoder (a single ``ImitativeModel``, MC dropout, duck-typed
-stubs) take the reference path.
+two differ by float rounding in the gradients only (tests/test_fastpath.py checks that
+both choose the same plans on recorded Town scenes for every operator). The numba loop
+(``rip_core.plan.fast_numba``) compiles the same iterations.
 """
 
 from __future__ import annotations
@@ -40,19 +39,11 @@ from typing import Any, Callable
 
 import torch
 
-from .aggregate import Operator, goal_term, planner_reach
+from .aggregate import Operator, planner_reach
 
 Tensor = torch.Tensor
 
-__all__ = [
-    "fast_supported",
-    "optimise_fast",
-    "operator_grad",
-    "operator_value_grad",
-    "GOAL_GRADIENTS",
-    "register_goal_gradient",
-    "autograd_goal_grad",
-]
+__all__ = ["fast_supported", "ClosedFormAscent", "operator_grad", "operator_value_grad", "GOAL_GRADIENTS"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -183,32 +174,13 @@ def lane_value_grad(y: Tensor, g: _Goal) -> tuple[Tensor, Tensor]:
     return lane_value_and_grad(y, None, g.epsilon, c["half_width"], g.reach, constants=c["lane"])
 
 
-def autograd_goal_grad(kind: str) -> Callable[[Tensor, _Goal], tuple[Tensor, Tensor]]:
-    """Fallback for a goal term without a closed form: ``aggregate.goal_term(kind)`` and
-    autograd on it ALONE (a small graph; the decoder and the operator stay closed-form)."""
-
-    def value_grad(y: Tensor, g: _Goal) -> tuple[Tensor, Tensor]:
-        with torch.inference_mode(False), torch.enable_grad():
-            yy = y.clone().requires_grad_(True)  # a normal tensor (y may be an inference tensor)
-            reach = 0.0 if g.reach is None else g.reach  # resolved already: None means none here
-            v = goal_term(yy, g.goals.clone(), g.epsilon, kind, reach, g.corridor, g.half_width)
-            (gr,) = torch.autograd.grad(v.sum(), yy)
-        return v.detach(), gr
-
-    return value_grad
-
-
-#: goal term name -> ``(y [N,T,2], goal) -> (value [N], d value / dy [N,T,2])``
+#: goal likelihood -> ``(y [N,T,2], goal) -> (value [N], d value / dy [N,T,2])``, one for
+#: each of ``rip_core.names.GOAL_LIKELIHOODS``
 GOAL_GRADIENTS: dict[str, Callable[[Tensor, _Goal], tuple[Tensor, Tensor]]] = {
     "lane": lane_value_grad,
     "route": route_value_grad,
     "points": points_value_grad,
 }
-
-
-def register_goal_gradient(kind: str, fn: Callable[[Tensor, _Goal], tuple[Tensor, Tensor]]) -> None:
-    """Give goal term ``kind`` a closed-form value-and-gradient for the fast path."""
-    GOAL_GRADIENTS[kind] = fn
 
 
 # ----------------------------------------------------------------------------- Adam
@@ -241,65 +213,49 @@ class _Adam:
 # ----------------------------------------------------------------------------- the loop
 
 
-def optimise_fast(
-    planner: Any,
-    model: Any,
-    ctx: Any,
-    y0: Tensor,
-    goals: Any,
-    op: Operator,
-    epsilon: float,
-    steps: int | None = None,
-) -> tuple[Tensor, Tensor, Tensor, dict]:
-    """``GradientPlanner.optimise`` without autograd (same arguments, same returns):
-    ``(best_y [N,T,2], best_loglik [K,N], best_score [N], info)``."""
-    steps = planner.steps if steps is None else int(steps)
-    w_goal = float(planner.goal_weight)
-    with torch.inference_mode():
-        y = y0.detach().clone()
-        use_goal = goals is not None and w_goal != 0.0
-        if use_goal:
-            gt = torch.as_tensor(goals, dtype=y.dtype, device=y.device).reshape(-1, 2)
-            use_goal = gt.shape[0] > 0
-        if use_goal:
-            kind = planner.goal
-            value_grad = GOAL_GRADIENTS.get(kind) or autograd_goal_grad(kind)
-            reach = planner_reach(planner, kind)
-            goal = _Goal(gt, epsilon, reach, getattr(planner, "_corridor", None), getattr(planner, "half_width", None))
-        dec = model.fused_decoder(ctx, y)
-        adam = _Adam(y, planner.lr)
-        best_y = y0.detach().clone()
-        best_s = torch.full(y0.shape[:1], -math.inf, dtype=y0.dtype, device=y0.device)
-        best_ll = None
-        trace: list[float] = []
-        s_init = s_last = None
-        try:
-            for i in range(steps + 1):
-                last = i == steps
-                ll = dec.forward(y)  # [K, N]
-                s, g_op = operator_value_grad(op, ll)
-                if use_goal:
-                    gv, gg = value_grad(y, goal)
-                    s = torch.add(s, gv, alpha=w_goal)
-                sd = torch.nan_to_num(s, nan=-math.inf, posinf=math.inf, neginf=-math.inf)
-                if best_ll is None:
-                    best_ll = ll.clone()
-                    s_init = sd.clone()
-                better = sd > best_s  # keep the best iterate of every restart
-                best_s = torch.where(better, sd, best_s)
-                best_y = torch.where(better[:, None, None], y, best_y)
-                best_ll = torch.where(better[None, :], ll, best_ll)
-                trace.append(float(sd.max()))
-                if last:
-                    s_last = sd
-                    break
-                # ds/dy: the decoder's backward of d⊕/dll, plus w_G d goal/dy; Adam ascends on it
-                grad = dec.grad_y(g_op)
-                if use_goal:
-                    grad.add_(gg, alpha=w_goal)
-                torch.nan_to_num_(grad, nan=0.0, posinf=0.0, neginf=0.0)
-                adam.ascend(y, grad)
-        finally:
-            dec.close()
-        info = {"steps": steps, "objective_init": s_init.cpu().numpy(), "objective_last": s_last.cpu().numpy(), "objective_trace": trace, "fast": True, "backend": "torch"}
-    return best_y, best_ll, best_s, info
+class ClosedFormAscent:
+    """The torch loop's iterate with closed-form gradients (see the module docstring), for
+    ``planners._adam_loop``: ``evaluate(last) -> (y, log q [K, N], objective [N])``, then
+    ``ascend()`` steps Adam up the objective's gradient at that iterate."""
+
+    def __init__(self, planner: Any, model: Any, ctx: Any, y0: Tensor, goals: Any, op: Operator, epsilon: float) -> None:
+        self.op, self.w_goal = op, float(planner.goal_weight)
+        self._mode = torch.inference_mode()
+        with torch.inference_mode():
+            self.y = y = y0.detach().clone()
+            self.use_goal = goals is not None and self.w_goal != 0.0
+            if self.use_goal:
+                gt = torch.as_tensor(goals, dtype=y.dtype, device=y.device).reshape(-1, 2)
+                self.use_goal = gt.shape[0] > 0
+            if self.use_goal:
+                kind = planner.goal
+                self.value_grad = GOAL_GRADIENTS[kind]
+                self.goal = _Goal(gt, epsilon, planner_reach(planner, kind), planner._corridor, planner.half_width)
+            self.dec = model.fused_decoder(ctx, y)
+            self.adam = _Adam(y, planner.lr)
+        self._g_op = self._gg = None
+
+    def __enter__(self):
+        self._mode.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        self.dec.close()
+        return self._mode.__exit__(*exc)
+
+    def evaluate(self, last: bool) -> tuple[Tensor, Tensor, Tensor]:
+        y = self.y
+        ll = self.dec.forward(y)  # [K, N]
+        s, self._g_op = operator_value_grad(self.op, ll)
+        if self.use_goal:
+            gv, self._gg = self.value_grad(y, self.goal)
+            s = torch.add(s, gv, alpha=self.w_goal)
+        return y, ll, torch.nan_to_num(s, nan=-math.inf, posinf=math.inf, neginf=-math.inf)
+
+    def ascend(self) -> None:
+        # ds/dy: the decoder's backward of d⊕/dll, plus w_G d goal/dy; Adam ascends on it
+        grad = self.dec.grad_y(self._g_op)
+        if self.use_goal:
+            grad.add_(self._gg, alpha=self.w_goal)
+        torch.nan_to_num_(grad, nan=0.0, posinf=0.0, neginf=0.0)
+        self.adam.ascend(self.y, grad)

@@ -1,11 +1,11 @@
-"""The gradient planner's fast path compiled with numba: the whole Adam loop of a
-decision in ONE compiled call, float32, no Python and no torch op inside it.
+"""The gradient planner's Adam loop compiled with numba: the whole loop of a decision in
+ONE compiled call, float32, no Python and no torch op inside it.
 
-``rip_core.plan.fast`` (torch ops) and ``rip_core.plan.fast_numpy`` (NumPy calls) run the
-same iterations as thousands of small library calls a decision, and the call overhead
-(7-11 us a torch op, ~1 us a NumPy call) is most of their cost, not the arithmetic.
-Here the loop is machine code (``numba.njit``, cached on disk): one call per decision
-runs every iteration,
+The torch loop (``rip_core.plan.planners._adam_loop`` with ``fast.ClosedFormAscent``)
+runs the same iterations as thousands of small torch calls a decision, and the call
+overhead is most of its cost, not the arithmetic. Here the loop is machine code
+(``numba.njit``, cached on disk): one call per decision (``_decide``) runs every
+iteration,
 
 - the fused ensemble decoder's forward, member by member and step by step: a step's
   ``[h_i; s_i] -> [mu head, scale head, -r, -z, W_hn h + b_hn]`` product is a small gemm
@@ -16,38 +16,34 @@ runs every iteration,
   instead of libm's scalar one), and the Gaussian terms (softplus, log sigma through
   ``_logf``) in one vectorised pass a plan;
 - its backward in the plans only, one gemm a step against the transposed weights;
-- the operator's gradient in closed form (``single``, ``bcm``, ``ma``, ``wcm``,
-  ``cvar``, ``mean_var``: the formulas of ``fast.operator_value_grad``);
-- the goal term's value and gradient in closed form (``route``, ``lane``, ``points``,
-  the formulas of ``fast.GOAL_GRADIENTS``);
+- the operator's gradient in closed form (every operator: the formulas of
+  ``fast.operator_value_grad``);
+- the goal term's value and gradient in closed form (every goal likelihood, ``route``,
+  ``lane``, ``points``: the formulas of ``fast.GOAL_GRADIENTS``);
 - Adam (``torch.optim.Adam``'s single-tensor arithmetic) and the best-iterate rule.
 
-Beside the loop: ``sample_numba``, the restarts' ancestral sampling (the same torch
-normals, so the same plans as the torch sampler), and ``goal_values_numba``, the step
-record's goal term of the final candidates.
-
-A goal term without a numba closed form (one registered with
-``fast_numpy.register_goal_gradient_np``, or a replaced built-in) runs the same
-compiled pieces one iteration at a time, with that goal term's NumPy function (or
-autograd on the goal term alone) between them.
+The kernels take their inputs grouped: ``DecoderArrays`` (the decision's decoder),
+``OperatorArgs``, ``GoalArgs`` and ``Best`` (what a decision fills). Beside the loop:
+``sample_numba``, the restarts' ancestral sampling (the same torch normals, so the same
+plans as the torch sampler), and ``goal_values_numba``, the step record's goal term of
+the final candidates.
 
 Same iterates as the reference up to float rounding (FMA contraction is the only
 fast-math flag; exp, tanh and the sums round differently from torch's):
-tests/test_fastpath.py checks that it chooses the same plans as the autograd path, to
-1e-4 m, on recorded Town scenes for every operator and goal term. The weight layouts
-are cached per model and rebuilt when a density parameter changes (as
-``fast_numpy.decoder_weights``). It is the gradient planner's default where numba
-imports (``planners.fast_backend``; ``GradientPlanner(fast="numba")`` /
-``RIP_FAST_PLANNER=numba`` ask for it explicitly); this module needs numba
-(``import`` fails without it). The first decision of a process with an empty
-compilation cache compiles the kernels (~30 s of CPU here); later processes load them
-from the cache (~0.5 s).
+tests/test_fastpath.py checks that it chooses the same plans as the autograd path on
+recorded Town scenes for every operator and goal term. The weight layouts are cached
+per model and rebuilt when a density parameter changes. It is the gradient planner's
+default where numba imports and the CPU has AVX2 and FMA (``planners.planner_loop``);
+this module needs numba (``import`` fails without it). The first decision of a process
+with an empty compilation cache compiles the kernels; later processes load them from
+the cache (benchmarks/bench_planning.py times both).
 """
 
 from __future__ import annotations
 
 import math
 import weakref
+from collections import namedtuple
 from typing import Any
 
 import numpy as np
@@ -58,9 +54,9 @@ from numba.core import cgutils
 from numba.extending import intrinsic
 
 from .aggregate import Operator, planner_reach
-from . import fast_numpy as _fnp
 
-__all__ = ["optimise_numba", "sample_numba", "goal_values_numba", "NumbaDecoder", "numba_weights", "OPERATOR_CODES", "GOAL_CODES"]
+__all__ = ["optimise_numba", "sample_numba", "goal_values_numba", "NumbaDecoder", "numba_weights", "OPERATOR_CODES", "GOAL_CODES",
+           "DecoderArrays", "OperatorArgs", "GoalArgs", "Best"]
 
 _F32 = np.float32
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -70,10 +66,31 @@ _LOG_2PI = math.log(2.0 * math.pi)
 #: that branch stops LLVM from vectorising any loop with a division in it)
 _JIT = dict(cache=True, nogil=True, fastmath={"contract"}, error_model="numpy")
 
-#: operator name -> the kernels' code
+#: operator name -> the kernels' code (every one of ``aggregate.OPERATOR_NAMES``)
 OPERATOR_CODES = {"single": 0, "bcm": 1, "ma": 2, "wcm": 3, "cvar": 4, "mean_var": 5}
-#: goal kind -> the kernels' code (0: no goal term)
+#: goal likelihood -> the kernels' code (every one of ``rip_core.names.GOAL_LIKELIHOODS``; 0: no goal term)
 GOAL_CODES = {"route": 1, "lane": 2, "points": 3}
+
+# What the kernels take, grouped (numba passes namedtuples of arrays and scalars as they are):
+
+#: one decision's decoder (``_layouts``): ``ps`` plan scale [m], ``min_scale`` (the std
+#: floor), ``const`` (the density's constant), the step gemm ``WF [K, CP, RFP]`` and its
+#: bias ``BF [K, RFP]`` (the context's part folded in), its transpose ``WB [K, RFP, CPB]``,
+#: the n input projection's position columns ``WN [K, D, H]`` and the context's part of
+#: it ``GN [K, H]``, the initial state ``H0 [K, H]``
+DecoderArrays = namedtuple("DecoderArrays", "ps min_scale const WF BF WB WN GN H0")
+#: the operator (``_operator_args``): its code, ``member`` (single), ``m`` (cvar: the
+#: members averaged), ``lam`` (mean_var)
+OperatorArgs = namedtuple("OperatorArgs", "code member m lam")
+#: the goal term (``_goal_constants``): its code (0: none), the weight w_G, ``gf`` float64
+#: ``[eps, reach, const / target, half width, far x, far y]`` and the arrays of its kind
+#: (``GL`` the points; ``LA``, ``LAB`` the segments; ``PW``, ``PB``, ``TAB`` the lane's
+#: projection and table; dummies where the kind has none)
+GoalArgs = namedtuple("GoalArgs", "code weight gf GL LA LAB PW PB TAB")
+#: what a decision fills: each restart's best iterate ``y [N, T, D]``, its log q
+#: ``ll [K, N]`` and score ``s [N]``, the first and last iterates' scores, and the
+#: per-iterate max ``trace [steps + 1]``
+Best = namedtuple("Best", "y ll s s_init s_last trace")
 
 # float32 constants (a Python float would promote the arithmetic to float64)
 _ZERO, _ONE, _HALF, _TWO = _F32(0.0), _F32(1.0), _F32(0.5), _F32(2.0)
@@ -376,9 +393,11 @@ def _buffers(K, N, T, H, D, CP, RFP, CPB):
 
 
 @njit(**_JIT)
-def _forward(y, ps, min_scale, const, WF, WT, BF, WN, GN, H0, INP, X, NS, HT, Z, SIG, SG, SS, ll):
-    """log q_k(y|x) of ``y [N, T, D]`` under every member -> ``ll [K, N]`` (float32),
-    keeping what the backward reads."""
+def _forward(y, dec, bufs, ll):
+    """log q_k(y|x) of ``y [N, T, D]`` under every member (``dec``: ``DecoderArrays``) ->
+    ``ll [K, N]`` (float32), keeping what the backward reads in ``bufs`` (``_buffers``)."""
+    ps, min_scale, const, WF, BF, WT, WN, GN, H0 = dec.ps, dec.min_scale, dec.const, dec.WF, dec.BF, dec.WB, dec.WN, dec.GN, dec.H0
+    INP, X, NS, HT, Z, SIG, SG, SS = bufs[0], bufs[1], bufs[2], bufs[3], bufs[4], bufs[5], bufs[6], bufs[7]
     K, CP, RFP = WF.shape
     N, T, D = y.shape
     H = H0.shape[1]
@@ -441,8 +460,11 @@ def _forward(y, ps, min_scale, const, WF, WT, BF, WN, GN, H0, INP, X, NS, HT, Z,
 
 
 @njit(**_JIT)
-def _backward(G, ps, WB, WN, INP, X, NS, Z, SIG, SG, DG, DGIN, DIN, DHD, DH, DS, ZB, GY):
-    """``GY [N, T, D]`` = d(sum_k,n G[k, n] ll[k, n]) / dy at the last forward's y."""
+def _backward(G, dec, bufs, GY):
+    """``GY [N, T, D]`` = d(sum_k,n G[k, n] ll[k, n]) / dy at the last forward's y (``bufs``)."""
+    ps, WB, WN = dec.ps, dec.WB, dec.WN
+    INP, X, NS, Z, SIG, SG = bufs[0], bufs[1], bufs[2], bufs[4], bufs[5], bufs[6]
+    DG, DGIN, DIN, DHD, DH, DS, ZB = bufs[8], bufs[9], bufs[10], bufs[11], bufs[12], bufs[13], bufs[14]
     K, T, N, RFP = X.shape
     D = Z.shape[3]
     H = NS.shape[3]
@@ -495,8 +517,10 @@ def _backward(G, ps, WB, WN, INP, X, NS, Z, SIG, SG, DG, DGIN, DIN, DHD, DH, DS,
 
 
 @njit(**_JIT)
-def _operator(code, member, m, lam, ll, s, gop):
-    """``s [N] = op(ll)``, ``gop [K, N] = d op / d ll`` (ties share the gradient evenly)."""
+def _operator(op, ll, s, gop):
+    """``s [N] = op(ll)``, ``gop [K, N] = d op / d ll`` (ties share the gradient evenly);
+    ``op``: ``OperatorArgs``."""
+    code, member, m, lam = op.code, op.member, op.m, op.lam
     K, N = ll.shape
     for n in range(N):
         if code == 0:  # single
@@ -665,16 +689,17 @@ def _points(y, GL, eps, gv, gg):
 
 
 @njit(**_JIT)
-def _goal(code, y, gf, GL, LA, LAB, PW, PB, TAB, D2, gv, gg):
-    """The goal term ``code`` (GOAL_CODES) on its constants: ``gf`` float64
-    ``[eps, reach, const / target, half width, far x, far y]``."""
+def _goal(goal, y, D2, gv, gg):
+    """The goal term's value ``gv [N]`` and gradient ``gg [N, T, D]`` (``goal``: ``GoalArgs``;
+    ``D2``: scratch of the segments' count)."""
+    code, gf = goal.code, goal.gf
     eps, reach = gf[0], gf[1]
     if code == 1:
-        _route(y, LA, LAB, PB, gf[4:6], gf[2], eps, reach, gv, gg)
+        _route(y, goal.LA, goal.LAB, goal.PB, gf[4:6], gf[2], eps, reach, gv, gg)
     elif code == 2:
-        _lane(y, LA, LAB, PW, PB, TAB, gf[2], eps, gf[3], reach, D2, gv, gg)
+        _lane(y, goal.LA, goal.LAB, goal.PW, goal.PB, goal.TAB, gf[2], eps, gf[3], reach, D2, gv, gg)
     elif code == 3:
-        _points(y, GL, eps, gv, gg)
+        _points(y, goal.GL, eps, gv, gg)
 
 
 # ----------------------------------------------------------------------------- Adam, best iterate
@@ -726,30 +751,32 @@ def _best(y, ll, s, best_y, best_ll, best_s, first):
 
 
 @njit(**_JIT)
-def _decide(y, steps, lr, w_goal, op_code, member, m, lam, goal_code, gf, GL, LA, LAB, PW, PB, TAB,
-            ps, min_scale, const, WF, BF, WB, WN, GN, H0, best_y, best_ll, best_s, s_init, s_last, trace):
-    """The whole decision: ``steps`` Adam steps on ``y [N, T, D]`` (in place), the
-    objective at every iterate; the best iterate of every restart into ``best_*``.
+def _decide(y, steps, lr, op, goal, dec, best):
+    """The whole decision: ``steps`` Adam steps (rate ``lr``) on ``y [N, T, D]`` (in place),
+    the objective (``op``: ``OperatorArgs``, ``goal``: ``GoalArgs``, through ``dec``:
+    ``DecoderArrays``) at every iterate; each restart's best iterate into ``best``
+    (``Best``).
 
     The restarts are independent (the operator and the goal term act plan by plan, Adam
     elementwise), so they run in chunks of ``CHUNK`` plans, every iteration of one chunk
     before the next: the work arrays stay the size of one chunk (in L2 here), and the
     cost is linear in N (one array for all N spills to memory at N ~ 100 and beyond).
-    ``trace`` is the max over all plans of each iterate, as one pass over N gives it."""
+    ``best.trace`` is the max over all plans of each iterate, as one pass over N gives it."""
     N, T, D = y.shape
-    K, CP, RFP = WF.shape
-    H = H0.shape[1]
+    K, CP, RFP = dec.WF.shape
+    H = dec.H0.shape[1]
+    trace = best.trace
     trace[:] = -np.inf
     ctrace = np.empty(trace.shape[0], np.float64)
-    full = _buffers(K, min(N, CHUNK), T, H, D, CP, RFP, WB.shape[2])  # made once, reused by every full chunk
-    rest = full if N % CHUNK == 0 else _buffers(K, N % CHUNK, T, H, D, CP, RFP, WB.shape[2])  # the last, shorter chunk's
+    full = _buffers(K, min(N, CHUNK), T, H, D, CP, RFP, dec.WB.shape[2])  # made once, reused by every full chunk
+    rest = full if N % CHUNK == 0 else _buffers(K, N % CHUNK, T, H, D, CP, RFP, dec.WB.shape[2])  # the last, shorter chunk's
     for a in range(0, N, CHUNK):
         b = min(N, a + CHUNK)
         bll = np.empty((K, b - a), np.float32)
         bufs = full if b - a == min(N, CHUNK) else rest
-        _decide_chunk(y[a:b], steps, lr, w_goal, op_code, member, m, lam, goal_code, gf, GL, LA, LAB, PW, PB, TAB,
-                      ps, min_scale, const, WF, BF, WB, WN, GN, H0, best_y[a:b], bll, best_s[a:b], s_init[a:b], s_last[a:b], ctrace, bufs)
-        best_ll[:, a:b] = bll
+        chunk = Best(best.y[a:b], bll, best.s[a:b], best.s_init[a:b], best.s_last[a:b], ctrace)
+        _decide_chunk(y[a:b], steps, lr, op, goal, dec, chunk, bufs)
+        best.ll[:, a:b] = bll
         for i in range(trace.shape[0]):
             trace[i] = max(trace[i], ctrace[i])
 
@@ -759,39 +786,36 @@ CHUNK = 10
 
 
 @njit(**_JIT)
-def _decide_chunk(y, steps, lr, w_goal, op_code, member, m, lam, goal_code, gf, GL, LA, LAB, PW, PB, TAB,
-                  ps, min_scale, const, WF, BF, WB, WN, GN, H0, best_y, best_ll, best_s, s_init, s_last, trace, bufs):
+def _decide_chunk(y, steps, lr, op, goal, dec, best, bufs):
     """``_decide`` on one chunk of plans (all arrays the chunk's, C-contiguous; ``bufs``
     the work arrays of ``_buffers`` for this chunk's size)."""
-    K, CP, RFP = WF.shape
+    K = dec.WF.shape[0]
     N, T, D = y.shape
-    H = H0.shape[1]
-    INP, X, NS, HT, Z, SIG, SG, SS, DG, DGIN, DIN, DHD, DH, DS, ZB = bufs
     ll = np.empty((K, N), np.float32)
     s = np.empty(N, np.float32)
     gop = np.empty((K, N), np.float32)
     gv = np.zeros(N, np.float64)
     gg = np.zeros((N, T, D), np.float64)
-    D2 = np.empty(LA.shape[1], np.float32)
+    D2 = np.empty(goal.LA.shape[1], np.float32)
     grad = np.empty((N, T, D), np.float32)
     m1 = np.zeros((N, T, D), np.float32)
     v2 = np.zeros((N, T, D), np.float32)
-    wg = np.float32(w_goal)
+    wg = np.float32(goal.weight)
     for i in range(steps + 1):
-        _forward(y, ps, min_scale, const, WF, WB, BF, WN, GN, H0, INP, X, NS, HT, Z, SIG, SG, SS, ll)
-        _operator(op_code, member, m, lam, ll, s, gop)
-        if goal_code > 0:
-            _goal(goal_code, y, gf, GL, LA, LAB, PW, PB, TAB, D2, gv, gg)
+        _forward(y, dec, bufs, ll)
+        _operator(op, ll, s, gop)
+        if goal.code > 0:
+            _goal(goal, y, D2, gv, gg)
             for n in range(N):
                 s[n] = s[n] + wg * np.float32(gv[n])
-        trace[i] = _best(y, ll, s, best_y, best_ll, best_s, i == 0)
+        best.trace[i] = _best(y, ll, s, best.y, best.ll, best.s, i == 0)
         if i == 0:
-            s_init[:] = s
+            best.s_init[:] = s
         if i == steps:
-            s_last[:] = s
+            best.s_last[:] = s
             break
-        _backward(gop, ps, WB, WN, INP, X, NS, Z, SIG, SG, DG, DGIN, DIN, DHD, DH, DS, ZB, grad)
-        if goal_code > 0:
+        _backward(gop, dec, bufs, grad)
+        if goal.code > 0:
             for n in range(N):
                 for t in range(T):
                     for d in range(D):
@@ -803,11 +827,13 @@ def _decide_chunk(y, steps, lr, w_goal, op_code, member, m, lam, goal_code, gf, 
 
 
 @njit(**_JIT)
-def _sample(eps, ps, min_scale, WF, BF, WB, WN, GN, H0, out):
-    """Ancestral sampling (Eq. r2p2) of ``M`` plans per member: ``eps [T, K, M, D]``
-    standard normals (the torch stream, drawn outside) -> ``out [K, M, T, D]`` metres.
-    The step-t Gaussian reads the heads of h_{t+1}, whose gates read [h_t; s_t]: the
-    heads come first (the scale and mean head columns read h only), then s_{t+1}."""
+def _sample(eps, dec, out):
+    """Ancestral sampling (Eq. r2p2) of ``M`` plans per member (``dec``: ``DecoderArrays``):
+    ``eps [T, K, M, D]`` standard normals (the torch stream, drawn outside) ->
+    ``out [K, M, T, D]`` metres. The step-t Gaussian reads the heads of h_{t+1}, whose
+    gates read [h_t; s_t]: the heads come first (the scale and mean head columns read h
+    only), then s_{t+1}."""
+    ps, min_scale, WF, BF, WB, WN, GN, H0 = dec.ps, dec.min_scale, dec.WF, dec.BF, dec.WB, dec.WN, dec.GN, dec.H0
     K, CP, RFP = WF.shape
     T, _, M, D = eps.shape
     H = H0.shape[1]
@@ -840,15 +866,15 @@ def sample_numba(model: Any, ctx: Any, n: int, generator: "torch.Generator | Non
     through the compiled kernels -> ``[K, 1, n, T, D]`` metres. The normals are drawn
     as ``_sample_fast`` draws them (one ``torch.randn((K, n, D))`` a step, the same
     generator), so the same seed gives the same plans up to float rounding."""
-    dec = NumbaDecoder.__new__(NumbaDecoder)
-    _layouts(dec, model, ctx, numba_weights(model))
-    K, H, D, T, _ = dec.dims
+    dec = _layouts(model, ctx, numba_weights(model))
+    K, H = dec.H0.shape
+    D, T = dec.WN.shape[1], int(model.config.horizon)
     n = int(n)
     eps = np.empty((T, K, n, D), _F32)
     for t in range(T):
         eps[t] = torch.randn((K, n, D), generator=generator, dtype=torch.float32).numpy()
     out = np.empty((K, n, T, D), _F32)
-    _sample(eps, dec.ps, dec.min_scale, dec.WF, dec.BF, dec.WB, dec.WN, dec.GN, dec.H0, out)
+    _sample(eps, dec, out)
     return torch.from_numpy(out).reshape(K, 1, n, T, D)
 
 
@@ -874,11 +900,18 @@ def _round_up(x: int, m: int) -> int:
     return -(-x // m) * m
 
 
+def _weights_key(params: tuple[torch.Tensor, ...]) -> tuple:
+    """What identifies the density parameters as they are now (identity, storage,
+    version): the cached layouts are valid while it is the same."""
+    return tuple((id(p), p.data_ptr(), -1 if p.is_inference() else p._version) for p in params)
+
+
 def numba_weights(model: Any) -> _Weights:
     """The cached ``_Weights`` of an ``EnsembleImitativeModel`` (rebuilt when a density
-    parameter was changed in place or replaced since: ``fast_numpy``'s key)."""
+    parameter was changed in place or replaced since: AdaRIP's fine-tune updates them in
+    place)."""
     params = model.density_params()
-    key = _fnp.weights_key(params)
+    key = _weights_key(params)
     w = _CACHE.get(model)
     if w is not None and w.key == key:
         return w
@@ -916,22 +949,19 @@ class NumbaDecoder:
     then ``grad_y(g [K, N]) -> [N, T, 2]`` at the last forward's y."""
 
     def __init__(self, model: Any, ctx: Any, n: int) -> None:
-        _layouts(self, model, ctx, numba_weights(model))
-        K, H, D, T, _ = self.dims
-        N = int(n)
-        self.dims = (K, H, D, T, N)
-        self.bufs = _buffers(K, N, T, H, D, self.WF.shape[1], self.WF.shape[2], self.WB.shape[2])
+        self.dec = dec = _layouts(model, ctx, numba_weights(model))
+        K, H = dec.H0.shape
+        D, T, N = dec.WN.shape[1], int(model.config.horizon), int(n)
+        self.bufs = _buffers(K, N, T, H, D, dec.WF.shape[1], dec.WF.shape[2], dec.WB.shape[2])
         self.ll = np.empty((K, N), _F32)
         self.gy = np.empty((N, T, D), _F32)
 
     def forward(self, y: np.ndarray) -> np.ndarray:
-        INP, X, NS, HT, Z, SIG, SG, SS = self.bufs[:8]
-        _forward(np.ascontiguousarray(y, dtype=_F32), self.ps, self.min_scale, self.const, self.WF, self.WB, self.BF, self.WN, self.GN, self.H0, INP, X, NS, HT, Z, SIG, SG, SS, self.ll)
+        _forward(np.ascontiguousarray(y, dtype=_F32), self.dec, self.bufs, self.ll)
         return self.ll
 
     def grad_y(self, g: np.ndarray) -> np.ndarray:
-        INP, X, NS, HT, Z, SIG, SG, SS, DG, DGIN, DIN, DHD, DH, DS, ZB = self.bufs
-        _backward(np.ascontiguousarray(g, dtype=_F32), self.ps, self.WB, self.WN, INP, X, NS, Z, SIG, SG, DG, DGIN, DIN, DHD, DH, DS, ZB, self.gy)
+        _backward(np.ascontiguousarray(g, dtype=_F32), self.dec, self.bufs, self.gy)
         return self.gy
 
 
@@ -943,8 +973,12 @@ _NO1 = np.zeros(1, _F32)
 _NO4 = np.zeros((1, 4), _F32)
 
 
-def _goal_constants(kind: str, goals: np.ndarray, epsilon: float, reach: float | None, corridor: Any, half_width: float | None, T: int) -> tuple:
-    """``(gf, GL, LA, LAB, PW, PB, TAB)`` for ``_goal``; unused slots get dummies."""
+def _goal_constants(kind: str | None, goals: np.ndarray, epsilon: float, reach: float | None, corridor: Any, half_width: float | None, T: int, weight: float = 1.0) -> GoalArgs:
+    """The ``GoalArgs`` of goal likelihood ``kind`` (None: no goal term) for ``_goal``;
+    unused slots get dummies."""
+    if kind is None:
+        return GoalArgs(0, 0.0, np.zeros(6, np.float64), np.zeros((1, 2), np.float64), _NO2, _NO2, _NO2, _NO1, _NO4)
+    code, weight = GOAL_CODES[kind], float(weight)
     eps = float(epsilon)
     r = 0.0 if reach is None else float(reach)
     gf = np.zeros(6, np.float64)
@@ -958,7 +992,7 @@ def _goal_constants(kind: str, goals: np.ndarray, epsilon: float, reach: float |
         PB = (1.0 / np.maximum((ab * ab).sum(-1), 1e-9)).astype(_F32)
         gf[2] = -T * (0.5 * _LOG_2PI + math.log(eps) + 0.5e-12 / (eps * eps))
         gf[4:6] = g[-1]
-        return gf, GL, LA, LAB, PW, PB, TAB
+        return GoalArgs(code, weight, gf, GL, LA, LAB, PW, PB, TAB)
     if kind == "lane":
         from .corridor import LANE_HALF_WIDTH, check_lane_args, goals_corridor, lane_constants
 
@@ -969,46 +1003,33 @@ def _goal_constants(kind: str, goals: np.ndarray, epsilon: float, reach: float |
         LA, LAB = np.ascontiguousarray(c["a"].T), np.ascontiguousarray(c["ab"].T)
         PW, PB, TAB = np.ascontiguousarray(c["proj_w"]), np.ascontiguousarray(c["proj_b"]), np.ascontiguousarray(c["table"], dtype=_F32)
         gf[2], gf[3] = c["target"], hw
-        return gf, GL, LA, LAB, PW, PB, TAB
-    if kind == "points":
-        return gf, np.ascontiguousarray(goals, dtype=np.float64), LA, LAB, PW, PB, TAB
-    raise ValueError(kind)
-
-
-def _numba_goal(kind: str) -> bool:
-    """True when goal ``kind`` runs inside the compiled loop: a built-in kind whose
-    NumPy closed form has not been replaced by ``register_goal_gradient_np``."""
-    builtin = {"route": _fnp.route_value_grad_np, "lane": _fnp.lane_value_grad_np, "points": _fnp.points_value_grad_np}
-    return kind in GOAL_CODES and _fnp.GOAL_GRADIENTS_NP.get(kind) is builtin[kind]
+        return GoalArgs(code, weight, gf, GL, LA, LAB, PW, PB, TAB)
+    return GoalArgs(code, weight, gf, np.ascontiguousarray(goals, dtype=np.float64), LA, LAB, PW, PB, TAB)  # points
 
 
 # ----------------------------------------------------------------------------- entry
 
 
-def goal_values_numba(planner: Any, y: np.ndarray, goals: np.ndarray, epsilon: float, corridor: Any = None) -> "np.ndarray | None":
-    """log p(G|y) of plans ``y [N, T, 2]`` (float32) under ``planner``'s goal kind through
-    the compiled goal kernels -> ``[N]`` float64, or None for a kind without a compiled
-    closed form (the caller scores it with torch)."""
+def goal_values_numba(planner: Any, y: np.ndarray, goals: np.ndarray, epsilon: float, corridor: Any = None) -> np.ndarray:
+    """log p(G|y) of plans ``y [N, T, 2]`` (float32) under ``planner``'s goal likelihood
+    through the compiled goal kernels -> ``[N]`` float64."""
     kind = planner.goal
-    if not _numba_goal(kind):
-        return None
     y = np.ascontiguousarray(y, dtype=_F32)
     N, T, _ = y.shape
-    reach = planner_reach(planner, kind)
-    consts = _goal_constants(kind, np.asarray(goals, _F32).reshape(-1, 2), epsilon, reach, corridor, getattr(planner, "half_width", None), T)
+    goal = _goal_constants(kind, np.asarray(goals, _F32).reshape(-1, 2), epsilon, planner_reach(planner, kind), corridor, planner.half_width, T)
     gv, gg = np.zeros(N, np.float64), np.zeros((N, T, 2), np.float64)
-    _goal(GOAL_CODES[kind], y, *consts, np.empty(consts[2].shape[1], _F32), gv, gg)
+    _goal(goal, y, np.empty(goal.LA.shape[1], _F32), gv, gg)
     return gv
 
 
-def _operator_args(op: Operator, K: int) -> tuple[int, int, int, float]:
+def _operator_args(op: Operator, K: int) -> OperatorArgs:
     if op.name not in OPERATOR_CODES:
         raise ValueError(f"no closed-form gradient for operator {op}")
     m = min(K, max(1, math.ceil(op.alpha * K - 1e-9))) if op.name == "cvar" else 1  # aggregate._CEIL_EPS
     if op.name == "single" and op.member >= K:
         raise ValueError(f"single(member={op.member}) but loglik has only K={K} members")
     lam = float(op.lam) if op.name == "mean_var" else 0.0
-    return OPERATOR_CODES[op.name], int(op.member), int(m), lam
+    return OperatorArgs(OPERATOR_CODES[op.name], int(op.member), int(m), lam)
 
 
 def optimise_numba(
@@ -1023,78 +1044,41 @@ def optimise_numba(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
     """``GradientPlanner.optimise`` compiled (same arguments, same returns, torch tensors
     out): ``(best_y [N,T,2], best_loglik [K,N], best_score [N], info)``."""
-    steps, w_goal, y, gt = _fnp.decision_arrays(planner, y0, goals, steps)
+    steps = planner.steps if steps is None else int(steps)
+    w_goal = float(planner.goal_weight)
+    y = y0.detach().cpu().numpy().astype(_F32, copy=True)
     N, T, _ = y.shape
-    use_goal = gt is not None
-    kind = planner.goal if use_goal else None
+    gt = None if goals is None or w_goal == 0.0 else np.asarray(goals, dtype=_F32).reshape(-1, 2)
+    if gt is not None and gt.shape[0] > 0:
+        kind = planner.goal
+        goal = _goal_constants(kind, gt, epsilon, planner_reach(planner, kind), planner._corridor, planner.half_width, T, w_goal)
+    else:  # no goal term: no goals, or weight 0
+        goal = _goal_constants(None, gt, epsilon, None, None, None, T)
     w = numba_weights(model)
     K = w.K
-    op_code, member, m, lam = _operator_args(op, K)
-    best_y = y.copy()
-    best_ll = np.zeros((K, N), _F32)
-    best_s = np.full(N, -np.inf, _F32)
-    s_init, s_last = np.empty(N, _F32), np.empty(N, _F32)
-    trace = np.empty(steps + 1, np.float64)
-    reach = None
-    if use_goal:
-        reach = planner_reach(planner, kind)
-    compiled = not use_goal or _numba_goal(kind)
-    if compiled:
-        if use_goal:
-            consts = _goal_constants(kind, gt, epsilon, reach, getattr(planner, "_corridor", None), getattr(planner, "half_width", None), T)
-            goal_code = GOAL_CODES[kind]
-        else:
-            consts = _goal_constants("points", np.zeros((1, 2), _F32), 1.0, None, None, None, T)
-            goal_code = 0
-        dec = NumbaDecoder.__new__(NumbaDecoder)  # the decision's layouts, no buffers (the kernel makes them)
-        _layouts(dec, model, ctx, w)
-        _decide(y, steps, float(planner.lr), w_goal, op_code, member, m, lam, goal_code, *consts,
-                dec.ps, dec.min_scale, dec.const, dec.WF, dec.BF, dec.WB, dec.WN, dec.GN, dec.H0,
-                best_y, best_ll, best_s, s_init, s_last, trace)
-    else:  # a goal term with a Python closed form (or autograd): one compiled iteration at a time
-        value_grad = _fnp.GOAL_GRADIENTS_NP.get(kind) or _fnp.autograd_goal_grad_np(kind)
-        goal = _fnp.GoalNP(gt, epsilon, reach, getattr(planner, "_corridor", None), getattr(planner, "half_width", None))
-        dec = NumbaDecoder(model, ctx, N)
-        s = np.empty(N, _F32)
-        gop = np.empty((K, N), _F32)
-        m1, v2 = np.zeros_like(y), np.zeros_like(y)
-        wg = _F32(w_goal)
-        for i in range(steps + 1):
-            ll = dec.forward(y)
-            _operator(op_code, member, m, lam, ll, s, gop)
-            gv, gg = value_grad(y, goal)
-            s = (s + wg * np.asarray(gv, _F32)).astype(_F32)
-            trace[i] = _best(y, ll, s, best_y, best_ll, best_s, i == 0)
-            if i == 0:
-                s_init[:] = s
-            if i == steps:
-                s_last[:] = s
-                break
-            grad = dec.grad_y(gop) + wg * np.asarray(gg, _F32)
-            _adam(y, grad.astype(_F32), m1, v2, i + 1, float(planner.lr), 0.9, 0.999, 1e-8)
-    info = {"steps": steps, "objective_init": s_init, "objective_last": s_last, "objective_trace": [float(v) for v in trace],
-            "fast": True, "backend": "numba"}
+    best = Best(y.copy(), np.zeros((K, N), _F32), np.full(N, -np.inf, _F32), np.empty(N, _F32), np.empty(N, _F32), np.empty(steps + 1, np.float64))
+    _decide(y, steps, float(planner.lr), _operator_args(op, K), goal, _layouts(model, ctx, w), best)
+    info = {"steps": steps, "objective_init": best.s_init, "objective_last": best.s_last, "objective_trace": [float(v) for v in best.trace]}
     dev = y0.device
-    return torch.from_numpy(best_y).to(dev), torch.from_numpy(best_ll).to(dev), torch.from_numpy(best_s).to(dev), info
+    return torch.from_numpy(best.y).to(dev), torch.from_numpy(best.ll).to(dev), torch.from_numpy(best.s).to(dev), info
 
 
-def _layouts(dec: NumbaDecoder, model: Any, ctx: Any, w: _Weights) -> None:
-    """``NumbaDecoder``'s per-decision layouts without its buffers."""
+def _layouts(model: Any, ctx: Any, w: _Weights) -> DecoderArrays:
+    """One decision's ``DecoderArrays``: the model's cached weights with the context's
+    part of the biases, its dropout mask (if any) and initial state."""
     cfg = model.config
-    K, H, D, T = w.K, w.H, w.D, int(cfg.horizon)
-    dec.dims = (K, H, D, T, 0)
-    dec.ps, dec.min_scale = _F32(cfg.plan_scale), _F32(cfg.min_scale)
-    dec.const = -T * D * (0.5 * _LOG_2PI + math.log(cfg.plan_scale))
+    H, D, T = w.H, w.D, int(cfg.horizon)
+    const = -T * D * (0.5 * _LOG_2PI + math.log(cfg.plan_scale))
     hd = 2 * D
     gi = ctx.gi.detach()[:, 0].cpu().numpy().astype(_F32)
     bf = w.bf.copy()
     bf[:, hd : hd + 2 * H] -= gi[:, : 2 * H]
-    dec.BF, dec.GN = bf, np.ascontiguousarray(gi[:, 2 * H :])
-    dec.WF, dec.WB, dec.WN = w.wf, w.wb, w.wn
+    WF, WB = w.wf, w.wb
     if ctx.head_mask is not None:
         mask = ctx.head_mask.detach()[:, 0].cpu().numpy().astype(_F32)
-        dec.WF = w.wf.copy()
-        dec.WF[:, :H, :hd] *= mask[:, :, None]
-        dec.WB = w.wb.copy()
-        dec.WB[:, :hd, :H] *= mask[:, None, :]
-    dec.H0 = np.ascontiguousarray(ctx.h0.detach()[:, 0].cpu().numpy().astype(_F32))
+        WF = w.wf.copy()
+        WF[:, :H, :hd] *= mask[:, :, None]
+        WB = w.wb.copy()
+        WB[:, :hd, :H] *= mask[:, None, :]
+    H0 = np.ascontiguousarray(ctx.h0.detach()[:, 0].cpu().numpy().astype(_F32))
+    return DecoderArrays(_F32(cfg.plan_scale), _F32(cfg.min_scale), const, WF, bf, WB, w.wn, np.ascontiguousarray(gi[:, 2 * H :]), H0)

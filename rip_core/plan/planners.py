@@ -41,13 +41,12 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from ..names import DEFAULT_GOAL, GOAL_LIKELIHOODS, PLANNER_NAMES
+from ..names import DEFAULT_GOAL, GOAL_LIKELIHOODS, PLANNER_LOOPS, PLANNER_NAMES
 from .aggregate import Operator, goal_term, parse_operator
 
 Tensor = torch.Tensor
 
 __all__ = [
-    "PLANNER_NAMES",
     "PlannerOutput",
     "Planner",
     "GradientPlanner",
@@ -59,6 +58,10 @@ __all__ = [
     "arc_library",
     "normalize_ego",
     "encode_observation",
+    "planner_loop",
+    "default_loop",
+    "numba_available",
+    "numba_target_missing",
 ]
 
 
@@ -202,6 +205,9 @@ class Planner:
     """
 
     name = "planner"
+    #: the step record's goal values come from the numba loop's goal kernels (the
+    #: gradient planner on the numba loop), else from the torch goal term
+    numba_goals = False
 
     def __init__(self, seed: int = 0, goal_weight: float = 1.0) -> None:
         self.seed = int(seed)
@@ -279,26 +285,16 @@ class Planner:
         g = _goals_tensor(goals, y)
         if g is None or g.shape[0] == 0 or self.goal_weight == 0.0:
             return np.zeros(y.shape[0])
-        if getattr(self, "fast_backend", None) == "numba" and y.shape[-1] == 2:  # the compiled goal kernels
+        if self.numba_goals and y.shape[-1] == 2:  # the compiled goal kernels
             from .fast_numba import goal_values_numba
 
-            v = goal_values_numba(self, y.numpy(), g.numpy(), epsilon, corridor)
-            if v is not None:
-                return self.goal_weight * v
+            return self.goal_weight * goal_values_numba(self, y.numpy(), g.numpy(), epsilon, corridor)
         with torch.no_grad():
             v = goal_term(y, g, epsilon, self.goal, self.reach, corridor, self.half_width)
         return self.goal_weight * v.double().numpy()
 
 
 # ----------------------------------------------------------------------------- 1. gradient
-
-#: ``GradientPlanner(fast=...)`` / ``RIP_FAST_PLANNER`` values -> the loop that runs
-_FAST_BACKENDS = {
-    "torch": "torch", "1": "torch", "true": "torch", "yes": "torch", "on": "torch",
-    "numpy": "numpy",
-    "numba": "numba",
-    "autograd": None, "0": None, "false": None, "no": None, "off": None, "reference": None,
-}  # fmt: skip
 
 _NUMBA: list = []  # [error or None] once numba's import was tried
 
@@ -340,7 +336,7 @@ def numba_target_missing() -> list[str]:
     return _CPU_CHECK[0]
 
 
-def _default_backend() -> str:
+def default_loop() -> str:
     """The loop ``fast=None`` (``RIP_FAST_PLANNER`` unset) and ``fast=True`` run: the
     numba loop where numba imports and its target has ``NUMBA_CPU_FEATURES`` (same
     plans as the torch loop, faster: benchmarks/README.md), else the torch loop. Asking
@@ -358,38 +354,94 @@ def _default_backend() -> str:
     return "numba"
 
 
-def _need_numba(what: str) -> str:
-    if not numba_available():
-        raise ImportError(f"{what} asks for the numba planner loop, but numba cannot be imported here ({_NUMBA[0]!r}); "
-                          "pip install numba, or use fast='torch' / RIP_FAST_PLANNER=torch")
-    return "numba"
+def planner_loop(fast: "bool | str | None" = None) -> str:
+    """The one choice of the gradient planner's Adam loop -> a name of
+    ``rip_core.names.PLANNER_LOOPS``: ``"numba"`` (compiled, ``rip_core.plan.fast_numba``),
+    ``"torch"`` (closed-form gradients in torch ops, ``rip_core.plan.fast``) or
+    ``"autograd"`` (autograd and ``torch.optim.Adam``, the reference).
 
+    ``fast``: a loop's name; True: the default (``default_loop``); False: the reference;
+    None: ``RIP_FAST_PLANNER`` from the environment (a loop's name), the default where it
+    is unset. Another value is a ``ValueError``; ``"numba"`` where numba does not import
+    is an ``ImportError``."""
+    import os
 
-def fast_backend(fast: "bool | str | None") -> str | None:
-    """``GradientPlanner``'s ``fast`` argument -> ``"numba"``, ``"torch"``, ``"numpy"`` or
-    None (the autograd reference); None reads ``RIP_FAST_PLANNER`` (default: see
-    ``_default_backend``). ``"numba"`` without numba raises ``ImportError``."""
+    where = f"fast={fast!r}"
     if fast is None:
-        import os
-
-        env = os.environ.get("RIP_FAST_PLANNER", "").strip().lower()
+        env = os.environ.get("RIP_FAST_PLANNER", "").strip()
         if not env:
-            return _default_backend()
-        if env not in _FAST_BACKENDS:
-            raise ValueError(f"RIP_FAST_PLANNER={env!r}: use numba, torch, numpy or autograd (1 / 0)")
-        b = _FAST_BACKENDS[env]
-        return _need_numba(f"RIP_FAST_PLANNER={env}") if b == "numba" else b
+            return default_loop()
+        fast, where = env, f"RIP_FAST_PLANNER={env}"
     if isinstance(fast, (bool, np.bool_)):
-        return _default_backend() if fast else None
-    key = str(fast).strip().lower()
-    if key not in _FAST_BACKENDS:
-        raise ValueError(f"fast={fast!r}: use 'numba', 'torch', 'numpy' or 'autograd' (True / False)")
-    b = _FAST_BACKENDS[key]
-    return _need_numba(f"fast={fast!r}") if b == "numba" else b
+        return default_loop() if fast else "autograd"
+    name = str(fast).strip().lower()
+    if name not in PLANNER_LOOPS:
+        raise ValueError(f"{where}: the gradient planner's loops are {', '.join(PLANNER_LOOPS)} (or True for the default, False for autograd)")
+    if name == "numba" and not numba_available():
+        raise ImportError(f"{where} asks for the numba planner loop, but numba cannot be imported here ({_NUMBA[0]!r}); "
+                          "pip install numba, or use fast='torch' / RIP_FAST_PLANNER=torch")
+    return name
 
 
-#: operators the numba loop has closed forms for (the others take the torch loop)
-_NUMBA_OPERATORS = ("single", "bcm", "ma", "wcm", "cvar", "mean_var")
+class _AutogradAscent:
+    """The reference's iterate: the objective through autograd, ``torch.optim.Adam``."""
+
+    def __init__(self, planner: "GradientPlanner", model: Any, ctx: Any, y0: Tensor, goals: Any, op: Operator, epsilon: float) -> None:
+        self.p, self.model, self.ctx, self.op, self.epsilon = planner, model, ctx, op, epsilon
+        self.y = y0.detach().clone().requires_grad_(True)
+        self.goals = _goals_tensor(goals, self.y)
+        self.opt = torch.optim.Adam([self.y], lr=planner.lr)
+        self._s: Tensor | None = None
+
+    def __enter__(self):
+        self._grad = torch.enable_grad()
+        self._grad.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        return self._grad.__exit__(*exc)
+
+    def evaluate(self, last: bool) -> tuple[Tensor, Tensor, Tensor]:
+        """-> (y, log q [K, N], objective [N] with NaN as -inf) at the current iterate."""
+        p = self.p
+        with torch.set_grad_enabled(not last):
+            ll = _prior(self.model, self.ctx, self.y)  # [K, N], one batched forward
+            self._s = _objective(self.op, ll, self.y, self.goals, self.epsilon, p.goal_weight, p.goal, p.reach, p._corridor, p.half_width)  # [N]
+        return self.y.detach(), ll.detach(), _nan_to_neginf(self._s.detach())
+
+    def ascend(self) -> None:
+        (grad,) = torch.autograd.grad(-self._s.sum(), self.y)  # ascent on s; restarts independent
+        self.y.grad = torch.nan_to_num(grad, nan=0.0, posinf=0.0, neginf=0.0)
+        self.opt.step()
+
+
+def _adam_loop(ascent: Any, y0: Tensor, steps: int) -> tuple[Tensor, Tensor, Tensor, dict]:
+    """The torch loop, whichever gradient ``ascent`` gives (``_AutogradAscent``, or the
+    closed forms of ``rip_core.plan.fast.ClosedFormAscent``): ``steps`` Adam steps, the
+    objective at every iterate, each restart's best iterate kept."""
+    best_y = y0.detach().clone()
+    best_s = torch.full(y0.shape[:1], -math.inf, dtype=y0.dtype, device=y0.device)
+    best_ll = None
+    trace: list[float] = []
+    s_init = s_last = None
+    with ascent:
+        for i in range(steps + 1):
+            last = i == steps
+            y, ll, sd = ascent.evaluate(last)
+            if best_ll is None:
+                best_ll = ll.clone()
+                s_init = sd.clone()
+            better = sd > best_s  # keep the best iterate of every restart
+            best_s = torch.where(better, sd, best_s)
+            best_y = torch.where(better[:, None, None], y, best_y)
+            best_ll = torch.where(better[None, :], ll, best_ll)
+            trace.append(float(sd.max()))
+            if last:
+                s_last = sd
+                break
+            ascent.ascend()
+    info = {"steps": steps, "objective_init": s_init.cpu().numpy(), "objective_last": s_last.cpu().numpy(), "objective_trace": trace}
+    return best_y, best_ll, best_s, info
 
 
 class GradientPlanner(Planner):
@@ -405,23 +457,22 @@ class GradientPlanner(Planner):
 
     Args:
         num_restarts: N parallel restarts (default 10 = 2 per member at K=5).
-        steps: Adam steps (default 12: fits the 50 ms decision budget at K=5 on 2 cores).
+        steps: Adam steps (default 12: what fits a decision's time budget, benchmarks/README.md).
         lr: Adam step size in metres (each coordinate moves about ``lr`` per step).
         goal_weight: w_G on log p(G|y) (1 = the paper's objective).
         seed: seeds the initial samples.
-        fast: which implementation of the Adam loop runs for ensemble contexts:
-            ``"numba"`` (the default where numba imports; True means the default) the
-            whole loop compiled, one call a decision (``rip_core.plan.fast_numba``),
-            ``"torch"`` (the default without numba) the autograd-free loop in torch
-            ops (``rip_core.plan.fast``), ``"numpy"`` the same loop in NumPy
-            (``rip_core.plan.fast_numpy``), ``"autograd"`` (or False) autograd +
+        fast: which Adam loop runs (``planner_loop``: the one choice, the names in
+            ``rip_core.names.PLANNER_LOOPS``): ``"numba"`` (the default where numba
+            imports and the CPU has AVX2 and FMA; True means the default) the whole loop
+            compiled, one call a decision (``rip_core.plan.fast_numba``), ``"torch"``
+            (the default otherwise) the same iterations with closed-form gradients in
+            torch ops (``rip_core.plan.fast``), ``"autograd"`` (or False) autograd +
             ``torch.optim.Adam``, the reference. None: ``RIP_FAST_PLANNER`` in the
-            environment decides (``numba``, ``torch`` / ``1``, ``numpy``,
-            ``autograd`` / ``0``; unset: the default), so ``rip drive``, the benchmark
-            runner and the dashboard can be switched without code (or pass
+            environment names the loop (unset: the default), so ``rip drive``, the
+            benchmark runner and the dashboard can be switched without code (or pass
             ``planner_kwargs={"fast": False}``). ``"numba"`` without numba raises
-            ``ImportError``. The numba and NumPy loops run float32 CPU models (the
-            numba loop: 2-D plans); others take the torch loop.
+            ``ImportError``. A decision the chosen loop cannot run takes the next one
+            down (``loop_for``).
     """
 
     name = "gradient"
@@ -436,29 +487,37 @@ class GradientPlanner(Planner):
         fast: bool | str | None = None,
     ) -> None:
         super().__init__(seed, goal_weight)
-        #: "numpy", "torch" or None (the autograd reference)
-        self.fast_backend = fast_backend(fast)
-        self.fast = self.fast_backend is not None
+        #: the Adam loop asked for: a name of ``PLANNER_LOOPS``
+        self.loop = planner_loop(fast)
         if num_restarts < 1 or steps < 0 or lr <= 0:
             raise ValueError("GradientPlanner needs num_restarts >= 1, steps >= 0, lr > 0")
         self.num_restarts = int(num_restarts)
         self.steps = int(steps)
         self.lr = float(lr)
 
-    def _numba_ok(self, model: Any, ctx: Any) -> bool:
-        """True when the numba loop runs this decision: the numba backend, a float32 CPU
-        ensemble context of one observation (``fast.fast_supported``), 2-D plans."""
-        if self.fast_backend != "numba":
-            return False
+    @property
+    def numba_goals(self) -> bool:  # type: ignore[override]
+        return self.loop == "numba"
+
+    def loop_for(self, model: Any, ctx: Any) -> str:
+        """The loop that runs a decision on ``ctx``: ``self.loop`` where it can, else the
+        next one down ``PLANNER_LOOPS``. The numba loop needs a float32 CPU ensemble
+        context of one observation and 2-D plans; the torch loop an ensemble context of
+        one observation (``fast.fast_supported``: the fused decoder's layout); the
+        autograd reference runs any model (a single ``ImitativeModel``, MC dropout)."""
         from .fast import fast_supported
 
-        return bool(fast_supported(model, ctx) and ctx.gi.device.type == "cpu" and ctx.gi.dtype == torch.float32 and model.config.pos_dim == 2)
+        if self.loop == "autograd" or not fast_supported(model, ctx):
+            return "autograd"
+        if self.loop == "numba" and ctx.gi.device.type == "cpu" and ctx.gi.dtype == torch.float32 and model.config.pos_dim == 2:
+            return "numba"
+        return "torch"
 
     def initial_plans(self, model: Any, ctx: Any) -> Tensor:
         """N restarts from the members' samples: ``ceil(N/K)`` per member, first N kept -> ``[N,T,2]``."""
         K = int(getattr(model, "num_members", 1))
         per = -(-self.num_restarts // K)
-        if self._numba_ok(model, ctx):  # the compiled sampler: the same normals, the same plans
+        if self.loop_for(model, ctx) == "numba":  # the compiled sampler: the same normals, the same plans
             from .fast_numba import sample_numba
 
             y0 = sample_numba(model, ctx, per, self.generator)[:, 0].reshape(-1, int(model.config.horizon), 2)
@@ -484,54 +543,25 @@ class GradientPlanner(Planner):
 
         Returns ``(best_y [N,T,2], best_loglik [K,N], best_score [N], info)``; ``info``
         has ``objective_init`` / ``objective_last`` ``[N]`` (score of the first and the
-        final iterate) and ``objective_trace`` ``[steps+1]`` (max over N of each iterate).
+        final iterate), ``objective_trace`` ``[steps+1]`` (max over N of each iterate)
+        and ``loop`` (the one that ran, ``loop_for``).
         """
-        if self.fast:
-            from .fast import fast_supported, optimise_fast
-
-            if fast_supported(model, ctx):
-                cpu32 = ctx.gi.device.type == "cpu" and ctx.gi.dtype == torch.float32
-                if self._numba_ok(model, ctx) and op.name in _NUMBA_OPERATORS:
-                    from .fast_numba import optimise_numba
-
-                    return optimise_numba(self, model, ctx, y0, goals, op, epsilon, steps)
-                if self.fast_backend == "numpy" and cpu32:
-                    from .fast_numpy import optimise_numpy
-
-                    return optimise_numpy(self, model, ctx, y0, goals, op, epsilon, steps)
-                return optimise_fast(self, model, ctx, y0, goals, op, epsilon, steps)
+        loop = self.loop_for(model, ctx)
         steps = self.steps if steps is None else int(steps)
-        y = y0.detach().clone().requires_grad_(True)
-        g = _goals_tensor(goals, y)
-        opt = torch.optim.Adam([y], lr=self.lr)
-        best_y = y0.detach().clone()
-        best_s = torch.full(y0.shape[:1], -math.inf, dtype=y0.dtype, device=y0.device)
-        best_ll = None
-        trace: list[float] = []
-        s_init = s_last = None
-        with torch.enable_grad():
-            for i in range(steps + 1):
-                last = i == steps
-                with torch.set_grad_enabled(not last):
-                    ll = _prior(model, ctx, y)  # [K, N], one batched forward
-                    s = _objective(op, ll, y, g, epsilon, self.goal_weight, self.goal, self.reach, self._corridor, self.half_width)  # [N]
-                sd = _nan_to_neginf(s.detach())
-                if best_ll is None:
-                    best_ll = ll.detach().clone()
-                    s_init = sd.clone()
-                better = sd > best_s  # keep the best iterate of every restart
-                best_s = torch.where(better, sd, best_s)
-                best_y = torch.where(better[:, None, None], y.detach(), best_y)
-                best_ll = torch.where(better[None, :], ll.detach(), best_ll)
-                trace.append(float(sd.max()))
-                if last:
-                    s_last = sd
-                    break
-                (grad,) = torch.autograd.grad(-s.sum(), y)  # ascent on s; restarts independent
-                y.grad = torch.nan_to_num(grad, nan=0.0, posinf=0.0, neginf=0.0)
-                opt.step()
-        info = {"steps": steps, "objective_init": s_init.cpu().numpy(), "objective_last": s_last.cpu().numpy(), "objective_trace": trace}
-        return best_y, best_ll, best_s, info
+        if loop == "numba":
+            from .fast_numba import optimise_numba
+
+            out = optimise_numba(self, model, ctx, y0, goals, op, epsilon, steps)
+        else:
+            if loop == "torch":
+                from .fast import ClosedFormAscent
+
+                ascent = ClosedFormAscent(self, model, ctx, y0, goals, op, epsilon)
+            else:
+                ascent = _AutogradAscent(self, model, ctx, y0, goals, op, epsilon)
+            out = _adam_loop(ascent, y0, steps)
+        out[3]["loop"] = loop
+        return out
 
     def _search(self, model, ctx, goals, op, epsilon):
         t0 = time.perf_counter()
