@@ -21,7 +21,8 @@ import pytest
 
 import rip_core.world  # noqa: F401  (registers the gymnasium ids)
 from rip_core.loop.episode import Episode
-from rip_core.world.env import COMMANDS, RipDriveEnv, World, WorldConfig, find_road_lane
+from rip_core.names import COMMANDS
+from rip_core.world.env import RipDriveEnv, World, WorldConfig, find_road_lane
 from rip_core.world.expert import Autopilot
 from rip_core.world.geometry import point_segment_distance, unit, wrap
 from rip_core.world.geometry import world_to_ego
@@ -325,7 +326,7 @@ def test_raster_elevation_town_zero_hills_nonzero():
             assert np.all(ep.world.observe().raster[3] == 0.0)
     ep = Episode("Hills1-v0", Autopilot(), seed=0)
     o = ep.world.observe()
-    # elevation is relative to the ego (0 at its cell); the issue-11 Hills start on a near-flat
+    # elevation is relative to the ego (0 at its cell); the Hills tasks start on a near-flat
     # stretch (0.1 m of relief in view), so the relief is checked along the drive below
     assert abs(o.raster[3][CFG.to_cell((0.0, 0.0))]) < 0.02
     peak = 0.0
