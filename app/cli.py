@@ -152,7 +152,7 @@ def cmd_replay(args) -> int:
 
 def cmd_export(args) -> int:
     """A session's recording (its name under --recordings, or a path) -> one zip file."""
-    from .api import zip_dir
+    from .api.routes.recordings import zip_dir
 
     from rip_core.recording import RecordingError, read_recording
 

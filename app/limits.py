@@ -27,6 +27,11 @@ import re
 import shutil
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from .session import DashboardSession
+    from .state import AppState
 
 log = logging.getLogger("ripdash.limits")
 
@@ -77,8 +82,9 @@ def tree_size(d: Path) -> int:
     return total
 
 
-def live_recordings(state) -> set[str]:
-    return {s.recording_dir.name for s in list(state.sessions.values()) if getattr(s, "recording_dir", None) is not None}
+def live_recordings(state: "AppState") -> set[str]:
+    """The recordings an open session writes or reads: never rotated out."""
+    return {s.recording_dir.name for s in list(state.sessions.values()) if s.recording_dir is not None}
 
 
 def enforce_quota(root: Path, quota: int, live: set[str]) -> tuple[int, list[str]]:
@@ -116,7 +122,7 @@ def enforce_quota(root: Path, quota: int, live: set[str]) -> tuple[int, list[str
     return total, removed
 
 
-def room_for_a_recording(state) -> None:
+def room_for_a_recording(state: "AppState") -> None:
     """Before a recorded session starts: rotate, then refuse if still over the quota."""
     quota = state.settings.recordings_quota
     held, _ = enforce_quota(state.settings.recordings, quota, live_recordings(state))
@@ -172,48 +178,36 @@ def release_memory() -> None:
     trim_heap()
 
 
-def close_session(state, sid: str, trim: bool = True):
+def close_session(state: "AppState", sid: str, trim: bool = True) -> "DashboardSession | None":
     """Close and forget session ``sid`` (DELETE, expiry): returns it, or None if gone."""
     with state.lock:
         s = state.sessions.pop(sid, None)
         state.seen.pop(sid, None)
     if s is None:
         return None
+    server = s.server
     try:
-        s.close()
-        t = getattr(s, "_thread", None)  # a replay's player thread stops within 0.1 s of close
-        if t is not None and t.is_alive():
-            t.join(timeout=2)
+        s.close()  # its thread joined
     finally:
-        if getattr(s, "server", None) is not None:
-            state.hub.release(s.server)
-        _drop_heavy(s)
+        if server is not None:
+            state.hub.release(server)
+        s.release()  # what it held is dropped at once: a caller keeping the object keeps bytes only
     if trim:
         release_memory()
     return s
 
 
-def _drop_heavy(s) -> None:
-    """What a closed session held (episode, agent and buffer, scene, replay table): dropped
-    at once, so a caller keeping the session object (its recording name) keeps bytes only."""
-    for name in ("episode", "agent", "ada", "scene", "_serializer", "df", "_worlds", "last_plan", "writer", "person"):
-        if name in getattr(s, "__dict__", {}):
-            s.__dict__[name] = None
-    if hasattr(s, "_listeners"):
-        s._listeners = []
-
-
-def has_clients(s) -> bool:
-    if getattr(s, "viewers", 0) or getattr(s, "operator", None) is not None:
+def has_clients(s: "DashboardSession") -> bool:
+    """A session WebSocket (pilot or viewer) or a 3D view is connected."""
+    if s.presence.watched:
         return True
-    srv = getattr(s, "server", None)
     try:
-        return srv is not None and len(srv.get_clients()) > 0
+        return s.server is not None and len(s.server.get_clients()) > 0
     except Exception:
         return False
 
 
-def idle_sessions(state, now: float) -> list[str]:
+def idle_sessions(state: "AppState", now: float) -> list[str]:
     """Sessions nobody watched or asked about for ``settings.idle_timeout`` seconds."""
     timeout = state.settings.idle_timeout
     out = []
@@ -227,7 +221,7 @@ def idle_sessions(state, now: float) -> list[str]:
     return out
 
 
-async def reaper(state, interval: float | None = None) -> None:
+async def reaper(state: "AppState", interval: float | None = None) -> None:
     """Runs in the app's lifespan: expires idle sessions, keeps the recordings quota."""
     while True:
         timeout = state.settings.idle_timeout  # read each tick: a test (or a later setting) may change it

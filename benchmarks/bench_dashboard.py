@@ -4,7 +4,7 @@ the bytes viser sends per frame.
 A dashboard step is one decision: RIP plans (K members x N candidates), the world
 advances to the next decision (2 control steps at 10 Hz), the scene is redrawn
 (one line-segments node for all candidates, one batched mesh for all cars) and
-every control step is appended to the recording. The same ``app.session.Session``
+every control step is appended to the recording. The same ``app.session.LiveSession``
 the server runs, with a real ``viser.ViserServer`` and one real websocket client
 connected to it (so the bytes are what a browser receives), no browser rendering.
 
@@ -77,11 +77,11 @@ class ByteCounter:
 def run(planner: str, decisions: int, task: str, seed: int, samples: int) -> dict:
     import viser
 
-    from app.session import ModelCache, Session, SessionConfig
+    from app.session import LiveSession, ModelCache, SessionConfig
 
     srv = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     rec = Path(tempfile.mkdtemp(prefix="bench_dash_"))
-    s = Session(SessionConfig(task=task, seed=seed, planner=planner, query="off", samples_per_member=samples), MODELS, rec, viser_server=srv)
+    s = LiveSession(SessionConfig(task=task, seed=seed, planner=planner, query="off", samples_per_member=samples), MODELS, rec, viser_server=srv)
     bc = ByteCounter(srv.get_port())
     time.sleep(0.5)
     for _ in range(5):  # warm-up (torch, first draw)

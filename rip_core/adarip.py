@@ -511,6 +511,12 @@ class AdaRIPAgent:
         """A query or takeover is on (the expert has the wheel, or is being waited for)."""
         return self._mode != "rip"
 
+    @property
+    def mode(self) -> str:
+        """``rip`` (the plan drives), ``query`` (the expert answers a query) or ``takeover``
+        (a person took the wheel)."""
+        return self._mode
+
     # -- decisions ---------------------------------------------------------------------
     def _start_segment(self, mode: str, t: float) -> None:
         self._segment += 1

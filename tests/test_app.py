@@ -330,9 +330,9 @@ def test_demo_scenes_are_sound_for_the_autopilot(one_thread):
 def test_demo_adapts_on_the_autopilots_demonstrations(tmp_path, one_thread):
     """The tour's adapted stage runs AdaRIP's update on what the autopilot drove, and the
     same scene is driven again with the new model (small settings: tau low so RIP asks)."""
-    from app.session import ModelCache, Session, SessionConfig
+    from app.session import ModelCache, SessionConfig, TourSession
 
-    s = Session(SessionConfig(demo=True, query="autopilot", demo_seconds=5.0, tau=0.01, samples_per_member=2, adapt_steps=3, record=False), ModelCache(), tmp_path)
+    s = TourSession(SessionConfig(demo=True, query="autopilot", demo_seconds=5.0, tau=0.01, samples_per_member=2, adapt_steps=3, record=False), ModelCache(), tmp_path)
     try:
         for _ in range(200):
             if s.tour_i >= len(s.tour):
@@ -356,9 +356,9 @@ def test_the_shipped_demo_tour_shows_what_rip_is_for(tmp_path, one_thread):
     """The Demo as shipped (default settings, DEMO_SECONDS a stage): the autopilot never
     collides or leaves the road while it answers; u is higher on the OOD scene than on
     Town, and RIP asks for help there. Prints each stage's figures."""
-    from app.session import ModelCache, Session, SessionConfig
+    from app.session import ModelCache, SessionConfig, TourSession
 
-    s = Session(SessionConfig(demo=True, record=False, query="autopilot"), ModelCache(), tmp_path)
+    s = TourSession(SessionConfig(demo=True, record=False, query="autopilot"), ModelCache(), tmp_path)
     try:
         while s.tour_i < len(s.tour):
             while s.adapting:

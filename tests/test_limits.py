@@ -20,10 +20,10 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def _session(tmp_path, **kw):
-    from app.session import ModelCache, Session, SessionConfig
+    from app.session import LiveSession, ModelCache, SessionConfig
 
     cfg = SessionConfig(**{"task": "Town-v0", "seed": 0, "query": "off", **kw})
-    return Session(cfg, ModelCache(), tmp_path / "rec", viser_server=None)
+    return LiveSession(cfg, ModelCache(), tmp_path / "rec", viser_server=None)
 
 
 def _short_episodes(s, seconds: float = 0.4) -> None:
@@ -320,7 +320,7 @@ def test_memory_threads_and_ports_given_back_on_delete(tmp_path, start_server):
     import socket
     import threading
 
-    from app.session import Session
+    from app.session import LiveSession
 
     httpx = pytest.importorskip("httpx")
     with start_server(tmp_path / "rec") as srv, httpx.Client(base_url=srv.url, timeout=120) as c:
@@ -331,7 +331,7 @@ def test_memory_threads_and_ports_given_back_on_delete(tmp_path, start_server):
             after = _rss_mib()
             assert after - base <= max(0.5 * (peak - base), 4.0), (base, peak, after)
         gc.collect()
-        assert not [o for o in gc.get_objects() if issubclass(type(o), Session)]  # type(): a dead weakref proxy in the heap raises on isinstance
+        assert not [o for o in gc.get_objects() if issubclass(type(o), LiveSession)]  # type(): a dead weakref proxy in the heap raises on isinstance
         assert not [t.name for t in threading.enumerate() if t.name.startswith("session-")]
         assert len(threading.enumerate()) <= len(threads0) + 2
         for m in made:  # the viser servers are stopped: nothing listens on their ports

@@ -120,10 +120,10 @@ def test_takeover_driven_to_the_episode_end_is_labelled_through_the_end(tmp_path
     ends: every one of their decisions is a demonstration, the last 4 s included (label =
     what was driven, ``label_valid`` False past the end), the rows carry the HIL flags,
     meta/info.json declares every column, and AdaRIP's buffer holds as many as the file."""
-    from app.session import ModelCache, Session, SessionConfig
+    from app.session import LiveSession, ModelCache, SessionConfig
     from rip_core.loop.episode import PRE_INTERVENTION_S
 
-    s = Session(SessionConfig(task="Town-v0", seed=0, samples_per_member=2, query="off"), ModelCache(), tmp_path)
+    s = LiveSession(SessionConfig(task="Town-v0", seed=0, samples_per_member=2, query="off"), ModelCache(), tmp_path)
     try:
         for _ in range(6):  # RIP drives a little first: its decisions before the takeover
             s.step_decision()

@@ -1,4 +1,4 @@
-"""Pydantic models at the edge of the API (requests; responses are the session state dict)."""
+"""Request bodies: pydantic models at the edge of the API, with Literal types built from rip_core.names."""
 
 from __future__ import annotations
 

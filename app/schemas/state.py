@@ -1,0 +1,198 @@
+"""A session's state, as ``GET /api/sessions/{sid}`` returns it and the WebSocket streams
+it (``{"type": "state", ...}``): ``LiveState`` for a live session or the Demo's tour,
+``ReplayState`` for a recording, told apart by ``kind``. Built by the sessions'
+``state()`` from the step-table rows the scene draws (``app.session.rows``)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal, Optional, Union
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Mode = Literal["paused", "running", "waiting", "done"]
+
+
+class _Out(BaseModel):
+    model_config = ConfigDict(extra="ignore")
+
+
+class PilotInfo(_Out):
+    """The WebSocket connection holding the session's control lock (its ``hello`` gave it
+    ``you.id``; REST control calls name it in ``X-Operator``)."""
+
+    id: str
+    name: str
+    since: float = Field(description="unix time it took the lock")
+
+
+class Event(_Out):
+    """One entry of the event log."""
+
+    kind: str = Field(description="query | takeover | intervention | hand_back | infraction | episode_end")
+    step: int = Field(description="control step within the episode")
+    t: float = Field(description="simulated time [s]")
+    driver: str = Field(description="who drove that step")
+    what: Optional[str] = Field(None, description="an infraction's kind, an episode end's reason")
+
+
+class TimelineMark(_Out):
+    kind: str = Field(description="query | takeover | intervention | hand_back | infraction | episode_end")
+    t: float
+    step: int
+    driver: str
+    frame: Optional[int] = Field(None, description="replay: the recorded row (a click seeks there)")
+    what: Optional[str] = Field(None, description="infraction kinds (comma-separated), an episode end's reason")
+
+
+class Timeline(_Out):
+    """The whole episode's history: one point per decision (t, u, tau, step, and in a
+    replay frame, the same length each), one mark per event."""
+
+    episode: int
+    t: list[float]
+    u: list[float]
+    tau: list[Optional[float]]
+    step: list[int]
+    frame: Optional[list[int]] = None
+    marks: list[TimelineMark]
+
+
+class EpisodeEnd(_Out):
+    why: str = Field(description="success | collision | offroad | timeout | demo_time | reset | closed")
+    driver: str = Field(description="who drove the last step")
+    episode_index: int
+    t: float
+    task: str
+
+
+class Picked(_Out):
+    """The candidate nearest a clicked point."""
+
+    index: int
+    distance_m: float
+    loglik: list[float] = Field(description="[K] log q_k(y|x) under each member")
+    score: Optional[float] = Field(description="the aggregated objective")
+    variance: float = Field(description="Var_k log q_k(y|x)")
+    chosen: bool
+
+
+class PlanArrays(_Out):
+    """The shown decision's ``PlanResult`` at full precision."""
+
+    model_config = ConfigDict(extra="allow")
+    candidates: list[list[list[float]]] = Field(description="[N, T, 2] ego frame")
+    loglik: list[list[float]] = Field(description="[K, N] log q_k(y_n|x)")
+    score: list[Optional[float]] = Field(description="[N] aggregated objective")
+    chosen: int
+    plan: list[list[float]] = Field(description="[T, 2] y*, ego frame")
+    u: Optional[float] = Field(description="Var_k log q_k(y*|x), Eq. (var); null without an ensemble")
+    loglik_chosen: list[Optional[float]] = Field(description="[K]")
+
+
+class TourStage(_Out):
+    stage: str
+    task: str
+    seed: int
+    what: str
+
+
+class TourStageResult(_Out):
+    model_config = ConfigDict(extra="allow")
+    stage: str
+    task: str
+    seed: int
+    end: str
+    driver: str
+    t: float
+    decisions: int
+    u_median: Optional[float]
+    u_p90: Optional[float]
+    queries: int
+    expert_steps: int
+    autopilot_crashes: int
+    model_version: int
+    tau: Optional[float]
+    note: Optional[str] = None
+
+
+class TourState(_Out):
+    stage: int = Field(description="the stage now (= len(stages) once the tour is over)")
+    stages: list[TourStage]
+    log: list[TourStageResult]
+    summary: Optional[str]
+    adapting: bool
+
+
+class _Shown(_Out):
+    """What both kinds show of the step the scene draws."""
+
+    id: str
+    mode: Mode
+    reason: str
+    step: int
+    episode_index: int
+    task: str
+    seed: int
+    t: float = Field(description="simulated time of the shown step [s]")
+    speed: float = Field(description="ego speed [m/s]")
+    position: list[float] = Field(description="ego (x, y), world frame [m]")
+    heading: float = Field(description="ego heading [rad]")
+    driver: str = Field(description="who drove the shown step: rip, person, autopilot, fallback, or the agent's name")
+    u: Optional[float] = Field(description="u(y*) of the decision whose plans are shown")
+    tau: Optional[float]
+    num_candidates: int
+    num_members: int
+    scores: dict[str, Optional[float]] = Field(description="uncertainty scores beyond u(y*) the decision's row carries")
+    model_version: int
+    infractions: int = Field(description="infractions in this episode so far")
+    infractions_by_kind: dict[str, int]
+    events: list[Event] = Field(description="the last 20 events")
+    takeover_allowed: bool
+    operator: Optional[PilotInfo] = Field(description="who holds the control lock (null: nobody)")
+    viewers: int
+    picked: Optional[Picked]
+    viser_port: Optional[int] = Field(description="the session's 3D scene: /viser-ws/PORT")
+    timeline: Timeline
+    last_end: Optional[EpisodeEnd]
+    adapting: bool
+
+
+class LiveState(_Shown):
+    kind: Literal["live"] = "live"
+    agent: str
+    planner: str
+    query_mode: str
+    rate_hz: float
+    done: bool
+    progress: float = Field(description="route progress, 0..1")
+    intervening: bool
+    person_took_over: bool
+    waiting: bool
+    buffer_size: int
+    buffer_cap: Optional[int]
+    buffer_policy: Optional[str]
+    counters: dict[str, Union[int, float]]
+    adapt_error: Optional[str]
+    timings: dict[str, float] = Field(description="the last step's split: simulate_ms, plan_ms, draw_ms, record_ms")
+    recording: Optional[str]
+    demo: bool
+    inspecting: Optional[int] = Field(description="the decision shown instead of the present (a timeline click)")
+    demo_tour: Optional[TourState]
+    plan: Optional[PlanArrays] = Field(None, description="with ?plan=true (the default) on GET and after step: the shown decision's PlanResult")
+
+
+class ReplayState(_Shown):
+    kind: Literal["replay"] = "replay"
+    recording: str
+    frame: int = Field(description="the shown row of the recording")
+    frames: int
+    scenes: list[str]
+    episode_frames: int
+    episode_first_frame: int
+    episode_starts: dict[str, int] = Field(description="episode -> its first frame")
+    buffer_size: None = None
+
+
+SessionState = Annotated[Union[LiveState, ReplayState], Field(discriminator="kind")]
+
+
