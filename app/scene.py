@@ -199,27 +199,28 @@ def _num(v: Any) -> float | None:
     return None if v is None or not np.isfinite(float(v)) else float(v)
 
 
-def frame_from_row(row, decision=None, decision_pose=None, *, flags: dict | None = None, expert_plan=None, destination=None) -> Frame:
+def frame_from_row(row, decision=None, *, flags: dict | None = None, expert_plan=None, destination=None) -> Frame:
     """The frame of one step-table row (``rip_core.loop.schema``): the live session and the
     replay both draw through here, from the same rows, so they look the same.
 
     ``row``: the step drawn (a dict from ``step_row`` or a pandas row of a recording);
-    ``decision``: the row of the decision whose plans are shown (None: none yet);
-    ``decision_pose``: ``[3]`` the pose before that decision (the plans' frame);
+    ``decision``: the row of the decision whose plans are shown (None: none yet), its
+    ``decision_pose`` the plans' frame;
     ``flags``: query/takeover/infraction over the steps this frame covers (default: ``row``'s);
     ``expert_plan``: ``[T, 2]`` world, the latest driven label; ``destination``: ``[2]`` world."""
     d = decision
     traffic = _nested(row["traffic"])
+    decision_pose = None if d is None or d["decision_pose"] is None else np.asarray(_nested(d["decision_pose"]), dtype=np.float64)
     goals = None
-    if d is not None and decision_pose is not None and d.get("goals") is not None and len(d["goals"]):
-        goals = ego_to_world(_nested(d["goals"]), np.asarray(decision_pose[:2]), float(decision_pose[2]))
+    if decision_pose is not None and d["goals"] is not None and len(d["goals"]):
+        goals = ego_to_world(_nested(d["goals"]), decision_pose[:2], float(decision_pose[2]))
     f = flags if flags is not None else {"query": bool(row["query"]), "takeover": bool(row["intervention_start"]), "infraction": len(row["infractions"]) > 0}
     has_plan = d is not None and d["candidates"] is not None
     return Frame(
         t=float(row["timestamp"]),
         ego=np.array([row["ego_x"], row["ego_y"], row["ego_heading"], row["ego_speed"]], dtype=np.float64),
         traffic=traffic.reshape(-1, 4) if traffic is not None and traffic.size else np.zeros((0, 4)),
-        decision_pose=None if decision_pose is None else np.asarray(decision_pose, dtype=np.float64),
+        decision_pose=decision_pose,
         candidates=_nested(d["candidates"]) if has_plan else None,
         loglik=_nested(d["loglik"]) if has_plan else None,
         score=_nested(d["score"]) if has_plan else None,

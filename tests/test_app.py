@@ -110,23 +110,34 @@ def test_state_has_plan_result_with_shapes(client):
 # ----------------------------------------------------------------------------- takeover
 
 
+def documented(message: dict) -> dict:
+    """A session WebSocket message fits its documented model (app.schemas.messages), and
+    carries no key the model leaves out."""
+    from app.schemas import WsAck, WsError, WsHello, WsLiveState, WsReplayState
+
+    model = {"hello": WsHello, "ack": WsAck, "error": WsError}.get(message["type"]) or (WsReplayState if message.get("kind") == "replay" else WsLiveState)
+    model.model_validate(message)
+    assert set(message) <= set(model.model_fields), (message["type"], set(message) - set(model.model_fields))
+    return message
+
+
 async def _ws_takeover(live, sid: str) -> dict:
     uri = f"{live.ws_url}/ws/sessions/{sid}?role=operator&name=tester"
     async with websockets.connect(uri) as ws:
-        hello = json.loads(await ws.recv())
+        hello = documented(json.loads(await ws.recv()))
         assert hello["type"] == "hello" and hello["role"] == "operator"
 
         async def until(pred, timeout=30.0):
             t0 = time.time()
             while time.time() - t0 < timeout:
-                m = json.loads(await asyncio.wait_for(ws.recv(), timeout))
+                m = documented(json.loads(await asyncio.wait_for(ws.recv(), timeout)))
                 if pred(m):
                     return m
             raise AssertionError("no such message")
 
         # a second operator is refused the lock and sees who holds it
         async with websockets.connect(f"{live.ws_url}/ws/sessions/{sid}?role=operator&name=other") as ws2:
-            h2 = json.loads(await ws2.recv())
+            h2 = documented(json.loads(await ws2.recv()))
             assert h2["role"] == "viewer" and h2["locked"] and h2["operator"]["name"] == "tester"
         await ws.send(json.dumps({"type": "cmd", "action": "takeover"}))
         await until(lambda m: m.get("type") == "ack" and m["action"] == "takeover")
@@ -140,6 +151,10 @@ async def _ws_takeover(live, sid: str) -> dict:
         assert "finite" in err["message"]
         st = await until(lambda m: m.get("type") == "state" and m["step"] >= 82)
         return st
+
+
+def first_person_step(state: dict) -> int:
+    return next(m["step"] for m in state["timeline"]["marks"] if m["driver"] == "person")
 
 
 def test_takeover_over_websocket_drives_and_labels(live, client):
@@ -163,6 +178,13 @@ def test_takeover_over_websocket_drives_and_labels(live, client):
     hb = client.post(f"/api/sessions/{sid}/handback").json()
     assert hb["takeover_allowed"]
     rec = client.delete(f"/api/sessions/{sid}").json()["recording"]
+    # the replay names every event as live did (the takeover included): both read the record's
+    rp = client.post(f"/api/recordings/{rec}/replay").json()
+    end = client.post(f"/api/sessions/{rp['id']}/seek", json={"frame": rp["frames"] - 1}).json()
+    client.delete(f"/api/sessions/{rp['id']}")
+    marks = lambda st: [(m["kind"], m["step"], m["driver"]) for m in st["timeline"]["marks"]]
+    assert marks(end) == marks(hb) and ("takeover", first_person_step(hb), "person") in marks(hb)
+    assert [e for e in end["events"] if e["kind"] != "episode_end"][-5:] == hb["events"][-5:]
     # the recording says who drove, with the person's labels
     from rip_core.recording import read_recording
 

@@ -25,7 +25,7 @@ import numpy as np
 from rip_core.adarip import OperatorOrAutopilot
 from rip_core.names import INFRACTION_KINDS
 
-from .rows import Timeline, event_kinds, infractions_of, row_events, shown
+from .rows import Timeline, infractions_of, label_world, row_events, shown
 from .config import ModelCache, SessionConfig, agent_spec
 from .protocol import Listeners, Mode, Presence, SessionError, SessionKind
 
@@ -153,7 +153,6 @@ class LiveSession(Listeners):
         self.last_label_world = None
         self.last_row: dict | None = None  # the step-table row of the latest step (the frame is drawn from it)
         self.last_decision_row: dict | None = None
-        self.last_decision_pose = None
         self._infractions: Counter = Counter()
         self.inspecting: int | None = None
         self._inspected_row: dict | None = None
@@ -287,32 +286,28 @@ class LiveSession(Listeners):
         it completed, and what the next frame marks."""
         from rip_core.loop.episode import fill_label
         from rip_core.loop.schema import step_row
-        from rip_core.world.geometry import ego_to_world
 
         ep = self.episode
         row = step_row(rec, task=ep.world.task.short_id, seed=int(ep.seed))
         self.last_row = row
         if rec.decision:
             self.last_decision_row = row
-            p0, h0 = ep.pose_before(rec.step)
-            self.last_decision_pose = np.array([p0[0], p0[1], h0], dtype=np.float64)
         if rec.plan is not None:
             self.last_plan = rec.plan
         self.timeline.add(row)
-        for e in row_events(row):
+        for e in row_events(row):  # the events as the loop named them
             self._log(e)
         self._infractions.update(infractions_of(row))
         if rec.intervention_end and self.ada is not None and isinstance(self.ada.expert, OperatorOrAutopilot):
             self.ada.expert.person_active = False  # the wheel is back: the next query is the autopilot's
         if self.writer is not None:
             self.writer.append(row)
-            if "takeover" in event_kinds(row):  # Sirius: the decisions that led to a person taking over
+            if rec.intervention_start and rec.driver in ("person", "fallback"):  # Sirius: the decisions that led to a person driving
                 self.writer.mark(ep.pre_intervention_steps(rec.step), pre_intervention=True)
         for frame, label in rec.labels:
             if self.writer is not None:
                 self.writer.label(frame, label)
-            p0, h0 = ep.pose_before(frame)
-            self.last_label_world = ego_to_world(fill_label(label)[0], p0, h0)
+            self.last_label_world = label_world({"label_plan": fill_label(label)[0], "decision_pose": ep.records[frame].decision_pose})
         f = self._flags
         f["query"] = f.get("query", False) or rec.query
         f["takeover"] = f.get("takeover", False) or rec.intervention_start
@@ -496,7 +491,7 @@ class LiveSession(Listeners):
 
         row = self.last_row if self.last_row is not None else self._world_row()
         flags, self._flags = self._flags, {}
-        return frame_from_row(row, self.last_decision_row, self.last_decision_pose, flags=flags, expert_plan=self.last_label_world, destination=self.episode.world.destination)
+        return frame_from_row(row, self.last_decision_row, flags=flags, expert_plan=self.last_label_world, destination=self.episode.world.destination)
 
     def _draw(self) -> None:
         if self.scene is None:
@@ -526,8 +521,7 @@ class LiveSession(Listeners):
             row = step_row(ep.records[k], task=ep.world.task.short_id, seed=int(ep.seed))
             self._inspected_row = row
             if self.scene is not None:
-                p0, h0 = ep.pose_before(k)
-                self.scene.draw(frame_from_row(row, row, np.array([p0[0], p0[1], h0]), destination=ep.world.destination))
+                self.scene.draw(frame_from_row(row, row, destination=ep.world.destination))
             self.notify()
 
     def pick(self, x: float, y: float) -> dict | None:

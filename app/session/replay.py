@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from .rows import Timeline, infraction_counts, row_events, shown
+from .rows import Timeline, infraction_counts, label_world, row_events, shown
 from .protocol import Listeners, Mode, Presence, SessionError, SessionKind
 
 DRIVE_REFUSED = "a replay cannot be driven; start a live session"
@@ -103,9 +103,7 @@ class ReplaySession(Listeners):
     # -- showing a row ------------------------------------------------------------------
     def seek(self, frame: int) -> None:
         """Draw recorded row ``frame`` as the live session drew it (``frame_from_row``):
-        the last decision's plans in the pose before it, the latest label known by then."""
-        from rip_core.world.geometry import ego_to_world
-
+        the last decision's plans, the latest label known by then (``label_frame``)."""
         from ..scene import frame_from_row
 
         with self.lock:
@@ -118,29 +116,12 @@ class ReplaySession(Listeners):
             e = self._episode(int(r.episode_index))
             k = int(np.searchsorted(e["pos"], self.frame_i))  # r's place in its episode
             ep = e["rows"][: k + 1]
-            start = e["meta"].get("start_pose")
-
-            def pose_before(j: int) -> np.ndarray:  # the frame a decision at row j planned in
-                if j > 0:
-                    p = ep[j - 1]
-                    return np.array([p["ego_x"], p["ego_y"], p["ego_heading"]], dtype=np.float64)
-                if start is not None:
-                    return np.asarray(start, dtype=np.float64)
-                return np.array([ep[0]["ego_x"], ep[0]["ego_y"], ep[0]["ego_heading"]], dtype=np.float64)
-
-            decisions = [j for j, x in enumerate(ep) if bool(x["decision"])]
-            d = ep[decisions[-1]] if decisions else None
-            pose = pose_before(decisions[-1]) if decisions else None
-            # the latest label known at this row: its decision + horizon steps driven
-            horizon = int(round(4.0 * int(self.info.get("fps", 10))))
-            expert = None
-            for j in decisions[::-1]:
-                lab = ep[j]["label_plan"]
-                if lab is not None and ep[j]["frame_index"] + horizon - 1 <= r.frame_index:
-                    p0 = pose_before(j)
-                    expert = ego_to_world(np.array([np.asarray(p, dtype=np.float64) for p in lab]), p0[:2], float(p0[2]))
-                    break
-            self.scene.draw(frame_from_row(r, d, pose, expert_plan=expert, destination=e["meta"].get("destination")))
+            d = next((x for x in reversed(ep) if bool(x["decision"])), None)
+            # the latest label known by this row (the live scene drew the last one completed)
+            known = [x for x in e["rows"] if 0 <= int(x["label_frame"]) <= int(r.frame_index)]
+            latest = max(known, key=lambda x: (int(x["label_frame"]), int(x["frame_index"])), default=None)
+            expert = None if latest is None else label_world(latest)
+            self.scene.draw(frame_from_row(r, d, expert_plan=expert, destination=e["meta"].get("destination")))
             self._decision = d
             self.notify()
 

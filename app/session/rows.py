@@ -50,19 +50,27 @@ def infractions_of(row: Row) -> list[str]:
 
 
 def event_kinds(row: Row) -> list[str]:
-    """The row's events by name (``query``, ``takeover``, ``intervention``, ``hand_back``)."""
-    from rip_core.loop.types import event_kinds as kinds
-
-    out = kinds(bool(row["query"]), bool(row["intervention_start"]), bool(row["intervention_end"]), str(row["driver"]))
-    if bool(row["intervention_start"]) and not bool(row["query"]) and str(row["driver"]) in ("person", "fallback"):
-        out = ["takeover" if k == "intervention" else k for k in out]  # a person's takeover, waiting for the first key
-    return out
+    """The row's events by name, as the loop decided them (``StepRecord.events``:
+    ``query``, ``takeover``, ``intervention``, ``hand_back``)."""
+    v = row["events"]
+    return [] if v is None else [str(k) for k in v]
 
 
 def row_events(row: Row) -> list[dict[str, Any]]:
     """The event log's entries for one row: its events, then one per infraction."""
     at = {"step": int(row["frame_index"]), "t": float(row["timestamp"]), "driver": str(row["driver"])}
     return [{"kind": k, **at} for k in event_kinds(row)] + [{"kind": "infraction", **at, "what": k} for k in infractions_of(row)]
+
+
+def label_world(row: Row) -> np.ndarray | None:
+    """A decision row's label ``[T, 2]`` in the world frame (its ``decision_pose`` is the
+    label's frame), or None without one."""
+    from rip_core.world.geometry import ego_to_world
+
+    if row["label_plan"] is None or row["decision_pose"] is None:
+        return None
+    pose = np.asarray([float(v) for v in row["decision_pose"]])
+    return ego_to_world(np.array([np.asarray(p, dtype=np.float64) for p in row["label_plan"]]), pose[:2], float(pose[2]))
 
 
 def infraction_counts(rows: Iterable[Row]) -> dict[str, int]:
