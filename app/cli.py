@@ -210,7 +210,7 @@ def _server_args(p) -> None:
     p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1; any other needs --token)")
     p.add_argument("--port", type=int, default=8000, help="HTTP port for the page and the API (next free one if busy; default 8000)")
     p.add_argument("--viser-port", type=int, default=8080, help="first port for the sessions' viser servers (default 8080)")
-    p.add_argument("--token", default=None, help="require this token for control (REST writes, the operator WebSocket)")
+    p.add_argument("--token", default=None, help="require this token for everything (the page, REST, the session WebSocket, the 3D scene)")
     p.add_argument("--recordings", default="recordings", help="folder for session recordings (default ./recordings)")
     p.add_argument("--max-sessions", type=int, default=16, help="sessions open at once; past it a create gets 429 (default 16)")
     p.add_argument("--idle-timeout", type=float, default=1800.0, metavar="SECONDS", help="close a session with no client and no request for this long (default 1800; 0: never)")

@@ -6,7 +6,7 @@ memory given back when a session closes.
   episode) are deleted until ``recordings/`` is under the quota; if only live ones are
   left and it is still over, a new recorded session is refused (507, saying so).
 - ``--idle-timeout`` (default 1800 s): a session with no client (no session WebSocket,
-  no operator, no 3D view) and no request naming it for that long is closed, as a
+  no pilot, no 3D view) and no request naming it for that long is closed, as a
   DELETE would close it (its recording finished).
 - ``close_session``: one way to close (DELETE, expiry): the session's loop thread
   joined, its viser server stopped, its references dropped, then ``gc`` and glibc's
@@ -143,18 +143,15 @@ def fix_mmap_threshold(threshold: int = MMAP_THRESHOLD) -> bool:
     """Fix glibc's mmap threshold (``mallopt(M_MMAP_THRESHOLD)``), which also fixes its trim
     threshold at the default 128 KiB. Returns whether it was set.
 
-    Why (issue 14, recorded sessions that did not give memory back): glibc raises the
-    threshold to the size of each large block it unmaps (up to 32 MiB) and the trim
-    threshold to twice that. Each episode's end serialises its 3D scene (viser: zstd level
-    12 with one worker thread per core, so its multi-MB buffers are freed in short-lived
-    threads' arenas); after the first, blocks of that size come from the arenas' heaps,
-    and a thread arena keeps up to the raised trim threshold at its top, which
-    ``malloc_trim`` never releases (it trims only the main arena's top). With 16 arenas
-    (8 per core) that was ~14 MiB each: 8 recorded sessions created and deleted took RSS
-    418 -> 496 -> 528 -> 538 MiB over 3 rounds; with the threshold fixed, 418 -> 423 ->
-    423 -> 423 MiB (MALLOC_ARENA_MAX=2 did as well; this one holds also in a process that
-    already made its arenas). A ``MALLOC_MMAP_THRESHOLD_`` in the environment (glibc's own
-    setting) is left as it is."""
+    Why: glibc raises the threshold to the size of each large block it unmaps (up to
+    32 MiB) and the trim threshold to twice that. Each episode's end serialises its 3D
+    scene (viser compresses with one worker thread per core, so its multi-MB buffers are
+    freed in short-lived threads' arenas); after the first, blocks of that size come from
+    the arenas' heaps, and a thread arena keeps up to the raised trim threshold at its
+    top, which ``malloc_trim`` never releases (it trims only the main arena's top), so
+    every arena would hold on to memory a deleted session freed (``benchmarks/bench_memory.py``
+    measures it; ``MALLOC_ARENA_MAX=2`` helps too, but only before the arenas exist). A
+    ``MALLOC_MMAP_THRESHOLD_`` in the environment (glibc's own setting) is left as it is."""
     if os.environ.get("MALLOC_MMAP_THRESHOLD_") is not None:
         return False
     try:

@@ -23,7 +23,7 @@ from fastapi import FastAPI
 log = logging.getLogger("ripdash.app")
 
 # Arrow's default pool (mimalloc) keeps what the first parquet write of an episode's end
-# took, ~45 MiB for the life of the process; the system allocator gives it back (with
+# took for the life of the process; the system allocator gives it back (with
 # app.limits.trim_heap). Read when pyarrow first loads: `rip serve` loads it after this.
 os.environ.setdefault("ARROW_DEFAULT_MEMORY_POOL", "system")
 
@@ -62,7 +62,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         for name, n in recover_partials(settings.recordings):  # what a crash left: normal recordings again
             log.warning("recording %s: consolidated a partial episode of %d steps left by a crash", name, n)
         # what the first episode end (parquet) and the first replay (pandas) import: here, once,
-        # not on a session's thread under its lock (a ~1 s stall, +67 MiB mid-run)
+        # not on a session's thread under its lock (a stall mid-run)
         await asyncio.to_thread(_warm_imports)
         # viser listens on loopback only: browsers reach the scene through /viser-ws/PORT (token-checked)
         state.hub = ViserHub("127.0.0.1", settings.viser_port)

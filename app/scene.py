@@ -148,8 +148,8 @@ def segments_to_ribbons(segs: np.ndarray, width: float) -> tuple[np.ndarray, np.
     """Segments ``[S, 2, 3]`` -> one flat triangle mesh of ``width``-wide strips (vertices
     ``[4S, 3]``, faces ``[2S, 3]``, counter-clockwise seen from above). Under software WebGL
     a plain mesh costs a fraction of viser's screen-space line segments (an instanced quad
-    per segment, drawn in two passes with an antialiasing shader): the markings were about
-    half of every frame's time."""
+    per segment, drawn in two passes with an antialiasing shader), and a map has thousands
+    of marking segments."""
     segs = np.asarray(segs, dtype=np.float64)
     a, b = segs[:, 0], segs[:, 1]
     d = b[:, :2] - a[:, :2]
@@ -267,18 +267,18 @@ class SessionScene:
         self._vehicle_cap = 0
         s = server.scene
         s.set_up_direction("+z")
-        # render cost under software WebGL (issue 15): no shadow maps (viser's default key
+        # render cost under software WebGL: no shadow maps (viser's default key
         # light renders the scene 3 more times into shadow cascades), and no environment map
         # (a PMREM bake at start-up, and until it lands the first frames are near-black);
         # the key light plus a brighter ambient light the scene from the first frame
         s.configure_default_lights(enabled=True, cast_shadow=False)
         s.configure_environment_map(None)
-        s.add_light_ambient("/light/ambient", intensity=1.0) if hasattr(s, "add_light_ambient") else None
+        s.add_light_ambient("/light/ambient", intensity=1.0)
         gui = server.gui
-        gui.configure_theme(control_width="large", dark_mode=True, show_logo=False) if hasattr(gui, "configure_theme") else None
+        gui.configure_theme(control_width="large", dark_mode=True, show_logo=False)
         # the panel holds the scene's controls only: the state (t, speed, driver, u, tau)
-        # and the u timeline are the page's sidebar, one copy (issue 15: two copies, drawn
-        # over two sockets, disagreed at the same moment)
+        # and the u timeline are the page's sidebar, one copy (two copies, drawn over two
+        # sockets, could disagree at the same moment)
         self.g_info = gui.add_markdown(f"**{title}**")
         self.g_color = gui.add_dropdown("Colour candidates by", ("variance", "member 0"), initial_value="variance")
         self.g_legend = gui.add_html(self._legend_html("variance"))

@@ -7,7 +7,7 @@ import threading
 from dataclasses import dataclass
 from typing import Any
 
-#: 16 samples per member -> 80 candidates at K = 5, ~4 ms a decision (benchmarks/bench_dashboard.py)
+#: 16 samples per member -> 80 candidates at K = 5 (benchmarks/bench_dashboard.py times a decision)
 DEFAULT_PLANNER = "sample"
 #: simulated seconds on each stage of the Demo's tour (at most)
 DEMO_SECONDS = 25.0

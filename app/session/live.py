@@ -442,7 +442,7 @@ class LiveSession(Listeners):
             if self.ada is not None and self.ada.intervening and self.ada.driver in ("person", "fallback"):
                 self.person.begin()
                 self.mode = "paused"
-                self.reason = "operator connection lost during a takeover: paused"
+                self.reason = "the driver's connection was lost during a takeover: paused"
             self.notify()
 
     def adapt(self, background: bool = True) -> None:

@@ -74,7 +74,7 @@ def list_sessions(state: StateDep) -> list[dict]:
 
 @router.post("/sessions", status_code=201, dependencies=[TokenDep], responses=errors(*WRITE, 404, 429, 507), **STATE)
 def create_session(body: SessionCreate, state: StateDep) -> dict:
-    """Create a session (paused at step 0): task, seed, agent, operator, planner, K, tau, query mode."""
+    """Create a session (paused at step 0): task, seed, agent, aggregation operator, planner, K, tau, query mode."""
     return open_session(state, body).state()
 
 
