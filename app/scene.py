@@ -10,12 +10,13 @@ traffic keeps to the right and a left turn looks like one. Flipping y (the
 screen convention) would mirror the map into left-hand traffic. The mapping
 lives in ``to_scene`` only, and tests/test_app.py checks it.
 
-Per frame (``draw``): one batched mesh for all vehicles (ego red), ONE
+Per frame (``draw``), each node created once and then mutated (``handle.points = ...``
+inside ``server.atomic()``): one batched mesh for all vehicles (ego red), ONE
 line-segments node for all N candidates (coloured by a member's log-likelihood
 or by the ensemble variance, fixed ranges, legend in the panel), the chosen
 plan thick, the expert's/person's latest driven label plan, route goals, the
-follow camera. GUI: colour dropdown, layer toggles, camera follow, an
-the clicked candidate (the state and the u timeline are the page's sidebar).
+follow camera. GUI: colour dropdown, layer toggles, camera follow, and the
+clicked candidate's log-likelihoods (the state and the u timeline are the page's sidebar).
 """
 
 from __future__ import annotations
@@ -385,7 +386,7 @@ class SessionScene:
             else:
                 h = self._nodes["vehicles"]
                 h.batched_positions, h.batched_wxyzs, h.batched_scales, h.batched_colors = pos, wxyz, scales, colors
-            # candidates: ONE line-segments node
+            # candidates: ONE line-segments node, created once and then mutated
             if f.candidates is not None and f.decision_pose is not None and len(f.candidates):
                 p0 = f.decision_pose
                 world = ego_to_world(f.candidates, p0[:2], p0[2])  # [N, T, 2]
@@ -397,23 +398,42 @@ class SessionScene:
                 rgb = ramp((vals - lo) / (hi - lo))  # [N, 3]
                 segs = polylines_to_segments(lines)
                 cols = np.repeat(rgb, lines.shape[1] - 1, axis=0)[:, None, :].repeat(2, axis=1)
-                self._nodes["candidates"] = s.add_line_segments("/plans/candidates", segs, cols, thickness=cfg.candidate_thickness, visible=self._vis("candidates"))
+                self._lines("candidates", "/plans/candidates", segs, cols, cfg.candidate_thickness)
                 self.bytes_sent += segs.nbytes // 2 + cols.nbytes
                 if 0 <= f.chosen < N:
                     ch = polylines_to_segments(lines[f.chosen : f.chosen + 1] + np.array([0, 0, 0.05]))
-                    self._nodes["chosen plan"] = s.add_line_segments("/plans/chosen", ch, (255, 255, 255), thickness=cfg.chosen_thickness, visible=self._vis("chosen plan"))
+                    self._lines("chosen plan", "/plans/chosen", ch, (255, 255, 255), cfg.chosen_thickness)
             if f.expert_plan is not None:
                 e2 = np.asarray(f.expert_plan, dtype=np.float64)  # [T, 2] world: where the expert/person drove
                 e3 = to_scene(e2, self._z(e2) + cfg.plan_lift + 0.1)
-                self._nodes["expert plan"] = s.add_line_segments("/plans/expert", polylines_to_segments(e3[None]), (6, 214, 160), thickness=cfg.expert_thickness, visible=self._vis("expert plan"))
+                self._lines("expert plan", "/plans/expert", polylines_to_segments(e3[None]), (6, 214, 160), cfg.expert_thickness)
             if f.goals is not None and len(f.goals):
                 g = np.asarray(f.goals, dtype=np.float64)
                 pts = to_scene(g, self._z(g) + 0.5).astype(np.float32)
                 if f.destination is not None:
                     d = np.asarray(f.destination, dtype=np.float64)[None]
                     pts = np.vstack([pts, to_scene(d, self._z(d) + 1.0).astype(np.float32)])
-                self._nodes["goals"] = s.add_point_cloud("/goals", pts, colors=(42, 157, 143), point_size=0.8, point_shape="circle", visible=self._vis("goals"))
+                h = self._nodes.get("goals")
+                if h is None:
+                    self._nodes["goals"] = s.add_point_cloud("/goals", pts, colors=(42, 157, 143), point_size=0.8, point_shape="circle", visible=self._vis("goals"))
+                else:
+                    h.points = pts
             self._follow(list(self.server.get_clients().values()), f)
+
+    def _lines(self, layer: str, name: str, segs: np.ndarray, colors: Any, thickness: float) -> None:
+        """The layer's line-segments node: created once, then its points (and per-segment
+        colours) mutated in place; a new segment count with per-segment colours makes it anew."""
+        segs = np.asarray(segs, dtype=np.float32)
+        per_segment = np.ndim(colors) > 1
+        h = self._nodes.get(layer)
+        if h is not None and not (per_segment and h.points.shape != segs.shape):
+            h.points = segs
+            if per_segment:
+                h.colors = colors
+            return
+        if h is not None:
+            h.remove()
+        self._nodes[layer] = self.server.scene.add_line_segments(name, segs, colors, thickness=thickness, visible=self._vis(layer))
 
     def _vis(self, layer: str) -> bool:
         return bool(self.g_layers[layer].value)
