@@ -156,9 +156,9 @@ def test_page_takeover_with_keys(server, tmp_path):
             assert speed1 > speed0 + 1.5 and speed2 < v1, (speed0, speed1, v1, speed2)
             recorded = sess.recording_dir
             # the timeline is the episode's history: a point per decision, the takeover marked
-            n_dec = len(sess.timeline["t"])
+            n_dec = len(sess.timeline.data["t"])
             _wait(page, f"Number(document.querySelector('#timeline').dataset.points) === {n_dec}", 180)
-            assert n_dec >= 5 and any(m["kind"] == "takeover" for m in sess.timeline["marks"])
+            assert n_dec >= 5 and any(m["kind"] == "takeover" for m in sess.timeline.data["marks"])
             # a late viewer (a second tab) gets all of it, names itself, and has a key help
             late = browser.new_page(viewport={"width": 1400, "height": 820})
             late.on("pageerror", lambda e: errors.append(str(e)))
