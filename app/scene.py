@@ -22,7 +22,7 @@ clicked candidate's log-likelihoods (the state and the u timeline are the page's
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np

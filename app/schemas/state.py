@@ -5,7 +5,7 @@ it (``{"type": "state", ...}``): ``LiveState`` for a live session or the Demo's 
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal, Optional, Union
+from typing import Annotated, Literal, Optional, Union
 
 from pydantic import BaseModel, ConfigDict, Field
 

@@ -27,12 +27,12 @@ from rip_core.names import INFRACTION_KINDS
 
 from .rows import Timeline, infractions_of, label_world, row_events, shown
 from .config import ModelCache, SessionConfig, agent_spec
-from .protocol import Listeners, Mode, Presence, SessionError, SessionKind
+from .protocol import Listeners, Mode, Presence, ScenePicks, SessionError, SessionKind
 
 log = logging.getLogger("ripdash.session")
 
 
-class LiveSession(Listeners):
+class LiveSession(Listeners, ScenePicks):
     """A running episode with modes, AdaRIP, recording and scene (``DashboardSession``)."""
 
     kind: SessionKind = "live"
@@ -523,19 +523,6 @@ class LiveSession(Listeners):
             if self.scene is not None:
                 self.scene.draw(frame_from_row(row, row, destination=ep.world.destination))
             self.notify()
-
-    def pick(self, x: float, y: float) -> dict | None:
-        if self.scene is None:
-            raise SessionError("this session has no scene")
-        with self.lock:
-            info = self.scene.pick_point((x, y))
-        if info is not None:
-            self.picked = info
-        return info
-
-    def _on_pick(self, info: dict) -> None:
-        self.picked = info
-        self.notify()
 
     # -- state --------------------------------------------------------------------------
     def state(self, full: bool = False) -> dict[str, Any]:

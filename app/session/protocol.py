@@ -119,6 +119,27 @@ class Listeners:
         self._listeners = []
 
 
+class ScenePicks:
+    """The candidate clicked in the scene or asked for by ``pick`` (the state's ``picked``)."""
+
+    scene: "SessionScene | None"
+    lock: threading.RLock
+    picked: dict[str, Any] | None
+
+    def pick(self, x: float, y: float) -> dict[str, Any] | None:
+        if self.scene is None:
+            raise SessionError("this session has no scene")
+        with self.lock:
+            info = self.scene.pick_point((x, y))
+        if info is not None:
+            self.picked = info
+        return info
+
+    def _on_pick(self, info: dict[str, Any]) -> None:  # a click in the scene (with Listeners)
+        self.picked = info
+        self.notify()
+
+
 @runtime_checkable
 class DashboardSession(Protocol):
     """What the API, the WebSocket and ``app.limits`` may use of a session."""

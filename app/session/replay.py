@@ -13,12 +13,12 @@ from typing import Any
 import numpy as np
 
 from .rows import Timeline, infraction_counts, label_world, row_events, shown
-from .protocol import Listeners, Mode, Presence, SessionError, SessionKind
+from .protocol import Listeners, Mode, Presence, ScenePicks, SessionError, SessionKind
 
 DRIVE_REFUSED = "a replay cannot be driven; start a live session"
 
 
-class ReplaySession(Listeners):
+class ReplaySession(Listeners, ScenePicks):
     """One recording directory, one row shown at a time (``DashboardSession``)."""
 
     kind: SessionKind = "replay"
@@ -161,17 +161,6 @@ class ReplaySession(Listeners):
                 time.sleep(1.0 / self.rate_hz)
             else:
                 time.sleep(0.1)
-
-    def pick(self, x: float, y: float) -> dict | None:
-        with self.lock:
-            info = self.scene.pick_point((x, y))
-        if info is not None:
-            self.picked = info
-        return info
-
-    def _on_pick(self, info: dict) -> None:
-        self.picked = info
-        self.notify()
 
     # -- refused ------------------------------------------------------------------------
     def take_over(self) -> None:

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from .config import DEMO_SECONDS, ModelCache, SessionConfig
+from .config import ModelCache, SessionConfig
 from .live import LiveSession
 
 DEMO_TOUR: tuple[dict, ...] = (
@@ -23,7 +23,7 @@ DEMO_TOUR: tuple[dict, ...] = (
 )
 DEMO_TASKS = tuple(dict.fromkeys(st["task"] for st in DEMO_TOUR))  # the tasks it visits
 
-__all__ = ["DEMO_SECONDS", "DEMO_TASKS", "DEMO_TOUR", "TourSession"]
+__all__ = ["DEMO_TASKS", "DEMO_TOUR", "TourSession"]
 
 
 class TourSession(LiveSession):
