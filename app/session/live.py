@@ -583,8 +583,9 @@ class LiveSession(Listeners, ScenePicks):
                 "last_end": self.last_end,
                 "demo_tour": self.tour_state(),
             }
-            if full and self.last_plan is not None and self.inspecting is None:
-                s["plan"] = self.last_plan.to_dict()
+            plan = self.last_plan if self.inspecting is None else ep.records[self.inspecting].plan
+            if full and plan is not None:  # the shown decision's arrays at full precision (a row rounds them)
+                s["plan"] = plan.to_dict()
             return s
 
     # -- close --------------------------------------------------------------------------
