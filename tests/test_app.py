@@ -555,3 +555,29 @@ def test_killed_server_leaves_readable_recordings(tmp_path, free_port, wait_up):
     df = read_recording(rec / "killed")
     assert len(df) >= seen and list(df.columns) == list(COLUMNS)
     assert list(df.frame_index) == list(range(len(df)))
+
+
+# ----------------------------------------------------------------------------- one protocol
+
+
+def test_sessions_are_used_through_their_protocol_only():
+    """The routes, the WebSocket and app.limits hold sessions as
+    ``app.session.DashboardSession``: no hasattr/getattr probing anywhere in app/, and
+    each kind of session has every member of the protocol."""
+    import ast
+    import inspect
+
+    from app.session import DashboardSession, LiveSession, ReplaySession, TourSession
+
+    probes = []
+    for f in sorted((ROOT / "app").rglob("*.py")):
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in ("hasattr", "getattr"):
+                probes.append(f"{f.relative_to(ROOT)}:{node.lineno}: {ast.unparse(node)}")
+    assert not probes, "\n".join(probes)
+    members = [n for n in DashboardSession.__dict__ if not n.startswith("_")] + list(DashboardSession.__annotations__)
+    assert {"state", "step_decision", "seek", "presence", "close", "release"} <= set(members)
+    for kind in (LiveSession, TourSession, ReplaySession):
+        methods = [n for n in members if callable(getattr(DashboardSession, n, None))]
+        missing = [n for n in methods if not callable(inspect.getattr_static(kind, n, None))]
+        assert not missing, (kind.__name__, missing)
