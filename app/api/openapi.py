@@ -31,6 +31,9 @@ as a viewer). Every message is one JSON object with a `type`; their schemas are 
 
 Close codes: 4404 no such session, 4422 bad role, 4401 operator without the token,
 4410 the session was closed.
+
+While a connection holds the lock, a REST control call (`/api/sessions/{sid}/...`) must
+name it in the header `X-Operator: ID` (the `you.id` of its `WsHello`); any other gets 409.
 """
 
 

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from rip_core.adarip import OperatorOrAutopilot
+from rip_core.adarip import AdaRIPAgent, OperatorOrAutopilot, PersonExpert
 from rip_core.names import INFRACTION_KINDS
 
 from .rows import Timeline, infractions_of, label_world, row_events, shown
@@ -38,7 +38,6 @@ class LiveSession(Listeners, ScenePicks):
     kind: SessionKind = "live"
 
     def __init__(self, cfg: SessionConfig, models: ModelCache, recordings_root: Path, viser_server=None, sid: str | None = None) -> None:
-        from rip_core.adarip import AdaRIPAgent, PersonExpert
         from rip_core.agents import build_agent
         from rip_core.loop.episode import Episode, EpisodeConfig
 
@@ -63,9 +62,7 @@ class LiveSession(Listeners, ScenePicks):
         self.picked: dict | None = None
         self.events: list[dict] = []  # queries, takeovers, hand-backs, infractions, episode ends (over episodes)
         self.last_end: dict | None = None  # why the last episode ended, who drove
-        self.last_summary: dict | None = None
         self.timings: dict[str, float] = {}
-        self.created = time.time()
         self._closed = False
         self._wake = threading.Event()
         self._flags: dict[str, bool] = {}
@@ -110,8 +107,6 @@ class LiveSession(Listeners, ScenePicks):
 
     def _person_took_over(self) -> bool:
         """A person has the wheel by a takeover (not an expert answering a query)."""
-        from rip_core.adarip import OperatorOrAutopilot, PersonExpert
-
         a = self.ada
         if a is None or a.mode != "takeover":
             return False
@@ -158,7 +153,7 @@ class LiveSession(Listeners, ScenePicks):
         self._inspected_row: dict | None = None
         if self.writer is not None:
             p0, h0 = ep.pose_before(0)
-            start = [float(p0[0]), float(p0[1]), float(h0)]  # the first decision's frame (a replay reads it)
+            start = [float(p0[0]), float(p0[1]), float(h0)]  # where the episode starts (the 3D player looks there)
             self.episode_index = self.writer.begin_episode(task=ep.world.task.short_id, seed=int(ep.seed), agent=self.cfg.agent, planner=self.cfg.planner, start_pose=start, destination=[float(v) for v in ep.world.destination])
         else:
             self.episode_index = 0
@@ -197,7 +192,6 @@ class LiveSession(Listeners, ScenePicks):
                 self._serializer = None
         if self.ada is not None and not aborted:
             self.ada.end_episode()
-        self.last_summary = summary
 
     def _new_episode(self, task: str, seed: int) -> None:
         from rip_core.loop.episode import Episode
