@@ -40,7 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 CAL_TASKS = "Town-v0,AbnormalTurns4-v0,BusyTown2-v0,Hills0-v0,Roundabouts2-v0"  # even indices
 ADAPT_TASKS = "Roundabouts1-v0,AbnormalTurns1-v0,BusyTown1-v0,Hills1-v0"  # odd indices, one per OOD family (jobs run in this order)
-SMALL = dict(cal_tasks="Town-v0,Roundabouts2-v0", cal_episodes=1, cal_max_seconds=15.0, tasks="Roundabouts1-v0", demos="0,3,6", trials=2, town_trials=1, max_seconds=12.0, ft_steps=5, adapt_episodes=2)
+SMALL = dict(cal_method="quantile", cal_tasks="Town-v0,Roundabouts2-v0", cal_episodes=1, cal_max_seconds=15.0, tasks="Roundabouts1-v0", demos="0,3,6", trials=2, town_trials=1, max_seconds=12.0, ft_steps=5, adapt_episodes=2)
 
 
 def parse(argv=None) -> argparse.Namespace:
@@ -53,6 +53,7 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--cal-episodes", type=int, default=2, help="calibration episodes per task, seeds 900000 + 1000 * seed + i (default %(default)s)")
     p.add_argument("--cal-max-seconds", type=float, default=60.0, help="cap on simulated seconds per calibration episode (default %(default)s)")
     p.add_argument("--miss-rate", type=float, default=0.1, help="target miss rate of tau (default %(default)s)")
+    p.add_argument("--cal-method", default="miss", choices=("miss", "quantile"), help="miss: the largest tau missing at most --miss-rate of the calibration episodes' infractions; quantile: the 95 %% quantile of u on their Town decisions (--small: a few short episodes may have no infraction) (default %(default)s)")
     p.add_argument("--tau", type=float, default=None, help="skip the calibration and use this tau")
     p.add_argument("--tasks", default=ADAPT_TASKS, help="adaptation tasks (default: odd-indexed, %(default)s)")
     p.add_argument("--demos", default="0,10,20,50", help="numbers of online demonstrations (default %(default)s)")
@@ -130,7 +131,7 @@ def run_job(job: dict) -> dict:
 
     from rip_core.adarip import AdaRIPConfig
     from rip_core.agents import load_agent
-    from rip_core.bench import adaptation as X
+    from rip_core.bench import adaptation
 
     os.chdir(job["root"])
     torch.set_num_threads(1)
@@ -141,15 +142,15 @@ def run_job(job: dict) -> dict:
     make_rip = lambda: load_agent(spec, loaded)  # noqa: E731
     if job["kind"] == "cal":
         with torch.no_grad():
-            result = X.drive_scores(make_rip(), job["task"], job["episode_seed"], job["max_seconds"])
+            result = adaptation.drive_scores(make_rip(), job["task"], job["episode_seed"], job["max_seconds"])
         if tick:
             tick(1)
     elif job["kind"] == "adapt":
         cfg = AdaRIPConfig(tau=job["tau"], query="autopilot", update="manual", label_rule=job["label_rule"], steps=job["ft_steps"], seed=job["seed"], min_query_s=job.get("min_query_s", 0.0))
         if "replay" not in _CACHE:
-            _CACHE["replay"] = X.load_replay("data/town", cfg.replay_pool, seed=job["seed"])
-        exp = X.AdaptExperiment(task=job["task"], demos=tuple(job["demos"]), trials=1, adapt_episodes=job["adapt_episodes"], max_seconds=job["max_seconds"], seed=job["seed"], update=job["update"])
-        ad = X.adapt_online(exp, make_rip, cfg, replay=_CACHE["replay"], progress=tick)
+            _CACHE["replay"] = adaptation.load_replay("data/town", cfg.replay_pool, seed=job["seed"])
+        exp = adaptation.AdaptExperiment(task=job["task"], demos=tuple(job["demos"]), trials=1, adapt_episodes=job["adapt_episodes"], max_seconds=job["max_seconds"], seed=job["seed"], update=job["update"])
+        ad = adaptation.adapt_online(exp, make_rip, cfg, replay=_CACHE["replay"], progress=tick)
         points = {}
         for n, (model, version, st) in ad["points"].items():
             f = Path(job["model_dir"]) / f"{_short(job['task'])}-{job['update']}-v{version}.pt"
@@ -163,7 +164,7 @@ def run_job(job: dict) -> dict:
             model = copy.deepcopy(loaded.model)
             model.load_state_dict(torch.load(job["model_file"], weights_only=True))
             model.eval()
-        result = X.evaluate_model(make_rip, model, job["task"], job["episode_seeds"], job["max_seconds"], job["tau"], job["version"], job["buffer_size"], progress=tick)
+        result = adaptation.evaluate_model(make_rip, model, job["task"], job["episode_seeds"], job["max_seconds"], job["tau"], job["version"], job["buffer_size"], progress=tick)
     out = {"job": job, "result": result, "seconds": round(time.time() - t0, 1), "pid": os.getpid()}
     tmp = Path(job["path"] + ".tmp")
     tmp.write_text(json.dumps(out, default=_jsonable))
@@ -310,7 +311,7 @@ def schedule(jobs: list[dict], args, desc: str, expand=None) -> dict[str, dict]:
 def calibrate(args, common: dict) -> dict:
     import subprocess
 
-    from rip_core.bench import adaptation as X
+    from rip_core.bench import adaptation
 
     tasks = [t.strip() for t in args.cal_tasks.split(",") if t.strip()]
     overlap = {_short(t) for t in tasks} & {_short(t) for t in args.tasks.split(",")}
@@ -318,7 +319,7 @@ def calibrate(args, common: dict) -> dict:
         print(f"warning: calibration and adaptation tasks overlap: {', '.join(sorted(overlap))}", file=sys.stderr)
     jobs = []
     for t in tasks:
-        for s in X.seeds(X.CALIBRATION_SEED_BASE, args.seed, args.cal_episodes):
+        for s in adaptation.seeds(adaptation.CALIBRATION_SEED_BASE, args.seed, args.cal_episodes):
             jobs.append(dict(common, kind="cal", name=f"cal-{_short(t)}-{s}", priority=0, order=len(jobs), task=t, episode_seed=s, max_seconds=args.cal_max_seconds, path=str(args.work / f"cal-{_short(t)}-{s}.json")))
     t0 = time.time()
     done = schedule(jobs, args, "calibration episodes")
@@ -328,7 +329,8 @@ def calibrate(args, common: dict) -> dict:
     scores = {"episodes": [o["result"] for o in outs], "town_val_u": None, "agent": args.agent, "planner": args.planner, "model": "shipped", "seed": args.seed}
     sf = args.out / "calibration_scores.json"
     sf.write_text(json.dumps(scores, default=_jsonable))
-    r = subprocess.run([sys.executable, "-m", "rip_core.cli", "calibrate", "--scores", str(sf), "--method", "miss", "--miss-rate", str(args.miss_rate), "--json"], capture_output=True, text=True, cwd=ROOT)
+    rule = ["--method", "miss", "--miss-rate", str(args.miss_rate)] if args.cal_method == "miss" else ["--method", "quantile", "--id-source", "episodes"]
+    r = subprocess.run([sys.executable, "-m", "rip_core.cli", "calibrate", "--scores", str(sf), *rule, "--json"], capture_output=True, text=True, cwd=ROOT)
     if r.returncode != 0:
         raise SystemExit(f"rip calibrate failed: {r.stderr.strip()}")
     cal = json.loads(r.stdout)
@@ -336,11 +338,11 @@ def calibrate(args, common: dict) -> dict:
         tasks=tasks,
         episodes_per_task=args.cal_episodes,
         max_seconds=args.cal_max_seconds,
-        seeds=X.seeds(X.CALIBRATION_SEED_BASE, args.seed, args.cal_episodes),
+        seeds=adaptation.seeds(adaptation.CALIBRATION_SEED_BASE, args.seed, args.cal_episodes),
         infraction_list=[{"task": e["task"], "seed": e["seed"], **i} for e in scores["episodes"] for i in e["infractions"]],
         successes={f"{_short(e['task'])}/{e['seed']}": bool(e["summary"]["success"]) for e in scores["episodes"]},
-        command=f"rip calibrate --tasks {','.join(tasks)} --method miss --miss-rate {args.miss_rate} --episodes {args.cal_episodes} --max-seconds {args.cal_max_seconds:g} --seed {args.seed} --save-scores {sf.name}",
-        recompute=f"rip calibrate --scores {sf.name} --method miss --miss-rate {args.miss_rate}",
+        command=f"rip calibrate --tasks {','.join(tasks)} {' '.join(rule)} --episodes {args.cal_episodes} --max-seconds {args.cal_max_seconds:g} --seed {args.seed} --save-scores {sf.name}",
+        recompute=f"rip calibrate --scores {sf.name} {' '.join(rule)}",
         seconds_wall=round(time.time() - t0, 1),
         seconds_cpu=round(sum(o["seconds"] for o in outs), 1),
     )
@@ -352,15 +354,15 @@ def adapt(args, common: dict, tau: float) -> dict[str, dict]:
     """Adaptation jobs (one per task and schedule) and eval jobs (the shipped model's
     n = 0 trials at once; each adapted version's when its adaptation job is done), by
     priority: the n = 0 and n = max points (the figure's claim) before the others."""
-    from rip_core.bench import adaptation as X
+    from rip_core.bench import adaptation
 
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     pos = [n for n in args.demos_list if n > 0]
     nmax = max(args.demos_list)
     base = dict(common, tau=tau, max_seconds=args.max_seconds)
     jobs: list[dict] = []
-    task_seeds = X.seeds(X.EVAL_SEED_BASE, args.seed, args.trials)
-    town_seeds = X.seeds(X.EVAL_SEED_BASE, args.seed, args.town_trials)
+    task_seeds = adaptation.seeds(adaptation.EVAL_SEED_BASE, args.seed, args.trials)
+    town_seeds = adaptation.seeds(adaptation.EVAL_SEED_BASE, args.seed, args.town_trials)
 
     def ev(task, eval_task, mode, version, buffer_size, model_file, n):
         # task by task: its adaptations, its n = 0 and n = max trials (and Town's), so a run

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from rip_core.adarip import AdaRIPAgent, OperatorOrAutopilot, PersonExpert
+from rip_core.adarip import AdaRIPAgent, PersonOrAutopilot, PersonExpert
 from rip_core.names import INFRACTION_KINDS
 
 from .rows import Timeline, infractions_of, label_world, row_events, shown
@@ -110,7 +110,7 @@ class LiveSession(Listeners, ScenePicks):
         a = self.ada
         if a is None or a.mode != "takeover":
             return False
-        return isinstance(a.expert, PersonExpert) or (isinstance(a.expert, OperatorOrAutopilot) and a.expert.person_active)
+        return isinstance(a.expert, PersonExpert) or (isinstance(a.expert, PersonOrAutopilot) and a.expert.person_active)
 
     # -- the hooks the Demo's tour changes ----------------------------------------------
     def _refusal(self) -> str | None:
@@ -292,7 +292,7 @@ class LiveSession(Listeners, ScenePicks):
         for e in row_events(row):  # the events as the loop named them
             self._log(e)
         self._infractions.update(infractions_of(row))
-        if rec.intervention_end and self.ada is not None and isinstance(self.ada.expert, OperatorOrAutopilot):
+        if rec.intervention_end and self.ada is not None and isinstance(self.ada.expert, PersonOrAutopilot):
             self.ada.expert.person_active = False  # the wheel is back: the next query is the autopilot's
         if self.writer is not None:
             self.writer.append(row)
@@ -399,7 +399,7 @@ class LiveSession(Listeners, ScenePicks):
             if self.episode.done:
                 raise SessionError("the episode is over: reset first")
             expert = self.ada.expert
-            if isinstance(expert, OperatorOrAutopilot):
+            if isinstance(expert, PersonOrAutopilot):
                 if self.ada.intervening and not expert.person_active:
                     expert.person.begin()  # the autopilot is answering a query: the person takes its place
                 expert.person_active = True
