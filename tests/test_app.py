@@ -300,6 +300,16 @@ def test_replay_draws_the_live_frame_from_the_same_rows(live, client):
     # the episode's end, explained: the session was deleted mid-episode, with RIP driving
     assert seek["events"] == [{"kind": "episode_end", "step": 7, "t": pytest.approx(0.8), "driver": "rip", "what": "closed"}]
     assert seek["last_end"]["why"] == "closed" and seek["last_end"]["driver"] == "rip"
+
+    async def streamed() -> dict:  # a replay's WebSocket stream fits its documented messages too
+        async with websockets.connect(f"{live.ws_url}/ws/sessions/{rid}?role=viewer") as ws:
+            assert documented(json.loads(await ws.recv()))["role"] == "viewer"
+            while (m := documented(json.loads(await asyncio.wait_for(ws.recv(), 30))))["type"] != "state":
+                pass
+            return m
+
+    st = asyncio.run(streamed())
+    assert st["kind"] == "replay" and st["frame"] == seek["frame"] and st["timeline"] == seek["timeline"]
     client.delete(f"/api/sessions/{rid}")
 
 

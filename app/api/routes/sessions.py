@@ -8,7 +8,7 @@ from fastapi import APIRouter, HTTPException
 
 from ...limits import close_session, room_for_a_recording
 from ...schemas import DemoRequest, Deleted, SessionCreate, SessionState
-from ...session import DashboardSession, SessionConfig, SessionError, open_live
+from ...session import DEMO_SECONDS, DashboardSession, SessionConfig, SessionError, open_live
 from ...state import AppState
 from ..deps import SessionDep, StateDep, TokenDep
 from ..openapi import WRITE, errors
@@ -39,7 +39,7 @@ def register(state: AppState, s: DashboardSession) -> None:
         state.seen[s.id] = time.time()
 
 
-def open_session(state: AppState, body: SessionCreate, demo: bool = False, demo_seconds: float = 25.0) -> DashboardSession:
+def open_session(state: AppState, body: SessionCreate, demo: bool = False, demo_seconds: float = DEMO_SECONDS) -> DashboardSession:
     room_for_one(state)
     task_or_404(body.task)
     st = state.settings
