@@ -6,7 +6,7 @@ memory given back when a session closes.
   episode) are deleted until ``recordings/`` is under the quota; if only live ones are
   left and it is still over, a new recorded session is refused (507, saying so).
 - ``--idle-timeout`` (default 1800 s): a session with no client (no session WebSocket,
-  no operator, no 3D view) and no request naming it for that long is closed, as a
+  no pilot, no 3D view) and no request naming it for that long is closed, as a
   DELETE would close it (its recording finished).
 - ``close_session``: one way to close (DELETE, expiry): the session's loop thread
   joined, its viser server stopped, its references dropped, then ``gc`` and glibc's
@@ -27,6 +27,11 @@ import re
 import shutil
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from .session import DashboardSession
+    from .state import AppState
 
 log = logging.getLogger("ripdash.limits")
 
@@ -77,8 +82,9 @@ def tree_size(d: Path) -> int:
     return total
 
 
-def live_recordings(state) -> set[str]:
-    return {s.recording_dir.name for s in list(state.sessions.values()) if getattr(s, "recording_dir", None) is not None}
+def live_recordings(state: "AppState") -> set[str]:
+    """The recordings an open session writes or reads: never rotated out."""
+    return {s.recording_dir.name for s in list(state.sessions.values()) if s.recording_dir is not None}
 
 
 def enforce_quota(root: Path, quota: int, live: set[str]) -> tuple[int, list[str]]:
@@ -116,7 +122,7 @@ def enforce_quota(root: Path, quota: int, live: set[str]) -> tuple[int, list[str
     return total, removed
 
 
-def room_for_a_recording(state) -> None:
+def room_for_a_recording(state: "AppState") -> None:
     """Before a recorded session starts: rotate, then refuse if still over the quota."""
     quota = state.settings.recordings_quota
     held, _ = enforce_quota(state.settings.recordings, quota, live_recordings(state))
@@ -137,18 +143,15 @@ def fix_mmap_threshold(threshold: int = MMAP_THRESHOLD) -> bool:
     """Fix glibc's mmap threshold (``mallopt(M_MMAP_THRESHOLD)``), which also fixes its trim
     threshold at the default 128 KiB. Returns whether it was set.
 
-    Why (issue 14, recorded sessions that did not give memory back): glibc raises the
-    threshold to the size of each large block it unmaps (up to 32 MiB) and the trim
-    threshold to twice that. Each episode's end serialises its 3D scene (viser: zstd level
-    12 with one worker thread per core, so its multi-MB buffers are freed in short-lived
-    threads' arenas); after the first, blocks of that size come from the arenas' heaps,
-    and a thread arena keeps up to the raised trim threshold at its top, which
-    ``malloc_trim`` never releases (it trims only the main arena's top). With 16 arenas
-    (8 per core) that was ~14 MiB each: 8 recorded sessions created and deleted took RSS
-    418 -> 496 -> 528 -> 538 MiB over 3 rounds; with the threshold fixed, 418 -> 423 ->
-    423 -> 423 MiB (MALLOC_ARENA_MAX=2 did as well; this one holds also in a process that
-    already made its arenas). A ``MALLOC_MMAP_THRESHOLD_`` in the environment (glibc's own
-    setting) is left as it is."""
+    Why: glibc raises the threshold to the size of each large block it unmaps (up to
+    32 MiB) and the trim threshold to twice that. Each episode's end serialises its 3D
+    scene (viser compresses with one worker thread per core, so its multi-MB buffers are
+    freed in short-lived threads' arenas); after the first, blocks of that size come from
+    the arenas' heaps, and a thread arena keeps up to the raised trim threshold at its
+    top, which ``malloc_trim`` never releases (it trims only the main arena's top), so
+    every arena would hold on to memory a deleted session freed (``benchmarks/bench_memory.py``
+    measures it; ``MALLOC_ARENA_MAX=2`` helps too, but only before the arenas exist). A
+    ``MALLOC_MMAP_THRESHOLD_`` in the environment (glibc's own setting) is left as it is."""
     if os.environ.get("MALLOC_MMAP_THRESHOLD_") is not None:
         return False
     try:
@@ -172,48 +175,36 @@ def release_memory() -> None:
     trim_heap()
 
 
-def close_session(state, sid: str, trim: bool = True):
+def close_session(state: "AppState", sid: str, trim: bool = True) -> "DashboardSession | None":
     """Close and forget session ``sid`` (DELETE, expiry): returns it, or None if gone."""
     with state.lock:
         s = state.sessions.pop(sid, None)
         state.seen.pop(sid, None)
     if s is None:
         return None
+    server = s.server
     try:
-        s.close()
-        t = getattr(s, "_thread", None)  # a replay's player thread stops within 0.1 s of close
-        if t is not None and t.is_alive():
-            t.join(timeout=2)
+        s.close()  # its thread joined
     finally:
-        if getattr(s, "server", None) is not None:
-            state.hub.release(s.server)
-        _drop_heavy(s)
+        if server is not None:
+            state.hub.release(server)
+        s.release()  # what it held is dropped at once: a caller keeping the object keeps bytes only
     if trim:
         release_memory()
     return s
 
 
-def _drop_heavy(s) -> None:
-    """What a closed session held (episode, agent and buffer, scene, replay table): dropped
-    at once, so a caller keeping the session object (its recording name) keeps bytes only."""
-    for name in ("episode", "agent", "ada", "scene", "_serializer", "df", "_worlds", "last_plan", "writer", "person"):
-        if name in getattr(s, "__dict__", {}):
-            s.__dict__[name] = None
-    if hasattr(s, "_listeners"):
-        s._listeners = []
-
-
-def has_clients(s) -> bool:
-    if getattr(s, "viewers", 0) or getattr(s, "operator", None) is not None:
+def has_clients(s: "DashboardSession") -> bool:
+    """A session WebSocket (pilot or viewer) or a 3D view is connected."""
+    if s.presence.watched:
         return True
-    srv = getattr(s, "server", None)
     try:
-        return srv is not None and len(srv.get_clients()) > 0
+        return s.server is not None and len(s.server.get_clients()) > 0
     except Exception:
         return False
 
 
-def idle_sessions(state, now: float) -> list[str]:
+def idle_sessions(state: "AppState", now: float) -> list[str]:
     """Sessions nobody watched or asked about for ``settings.idle_timeout`` seconds."""
     timeout = state.settings.idle_timeout
     out = []
@@ -227,7 +218,7 @@ def idle_sessions(state, now: float) -> list[str]:
     return out
 
 
-async def reaper(state, interval: float | None = None) -> None:
+async def reaper(state: "AppState", interval: float | None = None) -> None:
     """Runs in the app's lifespan: expires idle sessions, keeps the recordings quota."""
     while True:
         timeout = state.settings.idle_timeout  # read each tick: a test (or a later setting) may change it

@@ -10,18 +10,19 @@ traffic keeps to the right and a left turn looks like one. Flipping y (the
 screen convention) would mirror the map into left-hand traffic. The mapping
 lives in ``to_scene`` only, and tests/test_app.py checks it.
 
-Per frame (``draw``): one batched mesh for all vehicles (ego red), ONE
+Per frame (``draw``), each node created once and then mutated (``handle.points = ...``
+inside ``server.atomic()``): one batched mesh for all vehicles (ego red), ONE
 line-segments node for all N candidates (coloured by a member's log-likelihood
 or by the ensemble variance, fixed ranges, legend in the panel), the chosen
 plan thick, the expert's/person's latest driven label plan, route goals, the
-follow camera. GUI: colour dropdown, layer toggles, camera follow, an
-the clicked candidate (the state and the u timeline are the page's sidebar).
+follow camera. GUI: colour dropdown, layer toggles, camera follow, and the
+clicked candidate's log-likelihoods (the state and the u timeline are the page's sidebar).
 """
 
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
@@ -148,8 +149,8 @@ def segments_to_ribbons(segs: np.ndarray, width: float) -> tuple[np.ndarray, np.
     """Segments ``[S, 2, 3]`` -> one flat triangle mesh of ``width``-wide strips (vertices
     ``[4S, 3]``, faces ``[2S, 3]``, counter-clockwise seen from above). Under software WebGL
     a plain mesh costs a fraction of viser's screen-space line segments (an instanced quad
-    per segment, drawn in two passes with an antialiasing shader): the markings were about
-    half of every frame's time."""
+    per segment, drawn in two passes with an antialiasing shader), and a map has thousands
+    of marking segments."""
     segs = np.asarray(segs, dtype=np.float64)
     a, b = segs[:, 0], segs[:, 1]
     d = b[:, :2] - a[:, :2]
@@ -199,27 +200,28 @@ def _num(v: Any) -> float | None:
     return None if v is None or not np.isfinite(float(v)) else float(v)
 
 
-def frame_from_row(row, decision=None, decision_pose=None, *, flags: dict | None = None, expert_plan=None, destination=None) -> Frame:
+def frame_from_row(row, decision=None, *, flags: dict | None = None, expert_plan=None, destination=None) -> Frame:
     """The frame of one step-table row (``rip_core.loop.schema``): the live session and the
     replay both draw through here, from the same rows, so they look the same.
 
     ``row``: the step drawn (a dict from ``step_row`` or a pandas row of a recording);
-    ``decision``: the row of the decision whose plans are shown (None: none yet);
-    ``decision_pose``: ``[3]`` the pose before that decision (the plans' frame);
+    ``decision``: the row of the decision whose plans are shown (None: none yet), its
+    ``decision_pose`` the plans' frame;
     ``flags``: query/takeover/infraction over the steps this frame covers (default: ``row``'s);
     ``expert_plan``: ``[T, 2]`` world, the latest driven label; ``destination``: ``[2]`` world."""
     d = decision
     traffic = _nested(row["traffic"])
+    decision_pose = None if d is None or d["decision_pose"] is None else np.asarray(_nested(d["decision_pose"]), dtype=np.float64)
     goals = None
-    if d is not None and decision_pose is not None and d.get("goals") is not None and len(d["goals"]):
-        goals = ego_to_world(_nested(d["goals"]), np.asarray(decision_pose[:2]), float(decision_pose[2]))
+    if decision_pose is not None and d["goals"] is not None and len(d["goals"]):
+        goals = ego_to_world(_nested(d["goals"]), decision_pose[:2], float(decision_pose[2]))
     f = flags if flags is not None else {"query": bool(row["query"]), "takeover": bool(row["intervention_start"]), "infraction": len(row["infractions"]) > 0}
     has_plan = d is not None and d["candidates"] is not None
     return Frame(
         t=float(row["timestamp"]),
         ego=np.array([row["ego_x"], row["ego_y"], row["ego_heading"], row["ego_speed"]], dtype=np.float64),
         traffic=traffic.reshape(-1, 4) if traffic is not None and traffic.size else np.zeros((0, 4)),
-        decision_pose=None if decision_pose is None else np.asarray(decision_pose, dtype=np.float64),
+        decision_pose=decision_pose,
         candidates=_nested(d["candidates"]) if has_plan else None,
         loglik=_nested(d["loglik"]) if has_plan else None,
         score=_nested(d["score"]) if has_plan else None,
@@ -266,18 +268,18 @@ class SessionScene:
         self._vehicle_cap = 0
         s = server.scene
         s.set_up_direction("+z")
-        # render cost under software WebGL (issue 15): no shadow maps (viser's default key
+        # render cost under software WebGL: no shadow maps (viser's default key
         # light renders the scene 3 more times into shadow cascades), and no environment map
         # (a PMREM bake at start-up, and until it lands the first frames are near-black);
         # the key light plus a brighter ambient light the scene from the first frame
         s.configure_default_lights(enabled=True, cast_shadow=False)
         s.configure_environment_map(None)
-        s.add_light_ambient("/light/ambient", intensity=1.0) if hasattr(s, "add_light_ambient") else None
+        s.add_light_ambient("/light/ambient", intensity=1.0)
         gui = server.gui
-        gui.configure_theme(control_width="large", dark_mode=True, show_logo=False) if hasattr(gui, "configure_theme") else None
+        gui.configure_theme(control_width="large", dark_mode=True, show_logo=False)
         # the panel holds the scene's controls only: the state (t, speed, driver, u, tau)
-        # and the u timeline are the page's sidebar, one copy (issue 15: two copies, drawn
-        # over two sockets, disagreed at the same moment)
+        # and the u timeline are the page's sidebar, one copy (two copies, drawn over two
+        # sockets, could disagree at the same moment)
         self.g_info = gui.add_markdown(f"**{title}**")
         self.g_color = gui.add_dropdown("Colour candidates by", ("variance", "member 0"), initial_value="variance")
         self.g_legend = gui.add_html(self._legend_html("variance"))
@@ -384,7 +386,7 @@ class SessionScene:
             else:
                 h = self._nodes["vehicles"]
                 h.batched_positions, h.batched_wxyzs, h.batched_scales, h.batched_colors = pos, wxyz, scales, colors
-            # candidates: ONE line-segments node
+            # candidates: ONE line-segments node, created once and then mutated
             if f.candidates is not None and f.decision_pose is not None and len(f.candidates):
                 p0 = f.decision_pose
                 world = ego_to_world(f.candidates, p0[:2], p0[2])  # [N, T, 2]
@@ -396,23 +398,42 @@ class SessionScene:
                 rgb = ramp((vals - lo) / (hi - lo))  # [N, 3]
                 segs = polylines_to_segments(lines)
                 cols = np.repeat(rgb, lines.shape[1] - 1, axis=0)[:, None, :].repeat(2, axis=1)
-                self._nodes["candidates"] = s.add_line_segments("/plans/candidates", segs, cols, thickness=cfg.candidate_thickness, visible=self._vis("candidates"))
+                self._lines("candidates", "/plans/candidates", segs, cols, cfg.candidate_thickness)
                 self.bytes_sent += segs.nbytes // 2 + cols.nbytes
                 if 0 <= f.chosen < N:
                     ch = polylines_to_segments(lines[f.chosen : f.chosen + 1] + np.array([0, 0, 0.05]))
-                    self._nodes["chosen plan"] = s.add_line_segments("/plans/chosen", ch, (255, 255, 255), thickness=cfg.chosen_thickness, visible=self._vis("chosen plan"))
+                    self._lines("chosen plan", "/plans/chosen", ch, (255, 255, 255), cfg.chosen_thickness)
             if f.expert_plan is not None:
                 e2 = np.asarray(f.expert_plan, dtype=np.float64)  # [T, 2] world: where the expert/person drove
                 e3 = to_scene(e2, self._z(e2) + cfg.plan_lift + 0.1)
-                self._nodes["expert plan"] = s.add_line_segments("/plans/expert", polylines_to_segments(e3[None]), (6, 214, 160), thickness=cfg.expert_thickness, visible=self._vis("expert plan"))
+                self._lines("expert plan", "/plans/expert", polylines_to_segments(e3[None]), (6, 214, 160), cfg.expert_thickness)
             if f.goals is not None and len(f.goals):
                 g = np.asarray(f.goals, dtype=np.float64)
                 pts = to_scene(g, self._z(g) + 0.5).astype(np.float32)
                 if f.destination is not None:
                     d = np.asarray(f.destination, dtype=np.float64)[None]
                     pts = np.vstack([pts, to_scene(d, self._z(d) + 1.0).astype(np.float32)])
-                self._nodes["goals"] = s.add_point_cloud("/goals", pts, colors=(42, 157, 143), point_size=0.8, point_shape="circle", visible=self._vis("goals"))
+                h = self._nodes.get("goals")
+                if h is None:
+                    self._nodes["goals"] = s.add_point_cloud("/goals", pts, colors=(42, 157, 143), point_size=0.8, point_shape="circle", visible=self._vis("goals"))
+                else:
+                    h.points = pts
             self._follow(list(self.server.get_clients().values()), f)
+
+    def _lines(self, layer: str, name: str, segs: np.ndarray, colors: Any, thickness: float) -> None:
+        """The layer's line-segments node: created once, then its points (and per-segment
+        colours) mutated in place; a new segment count with per-segment colours makes it anew."""
+        segs = np.asarray(segs, dtype=np.float32)
+        per_segment = np.ndim(colors) > 1
+        h = self._nodes.get(layer)
+        if h is not None and not (per_segment and h.points.shape != segs.shape):
+            h.points = segs
+            if per_segment:
+                h.colors = colors
+            return
+        if h is not None:
+            h.remove()
+        self._nodes[layer] = self.server.scene.add_line_segments(name, segs, colors, thickness=thickness, visible=self._vis(layer))
 
     def _vis(self, layer: str) -> bool:
         return bool(self.g_layers[layer].value)
