@@ -74,6 +74,14 @@ def cmd_bench(args) -> int:
             make_planner(cfg.planner, **cfg.planner_kwargs)
         except (TypeError, ValueError) as e:
             raise _cli_error(f"--planner {cfg.planner} {cfg.planner_kwargs or ''}: {e}".replace("\n", " ")) from None
+    for flag, path in (("--model", args.model), ("--dim-model", args.dim_model), ("--cil-model", args.cil_model)):
+        if path is not None:  # refused here, in one line, not in every worker's episode
+            from ..learn.checkpoint import CheckpointError, load_checkpoint
+
+            try:
+                load_checkpoint(path)
+            except CheckpointError as e:
+                raise _cli_error(f"{flag} {e}") from None
     out = args.out or os.path.join("out", f"bench-{args.profile}")
     workers = args.workers if args.workers is not None else (1 if args.executor == "serial" else max(1, os.cpu_count() or 1))
     s = run_bench(cfg, out, executor=args.executor, workers=workers, address=args.address, progress=not args.quiet)

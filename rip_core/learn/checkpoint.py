@@ -193,6 +193,18 @@ def verify_archive(p: Path) -> None:
         raise CheckpointError(f"{p}: corrupt checkpoint (CRC mismatch in {bad}); re-copy or retrain it")
 
 
+def check_finite(p: Path, tensors: dict[str, Any]) -> None:
+    """Every floating tensor of ``tensors`` (a state_dict, the normalisation) is finite:
+    a NaN or inf weight (a diverged run, an altered file) would load and then plan NaN, so
+    it is refused here, naming the first such tensor."""
+    for name, t in tensors.items():
+        if isinstance(t, torch.Tensor) and (t.is_floating_point() or t.is_complex()):
+            bad = int((~torch.isfinite(t)).sum())
+            if bad:
+                raise CheckpointError(f"{p}: tensor {name!r} has {bad} non-finite value{'s' if bad > 1 else ''} (NaN/inf) of {t.numel()}; "
+                                      "the model is unusable: retrain it or use another checkpoint")
+
+
 def load_checkpoint(path) -> tuple[nn.Module, dict[str, Any]]:
     """Read a checkpoint -> ``(model in eval mode, meta)``; ``meta`` is the stored dict
     without ``state_dict``. Any problem raises ``CheckpointError`` (one line naming the file)."""
@@ -234,15 +246,19 @@ def load_checkpoint(path) -> tuple[nn.Module, dict[str, Any]]:
         mcfg = ModelConfig.from_dict(dict(obj["model_config"]))
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"{p}: bad model_config ({_one_line(e)})") from None
+    state_dict = obj["state_dict"]
+    if isinstance(state_dict, dict):
+        check_finite(p, state_dict)
     try:
         model = build_model(kind, mcfg)
-        model.load_state_dict(obj["state_dict"], strict=True)
+        model.load_state_dict(state_dict, strict=True)
     except (RuntimeError, KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{p}: state_dict does not match its {kind} model_config ({_one_line(e)})") from None
     try:
-        EgoNormaliser.from_dict(obj["normalisation"])
+        norm = EgoNormaliser.from_dict(obj["normalisation"])
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{p}: bad normalisation stats ({_one_line(e)})") from None
+    check_finite(p, {"normalisation.ego_mean": norm.mean, "normalisation.ego_std": norm.std})
     model.eval()
     meta = {k: v for k, v in obj.items() if k != "state_dict"}
     return model, meta
