@@ -52,7 +52,7 @@ def _serve(args, replay: Path | None = None) -> int:
 
     host = args.host
     if not _is_loopback(host) and not args.token:
-        raise _cli_error(f"--host {host} is not a loopback address: pass --token TOKEN so that only you can control sessions")
+        raise _cli_error(f"--host {host} is not a loopback address: pass --token TOKEN so that only you can use the dashboard")
     if args.model and not Path(args.model).is_file():
         raise _cli_error(f"--model {args.model}: no such file")
     if not 0 < args.port < 65536 or not 0 < args.viser_port < 65536:
@@ -65,10 +65,12 @@ def _serve(args, replay: Path | None = None) -> int:
     except OSError as e:
         raise _cli_error(f"--recordings {rec}: {e.strerror}") from None
     if args.model:
-        from rip_core.learn.checkpoint import load_model
+        from rip_core.learn.checkpoint import CheckpointError, load_model
 
         try:
             loaded = load_model(args.model)  # fail here, in one line, not on the first session
+        except CheckpointError as e:  # its message names the file
+            raise _cli_error(f"--model {e}") from None
         except Exception as e:
             raise _cli_error(f"--model {args.model}: {e}") from None
         if loaded.kind not in ("ensemble", "dropout"):
@@ -76,7 +78,7 @@ def _serve(args, replay: Path | None = None) -> int:
     if args.max_sessions < 1:
         raise _cli_error(f"--max-sessions must be >= 1, got {args.max_sessions}")
     limits = _limits(args)
-    settings = Settings(host=host, port=port, viser_port=vport, token=args.token, recordings=rec, model=args.model, replay=replay, max_sessions=args.max_sessions, **limits)
+    settings = Settings(host=host, port=port, viser_port=vport, token=args.token, allowed_hosts=_allowed_hosts(args.allowed_host), recordings=rec, model=args.model, replay=replay, max_sessions=args.max_sessions, **limits)
     app = create_app(settings)
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
     url = f"http://{shown}:{port}/" + (f"?token={args.token}" if args.token else "")
@@ -103,6 +105,22 @@ def _serve(args, replay: Path | None = None) -> int:
         pass
     print(f"rip {args.command}: stopped; recordings are in {rec}", file=sys.stderr)
     return 0
+
+
+def _allowed_hosts(names: list[str]) -> tuple[str, ...]:
+    """``--allowed-host`` values: a DNS name or an IP address each (no port, no scheme)."""
+    import re
+
+    out = []
+    for n in names:
+        bare = n.strip().strip("[]")
+        try:
+            ipaddress.ip_address(bare)
+        except ValueError:
+            if not re.fullmatch(r"(?=.{1,253}$)[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?(?:\.[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*\.?", bare):
+                raise _cli_error(f"--allowed-host {n[:100]!r}: give a host name or an IP address, without a port or scheme (e.g. --allowed-host dash.example.org)") from None
+        out.append(bare.lower())
+    return tuple(out)
 
 
 def _limits(args) -> dict:
@@ -210,7 +228,8 @@ def _server_args(p) -> None:
     p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1; any other needs --token)")
     p.add_argument("--port", type=int, default=8000, help="HTTP port for the page and the API (next free one if busy; default 8000)")
     p.add_argument("--viser-port", type=int, default=8080, help="first port for the sessions' viser servers (default 8080)")
-    p.add_argument("--token", default=None, help="require this token for everything (the page, REST, the session WebSocket, the 3D scene)")
+    p.add_argument("--token", default=None, help="require this token on every request, reads included: the page, the API, the session WebSocket (viewers too) and the 3D scene; sent as 'Authorization: Bearer TOKEN', ?token=TOKEN, or the cookie /?token=TOKEN sets")
+    p.add_argument("--allowed-host", action="append", default=[], metavar="NAME", help="a host name the server may be reached by besides 127.0.0.1, localhost and --host (repeatable); a request naming another Host is refused (403), which stops DNS rebinding")
     p.add_argument("--recordings", default="recordings", help="folder for session recordings (default ./recordings)")
     p.add_argument("--max-sessions", type=int, default=16, help="sessions open at once; past it a create gets 429 (default 16)")
     p.add_argument("--idle-timeout", type=float, default=1800.0, metavar="SECONDS", help="close a session with no client and no request for this long (default 1800; 0: never)")

@@ -37,8 +37,14 @@ __all__ = ["Settings", "create_app"]
 
 DESCRIPTION = (
     "Robust Imitative Planning dashboard: sessions (one episode each), the state stream, "
-    "takeover and labelled recordings. Writes need `Authorization: Bearer TOKEN` when the "
-    "server was started with --token."
+    "takeover and labelled recordings.\n\n"
+    "**Access.** A server started with `--token TOKEN` needs it on every request and "
+    "WebSocket upgrade, reads included (the page, this document, the API, the session "
+    "WebSocket in either role, the 3D scene), in any of three equivalent forms: the header "
+    "`Authorization: Bearer TOKEN`, the query `?token=TOKEN`, or the `ripdash_token` cookie "
+    "that opening `/?token=TOKEN` sets for the page. Without it: 401. Token or not, a "
+    "request must name the server by an allowed host (127.0.0.1, localhost, `--host`, "
+    "each `--allowed-host`) and a page of another origin is refused: 403."
 )
 
 

@@ -1,11 +1,21 @@
-"""Access to the server: the token (header, ``?token=`` or the cookie the page gets), the
-same-origin rule, and the ``Guard`` middleware that applies both (and a body size limit)
-to every request and WebSocket upgrade before any route sees it."""
+"""Access to the server: the allowed hosts, the token, the same-origin rule, and the
+``Guard`` middleware that applies them (and a body size limit) to every request and
+WebSocket upgrade before any route sees it.
+
+- The ``Host`` a request names must be on the server's allow-list (``allowed_hosts``:
+  127.0.0.1, localhost, [::1], ``--host`` and each ``--allowed-host``), token or not: a page
+  on a domain that resolves to 127.0.0.1 (DNS rebinding) names its own domain and is refused.
+- With ``--token`` every request and upgrade carries it, in one of three equivalent forms,
+  read by one rule (``token_from_headers``): ``Authorization: Bearer TOKEN``, the query
+  ``?token=TOKEN``, or the ``ripdash_token`` cookie that ``/?token=TOKEN`` sets for the page.
+- A request with an ``Origin`` comes from a page of this server (same host and port).
+"""
 
 from __future__ import annotations
 
 import json
 import secrets
+import socket
 from http.cookies import SimpleCookie
 from typing import TYPE_CHECKING
 from urllib.parse import parse_qs, urlsplit
@@ -13,12 +23,16 @@ from urllib.parse import parse_qs, urlsplit
 from fastapi import HTTPException, Request
 
 if TYPE_CHECKING:
-    from .state import AppState
+    from .state import AppState, Settings
 
 TOKEN_COOKIE = "ripdash_token"
 #: the largest request body accepted (bytes): every request model is a few hundred bytes
 MAX_BODY = 64 * 1024
-TOKEN_MESSAGE = "this server needs a token: send 'Authorization: Bearer TOKEN' (or open /?token=TOKEN once)"
+TOKEN_MESSAGE = "this server needs a token: send 'Authorization: Bearer TOKEN', add ?token=TOKEN, or open /?token=TOKEN once (the page keeps it in a cookie)"
+#: the names every server answers to: the loopback ones
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+#: bind addresses that name every interface, not a host anybody connects by
+WILDCARDS = ("0.0.0.0", "::")
 
 
 def token_ok(state: "AppState", supplied: str | None) -> bool:
@@ -31,15 +45,15 @@ def check_token(state: "AppState", supplied: str | None) -> None:
         raise HTTPException(401, TOKEN_MESSAGE)
 
 
-def _token_from(headers: dict[str, str], query: str) -> str | None:
+def token_from_headers(headers: dict[str, str], query: str) -> str | None:
+    """The one rule for the token's three forms (``headers`` lower-cased): the first present
+    of ``Authorization: Bearer``, ``?token=`` and the page's cookie is the one checked."""
     auth = headers.get("authorization", "")
-    if auth.lower().startswith("bearer "):
+    if auth[:7].lower() == "bearer ":
         return auth[7:].strip()
     q = parse_qs(query).get("token")
     if q:
         return q[0]
-    if "x-token" in headers:
-        return headers["x-token"]
     jar = SimpleCookie()
     try:
         jar.load(headers.get("cookie", ""))
@@ -49,7 +63,47 @@ def _token_from(headers: dict[str, str], query: str) -> str | None:
 
 
 def token_from(request: Request) -> str | None:
-    return _token_from({k.lower(): v for k, v in request.headers.items()}, request.url.query)
+    return token_from_headers({k.lower(): v for k, v in request.headers.items()}, request.url.query)
+
+
+def host_name(host: str | None) -> str | None:
+    """``"Name:8000"`` / ``"[::1]:8000"`` (a ``Host`` header) -> ``"name"`` / ``"::1"``; None
+    when it does not parse."""
+    if not host:
+        return None
+    try:
+        h = urlsplit("//" + host)
+        h.port  # noqa: B018 (a bad port raises)
+    except ValueError:
+        return None
+    if h.username is not None or h.password is not None or h.path or h.query or h.fragment:
+        return None
+    return (h.hostname or "").lower() or None
+
+
+def allowed_hosts(settings: "Settings") -> frozenset[str]:
+    """The host names a request may name: the loopback ones, ``--host`` and every
+    ``--allowed-host``; a wildcard ``--host`` (0.0.0.0, ::) adds this machine's name and
+    the addresses it resolves to (any other name it is reached by: ``--allowed-host``)."""
+    names = {*LOOPBACK_HOSTS, *(h.strip().lower().strip("[]") for h in settings.allowed_hosts)}
+    host = settings.host.strip().lower().strip("[]")
+    if host in WILDCARDS:
+        me = socket.gethostname().lower()
+        names.add(me)
+        try:
+            names.update(str(ai[4][0]).lower() for ai in socket.getaddrinfo(me, None))
+        except OSError:
+            pass
+    else:
+        names.add(host)
+    return frozenset(names)
+
+
+def host_message(host: str | None) -> str:
+    if not host:
+        return "a request must name the server in its Host header"
+    return (f"Host {host[:100]!r} is not a name of this server (allowed: 127.0.0.1, localhost and rip serve's --host; "
+            "rip serve --allowed-host NAME adds one)")
 
 
 def same_origin(origin: str, host: str | None) -> bool:
@@ -73,26 +127,40 @@ def same_origin(origin: str, host: str | None) -> bool:
 
 
 class Guard:
-    """ASGI middleware in front of every route and socket: a foreign ``Origin`` gets 403
-    (requests and WebSocket upgrades, token or not); with a token set, everything needs
-    it (header, ``?token=``, or the cookie that ``/?token=`` sets); bodies over
+    """ASGI middleware in front of every route and socket: a ``Host`` off the allow-list
+    and a foreign ``Origin`` get 403 (requests and WebSocket upgrades, token or not); with
+    a token set, everything needs it (``token_from_headers``: its three forms); bodies over
     ``MAX_BODY`` get 413 before they are read to the end."""
 
     def __init__(self, app, state: "AppState") -> None:
         self.app, self.state = app, state
+        self._hosts: tuple[tuple, frozenset[str]] = ((), frozenset())
+
+    def hosts(self) -> frozenset[str]:
+        """``allowed_hosts`` of the settings as they are now (worked out again if changed)."""
+        st = self.state.settings
+        key = (st.host, tuple(st.allowed_hosts))
+        if self._hosts[0] != key:
+            self._hosts = (key, allowed_hosts(st))
+        return self._hosts[1]
 
     async def __call__(self, scope, receive, send):
         if scope["type"] not in ("http", "websocket"):
             return await self.app(scope, receive, send)
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers", [])}
         ws = scope["type"] == "websocket"
+        host = headers.get("host")
+        if host_name(host) not in self.hosts():
+            if ws:
+                return await _deny_ws(scope, send, 403, host_message(host))
+            return await _plain(send, 403, host_message(host))
         origin = headers.get("origin")
         if origin is not None and not same_origin(origin, headers.get("host")):
             msg = f"cross-origin requests are refused (Origin {origin[:100]!r} is not this server)"
             if ws:
                 return await _deny_ws(scope, send, 403, msg)
             return await _plain(send, 403, msg)
-        if not token_ok(self.state, _token_from(headers, scope.get("query_string", b"").decode("latin-1"))):
+        if not token_ok(self.state, token_from_headers(headers, scope.get("query_string", b"").decode("latin-1"))):
             if ws:  # refused at the upgrade: the socket never opens
                 return await _deny_ws(scope, send, 401, TOKEN_MESSAGE)
             if scope.get("path") == "/" and scope.get("method") in ("GET", "HEAD"):

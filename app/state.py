@@ -27,7 +27,8 @@ class Settings:
     host: str = "127.0.0.1"
     port: int = 8000
     viser_port: int = 8080
-    token: str | None = None
+    token: str | None = None  # with it, every request and upgrade needs it (app.security)
+    allowed_hosts: tuple[str, ...] = ()  # more Host names than loopback and `host` (`rip serve --allowed-host`)
     recordings: Path = RECORDINGS
     model: str | None = None  # ensemble checkpoint (default: the shipped one)
     replay: Path | None = None  # `rip replay DIR`: open this recording at start
@@ -119,3 +120,34 @@ class AppState:
     lock: threading.Lock = field(default_factory=threading.Lock)
     hub: ViserHub | None = None
     seen: dict[str, float] = field(default_factory=dict)  # session id -> last request or client (app.limits)
+    reserved: int = 0  # sessions being built: their slots under the cap are taken (``reserve_slot``)
+
+    @contextlib.contextmanager
+    def reserve_slot(self):
+        """A slot under ``settings.max_sessions`` for a session about to be built, taken
+        under the lock before it is built (concurrent creates cannot pass the cap between
+        a count and an insert), given back when the block ends: by then ``add`` has put the
+        session in, or it failed. Raises ``SessionCapError`` when there is no room."""
+        cap = self.settings.max_sessions
+        with self.lock:
+            n = len(self.sessions) + self.reserved
+            if n >= cap:
+                raise SessionCapError(f"{n} sessions are open or opening, the cap is {cap} (rip serve --max-sessions): delete one first")
+            self.reserved += 1
+        try:
+            yield
+        finally:
+            with self.lock:
+                self.reserved -= 1
+
+    def add(self, s: "DashboardSession") -> None:
+        """A built session joins the open ones (inside ``reserve_slot``: its slot was taken)."""
+        import time
+
+        with self.lock:
+            self.sessions[s.id] = s
+            self.seen[s.id] = time.time()
+
+
+class SessionCapError(Exception):
+    """``--max-sessions`` are open (HTTP 429)."""

@@ -42,13 +42,16 @@ def install(app: FastAPI, state: "AppState") -> None:
 
 
 def install_error_handlers(app: FastAPI) -> None:
-    """The session's refusals 409, the quota 507, a damaged recording 400, a bad value 422
-    (always the schema's list of ``{loc, msg, type}``, never echoing the input)."""
+    """The session's refusals 409, the cap 429, the quota 507, a damaged recording 400, a
+    bad value 422 (always the schema's list of ``{loc, msg, type}``, never echoing the
+    input), and a fault of the session's own machinery (its planner) 500: the session
+    paused and says why, the fault logged once."""
     from rip_core.errors import RipError
     from rip_core.recording import RecordingError
 
     from ..limits import QuotaError
-    from ..session import SessionError
+    from ..session import SessionError, SessionFault
+    from ..state import SessionCapError
 
     def unprocessable(msg: str, loc: list | None = None, kind: str = "value_error") -> JSONResponse:
         return JSONResponse({"detail": [{"loc": loc or ["body"], "msg": msg[:500], "type": kind}]}, status_code=422)
@@ -56,6 +59,14 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(SessionError)
     async def _conflict(_req, exc):
         return JSONResponse({"detail": str(exc)}, status_code=409)
+
+    @app.exception_handler(SessionCapError)
+    async def _cap(_req, exc):
+        return JSONResponse({"detail": str(exc)}, status_code=429)
+
+    @app.exception_handler(SessionFault)
+    async def _fault(_req, exc):
+        return JSONResponse({"detail": str(exc)}, status_code=500)
 
     @app.exception_handler(QuotaError)
     async def _quota(_req, exc):

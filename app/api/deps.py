@@ -40,12 +40,12 @@ SessionDep = Annotated[DashboardSession, Depends(get_session)]
 
 
 def controlled_session(s: SessionDep, request: Request) -> DashboardSession:
-    """The session, for a control call: while a WebSocket connection holds the control
-    lock, only a request naming its id (``X-Operator: ID``, the ``you.id`` of its hello)
-    may drive."""
+    """The session, for a write (a control call, DELETE): while a WebSocket connection
+    holds the control lock, only a request with the lock's key (``X-Operator: KEY``, the
+    ``you.id`` of the holder's own hello; nobody else is told it) may change it."""
     if not s.presence.may_control(request.headers.get("x-operator")):
         holder = s.presence.pilot
-        raise HTTPException(409, f"the session is operated by {holder.name if holder else '?'!r} over the WebSocket; control is refused to anyone else")
+        raise HTTPException(409, f"the session is operated by {holder.name if holder else '?'!r} over the WebSocket; only that connection may change it (X-Operator: its key)")
     return s
 
 

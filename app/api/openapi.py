@@ -17,10 +17,10 @@ WEBSOCKET_DOC = """
 
 ## The session WebSocket
 
-`GET /ws/sessions/{sid}?role=operator|viewer&name=NAME&token=TOKEN` (an upgrade; the
-first `role=operator` connection holds the session's control lock, a later one is served
-as a viewer). Every message is one JSON object with a `type`; their schemas are in
-`components.schemas`:
+`GET /ws/sessions/{sid}?role=operator|viewer&name=NAME` (an upgrade; with --token it
+carries the token as every request does; the first `role=operator` connection holds the
+session's control lock, a later one is served as a viewer). Every message is one JSON
+object with a `type`; their schemas are in `components.schemas`:
 
 - server -> page: `WsHello` once; `WsLiveState` or `WsReplayState` (a session's state,
   `type: "state"`) on every change, at most ~25 a second, at least twice a second;
@@ -29,11 +29,12 @@ as a viewer). Every message is one JSON object with a `type`; their schemas are 
   20 a second or more while driving) and `WsCommand` (takeover, handback, step, run,
   pause, reset, adapt, inspect, seek).
 
-Close codes: 4404 no such session, 4422 bad role, 4401 operator without the token,
-4410 the session was closed.
+Close codes: 4404 no such session, 4422 bad role, 4410 the session was closed.
 
-While a connection holds the lock, a REST control call (`/api/sessions/{sid}/...`) must
-name it in the header `X-Operator: ID` (the `you.id` of its `WsHello`); any other gets 409.
+The control lock: everybody's state says who holds it (`operator`: name, since); its key
+is told only to the holder, as `you.id` in its own `WsHello`. While a connection holds
+the lock, every REST write to the session (`/api/sessions/{sid}/...` and DELETE) must
+carry the key in the header `X-Operator: KEY`; any other gets 409.
 """
 
 
@@ -41,12 +42,13 @@ name it in the header `X-Operator: ID` (the `you.id` of its `WsHello`); any othe
 ERRORS: dict[int, str] = {
     400: "a body that does not parse as JSON, a bad recording name or a damaged recording",
     401: "this server has a token and the request did not carry it",
-    403: "the request's Origin is not this server",
+    403: "the request's Host is not one of this server's names (rip serve --allowed-host adds one), or its Origin is not this server",
     404: "no such session, recording, task or file",
-    409: "refused in the session's present state, or another connection holds its control lock",
+    409: "refused in the session's present state, or another connection holds its control lock (X-Operator: the lock's key)",
     413: "request body over the size limit",
     429: "the session cap is reached",
     507: "recordings/ is over its quota and only live sessions' recordings are left",
+    500: "the session's planner failed (its model gives non-finite plans): the session is paused and its state's reason says why",
 }
 #: every route: the Guard's answers
 ACCESS = (401, 403)

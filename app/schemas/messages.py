@@ -21,13 +21,19 @@ ACTIONS = ("takeover", "handback", "step", "run", "pause", "reset", "adapt", "in
 Action = Literal[ACTIONS]
 
 
+class YouInfo(PilotInfo):
+    """This connection; ``id`` (the lock's key) only when it holds the lock."""
+
+    id: Optional[str] = Field(None, description="the control lock's key, told to its holder alone: REST writes send it as X-Operator while this connection holds the lock")
+
+
 class WsHello(BaseModel):
     """First message of every connection."""
 
     type: Literal["hello"] = "hello"
     role: Role = Field(description="operator: this connection holds the control lock; viewer: it watches")
-    you: PilotInfo = Field(description="this connection (its id goes in REST's X-Operator header while it holds the lock)")
-    operator: Optional[PilotInfo] = Field(description="who holds the lock")
+    you: YouInfo = Field(description="this connection (with the lock's key when it holds the lock)")
+    operator: Optional[PilotInfo] = Field(description="who holds the lock (never its key)")
     locked: Optional[bool] = Field(None, description="present (true) when role=operator was asked but another connection holds the lock")
 
 
@@ -53,8 +59,10 @@ class WsAck(BaseModel):
 
 
 class WsError(BaseModel):
-    """A message was refused; nothing changed. ``code``: 400 (not a JSON object), 409 (a
-    viewer, or the session's present state refuses it), 413 (over 16 KiB), 422 (a bad value)."""
+    """A message was refused; nothing changed. ``code``: 400 (not a JSON object), 404 (no
+    such task), 409 (a viewer, or the session's present state refuses it), 413 (over 16
+    KiB), 422 (a bad value), 500 (the planner failed: the session paused, its state's
+    ``reason`` says why)."""
 
     type: Literal["error"] = "error"
     code: Optional[int] = Field(None, description="absent only before the connection is served (unknown session, role or token)")
@@ -73,13 +81,14 @@ class WsControl(BaseModel):
 
 class WsCommand(BaseModel):
     """A command, checked as REST's control routes check theirs (the same fields): ``reset``
-    takes ``seed``, ``run`` ``rate_hz``, ``inspect`` ``step`` (a live decision to show),
-    ``seek`` ``frame`` (a replay's row)."""
+    takes ``seed`` and ``task`` (an unknown task: 404), ``run`` ``rate_hz``, ``inspect``
+    ``step`` (a live decision to show), ``seek`` ``frame`` (a replay's row)."""
 
     model_config = ConfigDict(extra="allow", strict=True)
     type: Literal["cmd"] = "cmd"
     action: Action
     seed: Optional[int] = ResetRequest.model_fields["seed"]
+    task: Optional[str] = ResetRequest.model_fields["task"]
     rate_hz: Optional[float] = RunRequest.model_fields["rate_hz"]
     step: Optional[int] = Field(None, ge=0, description="inspect: the control step")
     frame: Optional[int] = Field(None, ge=0, description="seek: the recorded row")

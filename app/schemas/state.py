@@ -17,10 +17,9 @@ class _Out(BaseModel):
 
 
 class PilotInfo(_Out):
-    """The WebSocket connection holding the session's control lock (its ``hello`` gave it
-    ``you.id``; REST control calls name it in ``X-Operator``)."""
+    """The WebSocket connection holding the session's control lock: who, since when. Its
+    key is not here: only the holder's own ``hello`` says it (``WsHello.you.id``)."""
 
-    id: str
     name: str
     since: float = Field(description="unix time it took the lock")
 
@@ -169,6 +168,7 @@ class LiveState(_Shown):
     person_took_over: bool
     waiting: bool
     buffer_size: int
+    buffer_bytes: int = Field(description="what the AdaRIP buffer's demonstrations hold (rasters, ego, goals, labels), bytes; at most buffer_cap times one's size")
     buffer_cap: Optional[int]
     buffer_policy: Optional[str]
     counters: dict[str, Union[int, float]]

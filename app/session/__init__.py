@@ -1,6 +1,6 @@
 """Dashboard sessions: one protocol (``DashboardSession``), three kinds.
 
-- ``protocol.py``: the protocol, ``SessionError``, who is connected (``Presence``), the
+- ``protocol.py``: the protocol, ``SessionError``, ``SessionFault``, who is connected (``Presence``), the
   state stream's subscribers (``Listeners``);
 - ``config.py``: ``SessionConfig``, ``ModelCache``, the agent a config builds;
 - ``live.py``: ``LiveSession``, one ``Episode`` driven step by step, recorded and drawn;
@@ -16,7 +16,7 @@ from pathlib import Path
 
 from .config import DEFAULT_PLANNER, DEMO_MIN_QUERY_S, DEMO_SECONDS, ModelCache, SessionConfig
 from .live import LiveSession
-from .protocol import DashboardSession, Presence, SessionError
+from .protocol import DashboardSession, Presence, SessionError, SessionFault
 from .replay import ReplaySession
 from .rows import EXTRA_SCORES
 from .tour import DEMO_TASKS, DEMO_TOUR, TourSession
@@ -24,7 +24,7 @@ from .tour import DEMO_TASKS, DEMO_TOUR, TourSession
 __all__ = [
     "DEFAULT_PLANNER", "DEMO_MIN_QUERY_S", "DEMO_SECONDS", "DEMO_TASKS", "DEMO_TOUR", "EXTRA_SCORES",
     "DashboardSession", "LiveSession", "ModelCache", "Presence", "ReplaySession", "SessionConfig",
-    "SessionError", "TourSession", "open_live",
+    "SessionError", "SessionFault", "TourSession", "open_live",
 ]  # fmt: skip
 
 

@@ -27,7 +27,7 @@ from rip_core.names import INFRACTION_KINDS
 
 from .rows import Timeline, infractions_of, label_world, row_events, shown
 from .config import ModelCache, SessionConfig, agent_spec
-from .protocol import Listeners, Mode, Presence, ScenePicks, SessionError, SessionKind
+from .protocol import Listeners, Mode, Presence, ScenePicks, SessionError, SessionFault, SessionKind
 
 log = logging.getLogger("ripdash.session")
 
@@ -143,6 +143,7 @@ class LiveSession(Listeners, ScenePicks):
     def _begin_episode(self) -> None:
         ep = self.episode
         self._ended = False  # _end_episode() ends this episode once (reset after done must not count it again)
+        self.fault: str | None = None  # why the planner failed in this episode (steps refused until a reset)
         self.picked = None
         self.last_plan = None
         self.last_label_world = None
@@ -236,6 +237,8 @@ class LiveSession(Listeners, ScenePicks):
             refused = self._refusal()
             if refused:
                 raise SessionError(refused)
+            if self.fault is not None:
+                raise SessionError(f"{self.fault}: reset the session (or serve another model)")
             ep = self.episode
             if ep.done:
                 raise SessionError("the episode is over: reset the session (or the next demo task starts)")
@@ -250,7 +253,10 @@ class LiveSession(Listeners, ScenePicks):
             while first or (ep.step_index % ep.every != 0 and not ep.done):
                 first = False
                 t0 = time.perf_counter()
-                rec = ep.step()
+                try:
+                    rec = ep.step()
+                except Exception as e:  # the planner or its model, not the request
+                    raise self._fault(e) from None
                 t1 = time.perf_counter()
                 if rec.plan is not None:
                     plan_ms += float(rec.plan.timings.get("total_ms", 0.0))
@@ -270,6 +276,19 @@ class LiveSession(Listeners, ScenePicks):
                 self.reason = self._waiting_reason()
             self.notify()
             return dict(self.timings)
+
+    def _fault(self, e: Exception) -> SessionFault:
+        """A step failed inside the episode (the planner, its model: e.g. non-finite plans):
+        the session pauses with a one-line reason, the fault is logged once, and steps are
+        refused until a reset."""
+        what = f"{type(e).__name__}: {e}".replace("\n", " ").replace("\r", " ")[:300]
+        self.fault = f"the planner failed at step {self.episode.step_index}: {what}"
+        log.error("session %s: %s; paused", self.id, self.fault)
+        log.debug("session %s: the failed step's traceback", self.id, exc_info=e)
+        self.mode = "paused"
+        self.reason = f"{self.fault}; paused: reset the session (or serve another model)"
+        self.notify()
+        return SessionFault(self.reason)
 
     def _waiting_reason(self) -> str:
         q = bool(self.ada.decisions) and self.ada.decisions[-1].get("mode") == "query"
@@ -371,6 +390,8 @@ class LiveSession(Listeners, ScenePicks):
                         self.reason = ""
             try:
                 self.step_decision(only_if_running=True)
+            except SessionFault:  # paused, said and logged by _fault
+                continue
             except SessionError as e:
                 if self.mode != "waiting":
                     self.mode = "paused" if not self.episode.done else "done"
@@ -559,6 +580,7 @@ class LiveSession(Listeners, ScenePicks):
                 "waiting": bool(a.waiting) if a else False,
                 "model_version": int(a.model_version) if a else 0,
                 "buffer_size": len(a.buffer) if a else 0,
+                "buffer_bytes": self._buffer_bytes(),
                 "buffer_cap": a.cfg.buffer_cap if a else None,  # past it: buffer_policy
                 "buffer_policy": a.cfg.buffer_policy if a else None,
                 "counters": dict(a.counters) if a else {},
@@ -581,6 +603,14 @@ class LiveSession(Listeners, ScenePicks):
             if full and plan is not None:  # the shown decision's arrays at full precision (a row rounds them)
                 s["plan"] = plan.to_dict()
             return s
+
+    def _buffer_bytes(self) -> int:
+        """The AdaRIP buffer's arrays in bytes: every demonstration has the same shapes."""
+        b = self.ada.buffer if self.ada is not None else []
+        if not b:
+            return 0
+        obs, y = b[-1]
+        return len(b) * int(obs.raster.nbytes + obs.ego.nbytes + obs.goals.nbytes + np.asarray(y).nbytes)
 
     # -- close --------------------------------------------------------------------------
     def close(self) -> None:

@@ -10,12 +10,14 @@ what it happens to have.
 Words: the *driver* is whoever drives the car (``rip``, ``person``, ``autopilot``,
 ``fallback``: the step table's ``driver``); the *pilot* is the one WebSocket connection
 allowed to control a session (step, run, take over). On the wire the pilot keeps its
-public name: ``role=operator``, the ``X-Operator`` header, the state's ``operator``.
+public name: ``role=operator``, the ``X-Operator`` header (the lock's key), the state's
+``operator`` (who holds it, without the key).
 """
 
 from __future__ import annotations
 
 import logging
+import secrets
 import threading
 import time
 from dataclasses import dataclass
@@ -39,16 +41,25 @@ class SessionError(RipError):
     """A request the session cannot honour now (HTTP 409)."""
 
 
+class SessionFault(Exception):
+    """The session's own machinery failed, not the request (its planner, its model): HTTP
+    500. The session is paused with the reason in its state, and the fault logged once."""
+
+
 @dataclass(frozen=True)
 class Pilot:
-    """The connection holding a session's control lock (``operator`` on the wire)."""
+    """A connection to a session's WebSocket; the one holding the control lock is the
+    pilot (``operator`` on the wire). ``key`` is the lock's secret: told to that
+    connection alone (its hello's ``you.id``), never in a state or another's hello, and
+    asked of every REST write while it holds the lock (``X-Operator``)."""
 
-    id: str
+    key: str
     name: str
     since: float
 
     def public(self) -> dict[str, Any]:
-        return {"id": self.id, "name": self.name, "since": self.since}
+        """What anybody may see of it: its name and since when (not the key)."""
+        return {"name": self.name, "since": self.since}
 
 
 class Presence:
@@ -62,9 +73,7 @@ class Presence:
 
     def join(self, name: str, wants_to_pilot: bool) -> tuple[Pilot, bool]:
         """A new connection: returns (its identity, whether it holds the lock)."""
-        import uuid
-
-        me = Pilot(id=uuid.uuid4().hex[:8], name=(name or "operator")[:40], since=time.time())
+        me = Pilot(key=secrets.token_urlsafe(18), name=(name or "operator")[:40], since=time.time())
         with self._lock:
             if wants_to_pilot and self.pilot is None:
                 self.pilot = me
@@ -75,21 +84,22 @@ class Presence:
     def leave(self, me: Pilot, piloted: bool) -> None:
         with self._lock:
             if piloted:
-                if self.pilot is not None and self.pilot.id == me.id:
+                if self.pilot is not None and self.pilot.key == me.key:
                     self.pilot = None
             else:
                 self.viewers = max(0, self.viewers - 1)
 
-    def may_control(self, pilot_id: str | None) -> bool:
-        """A REST control call: allowed while nobody holds the lock, or naming its holder."""
+    def may_control(self, key: str | None) -> bool:
+        """A REST write: allowed while nobody holds the lock, or with the holder's key."""
         p = self.pilot
-        return p is None or pilot_id == p.id
+        return p is None or (key is not None and secrets.compare_digest(key.encode("utf-8", "replace"), p.key.encode()))
 
     @property
     def watched(self) -> bool:
         return self.pilot is not None or self.viewers > 0
 
     def public(self) -> dict[str, Any] | None:
+        """The state's ``operator``: that someone holds the lock (name, since), or None."""
         p = self.pilot
         return None if p is None else p.public()
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 from fastapi import APIRouter, HTTPException
 
 from ...schemas import ControlAck, ControlInput, Picked, PickRequest, ResetRequest, RunRequest, SeekRequest, StepRequest
+from ...session import SessionError
 from ..deps import ControlledDep, TokenDep
 from ..openapi import WRITE, errors
 from .sessions import STATE, task_or_404
@@ -14,11 +15,19 @@ from .sessions import STATE, task_or_404
 router = APIRouter(prefix="/api/sessions/{sid}", dependencies=[TokenDep], responses=errors(*WRITE, 404))
 
 
-@router.post("/step", tags=["control"], **STATE)
+@router.post("/step", tags=["control"], responses=errors(500), **STATE)
 def step(s: ControlledDep, body: StepRequest | None = None) -> dict:
-    """Advance ``n`` decisions (default 1) and return the state."""
-    for _ in range(body.n if body else 1):
-        s.step_decision()
+    """Advance up to ``n`` decisions (default 1) and return the state. 409 when not one
+    could be taken (nothing changed); once one was, a refusal after it ends the steps with
+    200 (the episode ended, AdaRIP waits for a person): the state's ``step``, ``mode``
+    and ``reason`` say how far it went and why it stopped."""
+    n = body.n if body else 1
+    s.step_decision()
+    for _ in range(n - 1):
+        try:
+            s.step_decision()
+        except SessionError:
+            break
     return s.state(full=True)
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 from fastapi import APIRouter, Request, WebSocket
 from fastapi.responses import FileResponse, HTMLResponse
 
-from ...security import TOKEN_COOKIE
+from ...security import TOKEN_COOKIE, token_ok
 from ...state import PROXY_HEADER, AppState
 from ..deps import StateDep
 
@@ -24,11 +24,11 @@ u.searchParams.set("websocket",(location.protocol==="https:"?"wss://":"ws://")+l
 history.replaceState(null,"",u.toString());}catch(e){}})();</script>"""
 
 
-@router.get("/")
+@router.api_route("/", methods=["GET", "HEAD"])
 def index(request: Request, state: StateDep) -> FileResponse:
     resp = FileResponse(STATIC / "index.html", media_type="text/html")
     tok = state.settings.token
-    if tok and request.query_params.get("token") == tok:  # the page's own loads (scripts, the scene) carry it
+    if tok and token_ok(state, request.query_params.get("token")):  # the page's own loads (scripts, the scene) carry it
         resp.set_cookie(TOKEN_COOKIE, tok, httponly=True, samesite="strict", path="/")
     return resp
 

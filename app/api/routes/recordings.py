@@ -14,7 +14,7 @@ from ...session import ReplaySession
 from ...state import AppState
 from ..deps import StateDep, TokenDep
 from ..openapi import WRITE, errors
-from .sessions import STATE, register, room_for_one
+from .sessions import STATE
 
 router = APIRouter(prefix="/api/recordings", tags=["recordings"], responses=errors(400))
 
@@ -87,15 +87,15 @@ def recording_file(name: str, path: str, state: StateDep) -> FileResponse:
 @router.post("/{name}/replay", status_code=201, tags=["replay"], dependencies=[TokenDep], responses=errors(*WRITE, 404, 429), **STATE)
 def open_replay(name: str, state: StateDep) -> dict:
     """Open a recording in the dashboard (a replay session with a timeline to scrub)."""
-    room_for_one(state)
     d = rec_dir(state, name)
-    srv = state.hub.acquire()
-    try:
-        rs = ReplaySession(d, srv)
-    except BaseException:
-        state.hub.release(srv)
-        raise
-    register(state, rs)
+    with state.reserve_slot():
+        srv = state.hub.acquire()
+        try:
+            rs = ReplaySession(d, srv)
+        except BaseException:
+            state.hub.release(srv)
+            raise
+        state.add(rs)
     return rs.state()
 
 

@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import time
-
 from fastapi import APIRouter, HTTPException
 
 from ...limits import close_session, room_for_a_recording
 from ...schemas import DemoRequest, Deleted, SessionCreate, SessionState
 from ...session import DEMO_SECONDS, DashboardSession, SessionConfig, SessionError, open_live
 from ...state import AppState
-from ..deps import SessionDep, StateDep, TokenDep
+from ..deps import ControlledDep, SessionDep, StateDep, TokenDep
 from ..openapi import WRITE, errors
 
 router = APIRouter(prefix="/api", tags=["sessions"])
@@ -27,20 +25,13 @@ def task_or_404(task: str) -> None:
         raise HTTPException(404, str(e).strip("'\"")) from None
 
 
-def room_for_one(state: AppState) -> None:
-    cap = state.settings.max_sessions
-    if len(state.sessions) >= cap:
-        raise HTTPException(429, f"{len(state.sessions)} sessions are open, the cap is {cap} (rip serve --max-sessions): delete one first")
-
-
-def register(state: AppState, s: DashboardSession) -> None:
-    with state.lock:
-        state.sessions[s.id] = s
-        state.seen[s.id] = time.time()
-
-
 def open_session(state: AppState, body: SessionCreate, demo: bool = False, demo_seconds: float = DEMO_SECONDS) -> DashboardSession:
-    room_for_one(state)
+    """Build a live session in a slot reserved under the cap first (429 when none is left)."""
+    with state.reserve_slot():
+        return _build(state, body, demo, demo_seconds)
+
+
+def _build(state: AppState, body: SessionCreate, demo: bool, demo_seconds: float) -> DashboardSession:
     task_or_404(body.task)
     st = state.settings
     cfg = SessionConfig(**body.model_dump(), demo=demo, demo_seconds=demo_seconds, record_candidates=st.record_candidates, buffer_cap=st.adarip_buffer, buffer_policy=st.adarip_buffer_policy)
@@ -57,7 +48,7 @@ def open_session(state: AppState, body: SessionCreate, demo: bool = False, demo_
     except BaseException:
         state.hub.release(srv)
         raise
-    register(state, s)
+    state.add(s)
     return s
 
 
@@ -98,8 +89,10 @@ def get_state(s: SessionDep, plan: bool = True) -> dict:
     return s.state(full=plan)
 
 
-@router.delete("/sessions/{sid}", response_model=Deleted, dependencies=[TokenDep], responses=errors(404))
-def delete_session(s: SessionDep, state: StateDep) -> dict:
+@router.delete("/sessions/{sid}", response_model=Deleted, dependencies=[TokenDep], responses=errors(404, 409))
+def delete_session(s: ControlledDep, state: StateDep) -> dict:
+    """Close a session (its recording finished). While a connection holds the control
+    lock, only a request with its key (``X-Operator``) may."""
     rec = s.recording_dir.name if s.recording_dir is not None else None
     close_session(state, s.id)  # loop thread, viser server, buffers dropped, memory trimmed
     return {"deleted": s.id, "recording": rec}

@@ -7,9 +7,11 @@ server -> page ``WsHello`` once, then ``WsLiveState`` / ``WsReplayState`` on eve
 ``WsCommand``.
 
 One pilot at a time: the first ``role=operator`` connection holds the session's control
-lock (shown to everybody in the state's ``operator``); a second one is told ``locked``
-and served as a viewer. If the pilot's connection drops during a takeover the session
-pauses (``DashboardSession.pilot_left``).
+lock (everybody's state says who, in ``operator``; only the holder's hello carries the
+lock's key, ``you.id``, which REST writes need while it holds the lock); a second one is
+told ``locked`` and served as a viewer. If the pilot's connection drops during a takeover
+the session pauses (``DashboardSession.pilot_left``). The token (with ``--token``) was
+checked at the upgrade by ``app.security.Guard``, in any of its three forms, for either role.
 """
 
 from __future__ import annotations
@@ -18,13 +20,14 @@ import asyncio
 import json
 import time
 
-from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, HTTPException, WebSocket, WebSocketDisconnect
 from pydantic import ValidationError
 
 from ...schemas import WsCommand, WsControl
 from ...schemas.messages import ACTIONS
-from ...session import DashboardSession, SessionError
+from ...session import DashboardSession, SessionError, SessionFault
 from ..deps import StateDep
+from .sessions import task_or_404
 
 router = APIRouter()
 
@@ -36,7 +39,7 @@ HEARTBEAT_S = 0.5
 
 
 @router.websocket("/ws/sessions/{sid}")
-async def session_ws(ws: WebSocket, sid: str, state: StateDep, role: str = "viewer", name: str = "operator", token: str | None = None) -> None:
+async def session_ws(ws: WebSocket, sid: str, state: StateDep, role: str = "viewer", name: str = "operator") -> None:
     await ws.accept()
     s = state.sessions.get(sid)
     if s is None:
@@ -47,10 +50,6 @@ async def session_ws(ws: WebSocket, sid: str, state: StateDep, role: str = "view
         await ws.send_json({"type": "error", "message": f"role must be operator or viewer, got {role!r}"})
         await ws.close(code=4422)
         return
-    if role == "operator" and state.settings.token and token != state.settings.token:
-        await ws.send_json({"type": "error", "message": "operator connections need ?token= (the server was started with --token)"})
-        await ws.close(code=4401)
-        return
     me, piloting = s.presence.join(name, wants_to_pilot=role == "operator")
     loop = asyncio.get_running_loop()
     changed = asyncio.Event()
@@ -59,7 +58,8 @@ async def session_ws(ws: WebSocket, sid: str, state: StateDep, role: str = "view
         loop.call_soon_threadsafe(changed.set)
 
     s.subscribe(on_change)
-    hello = {"type": "hello", "role": "operator" if piloting else "viewer", "you": me.public(), "operator": s.presence.public()}
+    you = {**me.public(), "id": me.key} if piloting else me.public()  # the key: to its holder alone
+    hello = {"type": "hello", "role": "operator" if piloting else "viewer", "you": you, "operator": s.presence.public()}
     await ws.send_json({**hello, **({"locked": True} if role == "operator" and not piloting else {})})
     s.notify()
 
@@ -144,6 +144,10 @@ async def _handle(s: DashboardSession, text: str | None, piloting: bool) -> dict
             await asyncio.to_thread(_carry_out, s, cmd)
             return {"type": "ack", "action": cmd.action}
         raise ValueError(f"unknown message type {kind!r} (control, cmd)")
+    except HTTPException as e:  # as REST answers it (an unknown task: 404)
+        return _error(e.status_code, str(e.detail)[:500])
+    except SessionFault as e:  # the session paused and logged it
+        return _error(500, str(e)[:500])
     except (SessionError, ValueError) as e:
         return _error(409 if isinstance(e, SessionError) else 422, str(e)[:500])
 
@@ -178,7 +182,9 @@ def _carry_out(s: DashboardSession, cmd: WsCommand) -> None:
     elif a == "pause":
         s.pause()
     elif a == "reset":
-        s.reset(seed=cmd.seed)
+        if cmd.task is not None:
+            task_or_404(cmd.task)
+        s.reset(seed=cmd.seed, task=cmd.task)
     elif a == "adapt":
         s.adapt()
     elif a == "inspect":  # a click on the timeline pauses and shows that decision
