@@ -229,3 +229,68 @@ def test_name_pattern_is_the_recordings_rule():
         assert bool(pat.fullmatch(name)) == server, name
 
     agree()
+
+
+def _altered_checkpoint(path: Path, tensor: str, value: float) -> Path:
+    """The shipped ensemble with one float tensor filled with ``value``."""
+    import torch
+
+    obj = torch.load(ROOT / "rip_core" / "assets" / "ensemble.pt", map_location="cpu", weights_only=True)
+    obj["state_dict"][tensor].fill_(value)
+    torch.save(obj, path)
+    return path
+
+
+def test_a_checkpoint_with_nan_weights_is_refused_naming_the_tensor(tmp_path):
+    """A checkpoint whose weights are NaN passed every check: ``rip drive`` ended in a
+    traceback, ``rip serve`` started and every step failed. Every load checks that the
+    weights are finite: one line, exit 2, naming the tensor."""
+    from rip_core.learn.checkpoint import CheckpointError, load_model
+
+    nan = _altered_checkpoint(tmp_path / "nan.pt", "gru.bias_hh_l0", float("nan"))
+    inf = _altered_checkpoint(tmp_path / "inf.pt", "mu_head.weight", float("inf"))
+    for p, name in ((nan, "gru.bias_hh_l0"), (inf, "mu_head.weight")):
+        with pytest.raises(CheckpointError, match="non-finite") as e:
+            load_model(p)
+        assert str(p) in str(e.value) and f"'{name}'" in str(e.value) and "\n" not in str(e.value)
+    for args in (["drive", "--task", "Town-v0", "--agent", "rip-wcm", "--model", str(nan)],
+                 ["serve", "--model", str(nan), "--recordings", str(tmp_path / "rec")],
+                 ["bench", "--tasks", "Town-v0", "--methods", "rip-wcm", "--trials", "1", "--model", str(nan), "--out", str(tmp_path / "bench")]):
+        err = one_line_exit_2(rip(*args, cwd=ROOT))
+        assert str(nan) in err and "'gru.bias_hh_l0'" in err and "non-finite" in err, (args[0], err)
+    assert not (tmp_path / "bench").exists()  # refused before any episode ran
+
+
+def test_a_planner_fault_is_a_500_and_a_paused_session_never_a_422(tmp_path, start_server, caplog):
+    """A model with finite weights that still plans non-finite values (a bias at 3e38: its
+    plans overflow) makes a step fail inside the planner. That is the server's fault, not
+    the request's: 500 with the reason, the session paused saying why in one line, the
+    fault logged once (no traceback); further steps 409 until a reset; the run loop does
+    the same."""
+    import logging
+
+    httpx = pytest.importorskip("httpx")
+    huge = _altered_checkpoint(tmp_path / "huge.pt", "mu_head.bias", 3e38)
+    with caplog.at_level(logging.INFO, logger="ripdash"), start_server(tmp_path / "rec", model=str(huge)) as s, httpx.Client(base_url=s.url, timeout=120) as c:
+        sid = c.post("/api/sessions", json={"query": "off", "record": False}).json()["id"]
+        r = c.post(f"/api/sessions/{sid}/step")
+        assert r.status_code == 500 and "planner failed" in r.json()["detail"] and "non-finite" in r.json()["detail"], (r.status_code, r.text)
+        st = c.get(f"/api/sessions/{sid}").json()
+        assert st["mode"] == "paused" and "planner failed" in st["reason"] and "\n" not in st["reason"]
+        r = c.post(f"/api/sessions/{sid}/step")
+        assert r.status_code == 409 and "reset" in r.json()["detail"]
+        faults = [rec for rec in caplog.records if "planner failed" in rec.getMessage()]
+        assert len(faults) == 1 and faults[0].levelno == logging.ERROR and faults[0].exc_info is None, [f.getMessage() for f in faults]
+        # the run loop: paused with the one-line reason, logged once more (one fault, one line)
+        assert c.post(f"/api/sessions/{sid}/reset").status_code == 200
+        assert c.post(f"/api/sessions/{sid}/run").status_code == 200
+        import time
+
+        t0 = time.time()
+        while (st := c.get(f"/api/sessions/{sid}").json())["mode"] == "running":
+            assert time.time() - t0 < 60, "the run loop did not pause"
+            time.sleep(0.1)
+        assert st["mode"] == "paused" and "planner failed" in st["reason"]
+        time.sleep(0.5)
+        faults = [rec for rec in caplog.records if "planner failed" in rec.getMessage()]
+        assert len(faults) == 2 and not any(rec.exc_info for rec in caplog.records if rec.levelno >= logging.ERROR), [f.getMessage() for f in faults]
