@@ -229,7 +229,7 @@ def _server_args(p) -> None:
     p.add_argument("--port", type=int, default=8000, help="HTTP port for the page and the API (next free one if busy; default 8000)")
     p.add_argument("--viser-port", type=int, default=8080, help="first port for the sessions' viser servers (default 8080)")
     p.add_argument("--token", default=None, help="require this token on every request, reads included: the page, the API, the session WebSocket (viewers too) and the 3D scene; sent as 'Authorization: Bearer TOKEN', ?token=TOKEN, or the cookie /?token=TOKEN sets")
-    p.add_argument("--allowed-host", action="append", default=[], metavar="NAME", help="a host name the server may be reached by besides 127.0.0.1, localhost and --host (repeatable); a request naming another Host is refused (403), which stops DNS rebinding")
+    p.add_argument("--allowed-host", action="append", default=[], metavar="NAME", help="a host name or address the server may be reached by besides 127.0.0.1, localhost and --host (repeatable; with --host 0.0.0.0, the names and addresses other machines use); a request naming another Host is refused (403), which stops DNS rebinding")
     p.add_argument("--recordings", default="recordings", help="folder for session recordings (default ./recordings)")
     p.add_argument("--max-sessions", type=int, default=16, help="sessions open at once; past it a create gets 429 (default 16)")
     p.add_argument("--idle-timeout", type=float, default=1800.0, metavar="SECONDS", help="close a session with no client and no request for this long (default 1800; 0: never)")

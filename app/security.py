@@ -69,7 +69,7 @@ def token_from(request: Request) -> str | None:
 def host_name(host: str | None) -> str | None:
     """``"Name:8000"`` / ``"[::1]:8000"`` (a ``Host`` header) -> ``"name"`` / ``"::1"``; None
     when it does not parse."""
-    if not host:
+    if not host or any(ch.isspace() for ch in host):
         return None
     try:
         h = urlsplit("//" + host)

@@ -251,7 +251,8 @@ def test_quota_and_limit_flags_are_checked(tmp_path):
         with pytest.raises(ValueError):
             parse_size(bad)
     for args, what in ((["--recordings-quota", "lots"], "--recordings-quota"), (["--idle-timeout", "-5"], "--idle-timeout"),
-                       (["--record-candidates", "0"], "--record-candidates"), (["--adarip-buffer-policy", "newest"], "--adarip-buffer-policy")):
+                       (["--record-candidates", "0"], "--record-candidates"), (["--adarip-buffer-policy", "newest"], "--adarip-buffer-policy"),
+                       (["--allowed-host", "http://dash.example:80"], "--allowed-host")):
         r = subprocess.run([sys.executable, "-m", "rip_core.cli", "serve", "--recordings", str(tmp_path / "r"), *args], capture_output=True, text=True, timeout=120, cwd=ROOT)
         err = r.stderr.strip()
         assert r.returncode == 2 and len(err.splitlines()) == 1 and what in err, (args, r.returncode, r.stderr[-800:])

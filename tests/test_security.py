@@ -404,6 +404,18 @@ def test_a_host_off_the_allow_list_is_refused_token_or_not(plain_srv):
         settings.allowed_hosts = ()
 
 
+def test_the_allow_list_of_a_wildcard_bind_names_this_machine_not_the_wildcard():
+    import socket as so
+
+    from app.security import allowed_hosts, host_name
+    from app.state import Settings
+
+    names = allowed_hosts(Settings(host="0.0.0.0", allowed_hosts=("Dash.Example",)))
+    assert {"127.0.0.1", "localhost", "::1", "dash.example", so.gethostname().lower()} <= names and "0.0.0.0" not in names
+    assert allowed_hosts(Settings(host="192.0.2.7")) == {"127.0.0.1", "localhost", "::1", "192.0.2.7"}
+    assert [host_name(h) for h in ("LocalHost:80", "[::1]:8000", "127.0.0.1", "a b", "x:99999999", "u@h:1", "")] == ["localhost", "::1", "127.0.0.1", None, None, None, None]
+
+
 def test_a_forged_host_is_refused_with_the_token_too(tok_srv):
     srv, c = tok_srv
     r = c.get("/api/sessions", headers={**AUTH, "Host": f"attacker.example:{srv.port}", "Origin": f"http://attacker.example:{srv.port}"})

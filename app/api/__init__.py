@@ -56,25 +56,15 @@ def install_error_handlers(app: FastAPI) -> None:
     def unprocessable(msg: str, loc: list | None = None, kind: str = "value_error") -> JSONResponse:
         return JSONResponse({"detail": [{"loc": loc or ["body"], "msg": msg[:500], "type": kind}]}, status_code=422)
 
-    @app.exception_handler(SessionError)
-    async def _conflict(_req, exc):
-        return JSONResponse({"detail": str(exc)}, status_code=409)
+    def detail(status: int):
+        async def handler(_req, exc):
+            return JSONResponse({"detail": str(exc)}, status_code=status)
 
-    @app.exception_handler(SessionCapError)
-    async def _cap(_req, exc):
-        return JSONResponse({"detail": str(exc)}, status_code=429)
+        return handler
 
-    @app.exception_handler(SessionFault)
-    async def _fault(_req, exc):
-        return JSONResponse({"detail": str(exc)}, status_code=500)
-
-    @app.exception_handler(QuotaError)
-    async def _quota(_req, exc):
-        return JSONResponse({"detail": str(exc)}, status_code=507)
-
-    @app.exception_handler(RecordingError)
-    async def _rec(_req, exc):
-        return JSONResponse({"detail": str(exc)}, status_code=400)
+    # each refusal's status; its message is the detail
+    for exc_type, status in ((SessionError, 409), (SessionCapError, 429), (SessionFault, 500), (QuotaError, 507), (RecordingError, 400)):
+        app.add_exception_handler(exc_type, detail(status))
 
     @app.exception_handler(ValueError)
     async def _invalid(_req, exc):
