@@ -2,8 +2,9 @@
 schemathesis (hypothesis underneath) generates requests from /openapi.json, valid ones
 and invalid ones, and sends them to a real uvicorn on 127.0.0.1 (loopback, no token).
 Every answer must be no 5xx, a status code the schema documents, of the documented
-content type, and a body its schema accepts. About 300 cases in the default suite;
-``RIPDASH_FUZZ_EXAMPLES=N`` sends N for a longer run."""
+content type, and a body its schema accepts. About 300 cases in the default suite, the
+same ones each run; ``RIPDASH_FUZZ_EXAMPLES=N`` sends N for a longer run, and
+``RIPDASH_FUZZ_SEED=S`` draws them from seed S instead (a fresh fuzz)."""
 
 from __future__ import annotations
 
@@ -30,6 +31,8 @@ from schemathesis.checks import (  # noqa: E402
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_headers_conformance, response_schema_conformance]
 #: requests in all, over every operation, valid and invalid inputs
 EXAMPLES = int(os.environ.get("RIPDASH_FUZZ_EXAMPLES", 300))
+#: None: the fixed examples (derandomized); a number: hypothesis' seed for a fresh draw
+SEED = os.environ.get("RIPDASH_FUZZ_SEED")
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +71,7 @@ def test_openapi_fuzz_no_5xx_and_every_answer_fits_its_schema(live):
 
     # one property over the union of every operation's strategies: the space is large, so
     # hypothesis spends its examples on requests, not on finding a new one for a small route
-    @settings(max_examples=EXAMPLES, deadline=None, derandomize=True, database=None, suppress_health_check=list(HealthCheck), phases=[hypothesis.Phase.generate])
+    @settings(max_examples=EXAMPLES, deadline=None, derandomize=SEED is None, database=None, suppress_health_check=list(HealthCheck), phases=[hypothesis.Phase.generate])
     @given(case=st.one_of(*strategies))
     def run(case):
         op = case.operation
@@ -83,9 +86,11 @@ def test_openapi_fuzz_no_5xx_and_every_answer_fits_its_schema(live):
         if op.method.upper() == "POST" and r.status_code == 201 and op.path in ("/api/sessions", "/api/demo", "/api/recordings/{name}/replay"):
             c.delete(f"/api/sessions/{r.json()['id']}")
 
+    if SEED is not None:
+        run = hypothesis.seed(int(SEED))(run)
     run()
     total = sum(sent.values())
-    print(f"fuzz: {total} requests over {len(sent)} operations; statuses {dict(sorted(statuses.items()))}")
+    print(f"fuzz ({'seed ' + SEED if SEED else 'fixed examples'}): {total} requests over {len(sent)} operations; statuses {dict(sorted(statuses.items()))}")
     print(f"fuzz took {time.perf_counter() - t_start:.1f} s (requests {sum(spent.values()):.1f} s)")
     print("slowest:", ", ".join(f"{k} {v:.1f} s / {sent[k]}" for k, v in spent.most_common(5)))
     assert total >= min(EXAMPLES, 200) and len(sent) >= 15 and not any(s >= 500 for s in statuses)
