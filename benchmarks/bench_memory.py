@@ -17,6 +17,7 @@ the buffer counted apart (what the buffer added is a bounded, capped use:
 
     .venv/bin/python benchmarks/bench_memory.py                       # the 15-minute soak
     .venv/bin/python benchmarks/bench_memory.py --minutes 3           # a shorter one
+    .venv/bin/python benchmarks/bench_memory.py --seconds 8 --sample-s 2 --viewers 1 --scene-clients 1   # a smoke run (no figure)
     .venv/bin/python benchmarks/bench_memory.py --episode-ends 12     # what each episode's end keeps
 
 Seeded (session seed 0); the numbers depend on the machine's load (the client runs in
@@ -159,10 +160,10 @@ async def main_async(args) -> int:
             buf_at: list[tuple[float, int, float]] = []  # t, demonstrations, MiB
             loads: list[float] = []
             cap = st.get("buffer_cap")
-            print(f"rip serve pid {proc.pid}; session {sid}; {args.viewers} viewers, {args.scene_clients} 3D clients, operator at {args.control_hz:g} Hz, {args.minutes:g} min; load average at the start {os.getloadavg()[0]:.1f} ({os.cpu_count()} cores)")
+            print(f"rip serve pid {proc.pid}; session {sid}; {args.viewers} viewers, {args.scene_clients} 3D clients, operator at {args.control_hz:g} Hz, {args.seconds:g} s; load average at the start {os.getloadavg()[0]:.1f} ({os.cpu_count()} cores)")
             print(f"{'t s':>6} {'RSS MiB':>8} {'threads':>7} {'step':>6} {'episode':>7} {'buffer':>6} {'buf MiB':>7} {'viewer msgs':>11} {'scene MB':>8} {'load':>5}")
             t_start = time.time()
-            while time.time() - t_start < args.minutes * 60:
+            while time.time() - t_start < args.seconds:
                 await asyncio.sleep(args.sample_s)
                 bad = [t for t in tasks if t.done()]
                 if bad:
@@ -199,14 +200,16 @@ def growth_report(samples: list[tuple[float, float, int]], buf_at: list[tuple[fl
     what RSS grew beyond it is what the 10 % aim is about."""
     i1 = next((i for i, (t, _, _) in enumerate(samples) if t >= 60), 0)
     at_1, end, peak = samples[i1][1], samples[-1][1], max(r for _, r, _ in samples)
+    smoke = samples[i1][0] < 60  # no sample after the first minute
     (_, n1, m1), (_, n2, m2) = buf_at[i1], buf_at[-1]
     per = m2 / n2 if n2 else (m1 / n1 if n1 else 0.0)
     bound = "" if cap is None or not per else f"; at most {cap * per:.1f} MiB at its cap of {cap} (--adarip-buffer)"
     rest = end - at_1 - (m2 - m1)
+    at, after = ("1 min", "the first minute") if not smoke else (f"{samples[i1][0]:.0f} s", f"the first sample (a smoke run of {samples[-1][0]:.0f} s: no figure for the aim)")
     return "\n".join((
-        f"RSS at 1 min {at_1:.1f} MiB, at the end {end:.1f} MiB, peak {peak:.1f} MiB: growth after the first minute {end - at_1:+.1f} MiB ({100.0 * (end - at_1) / at_1:+.1f} %)",
+        f"RSS at {at} {at_1:.1f} MiB, at the end {end:.1f} MiB, peak {peak:.1f} MiB: growth after {after} {end - at_1:+.1f} MiB ({100.0 * (end - at_1) / at_1:+.1f} %)",
         f"AdaRIP buffer {n1} -> {n2} demonstrations, {m1:.1f} -> {m2:.1f} MiB ({m2 - m1:+.1f} MiB{bound})",
-        f"growth after the first minute with the buffer counted apart: {rest:+.1f} MiB ({100.0 * rest / at_1:+.1f} %; aim <= 10 %)",
+        f"growth after {after} with the buffer counted apart: {rest:+.1f} MiB ({100.0 * rest / at_1:+.1f} %; aim <= 10 %)",
     ))
 
 
@@ -229,6 +232,7 @@ async def episode_ends(c, pid: int, sid: str, args) -> int:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--minutes", type=float, default=15.0, help="load duration (default 15)")
+    ap.add_argument("--seconds", type=float, default=None, help="load duration in seconds instead of --minutes; a run of a minute or less is a smoke run (it checks the load runs, its growth is no figure for the aim)")
     ap.add_argument("--viewers", type=int, default=10, help="session WebSocket viewers (default 10)")
     ap.add_argument("--scene-clients", type=int, default=5, help="3D clients on the viser proxy (default 5)")
     ap.add_argument("--control-hz", type=float, default=10.0, help="operator control messages per second (default 10)")
@@ -240,8 +244,16 @@ def main() -> int:
     if args.episode_ends < 0 or args.episode_steps < 1:
         print("--episode-ends must be >= 0 and --episode-steps >= 1", file=sys.stderr)
         return 2
-    if args.minutes <= 1 or args.viewers < 0 or args.scene_clients < 0 or args.control_hz <= 0 or args.sample_s <= 0:
-        print("--minutes must be > 1 (growth is measured after the first minute); counts >= 0; rates > 0", file=sys.stderr)
+    if args.seconds is None:
+        if args.minutes <= 1:
+            print("--minutes must be > 1 (growth is measured after the first minute; --seconds S for a smoke run)", file=sys.stderr)
+            return 2
+        args.seconds = args.minutes * 60
+    if args.seconds <= 0 or args.viewers < 0 or args.scene_clients < 0 or args.control_hz <= 0 or args.sample_s <= 0:
+        print("--seconds must be > 0; counts >= 0; rates > 0", file=sys.stderr)
+        return 2
+    if args.sample_s > args.seconds:
+        print(f"--sample-s {args.sample_s:g} is longer than the run ({args.seconds:g} s): no sample would be taken", file=sys.stderr)
         return 2
     return asyncio.run(main_async(args))
 

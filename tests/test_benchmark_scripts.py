@@ -30,7 +30,7 @@ TINY: dict[str, tuple[list[str], str, bool]] = {
     "adaptation_curves.py": (["--small", "--workers", "1", "--out", "{tmp}/curves", "--work", "{tmp}/work", "--quiet"], "wrote", True),
     "autopilot_quality.py": (["--tasks", "Roundabouts1-v0", "--trials", "1", "--workers", "1"], "Roundabouts", False),
     "bench_dashboard.py": (["--decisions", "3", "--planners", "sample"], "| sample |", False),
-    "bench_memory.py": (["--episode-ends", "1", "--episode-steps", "2"], "RSS after episode 1", False),
+    "bench_memory.py": (["--seconds", "6", "--sample-s", "2", "--viewers", "1", "--scene-clients", "1"], "with the buffer counted apart", False),
     "bench_planning.py": (["--decisions", "1", "--warmup", "0", "--scaling-decisions", "0", "--library-seeds", "1", "--no-compile-check"], "default planner (gradient", False),
     "bench_runner.py": (["--tasks", "Roundabouts1-v0", "--methods", "autopilot", "--trials", "1", "--max-seconds", "3", "--workers", "1"], "tables identical across rows: True", False),
     "bench_sim.py": (["--seconds", "3", "--tasks", "Town-v0", "--repeat", "1"], "highway-v0", False),
