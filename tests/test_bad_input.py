@@ -261,6 +261,7 @@ def test_a_checkpoint_with_nan_weights_is_refused_naming_the_tensor(tmp_path):
     assert not (tmp_path / "bench").exists()  # refused before any episode ran
 
 
+@pytest.mark.filterwarnings("ignore:invalid value encountered:RuntimeWarning")  # the overflowing model's own plans
 def test_a_planner_fault_is_a_500_and_a_paused_session_never_a_422(tmp_path, start_server, caplog):
     """A model with finite weights that still plans non-finite values (a bias at 3e38: its
     plans overflow) makes a step fail inside the planner. That is the server's fault, not
