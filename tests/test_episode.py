@@ -75,11 +75,11 @@ def test_one_schema_for_the_recorder_and_the_benchmark(autopilot_episode):
     r = ep.records[12]
     row = step_row(r, task="Town-v0", seed=0, wall_time=1.0)
     # every column of the schema but the recorder's own counters, nothing else
-    assert set(row) == set(COLUMNS) - {"episode_index", "index"}
+    assert set(row) == set(COLUMNS) - {c.name for c in STEP_TABLE if c.recorder}
     # one declaration: the arrow schema, the descriptions and LeRobot's features are the table's
     assert step_schema().names == list(COLUMNS) == list(features()) == [c.name for c in STEP_TABLE]
     assert set(BENCH_COLUMNS) <= set(row)
-    assert (row["ego_x"], row["ego_y"]) == r.position and row["frame_index"] == 12 and row["timestamp"] == r.t
+    assert (row["ego_x"], row["ego_y"]) == r.position and row["frame_index"] == 12 and row["timestamp"] == r.timestamp == 1.2 == r.t - 0.1  # the step's start
     assert row["driver"] == "autopilot" and row["chosen"] == -1 and row["u"] is None and row["tau"] is None
     assert row["infractions"] == r.infractions and not (row["query"] or row["intervention_start"] or row["intervention_end"])
     assert np.array(row["traffic"]).shape == r.traffic.shape

@@ -246,11 +246,13 @@ def test_recordings_of_the_first_format_read_with_the_new_columns_derived(tmp_pa
     (parquet or a crash-left stream) reads with them derived by the loop's own rules."""
     import pyarrow.parquet as pq
 
-    from rip_core.recording import DERIVED_COLUMNS
+    from rip_core.recording import DERIVED_COLUMNS, FORMAT_V1
 
     _ep, out = _takeover_recording(tmp_path / "rec")
     new = read_recording(tmp_path / "rec")
     pq.write_table(pq.read_table(out).drop_columns(list(DERIVED_COLUMNS)), out)  # the first format
+    info_path = tmp_path / "rec" / "meta" / "info.json"
+    info_path.write_text(json.dumps({**json.loads(info_path.read_text()), "format": FORMAT_V1}))  # no checksums then
     old = read_recording(tmp_path / "rec")
     assert list(old.columns) == list(COLUMNS)
     # a partial stream of the first format: rows and label lines without the new keys

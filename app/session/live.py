@@ -295,9 +295,9 @@ class LiveSession(Listeners, ScenePicks):
         if rec.intervention_end and self.ada is not None and isinstance(self.ada.expert, PersonOrAutopilot):
             self.ada.expert.person_active = False  # the wheel is back: the next query is the autopilot's
         if self.writer is not None:
-            self.writer.append(row)
-            if rec.intervention_start and rec.driver in ("person", "fallback"):  # Sirius: the decisions that led to a person driving
-                self.writer.mark(ep.pre_intervention_steps(rec.step), pre_intervention=True)
+            self.writer.append(row, ep.observation if rec.decision else None)  # a decision: the x it planned from
+            if rec.pre_intervention:  # Sirius: the decisions that led to a person driving (the loop names them)
+                self.writer.mark(rec.pre_intervention, pre_intervention=True)
         for frame, label in rec.labels:
             if self.writer is not None:
                 self.writer.label(frame, label)

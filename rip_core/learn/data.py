@@ -162,10 +162,7 @@ def _encode_episode(ep: Episode, episode_index: int, task: str) -> dict[str, np.
     n = len(obs)
     if n:
         r = np.stack([o.raster for o in obs])  # [D, C, H, W]
-        masks = np.delete(r, ELEVATION, axis=1)
-        if not np.all((masks == 0.0) | (masks == 1.0)):
-            raise ValueError("raster channels other than the elevation must be 0/1 masks to be bit-packed")
-        bits = np.packbits(masks.reshape(n, -1).astype(np.uint8), axis=1)
+        bits = pack_masks(r)
         elev = r[:, ELEVATION].astype(np.float16)
         ego = np.stack([o.ego for o in obs]).astype(np.float32)
         goals = np.stack([o.goals for o in obs]).astype(np.float32)
@@ -189,6 +186,24 @@ def _encode_episode(ep: Episode, episode_index: int, task: str) -> dict[str, np.
         "step": np.array([ep.decision_steps[d] for d in keep], dtype=np.int32),
         "t": np.array([o.t for o in obs], dtype=np.float32),
     }
+
+
+def pack_masks(raster: np.ndarray) -> np.ndarray:
+    """Rasters ``[N, C, H, W]`` -> ``[N, B]`` uint8: every channel but ``ELEVATION`` (0/1
+    masks) packed with ``np.packbits`` over the flattened ``[C-1, H, W]`` (a shard's
+    ``raster_bits``; the recordings store them so too). A mask with another value is a
+    ``ValueError``."""
+    r = np.asarray(raster)
+    masks = np.delete(r, ELEVATION, axis=1)
+    if not np.all((masks == 0.0) | (masks == 1.0)):
+        raise ValueError("raster channels other than the elevation must be 0/1 masks to be bit-packed")
+    return np.packbits(masks.reshape(len(r), -1).astype(np.uint8), axis=1)
+
+
+def unpack_raster(bits: np.ndarray, elevation: np.ndarray, channels: int) -> np.ndarray:
+    """``pack_masks``' bits ``[N, B]`` + the elevation ``[N, H, W]`` -> rasters ``[N, C, H, W]``
+    float32 (bit-exact for a float32 elevation; a shard's is float16)."""
+    return _decode_raster(bits, elevation, channels)
 
 
 def _packed_width(channels: int, size: int) -> int:

@@ -103,6 +103,8 @@ class Episode:
         self._start = (self.world.ego.position.copy(), float(self.world.ego.heading))
         self._prev_driver = "rip"
         self._pending_labels: list[int] = []
+        self._segment_start: int | None = None  # the step the current query or takeover began
+        self._person_drove = False  # a person has driven in it (its pre-intervention steps are named)
         self.agent.reset(self.world)
         if self.tracker is not None:
             self.tracker.reset()
@@ -165,9 +167,24 @@ class Episode:
         lo = step - int(round(seconds * self.world.config.sim_hz))
         return [r.step for r in self.records[max(lo, 0) : step] if r.decision and r.driver == "rip"]
 
+    def _pre_intervention(self, start: bool, driver: str) -> list[int]:
+        """The pre-intervention steps the step being recorded names (``StepRecord.pre_intervention``):
+        a query or takeover begins at ``start``; on the first step a person drives in it,
+        ``pre_intervention_steps`` of its beginning. A query the fallback waits through and
+        nobody answers, or the autopilot answers, names none."""
+        if start:
+            self._segment_start, self._person_drove = self.step_index, False
+        elif driver == "rip":
+            self._segment_start = None
+        if driver != "person" or self._segment_start is None or self._person_drove:
+            return []
+        self._person_drove = True
+        return self.pre_intervention_steps(self._segment_start)
+
     def step(self) -> StepRecord:
         w = self.world
         decision = self.step_index % self.every == 0
+        timestamp = self.step_index / w.config.sim_hz  # the step's start: what the agent saw then
         plan_out: PlanResult | None = None
         if decision:
             self.observation = w.observe() if self.step_index else self.observation
@@ -209,6 +226,8 @@ class Episode:
             expert = not follow and driver != "fallback"
             intervention = expert
             source = driver if driver in ("person", "autopilot", "fallback") else "rip"
+            waiting = driver == "fallback"  # asked, not answered yet: the fallback brakes
+            pre = self._pre_intervention(start, driver)
         else:
             driver = str(self.agent.name)
             start = end = query = False
@@ -216,9 +235,11 @@ class Episode:
             expert = kind == "direct"
             intervention = False
             source = ("person" if driver == "person" else "autopilot") if expert else "rip"
+            waiting, pre = False, []
         rec = StepRecord(
             step=self.step_index,
             t=info.t,
+            timestamp=timestamp,
             decision=decision,
             position=(float(ego.position[0]), float(ego.position[1])),
             heading=float(ego.heading),
@@ -242,6 +263,8 @@ class Episode:
             goals=self.observation.goals if decision else None,
             decision_pose=self._decision_pose() if decision else None,
             events=event_kinds(query, start, end, driver),
+            waiting=waiting,
+            pre_intervention=pre,
         )
         self.records.append(rec)
         self.step_index += 1

@@ -26,11 +26,12 @@ class Column:
     """One column of the step table.
 
     ``dtype`` is the innermost element's type (``int64``, ``float64``, ``float32``, ``bool``,
-    ``string``); ``shape`` has one entry per list axis: an int where the size is fixed, a
+    ``string``, ``binary``: bytes); ``shape`` has one entry per list axis: an int where the size is fixed, a
     letter where it varies per row (M vehicles, N candidates, K members, T plan positions,
     G goals, I infractions, E events); ``()`` is a scalar. ``axes`` names the axes (LeRobot's
     ``names``), ``empty`` is the value of a step that has none (no decision, no label), and
-    ``recorder`` marks the recorder's own counters, which ``step_row`` leaves out."""
+    ``recorder`` marks the columns the recorder fills itself (its counters, the decision's
+    observation), which ``step_row`` leaves out."""
 
     name: str
     dtype: str
@@ -57,7 +58,7 @@ STEP_TABLE: tuple[Column, ...] = (
     Column("episode_index", "int64", (), "episode number within the recording (0, 1, ...)", recorder=True),
     Column("frame_index", "int64", (), "control step within the episode (0, 1, ...)"),
     Column("index", "int64", (), "row number over the whole recording", recorder=True),
-    Column("timestamp", "float64", (), "simulated time after the step [s]"),
+    Column("timestamp", "float32", (), "simulated time at the step's start [s]: frame_index / fps, from 0 (LeRobot's timestamp; the time the step's observation was made). The ego_* columns are the pose at the step's end, 1/fps later"),
     Column("wall_time", "float64", (), "unix time the step was recorded [s]"),
     Column("task", "string", (), "task id (e.g. Town-v0)"),
     Column("seed", "int64", (), "episode seed"),
@@ -82,6 +83,7 @@ STEP_TABLE: tuple[Column, ...] = (
     Column("query", "bool", (), "AdaRIP queried the expert at this step (u > tau)", empty=False),
     Column("intervention_start", "bool", (), "an expert or person took control at this step", empty=False),
     Column("intervention_end", "bool", (), "control returned to the agent at this step (hand-back)", empty=False),
+    Column("waiting", "bool", (), "a query or takeover waits for the person's first input: the fallback brakes (driver fallback); not an intervention", empty=False),
     Column("events", "string", ("E",), "the step's events by name (StepRecord.events): query, takeover (a person took the wheel), intervention (an expert did), hand_back", ("event",), []),
     Column("label_plan", "float32", ("T", 2), "the expert's/person's driven future from this decision step, ego frame (demonstration label y)", ("t", *_XY)),
     Column("infractions", "string", ("I",), "infractions new at this step (collision, offroad, lane_invasion, wrong_way)", ("infraction",), []),
@@ -94,7 +96,7 @@ STEP_TABLE: tuple[Column, ...] = (
     Column("label_frame", "int64", (), "the control step at whose end this decision's label became known: its horizon driven (frame + Episode.label_horizon - 1), or the episode's last step (-1: no label)", empty=-1),
     Column("demonstration", "bool", (), "this decision is a labelled demonstration (x, label_plan); AdaRIP's buffer holds the same ones", empty=False),
     Column("intervention", "bool", (), "an expert or person drove instead of the agent's plan (LeRobot's is_intervention)", empty=False),
-    Column("pre_intervention", "bool", (), "an agent decision in the PRE_INTERVENTION_S (2 s) before a person took over (Sirius)", empty=False),
+    Column("pre_intervention", "bool", (), "an agent decision in the PRE_INTERVENTION_S (2 s) before a query or takeover that a person then drove (Sirius; StepRecord.pre_intervention); not before one nobody answered", empty=False),
     Column("action_source", "string", (), "who produced the executed action: rip (the agent's plan), autopilot, person, fallback"),
     Column("action", "float64", (2,), "the executed command (acceleration [m/s^2], steering [rad])", ("acceleration", "steering")),
     Column("proposed_action", "float64", (2,), "the command the agent's plan proposed at this step (acceleration, steering); null: no plan", ("acceleration", "steering")),
@@ -111,6 +113,11 @@ STEP_TABLE: tuple[Column, ...] = (
     Column("u_cand_mean", "float64", (), "mean over the candidates of Var_k log q_k(y_n|x)"),
     Column("member_spread", "float64", (), "mean pairwise average displacement between the members' own best plans [m]"),
     Column("dim_nll", "float64", (), "-log q_DIM(y*|x) under a separate DIM model (null: no DIM model)"),
+    # the decision's observation x (World.observe() before the step), stored by the recorder
+    Column("obs_raster_bits", "binary", (), "the raster's 0/1 channels (every one but the elevation, channel order), np.packbits over the flattened [C-1, H, W], as the training shards store them (decision steps)", recorder=True),
+    Column("obs_elevation", "binary", (), "the raster's elevation channel [H, W], float32 bytes (little-endian); null on a decision step: all zeros (a flat map)", recorder=True),
+    Column("obs_ego", "float32", (3,), "the observation's ego state: speed [m/s], yaw rate [rad/s], acceleration [m/s^2] (decision steps)", ("speed", "yaw_rate", "acceleration"), recorder=True),
+    Column("obs_command", "int64", (), "the observation's route command (index into rip_core.world.env.COMMANDS; -1: no observation)", empty=-1, recorder=True),
 )  # fmt: skip
 
 #: column -> its table entry
@@ -147,7 +154,7 @@ def arrow_type(c: Column) -> Any:
     """The pyarrow type of column ``c``: its dtype, one ``list_`` per axis."""
     import pyarrow as pa
 
-    t = {"int64": pa.int64(), "float64": pa.float64(), "float32": pa.float32(), "bool": pa.bool_(), "string": pa.string()}[c.dtype]
+    t = {"int64": pa.int64(), "float64": pa.float64(), "float32": pa.float32(), "bool": pa.bool_(), "string": pa.string(), "binary": pa.binary()}[c.dtype]
     for _ in c.shape:
         t = pa.list_(t)
     return t
@@ -201,7 +208,7 @@ def step_row(record: StepRecord, *, task: str, seed: int, wall_time: float | Non
     row = dict(_EMPTY_ROW)
     values: dict[str, Any] = {
         "frame_index": int(record.step),
-        "timestamp": float(record.t),
+        "timestamp": float(record.timestamp),
         "wall_time": time.time() if wall_time is None else float(wall_time),
         "task": str(task),
         "seed": int(seed),
@@ -220,9 +227,10 @@ def step_row(record: StepRecord, *, task: str, seed: int, wall_time: float | Non
         "query": bool(record.query),
         "intervention_start": bool(record.intervention_start),
         "intervention_end": bool(record.intervention_end),
+        "waiting": bool(record.waiting),
         "events": list(record.events),
         "infractions": list(record.infractions),
-        "goals": None if record.goals is None else array_list(record.goals),
+        "goals": None if record.goals is None else np.asarray(record.goals, np.float32).astype(np.float64).tolist(),  # float32 exact: the observation's
         "decision_pose": None if record.decision_pose is None else [float(v) for v in record.decision_pose],
         "intervention": bool(record.intervention),
         "action_source": str(record.source),

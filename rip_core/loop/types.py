@@ -170,6 +170,9 @@ class StepRecord:
     Attributes:
         step:          control step index in the episode (0, 1, ...).
         t:             simulated time after the step [s].
+        timestamp:     simulated time at the step's start [s], ``step / sim_hz`` (0 for the
+                       first step): the time of the observation the step acted on, the
+                       step table's ``timestamp`` (LeRobot's), the time a decision planned at.
         decision:      the agent decided at this step.
         position:      ego (x, y) after the step, world frame [m].
         heading, speed, s: ego heading [rad], speed [m/s], route progress [m] after the step.
@@ -208,10 +211,19 @@ class StepRecord:
         events:        the step's events by name, decided once (``event_kinds``): ``query``,
                        ``takeover`` (a person took the wheel), ``intervention`` (an expert
                        did), ``hand_back``.
+        waiting:       a query or takeover waits for the person's first input: the fallback
+                       brakes (``driver`` ``fallback``; ``SwitchingAgent.waiting``). Neither an
+                       intervention (no person acted yet) nor the agent's plan.
+        pre_intervention: the agent's decision steps this step showed to have led to a
+                       person's intervention: on the first step a person drives in a query or
+                       takeover, its decisions in the ``PRE_INTERVENTION_S`` before the query
+                       or takeover began (``Episode.pre_intervention_steps``; Sirius). Empty
+                       otherwise, and for a query nobody answered.
     """
 
     step: int
     t: float
+    timestamp: float
     decision: bool
     position: tuple[float, float]
     heading: float
@@ -236,6 +248,8 @@ class StepRecord:
     goals: np.ndarray | None = None
     decision_pose: tuple[float, float, float] | None = None
     events: list[str] = field(default_factory=list)
+    waiting: bool = False
+    pre_intervention: list[int] = field(default_factory=list)
 
     @property
     def u(self) -> float | None:
