@@ -151,29 +151,56 @@ def cmd_replay(args) -> int:
 
 
 def cmd_export(args) -> int:
-    """A session's recording (its name under --recordings, or a path) -> one zip file."""
+    """A session's recording (its name under --recordings, or a path) -> a zip of its folder
+    (``--format zip``), or a LeRobotDataset v3.0 folder (``--format lerobot``; a zip of it
+    when --out ends in .zip)."""
+    import shutil
+    import tempfile
+
     from .api.routes.recordings import zip_dir
 
-    from rip_core.recording import RecordingError, read_recording
+    from rip_core.recording import LeRobotExportConfig, RecordingError, export_lerobot, read_recording
 
     src = _find_recording(args.source, Path(args.recordings))
     out = Path(args.out)
-    if out.suffix.lower() != ".zip":
-        raise _cli_error(f"--out must end in .zip, got {out}")
+    zipped = out.suffix.lower() == ".zip"
+    if args.format == "zip" and not zipped:
+        raise _cli_error(f"--out must end in .zip for --format zip, got {out}")
     if out.exists() and not args.force:
         raise _cli_error(f"{out} exists; pass --force to overwrite")
+    if args.top_candidates < 1:
+        raise _cli_error(f"--top-candidates must be >= 1, got {args.top_candidates}")
     try:
-        n = len(read_recording(src))  # readable, partial episodes included
+        if args.format == "zip":
+            n = len(read_recording(src))  # readable and whole, partial episodes included
+            data = zip_dir(src)
+            summary = f"{n} steps from {src}"
+        else:
+            with tempfile.TemporaryDirectory(prefix=".ripdash-export-", dir=out.parent if out.parent.is_dir() else None) as tmp:
+                folder = Path(tmp) / (out.stem if zipped else out.name)
+                s = export_lerobot(src, folder, LeRobotExportConfig(top_candidates=args.top_candidates))
+                summary = f"LeRobotDataset v3.0: {s['episodes']} episodes, {s['frames']} frames, tasks {', '.join(s['tasks'])}{'' if s['observations'] else ' (no observations: recorded before they were stored)'}, from {src}"
+                if zipped:
+                    data = zip_dir(folder)
+                else:
+                    if out.exists():
+                        shutil.rmtree(out) if out.is_dir() else out.unlink()
+                    out.parent.mkdir(parents=True, exist_ok=True)
+                    shutil.move(str(folder), str(out))
+                    print(f"wrote {out}/ ({summary})")
+                    return 0
     except RecordingError as e:
         raise _cli_error(f"{src}: {e}") from None
+    except OSError as e:
+        raise _cli_error(f"--out {out}: cannot write ({e.strerror or e})") from None
     except Exception as e:  # a damaged file the reader did not foresee: still one line
         raise _cli_error(f"{src}: unreadable recording ({type(e).__name__}: {str(e)[:120]})") from None
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_bytes(zip_dir(src))
+        out.write_bytes(data)
     except OSError as e:
         raise _cli_error(f"--out {out}: cannot write ({e.strerror or e})") from None
-    print(f"wrote {out} ({n} steps from {src})")
+    print(f"wrote {out} ({summary})")
     return 0
 
 
@@ -231,9 +258,11 @@ def register(sub) -> None:
     _server_args(p)
     p.set_defaults(func=cmd_replay, model=None)
 
-    p = sub.add_parser("export", help="zip a recording", description="Write a session's recording (directory, or its name under --recordings) to a zip file.")
+    p = sub.add_parser("export", help="zip a recording, or write it as a LeRobot dataset", description="Write a session's recording (directory, its name under --recordings, or its session id) to a zip of its folder, or (--format lerobot) as a LeRobotDataset v3.0 folder: meta/info.json, meta/stats.json, meta/tasks.parquet, meta/episodes/, data/chunk-000/file-000.parquet. A damaged recording is refused.")
     p.add_argument("source", metavar="SESSION_OR_DIR")
-    p.add_argument("--out", required=True, help="output .zip file")
+    p.add_argument("--format", choices=("zip", "lerobot"), default="zip", help="zip: the recording folder as it is (default); lerobot: a LeRobotDataset v3.0 folder (fixed-shape features; the ragged data stays in the recording)")
+    p.add_argument("--out", required=True, help="output: a .zip file, or for --format lerobot a folder (a .zip name zips it)")
+    p.add_argument("--top-candidates", type=int, default=8, metavar="N", help="--format lerobot: candidate plans kept per decision, the chosen one first (default %(default)s)")
     p.add_argument("--recordings", default="recordings", help="where recording names are looked up (default ./recordings)")
     p.add_argument("--force", action="store_true", help="overwrite --out")
     p.set_defaults(func=cmd_export)

@@ -238,6 +238,14 @@ class PersonExpert:
             self._answered = False
             self._input = None
 
+    def decline(self) -> None:
+        """The person answers without driving (hands a query back untouched): answered, with
+        no input, so nobody waits and ``control`` gives None (AdaRIP's fallback brakes until
+        RIP drives again). Not a demonstration, not an intervention."""
+        with self._lock:
+            self._answered = True
+            self._input = None
+
     def reset(self, world=None) -> None:
         self.begin()
 

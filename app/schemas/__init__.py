@@ -17,11 +17,11 @@ from .requests import (
     SessionCreate,
     StepRequest,
 )
-from .responses import ControlAck, DamagedRecording, Deleted, ErrorDetail, Info, RecordingInfo, RecordingListing, RecordingSummary
+from .responses import ControlAck, Deleted, ErrorDetail, Info, RecordingInfo, RecordingListing, RecordingSummary
 from .state import LiveState, Picked, ReplayState, SessionState
 
 __all__ = [
-    "MESSAGES", "NAME_PATTERN", "AgentName", "ControlAck", "ControlInput", "DamagedRecording", "Deleted", "DemoRequest",
+    "MESSAGES", "NAME_PATTERN", "AgentName", "ControlAck", "ControlInput", "Deleted", "DemoRequest",
     "ErrorDetail", "Info", "LiveState", "Picked", "PickRequest", "PlannerName", "QueryMode", "RecordingInfo",
     "RecordingListing", "RecordingSummary", "ReplayState", "ResetRequest", "RunRequest", "SeekRequest", "SessionCreate",
     "SessionState", "StepRequest", "WsAck", "WsCommand", "WsControl", "WsError", "WsHello", "WsLiveState", "WsReplayState",

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal, Optional, Union
+from typing import Any, Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -35,19 +35,23 @@ class ControlAck(BaseModel):
 
 
 class RecordingSummary(BaseModel):
+    """One recording of the list (``rip_core.recording.recording_summary``): what it holds,
+    and whether it is whole. ``damaged`` is always present: null when every finished
+    episode matches its checksum, else why not (its replay is refused with 400)."""
+
     name: str
-    episodes: int
-    frames: int = Field(description="steps recorded: finished episodes by their length, one being recorded by its rows so far")
-    session: Any = Field(description="the session settings that recorded it (meta/info.json's session)")
-    scenes: list[str] = Field(description="3D scene files for viser's player")
+    damaged: Optional[str] = Field(description="null: whole; else the reason (a file that does not match its checksum, an unreadable meta/info.json)")
+    format: Optional[str] = Field(None, description="ripdash-recording-v2 (checksums, observations) or -v1 (checked by structure only)")
+    tasks: list[str] = Field(default_factory=list, description="the tasks its episodes drove, in order")
+    agent: Optional[str] = Field(None, description="the agent that drove")
+    episodes: int = 0
+    frames: int = Field(0, description="steps recorded: finished episodes by their length, one being recorded by its rows so far")
+    observations: bool = Field(False, description="its decisions carry their observation (it can be trained on)")
+    session: Any = Field(None, description="the session settings that recorded it (meta/info.json's session)")
+    scenes: list[str] = Field(default_factory=list, description="3D scene files for viser's player")
 
 
-class DamagedRecording(BaseModel):
-    name: str
-    damaged: str = Field(description="why it cannot be read")
-
-
-RecordingListing = Union[RecordingSummary, DamagedRecording]
+RecordingListing = RecordingSummary
 
 
 class RecordingInfo(BaseModel):

@@ -217,10 +217,11 @@ class LiveSession(Listeners, ScenePicks):
 
     def _finish_episode(self) -> None:
         why, who = self._end_reason()
+        t_end = round(float(self.episode.world.t), 2)  # after the last step (its row's timestamp is the step's start)
         if self.last_row is not None:
-            self._event("episode_end", self.last_row, what=why)
+            self._event("episode_end", self.last_row, what=why, t=t_end)
             self.timeline.end(self.last_row, why)
-        self.last_end = {"why": why, "driver": who, "episode_index": int(self.episode_index), "t": round(float(self.episode.world.t), 2), "task": self.episode.world.task.short_id}
+        self.last_end = {"why": why, "driver": who, "episode_index": int(self.episode_index), "t": t_end, "task": self.episode.world.task.short_id}
         self._end_episode(end=self.last_end)
         self._after_episode(why, who)
 
@@ -308,7 +309,7 @@ class LiveSession(Listeners, ScenePicks):
         f["infraction"] = f.get("infraction", False) or bool(rec.infractions)
 
     def _event(self, kind: str, row: dict, **extra) -> None:
-        self._log({"kind": kind, "step": int(row["frame_index"]), "t": float(row["timestamp"]), "driver": str(row["driver"]), **extra})
+        self._log({"kind": kind, "step": int(row["frame_index"]), "t": float(row["timestamp"]), "driver": str(row["driver"]), **extra})  # extra may set t
 
     def _log(self, event: dict) -> None:
         self.events.append(event)
@@ -415,8 +416,9 @@ class LiveSession(Listeners, ScenePicks):
                 raise SessionError("no takeover to end")
             self.ada.hand_back()
             if self.ada.waiting and self.person is not None:
-                # nobody answered: end the query at the next decision with RIP's plan
-                self.person.set_input(0.0, 0.0)
+                # nobody answered: the fallback brakes until the next decision gives RIP the
+                # wheel (no person drove: no demonstration, no pre-intervention steps)
+                self.person.decline()
             if self.mode == "waiting":
                 self.mode = "running" if self.reason.startswith(("AdaRIP", "waiting")) else "paused"
             self.notify()

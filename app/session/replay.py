@@ -89,7 +89,8 @@ class ReplaySession(Listeners, ScenePicks):
         end = None
         last = recs[-1]
         if meta.get("end_reason"):
-            end = {"why": str(meta["end_reason"]), "driver": str(meta.get("end_driver", "")), "episode_index": int(episode_index), "t": round(float(last["timestamp"]), 2), "task": str(last["task"])}
+            t_end = float(last["timestamp"]) + 1.0 / float(self.info.get("fps") or 10)  # after its last step, as the live session said
+            end = {"why": str(meta["end_reason"]), "driver": str(meta.get("end_driver", "")), "episode_index": int(episode_index), "t": round(t_end, 2), "task": str(last["task"])}
             if not meta.get("aborted"):  # it ended by itself, as the live timeline marks it
                 tl.end(last, end["why"], frame=int(pos[-1]))
         out = {"pos": pos, "rows": recs, "timeline": tl.data, "events": events, "end": end, "meta": meta}

@@ -116,18 +116,30 @@ async function refreshSessionList() {
 let recKey = "";
 async function refreshRecordings() {
   const list = await api("GET", "/api/recordings");
-  const key = list.map((r) => `${r.name}${r.frames}${(r.scenes || []).length}`).join("|");
+  const key = list.map((r) => `${r.name}${r.frames}${(r.scenes || []).length}${r.damaged || ""}`).join("|");
   if (key === recKey) return; // unchanged: leave the list (and a hovered link) alone
   recKey = key;
   const ul = $("recordings");
   ul.innerHTML = "";
   for (const r of list.slice(-15).reverse()) {
     const li = document.createElement("li");
-    li.innerHTML = `${r.name} <span class="small">${r.frames} steps</span> <a href="/api/recordings/${encodeURIComponent(r.name)}/download">zip</a> `;
-    const b = document.createElement("button");
-    b.textContent = "replay";
-    b.onclick = async () => { const s = await api("POST", `/api/recordings/${encodeURIComponent(r.name)}/replay`); refreshSessions(s.id); };
-    li.appendChild(b);
+    const what = [(r.tasks || []).join(", "), r.agent, `${r.episodes} ep`, `${r.frames} steps`].filter(Boolean).join(" · ");
+    const span = document.createElement("span");
+    span.className = "small";
+    span.textContent = r.damaged ? `${what} · damaged: ${r.damaged}` : what; // text, never markup: it is read from files
+    li.append(`${r.name} `, span, " ");
+    const dl = `/api/recordings/${encodeURIComponent(r.name)}/download`;
+    for (const [href, label, title] of [[dl, "zip", "the recording folder"], [dl + "?format=lerobot", "LeRobot", "a LeRobotDataset v3.0 folder"]]) {
+      const a = document.createElement("a");
+      a.href = href; a.textContent = label; a.title = title;
+      li.append(a, " ");
+    }
+    if (!r.damaged) { // a damaged recording is not replayed (the server refuses it too)
+      const b = document.createElement("button");
+      b.textContent = "replay";
+      b.onclick = async () => { const s = await api("POST", `/api/recordings/${encodeURIComponent(r.name)}/replay`); refreshSessions(s.id); };
+      li.appendChild(b);
+    }
     for (const sc of r.scenes || []) {
       const a = document.createElement("a");
       a.href = playerUrl(r.name, sc, null);

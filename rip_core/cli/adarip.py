@@ -268,6 +268,10 @@ def cmd_adapt(args) -> int:
     from ..bench import adaptation
 
     torch.set_num_threads(max(1, args.threads))
+    if args.from_recordings is not None:
+        return _adapt_from_recordings(args)
+    if not args.task:
+        raise _cli_error("--task is required (or --from-recordings DIR to adapt offline on recorded demonstrations)")
     tasks = _tasks(args.task)
     # checked here, not by argparse choices: a bad value gets one line, not a usage block
     if args.update not in ADAPT_UPDATE_MODES:
@@ -304,15 +308,7 @@ def cmd_adapt(args) -> int:
     except adarip.AdaRIPError as e:
         raise _cli_error(str(e)) from None
     make_rip, loaded = _rip_factory(args)
-    replay = None
-    if args.replay != "none" and config.replay_ratio > 0:
-        from ..learn.data import DataError
-
-        ensure_town_pool(args.replay, args.pool_episodes, args.quiet)
-        try:
-            replay = adaptation.load_replay(args.replay, config.replay_pool, seed=args.seed)
-        except (DataError, adarip.AdaRIPError) as e:
-            raise _cli_error(f"--replay: {e} (pass --replay none to adapt without replay)") from None
+    replay = _replay(args, config)
     out.mkdir(parents=True, exist_ok=True)
     def expected(e) -> int:  # at most this many episodes (fewer when points share a version or adaptation stops early)
         town = (e.trials if e.town_trials is None else e.town_trials) if not e.task.endswith("Town-v0") else 0
@@ -366,6 +362,65 @@ def cmd_adapt(args) -> int:
             else:
                 print(f"  n={r['demos']:>3}  {r['eval_task'].split('/')[-1]:<20} not reached ({r['demos_collected']} demonstrations collected)")
     print(f"wrote {out / 'adaptation.csv'}, {out / 'adaptation.json'}, {out / 'adaptation.png'} in {meta['seconds']:.0f} s")
+    return 0
+
+
+def _replay(args, config):
+    """The replay demonstrations of --replay (the Town pool, built on first use), or None."""
+    if args.replay == "none" or config.replay_ratio <= 0:
+        return None
+    from .. import adarip
+    from ..bench import adaptation
+    from ..learn.data import DataError
+
+    ensure_town_pool(args.replay, args.pool_episodes, args.quiet)
+    try:
+        return adaptation.load_replay(args.replay, config.replay_pool, seed=args.seed)
+    except (DataError, adarip.AdaRIPError) as e:
+        raise _cli_error(f"--replay: {e} (pass --replay none to adapt without replay)") from None
+
+
+def _adapt_from_recordings(args) -> int:
+    """AdaRIP's update, offline: the demonstrations recorded in --from-recordings (a
+    person's dashboard drives; a recording, a folder of them, or a LeRobot export) go into
+    the buffer and fine-tune the ensemble as the dashboard's Adapt would; the adapted
+    checkpoint is written to --out."""
+    import numpy as np
+
+    from .. import adarip
+    from ..recording import RecordingError, recorded_demonstrations
+
+    out = Path(args.out)
+    if out.suffix != ".pt":
+        raise _cli_error(f"--out must name the adapted checkpoint (a .pt file) with --from-recordings, got {out}")
+    if out.exists() and out.is_dir():
+        raise _cli_error(f"--out {out}: is a folder")
+    if args.label_rule not in LABEL_RULES:
+        raise _cli_error(f"--label-rule must be one of {', '.join(LABEL_RULES)}, got {args.label_rule!r}")
+    try:
+        demos = recorded_demonstrations(args.from_recordings, label_rule=args.label_rule)
+        config = adarip.AdaRIPConfig(update="manual", label_rule=args.label_rule, steps=args.ft_steps, batch_size=args.ft_batch, lr=args.ft_lr,
+                                     replay_ratio=args.replay_ratio if args.replay != "none" else 0.0, seed=args.seed)
+    except (RecordingError, adarip.AdaRIPError) as e:
+        raise _cli_error(str(e)) from None
+    make_rip, _loaded = _rip_factory(args)
+    agent = adarip.AdaRIPAgent(make_rip(), expert=None, config=config, replay=_replay(args, config))
+    try:
+        for i in range(len(demos)):
+            agent.add_demonstration(demos.observation(i), demos.y[i])
+    except adarip.AdaRIPError as e:
+        raise _cli_error(f"--from-recordings {args.from_recordings}: {e}") from None
+    version = agent.update()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    agent.save(out)
+    v = agent.versions[-1]
+    summary = {"checkpoint": str(out), "demonstrations": len(demos), "episodes": int(len(np.unique(demos.episode))), "tasks": sorted(set(demos.task.tolist())),
+               "model_version": version, "steps": v["steps"], "loss_first": float(np.mean(v["loss_first"])), "loss_last": float(np.mean(v["loss_last"])), "n_replay": v["n_replay"]}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"wrote {out}: the ensemble fine-tuned on {summary['demonstrations']} recorded demonstrations ({summary['episodes']} episodes, {', '.join(summary['tasks'])}) "
+              f"+ {summary['n_replay']} replay, {summary['steps']} steps, mean member loss {summary['loss_first']:.3f} -> {summary['loss_last']:.3f}")
     return 0
 
 
@@ -426,12 +481,13 @@ def register(sub) -> None:
             "errors) to --out."
         ),
     )
-    s.add_argument("--task", required=True, help="task id(s), comma-separated, or a family name (see `rip tasks`)")
+    s.add_argument("--task", default=None, help="task id(s), comma-separated, or a family name (see `rip tasks`); required unless --from-recordings")
+    s.add_argument("--from-recordings", default=None, metavar="DIR", help="adapt offline instead: fine-tune on the demonstrations recorded in DIR (a dashboard recording, a folder of them, or a LeRobot export; --label-rule picks them) and write the adapted checkpoint to --out FILE.pt")
     s.add_argument("--demos", default="0,5,10,20,50", help="numbers of online demonstrations to score (default %(default)s)")
     s.add_argument("--trials", type=int, default=10, help="held-out episodes of the task per point (default %(default)s)")
     s.add_argument("--town-trials", type=int, default=None, help="held-out Town episodes per point (default: --trials; 0 = skip Town)")
     s.add_argument("--town-demos", default=None, metavar="N,N", help="evaluate Town only at these n (default: at every n of --demos)")
-    s.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    s.add_argument("--out", required=True, metavar="DIR", help="output folder (with --from-recordings: the adapted checkpoint, a .pt file)")
     s.add_argument("--update", default=ADAPT_UPDATE_MODES[0], metavar="{" + ",".join(ADAPT_UPDATE_MODES) + "}", help="when the agent fine-tunes while adapting: 'query' after every query (Algorithm 2), 'episode' at every episode's end, 'at-n' exactly when the buffer first holds n, on those n; for query/episode the point n is the first version trained on >= n demonstrations (default %(default)s)")
     s.add_argument("--label-rule", default=LABEL_RULES[0], metavar="{" + ",".join(LABEL_RULES) + "}", help="'expert': a demonstration only from a decision whose whole 4 s horizon the expert drove; 'driven': every expert-driven decision, RIP's driving after a hand-back included (default %(default)s)")
     s.add_argument("--adapt-episodes", type=int, default=20, help="at most this many adaptation episodes per task (default %(default)s)")

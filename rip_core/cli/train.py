@@ -54,7 +54,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     from ..learn.train import TrainConfig
 
     p = parser
-    p.add_argument("--data", required=True, metavar="DIR", help="demonstrations folder written by `rip collect` (train/ and val/ splits)")
+    p.add_argument("--data", required=True, metavar="DIR", help="demonstrations: a folder written by `rip collect` (train/ and val/ splits), or a dashboard recording, a folder of recordings or a LeRobot export of one (`rip export --format lerobot`): its labelled decisions, whole episodes to validation")
     p.add_argument("--out", required=True, metavar="FILE", help="checkpoint to write (e.g. models/ensemble.pt)")
     add_config_flags(p, TrainConfig, [dataclasses.replace(f, choices=KINDS) if f.field == "kind" else f for f in FLAGS])
     p.add_argument("--model", action="append", type=_override, default=[], metavar="KEY=VALUE", help="override a model setting, e.g. --model hidden=128 (repeatable)")
@@ -75,11 +75,12 @@ def run_from_args(args: argparse.Namespace) -> int:
     from ..learn.checkpoint import CheckpointError
     from ..learn.data import DataError
     from ..learn.train import train
+    from ..recording import RecordingError, training_data
 
     try:
         config = config_from_args(args)
-        summary = train(args.data, args.out, config, progress=not args.quiet)
-    except (DataError, CheckpointError, ValueError, TypeError) as e:
+        summary = train(training_data(args.data), args.out, config, progress=not args.quiet)
+    except (DataError, CheckpointError, RecordingError, ValueError, TypeError) as e:
         print(f"rip train: error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
         return 2
     if args.json:

@@ -14,7 +14,7 @@ dashboard (``app``) and the CLI write, replay and export recordings through it.
 """
 
 from ..loop.schema import COLUMNS
-from .demos import recorded_demonstrations
+from .demos import recorded_demonstrations, split_demonstrations, training_data
 from .lerobot import CODEBASE_VERSION, LeRobotExportConfig, export_lerobot, is_lerobot_dataset, read_lerobot
 from .store import (
     DERIVED_COLUMNS,
@@ -55,6 +55,8 @@ __all__ = [
     "read_lerobot",
     "read_recording",
     "recorded_demonstrations",
+    "split_demonstrations",
+    "training_data",
     "recording_info",
     "recording_summary",
     "recover_partials",

@@ -159,3 +159,19 @@ def split_demonstrations(demos, val_fraction: float = 0.1):
     to = dict(zip(eps.tolist(), split_episodes([int(e) for e in eps], val_fraction)))
     val = np.array([to[int(e)] == "val" for e in demos.episode])
     return demos.subset(~val), demos.subset(val)
+
+
+def training_data(path: "str | Path"):
+    """What ``rip train --data`` takes: a recording, a folder of recordings or a LeRobot
+    export -> its demonstrations as ``(train, val)`` (``split_demonstrations``); anything
+    else (a ``rip collect`` folder, a missing path) is returned as it is, for the
+    demonstrations loader to take or refuse."""
+    p = Path(path)
+    try:
+        if not p.is_dir() or (p / "meta.json").is_file():
+            return path
+        if is_lerobot_dataset(p) or is_recording(p) or any(d.is_dir() and is_recording(d) for d in p.iterdir()):
+            return split_demonstrations(recorded_demonstrations(p))
+    except OSError:
+        return path
+    return path

@@ -640,9 +640,10 @@ def check_recording(root: "str | Path") -> str | None:
         info = recording_info(root)
     except RecordingError as e:
         return str(e).split(": ", 1)[-1]
-    fmt = str(info.get("format", FORMAT_V1))
+    fmt = info.get("format")
     if fmt not in (FORMAT, FORMAT_V1):
-        return f"format {fmt!r}; this ripdash reads {FORMAT} and {FORMAT_V1}"
+        what = "a LeRobot dataset (an export), not a ripdash recording" if "codebase_version" in info else f"format {fmt!r}"
+        return f"{what}; this ripdash reads {FORMAT} and {FORMAT_V1}"
     d = root / "data" / CHUNK
     for e in info["episodes"]:
         if not e["finished"]:

@@ -5,8 +5,9 @@ from __future__ import annotations
 import io
 import zipfile
 from pathlib import Path
+from typing import Literal
 
-from fastapi import APIRouter, HTTPException
+from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import FileResponse, Response
 
 from ...schemas import RecordingInfo, RecordingListing
@@ -37,8 +38,10 @@ def rec_dir(state: AppState, name: str) -> Path:
 
 @router.get("", response_model=list[RecordingListing])
 def list_recordings(state: StateDep) -> list[dict]:
-    """Every recording; one that cannot be read is listed with ``damaged`` (the reason)."""
-    from rip_core.recording import RecordingError, partial_frames, recording_info, recover_partials
+    """Every recording with its tasks, agent, episodes and frames; ``damaged`` is null for a
+    whole one, else why it cannot be trusted (a finished episode that does not match its
+    checksum, an unreadable meta/info.json): its replay is refused."""
+    from rip_core.recording import recording_summary, recover_partials
 
     out = []
     root = state.settings.recordings
@@ -47,12 +50,9 @@ def list_recordings(state: StateDep) -> list[dict]:
         if d.is_symlink() or not (d / "meta" / "info.json").is_file():
             continue
         try:
-            inf = recording_info(d)
-            # finished episodes by their length; one being recorded by its rows so far
-            frames = sum(int(e.get("length", 0) or 0) if e.get("finished") else partial_frames(d / e["file"]) for e in inf["episodes"] if isinstance(e.get("length", 0), (int, float)))
-            out.append({"name": d.name, "episodes": len(inf["episodes"]), "frames": frames, "session": inf.get("session"), "scenes": inf["scenes"]})
-        except (RecordingError, OSError, ValueError, TypeError) as e:
-            out.append({"name": d.name, "damaged": str(e)[:200]})
+            out.append(recording_summary(d))
+        except (OSError, ValueError, TypeError) as e:
+            out.append({"name": d.name, "damaged": f"unreadable ({type(e).__name__}: {str(e)[:160]})"})
     return out
 
 
@@ -64,10 +64,20 @@ def get_recording(name: str, state: StateDep) -> dict:
 
 
 @router.get("/{name}/download", response_class=Response, responses={**ZIP, **errors(404)})
-def download(name: str, state: StateDep) -> Response:
-    """The whole recording folder as a zip."""
+def download(name: str, state: StateDep, format: Literal["zip", "lerobot"] = Query("zip", description="zip: the recording folder as it is; lerobot: the recording as a LeRobotDataset v3.0 folder (refused with 400 for a damaged recording)")) -> Response:
+    """The recording as a zip: its own folder, or (``format=lerobot``) its LeRobot export."""
     d = rec_dir(state, name)
-    return Response(zip_dir(d), media_type="application/zip", headers={"Content-Disposition": f'attachment; filename="{d.name}.zip"'})
+    if format == "zip":
+        return Response(zip_dir(d), media_type="application/zip", headers={"Content-Disposition": f'attachment; filename="{d.name}.zip"'})
+    import tempfile
+
+    from rip_core.recording import export_lerobot
+
+    with tempfile.TemporaryDirectory(prefix="ripdash-export-") as tmp:
+        out = Path(tmp) / f"{d.name}-lerobot"
+        export_lerobot(d, out)  # a damaged recording: RecordingError -> 400
+        data = zip_dir(out)
+    return Response(data, media_type="application/zip", headers={"Content-Disposition": f'attachment; filename="{d.name}-lerobot.zip"'})
 
 
 @router.get("/{name}/files/{path:path}", response_class=FileResponse, responses={**FILE, **errors(404)})
@@ -86,9 +96,15 @@ def recording_file(name: str, path: str, state: StateDep) -> FileResponse:
 
 @router.post("/{name}/replay", status_code=201, tags=["replay"], dependencies=[TokenDep], responses=errors(*WRITE, 404, 429), **STATE)
 def open_replay(name: str, state: StateDep) -> dict:
-    """Open a recording in the dashboard (a replay session with a timeline to scrub)."""
+    """Open a recording in the dashboard (a replay session with a timeline to scrub). A
+    damaged recording (see the list's ``damaged``) is refused with 400 and the reason."""
+    from rip_core.recording import RecordingError, check_recording
+
     room_for_one(state)
     d = rec_dir(state, name)
+    why = check_recording(d)
+    if why:
+        raise RecordingError(f"recording {name!r} is damaged: {why}")
     srv = state.hub.acquire()
     try:
         rs = ReplaySession(d, srv)
