@@ -271,3 +271,96 @@ def test_recordings_of_the_first_format_read_with_the_new_columns_derived(tmp_pa
         want = [None if v is None else list(v) if not np.isscalar(v) else v for v in new[name]]
         for got in (old[name], both[name][: len(new)], both[name][len(new):]):
             assert [None if v is None else list(v) if not np.isscalar(v) else v for v in got] == want, name
+
+
+def test_timestamps_start_at_zero_and_are_the_times_the_agent_decided_at(tmp_path, one_thread):
+    """A row's timestamp is its step's start (frame / fps, float32 from 0): the time of the
+    observation a decision planned from, the t AdaRIP logged for it, the t replay shows."""
+    ep, _out = _takeover_recording(tmp_path / "rec")
+    df = read_recording(tmp_path / "rec")
+    assert df.timestamp.dtype == np.float32 and df.timestamp.iloc[0] == 0.0
+    assert (df.timestamp.to_numpy() == (df.frame_index.to_numpy() / 10.0).astype(np.float32)).all()
+    logged = {d["step"]: d["t"] for d in ep.agent.decisions}
+    assert logged and all(np.float32(t) == df.timestamp[df.frame_index == s].iloc[0] for s, t in logged.items())
+    assert [r.timestamp for r in ep.records] == [r.step / 10 for r in ep.records]
+
+
+def _flip(path: Path, column: str, n: int = 4096) -> None:
+    """XOR ``n`` bytes inside the first data page of ``column`` (past its page header)."""
+    import pyarrow.parquet as pq
+
+    md = pq.ParquetFile(path).metadata.row_group(0)
+    chunk = next(md.column(i) for i in range(md.num_columns) if md.column(i).path_in_schema.split(".")[0] == column)
+    assert chunk.total_compressed_size > n + 64, "the page is too small to flip inside"
+    raw = bytearray(path.read_bytes())
+    at = chunk.data_page_offset + 64
+    raw[at : at + n] = bytes(b ^ 0xFF for b in raw[at : at + n])
+    path.write_bytes(bytes(raw))
+
+
+def test_damaged_episode_files_are_listed_damaged_and_refused(tmp_path, start_server):
+    """Each finished episode carries its file's sha256: bytes flipped inside a data page, a
+    truncated file and a damaged footer are each listed ``damaged`` (always present, null
+    for the whole one), their replay is refused with 400 and one line, and `rip export`
+    and the reader refuse them too."""
+    import shutil
+
+    import httpx
+
+    from rip_core.cli import main
+
+    recs = tmp_path / "recordings"
+    with start_server(recs) as srv, httpx.Client(base_url=srv.url, timeout=60) as client:
+        sid = client.post("/api/sessions", json={"task": "Town-v0", "seed": 0, "query": "off", "name": "whole", "samples_per_member": 4}).json()["id"]
+        assert client.post(f"/api/sessions/{sid}/step", json={"n": 12}).status_code == 200
+        client.delete(f"/api/sessions/{sid}")
+        for name in ("flipped", "truncated", "footer"):
+            shutil.copytree(recs / "whole", recs / name)
+        ep = Path("data") / "chunk-000" / "episode_000000.parquet"
+        _flip(recs / "flipped" / ep, "candidates")
+        raw = (recs / "truncated" / ep).read_bytes()
+        (recs / "truncated" / ep).write_bytes(raw[: len(raw) // 2])
+        raw = bytearray((recs / "footer" / ep).read_bytes())
+        raw[-12:-4] = b"\x00" * 8  # the footer's length field
+        (recs / "footer" / ep).write_bytes(bytes(raw))
+        listed = {r["name"]: r for r in client.get("/api/recordings").json()}
+        assert all("damaged" in r for r in listed.values())
+        assert listed["whole"]["damaged"] is None and listed["whole"]["frames"] == 24 and listed["whole"]["tasks"] == ["Town-v0"]
+        for name in ("flipped", "truncated", "footer"):
+            why = listed[name]["damaged"]
+            assert why and "checksum" in why and "\n" not in why, (name, why)
+            r = client.post(f"/api/recordings/{name}/replay")
+            assert r.status_code == 400 and "damaged" in r.json()["detail"] and "\n" not in r.json()["detail"], (name, r.text)
+            assert client.get(f"/api/recordings/{name}/download", params={"format": "lerobot"}).status_code == 400
+            with pytest.raises(RecordingError, match="damaged"):
+                read_recording(recs / name)
+            assert main(["export", name, "--recordings", str(recs), "--format", "lerobot", "--out", str(tmp_path / f"{name}-out")]) == 2
+            assert not (tmp_path / f"{name}-out").exists()  # nothing half-written
+        assert client.post("/api/recordings/whole/replay").status_code == 201
+
+
+def test_recordings_of_the_previous_format_are_read_and_checked_by_structure(tmp_path, one_thread):
+    """A ripdash-recording-v1 folder (no checksums, no observations, timestamps after the
+    step) reads with its timestamps re-derived from 0; its files are checked by structure:
+    a truncated one is damaged."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from rip_core.recording import FORMAT_V1, check_recording, recording_summary
+
+    _takeover_recording(tmp_path / "rec")
+    new = read_recording(tmp_path / "rec")
+    out = tmp_path / "rec" / "data" / "chunk-000" / "episode_000000.parquet"
+    t = pq.read_table(out).drop_columns(["waiting", "obs_raster_bits", "obs_elevation", "obs_ego", "obs_command"])
+    t = t.set_column(t.schema.get_field_index("timestamp"), "timestamp", pa.array(((t.column("frame_index").to_numpy() + 1) / 10.0)))  # v1: after the step
+    pq.write_table(t, out)
+    info_path = tmp_path / "rec" / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    info_path.write_text(json.dumps({**info, "format": FORMAT_V1, "observation": None}))
+    assert check_recording(tmp_path / "rec") is None and recording_summary(tmp_path / "rec")["format"] == FORMAT_V1
+    old = read_recording(tmp_path / "rec")
+    assert list(old.columns) == list(COLUMNS)
+    assert (old.timestamp.to_numpy() == new.timestamp.to_numpy()).all() and old.timestamp.iloc[0] == 0.0
+    assert (old.waiting == (old.driver == "fallback")).all() and old.obs_raster_bits.isna().all()
+    out.write_bytes(out.read_bytes()[:-100])
+    assert "unreadable" in check_recording(tmp_path / "rec")
