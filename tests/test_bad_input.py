@@ -78,11 +78,12 @@ def test_damaged_recordings_are_4xx_never_5xx(srv):
     r = c.get("/api/recordings")
     assert r.status_code == 200
     by = {x["name"]: x for x in r.json()}
-    assert by["good"]["frames"] == 12 and "damaged" not in by["good"]
+    assert by["good"]["frames"] == 12 and by["good"]["damaged"] is None  # always present: null when whole
     assert "info.json" in by["badinfo"]["damaged"]  # listed as damaged, the list still works for everyone
     assert c.get("/api/recordings/badinfo").status_code == 400
     r = c.post("/api/recordings/foreign/replay")
-    assert r.status_code == 400 and "missing columns" in r.json()["detail"], r.text
+    assert r.status_code == 400 and "format" in r.json()["detail"], r.text  # no ripdash format: refused, and listed so
+    assert "format" in by["foreign"]["damaged"]
     for path in ("a" * 256, "a" * 256 + "/b", "x/" + "b" * 300, "%00"):
         r = c.get(f"/api/recordings/good/files/{path}")
         assert r.status_code == 404, (path[:10], r.status_code)

@@ -79,7 +79,7 @@ def test_one_schema_for_the_recorder_and_the_benchmark(autopilot_episode):
     # one declaration: the arrow schema, the descriptions and LeRobot's features are the table's
     assert step_schema().names == list(COLUMNS) == list(features()) == [c.name for c in STEP_TABLE]
     assert set(BENCH_COLUMNS) <= set(row)
-    assert (row["ego_x"], row["ego_y"]) == r.position and row["frame_index"] == 12 and row["timestamp"] == r.timestamp == 1.2 == r.t - 0.1  # the step's start
+    assert (row["ego_x"], row["ego_y"]) == r.position and row["frame_index"] == 12 and row["timestamp"] == np.float32(r.timestamp) == np.float32(1.2) and r.timestamp == r.step / 10  # the step's start
     assert row["driver"] == "autopilot" and row["chosen"] == -1 and row["u"] is None and row["tau"] is None
     assert row["infractions"] == r.infractions and not (row["query"] or row["intervention_start"] or row["intervention_end"])
     assert np.array(row["traffic"]).shape == r.traffic.shape

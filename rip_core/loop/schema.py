@@ -208,7 +208,7 @@ def step_row(record: StepRecord, *, task: str, seed: int, wall_time: float | Non
     row = dict(_EMPTY_ROW)
     values: dict[str, Any] = {
         "frame_index": int(record.step),
-        "timestamp": float(record.timestamp),
+        "timestamp": float(np.float32(record.timestamp)),  # the column's float32: live and replay show one value
         "wall_time": time.time() if wall_time is None else float(wall_time),
         "task": str(task),
         "seed": int(seed),
