@@ -364,3 +364,46 @@ def test_recordings_of_the_previous_format_are_read_and_checked_by_structure(tmp
     assert (old.waiting == (old.driver == "fallback")).all() and old.obs_raster_bits.isna().all()
     out.write_bytes(out.read_bytes()[:-100])
     assert "unreadable" in check_recording(tmp_path / "rec")
+
+
+def test_a_query_nobody_answers_waits_and_marks_nothing(tmp_path, one_thread):
+    """AdaRIP asks a person (u > tau): the query's steps wait (the fallback brakes; waiting,
+    not an intervention). Handed back unanswered, no person drove: no demonstration and no
+    pre-intervention mark. A later query the person answers by driving marks RIP's
+    decisions in the 2 s before it, and those alone."""
+    from app.session import LiveSession, ModelCache, SessionConfig
+
+    s = LiveSession(SessionConfig(task="Town-v0", seed=4, samples_per_member=2, query="human", tau=1e9), ModelCache(), tmp_path)
+    try:
+        for _ in range(6):
+            s.step_decision()
+        s.ada.cfg.tau = 0.0  # the next decision asks
+        s.step_decision()
+        assert s.mode == "waiting" and s.ada.waiting
+        s.ada.cfg.tau = 1e9
+        s.hand_back()  # nobody answered
+        for _ in range(14):  # RIP drives again: more than 2 s apart from the next query
+            s.step_decision()
+        s.ada.cfg.tau = 0.0
+        s.step_decision()
+        assert s.ada.waiting
+        s.ada.cfg.tau = 1e9
+        for _ in range(6):  # the person answers by driving
+            s.set_input(0.2, 0.0)
+            s.step_decision()
+        rec_dir = s.recording_dir
+    finally:
+        s.close()
+    df = read_recording(rec_dir)
+    starts = list(df.frame_index[df["query"]])
+    assert len(starts) == 2 and df.intervention_start.sum() == 2
+    first, second = starts
+    q = df[df.frame_index == first].iloc[0]
+    assert q.driver == "fallback" and q.waiting and not q.intervention and list(q.events) == ["query", "intervention"]
+    assert (df.waiting == (df.driver == "fallback")).all() and not df.intervention[df.waiting].any()
+    between = df[(df.frame_index >= first) & (df.frame_index < second)]
+    assert not (between.driver == "person").any() and not between.demonstration.any()  # the unanswered query taught nothing
+    pre = list(df.frame_index[df.pre_intervention])
+    assert pre == [f for f in df.frame_index[df.decision & (df.driver == "rip")] if second - 20 <= f < second] and pre
+    assert not any(first - 20 <= f < first for f in pre)
+    assert (df.driver == "person").sum() >= 10 and df.intervention[df.driver == "person"].all()
