@@ -421,11 +421,9 @@ def _read_partial(path: Path) -> list[dict]:
 
 
 def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
+    """The sha256 of a file's bytes (hex)."""
     with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def _write_parquet(rows: list[dict], out: Path) -> dict[str, Any]:
