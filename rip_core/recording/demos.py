@@ -28,7 +28,7 @@ def _label_array(cells: Any, T: int) -> np.ndarray:
     return np.asarray([[np.asarray(p, np.float64) for p in c] for c in cells], np.float32).reshape(-1, T, 2)
 
 
-def _expert_horizon(frames: np.ndarray, sources: np.ndarray, keep: np.ndarray, horizon: int) -> np.ndarray:
+def _expert_horizon(sources: np.ndarray, keep: np.ndarray, horizon: int) -> np.ndarray:
     """Of the decision rows ``keep`` (positions in one episode), those whose next ``horizon``
     rows (or the rest of the episode) an expert or person drove."""
     expert = np.isin(sources, EXPERT_SOURCES)
@@ -48,7 +48,7 @@ def _from_recording(root: Path, label_rule: str, episode_offset: int):
         ep = ep.sort_values("frame_index", kind="mergesort").reset_index(drop=True)
         keep = np.flatnonzero(ep.demonstration.to_numpy(dtype=bool))
         if label_rule == "expert" and len(keep):
-            keep = keep[_expert_horizon(ep.frame_index.to_numpy(), ep.action_source.astype(str).to_numpy(), keep, horizon)]
+            keep = keep[_expert_horizon(ep.action_source.astype(str).to_numpy(), keep, horizon)]
         if not len(keep):
             continue
         rows = ep.iloc[keep]
@@ -86,7 +86,7 @@ def _from_lerobot(path: Path, label_rule: str):
         pos = np.flatnonzero(col["episode_index"] == e)  # in index order: frame order
         keep = np.flatnonzero(col["demonstration"][pos].astype(bool))
         if label_rule == "expert" and len(keep):
-            keep = keep[_expert_horizon(col["frame_index"][pos], col["action_source"][pos].astype(str), keep, horizon)]
+            keep = keep[_expert_horizon(col["action_source"][pos].astype(str), keep, horizon)]
         keep_all.append(pos[keep])
     rows = np.concatenate(keep_all) if keep_all else np.zeros(0, int)
     if not len(rows):
