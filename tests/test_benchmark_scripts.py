@@ -32,6 +32,7 @@ TINY: dict[str, tuple[list[str], str, bool]] = {
     "bench_dashboard.py": (["--decisions", "3", "--planners", "sample"], "| sample |", False),
     "bench_memory.py": (["--episode-ends", "1", "--episode-steps", "2"], "RSS after episode 1", False),
     "bench_planning.py": (["--decisions", "1", "--warmup", "0", "--scaling-decisions", "0", "--library-seeds", "1", "--no-compile-check"], "default planner (gradient", False),
+    "bench_recording_size.py": (["--steps", "4", "--tasks", "Town-v0,ripdash/Hills1-v0"], "LeRobot export (top 8 candidates", False),
     "bench_runner.py": (["--tasks", "Roundabouts1-v0", "--methods", "autopilot", "--trials", "1", "--max-seconds", "3", "--workers", "1"], "tables identical across rows: True", False),
     "bench_sim.py": (["--seconds", "3", "--tasks", "Town-v0", "--repeat", "1"], "highway-v0", False),
     "bench_tracker.py": (["--seeds", "1", "--ood-seeds", "0", "--closed-seeds", "0", "--every", "20"], "| Town-v0 | 1 |", False),

@@ -226,15 +226,27 @@ def test_the_intervention_flags_say_who_drove_and_why(exported):
     assert df.timestamp.dtype == np.float32 and (df.timestamp.to_numpy() == (df.frame_index.to_numpy() / 10.0).astype(np.float32)).all()
 
 
-def test_lerobots_own_loader_reads_the_export(exported):
-    """LeRobot's ``LeRobotDataset`` (codebase v3.0) loads the folder from disk, offline."""
+def test_lerobots_own_loader_reads_the_export(exported, monkeypatch):
+    """LeRobot's ``LeRobotDataset`` (codebase v3.0) loads the folder from disk, offline: its
+    totals, its episode table, and for a decision of each episode the frame ripdash
+    recorded (the raster bit-exact, the action, the task, the timestamp from 0)."""
     pytest.importorskip("lerobot", reason="lerobot is not installed (it pins its own torch; see README: Recordings as datasets)")
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setenv("HF_DATASETS_OFFLINE", "1")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     rec, root, truth, summary = exported
+    df = read_recording(rec)
     ds = LeRobotDataset("local/ripdash-export", root=root)
-    assert len(ds) == summary["frames"] and ds.num_episodes == 2 and ds.fps == 10
-    (e, frame), o = next(iter(truth.items()))
-    item = ds[frame if e == 0 else int(ds.meta.episodes[1]["dataset_from_index"]) + frame]
-    np.testing.assert_array_equal(item["observation.raster"].numpy(), o.raster)
-    assert item["task"] == "Town-v0" and float(item["timestamp"]) == pytest.approx(frame / 10)
+    assert len(ds) == summary["frames"] == len(df) and ds.num_episodes == 2 and ds.fps == 10
+    starts = [int(ds.meta.episodes[e]["dataset_from_index"]) for e in range(2)]
+    assert starts == [0, int((df.episode_index == 0).sum())]
+    for want in (0, 1):
+        (e, frame), o = next((k, v) for k, v in truth.items() if k[0] == want and k[1] > 0)
+        item = ds[starts[e] + frame]
+        assert int(item["episode_index"]) == e and int(item["frame_index"]) == frame
+        np.testing.assert_array_equal(item["observation.raster"].numpy(), o.raster)
+        np.testing.assert_array_equal(item["observation.goals"].numpy(), o.goals)
+        row = df[(df.episode_index == e) & (df.frame_index == frame)].iloc[0]
+        np.testing.assert_array_equal(item["action"].numpy(), np.asarray(row.action, np.float32))
+        assert item["task"] == "Town-v0" and float(item["timestamp"]) == pytest.approx(frame / 10)
