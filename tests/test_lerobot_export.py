@@ -16,7 +16,7 @@ import pytest
 
 from rip_core.loop.episode import Episode
 from rip_core.loop.schema import step_row
-from rip_core.recording import RecordingWriter, export_lerobot, read_recording, recording_info, row_observation
+from rip_core.recording import LeRobotExportConfig, RecordingWriter, export_lerobot, read_recording, recording_info, row_observation
 
 
 def _recording(root: Path) -> tuple[Path, dict]:
@@ -111,9 +111,22 @@ def _read_v3(root: Path):
     return info, eps, tables
 
 
-def test_the_export_reads_back_by_the_v3_rules_alone(exported):
-    rec, root, _truth, summary = exported
+@pytest.fixture(scope="module")
+def split_export(exported, tmp_path_factory):
+    """The same recording with one-file chunks and 1 MB data files: each episode in its own
+    file of its own chunk (chunk-000/file-000, chunk-001/file-000)."""
+    rec = exported[0]
+    out = tmp_path_factory.mktemp("lerobot-split") / "lr"
+    return rec, out, exported[2], export_lerobot(rec, out, LeRobotExportConfig(chunks_size=1, data_files_size_in_mb=1))
+
+
+@pytest.mark.parametrize("which", ["one-file", "split"])
+def test_the_export_reads_back_by_the_v3_rules_alone(which, exported, split_export):
+    rec, root, _truth, summary = exported if which == "one-file" else split_export
     info, eps, tables = _read_v3(root)
+    # the data files: many episodes in one by default; past the size, the next file of the next chunk
+    assert sorted(tables) == ([(0, 0)] if which == "one-file" else [(0, 0), (1, 0)])
+    assert summary["data_files"] == sorted(info["data_path"].format(chunk_index=c, file_index=f) for c, f in tables)
     feats = info["features"]
     df = read_recording(rec)
     # totals and splits
@@ -226,7 +239,8 @@ def test_the_intervention_flags_say_who_drove_and_why(exported):
     assert df.timestamp.dtype == np.float32 and (df.timestamp.to_numpy() == (df.frame_index.to_numpy() / 10.0).astype(np.float32)).all()
 
 
-def test_lerobots_own_loader_reads_the_export(exported, monkeypatch):
+@pytest.mark.parametrize("which", ["one-file", "split"])
+def test_lerobots_own_loader_reads_the_export(which, exported, split_export, monkeypatch):
     """LeRobot's ``LeRobotDataset`` (codebase v3.0) loads the folder from disk, offline: its
     totals, its episode table, and for a decision of each episode the frame ripdash
     recorded (the raster bit-exact, the action, the task, the timestamp from 0)."""
@@ -235,7 +249,7 @@ def test_lerobots_own_loader_reads_the_export(exported, monkeypatch):
     monkeypatch.setenv("HF_DATASETS_OFFLINE", "1")
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    rec, root, truth, summary = exported
+    rec, root, truth, summary = exported if which == "one-file" else split_export
     df = read_recording(rec)
     ds = LeRobotDataset("local/ripdash-export", root=root)
     assert len(ds) == summary["frames"] == len(df) and ds.num_episodes == 2 and ds.fps == 10
