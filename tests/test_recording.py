@@ -380,6 +380,7 @@ def test_a_query_nobody_answers_waits_and_marks_nothing(tmp_path, one_thread):
         s.ada.cfg.tau = 0.0  # the next decision asks
         s.step_decision()
         assert s.mode == "waiting" and s.ada.waiting
+        s.pause()  # stepped by hand: the session's own loop must not drive on once the query ends
         s.ada.cfg.tau = 1e9
         s.hand_back()  # nobody answered
         for _ in range(14):  # RIP drives again: more than 2 s apart from the next query
@@ -387,6 +388,7 @@ def test_a_query_nobody_answers_waits_and_marks_nothing(tmp_path, one_thread):
         s.ada.cfg.tau = 0.0
         s.step_decision()
         assert s.ada.waiting
+        s.pause()
         s.ada.cfg.tau = 1e9
         for _ in range(6):  # the person answers by driving
             s.set_input(0.2, 0.0)

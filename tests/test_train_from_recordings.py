@@ -37,7 +37,7 @@ def _drive(client, name: str) -> str:
     return rec
 
 
-def test_a_takeover_fine_tunes_the_model_offline_from_its_export(tmp_path, start_server, one_thread):
+def test_a_takeover_fine_tunes_the_model_offline_from_its_export(tmp_path, start_server, one_thread, capsys):
     from rip_core.cli import main
     from rip_core.learn.checkpoint import default_checkpoint, load_model
     from rip_core.learn.train import evaluate, to_tensors
@@ -76,5 +76,16 @@ def test_a_takeover_fine_tunes_the_model_offline_from_its_export(tmp_path, start
     before = np.mean(evaluate("ensemble", base.model, to_tensors(demos, base.normaliser, None)))
     after = np.mean(evaluate("ensemble", adapted.model, to_tensors(demos, adapted.normaliser, None)))
     assert after < before - 1.0, (before, after)  # nats per demonstration, mean over the members
+    # `rip train --data` takes the export (and the recording) as its demonstrations: a small
+    # ensemble trained from scratch on what the person drove
+    tiny = {"hidden": 16, "feat": 16, "conv_channels": [4, 8], "conv_kernels": [3, 3], "conv_strides": [2, 2], "ego_hidden": 8, "cil_hidden": 16}
+    model_args = [a for k, v in tiny.items() for a in ("--model", f"{k}={json.dumps(v)}")]
+    for i, data in enumerate((export, tmp_path / "recordings" / rec)):
+        ck = tmp_path / f"from-drives-{i}.pt"
+        capsys.readouterr()
+        assert main(["train", "--data", str(data), "--out", str(ck), "--members", "2", "--epochs", "1", "--seed", "0", "--threads", "1", "--quiet", "--json", *model_args]) == 0
+        summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        assert summary["n_train"] + summary["n_val"] == len(demos)  # every demonstration the person gave, and only those
+        assert load_model(ck).num_members == 2
     # a recording with nothing to learn from says so (exit 2, one line)
     assert main(["adapt", "--from-recordings", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x.pt"), "--replay", "none"]) == 2
