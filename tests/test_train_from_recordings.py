@@ -83,9 +83,10 @@ def test_a_takeover_fine_tunes_the_model_offline_from_its_export(tmp_path, start
     for i, data in enumerate((export, tmp_path / "recordings" / rec)):
         ck = tmp_path / f"from-drives-{i}.pt"
         capsys.readouterr()
-        assert main(["train", "--data", str(data), "--out", str(ck), "--members", "2", "--epochs", "1", "--seed", "0", "--threads", "1", "--quiet", "--json", *model_args]) == 0
+        with pytest.warns(UserWarning, match="no validation samples"):  # the person drove in one episode: nothing to hold out
+            assert main(["train", "--data", str(data), "--out", str(ck), "--members", "2", "--epochs", "1", "--seed", "0", "--threads", "1", "--quiet", "--json", *model_args]) == 0
         summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-        assert summary["n_train"] + summary["n_val"] == len(demos)  # every demonstration the person gave, and only those
+        assert summary["n_train"] == len(demos) and summary["n_val"] == 0  # every demonstration the person gave, and only those
         assert load_model(ck).num_members == 2
     # a recording with nothing to learn from says so (exit 2, one line)
     assert main(["adapt", "--from-recordings", str(tmp_path / "nowhere"), "--out", str(tmp_path / "x.pt"), "--replay", "none"]) == 2
