@@ -57,11 +57,38 @@ def _order(values, order):
     return [v for v in order if v in values] + sorted(v for v in values if v not in order)
 
 
-def _fmt(v: float, se: float, digits: int) -> str:
+def method_order(methods, groups: dict[str, list[str]]) -> list[str]:
+    """The run's methods in the paper's table order; a baseline over seeds as its mean
+    (the base name) followed by its seeds (``dim``, ``dim@0``, ``dim@1``, ...)."""
+    names = list(dict.fromkeys([*methods, *groups]))
+
+    def key(m):
+        base = stats.base_method(m)
+        i = METHOD_ORDER.index(base) if base in METHOD_ORDER else len(METHOD_ORDER)
+        seed = m.split(stats.SEED_SEP, 1)[1] if stats.SEED_SEP in m else ""
+        return (i, base, seed != "", int(seed) if seed.isdigit() else 0, seed)
+
+    return sorted(names, key=key)
+
+
+def display(method: str, groups: dict[str, list[str]] | None = None) -> str:
+    """A method's name in the tables: ``DIM (mean of 5 seeds)`` for a baseline over
+    seeds, ``DIM@2`` for one of its seeds."""
+    if groups and method in groups:
+        return f"{DISPLAY.get(method, method)} (mean of {len(groups[method])} seeds)"
+    base = stats.base_method(method)
+    if base != method:
+        return DISPLAY.get(base, base).split(" (")[0] + method[len(base):]
+    return DISPLAY.get(method, method)
+
+
+def _fmt(v: float, se: float, digits: int, se_seed: float | None = None) -> str:
+    """``v ± task SE``, and ``(seeds ± SE)`` after it when a seed SE is given."""
     if v is None or not np.isfinite(v):
         return "-"
     se_s = f"{se:.{digits}f}" if se is not None and np.isfinite(se) else "-"
-    return f"{v:.{digits}f} ± {se_s}"
+    seed_s = f" (seeds ± {se_seed:.{digits}f})" if se_seed is not None and np.isfinite(se_seed) else ""
+    return f"{v:.{digits}f} ± {se_s}{seed_s}"
 
 
 # metric -> (column, s.e. column, digits, higher is better, header)
@@ -72,8 +99,12 @@ METRICS = {
 }
 
 
-def family_markdown(table, families, metric_keys, methods) -> str:
-    """One Markdown table: a row per method, (family x metric) columns, best in bold."""
+def family_markdown(table, families, metric_keys, methods, groups: dict[str, list[str]] | None = None) -> str:
+    """One Markdown table: a row per method, (family x metric) columns, best in bold (a
+    baseline's single seeds compete through their mean only). A baseline over seeds
+    shows ``mean ± task SE (seeds ± seed SE)``."""
+    groups = groups or {}
+    seeded = {s for ms in groups.values() for s in ms}
     head = ["Methods"]
     for f in families:
         n_tasks = table.attrs.get("tasks_per_family", {}).get(f)
@@ -86,11 +117,11 @@ def family_markdown(table, families, metric_keys, methods) -> str:
     for f in families:
         for m in metric_keys:
             col, _, digits, higher, _ = METRICS[m]
-            vals = [round(cell[(f, me)][col], digits) for me in methods if (f, me) in cell and me not in REFERENCE and np.isfinite(cell[(f, me)][col])]
+            vals = [round(cell[(f, me)][col], digits) for me in methods if (f, me) in cell and me not in REFERENCE and me not in seeded and np.isfinite(cell[(f, me)][col])]
             if vals:
                 best[(f, m)] = max(vals) if higher else min(vals)
     for me in methods:
-        row = [DISPLAY.get(me, me)]
+        row = [display(me, groups)]
         for f in families:
             for m in metric_keys:
                 col, se_col, digits, _, _ = METRICS[m]
@@ -98,8 +129,8 @@ def family_markdown(table, families, metric_keys, methods) -> str:
                 if r is None:
                     row.append("-")
                     continue
-                s = _fmt(r[col], r[se_col], digits)
-                if me not in REFERENCE and (f, m) in best and np.isfinite(r[col]) and round(r[col], digits) == best[(f, m)]:
+                s = _fmt(r[col], r[se_col], digits, r.get(f"{col}_se_seed"))
+                if me not in REFERENCE and me not in seeded and (f, m) in best and np.isfinite(r[col]) and round(r[col], digits) == best[(f, m)]:
                     s = f"**{s}**"
                 row.append(s)
         lines.append("| " + " | ".join(row) + " |")
@@ -119,11 +150,25 @@ def _failed_counts(episodes, by: str):
     return g
 
 
-def _with_failed(table, episodes, by: str):
+def _with_failed(table, episodes, by: str, groups: dict[str, list[str]] | None = None):
+    """``table`` with a ``failed`` column: the runs of the cell's method (a baseline over
+    seeds: of all its seeds) that crashed."""
     f = _failed_counts(episodes, by)
+    groups = groups or {}
     table = table.copy()
-    table.insert(table.columns.get_loc("n") + 1, "failed", [int(f.get((k, m), 0)) for k, m in zip(table[by], table["method"])])
+    table.insert(table.columns.get_loc("n") + 1, "failed", [int(sum(f.get((k, s), 0) for s in groups.get(m, [m]))) for k, m in zip(table[by], table["method"])])
     return table
+
+
+def _reference_kind(reference: str, groups: dict[str, list[str]], best: dict[str, str]) -> str:
+    """How a paired row's reference stands for its baseline: ``mean of K seeds``, ``best
+    single seed``, ``one seed``, or empty (a baseline run once)."""
+    if reference in groups:
+        return f"mean of {len(groups[reference])} seeds"
+    base = stats.base_method(reference)
+    if base in groups:
+        return "best single seed" if best.get(base) == reference else "one seed"
+    return ""
 
 
 def cost_table(episodes, methods):
@@ -153,7 +198,8 @@ def build_report(run_dir, out=None, n_boot: int = 1000, seed: int = 0, horizon_s
     out = Path(out) if out else run_dir / "report"
     out.mkdir(parents=True, exist_ok=True)
     meta = _run_meta(run_dir)
-    methods = _order(episodes["method"], METHOD_ORDER)
+    groups = stats.seed_groups(episodes["method"])
+    methods = method_order(episodes["method"], groups)
     families = _order(episodes["family"], FAMILY_ORDER)
     paths: dict[str, str] = {}
     prep = stats.prepare(episodes, steps)
@@ -163,26 +209,38 @@ def build_report(run_dir, out=None, n_boot: int = 1000, seed: int = 0, horizon_s
         order = {c: {v: i for i, v in enumerate(o)} for c, o in cols.items()}
         return table.sort_values(list(cols), key=lambda c: c.map(order[c.name]), kind="mergesort").reset_index(drop=True)
 
-    # -- success / infractions / distance: task-clustered SEs ----------------------------------
-    fam = _with_failed(stats.family_table(prep, n_boot=n_boot, seed=seed), episodes, "family")
+    # -- success / infractions / distance: task-clustered SEs; a baseline over seeds as
+    # the seed-averaged episodes, with the seed SE beside ------------------------------------
+    prep_m = stats.with_seed_means(prep, groups)
+    best = stats.best_seed(prep, groups)
+    fam_cols = ("success", "infra_km", "distance")
+    fam = _with_failed(stats.add_seed_se(stats.family_table(prep_m, n_boot=n_boot, seed=seed), groups, ["family"], fam_cols), episodes, "family", groups)
     fam = rank(fam, {"family": families, "method": methods})
     fam.attrs["tasks_per_family"] = episodes.groupby("family")["task"].nunique().to_dict()
     trials = episodes.groupby(["task", "method"])["trial"].nunique()
     fam.attrs["trials"] = int(trials.max()) if len(trials) and trials.min() == trials.max() else None
-    per_task = _with_failed(stats.family_table(prep, by="task", n_boot=n_boot, seed=seed), episodes, "task")
-    paired = stats.paired_differences(prep, n_boot=n_boot, seed=seed)
-    # -- detection (window maximum), crash window, retention, recovery -------------------------
+    per_task = _with_failed(stats.add_seed_se(stats.family_table(prep_m, by="task", n_boot=n_boot, seed=seed), groups, ["task"], fam_cols), episodes, "task", groups)
+    paired = stats.paired_differences(prep_m, pairs=stats.seed_pairs(stats.DEFAULT_PAIRS, groups), n_boot=n_boot, seed=seed)
+    paired = stats.add_seed_se(paired, groups, ["family", "method"], ("success_diff", "infra_km_diff"), method="reference")
+    paired.insert(paired.columns.get_loc("reference") + 1, "reference_kind", [_reference_kind(r, groups, best) for r in paired["reference"]])
+    # -- detection (window maximum), crash window, retention, recovery: each seed's own
+    # decisions, then the mean over the seeds ------------------------------------------------
     samples: dict = {}
     by_method = {"method": methods, "score": prep.scores}
-    det = {k: rank(v, by_method) for k, v in stats.detection_tables(prep, horizon_s, n_boot=n_boot_det, seed=seed, samples=samples).items()}
-    crash = rank(stats.crash_window_table(prep, horizon_s, n_boot=n_boot_det, seed=seed, samples=samples), by_method)
+    det = stats.detection_tables(prep, horizon_s, n_boot=n_boot_det, seed=seed, samples=samples)
+    det["pooled"] = stats.seed_mean_rows(det["pooled"], groups, ["score"], ("auroc", "auprc"))
+    det["within_task"] = stats.seed_mean_rows(det["within_task"], groups, ["score"], ("auroc", "auprc"))
+    det["by_kind"] = stats.seed_mean_rows(det["by_kind"], groups, ["score", "kind"], ("auroc", "auprc"))
+    det = {k: rank(v, by_method) for k, v in det.items()}
+    crash = rank(stats.seed_mean_rows(stats.crash_window_table(prep, horizon_s, n_boot=n_boot_det, seed=seed, samples=samples), groups, ["score"], ("auroc",)), by_method)
     ret, curves = stats.retention_table(prep, n_boot=n_boot_det, seed=seed)
-    ret = rank(ret, by_method)
-    rec = stats.recovery_table(episodes, n_boot=n_boot, seed=seed)
-    cost = cost_table(episodes, methods)
+    ret = rank(stats.seed_mean_rows(ret, groups, ["score"], ("r_auc",)), by_method)
+    rec = stats.recovery_over_seeds(episodes, "dim", groups["dim"], n_boot=n_boot, seed=seed) if "dim" in groups else stats.recovery_table(episodes, n_boot=n_boot, seed=seed)
+    cost = stats.seed_mean_rows(cost_table(episodes, methods), groups, [], ("wall_s", "cpu_s"))
+    cost = rank(cost, {"method": methods}) if not cost.empty else cost
     obj = stats.objective_table(prep, steps, n_boot=n_boot, seed=seed)
     if not obj.empty:
-        obj = rank(obj, {"family": families, "method": methods})
+        obj = rank(stats.seed_mean_rows(obj, groups, ["family"], ("op_disagree", "goal_argmax_is_choice")), {"family": families, "method": methods})
     tables = {
         "carnovel.csv": fam, "per_task.csv": per_task, "paired.csv": paired, "detection.csv": det["pooled"],
         "detection_within_task.csv": det["within_task"], "detection_by_kind.csv": det["by_kind"], "crash.csv": crash,
@@ -208,6 +266,7 @@ def build_report(run_dir, out=None, n_boot: int = 1000, seed: int = 0, horizon_s
         "episodes": {"total": len(episodes), "failed_runs": len(failed), "tasks": int(episodes["task"].nunique()), "methods": methods, "families": families,
                      "tasks_per_family": fam.attrs["tasks_per_family"], "trials": fam.attrs["trials"]},
         "scores": {k: stats.score_label(k) for k in prep.scores},
+        "seed_groups": groups, "best_single": best,
         "family": fam, "per_task": per_task, "paired": paired,
         "detection": {"pooled": det["pooled"], "within_task": det["within_task"], "by_kind": det["by_kind"]},
         "crash_window": crash, "retention": ret,
@@ -219,7 +278,7 @@ def build_report(run_dir, out=None, n_boot: int = 1000, seed: int = 0, horizon_s
     paths["summary.json"] = str(out / "summary.json")
 
     # -- markdown ----------------------------------------------------------------------------
-    md = _markdown(run_dir, meta, episodes, fam, families, methods, det, crash, paired, ret, rec, cost, horizon_s, n_boot, n_boot_det, seed, obj)
+    md = _markdown(run_dir, meta, episodes, fam, families, methods, det, crash, paired, ret, rec, cost, horizon_s, n_boot, n_boot_det, seed, obj, groups, best)
     (out / "report.md").write_text(md)
     paths["report.md"] = str(out / "report.md")
     return paths
@@ -231,17 +290,36 @@ def _p(v) -> str:
     return f"{v:.3f}" if v >= 0.001 else f"{v:.1e}"
 
 
-def _markdown(run_dir, meta, episodes, fam, families, methods, det, crash, paired, ret, rec, cost, horizon_s, n_boot, n_boot_det, seed, obj=None) -> str:
+def _markdown(run_dir, meta, episodes, fam, families, methods, det, crash, paired, ret, rec, cost, horizon_s, n_boot, n_boot_det, seed, obj=None, groups=None, best=None) -> str:
+    groups, best = groups or {}, best or {}
+    seeded = {s for ms in groups.values() for s in ms}
+
+    def D(m):
+        return display(m, groups)
+
     st = meta.get("settings", {})
     inv = meta.get("invocations", [])
     failed = episodes[episodes["status"] != "ok"]
     H = f"{horizon_s:g}"
     L = [f"# CARNOVEL-HE benchmark: {run_dir}", ""]
-    L.append(f"{len(episodes)} episodes ({len(failed)} failed runs, left out of the metrics): {episodes['task'].nunique()} tasks × {len(methods)} methods × up to {int(episodes['trial'].max()) + 1} trials.")
+    L.append(f"{len(episodes)} episodes ({len(failed)} failed runs, left out of the metrics): {episodes['task'].nunique()} tasks × {episodes['method'].nunique()} methods × up to {int(episodes['trial'].max()) + 1} trials.")
     cut = st.get("max_seconds")
     L.append(f"Settings: seed {st.get('seed')}, planner {st.get('planner')} {st.get('planner_kwargs') or ''}, episodes " + (f"**cut at {cut:g} simulated s** (the autopilot needs 20-120 s per route, so success counts only routes finished by the cut)" if cut else "run to the task's time limit") + ".")
     if st.get("checkpoint"):
         L.append(f"Ensemble: `{st['checkpoint']['path']}` (sha256 {st['checkpoint']['sha256'][:12]}).")
+    for key, base in (("dim_checkpoint", "dim"), ("cil_checkpoint", "cil")):
+        v = st.get(key)
+        if isinstance(v, list):
+            L.append(f"{DISPLAY[base]} over {len(v)} checkpoints (training seeds), one method each on the same scenes: " + "; ".join(f"{D(c['method'])} `{c['path']}` (sha256 {c['sha256'][:12]})" for c in v) + ".")
+        elif isinstance(v, dict):
+            L.append(f"{DISPLAY[base]}: `{v['path']}` (sha256 {v['sha256'][:12]}).")
+    if groups:
+        L.append(
+            "A baseline over seeds is reported as the mean over its seeds: success, infra/km and distance of the seed-averaged baseline on each scene, ± the task SE "
+            "and, in brackets, the seed SE (SD over the seeds / √seeds). In the detection, retention and cost tables the mean row is the mean over the seeds' own rows, "
+            "its ± the seeds' mean task SE. Paired differences are taken against the mean and against the best single seed (the seed with the highest success over the "
+            "whole run: " + ", ".join(f"{D(v)}" for v in best.values()) + "), on the same per-scene seeds; the single seeds' rows are in `paired.csv`."
+        )
     if inv:
         wall = sum(float(i.get("wall_s") or 0) for i in inv)
         m = inv[-1].get("machine", {})
@@ -262,10 +340,10 @@ def _markdown(run_dir, meta, episodes, fam, families, methods, det, crash, paire
     L.append("")
     main = [f for f in MAIN_FAMILIES if f in families]
     if main:
-        L += ["## Table carnovel", "", family_markdown(fam, main, ["success", "infra_km"], methods), ""]
+        L += ["## Table carnovel", "", family_markdown(fam, main, ["success", "infra_km"], [m for m in methods if m not in seeded], groups), ""]
     L += ["## Appendix B: all families", ""]
     for i in range(0, len(families), 2):
-        L += [family_markdown(fam, families[i : i + 2], ["success", "infra_km", "distance"], methods), ""]
+        L += [family_markdown(fam, families[i : i + 2], ["success", "infra_km", "distance"], methods, groups), ""]
     L += ["## Paired differences on the same scenes", ""]
     if paired.empty:
         L.append("Needs two of the compared methods (each RIP method - DIM, RIP-WCM - RIP-BCM, RIP-MA - RIP-BCM) in the run.")
@@ -281,8 +359,16 @@ def _markdown(run_dir, meta, episodes, fam, families, methods, det, crash, paire
         fams = _order(paired["family"], FAMILY_ORDER + ("all",))
         for f in fams:
             for r in paired[paired["family"] == f].to_dict("records"):
-                name = f"{_short(r['method'])} − {_short(r['reference'])}"
-                L.append(f"| {f} | {name} | {r['tasks']} | {r['pairs']} | {_fmt(r['success_diff'], r['success_diff_se'], 1)} | {r['tasks_better']}/{r['tasks_worse']}/{r['tasks_tied']} | {_p(r['sign_p'])} | {_fmt(r['infra_km_diff'], r['infra_km_diff_se'], 2)} | {_p(r['infra_sign_p'])} |")
+                if r["reference_kind"] == "one seed":
+                    continue  # in paired.csv
+                ref = _short(r["reference"]) + {"best single seed": " (best single)"}.get(r["reference_kind"], "")
+                if r["reference"] in groups:
+                    ref = f"{_short(r['reference'])} (mean of {len(groups[r['reference']])})"
+                name = f"{_short(r['method'])} − {ref}"
+                L.append(
+                    f"| {f} | {name} | {r['tasks']} | {r['pairs']} | {_fmt(r['success_diff'], r['success_diff_se'], 1, r.get('success_diff_se_seed'))} | {r['tasks_better']}/{r['tasks_worse']}/{r['tasks_tied']} | "
+                    f"{_p(r['sign_p'])} | {_fmt(r['infra_km_diff'], r['infra_km_diff_se'], 2, r.get('infra_km_diff_se_seed'))} | {_p(r['infra_sign_p'])} |"
+                )
         bad = paired[paired["family"] == "all"]["unpaired"].sum() if (paired["family"] == "all").any() else paired["unpaired"].sum()
         if bad:
             L += ["", f"{int(bad)} (task, trial) pairs were left out: their two episodes ran with different seeds."]
@@ -300,7 +386,7 @@ def _markdown(run_dir, meta, episodes, fam, families, methods, det, crash, paire
         L += ["", "| Family | Method | Tasks | Decisions | Operators disagree | Goal argmax = y* | Goal term (median) | Prior term (median) |", "|---|---|---:|---:|---:|---:|---:|---:|"]
         for r in obj.to_dict("records"):
             L.append(
-                f"| {r['family']} | {DISPLAY.get(r['method'], r['method'])} | {r['tasks']} | {r['decisions']} | {_fmt(100 * r['op_disagree'], 100 * r['op_disagree_se'], 1)} % | "
+                f"| {r['family']} | {D(r['method'])} | {r['tasks']} | {r['decisions']} | {_fmt(100 * r['op_disagree'], 100 * r['op_disagree_se'], 1)} % | "
                 f"{_fmt(100 * r['goal_argmax_is_choice'], 100 * r['goal_argmax_is_choice_se'], 1)} % | {_num_f(r['goal_term_median'], 2)} | {_num_f(r['prior_term_median'], 2)} |"
             )
     L.append("")
@@ -323,15 +409,15 @@ def _markdown(run_dir, meta, episodes, fam, families, methods, det, crash, paire
         for r in pooled.to_dict("records"):
             w = wt.get((r["method"], r["score"]), {})
             L.append(
-                f"| {DISPLAY.get(r['method'], r['method'])} | {stats.score_label(r['score'])} | {r['positives']} ({r['short']}) | {r['negatives']} | {_num_f(r['base_rate'], 3)} | "
-                f"{_fmt(r['auroc'], r['auroc_se'], 3)} | {_fmt(r['auprc'], r['auprc_se'], 3)} | {_fmt(w.get('auroc'), w.get('auroc_se'), 3)} ({w.get('tasks', 0)}) | {_fmt(w.get('auprc'), w.get('auprc_se'), 3)} |"
+                f"| {D(r['method'])} | {stats.score_label(r['score'])} | {_num(r['positives'], 4)} ({_num(r['short'], 4)}) | {_num(r['negatives'], 4)} | {_num_f(r['base_rate'], 3)} | "
+                f"{_fmt(r['auroc'], r['auroc_se'], 3, r.get('auroc_se_seed'))} | {_fmt(r['auprc'], r['auprc_se'], 3, r.get('auprc_se_seed'))} | {_fmt(w.get('auroc'), w.get('auroc_se'), 3, w.get('auroc_se_seed'))} ({_num(w.get('tasks', 0), 4)}) | {_fmt(w.get('auprc'), w.get('auprc_se'), 3, w.get('auprc_se_seed'))} |"
             )
         bk = det["by_kind"]
         if not bk.empty:
             L += ["", "### By infraction kind", "", f"The positives of one kind against all negative windows (the same negatives as above).", ""]
             L += ["| Method | Score | Kind | Positives | Base rate | AUROC | AUPRC |", "|---|---|---|---:|---:|---:|---:|"]
             for r in bk.to_dict("records"):
-                L.append(f"| {DISPLAY.get(r['method'], r['method'])} | {stats.score_label(r['score'])} | {r['kind']} | {r['positives']} | {_num_f(r['base_rate'], 3)} | {_fmt(r['auroc'], r['auroc_se'], 3)} | {_fmt(r['auprc'], r['auprc_se'], 3)} |")
+                L.append(f"| {D(r['method'])} | {stats.score_label(r['score'])} | {r['kind']} | {_num(r['positives'], 4)} | {_num_f(r['base_rate'], 3)} | {_fmt(r['auroc'], r['auroc_se'], 3, r.get('auroc_se_seed'))} | {_fmt(r['auprc'], r['auprc_se'], 3, r.get('auprc_se_seed'))} |")
     L += ["", f"### Crash analysis over the {H}-s window (Figure detection)", ""]
     L.append(
         f"Crashes: collisions and off-road exits. Each crash is scored by the maximum over the whole {H}-s window before it, against the negative windows above. "
@@ -345,8 +431,8 @@ def _markdown(run_dir, meta, episodes, fam, families, methods, det, crash, paire
         L += ["| Method | Score | Crashes (short) | Negatives | Median window max, crash | Median window max, negative | Median episode | AUROC crash vs negative | Point median (early) | Point AUROC |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
         for r in crash.to_dict("records"):
             L.append(
-                f"| {DISPLAY.get(r['method'], r['method'])} | {stats.score_label(r['score'])} | {r['crashes']} ({r['short']}) | {r['negatives']} | {_num(r['median_crash'])} | {_num(r['median_negative'])} | "
-                f"{_num(r['median_episode'])} | {_fmt(r['auroc'], r['auroc_se'], 3)} | {_num(r['point_median'])} ({r['point_early']}) | {_num(r['point_auroc'], 3)} |"
+                f"| {D(r['method'])} | {stats.score_label(r['score'])} | {_num(r['crashes'], 4)} ({_num(r['short'], 4)}) | {_num(r['negatives'], 4)} | {_num(r['median_crash'])} | {_num(r['median_negative'])} | "
+                f"{_num(r['median_episode'])} | {_fmt(r['auroc'], r['auroc_se'], 3, r.get('auroc_se_seed'))} | {_num(r['point_median'])} ({_num(r['point_early'], 4)}) | {_num(r['point_auroc'], 3)} |"
             )
     L += ["", "![detection](detection.png)", "", "## Retention: handing decisions to the expert", ""]
     L.append(
@@ -365,8 +451,8 @@ def _markdown(run_dir, meta, episodes, fam, families, methods, det, crash, paire
         L += ["| Method | Score | Episodes | Success alone | Expert alone | R-AUC | R-AUC random | " + " | ".join(f"Success at {c.rsplit('_', 1)[1]} % handed" for c in share_cols) + " |", "|---|---|---:|---:|---:|---:|---:|" + "---:|" * len(share_cols)]
         for r in ret.to_dict("records"):
             L.append(
-                f"| {DISPLAY.get(r['method'], r['method'])} | {stats.score_label(r['score'])} | {r['episodes']} | {_num_f(r['success_own'], 1)} | {_num_f(r['success_expert'], 1)} | "
-                f"{_fmt(r['r_auc'], r['r_auc_se'], 1)} | {_num_f(r['r_auc_random'], 1)} | " + " | ".join(_num_f(r[c], 1) for c in share_cols) + " |"
+                f"| {D(r['method'])} | {stats.score_label(r['score'])} | {_num(r['episodes'], 4)} | {_num_f(r['success_own'], 1)} | {_num_f(r['success_expert'], 1)} | "
+                f"{_fmt(r['r_auc'], r['r_auc_se'], 1, r.get('r_auc_se_seed'))} | {_num_f(r['r_auc_random'], 1)} | " + " | ".join(_num_f(r[c], 1) for c in share_cols) + " |"
             )
         if any(not str(e).endswith("autopilot") for e in ret["expert"]):
             L += ["", "The autopilot did not drive every scene of this run: scenes it did not drive count as expert successes."]
@@ -374,21 +460,24 @@ def _markdown(run_dir, meta, episodes, fam, families, methods, det, crash, paire
     if rec.empty:
         L.append("Needs `dim` in the run and at least one (task, trial) where it did not succeed.")
     else:
-        L.append("Among the (task, trial) pairs where DIM (uncertainty-unaware) did not succeed, the share each method completed (%), ± bootstrap s.e. over those pairs. DIM is 0 by construction.")
+        L.append("Among the (task, trial) pairs where DIM (uncertainty-unaware) did not succeed, the share each method completed (%), ± bootstrap s.e. over those pairs. DIM is 0 by construction."
+                 + (f" DIM ran over {len(groups['dim'])} seeds: each seed in turn is the reference, and a cell is the mean over them (pairs: their mean count), with the seed SE in brackets." if "dim" in groups else ""))
         L.append("")
-        groups = _order(rec["family"], FAMILY_ORDER + ("all",))
-        L += ["| Method | " + " | ".join(f"{g} (pairs)" for g in groups) + " |", "|---|" + "---:|" * len(groups)]
+        fgroups = _order(rec["family"], FAMILY_ORDER + ("all",))
+        L += ["| Method | " + " | ".join(f"{g} (pairs)" for g in fgroups) + " |", "|---|" + "---:|" * len(fgroups)]
         cell = {(r["family"], r["method"]): r for r in rec.to_dict("records")}
         for me in methods:
-            row = [DISPLAY.get(me, me)]
-            for g in groups:
+            row = [D(me)]
+            if not any((g, me) in cell for g in fgroups):
+                continue
+            for g in fgroups:
                 r = cell.get((g, me))
-                row.append(f"{_fmt(r['recovery'], r['recovery_se'], 1)} ({r['pairs']})" if r else "-")
+                row.append(f"{_fmt(r['recovery'], r['recovery_se'], 1, r.get('recovery_se_seed'))} ({_num(r['pairs'], 4)})" if r else "-")
             L.append("| " + " | ".join(row) + " |")
     L += ["", "## Cost", "", "Per episode, mean over this run's finished episodes (wall time includes the machine's other load).", ""]
     L += ["| Method | Episodes | Simulated s | Wall s | CPU s | Plan ms per decision |", "|---|---:|---:|---:|---:|---:|"]
     for r in cost.to_dict("records"):
-        L.append(f"| {DISPLAY.get(r['method'], r['method'])} | {r['episodes']} | " + " | ".join(_num_f(r[c], d) for c, d in zip(("duration_s", "wall_s", "cpu_s", "plan_ms_mean"), (1, 2, 2, 1))) + " |")
+        L.append(f"| {D(r['method'])} | {_num(r['episodes'], 4)} | " + " | ".join(_num_f(r[c], d) for c, d in zip(("duration_s", "wall_s", "cpu_s", "plan_ms_mean"), (1, 2, 2, 1))) + " |")
     L += ["", "## Per task", "", "Success (%) per task and method, ± bootstrap s.e. over the task's trials: `per_task.csv`.", "", "![success per task](success_heatmap.png)", ""]
     if len(failed):
         L += ["## Failed runs", "", "| Task | Method | Trial | Error |", "|---|---|---:|---|"]
@@ -409,7 +498,7 @@ def _legend_or_note(ax, drew: bool, empty: str) -> None:
 
 
 def _short(method: str) -> str:
-    return DISPLAY.get(method, method).split(" (")[0]
+    return display(method).split(" (")[0]
 
 
 def _num_f(v, digits: int) -> str:
@@ -452,13 +541,14 @@ def detection_figure(samples: dict, crash, methods, path: Path, horizon_s: float
         y = g["label"].to_numpy(bool)
         fpr, tpr = stats.roc_curve(g["value"].to_numpy(float), y)
         if len(fpr):
-            ax.plot(fpr, tpr, lw=1.5, label=f"{DISPLAY.get(me, me)} (AUROC {stats.auroc(g['value'], y):.2f})")
+            ax.plot(fpr, tpr, lw=1.5, label=f"{display(me)} (AUROC {stats.auroc(g['value'], y):.2f})")
             drew = True
     ax.set(xlabel="false positive rate", ylabel="true positive rate", title=f"max u(y*) over {horizon_s:g} s: infraction vs none", xlim=(0, 1), ylim=(0, 1))
     _legend_or_note(ax, drew, "no windows with both classes")
     have = {(r["method"], r["score"]) for r in crash.to_dict("records")} if len(crash) else set()
     rip = next((k for k in (("rip-wcm", "u"), ("rip-ma", "u")) if k in have), next((k for k in sorted(have) if k[0].startswith("rip") and k[1] == "u"), None))
-    for ax, key, colour in ((axes[1], rip, "#0072BD"), (axes[2], ("dim", "nll"), "#D95319")):
+    dim = ("dim", "nll") if ("dim", "nll") in have and samples.get("nll") is not None and (samples["nll"]["method"] == "dim").any() else next((k for k in sorted(have) if k[1] == "nll" and k[0].startswith("dim@")), ("dim", "nll"))
+    for ax, key, colour in ((axes[1], rip, "#0072BD"), (axes[2], dim, "#D95319")):
         if key is None or key not in have or samples.get(key[1]) is None:
             ax.text(0.5, 0.5, f"{'RIP u(y*)' if colour == '#0072BD' else 'DIM NLL'}: not in this run", ha="center", va="center", transform=ax.transAxes)
             ax.set_axis_off()
@@ -523,7 +613,7 @@ def success_heatmap(per_task, methods, path: Path) -> Path:
         for j in range(len(methods)):
             if np.isfinite(grid[i, j]):
                 ax.text(j, i, f"{grid[i, j]:.0f}", ha="center", va="center", fontsize=7)
-    ax.set_xticks(range(len(methods)), [DISPLAY.get(m, m).split(" (")[0] for m in methods], rotation=30, ha="right")
+    ax.set_xticks(range(len(methods)), [_short(m) for m in methods], rotation=30, ha="right")
     ax.set_yticks(range(len(tasks)), tasks, fontsize=7)
     ax.set_title("success per task (%)")
     fig.colorbar(im, ax=ax, fraction=0.04)

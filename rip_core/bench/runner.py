@@ -14,13 +14,20 @@ same scenes, and independent of how many trials or tasks a run holds (a run can 
 extended with more trials later). A job's tables do not depend on the executor or worker
 that ran it: it sets torch to one thread while it runs and builds its agent afresh.
 
-On disk (``out``)::
+Several checkpoints of one baseline (``dim_checkpoint`` / ``cil_checkpoint`` a list:
+DIM or CIL trained with other seeds) run as one method each, ``dim@0``, ``dim@1``, ...
+(in the order given), on the same per-scene seeds; ``rip report`` reports their mean
+with the seed-to-seed error beside the task error.
 
-    run.json                  settings that fix the results (seed, max_seconds, planner,
-                              checkpoint hashes) and a log of every invocation
+On disk (``out``), the published layout of ``rip_core.bench.publish``::
+
+    run.json                  the layout's keys (command, commit, packages, checkpoints
+                              with sha256, seeds, trials, wall and CPU time), the settings
+                              that fix the results and a log of every invocation
     parts/NAME.steps.parquet  one pair per finished job, written atomically as it
     parts/NAME.episode.parquet  finishes (a kill loses only the episodes in flight)
-    episodes.parquet, steps.parquet, episodes.csv   the merged tables (rebuilt at the end)
+    episodes.parquet, steps.parquet, episodes.csv   the merged tables (rebuilt at the end;
+                              a published folder keeps these and drops parts/)
 
 Resume: a rerun on the same ``out`` skips every job whose episode part says ``ok`` and
 retries the ``failed`` ones; a crash inside a job is recorded (status ``failed``, the
@@ -29,11 +36,8 @@ error in one line, the steps driven until then) and the run goes on.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
-import platform
-import socket
 import sys
 import time
 import traceback
@@ -45,8 +49,9 @@ from typing import Any
 import numpy as np
 
 from ..errors import RipError
-from ..loop.schema import BENCH_COLUMNS, step_row, step_schema
 from ..names import AGENT_NAMES, INFRACTION_KINDS
+from . import publish
+from .stats import SEED_SEP, base_method
 
 #: the six methods of the paper's online experiments
 DEFAULT_METHODS: tuple[str, ...] = ("cil", "dim", "rip-bcm", "rip-ma", "rip-wcm", "autopilot")
@@ -62,10 +67,13 @@ EPISODE_COLUMNS = (
     "wall_s", "cpu_s", "plan_ms_mean",
 )  # fmt: skip
 
-#: the step table: the job keys, then the scalar columns of the one step schema
-#: (``rip_core.loop.schema``, the recorder's names)
+#: the step table: the job keys, then the published columns of the one step schema
+#: (``rip_core.bench.publish.STEP_COLUMNS``: the recorder's names)
 STEP_KEYS = ("method", "trial")
-STEP_COLUMNS = ("task", *STEP_KEYS, *BENCH_COLUMNS[1:])
+STEP_COLUMNS = ("task", *STEP_KEYS, *(c for c in publish.STEP_COLUMNS if c != "task"))
+
+#: the baselines that may run several checkpoints, one method ``NAME@i`` each
+MULTI_MODEL = ("dim", "cil")
 
 #: step columns renamed by the one step schema: a part written before keeps its values
 LEGACY_STEP_NAMES = {"step": "frame_index", "t": "timestamp", "x": "ego_x", "y": "ego_y", "heading": "ego_heading", "speed": "ego_speed", "s": "ego_s"}
@@ -78,6 +86,15 @@ class BenchError(RipError):
 # ----------------------------------------------------------------------------- configuration
 
 
+def checkpoint_list(p) -> tuple[str, ...]:
+    """A checkpoint option as a tuple of paths: None -> (), ``"a.pt,b.pt"`` or a list of
+    such -> every path, in order."""
+    if p is None:
+        return ()
+    items = [p] if isinstance(p, (str, os.PathLike)) else list(p)
+    return tuple(x.strip() for q in items for x in str(q).split(",") if x.strip())
+
+
 @dataclass
 class BenchConfig:
     """What to run. ``tasks`` are short ids (``Roundabouts1-v0``), ``methods`` agent names.
@@ -86,8 +103,11 @@ class BenchConfig:
     task's own time limit); ``planner`` / ``planner_kwargs`` configure the learned agents'
     planner (``rip_core.plan.planners.make_planner``); ``checkpoint`` (the RIP agents'
     ensemble) / ``dim_checkpoint`` / ``cil_checkpoint`` default to the shipped models.
-    ``score_dim``: the RIP agents also record, per decision, the NLL of their plan under
-    the DIM checkpoint (the ``dim_nll`` column, a detection score beside u)."""
+    ``dim_checkpoint`` and ``cil_checkpoint`` may name several checkpoints (a list, or
+    one comma-separated string): the baseline then runs once per checkpoint, as methods
+    ``dim@0``, ``dim@1``, ... on the same scenes. ``score_dim``: the RIP agents also
+    record, per decision, the NLL of their plan under the (first) DIM checkpoint (the
+    ``dim_nll`` column, a detection score beside u)."""
 
     tasks: tuple[str, ...]
     methods: tuple[str, ...] = DEFAULT_METHODS
@@ -97,8 +117,8 @@ class BenchConfig:
     planner: str = "gradient"
     planner_kwargs: dict[str, Any] = field(default_factory=dict)
     checkpoint: str | None = None
-    cil_checkpoint: str | None = None
-    dim_checkpoint: str | None = None
+    cil_checkpoint: str | tuple[str, ...] | None = None
+    dim_checkpoint: str | tuple[str, ...] | None = None
     score_dim: bool = True
 
     def validate(self) -> "BenchConfig":
@@ -108,9 +128,15 @@ class BenchConfig:
             raise BenchError(f"--trials must be at least 1, got {self.trials}")
         if self.max_seconds is not None and not float(self.max_seconds) > 0:
             raise BenchError(f"--max-seconds must be > 0, got {self.max_seconds}")
-        for name, p in (("--model", self.checkpoint), ("--cil-model", self.cil_checkpoint), ("--dim-model", self.dim_checkpoint)):
-            if p is not None and not Path(p).is_file():
-                raise BenchError(f"{name} {p}: no such file")
+        lists = {"--cil-model": checkpoint_list(self.cil_checkpoint), "--dim-model": checkpoint_list(self.dim_checkpoint)}
+        for name, paths in (("--model", checkpoint_list(self.checkpoint)), *lists.items()):
+            for p in paths:
+                if not Path(p).is_file():
+                    raise BenchError(f"{name} {p}: no such file")
+            if len(set(paths)) != len(paths):
+                raise BenchError(f"{name} names a checkpoint twice")
+        if len(checkpoint_list(self.checkpoint)) > 1:
+            raise BenchError("--model takes one ensemble checkpoint")
         from ..world.tasks import get_task
 
         tasks = []
@@ -125,26 +151,60 @@ class BenchConfig:
         if not methods:
             raise BenchError("no methods selected")
         for m in methods:
+            if SEED_SEP in m:
+                raise BenchError(f"method {m!r}: name the baseline ({base_method(m)}) and give its checkpoints with --{base_method(m)}-model A.pt,B.pt")
             if m not in AGENT_NAMES:
                 raise BenchError(f"unknown method {m!r}; valid methods: {', '.join(AGENT_NAMES)}")
         if len(set(tasks)) != len(tasks) or len(set(methods)) != len(methods):
             raise BenchError("a task or method is listed twice")
         self.tasks, self.methods, self.trials = tuple(tasks), tuple(methods), int(self.trials)
+        self.cil_checkpoint, self.dim_checkpoint = (v if len(v) > 1 else (v[0] if v else None) for v in lists.values())
         self.max_seconds = None if self.max_seconds is None else float(self.max_seconds)
         return self
+
+    def models(self, base: str) -> tuple[str | None, ...]:
+        """The checkpoints of baseline ``base`` (``dim`` or ``cil``), None for the shipped one."""
+        return checkpoint_list(self.dim_checkpoint if base == "dim" else self.cil_checkpoint) or (None,)
+
+    def job_methods(self) -> tuple[str, ...]:
+        """The methods as jobs name them: a baseline with several checkpoints becomes
+        ``NAME@0``, ``NAME@1``, ... (in the order of its checkpoints)."""
+        out: list[str] = []
+        for m in self.methods:
+            n = len(self.models(m)) if m in MULTI_MODEL else 1
+            out += [f"{m}{SEED_SEP}{i}" for i in range(n)] if n > 1 else [m]
+        return tuple(out)
+
+    def method_checkpoint(self, method: str) -> str | None:
+        """The checkpoint a job's ``method`` drives with (None: the shipped one; the
+        autopilot: None)."""
+        base = base_method(method)
+        if base == "autopilot":
+            return None
+        if base in MULTI_MODEL:
+            i = int(method.split(SEED_SEP, 1)[1]) if SEED_SEP in method else 0
+            return self.models(base)[i]
+        return self.checkpoint
 
     def settings(self) -> dict[str, Any]:
         """What fixes the numbers of a job (a rerun on the same folder must match these)."""
         from ..learn.checkpoint import default_checkpoint
 
         learned = [m for m in self.methods if m != "autopilot"]
-        ens = any(m not in ("cil", "dim") for m in learned)
-        cil = "cil" in learned
-        dim = "dim" in learned or (ens and self.score_dim)
+        ens = any(m not in MULTI_MODEL for m in learned)
 
         def ck(p, kind):
             path = Path(p) if p else default_checkpoint(kind)
-            return {"path": str(path), "sha256": _sha256(path)}
+            return {"path": publish.display_path(path), "sha256": publish.sha256(path)}
+
+        def baseline(base):
+            used = base in learned or (base == "dim" and ens and self.score_dim)
+            if not used:
+                return None
+            paths = self.models(base)
+            if len(paths) == 1:
+                return ck(paths[0], base)
+            return [{"method": f"{base}{SEED_SEP}{i}", **ck(p, base)} for i, p in enumerate(paths)]
 
         return {
             "seed": int(self.seed),
@@ -152,8 +212,8 @@ class BenchConfig:
             "planner": self.planner,
             "planner_kwargs": dict(sorted(self.planner_kwargs.items())),
             "checkpoint": ck(self.checkpoint, "ensemble") if ens else None,
-            "cil_checkpoint": ck(self.cil_checkpoint, "cil") if cil else None,
-            "dim_checkpoint": ck(self.dim_checkpoint, "dim") if dim else None,
+            "cil_checkpoint": baseline("cil"),
+            "dim_checkpoint": baseline("dim"),
         }
 
 
@@ -194,6 +254,11 @@ class Job:
     dim_scorer: str | None = None  # a RIP job's DIM checkpoint for the dim_nll score ("shipped": dim.pt)
 
     @property
+    def agent(self) -> str:
+        """The agent that drives (``dim`` for the method ``dim@1``)."""
+        return base_method(self.method)
+
+    @property
     def key(self) -> tuple[str, str, int]:
         return (self.task, self.method, self.trial)
 
@@ -211,13 +276,13 @@ def make_jobs(cfg: BenchConfig) -> list[Job]:
     every method), each with its trial seed."""
     jobs = []
     kw = tuple(sorted(cfg.planner_kwargs.items()))
+    scorer_ck = cfg.models("dim")[0] or "shipped"  # the first DIM scores the RIP agents' plans
     for k in range(cfg.trials):
         for task in cfg.tasks:
             s = trial_seed(cfg.seed, task, k)
-            for m in cfg.methods:
-                ck = {"cil": cfg.cil_checkpoint, "dim": cfg.dim_checkpoint, "autopilot": None}.get(m, cfg.checkpoint)
-                scorer = (cfg.dim_checkpoint or "shipped") if cfg.score_dim and m not in ("cil", "dim", "autopilot") else None
-                jobs.append(Job(task, m, k, s, cfg.max_seconds, cfg.planner, kw, ck, scorer))
+            for m in cfg.job_methods():
+                scorer = scorer_ck if cfg.score_dim and base_method(m) not in (*MULTI_MODEL, "autopilot") else None
+                jobs.append(Job(task, m, k, s, cfg.max_seconds, cfg.planner, kw, cfg.method_checkpoint(m), scorer))
     return jobs
 
 
@@ -234,7 +299,7 @@ def agent_spec(job: Job):
     """The job's ``AgentSpec`` (its agent is seeded with the trial seed)."""
     from ..agents import AgentSpec
 
-    return AgentSpec(job.method, checkpoint=job.checkpoint, planner=job.planner, planner_kwargs=dict(job.planner_kwargs), seed=job.seed, dim_scorer=job.dim_scorer)
+    return AgentSpec(job.agent, checkpoint=job.checkpoint, planner=job.planner, planner_kwargs=dict(job.planner_kwargs), seed=job.seed, dim_scorer=job.dim_scorer)
 
 
 def run_job(job: Job) -> dict[str, Any]:
@@ -289,23 +354,10 @@ def _episode_row(job: Job, ep, status: str, error: str, wall: float, cpu: float 
 
 
 def _step_columns(job: Job, ep) -> dict[str, list]:
-    cols: dict[str, list] = {c: [] for c in STEP_COLUMNS}
-    for r in ep.records if ep is not None else []:
-        row = {**step_row(r, task=job.task, seed=job.seed, wall_time=0.0), "method": job.method, "trial": job.trial}
-        for c in STEP_COLUMNS:
-            cols[c].append(row[c])
-    return cols
+    return publish.step_columns(ep.records if ep is not None else [], task=job.task, seed=job.seed, keys={"task": job.task, "method": job.method, "trial": job.trial})
 
 
 # ----------------------------------------------------------------------------- storage
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _episode_schema():
@@ -325,7 +377,7 @@ def _episode_schema():
 def _step_schema():
     import pyarrow as pa
 
-    return step_schema(BENCH_COLUMNS[1:], prefix=[("task", pa.string()), ("method", pa.string()), ("trial", pa.int32())])
+    return publish.step_arrow_schema([("task", pa.string()), ("method", pa.string()), ("trial", pa.int32())])
 
 
 def _conform(table, schema):
@@ -347,6 +399,16 @@ def _conform(table, schema):
     return pa.Table.from_arrays(cols, schema=schema)
 
 
+def _same(setting):
+    """A setting as the resume check compares it: a checkpoint by its sha256 (a folder
+    written where the model lay elsewhere still resumes), the rest as it is."""
+    if isinstance(setting, dict) and "sha256" in setting:
+        return {k: v for k, v in setting.items() if k != "path"}
+    if isinstance(setting, list):
+        return [_same(x) for x in setting]
+    return setting
+
+
 class RunStore:
     """The output folder of a run: settings, per-job parts, merged tables."""
 
@@ -365,9 +427,11 @@ class RunStore:
                 meta = json.loads(meta_path.read_text())
             except (OSError, ValueError) as e:
                 raise BenchError(f"{meta_path}: unreadable ({e}); use another --out") from None
+            if meta.get("kind", "bench") != "bench":
+                raise BenchError(f"{meta_path}: a {meta['kind']} run, not a benchmark; use another --out")
             old = meta.get("settings", {})
             optional = ("checkpoint", "cil_checkpoint", "dim_checkpoint")  # None: no method of that run used it
-            diff = [k for k in settings if old.get(k) != settings[k] and not (k in optional and (old.get(k) is None or settings[k] is None))]
+            diff = [k for k in settings if _same(old.get(k)) != _same(settings[k]) and not (k in optional and (old.get(k) is None or settings[k] is None))]
             for k in optional:
                 if old.get(k) is None and settings.get(k) is not None:
                     old[k] = settings[k]  # first use of this model in the folder: remember it
@@ -384,14 +448,48 @@ class RunStore:
         return meta
 
     def _write_meta(self, meta: dict[str, Any]) -> None:
-        tmp = self.out / "run.json.tmp"
-        tmp.write_text(json.dumps(meta, indent=2, default=str))
-        os.replace(tmp, self.out / "run.json")
+        publish.write_json(self.out / "run.json", meta)
 
-    def log_invocation(self, entry: dict[str, Any]) -> None:
+    def log_invocation(self, entry: dict[str, Any], cfg: "BenchConfig | None" = None, episodes=None) -> None:
+        """Append one invocation to run.json and refresh the layout's keys (command,
+        commit, packages, checkpoints, seeds, trials, wall and CPU time) from the
+        invocations so far and the merged ``episodes`` table."""
         meta = json.loads((self.out / "run.json").read_text())
         meta.setdefault("invocations", []).append(entry)
+        if cfg is not None:
+            meta = self.layout_record(meta, cfg, episodes)
         self._write_meta(meta)
+
+    @staticmethod
+    def layout_record(meta: dict[str, Any], cfg: "BenchConfig", episodes=None) -> dict[str, Any]:
+        """``meta`` (settings, invocations) with the published layout's keys on top."""
+        inv = meta.get("invocations", [])
+        st = meta.get("settings", {})
+        cks = []
+        dim_role = "dim" if "dim" in cfg.methods else "dim_scorer"  # a RIP-only run: the DIM that scores its plans (dim_nll)
+        for key, role in (("checkpoint", "ensemble"), ("dim_checkpoint", dim_role), ("cil_checkpoint", "cil")):
+            v = st.get(key)
+            for c in v if isinstance(v, list) else [v] if v else []:
+                cks.append({"role": role, **c})
+        trials = sorted({int(t) for t in episodes["trial"]}) if episodes is not None and len(episodes) else []
+        commits = list(dict.fromkeys(i.get("commit") for i in inv if i.get("commit")))
+        rec = publish.run_record(
+            "bench",
+            title=meta.get("title"),
+            command=inv[-1]["command"] if inv else "",
+            checkpoints=cks,
+            seeds={"base": st.get("seed"), "per_scene": "trial k of a task: trial_seed(base, task, k) (rip_core.bench.runner), the same for every method; the episodes table's seed column"},
+            trials=(max(trials) + 1) if trials else cfg.trials,
+            wall_s=round(sum(float(i.get("wall_s") or 0.0) for i in inv), 2),
+            cpu_s=round(float(episodes["cpu_s"].fillna(0.0).sum()), 2) if episodes is not None and len(episodes) else None,
+            cpu_note="cpu_s: the episodes' CPU time (the episodes table's cpu_s, summed); each invocation's process CPU is in invocations",
+            commits=commits,
+            settings=st,
+            invocations=inv,
+        )
+        if inv and inv[-1].get("commit"):
+            rec["commit"], rec["dirty"] = inv[-1]["commit"], inv[-1].get("dirty")
+        return rec
 
     # -- parts ------------------------------------------------------------------------------
     def write(self, result: dict[str, Any]) -> None:
@@ -442,9 +540,7 @@ class RunStore:
         ep_t = ep_t.sort_by([("task", "ascending"), ("method", "ascending"), ("trial", "ascending")])
         st_t = st_t.sort_by([("task", "ascending"), ("method", "ascending"), ("trial", "ascending"), ("frame_index", "ascending")])
         for table, name in ((ep_t, "episodes"), (st_t, "steps")):
-            tmp = self.out / f"{name}.parquet.{os.getpid()}.tmp"  # a report may merge while a run does
-            pq.write_table(table, tmp)
-            os.replace(tmp, self.out / f"{name}.parquet")
+            publish.write_parquet(table, self.out / f"{name}.parquet")  # a temporary file and a rename: a report may merge while a run does
         ep_df, st_df = ep_t.to_pandas(), st_t.to_pandas()
         tmp = self.out / f"episodes.csv.{os.getpid()}.tmp"
         ep_df.to_csv(tmp, index=False)
@@ -488,19 +584,23 @@ class RunSummary:
         return 60.0 * self.ran / self.wall_s if self.wall_s > 0 else float("nan")
 
 
-def run_bench(cfg: BenchConfig, out: str | os.PathLike, executor: str = "process", workers: int = 1, address: str | None = None, progress: bool = True, command: str | None = None) -> RunSummary:
-    """Run (or resume) a benchmark into ``out``; returns what this invocation did."""
+def run_bench(cfg: BenchConfig, out: str | os.PathLike, executor: str = "process", workers: int = 1, address: str | None = None, progress: bool = True, command: str | None = None, title: str | None = None) -> RunSummary:
+    """Run (or resume) a benchmark into ``out``; returns what this invocation did.
+    ``title``: the run's name in run.json (the README's results block shows it)."""
     from .executors import make_executor
 
     cfg.validate()
     ex = make_executor(executor, workers, address)  # validates before anything is written
     store = RunStore(out)
-    store.open(cfg.settings())
+    meta = store.open(cfg.settings())
+    if title is not None and meta.get("title") != title:
+        meta["title"] = title
+        store._write_meta(meta)
     jobs = make_jobs(cfg)
     done = store.statuses()
     todo = [j for j in jobs if done.get(j.key) != "ok"]
     skipped = len(jobs) - len(todo)
-    t0 = time.time()
+    clock = publish.Clock()
     failed = ran = 0
     bar = None
     if progress:
@@ -524,29 +624,25 @@ def run_bench(cfg: BenchConfig, out: str | os.PathLike, executor: str = "process
     finally:
         if bar is not None:
             bar.close()
-        wall = time.time() - t0
+        episodes, _ = store.merge()
+        src = publish.source()
         store.log_invocation(
             {
-                "command": command or " ".join(sys.argv),
-                "started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t0)),
-                "wall_s": round(wall, 2),
+                "command": command or publish.command_line(),
+                "started": clock.started,
+                "wall_s": clock.wall_s,
+                "cpu_s": clock.cpu_s,
+                "commit": src["commit"],
+                "dirty": src["dirty"],
                 "executor": ex.describe(),
                 "jobs": len(jobs),
                 "skipped": skipped,
                 "ran": ran,
                 "failed": failed,
                 "config": {k: v for k, v in asdict(cfg).items()},
-                "machine": machine_info(),
-            }
+                "machine": publish.machine(),
+            },
+            cfg,
+            episodes,
         )
-        store.merge()
-    return RunSummary(str(out), len(jobs), skipped, ran, failed, wall, executor, workers)
-
-
-def machine_info() -> dict[str, Any]:
-    info: dict[str, Any] = {"host": socket.gethostname(), "python": platform.python_version(), "platform": platform.platform(), "cpus": os.cpu_count()}
-    try:
-        info["load_avg"] = [round(x, 2) for x in os.getloadavg()]
-    except OSError:
-        pass
-    return info
+    return RunSummary(str(out), len(jobs), skipped, ran, failed, clock.wall_s, executor, workers)

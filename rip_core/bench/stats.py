@@ -80,6 +80,25 @@ SCHEMA = Schema()
 #: names of normalised columns used below (the output of :func:`prepare`)
 KEY = ["task", "method", "trial"]
 
+#: a baseline run with several checkpoints (training seeds) is one method per
+#: checkpoint, ``dim@0``, ``dim@1``, ...: the base name, this separator, its index
+SEED_SEP = "@"
+
+
+def base_method(method: str) -> str:
+    """``dim`` for ``dim@1``; a name without a seed index is its own base."""
+    return str(method).split(SEED_SEP, 1)[0]
+
+
+def seed_groups(methods: Iterable[str]) -> dict[str, list[str]]:
+    """base -> its seed methods (``{"dim": ["dim@0", "dim@1"]}``), for every base that
+    ran under more than one name; in index order."""
+    out: dict[str, list[str]] = {}
+    for m in dict.fromkeys(methods):
+        if SEED_SEP in str(m):
+            out.setdefault(base_method(m), []).append(str(m))
+    return {b: sorted(ms, key=lambda m: int(m.split(SEED_SEP, 1)[1]) if m.split(SEED_SEP, 1)[1].isdigit() else 10**9) for b, ms in out.items()}
+
 
 @dataclass(frozen=True)
 class Score:
@@ -662,7 +681,7 @@ def window_samples(prep: Prepared, score: str, horizon_s: float = 4.0) -> pd.Dat
 def _scored_methods(prep: Prepared, score: str, exclude=("cil", "autopilot")) -> list[str]:
     d = prep.decisions[["ep", score]].join(prep.episodes.set_index("ep")["method"], on="ep")
     fin = d[np.isfinite(d[score].to_numpy(dtype=float))]
-    return [m for m in dict.fromkeys(prep.episodes["method"]) if m not in exclude and m in set(fin["method"])]
+    return [m for m in dict.fromkeys(prep.episodes["method"]) if base_method(m) not in exclude and m in set(fin["method"])]
 
 
 def _detect_row(w: pd.DataFrame, n_boot: int, seed: int) -> dict[str, Any]:
@@ -1110,6 +1129,155 @@ def error_r_auc(uncertainty, error, fractions=None) -> float:
     of the fraction grid."""
     f, err = error_retention_curve(uncertainty, error, fractions)
     return float(np.trapezoid(err, f) / (f[-1] - f[0])) if len(f) > 1 else float(err[0])
+
+
+# ----------------------------------------------------------------------------- 9. a baseline over seeds
+#
+# A baseline trained with several seeds runs as one method per checkpoint (``dim@0``,
+# ``dim@1``, ...; :func:`seed_groups`) on the same scenes. Its figure is the mean over
+# its seeds, with two errors: the task SE (the unit that varies between scenes) and the
+# seed SE, SD over the seeds / sqrt(seeds) (what one more training run would move).
+
+
+def with_seed_means(prep: Prepared, groups: dict[str, list[str]]) -> Prepared:
+    """``prep`` plus, for each base of ``groups``, one episode per (task, trial) that
+    every one of its seeds finished: the mean over the seeds of success (a share, not
+    0/1), infractions, km and decisions; method = the base name, seed = the scene's seed
+    (NaN if the seeds' episodes disagree), truncated if any was. A paired difference
+    or family table of the base is then the one of the seed-averaged baseline, on the
+    scenes where it is defined. These episodes have no decisions."""
+    e = prep.episodes
+    rows = []
+    for base, ms in groups.items():
+        g = e[e["method"].isin(ms)]
+        for (task, trial), h in g.groupby(["task", "trial"], sort=True):
+            if h["method"].nunique() < len(ms):
+                continue
+            seeds = h["seed"].to_numpy(float)
+            rows.append(
+                {
+                    "task": task, "family": h["family"].iloc[0], "method": base, "trial": int(trial),
+                    "success": float(h["success"].mean()), "infractions": float(h["infractions"].mean()), "km": float(h["km"].mean()),
+                    "truncated": bool(h["truncated"].any()), "seed": float(seeds[0]) if np.all(seeds == seeds[0]) else np.nan,
+                    "t_end": float(h["t_end"].mean()), "t_fail": np.inf, "decisions": 0,
+                }
+            )  # fmt: skip
+    if not rows:
+        return prep
+    add = pd.DataFrame(rows)
+    add["ep"] = np.arange(len(e), len(e) + len(add))
+    eps = pd.concat([e, add[e.columns]], ignore_index=True)
+    return Prepared(eps, prep.decisions, prep.events, prep.scores)
+
+
+def best_seed(prep: Prepared, groups: dict[str, list[str]]) -> dict[str, str]:
+    """base -> its seed with the highest success over every finished episode of the run
+    (the lowest index among ties): "the best single" baseline, chosen after the fact."""
+    e = prep.episodes
+    out = {}
+    for base, ms in groups.items():
+        rates = {m: float(e.loc[e["method"] == m, "success"].mean()) for m in ms if (e["method"] == m).any()}
+        if rates:
+            out[base] = max(rates, key=lambda m: (rates[m], -ms.index(m)))
+    return out
+
+
+def seed_pairs(pairs: Iterable[tuple[str, str]], groups: dict[str, list[str]]) -> list[tuple[str, str]]:
+    """``pairs`` and, for each pair whose reference is a base of ``groups``, the same
+    method against every one of its seeds (the seed SE of a difference needs them)."""
+    out = list(pairs)
+    for m, ref in list(out):
+        out += [(m, s) for s in groups.get(ref, [])]
+    return list(dict.fromkeys(out))
+
+
+def add_seed_se(table: pd.DataFrame, groups: dict[str, list[str]], keys: Sequence[str], cols: Sequence[str], method: str = "method") -> pd.DataFrame:
+    """``table`` with ``seeds`` and ``<col>_se_seed`` columns: on the row of a base of
+    ``groups`` (its seed-averaged figure), the number of its seeds with a row of the same
+    ``keys`` and SD over their ``col`` values (ddof 1) / sqrt(seeds); NaN on the other
+    rows. ``method`` names the column that holds the base (``reference`` for a table of
+    paired differences)."""
+    t = table.copy()
+    t["seeds"] = np.nan
+    for c in cols:
+        t[f"{c}_se_seed"] = np.nan
+    if t.empty:
+        return t
+    index = {tuple(r[k] for k in keys) + (r[method],): i for i, r in t.iterrows()}
+    for i, r in t.iterrows():
+        ms = groups.get(r[method])
+        if not ms:
+            continue
+        others = [index.get(tuple(r[k] for k in keys) + (s,)) for s in ms]
+        others = [j for j in others if j is not None]
+        t.at[i, "seeds"] = len(others)
+        for c in cols:
+            v = pd.to_numeric(t.loc[others, c], errors="coerce").to_numpy(float)
+            v = v[np.isfinite(v)]
+            t.at[i, f"{c}_se_seed"] = float(np.std(v, ddof=1) / np.sqrt(len(v))) if len(v) > 1 else np.nan
+    return t
+
+
+def seed_mean_rows(table: pd.DataFrame, groups: dict[str, list[str]], keys: Sequence[str], se_cols: Sequence[str]) -> pd.DataFrame:
+    """``table`` plus one row per (base of ``groups``, ``keys``) whose seeds have rows: the
+    mean over those rows of every numeric column (an SE column's mean: the seeds' mean
+    task SE), ``seeds``, and ``<col>_se_seed`` = SD over the seeds / sqrt(seeds) for each
+    of ``se_cols``. For the tables a seed-averaged episode cannot give (detection,
+    retention: the scores of each seed's own decisions)."""
+    if table.empty or not groups:
+        return table
+    rows = []
+    num = [c for c in table.columns if c not in keys and c != "method" and pd.api.types.is_numeric_dtype(table[c])]
+    for base, ms in groups.items():
+        sub = table[table["method"].isin(ms)]
+        for key, g in sub.groupby(list(keys), sort=False) if keys else [((), sub)]:
+            if g.empty:
+                continue
+            key = key if isinstance(key, tuple) else (key,)
+            row: dict[str, Any] = {k: v for k, v in zip(keys, key)}
+            row["method"] = base
+            for c in table.columns:
+                if c in row:
+                    continue
+                if c in num:
+                    v = pd.to_numeric(g[c], errors="coerce").to_numpy(float)
+                    row[c] = float(np.nanmean(v)) if np.isfinite(v).any() else np.nan
+                else:
+                    vals = list(dict.fromkeys(g[c]))
+                    row[c] = vals[0] if len(vals) == 1 else ", ".join(map(str, vals))
+            row["seeds"] = len(g)
+            for c in se_cols:
+                v = pd.to_numeric(g[c], errors="coerce").to_numpy(float)
+                v = v[np.isfinite(v)]
+                row[f"{c}_se_seed"] = float(np.std(v, ddof=1) / np.sqrt(len(v))) if len(v) > 1 else np.nan
+            rows.append(row)
+    if not rows:
+        return table
+    out = pd.concat([table, pd.DataFrame(rows)], ignore_index=True)
+    return out
+
+
+def recovery_over_seeds(episodes, reference: str, seeds: Sequence[str], n_boot: int = 1000, seed: int = 0, by: str = "family") -> pd.DataFrame:
+    """The recovery score against a baseline run over ``seeds``: :func:`recovery_table`
+    with each seed as the reference, then per (``by``, method) the mean over the seeds
+    (``recovery``, ``pairs``, ``recovered``: means; ``recovery_se``: the seeds' mean
+    bootstrap SE) with ``recovery_se_seed``; the seeds' own rows are left out.
+    ``reference`` names the result's ``reference`` column."""
+    parts = []
+    for s in seeds:
+        t = recovery_table(episodes, reference=s, n_boot=n_boot, seed=seed, by=by)
+        parts.append(t[~t["method"].isin(seeds)].assign(reference=s))
+    cols = [by, "method", "pairs", "recovered", "recovery", "recovery_se"]
+    t = pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=cols + ["reference"])
+    if t.empty:
+        return pd.DataFrame(columns=cols + ["reference", "seeds", "recovery_se_seed"])
+    rows = []
+    for (key, m), g in t.groupby([by, "method"], sort=False):
+        v = g["recovery"].to_numpy(float)
+        rows.append({by: key, "method": m, "pairs": float(g["pairs"].mean()), "recovered": float(g["recovered"].mean()), "recovery": float(v.mean()),
+                     "recovery_se": float(g["recovery_se"].mean()), "reference": reference, "seeds": len(g),
+                     "recovery_se_seed": float(np.std(v, ddof=1) / np.sqrt(len(v))) if len(v) > 1 else np.nan})  # fmt: skip
+    return pd.DataFrame(rows)
 
 
 # ----------------------------------------------------------------------------- summary.json

@@ -64,8 +64,8 @@ def cmd_bench(args) -> int:
         planner=args.planner,
         planner_kwargs=planner_kwargs,
         checkpoint=args.model,
-        cil_checkpoint=args.cil_model,
-        dim_checkpoint=args.dim_model,
+        cil_checkpoint=tuple(args.cil_model) if args.cil_model else None,
+        dim_checkpoint=tuple(args.dim_model) if args.dim_model else None,
     ).validate()
     if any(m not in ("autopilot", "cil") for m in cfg.methods):
         from ..plan.planners import make_planner
@@ -76,7 +76,7 @@ def cmd_bench(args) -> int:
             raise _cli_error(f"--planner {cfg.planner} {cfg.planner_kwargs or ''}: {e}".replace("\n", " ")) from None
     out = args.out or os.path.join("out", f"bench-{args.profile}")
     workers = args.workers if args.workers is not None else (1 if args.executor == "serial" else max(1, os.cpu_count() or 1))
-    s = run_bench(cfg, out, executor=args.executor, workers=workers, address=args.address, progress=not args.quiet)
+    s = run_bench(cfg, out, executor=args.executor, workers=workers, address=args.address, progress=not args.quiet, title=args.title)
     rate = f", {s.episodes_per_minute:.1f} episodes/min" if s.ran else ""
     print(f"rip bench: ran {s.ran} episodes ({s.failed} failed), skipped {s.skipped} already done, {s.jobs} in the run; {s.wall_s:.1f} s{rate}")
     print(f"tables in {out}: episodes.parquet, steps.parquet, episodes.csv; next: rip report {out}")
@@ -116,8 +116,9 @@ def register(sub) -> None:
     s.add_argument("--planner", default="gradient", help="planner of the learned agents: gradient (default), sample, library, hybrid")
     s.add_argument("--planner-opt", action="append", metavar="KEY=VALUE", help="planner constructor option, repeatable (e.g. num_restarts=4, steps=4); replaces the profile's")
     s.add_argument("--model", default=None, help="ensemble checkpoint for the rip-* agents (default: the shipped one)")
-    s.add_argument("--dim-model", default=None, help="DIM checkpoint, one model (default: the shipped dim.pt; an ensemble here plans with its member 0)")
-    s.add_argument("--cil-model", default=None, help="CIL checkpoint (default: the shipped one)")
+    s.add_argument("--dim-model", action="append", metavar="FILE[,FILE...]", help="DIM checkpoint, one model (default: the shipped dim.pt; an ensemble here plans with its member 0). Several (comma-separated or repeated; e.g. DIMs trained with other seeds): one method each, dim@0, dim@1, ..., on the same scenes; rip report gives their mean with the seed SE")
+    s.add_argument("--cil-model", action="append", metavar="FILE[,FILE...]", help="CIL checkpoint (default: the shipped one); several as for --dim-model (cil@0, cil@1, ...)")
+    s.add_argument("--title", default=None, help="the run's name in run.json (the README's results block shows it)")
     s.add_argument("--executor", default="process", help="serial | process (default, a local process pool) | ray")
     s.add_argument("--workers", type=int, default=None, help="parallel workers (process pool size / local Ray CPUs; default: the CPU count)")
     s.add_argument("--address", default=None, help="Ray cluster address (or set RAY_ADDRESS); none: a local Ray")
