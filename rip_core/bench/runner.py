@@ -107,7 +107,10 @@ class BenchConfig:
     one comma-separated string): the baseline then runs once per checkpoint, as methods
     ``dim@0``, ``dim@1``, ... on the same scenes. ``score_dim``: the RIP agents also
     record, per decision, the NLL of their plan under the (first) DIM checkpoint (the
-    ``dim_nll`` column, a detection score beside u)."""
+    ``dim_nll`` column, a detection score beside u). ``scene_seeds``: trial k of every
+    task runs on seed ``scene_seeds[k]`` (report seeds shared with other scripts, e.g.
+    Town's 1000-1009) instead of ``trial_seed(seed, task, k)``; ``trials`` is then their
+    number."""
 
     tasks: tuple[str, ...]
     methods: tuple[str, ...] = DEFAULT_METHODS
@@ -120,6 +123,7 @@ class BenchConfig:
     cil_checkpoint: str | tuple[str, ...] | None = None
     dim_checkpoint: str | tuple[str, ...] | None = None
     score_dim: bool = True
+    scene_seeds: tuple[int, ...] | None = None
 
     def validate(self) -> "BenchConfig":
         """Resolve task ids and check every field; raises ``BenchError`` (one line).
@@ -128,6 +132,11 @@ class BenchConfig:
             raise BenchError(f"--trials must be at least 1, got {self.trials}")
         if self.max_seconds is not None and not float(self.max_seconds) > 0:
             raise BenchError(f"--max-seconds must be > 0, got {self.max_seconds}")
+        if self.scene_seeds is not None:
+            seeds = tuple(int(x) for x in self.scene_seeds)
+            if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
+                raise BenchError(f"--seeds must be distinct seeds >= 0, got {self.scene_seeds}")
+            self.scene_seeds, self.trials = seeds, len(seeds)
         lists = {"--cil-model": checkpoint_list(self.cil_checkpoint), "--dim-model": checkpoint_list(self.dim_checkpoint)}
         for name, paths in (("--model", checkpoint_list(self.checkpoint)), *lists.items()):
             for p in paths:
@@ -208,6 +217,7 @@ class BenchConfig:
 
         return {
             "seed": int(self.seed),
+            "scene_seeds": None if self.scene_seeds is None else list(self.scene_seeds),
             "max_seconds": self.max_seconds,
             "planner": self.planner,
             "planner_kwargs": dict(sorted(self.planner_kwargs.items())),
@@ -230,6 +240,27 @@ PROFILES: dict[str, dict[str, Any]] = {
     # the paper's experiment: 27 OOD tasks x 6 methods x 10 trials, full planner
     "full": {"tasks": "ood", "methods": DEFAULT_METHODS, "trials": 10, "max_seconds": None, "planner_kwargs": {}},
 }
+
+
+def parse_seeds(text: str) -> tuple[int, ...]:
+    """``"1000-1009,2000-2009,6000"`` -> the seeds, in order (ranges inclusive)."""
+    out: list[int] = []
+    for part in str(text).split(","):
+        part = part.strip()
+        if not part:
+            continue
+        try:
+            if "-" in part[1:]:
+                a, b = part.split("-", 1) if not part.startswith("-") else (part, "")
+                lo, hi = int(a), int(b)
+                if hi < lo:
+                    raise ValueError
+                out += range(lo, hi + 1)
+            else:
+                out.append(int(part))
+        except ValueError:
+            raise BenchError(f"--seeds {text!r}: expected comma-separated seeds or ranges A-B, e.g. 1000-1009,2000") from None
+    return tuple(out)
 
 
 def trial_seed(seed: int, task: str, trial: int) -> int:
@@ -273,13 +304,13 @@ def part_name(task: str, method: str, trial: int) -> str:
 
 def make_jobs(cfg: BenchConfig) -> list[Job]:
     """Every (task, method, trial), trial-major (a run cut short has whole trials of
-    every method), each with its trial seed."""
+    every method), each with its trial seed (``scene_seeds[trial]`` when set)."""
     jobs = []
     kw = tuple(sorted(cfg.planner_kwargs.items()))
     scorer_ck = cfg.models("dim")[0] or "shipped"  # the first DIM scores the RIP agents' plans
     for k in range(cfg.trials):
         for task in cfg.tasks:
-            s = trial_seed(cfg.seed, task, k)
+            s = trial_seed(cfg.seed, task, k) if cfg.scene_seeds is None else cfg.scene_seeds[k]
             for m in cfg.job_methods():
                 scorer = scorer_ck if cfg.score_dim and base_method(m) not in (*MULTI_MODEL, "autopilot") else None
                 jobs.append(Job(task, m, k, s, cfg.max_seconds, cfg.planner, kw, cfg.method_checkpoint(m), scorer))
@@ -478,7 +509,8 @@ class RunStore:
             title=meta.get("title"),
             command=inv[-1]["command"] if inv else "",
             checkpoints=cks,
-            seeds={"base": st.get("seed"), "per_scene": "trial k of a task: trial_seed(base, task, k) (rip_core.bench.runner), the same for every method; the episodes table's seed column"},
+            seeds=({"base": st.get("seed"), "per_scene": "trial k of a task: trial_seed(base, task, k) (rip_core.bench.runner), the same for every method; the episodes table's seed column"}
+                   if st.get("scene_seeds") is None else {"scene_seeds": st["scene_seeds"], "per_scene": "trial k of every task: scene_seeds[k], the same for every method; the episodes table's seed column"}),
             trials=(max(trials) + 1) if trials else cfg.trials,
             wall_s=round(sum(float(i.get("wall_s") or 0.0) for i in inv), 2),
             cpu_s=round(float(episodes["cpu_s"].fillna(0.0).sum()), 2) if episodes is not None and len(episodes) else None,

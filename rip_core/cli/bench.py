@@ -28,7 +28,7 @@ def _parse_opt(text: str) -> tuple[str, object]:
 
 def cmd_bench(args) -> int:
     from ..bench.executors import EXECUTORS
-    from ..bench.runner import PROFILES, BenchConfig, run_bench
+    from ..bench.runner import PROFILES, BenchConfig, parse_seeds, run_bench
 
     if args.profile not in PROFILE_NAMES:
         raise _cli_error(f"unknown --profile {args.profile!r}; valid profiles: {', '.join(PROFILE_NAMES)}")
@@ -46,6 +46,8 @@ def cmd_bench(args) -> int:
     else:
         tasks = list(sel)
     methods = [m for m in args.methods.split(",")] if args.methods is not None else list(prof["methods"])
+    if args.seeds is not None and args.trials is not None:
+        raise _cli_error("--seeds and --trials: give one (with --seeds, the trials are its seeds)")
     if args.planner_opt:
         planner_kwargs = dict(_parse_opt(o) for o in args.planner_opt)
     elif args.planner != "gradient":
@@ -66,6 +68,7 @@ def cmd_bench(args) -> int:
         checkpoint=args.model,
         cil_checkpoint=tuple(args.cil_model) if args.cil_model else None,
         dim_checkpoint=tuple(args.dim_model) if args.dim_model else None,
+        scene_seeds=parse_seeds(args.seeds) if args.seeds is not None else None,
     ).validate()
     if any(m not in ("autopilot", "cil") for m in cfg.methods):
         from ..plan.planners import make_planner
@@ -112,6 +115,7 @@ def register(sub) -> None:
     s.add_argument("--methods", default=None, help="comma-separated: cil, dim, rip-bcm, rip-ma, rip-wcm, rip-cvar, rip-mv, autopilot (default: the profile's)")
     s.add_argument("--trials", type=int, default=None, help="trials per (task, method) (default: the profile's; full: 10)")
     s.add_argument("--seed", type=int, default=0, help="base seed; trial k of a task gets a seed derived from (seed, task, k) (default 0)")
+    s.add_argument("--seeds", default=None, metavar="A-B,C,...", help="trial k of every task runs on the k-th of these seeds instead of a derived one (e.g. the Town report seeds 1000-1009,2000-2009,6000-6019); --trials is their number")
     s.add_argument("--max-seconds", type=float, default=None, help="cut episodes after this many simulated seconds (0: no cut; default: the profile's, full: none)")
     s.add_argument("--planner", default="gradient", help="planner of the learned agents: gradient (default), sample, library, hybrid")
     s.add_argument("--planner-opt", action="append", metavar="KEY=VALUE", help="planner constructor option, repeatable (e.g. num_restarts=4, steps=4); replaces the profile's")
