@@ -1,4 +1,4 @@
-"""AdaRIP adaptation curves that can be trusted (issue 12, item 5), in one command.
+"""AdaRIP adaptation curves that can be trusted, in one command.
 
 1. Calibrate tau (``rip calibrate --method miss``): drive rip-wcm on validation episodes of
    the CALIBRATION tasks (by default even-indexed ones, disjoint from the adaptation tasks)
@@ -8,8 +8,10 @@
    (--modes: per query = Algorithm 2, per episode), scoring each point on --trials held-out
    episodes of the task and --town-trials of Town (the same seeds for every n and schedule).
 3. Write the tables, the plot, the paired per-query minus per-episode comparison, the run
-   times and a plain check of the issue's figure ("success rises from 0 to 50 demonstrations
-   on at least 3 of 4 families, and Town success stays >= 90 %").
+   times and a plain check of the figure ("success rises from 0 to 50 demonstrations
+   on at least 3 of 4 families, and Town success stays >= 90 %"), and the published
+   layout (run.json, episodes.parquet, steps.parquet: ``rip report OUT`` rebuilds the
+   curves from them).
 
 The work is split into jobs run by ``--workers`` processes with one torch thread each: one
 calibration episode; one task's adaptation under one schedule (its model versions saved);
@@ -150,7 +152,7 @@ def run_job(job: dict) -> dict:
         if "replay" not in _CACHE:
             _CACHE["replay"] = adaptation.load_replay("data/town", cfg.replay_pool, seed=job["seed"])
         exp = adaptation.AdaptExperiment(task=job["task"], demos=tuple(job["demos"]), trials=1, adapt_episodes=job["adapt_episodes"], max_seconds=job["max_seconds"], seed=job["seed"], update=job["update"])
-        ad = adaptation.adapt_online(exp, make_rip, cfg, replay=_CACHE["replay"], progress=tick)
+        ad = adaptation.adapt_online(exp, make_rip, cfg, replay=_CACHE["replay"], progress=tick, record_steps=True)
         points = {}
         for n, (model, version, st) in ad["points"].items():
             f = Path(job["model_dir"]) / f"{_short(job['task'])}-{job['update']}-v{version}.pt"
@@ -164,7 +166,8 @@ def run_job(job: dict) -> dict:
             model = copy.deepcopy(loaded.model)
             model.load_state_dict(torch.load(job["model_file"], weights_only=True))
             model.eval()
-        result = adaptation.evaluate_model(make_rip, model, job["task"], job["episode_seeds"], job["max_seconds"], job["tau"], job["version"], job["buffer_size"], progress=tick)
+        key = adaptation.model_key(job["adapted"], job["update"], job["version"]) if job["version"] else "base"
+        result = adaptation.evaluate_model(make_rip, model, job["task"], job["episode_seeds"], job["max_seconds"], job["tau"], job["version"], job["buffer_size"], progress=tick, key=key)
     out = {"job": job, "result": result, "seconds": round(time.time() - t0, 1), "pid": os.getpid()}
     tmp = Path(job["path"] + ".tmp")
     tmp.write_text(json.dumps(out, default=_jsonable))
@@ -376,7 +379,7 @@ def adapt(args, common: dict, tau: float) -> dict[str, dict]:
         else:
             pri = 100 * (1 + is_town) + 10 * i
         name = f"eval-{_short(eval_task)}-base" if version == 0 else f"eval-{_short(eval_task)}-by-{_short(task)}-{mode}-v{version}"
-        return dict(base, kind="eval", name=name, priority=pri, order=-n if version else 0, task=eval_task, episode_seeds=town_seeds if is_town else task_seeds, version=version, buffer_size=buffer_size, model_file=model_file, path=str(args.work / f"{name}.json"))
+        return dict(base, kind="eval", name=name, priority=pri, order=-n if version else 0, task=eval_task, adapted=task if version else None, update=mode if version else None, episode_seeds=town_seeds if is_town else task_seeds, version=version, buffer_size=buffer_size, model_file=model_file, path=str(args.work / f"{name}.json"))
 
     if 0 in args.demos_list:
         for t in tasks:
@@ -433,7 +436,7 @@ def assemble(args, done: dict[str, dict]) -> dict:
                     rows.append({"task": t, "eval_task": t, "update": m, "demos": n, "reached": False, "evaluated": False, "demos_collected": None, "note": "adaptation not run"})
                 continue
             r = a["result"]
-            results[f"{_short(t)}/{m}"] = {k: r[k] for k in ("summary", "versions", "adaptation")}
+            results[f"{_short(t)}/{m}"] = {"summary": r["summary"], "versions": r["versions"], "adaptation": [{k: v for k, v in e.items() if k != "step_table"} for e in r["adaptation"]]}
             for n in pos:
                 p = r["points"].get(str(n))
                 if p is None:
@@ -532,6 +535,37 @@ def write_summary(args, cal: dict | None, tau: float, asm: dict, pairs: list[dic
     return "\n".join(L)
 
 
+def publish_run(args, done: dict[str, dict], rows: list[dict], tau: float, cal: dict | None, t0: float) -> None:
+    """The published layout in --out (``rip_core.bench.publish``): run.json, every
+    evaluation and adaptation episode of the stored jobs in episodes.parquet and their
+    steps in steps.parquet (``rip report OUT`` rebuilds the curves from them). A job
+    stored by a version of this script that kept no steps leaves its episodes out of
+    steps.parquet; run.json counts them."""
+    from rip_core.bench import adaptation, publish
+    from rip_core.learn.checkpoint import default_checkpoint
+
+    evaluations, logs, no_steps = [], [], 0
+    for name, o in done.items():
+        k = o["job"]["kind"]
+        if k == "eval":
+            for e in o["result"]:
+                if "steps" not in e:
+                    no_steps += 1
+                    continue
+                evaluations.append(e)
+        elif k == "adapt":
+            logs.append((o["job"]["task"], o["job"]["update"], o["result"]["adaptation"]))
+    job_s = sum(o["seconds"] for o in done.values())
+    record = publish.run_record(
+        "adaptation", command=publish.command_line(), checkpoints=[publish.checkpoint("ensemble", default_checkpoint("ensemble"), methods=[args.agent])],
+        seeds={"seed": args.seed, "blocks": {"calibration": adaptation.CALIBRATION_SEED_BASE, "adaptation": adaptation.ADAPT_SEED_BASE, "evaluation": adaptation.EVAL_SEED_BASE}, "per_episode": "base + 1000 * seed + i (rip_core.bench.adaptation.seeds); the episodes table's seed column"},
+        trials=args.trials, wall_s=round(time.time() - t0, 1), cpu_s=round(job_s, 1), cpu_note="cpu_s: the jobs' summed run time in their one-thread workers (the stored jobs' seconds)",
+        tau=tau, calibration=cal, town_trials=args.town_trials, modes=args.modes_list, demos=args.demos_list, label_rule=args.label_rule, min_query_s=args.min_query_s,
+        adapt_episodes=args.adapt_episodes, ft_steps=args.ft_steps, agent=args.agent, planner=args.planner, episodes_without_steps=no_steps,
+    )  # fmt: skip
+    adaptation.write_run_folder(args.out, record, rows, evaluations, logs)
+
+
 def main(argv=None) -> int:
     args = parse(argv)
     os.chdir(ROOT)
@@ -590,6 +624,7 @@ def main(argv=None) -> int:
             w.writerow({k: (round(v, 4) if isinstance(v, float) else v) for k, v in p.items()})
     (args.out / "paired.json").write_text(json.dumps(pairs, indent=1, default=_jsonable))
     (args.out / "timings.json").write_text(json.dumps(timings, indent=1))
+    publish_run(args, done, rows, tau, cal, t0)
     if any(r.get("evaluated") for r in rows):
         plot_adaptation([r for r in rows if r.get("evaluated")], args.out / "adaptation.png", title=f"AdaRIP ({args.agent}, {args.planner}), tau={tau:.4g}, labels {args.label_rule}, queries >= {args.min_query_s:g} s; {args.trials} task / {args.town_trials} Town trials per point; solid: task, dashed: Town")
     cmds = []

@@ -5,6 +5,7 @@ this is the harness that measures it."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,9 +25,11 @@ def seeds(base: int, seed: int, n: int) -> list[int]:
     return [int(base) + 1000 * int(seed) + i for i in range(int(n))]
 
 
-def drive_scores(agent, task: str, seed: int, max_seconds: float | None = None, tracker=None) -> dict[str, Any]:
+def drive_scores(agent, task: str, seed: int, max_seconds: float | None = None, tracker=None, keys: dict[str, Any] | None = None) -> dict[str, Any]:
     """Drive one closed-loop episode with a planner agent; return its per-decision u(y*) and
-    infractions: ``{"task", "seed", "t" [D], "u" [D], "infractions": [{"t", "kind"}], "summary"}``."""
+    infractions: ``{"task", "seed", "t" [D], "u" [D], "infractions": [{"t", "kind"}], "summary"}``;
+    with ``keys``, also ``"steps"``: the episode's published step table under those keys
+    (``rip_core.bench.publish.step_columns``)."""
     from ..loop.episode import Episode
     from ..world.control import Tracker
 
@@ -40,7 +43,12 @@ def drive_scores(agent, task: str, seed: int, max_seconds: float | None = None, 
             u.append(r.u)
         for k in r.infractions:
             inf.append({"t": round(r.t, 6), "kind": k})
-    return {"task": ep.world.task.short_id, "seed": int(seed), "t": t, "u": u, "infractions": inf, "summary": summary}
+    out = {"task": ep.world.task.short_id, "seed": int(seed), "t": t, "u": u, "infractions": inf, "summary": summary}
+    if keys is not None:
+        from .publish import step_columns
+
+        out["steps"] = step_columns(ep.records, task=ep.world.task.short_id, seed=int(seed), keys=dict(keys))
+    return out
 
 
 def chosen_plan_u(agent, demos, scenes: int | None = None, seed: int = 0, progress: bool = False) -> np.ndarray:
@@ -137,11 +145,24 @@ class AdaptExperiment:
             raise AdaRIPError(f"max_seconds must be > 0, got {self.max_seconds}")
 
 
-def adapt_online(exp: AdaptExperiment, make_rip, config: AdaRIPConfig, replay=None, progress=None) -> dict[str, Any]:
+def model_key(task: str, update: str, version: int) -> str:
+    """The name a model version goes by in an adaptation run's tables: ``base`` (the model
+    as loaded), else ``TASK/UPDATE/vVERSION``."""
+    return "base" if int(version) == 0 else f"{task.split('/')[-1]}/{update}/v{int(version)}"
+
+
+def adapting_key(exp: "AdaptExperiment") -> str:
+    """The name of the adapting agent in the tables (its adaptation episodes' ``model``)."""
+    return f"{exp.task.split('/')[-1]}/{exp.update}/adapting"
+
+
+def adapt_online(exp: AdaptExperiment, make_rip, config: AdaRIPConfig, replay=None, progress=None, record_steps: bool = False) -> dict[str, Any]:
     """The adaptation half of ``run_adaptation``: AdaRIP drives adaptation episodes,
     updating on ``exp.update``'s schedule, until every n of ``exp.demos`` has its version.
     -> ``{"points": {n: (model, version, state)}, "adaptation": [...], "versions": [...],
-    "summary": {...}}`` (``state``: buffer size, adaptation episodes, update info)."""
+    "summary": {...}}`` (``state``: buffer size, adaptation episodes, update info);
+    ``record_steps``: each adaptation episode's entry carries its step table
+    (``step_table``)."""
     tick = progress or (lambda k=1: None)
     from ..loop.episode import Episode
     from ..world.control import Tracker
@@ -205,6 +226,10 @@ def adapt_online(exp: AdaptExperiment, make_rip, config: AdaRIPConfig, replay=No
                 "summary": ep.summary(),
             }
         )
+        if record_steps:
+            from .publish import step_columns
+
+            adapt_log[-1]["step_table"] = step_columns(ep.records, task=ep.world.task.short_id, seed=int(s), keys={"phase": "adapt", "model": adapting_key(exp)})
         tick(1)
     total_steps = sum(a["steps"] for a in adapt_log)
     summary = {
@@ -220,10 +245,11 @@ def adapt_online(exp: AdaptExperiment, make_rip, config: AdaRIPConfig, replay=No
     return {"points": snapshots, "adaptation": adapt_log, "versions": schedule, "summary": summary}
 
 
-def evaluate_model(make_rip, model, task: str, episode_seeds, max_seconds: float | None, tau: float, version: int = 0, buffer_size: int = 0, progress=None) -> list[dict[str, Any]]:
+def evaluate_model(make_rip, model, task: str, episode_seeds, max_seconds: float | None, tau: float, version: int = 0, buffer_size: int = 0, progress=None, key: str | None = None) -> list[dict[str, Any]]:
     """RIP with ``model``, driving alone (no queries), on held-out episodes of ``task``:
     one dict per seed (success, infractions, progress, duration, query rate = share of
-    its decisions with u > ``tau``, median u)."""
+    its decisions with u > ``tau``, median u). ``key`` (:func:`model_key`): each dict is
+    named by it (``model``) and carries its episode's step table (``steps``)."""
     import torch
 
     tick = progress or (lambda k=1: None)
@@ -232,9 +258,11 @@ def evaluate_model(make_rip, model, task: str, episode_seeds, max_seconds: float
     res = []
     for s in episode_seeds:
         with torch.no_grad():
-            out = drive_scores(rip, task, s, max_seconds)
+            out = drive_scores(rip, task, s, max_seconds, keys=None if key is None else {"phase": "eval", "model": key})
         u = np.asarray(out["u"])
         res.append({"task": task, "seed": int(s), "model_version": int(version), "buffer_size": int(buffer_size), "success": bool(out["summary"]["success"]), "infractions": out["summary"]["infractions"], "progress": out["summary"]["progress"], "duration_s": out["summary"]["duration_s"], "query_rate": float(np.mean(u > tau)) if u.size else float("nan"), "u_median": float(np.median(u)) if u.size else float("nan")})
+        if key is not None:
+            res[-1].update(model=key, distance_m=out["summary"]["distance_m"], steps=out["steps"], **{f"n_{k}": v for k, v in out["summary"]["infractions_by_kind"].items()})
         tick(1)
     return res
 
@@ -258,7 +286,7 @@ def run_adaptation(exp: AdaptExperiment, make_rip, config: AdaRIPConfig, replay=
     row per (n, evaluated task); ``versions`` is the update schedule (version, buffer
     size, adaptation episode and step it was made at; step None = at the episode's end)."""
     tick = progress or (lambda k=1: None)
-    ad = adapt_online(exp, make_rip, config, replay=replay, progress=tick)
+    ad = adapt_online(exp, make_rip, config, replay=replay, progress=tick, record_steps=True)
     snapshots = ad["points"]
     evaluations = []
     rows = []
@@ -278,7 +306,7 @@ def run_adaptation(exp: AdaptExperiment, make_rip, config: AdaRIPConfig, replay=
                     res = [dict(r) for r in base_cache[key]]
                     tick(len(res))
                 else:
-                    res = evaluate_model(make_rip, model, task, seeds(EVAL_SEED_BASE, exp.seed, trials), exp.max_seconds, config.tau, version, st["buffer_size"], progress=tick)
+                    res = evaluate_model(make_rip, model, task, seeds(EVAL_SEED_BASE, exp.seed, trials), exp.max_seconds, config.tau, version, st["buffer_size"], progress=tick, key=model_key(exp.task, exp.update, version))
                     if version == 0 and base_cache is not None:
                         base_cache[key] = [dict(r) for r in res]
                 driven[(version, task)] = res
@@ -354,6 +382,151 @@ def paired_update_difference(rows_a: list[dict], rows_b: list[dict]) -> list[dic
             }
         )
     return out
+
+
+# ----------------------------------------------------------------------------- the run folder
+#
+# ``rip adapt`` and ``benchmarks/adaptation_curves.py`` publish the same layout
+# (``rip_core.bench.publish``, kind ``adaptation``): every episode driven (``phase`` adapt:
+# AdaRIP adapting, with its queries; eval: a model version driving alone on held-out
+# seeds) in ``episodes.parquet``, their steps in ``steps.parquet``, and in run.json the
+# curve's points (which model version stands for each n). ``rip report`` rebuilds the
+# curves, the paired differences and the plot from those alone (:func:`report_rows`).
+
+#: the fields of a curve's point (run.json ``points``)
+POINT_FIELDS = ("task", "update", "demos", "reached", "model", "model_version", "buffer_size", "adapt_episodes", "demos_collected")
+EVAL_COLUMNS = ("phase", "model", "task", "trial", "seed", "model_version", "buffer_size", "success", "infractions", "progress", "duration_s", "distance_m", "query_rate", "u_median")
+ADAPT_COLUMNS = ("phase", "model", "task", "update", "trial", "seed", "success", "infractions", "progress", "duration_s", "distance_m", "steps", "queries", "expert_steps", "labels", "buffer_size", "model_version_end")
+
+
+def points_of(rows: list[dict]) -> list[dict]:
+    """The curve's points of scored rows (one per (task, update, n)): which model version
+    (:func:`model_key`) stands for n, on how many demonstrations, or that n was not reached."""
+    out: dict[tuple, dict] = {}
+    for r in rows:
+        k = (r["task"], r["update"], int(r["demos"]))
+        if k in out:
+            continue
+        reached = bool(r.get("reached")) and "model_version" in r
+        out[k] = {
+            "task": r["task"], "update": r["update"], "demos": int(r["demos"]), "reached": reached,
+            "model": model_key(r["task"], r["update"], r["model_version"]) if reached else None,
+            "model_version": r.get("model_version"), "buffer_size": r.get("buffer_size"), "adapt_episodes": r.get("adapt_episodes"),
+            "demos_collected": r.get("demos_collected"),
+        }  # fmt: skip
+    return list(out.values())
+
+
+def report_rows(points: list[dict], episodes, seed: int) -> list[dict]:
+    """The scored rows (:func:`score_row`) of every point, from the run's episodes table:
+    the point's model version on the adapted task and on Town, its trials in the order
+    they were driven; a point not reached (or not driven) is a row that says so."""
+    from types import SimpleNamespace
+
+    ev = episodes[episodes["phase"] == "eval"]
+    rows = []
+    for p in points:
+        if not p["reached"]:
+            rows.append({"task": p["task"], "eval_task": p["task"], "update": p["update"], "demos": p["demos"], "reached": False, "evaluated": False, "demos_collected": p.get("demos_collected")})
+            continue
+        exp = SimpleNamespace(task=p["task"], update=p["update"], seed=seed)
+        for et in dict.fromkeys([p["task"], "Town-v0"]):  # the rows name the adapted task as the run did
+            g = ev[(ev["model"] == p["model"]) & (ev["task"] == et.split("/")[-1])].sort_values("trial", kind="mergesort")
+            if g.empty:
+                if et == p["task"]:
+                    rows.append({"task": p["task"], "eval_task": et, "update": p["update"], "demos": p["demos"], "reached": True, "evaluated": False, "model_version": p["model_version"], "buffer_size": p["buffer_size"]})
+                continue
+            res = g.to_dict("records")
+            rows.append(dict(score_row(exp, et, p["demos"], p["model_version"], {"buffer_size": p["buffer_size"], "adapt_episodes": p["adapt_episodes"]}, res), evaluated=True))
+    return rows
+
+
+def write_run_folder(out, record: dict[str, Any], rows: list[dict], evaluations: list[dict], adaptation: list[tuple[str, str, list[dict]]]) -> None:
+    """The published layout of an adaptation run in ``out``: ``episodes.parquet`` (every
+    evaluation episode once, every adaptation episode), ``steps.parquet`` and run.json
+    (``record``, a ``publish.run_record("adaptation", ...)``, plus the points of ``rows``).
+    ``evaluations``: ``evaluate_model`` dicts with ``model`` and ``steps``; ``adaptation``:
+    (task, update, ``adapt_online``'s log with ``step_table``) per adaptation."""
+    import pandas as pd
+    import pyarrow as pa
+
+    from . import publish
+
+    eps, steps, seen = [], [], set()
+    trial: dict[tuple, int] = {}
+    for e in evaluations:
+        k = (e["model"], e["task"].split("/")[-1], int(e["seed"]))
+        if k in seen:
+            continue
+        seen.add(k)
+        i = trial[k[:2]] = trial.get(k[:2], -1) + 1
+        eps.append({**{c: e.get(c) for c in EVAL_COLUMNS}, "phase": "eval", "task": e["task"].split("/")[-1], "trial": i, **{c: e[c] for c in e if c.startswith("n_")}})
+        steps.append(e["steps"])
+    for task, update, log in adaptation:
+        for i, a in enumerate(log):
+            sm = a["summary"]
+            eps.append({
+                "phase": "adapt", "model": f"{task.split('/')[-1]}/{update}/adapting", "task": task.split("/")[-1], "update": update, "trial": i, "seed": a["seed"],
+                "success": bool(sm["success"]), "infractions": sm["infractions"], "progress": sm["progress"], "duration_s": sm["duration_s"], "distance_m": sm["distance_m"],
+                "steps": a["steps"], "queries": a["queries"], "expert_steps": a["expert_steps"], "labels": a["labels"], "buffer_size": a["buffer_size"],
+                "model_version_end": a["model_version_end"], **{f"n_{k}": v for k, v in sm["infractions_by_kind"].items()},
+            })  # fmt: skip
+            if a.get("step_table") is not None:
+                steps.append(a["step_table"])
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    cols = list(dict.fromkeys([*EVAL_COLUMNS, *ADAPT_COLUMNS, *(c for e in eps for c in e)]))
+    publish.write_parquet(pd.DataFrame(eps, columns=cols), out / publish.TABLES["episodes"])
+    schema = publish.step_arrow_schema([("phase", pa.string()), ("model", pa.string()), ("task", pa.string())])
+    tables = [pa.Table.from_pydict(st, schema=schema) for st in steps]
+    publish.write_parquet(pa.concat_tables(tables) if tables else schema.empty_table(), out / publish.TABLES["steps"])
+    publish.write_run(out, {**record, "points": points_of(rows)})
+
+
+def report_from_folder(folder, out=None) -> dict[str, Any]:
+    """``rip report`` of an adaptation run folder: the curves (``adaptation.csv``), the
+    paired differences (``paired.csv``: each schedule's n against n = 0, and per query
+    against per episode) and ``adaptation.png``, rebuilt from its tables and run.json
+    into ``out`` (default ``folder/report``); -> {"rows", "paired"}."""
+    import csv
+    import json
+
+    import pandas as pd
+
+    from . import publish
+
+    folder = Path(folder)
+    run = publish.require_folder(folder)
+    if run["kind"] != "adaptation":
+        raise publish.RunFolderError(f"{folder}: a {run['kind']} run, not an adaptation one")
+    episodes = pd.read_parquet(folder / run["tables"]["episodes"])
+    rows = report_rows(run["points"], episodes, int(run.get("seeds", {}).get("seed", 0)))
+    ok = [r for r in rows if r.get("evaluated")]
+    modes = list(dict.fromkeys(r["update"] for r in rows))
+    pairs = []
+    if "query" in modes and "episode" in modes:
+        pairs += paired_update_difference([r for r in ok if r["update"] == "query" and r["demos"] > 0], [r for r in ok if r["update"] == "episode" and r["demos"] > 0])
+    for m in modes:
+        ns = sorted({r["demos"] for r in ok if r["update"] == m and r["demos"] > 0})
+        zero = [dict(r, update=f"{m}, n=0", demos=n) for r in ok if r["update"] == m and r["demos"] == 0 for n in ns]
+        pairs += paired_update_difference([r for r in ok if r["update"] == m and r["demos"] > 0], zero)
+    dest = Path(out) if out else folder / "report"
+    dest.mkdir(parents=True, exist_ok=True)
+    fields = [k for k in dict.fromkeys(k for r in rows for k in r) if k not in ("seeds", "seed_success")]
+    with open(dest / "adaptation.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items()})
+    if pairs:
+        with open(dest / "paired.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(pairs[0]))
+            w.writeheader()
+            w.writerows(pairs)
+    (dest / "summary.json").write_text(json.dumps({"run": str(folder), "tau": run.get("tau"), "rows": rows, "paired": pairs}, indent=1, default=str))
+    if ok:
+        plot_adaptation(ok, dest / "adaptation.png", title=f"AdaRIP, tau={run.get('tau')}; {run.get('title') or folder.name}")
+    return {"rows": rows, "paired": pairs}
 
 
 #: line colours of the update schedules (the task solid, Town dashed in the same colour family)

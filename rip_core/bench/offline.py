@@ -227,11 +227,28 @@ def format_tables(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def eval_offline(model_path, town_data, ood_data=(), out_dir=None, config: OfflineConfig | None = None, progress: bool = True, dim_model=None) -> dict:
-    """Run the offline evaluation; returns the summary (and writes CSV/JSON/plots to ``out_dir``).
+def _dataset(data_dir) -> dict:
+    """A data folder as run.json names it: its path and ``dataset_hash`` (the hash of its
+    shards, ``rip collect``'s meta.json)."""
+    from ..learn.data import DataError, load_meta
+    from . import publish
+
+    try:
+        h = load_meta(data_dir).get("dataset_hash")
+    except DataError:
+        h = None
+    return {"path": publish.display_path(data_dir), "dataset_hash": h}
+
+
+def eval_offline(model_path, town_data, ood_data=(), out_dir=None, config: OfflineConfig | None = None, progress: bool = True, dim_model=None, command: str | None = None) -> dict:
+    """Run the offline evaluation; returns the summary. With ``out_dir``, the folder gets
+    the published layout (``rip_core.bench.publish``: run.json, ``scenes.parquet``, one
+    row per scene) and its report (:func:`write_report`: ``report/``, tables and figures,
+    which ``rip report out_dir`` rebuilds from the scenes alone).
     ``dim_model``: the DIM baseline's checkpoint (or ``LoadedModel``); None: member 0."""
     from ..learn.checkpoint import LoadedModel
     from ..learn.data import load_demonstrations
+    from . import publish
 
     cfg = config or OfflineConfig()
     loaded = LoadedModel.from_checkpoint(model_path) if not hasattr(model_path, "model") else model_path
@@ -243,7 +260,7 @@ def eval_offline(model_path, town_data, ood_data=(), out_dir=None, config: Offli
         if dim.kind != "dim":
             raise ValueError(f"--dim-model must be a dim checkpoint, got {dim.kind}")
     torch.manual_seed(cfg.seed)
-    t0 = time.time()
+    clock = publish.Clock()
     rows = score_scenes(loaded, load_demonstrations(town_data, split="val"), cfg, "Town (held-out)", progress, dim)
     for d in ood_data:
         demos = load_demonstrations(d, split="all")
@@ -251,32 +268,87 @@ def eval_offline(model_path, town_data, ood_data=(), out_dir=None, config: Offli
         for fam in dict.fromkeys(fams):
             sub = demos.subset(np.nonzero(fams == fam)[0])
             rows += score_scenes(loaded, sub, cfg, fam, progress, dim)
-    summary = summarise(rows, cfg.methods)
-    summary["dim_model"] = None if dim is None else str(dim.path)
-    summary["seconds"] = round(time.time() - t0, 1)
-    summary["config"] = cfg.__dict__ | {"methods": list(cfg.methods)}
+    config_dict = cfg.__dict__ | {"methods": list(cfg.methods)}
+    summary = _summary(rows, config_dict, None if dim is None else publish.display_path(dim.path), round(time.time() - clock.t0, 1))
     if out_dir is not None:
+        import pandas as pd
+
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        with open(out / "scenes.csv", "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-            w.writeheader()
-            w.writerows(rows)
-        with open(out / "forecasting.csv", "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(summary["forecasting"][0]))
-            w.writeheader()
-            w.writerows(summary["forecasting"])
-        if summary["separation"]:
-            with open(out / "separation.csv", "w", newline="") as fh:
-                w = csv.DictWriter(fh, fieldnames=list(summary["separation"][0]))
-                w.writeheader()
-                w.writerows(summary["separation"])
-        with open(out / "density.csv", "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(summary["density"][0]))
-            w.writeheader()
-            w.writerows(summary["density"])
-        (out / "summary.json").write_text(json.dumps(summary, indent=1))
-        from .offline_plots import plot_offline
+        publish.write_parquet(pd.DataFrame(rows), out / publish.TABLES["scenes"])
+        _write_csv(out / "scenes.csv", rows)  # the same table, readable
+        cks = [_model_entry("ensemble", loaded, [m for m in cfg.methods if m != "dim" or dim is None])]
+        if dim is not None:
+            cks.append(_model_entry("dim", dim, ["dim"]))
+        record = publish.run_record(
+            "offline", command=command or publish.command_line(), checkpoints=cks,
+            seeds={"planner": cfg.seed, "scenes": f"at most {cfg.max_scenes} scenes per dataset, drawn with seed {cfg.seed}; each scene's planner restarts seeded by (seed, scene)"},
+            trials=None, wall_s=clock.wall_s, cpu_s=clock.cpu_s, config=config_dict,
+            data={"town": _dataset(town_data), "ood": [_dataset(d) for d in ood_data]},
+        )  # fmt: skip
+        publish.write_run(out, record)
+        summary["plots"] = [str(p) for p in write_report(summary, rows, out / "report")]
+    return summary
 
-        summary["plots"] = [str(p) for p in plot_offline(summary, rows, out)]
+
+def _model_entry(role: str, loaded, methods: list[str]) -> dict:
+    """run.json's entry of a model: its checkpoint file's sha256, or, for a model held only
+    in memory (``LoadedModel.from_fit``), the sha256 of its serialised state dict."""
+    from . import publish
+
+    if loaded.path:
+        return publish.checkpoint(role, loaded.path, methods=methods)
+    import hashlib
+    import io
+
+    buf = io.BytesIO()
+    torch.save({k: v.detach().cpu() for k, v in loaded.model.state_dict().items()}, buf)
+    return {"role": role, "path": None, "sha256": hashlib.sha256(buf.getvalue()).hexdigest(), "methods": methods, "note": "a model in memory: the sha256 of its torch.save'd state dict"}
+
+
+def _summary(rows: list[dict], config: dict, dim_model: str | None, seconds: float | None) -> dict:
+    summary = summarise(rows, config["methods"])
+    summary["dim_model"] = dim_model
+    summary["seconds"] = seconds
+    summary["config"] = config
+    return summary
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def write_report(summary: dict, rows: list[dict], out) -> list[Path]:
+    """The offline tables (``forecasting.csv``, ``separation.csv``, ``density.csv``,
+    ``table.txt``), ``summary.json`` and the figures, into ``out``; returns the figures."""
+    from .offline_plots import plot_offline
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    for name in ("forecasting", "separation", "density"):
+        if summary[name]:
+            _write_csv(out / f"{name}.csv", summary[name])
+    (out / "summary.json").write_text(json.dumps({k: v for k, v in summary.items() if k != "plots"}, indent=1))
+    (out / "table.txt").write_text(format_tables(summary) + "\n")
+    return plot_offline(summary, rows, out)
+
+
+def report_from_folder(folder, out=None) -> dict:
+    """``rip report`` of an offline run folder: the summary, tables and figures rebuilt
+    from its ``scenes.parquet`` and run.json alone (into ``out``, default ``folder/report``)."""
+    import pandas as pd
+
+    from . import publish
+
+    folder = Path(folder)
+    run = publish.require_folder(folder)
+    if run["kind"] != "offline":
+        raise publish.RunFolderError(f"{folder}: a {run['kind']} run, not an offline one")
+    rows = pd.read_parquet(folder / run["tables"]["scenes"]).to_dict("records")
+    dim = next((c["path"] for c in run["checkpoints"] if c["role"] == "dim"), None)
+    summary = _summary(rows, run["config"], dim, run.get("wall_s"))
+    summary["plots"] = [str(p) for p in write_report(summary, rows, Path(out) if out else folder / "report")]
     return summary

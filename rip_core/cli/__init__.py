@@ -183,7 +183,7 @@ def cmd_eval_offline(args) -> int:
         raise CLIError(str(e).splitlines()[0]) from None
     print(format_tables(summary))
     if args.out:
-        print(f"\nwrote {args.out}: scenes.csv, forecasting.csv, separation.csv, density.csv, summary.json, " + ", ".join(Path(p).name for p in summary.get("plots", [])))
+        print(f"\nwrote {args.out}: run.json, scenes.parquet (and .csv); report/: forecasting.csv, separation.csv, density.csv, table.txt, summary.json, " + ", ".join(Path(p).name for p in summary.get("plots", [])) + f" (rip report {args.out} rebuilds report/)")
     return 0
 
 

@@ -318,8 +318,11 @@ def cmd_adapt(args) -> int:
         town = (e.trials if e.town_trials is None else e.town_trials) if not e.task.endswith("Town-v0") else 0
         return e.adapt_episodes + len(e.demos) * e.trials + town * len([n for n in e.demos if e.town_demos is None or n in e.town_demos])
 
+    from ..bench.publish import Clock
+
     bar = tqdm(total=sum(expected(e) for e in exps), desc="adapt episodes", unit="ep", disable=args.quiet, dynamic_ncols=True)
-    t0 = time.time()
+    clock = Clock()
+    t0 = clock.t0
     results = {}
     rows = []
     base_cache: dict = {}  # the unadapted model's Town trials, shared by the tasks
@@ -347,6 +350,22 @@ def cmd_adapt(args) -> int:
         "threads": args.threads,
         "demonstration": "one labelled expert sample (x, y): a decision step the queried autopilot drove, y = its driven 4 s future",
     }
+    from ..bench import publish
+
+    evaluations = [e for res in results.values() for e in res["evaluation"]]
+    logs = [(e.task, e.update, results[e.task]["adaptation"]) for e in exps]
+    record = publish.run_record(
+        "adaptation", command=meta["command"], checkpoints=[publish.checkpoint("ensemble", loaded.path, methods=[args.agent])],
+        seeds={"seed": args.seed, "blocks": {"adaptation": adaptation.ADAPT_SEED_BASE, "evaluation": adaptation.EVAL_SEED_BASE}, "per_episode": "base + 1000 * seed + i (rip_core.bench.adaptation.seeds); the episodes table's seed column"},
+        trials=args.trials, wall_s=clock.wall_s, cpu_s=clock.cpu_s, tau=config.tau, config=config.to_dict(), experiments=meta["experiments"],
+        agent=args.agent, planner=args.planner, planner_kwargs=_planner_kwargs(args), replay=meta["replay"], town_trials=args.town_trials,
+    )  # fmt: skip
+    adaptation.write_run_folder(out, record, rows, evaluations, logs)
+    for res in results.values():  # the JSON keeps the numbers; the steps are in steps.parquet
+        for e in res["evaluation"]:
+            e.pop("steps", None)
+        for a in res["adaptation"]:
+            a.pop("step_table", None)
     (out / "adaptation.json").write_text(json.dumps({"meta": meta, "rows": rows, "results": results}, indent=1, default=json_default))
     with open(out / "adaptation.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=ADAPT_FIELDS, extrasaction="ignore")
@@ -365,7 +384,7 @@ def cmd_adapt(args) -> int:
                 print(f"  n={r['demos']:>3}  {r['eval_task'].split('/')[-1]:<20} v{r['model_version']} on {r['buffer_size']:>3} demos  success {r['success_rate']:.2f} +- {r['success_se']:.2f} ({r['trials']} trials)  query rate {100 * r['query_rate']:.1f} %  infractions/ep {r['infractions_mean']:.2f}")
             else:
                 print(f"  n={r['demos']:>3}  {r['eval_task'].split('/')[-1]:<20} not reached ({r['demos_collected']} demonstrations collected)")
-    print(f"wrote {out / 'adaptation.csv'}, {out / 'adaptation.json'}, {out / 'adaptation.png'} in {meta['seconds']:.0f} s")
+    print(f"wrote {out / 'adaptation.csv'}, {out / 'adaptation.json'}, {out / 'adaptation.png'} and the run's tables (run.json, episodes.parquet, steps.parquet; rip report {out}) in {meta['seconds']:.0f} s")
     return 0
 
 
@@ -423,7 +442,7 @@ def register(sub) -> None:
             "version, driving alone without queries, is scored on --trials held-out episodes of the task and of "
             "Town (seeds 800000 + 1000 * seed + j, the same for every n; Town shows the cost in distribution). "
             "Writes adaptation.csv, adaptation.json and adaptation.png (success rate with bootstrap standard "
-            "errors) to --out."
+            "errors) to --out, with the run's tables (run.json, episodes.parquet, steps.parquet: rip report --out rebuilds the curves from them)."
         ),
     )
     s.add_argument("--task", required=True, help="task id(s), comma-separated, or a family name (see `rip tasks`)")

@@ -87,12 +87,47 @@ def cmd_bench(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from ..bench.report import build_report
+    from ..bench import publish
 
+    if args.readme is not None:
+        from ..bench.readme import update_readme
+
+        changed = update_readme(args.readme, check=args.check)
+        if args.check:
+            if changed:
+                raise _cli_error(f"{args.readme}: its results block differs from the published runs; run `rip report --readme {args.readme}`")
+            print(f"{args.readme}: the results block matches the published runs")
+        else:
+            print(f"{args.readme}: results block {'rewritten' if changed else 'unchanged'}")
+        return 0
+    if args.dir is None:
+        raise _cli_error("give a run folder (rip report DIR) or --readme README.md")
     if args.n_boot < 2:
         raise _cli_error(f"--n-boot must be at least 2, got {args.n_boot}")
     if not args.horizon > 0:
         raise _cli_error(f"--horizon must be > 0, got {args.horizon}")
+    kind = "bench"
+    if os.path.isfile(os.path.join(args.dir, "run.json")):
+        try:
+            kind = publish.read_run(args.dir).get("kind", "bench")
+        except publish.RunFolderError as e:
+            raise _cli_error(str(e)) from None
+    if kind == "offline":
+        from ..bench.offline import report_from_folder
+
+        out = args.out or os.path.join(args.dir, "report")
+        report_from_folder(args.dir, out)
+        print(f"wrote {out}: forecasting.csv, separation.csv, density.csv, table.txt, summary.json and the figures, from {args.dir}'s scenes.parquet")
+        return 0
+    if kind == "adaptation":
+        from ..bench.adaptation import report_from_folder
+
+        out = args.out or os.path.join(args.dir, "report")
+        report_from_folder(args.dir, out)
+        print(f"wrote {out}: adaptation.csv, paired.csv, summary.json, adaptation.png, from {args.dir}'s tables")
+        return 0
+    from ..bench.report import build_report
+
     paths = build_report(args.dir, args.out, n_boot=args.n_boot, seed=args.seed, horizon_s=args.horizon)
     print(f"wrote {os.path.dirname(paths['report.md'])}: " + ", ".join(os.path.basename(p) for p in paths.values()))
     return 0
@@ -136,10 +171,13 @@ def register(sub) -> None:
         description=(
             "Rebuild Table carnovel and the Appendix B tables (task-clustered bootstrap errors), paired per-scene differences with a sign test, "
             "the window-maximum detection score, the crash analysis over the 4-s window, the retention curve, the recovery score, Figure detection "
-            "and a per-task success heatmap from the stored tables of DIR; every number also goes to summary.json."
+            "and a per-task success heatmap from the stored tables of DIR; every number also goes to summary.json. An offline or adaptation "
+            "run folder gets its own tables and figures. --readme README.md regenerates the README's results block from the published runs."
         ),
     )
-    s.add_argument("dir", help="a `rip bench --out` folder")
+    s.add_argument("dir", nargs="?", default=None, help="a run folder: `rip bench --out` (also `rip eval-offline --out`, `rip adapt --out`: their own reports)")
+    s.add_argument("--readme", default=None, metavar="README.md", help="rewrite README.md's results block (between its results markers) from the published runs under benchmarks/ (their report/summary.json)")
+    s.add_argument("--check", action="store_true", help="with --readme: change nothing; exit 2 if the block differs from what the runs give")
     s.add_argument("--out", default=None, help="report folder (default: DIR/report)")
     s.add_argument("--n-boot", type=int, default=1000, help="bootstrap resamples for the standard errors (default 1000)")
     s.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")

@@ -1,0 +1,194 @@
+"""The published layout (``rip_core.bench.publish``) end to end: a small `rip bench` run
+with two DIM checkpoints holds run.json (command, commit, packages, the sha256 of every
+checkpoint, seeds, trials, wall and CPU time) and its raw tables, `rip report` rebuilds
+the same figures from those files alone and reports DIM over its seeds; `rip
+eval-offline` and `rip adapt` folders hold the layout and `rip report` rebuilds their
+tables from it. Real simulator, real models, real training for the offline check."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from rip_core.bench import publish
+from rip_core.bench.runner import load_tables
+from rip_core.cli import main as rip_main
+from rip_core.learn.checkpoint import default_checkpoint, load_checkpoint, save_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+LAYOUT_FILES = ("run.json", "episodes.parquet", "steps.parquet")
+
+
+def second_dim(path: Path) -> Path:
+    """Another DIM checkpoint: the shipped DIM's weights moved by 2 % of each tensor's
+    spread (seeded). A different model of the same kind, as another training seed gives."""
+    model, meta = load_checkpoint(default_checkpoint("dim"))
+    g = torch.Generator().manual_seed(7)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.02 * p.std().nan_to_num(0.0) * torch.randn(p.shape, generator=g))
+    return save_checkpoint(path, model, dict(meta), kind="dim")
+
+
+@pytest.fixture(scope="module")
+def two_dim_run(tmp_path_factory) -> tuple[Path, Path]:
+    tmp = tmp_path_factory.mktemp("published")
+    dim2 = second_dim(tmp / "dim-seed7.pt")
+    out = tmp / "run"
+    r = subprocess.run(
+        [sys.executable, "-m", "rip_core.cli", "bench", "--profile", "smoke", "--tasks", "Hills1-v0,Roundabouts1-v0", "--methods", "dim,rip-wcm",
+         "--max-seconds", "6", "--dim-model", str(default_checkpoint("dim")), "--dim-model", str(dim2), "--workers", "2", "--out", str(out), "--quiet", "--title", "two DIMs"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "ran 6 episodes (0 failed)" in r.stdout
+    return out, dim2
+
+
+def test_a_small_run_folder_holds_the_layout(two_dim_run):
+    out, dim2 = two_dim_run
+    assert publish.check_folder(out) == []
+    run = json.loads((out / "run.json").read_text())
+    assert set(publish.RUN_KEYS) <= set(run) and run["kind"] == "bench" and run["title"] == "two DIMs"
+    assert run["command"].startswith("rip bench --profile smoke") and len(run["commit"]) == 40 and run["packages"]["torch"] == torch.__version__
+    assert run["trials"] == 1 and run["seeds"]["base"] == 0 and run["wall_s"] > 0 and run["cpu_s"] > 0
+    ck = {c.get("method", c["role"]): c for c in run["checkpoints"]}
+    assert set(ck) == {"ensemble", "dim@0", "dim@1"}
+    assert ck["dim@0"]["sha256"] == publish.sha256(default_checkpoint("dim")) and ck["dim@1"]["sha256"] == publish.sha256(dim2)
+    assert ck["ensemble"]["sha256"] == publish.sha256(default_checkpoint("ensemble")) and ck["dim@0"]["path"] == "rip_core/assets/dim.pt"
+    eps = pd.read_parquet(out / "episodes.parquet")
+    steps = pd.read_parquet(out / "steps.parquet")
+    assert sorted(eps["method"].unique()) == ["dim@0", "dim@1", "rip-wcm"] and len(eps) == 6
+    # the step table: every column of the step schema but the candidate arrays and the other cars
+    assert list(steps.columns) == ["task", "method", "trial", *[c for c in publish.STEP_COLUMNS if c != "task"]]
+    assert not {"candidates", "loglik", "score", "traffic"} & set(steps.columns) and {"seed", "events", "plan", "goals", "action", "decision_pose"} <= set(steps.columns)
+    assert len(steps) == eps["steps"].sum()
+    # every DIM drives the same per-scene seed as RIP, and the second checkpoint drove
+    assert (eps.groupby("task")["seed"].nunique() == 1).all()
+    d0, d1 = (steps[steps["method"] == m].reset_index(drop=True) for m in ("dim@0", "dim@1"))
+    n = min(len(d0), len(d1))
+    assert not np.allclose(d0["ego_x"][:n], d1["ego_x"][:n]) or not np.allclose(d0["ego_y"][:n], d1["ego_y"][:n])
+    # compressed: zstd
+    import pyarrow.parquet as pq
+
+    assert pq.ParquetFile(out / "steps.parquet").metadata.row_group(0).column(0).compression == "ZSTD"
+
+
+def test_rip_report_rebuilds_the_figures_from_the_folder_alone(two_dim_run, tmp_path):
+    out, _ = two_dim_run
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    for f in LAYOUT_FILES:
+        shutil.copy(out / f, bare / f)  # no parts/, no episodes.csv: the published files only
+    assert rip_main(["report", str(out), "--n-boot", "50"]) == 0
+    assert rip_main(["report", str(bare), "--n-boot", "50"]) == 0
+    a, b = (json.loads((d / "report" / "summary.json").read_text()) for d in (out, bare))
+    a.pop("run"), b.pop("run")
+    assert a == b
+    for png in ("detection.png", "retention.png", "success_heatmap.png"):
+        assert (bare / "report" / png).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_report_gives_dim_as_the_mean_over_its_seeds(two_dim_run):
+    out, _ = two_dim_run
+    if not (out / "report" / "summary.json").exists():
+        assert rip_main(["report", str(out), "--n-boot", "50"]) == 0
+    s = json.loads((out / "report" / "summary.json").read_text())
+    eps, _ = load_tables(out)
+    assert s["seed_groups"] == {"dim": ["dim@0", "dim@1"]}
+    fam = {(r["family"], r["method"]): r for r in s["family"]}
+    for f, g in eps.groupby("family"):
+        per = {m: 100 * h["success"].astype(float).mean() for m, h in g.groupby("method")}
+        dist = {m: h["distance_m"].mean() for m, h in g.groupby("method")}
+        r = fam[(f, "dim")]
+        assert r["success"] == pytest.approx((per["dim@0"] + per["dim@1"]) / 2) and r["seeds"] == 2
+        assert r["distance"] == pytest.approx((dist["dim@0"] + dist["dim@1"]) / 2)
+        assert r["distance_se_seed"] == pytest.approx(abs(dist["dim@0"] - dist["dim@1"]) / 2)  # SD of two / sqrt(2)
+        assert fam[(f, "rip-wcm")].get("distance_se_seed") is None
+    # RIP - DIM against the mean and against the best single DIM, on the same scenes
+    overall = eps.groupby("method")["success"].mean()
+    best = max(["dim@0", "dim@1"], key=lambda m: (overall[m], m == "dim@0"))
+    assert s["best_single"] == {"dim": best}
+    paired = {(r["family"], r["reference"]): r for r in s["paired"] if r["method"] == "rip-wcm"}
+    for f, g in eps.groupby("family"):
+        succ = g.set_index("method")["success"].astype(float) * 100
+        assert paired[(f, "dim")]["success_diff"] == pytest.approx(succ["rip-wcm"] - (succ["dim@0"] + succ["dim@1"]) / 2)
+        assert paired[(f, best)]["reference_kind"] == "best single seed" and paired[(f, "dim")]["reference_kind"] == "mean of 2 seeds"
+        assert paired[(f, "dim")]["unpaired"] == 0 and paired[(f, best)]["success_diff"] == pytest.approx(succ["rip-wcm"] - succ[best])
+    det = {(r["method"], r["score"]): r for r in s["detection"]["pooled"]}
+    if ("dim@0", "nll") in det and ("dim@1", "nll") in det:
+        assert det[("dim", "nll")]["auroc"] == pytest.approx(np.nanmean([det[("dim@0", "nll")]["auroc"], det[("dim@1", "nll")]["auroc"]]))
+    md = (out / "report" / "report.md").read_text()
+    assert "| DIM (mean of 2 seeds) |" in md and "(seeds ± " in md and "RIP-WCM − DIM (mean of 2)" in md and f"RIP-WCM − DIM@{best[-1]} (best single)" in md
+    table_carnovel = md.split("## Table carnovel", 1)[1].split("## Appendix B", 1)[0]
+    assert "DIM@0" not in table_carnovel and "| DIM@0 |" in md  # the seeds in the appendix, their mean in the main table
+
+
+def test_bad_dim_lists_exit_2(tmp_path, capsys):
+    dim = str(default_checkpoint("dim"))
+    for args, needle in ((["--dim-model", f"{dim},{dim}"], "names a checkpoint twice"), (["--methods", "dim@0"], "give its checkpoints with --dim-model"), (["--seeds", "5-2"], "--seeds")):
+        assert rip_main(["bench", "--profile", "smoke", "--out", str(tmp_path / "x"), *args]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0], err
+    assert not (tmp_path / "x").exists()
+
+
+def test_eval_offline_folder_holds_the_layout_and_report_rebuilds_it(tmp_path):
+    from test_train import cfg, make_demos, write_data_dir
+
+    from rip_core.bench.offline import OfflineConfig, eval_offline
+    from rip_core.learn.train import train
+
+    town, ood = tmp_path / "town", tmp_path / "ood"
+    write_data_dir(town, make_demos(96, seed=1), make_demos(24, seed=2))
+    shifted = make_demos(8, seed=9, flip=True)
+    shifted.task = np.array(["ripdash/Hills0-v0"] * 8)
+    write_data_dir(ood, shifted, make_demos(2, seed=10, flip=True), purpose="eval")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        data = (make_demos(96, seed=1), make_demos(24, seed=2))
+        ens = train(data, tmp_path / "ens.pt", cfg(epochs=1), progress=False)["checkpoint"]
+        dim = train(data, tmp_path / "dim.pt", cfg(kind="dim", epochs=1), progress=False)["checkpoint"]
+        s = eval_offline(ens, town, [ood], tmp_path / "out", OfflineConfig(n_plans=3, steps=1, max_scenes=6, seed=0), progress=False, dim_model=dim)
+    finally:
+        torch.set_num_threads(threads)
+    out = tmp_path / "out"
+    assert publish.check_folder(out) == []
+    run = json.loads((out / "run.json").read_text())
+    assert run["kind"] == "offline" and {c["role"]: c["sha256"] for c in run["checkpoints"]} == {"ensemble": publish.sha256(ens), "dim": publish.sha256(dim)}
+    assert len(pd.read_parquet(out / "scenes.parquet")) == sum(e["scenes"] for e in s["forecasting"] if e["method"] == "dim") > 0
+    first = json.loads((out / "report" / "summary.json").read_text())
+    shutil.rmtree(out / "report")
+    assert rip_main(["report", str(out)]) == 0
+    again = json.loads((out / "report" / "summary.json").read_text())
+    first.pop("seconds"), again.pop("seconds")
+    assert again == first and again["forecasting"] == s["forecasting"]
+
+
+def test_rip_adapt_folder_holds_the_layout_and_report_rebuilds_its_curve(tmp_path):
+    out = tmp_path / "adapt"
+    args = ["adapt", "--task", "Roundabouts1-v0", "--demos", "0,2", "--trials", "1", "--town-trials", "0", "--max-seconds", "4", "--adapt-episodes", "1", "--tau", "0.05", "--planner", "sample", "--ft-steps", "3", "--replay", "none", "--out", str(out), "--quiet"]
+    assert rip_main(args) == 0
+    assert publish.check_folder(out) == []
+    run = json.loads((out / "run.json").read_text())
+    assert run["kind"] == "adaptation" and run["tau"] == 0.05 and run["checkpoints"][0]["sha256"] == publish.sha256(default_checkpoint("ensemble"))
+    eps = pd.read_parquet(out / "episodes.parquet")
+    steps = pd.read_parquet(out / "steps.parquet")
+    assert set(eps["phase"]) == {"adapt", "eval"} and set(steps["phase"]) == {"adapt", "eval"}
+    assert (steps[steps["phase"] == "adapt"]["query"]).any()  # tau 0.05: AdaRIP queried while adapting
+    assert rip_main(["report", str(out)]) == 0
+    mine = {(r["demos"], r["eval_task"]): r for r in csv.DictReader(open(out / "adaptation.csv")) if r["reached"] == "True"}
+    rebuilt = {(r["demos"], r["eval_task"]): r for r in csv.DictReader(open(out / "report" / "adaptation.csv")) if r["reached"] == "True"}
+    assert mine.keys() == rebuilt.keys() and mine
+    for k in mine:
+        assert {c: mine[k][c] for c in ("success_rate", "success_se", "buffer_size", "query_rate", "model_version")} == {c: rebuilt[k][c] for c in ("success_rate", "success_se", "buffer_size", "query_rate", "model_version")}
