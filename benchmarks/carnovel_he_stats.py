@@ -1,4 +1,4 @@
-"""The new `rip report` statistics on the committed CARNOVEL-HE tables (benchmarks/carnovel-he/).
+"""The new `rip report` statistics on the committed CARNOVEL-HE tables (benchmarks/archive/carnovel-he/report/).
 
 The full run's per-episode and per-step parquet tables are not committed, only the
 per-task table (success %, infra/km, mean distance over the 10 trials of each task and
@@ -14,7 +14,7 @@ method). From it, what can be recomputed exactly with ``rip_core.bench.stats``:
   two-stage SE of a paired difference needs which trials of a task each method won,
   which the per-task table does not hold; it is not printed.
 
-    .venv/bin/python benchmarks/carnovel_he_stats.py [--per-task benchmarks/carnovel-he/per_task.csv] [--json out.json]
+    .venv/bin/python benchmarks/carnovel_he_stats.py [--per-task benchmarks/archive/carnovel-he/report/per_task.csv] [--json out.json]
 """
 
 from __future__ import annotations
@@ -54,8 +54,8 @@ def task_rows(per_task: pd.DataFrame) -> pd.DataFrame:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--per-task", default=str(ROOT / "carnovel-he" / "per_task.csv"))
-    ap.add_argument("--carnovel", default=str(ROOT / "carnovel-he" / "carnovel.csv"), help="the committed family table (its episode-level SEs)")
+    ap.add_argument("--per-task", default=str(ROOT / "archive" / "carnovel-he" / "report" / "per_task.csv"))
+    ap.add_argument("--carnovel", default=str(ROOT / "archive" / "carnovel-he" / "report" / "carnovel.csv"), help="the committed family table (its episode-level SEs)")
     ap.add_argument("--n-boot", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="also write the tables here")

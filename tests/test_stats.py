@@ -676,3 +676,79 @@ def test_failed_runs_and_seed_mismatches_are_left_out():
     # pairs: trial 0 only (trial 1 has two seeds, trial 2 a failed dim run)
     p = stats.paired_differences(prep, n_boot=200).iloc[0]
     assert (p["pairs"], p["unpaired"], p["success_diff"]) == (1, 1, 0.0)
+
+
+# ----------------------------------------------------------------------------- definitions (scikit-learn)
+
+
+def test_auroc_and_average_precision_are_scikit_learns():
+    """The one AUROC and the one average precision equal scikit-learn's
+    ``roc_auc_score`` and ``average_precision_score``, ties included (the issue's
+    example: [.9, .5, .5, .5, .1] with labels [1, 0, 1, 0, 1] gives 0.700)."""
+    metrics = pytest.importorskip("sklearn.metrics", reason="scikit-learn is not installed (pip install scikit-learn); its definitions cannot be compared")
+    assert metrics.average_precision_score([1, 0, 1, 0, 1], [0.9, 0.5, 0.5, 0.5, 0.1]) == pytest.approx(stats.average_precision([0.9, 0.5, 0.5, 0.5, 0.1], [1, 0, 1, 0, 1])) == pytest.approx(0.7)
+    rng = np.random.default_rng(11)
+    for n, levels in ((9, 2), (40, 4), (250, 12), (2000, 10**6)):
+        for _ in range(6):
+            s = rng.integers(0, levels, n).astype(float)
+            y = rng.random(n) < rng.uniform(0.05, 0.6)
+            if y.all() or not y.any():
+                continue
+            assert stats.auroc(s, y) == pytest.approx(metrics.roc_auc_score(y, s), abs=1e-12)
+            assert stats.average_precision(s, y) == pytest.approx(metrics.average_precision_score(y, s), abs=1e-12)
+    # the bootstrap's weighted forms are the same statistic on the sample repeated W times
+    s, y = rng.integers(0, 5, 30).astype(float), rng.random(30) < 0.4
+    w = rng.integers(0, 4, 30)
+    rep = np.repeat(np.arange(30), w)
+    assert stats.weighted_auroc(s, y, w[None])[0] == pytest.approx(metrics.roc_auc_score(y[rep], s[rep]), abs=1e-12)
+    assert stats.weighted_average_precision(s, y, w[None])[0] == pytest.approx(metrics.average_precision_score(y[rep], s[rep]), abs=1e-12)
+
+
+# ----------------------------------------------------------------------------- a baseline over seeds
+
+
+def seeded_run():
+    """Two tasks x two trials; DIM trained with two seeds (dim@0, dim@1) and RIP on the
+    same scenes. Success by hand: dim@0 1,1 | 0,0; dim@1 0,1 | 0,0; rip 1,1 | 1,0."""
+    succ = {"dim@0": [1, 1, 0, 0], "dim@1": [0, 1, 0, 0], "rip-wcm": [1, 1, 1, 0]}
+    rows = []
+    for m, v in succ.items():
+        for i, s in enumerate(v):
+            task = f"Roundabouts{i // 2}-v0"
+            rows.append({"task": task, "method": m, "trial": i % 2, "seed": 100 + i, "success": bool(s), "infractions": 1 - s, "distance_m": 100.0 + 10 * s + (5 if m == "dim@1" else 0)})
+    return stats.prepare(episodes(rows), pd.DataFrame(columns=EMPTY_STEPS + ["u"]), scores=[])
+
+
+def test_seed_means_seed_errors_and_the_best_single_by_hand():
+    prep = seeded_run()
+    groups = stats.seed_groups(prep.episodes["method"])
+    assert groups == {"dim": ["dim@0", "dim@1"]}
+    m = stats.with_seed_means(prep, groups)
+    dim = m.episodes[m.episodes["method"] == "dim"].sort_values(["task", "trial"])
+    assert dim["success"].tolist() == [0.5, 1.0, 0.0, 0.0] and dim["seed"].tolist() == [100, 101, 102, 103]
+    fam = stats.add_seed_se(stats.family_table(m, n_boot=200), groups, ["family"], ("success", "distance"))
+    row = fam.set_index("method").loc["dim"]
+    assert row["success"] == pytest.approx(37.5) and row["seeds"] == 2
+    assert row["success_se_seed"] == pytest.approx(abs(50.0 - 25.0) / 2)  # SD of (50, 25) / sqrt 2
+    assert np.isnan(fam.set_index("method").loc["rip-wcm", "success_se_seed"])
+    assert stats.best_seed(prep, groups) == {"dim": "dim@0"}
+    pairs = stats.seed_pairs([("rip-wcm", "dim")], groups)
+    assert pairs == [("rip-wcm", "dim"), ("rip-wcm", "dim@0"), ("rip-wcm", "dim@1")]
+    p = stats.add_seed_se(stats.paired_differences(m, pairs=pairs, n_boot=200), groups, ["family", "method"], ("success_diff",), method="reference").set_index("reference")
+    assert p.loc["dim", "success_diff"] == pytest.approx(75.0 - 37.5) and p.loc["dim@0", "success_diff"] == pytest.approx(25.0) and p.loc["dim@1", "success_diff"] == pytest.approx(50.0)
+    assert p.loc["dim", "success_diff_se_seed"] == pytest.approx(25.0 / 2) and p.loc["dim", "unpaired"] == 0
+    assert (p.loc["dim", "tasks_better"], p.loc["dim", "tasks_worse"]) == (2, 0)
+    # a table of each seed's own rows gets their mean with the seed SE
+    t = pd.DataFrame([{"method": "dim@0", "score": "nll", "auroc": 0.4, "auroc_se": 0.1, "positives": 3}, {"method": "dim@1", "score": "nll", "auroc": 0.6, "auroc_se": 0.2, "positives": 5}, {"method": "rip-wcm", "score": "u", "auroc": 0.7, "auroc_se": 0.1, "positives": 4}])
+    r = stats.seed_mean_rows(t, groups, ["score"], ("auroc",)).set_index("method").loc["dim"]
+    assert (r["auroc"], r["auroc_se"], r["positives"], r["seeds"]) == (pytest.approx(0.5), pytest.approx(0.15), pytest.approx(4.0), 2)
+    assert r["auroc_se_seed"] == pytest.approx(0.1)
+
+
+def test_recovery_over_dim_seeds_is_the_mean_over_each_seed_as_reference():
+    prep = seeded_run()
+    e = prep.episodes.assign(status="ok", success=prep.episodes["success"].astype(bool))
+    r = stats.recovery_over_seeds(e, "dim", ["dim@0", "dim@1"], n_boot=50)
+    row = r[(r["family"] == "all") & (r["method"] == "rip-wcm")].iloc[0]
+    # against dim@0 RIP completes 1 of its 2 failures; against dim@1 2 of 3
+    assert row["recovery"] == pytest.approx((50.0 + 200 / 3) / 2) and row["seeds"] == 2 and set(r["method"]) == {"rip-wcm"}
