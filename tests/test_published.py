@@ -68,9 +68,11 @@ def test_a_small_run_folder_holds_the_layout(two_dim_run):
     eps = pd.read_parquet(out / "episodes.parquet")
     steps = pd.read_parquet(out / "steps.parquet")
     assert sorted(eps["method"].unique()) == ["dim@0", "dim@1", "rip-wcm"] and len(eps) == 6
-    # the step table: every column of the step schema but the candidate arrays and the other cars
+    # the step table: every column of the step schema but the candidate arrays, the other cars, the goals and copies
     assert list(steps.columns) == ["task", "method", "trial", *[c for c in publish.STEP_COLUMNS if c != "task"]]
-    assert not {"candidates", "loglik", "score", "traffic"} & set(steps.columns) and {"seed", "events", "plan", "goals", "action", "decision_pose"} <= set(steps.columns)
+    assert not {"candidates", "loglik", "score", "traffic", "goals"} & set(steps.columns) and {"seed", "events", "plan", "proposed_action", "loglik_chosen", "driver"} <= set(steps.columns)
+    dec = steps[steps["decision"]]
+    assert all(len(p) == 8 for p in dec["plan"]) and steps["seed"].notna().all()
     assert len(steps) == eps["steps"].sum()
     # every DIM drives the same per-scene seed as RIP, and the second checkpoint drove
     assert (eps.groupby("task")["seed"].nunique() == 1).all()
@@ -192,3 +194,89 @@ def test_rip_adapt_folder_holds_the_layout_and_report_rebuilds_its_curve(tmp_pat
     assert mine.keys() == rebuilt.keys() and mine
     for k in mine:
         assert {c: mine[k][c] for c in ("success_rate", "success_se", "buffer_size", "query_rate", "model_version")} == {c: rebuilt[k][c] for c in ("success_rate", "success_se", "buffer_size", "query_rate", "model_version")}
+
+
+# ----------------------------------------------------------------------------- the published runs
+
+
+BENCHMARKS = ROOT / "benchmarks"
+
+
+def run_folders() -> list[Path]:
+    return sorted(p.parent for p in BENCHMARKS.rglob("run.json"))
+
+
+def test_every_published_folder_holds_the_layout():
+    """Every folder under benchmarks/ that holds figures (tables, a summary, plots) is a
+    run folder or inside one, and every run folder passes the layout's check (an
+    archived run may lack tables only where its run.json says which and why)."""
+    runs = run_folders()
+    assert {p.relative_to(BENCHMARKS).as_posix() for p in runs} >= {"town-closed-loop", "carnovel-he-motion", "offline-motion", "adaptation", "archive/carnovel-he"}
+    for folder in runs:
+        assert publish.check_folder(folder) == [], folder
+        run = json.loads((folder / "run.json").read_text())
+        if not run.get("archived"):
+            assert not run.get("missing_tables"), folder  # a run of the shipped models keeps every table
+    figures = {p.parent for ext in ("csv", "png", "parquet") for p in BENCHMARKS.rglob(f"*.{ext}")} | {p.parent for p in BENCHMARKS.rglob("summary.json")}
+    for d in figures:
+        assert any(d == r or r in d.parents for r in runs), f"{d}: figures outside any run folder"
+
+
+def test_the_shipped_models_runs_name_the_shipped_checkpoints():
+    shipped = {publish.sha256(default_checkpoint(k)) for k in ("ensemble", "dim", "cil")}
+    for folder in run_folders():
+        run = json.loads((folder / "run.json").read_text())
+        hashes = {c["sha256"] for c in run["checkpoints"]}
+        if run.get("archived"):
+            assert not hashes & shipped, folder  # archived: models that no longer ship
+        else:
+            assert hashes <= shipped, folder
+
+
+def test_readme_results_block_matches_the_published_runs():
+    """The README's results block is what `rip report --readme` makes of the runs'
+    summary.json files: a figure edited by hand, or a run republished without
+    regenerating the block, fails here."""
+    from rip_core.bench.readme import update_readme
+
+    assert update_readme(ROOT / "README.md", check=True) is False, "README.md's results block is stale: run `rip report --readme README.md`"
+
+
+def test_published_summaries_recompute_from_the_raw_tables(tmp_path):
+    """The headline figures of each run of the shipped models, recomputed from its raw
+    tables alone, equal its report's summary.json: success per family and method, the
+    paired differences, the window AUROC; the offline tables; tau."""
+    from rip_core.adarip import DEFAULT_TAUS
+    from rip_core.bench import stats
+    from rip_core.bench.adaptation import calibration_report
+    from rip_core.bench.offline import report_from_folder
+
+    for folder in run_folders():
+        run = json.loads((folder / "run.json").read_text())
+        if run.get("archived"):
+            continue
+        summary = json.loads((folder / "report" / "summary.json").read_text())
+        if run["kind"] == "bench":
+            eps, steps = load_tables(folder)
+            prep = stats.prepare(eps, steps)
+            fam = stats.family_table(prep, n_boot=2)
+            got = {(r["family"], r["method"]): r["success"] for r in fam.to_dict("records")}
+            assert got == pytest.approx({(r["family"], r["method"]): r["success"] for r in summary["family"] if r["method"] in set(eps["method"])}), folder
+            pd_ = stats.paired_differences(prep, n_boot=2)
+            got = {(r["family"], r["method"], r["reference"]): r["success_diff"] for r in pd_.to_dict("records")}
+            want = {(r["family"], r["method"], r["reference"]): r["success_diff"] for r in summary["paired"] if (r["family"], r["method"], r["reference"]) in got}
+            assert want and all(got[k] == pytest.approx(v) for k, v in want.items()), folder
+            w = stats.window_samples(prep, "u", summary["report"]["horizon_s"])
+            for r in summary["detection"]["pooled"]:
+                if r["score"] == "u" and r["method"] != "dim":
+                    g = w[w["method"] == r["method"]]
+                    assert stats.auroc(g["value"], g["label"]) == pytest.approx(r["auroc"]), (folder, r["method"])
+        elif run["kind"] == "offline":
+            again = report_from_folder(folder, tmp_path / folder.name)
+            for k in ("forecasting", "separation", "density"):
+                assert again[k] == pytest.approx(summary[k]), (folder, k)
+        elif run["kind"] == "calibration":
+            again = calibration_report(folder, tmp_path / folder.name)
+            assert again["rows"] == summary["rows"]
+            for r in again["rows"]:
+                assert DEFAULT_TAUS[r["planner"]] == pytest.approx(r["tau"], abs=0.005), r  # the shipped default is this calibration's

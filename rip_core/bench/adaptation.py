@@ -529,6 +529,40 @@ def report_from_folder(folder, out=None) -> dict[str, Any]:
     return {"rows": rows, "paired": pairs}
 
 
+def calibration_report(folder, out=None) -> dict[str, Any]:
+    """``rip report`` of a calibration folder (kind ``calibration``: ``rip calibrate
+    --save-scores`` files named in run.json's ``tables``, one per planner): tau for the
+    target miss rate of run.json's ``calibration`` (the largest tau whose window maximum
+    misses at most that share of the infractions), its miss rate and query rates,
+    recomputed from each scores file, into ``out/summary.json`` (default
+    ``folder/report``)."""
+    import json
+
+    from .. import adarip
+    from . import publish
+
+    folder = Path(folder)
+    run = publish.require_folder(folder)
+    if run["kind"] != "calibration":
+        raise publish.RunFolderError(f"{folder}: a {run['kind']} run, not a calibration")
+    c = run["calibration"]
+    rows = []
+    for name, f in run["tables"].items():
+        sc = json.loads((folder / f).read_text())
+        eps = sc["episodes"]
+        inf = np.concatenate([adarip.infraction_scores(e["t"], e["u"], [i["t"] for i in e["infractions"]], c["window_s"]) for e in eps]) if eps else np.zeros(0)
+        ep_u = np.concatenate([np.asarray(e["u"], float) for e in eps]) if eps else np.zeros(0)
+        town = np.concatenate([np.asarray(e["u"], float) for e in eps if e["task"].startswith("Town")] or [np.zeros(0)])
+        tau = adarip.tau_for_miss_rate(inf, c["miss_rate"])
+        rows.append({"table": name, "file": f, "planner": sc.get("planner"), "agent": sc.get("agent"), "episodes": len(eps), "infractions": int(inf.size), "tau": tau,
+                     "miss_rate": adarip.miss_rate(inf, tau), "query_rate_validation_episodes": adarip.query_rate(ep_u, tau), "query_rate_town_episodes": adarip.query_rate(town, tau) if town.size else None})  # fmt: skip
+    dest = Path(out) if out else folder / "report"
+    dest.mkdir(parents=True, exist_ok=True)
+    summary = {"run": str(folder), "calibration": c, "rows": rows}
+    (dest / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
+    return summary
+
+
 #: line colours of the update schedules (the task solid, Town dashed in the same colour family)
 _MODE_STYLE = {"query": ("tab:red", "tab:blue", "o"), "episode": ("tab:orange", "tab:cyan", "s"), "at-n": ("tab:purple", "tab:green", "^")}
 

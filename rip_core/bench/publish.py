@@ -10,8 +10,9 @@ figures (``rip bench``, ``rip eval-offline``, ``rip adapt``, ``benchmarks/closed
                           tables the folder holds
     DIR/episodes.parquet  one row per episode (kinds ``bench``, ``adaptation``)
     DIR/steps.parquet     one row per control step: the job keys, then every column of the
-                          one step schema but the candidate arrays and the other cars
-                          (:data:`STEP_COLUMNS`), as written by ``step_row(record)``
+                          one step schema but the candidate arrays, the other cars, the
+                          route goals and exact copies of other columns (:data:`STEP_COLUMNS`),
+                          as written by ``step_row(record)``
     DIR/scenes.parquet    one row per held-out scene (kind ``offline``)
     DIR/report/           ``rip report DIR``: every table and figure, rebuilt from the above
 
@@ -49,6 +50,7 @@ KINDS: dict[str, tuple[str, ...]] = {
     "bench": ("episodes", "steps"),  # rip bench, benchmarks/closed_loop.py
     "adaptation": ("episodes", "steps"),  # rip adapt, benchmarks/adaptation_curves.py
     "offline": ("scenes",),  # rip eval-offline
+    "calibration": (),  # rip calibrate --save-scores: its tables, JSON files, are named in run.json
 }
 
 #: the packages whose versions can move a figure
@@ -56,9 +58,11 @@ PACKAGES = ("ripdash", "numpy", "torch", "gymnasium", "highway-env", "numba", "p
 
 #: step columns the published step table leaves out: the candidate arrays (every
 #: candidate of every decision: the recorder keeps them), the other cars (``traffic``:
-#: three times the rest of the table), the labels (the recorder fills them after the
-#: fact), the recorder's counters and the wall clock
-LEFT_OUT = ("candidates", "loglik", "score", "traffic", "label_plan", "label_valid", "label_frame", "wall_time")
+#: three times the rest of the table) and the route goals (``goals``: the task's route
+#: seen from the pose), the copies of other columns (``action`` is ``acceleration``,
+#: ``steering``; ``decision_pose`` is the previous step's ego pose), the labels (the
+#: recorder fills them after the fact), the recorder's counters and the wall clock
+LEFT_OUT = ("candidates", "loglik", "score", "traffic", "goals", "action", "decision_pose", "label_plan", "label_valid", "label_frame", "wall_time")
 #: the published step table's columns, in the step schema's order
 STEP_COLUMNS: tuple[str, ...] = tuple(c.name for c in STEP_TABLE if not c.recorder and c.name not in LEFT_OUT)
 
@@ -137,10 +141,15 @@ def machine() -> dict[str, Any]:
 
 def command_line(argv: Sequence[str] | None = None) -> str:
     """The command as typed: ``rip ...`` for the CLI, else the interpreter's argv."""
+    import shlex
+
     argv = list(sys.argv if argv is None else argv)
     if argv and Path(argv[0]).name in ("rip", "__main__.py"):
         argv[0] = "rip"
-    return " ".join(argv)
+    elif argv and Path(argv[0]).suffix == ".py":
+        argv[0] = display_path(argv[0])
+        argv.insert(0, "python")
+    return shlex.join(argv)
 
 
 class Clock:
@@ -244,6 +253,12 @@ def check_folder(folder: str | os.PathLike) -> list[str]:
     if not run.get("checkpoints"):
         problems.append("run.json names no checkpoint")
     missing = run.get("missing_tables") or {}
+    for name, f in (run.get("tables") or {}).items():
+        if str(f).endswith(".json"):
+            try:
+                json.loads((folder / f).read_text())
+            except (OSError, ValueError) as e:
+                problems.append(f"{name} table {f}: {type(e).__name__}: {e}".splitlines()[0])
     for name in KINDS.get(run.get("kind"), ()):
         if name in missing:
             continue

@@ -633,6 +633,7 @@ def run_bench(cfg: BenchConfig, out: str | os.PathLike, executor: str = "process
     todo = [j for j in jobs if done.get(j.key) != "ok"]
     skipped = len(jobs) - len(todo)
     clock = publish.Clock()
+    src = publish.source()  # the code this invocation runs: its commit at the start
     failed = ran = 0
     bar = None
     if progress:
@@ -657,7 +658,6 @@ def run_bench(cfg: BenchConfig, out: str | os.PathLike, executor: str = "process
         if bar is not None:
             bar.close()
         episodes, _ = store.merge()
-        src = publish.source()
         store.log_invocation(
             {
                 "command": command or publish.command_line(),

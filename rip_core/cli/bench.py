@@ -126,6 +126,13 @@ def cmd_report(args) -> int:
         report_from_folder(args.dir, out)
         print(f"wrote {out}: adaptation.csv, paired.csv, summary.json, adaptation.png, from {args.dir}'s tables")
         return 0
+    if kind == "calibration":
+        from ..bench.adaptation import calibration_report
+
+        out = args.out or os.path.join(args.dir, "report")
+        s = calibration_report(args.dir, out)
+        print(f"wrote {out}/summary.json: " + "; ".join(f"{r['planner']} tau {r['tau']:.4g} (misses {r['miss_rate']:.0%} of {r['infractions']} infractions)" for r in s["rows"]))
+        return 0
     from ..bench.report import build_report
 
     paths = build_report(args.dir, args.out, n_boot=args.n_boot, seed=args.seed, horizon_s=args.horizon)
