@@ -8,6 +8,7 @@ tables from it. Real simulator, real models, real training for the offline check
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import shutil
 import subprocess
@@ -222,15 +223,87 @@ def test_every_published_folder_holds_the_layout():
         assert any(d == r or r in d.parents for r in runs), f"{d}: figures outside any run folder"
 
 
-def test_the_shipped_models_runs_name_the_shipped_checkpoints():
-    shipped = {publish.sha256(default_checkpoint(k)) for k in ("ensemble", "dim", "cil")}
+def _commit_blob_sha256(commit: str, path: str) -> str | None:
+    """sha256 of ``path`` as committed at ``commit`` (None: no such commit or file here)."""
+    r = subprocess.run(["git", "-C", str(ROOT), "show", f"{commit}:{path}"], capture_output=True, timeout=60)
+    return hashlib.sha256(r.stdout).hexdigest() if r.returncode == 0 else None
+
+
+def test_published_runs_name_the_checkpoints_they_used():
+    """A run's models are what its run.json records, not what ships now: each shipped
+    asset a run names has, at the run's commit, the sha256 its run.json gives (git
+    history), so a run stays valid after the assets are replaced; an archived run says
+    what replaced its models."""
+    if subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True).returncode != 0:
+        pytest.skip("not a git checkout: the commits the runs name cannot be read")
+    checked = 0
     for folder in run_folders():
         run = json.loads((folder / "run.json").read_text())
-        hashes = {c["sha256"] for c in run["checkpoints"]}
         if run.get("archived"):
-            assert not hashes & shipped, folder  # archived: models that no longer ship
-        else:
-            assert hashes <= shipped, folder
+            assert run.get("replaced_by"), folder
+        for c in run["checkpoints"]:
+            if not c["path"].startswith(publish.ASSETS) or run.get("dirty") or not run.get("commit"):
+                continue  # a checkpoint outside the assets, or a run with uncommitted changes: its hash alone names it
+            blob = _commit_blob_sha256(run["commit"], c["path"])
+            if blob is not None:
+                assert blob == c["sha256"], (folder, c["role"])
+                checked += 1
+    assert checked >= 10  # the runs' commits are in this history
+
+
+def test_a_run_of_replaced_models_stays_published_until_archived(two_dim_run, tmp_path, capsys):
+    """What happens when the shipped models change after a run: the run still holds the
+    layout and its README section (naming the models it ran) still matches it, so
+    nothing fails; `rip report --readme` says the run waits for its rerun, and `rip report
+    --archive` moves it to benchmarks/archive/ with its run.json saying why."""
+    from rip_core.bench.readme import BEGIN, END
+
+    out, _ = two_dim_run
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# results\n\n{BEGIN}\n{END}\n\nafter the block\n")
+    run_dir = tmp_path / "benchmarks" / "two-dims"
+    run_dir.mkdir(parents=True)
+    for f in LAYOUT_FILES:
+        shutil.copy(out / f, run_dir / f)
+    assert rip_main(["report", str(run_dir), "--n-boot", "20"]) == 0
+    run = json.loads((run_dir / "run.json").read_text())
+    old = "ab" * 32  # the DIM of this run, as if dim.pt had been retrained since
+    for c in run["checkpoints"]:
+        if c.get("method") == "dim@0":
+            c["sha256"] = old
+    publish.write_run(run_dir, run)
+    assert publish.check_folder(run_dir) == []
+    assert [c.get("method") for c in publish.replaced_checkpoints(run)] == ["dim@0"]
+    capsys.readouterr()
+    assert rip_main(["report", "--readme", str(readme)]) == 0
+    said = capsys.readouterr().out
+    assert f"note: {run_dir} ran models that no longer ship (dim abababab)" in said and "rip report --archive" in said
+    text = readme.read_text()
+    assert "benchmarks/two-dims/" in text and "dim `abababab` (dim@0)" in text and "| DIM (mean of 2 seeds) |" in text and text.endswith("after the block\n")
+    assert rip_main(["report", "--readme", str(readme), "--check"]) == 0  # the assets do not enter the block
+    # archived: moved with its files, marked, out of the block
+    assert rip_main(["report", "--archive", str(run_dir)]) == 0
+    moved = tmp_path / "benchmarks" / "archive" / "two-dims"
+    assert not run_dir.exists() and publish.check_folder(moved) == []
+    arch = publish.read_run(moved)
+    assert arch["archived"] is True and "dim `abababab`" in arch["replaced_by"] and {f.name for f in moved.iterdir()} >= {*LAYOUT_FILES, "report"}
+    assert rip_main(["report", "--readme", str(readme), "--check"]) == 2  # the block still shows the run
+    assert rip_main(["report", "--readme", str(readme)]) == 0
+    assert "two-dims" not in readme.read_text() and "note:" not in capsys.readouterr().out
+    # bad archive requests: one line, exit 2, nothing moved
+    shipped = tmp_path / "benchmarks" / "shipped"
+    shutil.copytree(moved, shipped)
+    run = publish.read_run(shipped)
+    run.pop("archived")
+    run["checkpoints"] = [c for c in run["checkpoints"] if c.get("method") != "dim@0"]
+    publish.write_run(shipped, run)
+    for args, needle in ((["--archive", str(moved)], "archived already"), (["--archive", str(shipped)], "still ship"), (["--archive", str(tmp_path / "nothing")], "no run.json"), (["--replaced-by", "x", "--readme", str(readme)], "goes with --archive")):
+        assert rip_main(["report", *args]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0], (args, err)
+    assert shipped.is_dir() and moved.is_dir()
+    assert rip_main(["report", "--archive", str(shipped), "--replaced-by", "a rerun"]) == 0
+    assert publish.read_run(tmp_path / "benchmarks" / "archive" / "shipped")["replaced_by"] == "a rerun"
 
 
 def test_readme_results_block_matches_the_published_runs():
@@ -278,5 +351,7 @@ def test_published_summaries_recompute_from_the_raw_tables(tmp_path):
         elif run["kind"] == "calibration":
             again = calibration_report(folder, tmp_path / folder.name)
             assert again["rows"] == summary["rows"]
+            if publish.replaced_checkpoints(run):
+                continue  # a calibration of an ensemble that no longer ships: not the defaults' source
             for r in again["rows"]:
                 assert DEFAULT_TAUS[r["planner"]] == pytest.approx(r["tau"], abs=0.005), r  # the shipped default is this calibration's

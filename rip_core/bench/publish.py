@@ -281,6 +281,55 @@ def require_folder(folder: str | os.PathLike) -> dict[str, Any]:
     return read_run(folder)
 
 
+#: where the shipped checkpoints live, as run.json paths name them (:func:`display_path`)
+ASSETS = "rip_core/assets/"
+
+
+def replaced_checkpoints(run: dict[str, Any], root: str | os.PathLike = ROOT) -> list[dict[str, Any]]:
+    """The checkpoints of ``run`` (a run.json) that name a shipped asset (a path under
+    :data:`ASSETS`) whose file under ``root`` now has another sha256, or is gone: the run
+    is of models that no longer ship. It stays valid (its run.json names what it used);
+    it waits for its rerun or for :func:`archive_run`."""
+    out = []
+    for c in run.get("checkpoints") or []:
+        path = str(c.get("path") or "")
+        if path.startswith(ASSETS):
+            f = Path(root) / path
+            if not f.is_file() or sha256(f) != c.get("sha256"):
+                out.append(c)
+    return out
+
+
+def archive_run(folder: str | os.PathLike, replaced_by: str | None = None) -> Path:
+    """Move a published run of replaced models to ``archive/`` beside it
+    (``benchmarks/NAME`` -> ``benchmarks/archive/NAME``, or ``archive/NAME-HASH8`` where
+    that is taken), its run.json marked
+    ``archived`` with ``replaced_by`` (what replaced its models) and the date. Nothing
+    else changes: its tables, report and checkpoint hashes stay as they were. Returns the
+    new folder; ``RunFolderError`` (nothing moved) for a folder that does not hold the
+    layout, is archived already, or whose name (also with its first replaced checkpoint's
+    hash, ``NAME-c903a39e``) is taken in the archive."""
+    folder = Path(folder)
+    run = require_folder(folder)
+    if run.get("archived") or folder.parent.name == "archive":
+        raise RunFolderError(f"{folder}: archived already")
+    gone = replaced_checkpoints(run)
+    if not gone and not replaced_by:
+        raise RunFolderError(f"{folder}: its checkpoints still ship; say why it goes to the archive (--replaced-by TEXT)")
+    dest = folder.parent / "archive" / folder.name
+    if dest.exists():  # an earlier run of the same name: this one is told apart by its models
+        dest = dest.with_name(f"{folder.name}-{(gone or run['checkpoints'])[0]['sha256'][:8]}")
+    if dest.exists():
+        raise RunFolderError(f"{dest} exists; move or rename it first")
+    run["archived"] = True
+    run["archived_on"] = time.strftime("%Y-%m-%d", time.gmtime())
+    run["replaced_by"] = replaced_by or "its models no longer ship: " + ", ".join(f"{c['role']} `{c['sha256'][:8]}`" for c in gone) + " were replaced"
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    write_run(folder, run)
+    os.replace(folder, dest)
+    return dest
+
+
 # ----------------------------------------------------------------------------- tables
 
 

@@ -44,6 +44,19 @@ def published_runs(benchmarks: str | Path) -> list[Path]:
     return sorted(runs, key=key)
 
 
+def replaced_runs(benchmarks: str | Path) -> list[tuple[Path, list[dict[str, Any]]]]:
+    """The published runs (:func:`published_runs`) whose models no longer ship, each with
+    the checkpoints that were replaced (``publish.replaced_checkpoints``). Their sections
+    stay in the block, naming the models they ran (a run's figures do not depend on what
+    ships now), until the run is redone or archived (``rip report --archive FOLDER``)."""
+    out = []
+    for folder in published_runs(benchmarks):
+        gone = publish.replaced_checkpoints(publish.read_run(folder))
+        if gone:
+            out.append((folder, gone))
+    return out
+
+
 def _tasks(folder: Path, run: dict) -> int:
     try:
         return int(_summary(folder).get("episodes", {}).get("tasks") or 0) if run.get("kind") == "bench" else 0

@@ -89,8 +89,21 @@ def cmd_bench(args) -> int:
 def cmd_report(args) -> int:
     from ..bench import publish
 
+    if args.archive is not None:
+        if args.dir is not None or args.readme is not None:
+            raise _cli_error("--archive FOLDER is a command of its own: give no DIR or --readme with it")
+        try:
+            dest = publish.archive_run(args.archive, args.replaced_by)
+        except publish.RunFolderError as e:
+            raise _cli_error(str(e)) from None
+        print(f"moved {args.archive} to {dest} (run.json: archived; {publish.read_run(dest)['replaced_by']}); next: rip report --readme README.md")
+        return 0
+    if args.replaced_by is not None:
+        raise _cli_error("--replaced-by goes with --archive FOLDER")
     if args.readme is not None:
-        from ..bench.readme import update_readme
+        from pathlib import Path
+
+        from ..bench.readme import replaced_runs, update_readme
 
         changed = update_readme(args.readme, check=args.check)
         if args.check:
@@ -99,6 +112,9 @@ def cmd_report(args) -> int:
             print(f"{args.readme}: the results block matches the published runs")
         else:
             print(f"{args.readme}: results block {'rewritten' if changed else 'unchanged'}")
+        for folder, gone in replaced_runs(Path(args.readme).parent / "benchmarks"):
+            models = ", ".join(f"{c['role']} {c['sha256'][:8]}" for c in gone)
+            print(f"note: {folder} ran models that no longer ship ({models}); its section names them. Rerun it, or move it with `rip report --archive {folder}`")
         return 0
     if args.dir is None:
         raise _cli_error("give a run folder (rip report DIR) or --readme README.md")
@@ -185,6 +201,8 @@ def register(sub) -> None:
     s.add_argument("dir", nargs="?", default=None, help="a run folder: `rip bench --out` (also `rip eval-offline --out`, `rip adapt --out`: their own reports)")
     s.add_argument("--readme", default=None, metavar="README.md", help="rewrite README.md's results block (between its results markers) from the published runs under benchmarks/ (their report/summary.json)")
     s.add_argument("--check", action="store_true", help="with --readme: change nothing; exit 2 if the block differs from what the runs give")
+    s.add_argument("--archive", default=None, metavar="FOLDER", help="move a published run of replaced models (benchmarks/NAME) to benchmarks/archive/NAME, its run.json marked archived; then rerun `rip report --readme README.md`")
+    s.add_argument("--replaced-by", default=None, metavar="TEXT", help="with --archive: what replaced its models (default: the replaced checkpoints' hashes)")
     s.add_argument("--out", default=None, help="report folder (default: DIR/report)")
     s.add_argument("--n-boot", type=int, default=1000, help="bootstrap resamples for the standard errors (default 1000)")
     s.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
