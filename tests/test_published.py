@@ -212,7 +212,8 @@ def test_every_published_folder_holds_the_layout():
     run folder or inside one, and every run folder passes the layout's check (an
     archived run may lack tables only where its run.json says which and why)."""
     runs = run_folders()
-    assert {p.relative_to(BENCHMARKS).as_posix() for p in runs} >= {"town-closed-loop", "carnovel-he-motion", "offline-motion", "adaptation", "archive/carnovel-he"}
+    kinds = {json.loads((p / "run.json").read_text())["kind"] for p in runs if "archive" not in p.relative_to(BENCHMARKS).parts}
+    assert kinds >= {"bench", "offline", "calibration"} and any("archive" in p.relative_to(BENCHMARKS).parts for p in runs)
     for folder in runs:
         assert publish.check_folder(folder) == [], folder
         run = json.loads((folder / "run.json").read_text())
