@@ -356,3 +356,36 @@ def test_published_summaries_recompute_from_the_raw_tables(tmp_path):
                 continue  # a calibration of an ensemble that no longer ships: not the defaults' source
             for r in again["rows"]:
                 assert DEFAULT_TAUS[r["planner"]] == pytest.approx(r["tau"], abs=0.005), r  # the shipped default is this calibration's
+
+
+def test_rip_calibrate_publishes_a_calibration_folder(tmp_path, capsys):
+    """`rip calibrate --publish DIR` writes the calibration layout (run.json naming the
+    ensemble by sha256, the scores, report/summary.json), a second planner joins the same
+    folder, and `rip report DIR` recomputes the same tau. Reuses the published scores, so
+    nothing is driven."""
+    cal = next(f for f in run_folders() if json.loads((f / "run.json").read_text())["kind"] == "calibration" and not json.loads((f / "run.json").read_text()).get("archived"))
+    files = publish.read_run(cal)["tables"]
+    out = tmp_path / "cal"
+    for planner, f in files.items():
+        assert rip_main(["calibrate", "--method", "miss", "--scores", str(cal / f), "--planner", planner, "--publish", str(out)]) == 0
+        printed = float(capsys.readouterr().out.split("tau = ", 1)[1].split()[0])
+        rows = {r["planner"]: r for r in json.loads((out / "report" / "summary.json").read_text())["rows"]}
+        assert rows[planner]["tau"] == pytest.approx(printed, rel=1e-3)
+    assert publish.check_folder(out) == []
+    run = publish.read_run(out)
+    assert run["kind"] == "calibration" and set(run["tables"]) == set(files) and len(run["commands"]) == len(files) and run["scores_from"]
+    assert [c["sha256"] for c in run["checkpoints"]] == [publish.sha256(default_checkpoint("ensemble"))]
+    first = json.loads((out / "report" / "summary.json").read_text())
+    shutil.rmtree(out / "report")
+    assert rip_main(["report", str(out)]) == 0
+    again = json.loads((out / "report" / "summary.json").read_text())
+    published = {r["planner"]: r["tau"] for r in json.loads((cal / "report" / "summary.json").read_text())["rows"]}
+    assert again["rows"] == first["rows"] and {r["planner"]: r["tau"] for r in again["rows"]} == pytest.approx(published)
+    capsys.readouterr()
+    bench = tmp_path / "bench"
+    bench.mkdir()
+    (bench / "run.json").write_text(json.dumps({"kind": "bench"}))
+    for args, needle in ((["--method", "quantile", "--publish", str(tmp_path / "q")], "--publish needs --method miss"), (["--method", "miss", "--scores", str(cal / next(iter(files.values()))), "--publish", str(bench)], "not a calibration")):
+        assert rip_main(["calibrate", *args]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0], (args, err)

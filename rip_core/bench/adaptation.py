@@ -529,6 +529,50 @@ def report_from_folder(folder, out=None) -> dict[str, Any]:
     return {"rows": rows, "paired": pairs}
 
 
+def publish_calibration(out, scores: dict[str, Any], *, planner: str, checkpoint_path, calibration: dict[str, Any], command: str, seed: int, episodes: int, wall_s: float | None, cpu_s: float | None, scores_from: str | None = None) -> dict[str, Any]:
+    """``rip calibrate --publish OUT``: the scores of one planner as a calibration run
+    folder (``rip_core.bench.publish``, kind ``calibration``): ``OUT/calibration_scores_PLANNER.json``
+    and run.json, then ``OUT/report/summary.json`` (:func:`calibration_report`). A second
+    planner calibrated into the same folder joins it (its table and command added) when the
+    ensemble and the calibration settings are the same; otherwise ``RunFolderError``.
+    Returns the report's summary."""
+    import json
+
+    from . import publish
+
+    out = Path(out)
+    ck = publish.checkpoint("ensemble", checkpoint_path, methods=[scores.get("agent")])
+    name = f"calibration_scores_{planner}.json"
+    if (out / "run.json").is_file():
+        run = publish.read_run(out)
+        if run.get("kind") != "calibration":
+            raise publish.RunFolderError(f"--publish {out}: holds a {run.get('kind')} run, not a calibration; use another folder")
+        if [c["sha256"] for c in run["checkpoints"]] != [ck["sha256"]] or run.get("calibration") != calibration or run.get("seeds", {}).get("seed") != seed:
+            raise publish.RunFolderError(f"--publish {out}: holds a calibration of another ensemble or with other settings; use another folder")
+        tables, by_table = dict(run["tables"]), dict(zip(run["tables"], run.get("commands", [])))
+        wall = (run.get("wall_s") or 0.0) + (wall_s or 0.0)
+        cpu = None if run.get("cpu_s") is None or cpu_s is None else run["cpu_s"] + cpu_s
+        title = run.get("title")
+    else:
+        if out.is_dir() and any(out.iterdir()):
+            raise publish.RunFolderError(f"--publish {out}: folder exists, is not empty and holds no run.json; use another folder")
+        tables, by_table, wall, cpu, title = {}, {}, wall_s, cpu_s, "AdaRIP's tau for the shipped ensemble"
+    tables[planner], by_table[planner] = name, command  # one table and command per planner: a rerun of one replaces its own
+    commands = [by_table.get(t, "") for t in tables]
+    out.mkdir(parents=True, exist_ok=True)
+    publish.write_json(out / name, scores)
+    rec = publish.run_record(
+        "calibration", title=title, command=commands[0], commands=commands, checkpoints=[ck],
+        seeds={"seed": seed, "episodes": f"seeds {CALIBRATION_SEED_BASE} + 1000 * seed + i, i < {episodes}, of each calibration task (rip_core.bench.adaptation.CALIBRATION_SEED_BASE)"},
+        trials=episodes, wall_s=wall, cpu_s=cpu, calibration=calibration,
+    )  # fmt: skip
+    rec["tables"] = tables
+    if scores_from:
+        rec["scores_from"] = scores_from
+    publish.write_run(out, rec)
+    return calibration_report(out)
+
+
 def calibration_report(folder, out=None) -> dict[str, Any]:
     """``rip report`` of a calibration folder (kind ``calibration``: ``rip calibrate
     --save-scores`` files named in run.json's ``tables``, one per planner): tau for the

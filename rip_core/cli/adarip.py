@@ -149,7 +149,12 @@ def cmd_calibrate(args) -> int:
     from .. import adarip
     from ..bench import adaptation
 
+    from ..bench.publish import Clock
+
+    clock = Clock()
     torch.set_num_threads(max(1, args.threads))
+    if args.publish and args.method != "miss":
+        raise _cli_error("--publish needs --method miss (the published tau is the miss-rate one, from the validation episodes)")
     if not 0.0 <= args.alpha <= 1.0:
         raise _cli_error(f"--alpha must be in [0, 1], got {args.alpha}")
     if not 0.0 <= args.miss_rate <= 1.0:
@@ -198,6 +203,19 @@ def cmd_calibrate(args) -> int:
     if args.save_scores:
         Path(args.save_scores).parent.mkdir(parents=True, exist_ok=True)
         Path(args.save_scores).write_text(json.dumps(scores))
+    if args.publish:
+        from ..bench import publish
+        from ..learn.checkpoint import default_checkpoint
+
+        try:
+            summary = adaptation.publish_calibration(
+                args.publish, scores, planner=scores.get("planner") or args.planner, checkpoint_path=args.model or default_checkpoint("ensemble"),
+                calibration={"method": "miss", "miss_rate": args.miss_rate, "window_s": args.window}, command=publish.command_line(),
+                seed=args.seed, episodes=args.episodes, wall_s=clock.wall_s, cpu_s=clock.cpu_s, scores_from=args.scores,
+            )  # fmt: skip
+        except publish.RunFolderError as e:
+            raise _cli_error(str(e)) from None
+        print(f"published to {args.publish}: " + "; ".join(f"{r['planner']} tau {r['tau']:.4g}" for r in summary["rows"]))
     out: dict = {"method": args.method}
     id_u = np.asarray(scores.get("town_val_u") or [], dtype=float)
     inf_scores = np.concatenate([adarip.infraction_scores(e["t"], e["u"], [i["t"] for i in e["infractions"]], args.window) for e in scores["episodes"]]) if scores["episodes"] else np.zeros(0)
@@ -427,6 +445,7 @@ def register(sub) -> None:
     s.add_argument("--max-seconds", type=float, default=None, help="cap on simulated seconds per validation episode")
     s.add_argument("--scores", default=None, metavar="FILE", help="reuse recorded scores (from --save-scores) instead of planning/driving")
     s.add_argument("--save-scores", default=None, metavar="FILE", help="write the scores (u per decision, infraction times) as JSON")
+    s.add_argument("--publish", default=None, metavar="DIR", help="with --method miss: write the scores as a published calibration run folder (run.json, the scores, report/summary.json); a second planner calibrated into the same DIR joins it")
     s.add_argument("--json", action="store_true", help="print the result as one JSON line")
     _add_agent_options(s)
     s.set_defaults(func=cmd_calibrate)
