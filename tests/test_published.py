@@ -289,6 +289,7 @@ def test_a_run_of_replaced_models_stays_published_until_archived(two_dim_run, tm
     arch = publish.read_run(moved)
     assert arch["archived"] is True and "dim `abababab`" in arch["replaced_by"] and {f.name for f in moved.iterdir()} >= {*LAYOUT_FILES, "report"}
     assert rip_main(["report", "--readme", str(readme), "--check"]) == 2  # the block still shows the run
+    capsys.readouterr()
     assert rip_main(["report", "--readme", str(readme)]) == 0
     assert "two-dims" not in readme.read_text() and "note:" not in capsys.readouterr().out
     # bad archive requests: one line, exit 2, nothing moved
@@ -348,7 +349,10 @@ def test_published_summaries_recompute_from_the_raw_tables(tmp_path):
         elif run["kind"] == "offline":
             again = report_from_folder(folder, tmp_path / folder.name)
             for k in ("forecasting", "separation", "density"):
-                assert again[k] == pytest.approx(summary[k]), (folder, k)
+                assert len(again[k]) == len(summary[k]) > 0, (folder, k)
+                for a, b in zip(again[k], summary[k]):  # rows of a table: its text cells equal, its numbers close
+                    assert a.keys() == b.keys() and {c: v for c, v in a.items() if isinstance(v, str)} == {c: v for c, v in b.items() if isinstance(v, str)}, (folder, k)
+                    assert {c: v for c, v in a.items() if not isinstance(v, str)} == pytest.approx({c: v for c, v in b.items() if not isinstance(v, str)}, nan_ok=True), (folder, k, a)
         elif run["kind"] == "calibration":
             again = calibration_report(folder, tmp_path / folder.name)
             assert again["rows"] == summary["rows"]
