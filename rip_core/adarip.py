@@ -178,6 +178,13 @@ class PersonConfig:
     # (about 0.55 m/s2 at 10 m/s) instead of holding speed; acc_max stays the net full throttle
     rolling_acc: float = 0.3
     drag_per_m: float = 0.0025
+    # the road's speed limit: the throttle pushes the car no faster than the lane's limit
+    # x (1 + speed_margin) (``speed_cap``); near the cap it gives cap_gain x (cap - v), so a
+    # held throttle settles at the cap, and above it (a slower lane ahead) it slows the car
+    # by at most cap_brake [m/s2]. The brake and steering stay the person's. None: no cap.
+    speed_margin: "float | None" = 0.1
+    cap_gain: float = 2.0  # 1/s
+    cap_brake: float = 2.0  # m/s2
 
 
 class PersonExpert:
@@ -185,11 +192,14 @@ class PersonExpert:
     the episode's thread calls ``control``. Thread-safe.
 
     ``answered`` is False from ``begin()`` (a query or takeover starting) until the first
-    ``set_input``; until then ``control`` returns None (AdaRIP falls back to braking and
-    reports ``waiting``). After that the latest input holds until the next one, or until
-    ``release_s`` passes without one (then all keys count as released: throttle 0, steer
-    0). Rolling resistance and drag act on every command, so a released throttle slows
-    the car. ``history`` keeps the last inputs as (unix time, throttle, steer).
+    ``set_input`` that moves a control (an all-zero input is nobody touching a key: it
+    answers nothing; ``let_go`` answers with neutral controls on purpose); until then
+    ``control`` returns None (AdaRIP falls back to braking and reports ``waiting``). After
+    that the latest input holds until the next one, or until ``release_s`` passes without
+    one (then all keys count as released: throttle 0, steer 0). Rolling resistance and drag
+    act on every command, so a released throttle slows the car; the throttle stops pushing
+    at the lane's speed limit plus ``speed_margin`` (``speed_cap``). ``history`` keeps the
+    last inputs as (unix time, throttle, steer).
     """
 
     name = "person"
@@ -223,9 +233,17 @@ class PersonExpert:
         with self._lock:
             self._input = (t, s)
             self._input_at = time.monotonic()
-            self._answered = True
+            self._answered = self._answered or t != 0.0 or s != 0.0
             self.inputs += 1
             self.history.append((time.time(), t, s))
+
+    def let_go(self) -> None:
+        """Answer with neutral controls (throttle 0, steer 0): a hand-back with no answer yet,
+        so that the next decision can end the query with RIP's plan."""
+        with self._lock:
+            self._input = (0.0, 0.0)
+            self._input_at = time.monotonic()
+            self._answered = True
 
     @property
     def answered(self) -> bool:
@@ -260,7 +278,17 @@ class PersonExpert:
         v = float(world.ego.speed) if world is not None else 0.0
         if t <= 0.0 and v > 0.05:  # coasting or braking (at rest nothing pushes back: no reversing)
             acc -= cfg.rolling_acc + cfg.drag_per_m * v * v
+        cap = self.speed_cap(world)
+        if t > 0.0 and cap is not None:  # the throttle obeys the road: settle at the cap
+            acc = max(min(acc, cfg.cap_gain * (cap - v)), -cfg.cap_brake)
         return float(acc), float(s * cfg.steer_max)
+
+    def speed_cap(self, world) -> "float | None":
+        """The fastest the throttle drives [m/s]: the speed limit of the lane the car is on
+        x (1 + ``speed_margin``); None without a world or with ``speed_margin`` None."""
+        if world is None or self.cfg.speed_margin is None:
+            return None
+        return float(world.ego.lane.speed_limit) * (1.0 + float(self.cfg.speed_margin))
 
 
 class PersonOrAutopilot:
@@ -339,6 +367,10 @@ class AdaRIPConfig:
             ``buffer_policy`` decides. The dashboard sets ``DEFAULT_BUFFER_CAP``.
         buffer_policy: "oldest" (the oldest demonstration goes out) or "reservoir" (B stays
             a uniform sample of every demonstration seen, seeded by ``seed``).
+        keep_crashes: False (the default): a person's decision whose label horizon ends in
+            a collision or leaving the road is not a demonstration of driving, and stays out
+            of B (``counters['crash_labels']`` counts them, ``crash_steps`` names them);
+            True: it goes in like any other.
     """
 
     tau: float = DEFAULT_TAU
@@ -360,6 +392,7 @@ class AdaRIPConfig:
     seed: int = 0
     buffer_cap: int | None = None  # the paper's B is unbounded; the dashboard caps it (DEFAULT_BUFFER_CAP)
     buffer_policy: str = "oldest"
+    keep_crashes: bool = False
 
     def __post_init__(self) -> None:
         if self.buffer_cap is not None and (isinstance(self.buffer_cap, bool) or not isinstance(self.buffer_cap, int) or self.buffer_cap < 1):
@@ -463,7 +496,7 @@ class AdaRIPAgent:
         self.versions: list[dict[str, Any]] = [{"version": 0, "buffer_size": 0, "what": "as loaded"}]
         self.decisions: list[dict[str, Any]] = []  # one per decision (this episode)
         self.counters: dict[str, Any] = {k: 0 for k in ("queries", "takeovers", "expert_steps", "fallback_steps", "steps", "decisions", "updates", "labels", "episodes")}
-        self.counters.update(intervention_rate=0.0, buffer_size=0, buffer_dropped=0)
+        self.counters.update(intervention_rate=0.0, buffer_size=0, buffer_dropped=0, crash_labels=0)
         self.last_result = None
         self.queried = False  # the last plan() started a query (StepRecord.query)
         self._completed_since_update = 0  # queries completed (labels in) since the last update
@@ -481,6 +514,7 @@ class AdaRIPAgent:
         self._pending: list[_Pending] = []
         self._open_segments: set[int] = set()  # ended segments whose labels are not all in
         self._last_obs = None
+        self.crash_steps: list[int] = []  # this episode's decisions left out of B: their horizon crashed
 
     def reset(self, world=None) -> None:
         """A new episode (``Episode.reset`` calls this): RIP drives; unfinished labels of the
@@ -641,10 +675,13 @@ class AdaRIPAgent:
             if y is None:
                 keep.append(p)
                 continue
-            if self.cfg.label_rule == "expert":
-                span = episode.records[p.step : p.step + episode.label_horizon]
-                if any(not r.expert for r in span):
-                    continue
+            span = episode.records[p.step : p.step + episode.label_horizon]
+            if self.cfg.label_rule == "expert" and any(not r.expert for r in span):
+                continue
+            if not self.cfg.keep_crashes and _crashed(span):
+                self.crash_steps.append(p.step)
+                self.counters["crash_labels"] += 1
+                continue
             # at the episode's end a label is driven only partly: the recording keeps the
             # mask; the buffer takes the filled label (last driven position held)
             y, _valid = fill_label(y)
@@ -773,6 +810,13 @@ class AdaRIPAgent:
             raise AdaRIPError("the RIP agent has no EgoNormaliser to store with the checkpoint")
         meta = {"normalisation": norm.to_dict(), "adarip": {"config": self.cfg.to_dict(), "model_version": self.model_version, "versions": self.versions, "counters": dict(self.counters)}}
         return save_checkpoint(path, self.rip.model, meta)
+
+
+def _crashed(span) -> bool:
+    """A person drove some step of ``span`` (records) into a collision or off the road."""
+    from .world.monitor import TERMINAL_KINDS
+
+    return any(r.driver == "person" and any(k in TERMINAL_KINDS for k in r.infractions) for r in span)
 
 
 def _normaliser(ego_norm):

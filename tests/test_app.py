@@ -336,7 +336,7 @@ def test_demo_tour_goes_town_ood_adapted_and_ends_with_a_summary(client):
     tour = st["demo_tour"]
     assert [e["stage"] for e in tour["log"]] == ["town", "ood", "adapted"] and tour["summary"]
     assert all(e["u_median"] is not None and e["decisions"] >= 2 for e in tour["log"])
-    assert st["mode"] == "done" and st["reason"].startswith("Demo over:") and "median u" in st["reason"]
+    assert st["mode"] == "done" and st["reason"].startswith("the Demo is over") and "median u" in tour["summary"]
     assert st["episode_index"] == 2  # three episodes, the last one stays on screen
     client.delete(f"/api/sessions/{sid}")
 

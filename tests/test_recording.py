@@ -123,7 +123,8 @@ def test_takeover_driven_to_the_episode_end_is_labelled_through_the_end(tmp_path
     from app.session import LiveSession, ModelCache, SessionConfig
     from rip_core.loop.episode import PRE_INTERVENTION_S
 
-    s = LiveSession(SessionConfig(task="Town-v0", seed=0, samples_per_member=2, query="off"), ModelCache(), tmp_path)
+    # keep_crashes: the drive ends off the road, and the buffer keeps those decisions too
+    s = LiveSession(SessionConfig(task="Town-v0", seed=0, samples_per_member=2, query="off", keep_crashes=True), ModelCache(), tmp_path)
     try:
         for _ in range(6):  # RIP drives a little first: its decisions before the takeover
             s.step_decision()

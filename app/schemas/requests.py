@@ -39,6 +39,7 @@ class SessionCreate(BaseModel):
     adapt_steps: int = Field(60, ge=1, le=2000)
     name: Optional[str] = Field(None, max_length=128, pattern=NAME_PATTERN, description="recording folder name: ASCII letters, digits, '.', '_', '-'; starts with a letter or digit; no '..'")
     record: bool = True
+    keep_crashes: bool = Field(False, description="AdaRIP's buffer keeps a person's decisions whose 4 s ended in a collision or off the road (default: left out)")
 
     @field_validator("operator")
     @classmethod
@@ -71,7 +72,9 @@ class ResetRequest(BaseModel):
 
 class ControlInput(BaseModel):
     """A person's command: throttle in [-1, 1] (negative brakes), steer in [-1, 1]
-    (positive turns left on the dashboard)."""
+    (positive turns left on the dashboard). An all-zero input does not answer a query or a
+    takeover (nobody pressed a key); the throttle drives no faster than the state's
+    ``speed_cap``."""
 
     model_config = ConfigDict(extra="forbid", strict=True)
     throttle: float = Field(..., ge=-1.0, le=1.0, allow_inf_nan=False)

@@ -28,7 +28,7 @@ class PilotInfo(_Out):
 class Event(_Out):
     """One entry of the event log."""
 
-    kind: str = Field(description="query | takeover | intervention | hand_back | infraction | episode_end")
+    kind: str = Field(description="query | takeover | intervention | hand_back | infraction | episode_end | crash_labels (a person's decisions before a crash, left out of AdaRIP's buffer)")
     step: int = Field(description="control step within the episode")
     t: float = Field(description="simulated time [s]")
     driver: str = Field(description="who drove that step")
@@ -123,6 +123,19 @@ class TourState(_Out):
     adapting: bool
 
 
+class AdaptRun(_Out):
+    """What "Adapt now" (or the Demo's update) is fine-tuning."""
+
+    since: float = Field(description="unix time it started")
+    seconds: float = Field(description="how long it has run")
+    demonstrations: int = Field(description="the buffer it learns from")
+    members: int = Field(description="ensemble members fine-tuned (all at once)")
+    steps: int = Field(description="optimiser steps")
+    replay: bool = Field(description="Town demonstrations mixed in (limits forgetting)")
+    version: int = Field(description="the model version it makes")
+    resume: Optional[str] = Field(description="the mode the session goes back to when it is done (null: stays paused)")
+
+
 class _Shown(_Out):
     """What both kinds show of the step the scene draws."""
 
@@ -174,6 +187,11 @@ class LiveState(_Shown):
     counters: dict[str, Union[int, float]]
     adapt_error: Optional[str]
     timings: dict[str, float] = Field(description="the last step's split: simulate_ms, plan_ms, draw_ms, record_ms")
+    adapt_run: Optional[AdaptRun] = Field(description="AdaRIP's update in progress (the session holds still meanwhile), null when none runs")
+    control_seq: int = Field(description="+1 at every change of who drives (takeover, hand-back, query, an answer, an episode's start and end)")
+    keep_crashes: bool = Field(description="AdaRIP's buffer keeps a person's decisions that drove into a crash (default: left out; counters.crash_labels counts them)")
+    speed_limit: float = Field(description="the speed limit of the lane the car is on [m/s]")
+    speed_cap: Optional[float] = Field(description="the fastest a person's throttle drives here [m/s]: the limit plus PersonConfig.speed_margin")
     recording: Optional[str]
     demo: bool
     inspecting: Optional[int] = Field(description="the decision shown instead of the present (a timeline click)")

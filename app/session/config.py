@@ -35,6 +35,7 @@ class SessionConfig:
     buffer_cap: int | None = None  # AdaRIP buffer cap (None: rip_core.adarip.DEFAULT_BUFFER_CAP); `rip serve --adarip-buffer`
     buffer_policy: str = "oldest"  # past the cap: oldest | reservoir
     record_candidates: int | None = None  # candidates kept per recorded step (None: all); `rip serve --record-candidates`
+    keep_crashes: bool = False  # AdaRIP's buffer keeps a person's decisions that drove into a crash (AdaRIPConfig.keep_crashes)
 
 
 class ModelCache:
@@ -71,7 +72,7 @@ def agent_spec(cfg: SessionConfig):
         # the Demo's queries last at least one plan horizon, so that each one leaves
         # demonstrations for the tour's update (a shorter query labels nothing)
         min_query = DEMO_MIN_QUERY_S if cfg.demo else 0.0
-        ada = AdaRIPConfig(query=cfg.query, update="manual", steps=cfg.adapt_steps, seed=cfg.seed, tau=tau, min_query_s=min_query, **buffer_kwargs(cfg))
+        ada = AdaRIPConfig(query=cfg.query, update="manual", steps=cfg.adapt_steps, seed=cfg.seed, tau=tau, min_query_s=min_query, keep_crashes=cfg.keep_crashes, **buffer_kwargs(cfg))
     return AgentSpec(name, planner=cfg.planner, planner_kwargs=kw, seed=cfg.seed, operator=cfg.operator, K=cfg.K, adarip=ada)
 
 

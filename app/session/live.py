@@ -58,6 +58,12 @@ class LiveSession(Listeners, ScenePicks):
         self.reason = ""
         self.adapting = False
         self.adapt_error: str | None = None
+        self.adapt_run: dict | None = None  # the update in progress (the page's progress line)
+        self._adapt_resume: str | None = None  # the mode the session goes back to after it
+        self._after_wait = "paused"  # the mode a wait for the driver goes back to
+        # +1 at every change of who has the wheel (takeover, hand-back, a query, an answer,
+        # an episode's start and end): the page drops its held keys at each one
+        self.control_seq = 0
         self.last_plan = None  # PlanResult of the last decision
         self.picked: dict | None = None
         self.events: list[dict] = []  # queries, takeovers, hand-backs, infractions, episode ends (over episodes)
@@ -124,6 +130,11 @@ class LiveSession(Listeners, ScenePicks):
         """The run loop waits (the tour's update runs)."""
         return False
 
+    def _control_changed(self) -> None:
+        """Who drives changed: the count the page compares, and no stale input carried over
+        (the person's next answer must be a key pressed from now on)."""
+        self.control_seq += 1
+
     def _after_episode(self, why: str, who: str) -> None:
         """The episode ended by itself and is recorded: say so and stop."""
         self.mode = "done"
@@ -143,6 +154,10 @@ class LiveSession(Listeners, ScenePicks):
     def _begin_episode(self) -> None:
         ep = self.episode
         self._ended = False  # _end_episode() ends this episode once (reset after done must not count it again)
+        self._crash_labels = self.ada.counters["crash_labels"] if self.ada is not None else 0
+        if self.person is not None:
+            self.person.begin()  # a key held into the last episode drives nothing in this one
+        self._control_changed()
         self.picked = None
         self.last_plan = None
         self.last_label_world = None
@@ -222,6 +237,9 @@ class LiveSession(Listeners, ScenePicks):
             self.timeline.end(self.last_row, why)
         self.last_end = {"why": why, "driver": who, "episode_index": int(self.episode_index), "t": round(float(self.episode.world.t), 2), "task": self.episode.world.task.short_id}
         self._end_episode(end=self.last_end)
+        if self.person is not None:
+            self.person.begin()
+        self._control_changed()
         self._after_episode(why, who)
 
     # -- stepping -----------------------------------------------------------------------
@@ -239,8 +257,11 @@ class LiveSession(Listeners, ScenePicks):
             ep = self.episode
             if ep.done:
                 raise SessionError("the episode is over: reset the session (or the next demo task starts)")
+            if self.adapting:
+                raise SessionError("AdaRIP's update is running: the session goes on when it is done")
             if self.ada is not None and self.ada.waiting:
                 raise SessionError("waiting for the person to answer AdaRIP's query (drive, or hand back)")
+            self._keep_answered_query()
             self.inspecting = self._inspected_row = None  # back to the present
             if self.person is not None:
                 self.person.step_started()  # the age of the person's input is judged now (250 ms: released)
@@ -266,14 +287,36 @@ class LiveSession(Listeners, ScenePicks):
             if self._episode_over():
                 self._finish_episode()
             elif self.ada is not None and self.ada.waiting:
-                self.mode = "waiting"
-                self.reason = self._waiting_reason()
+                self._wait_for_driver()
             self.notify()
             return dict(self.timings)
 
+    def _wait_for_driver(self) -> None:
+        """AdaRIP waits for a person's first input: hold, and go back to running or paused
+        (as before the wait) once they answer or hand back."""
+        if self.mode != "waiting":
+            self._after_wait = "running" if self.mode == "running" else "paused"
+        self.mode = "waiting"
+        self.reason = self._waiting_reason()
+
+    def _end_wait(self) -> None:
+        if self.mode == "waiting":
+            self.mode = self._after_wait
+            self.reason = ""
+
     def _waiting_reason(self) -> str:
-        q = bool(self.ada.decisions) and self.ada.decisions[-1].get("mode") == "query"
-        return "AdaRIP asks a person to drive (u > tau): take the wheel, or hand back" if q else "waiting for the driver's first input"
+        if self.ada.mode == "query":
+            return "AdaRIP asks a person to drive (u > tau): press a drive key to take the wheel, or hand back"
+        return "waiting for the driver's first input (press a drive key)"
+
+    def _keep_answered_query(self) -> None:
+        """A person who answered AdaRIP's query (a key pressed) keeps the wheel until they
+        hand back: the query becomes their takeover, so the hand-back hysteresis (u below
+        tau_exit for min_handback_s) never takes it from under a held key."""
+        a = self.ada
+        if a is not None and a.mode == "query" and isinstance(a.expert, PersonExpert) and a.expert.answered:
+            a.take_over()
+            self._control_changed()
 
     def _after_step(self, rec) -> None:
         """Read the step's record: its row (written, drawn, shown), its events, the labels
@@ -294,6 +337,12 @@ class LiveSession(Listeners, ScenePicks):
         self._infractions.update(infractions_of(row))
         if rec.intervention_end and self.ada is not None and isinstance(self.ada.expert, PersonOrAutopilot):
             self.ada.expert.person_active = False  # the wheel is back: the next query is the autopilot's
+        if rec.query or rec.intervention_start or rec.intervention_end:
+            self._control_changed()
+        if self.ada is not None and self.ada.counters["crash_labels"] > self._crash_labels:
+            n = self.ada.counters["crash_labels"] - self._crash_labels
+            self._crash_labels = self.ada.counters["crash_labels"]
+            self._event("crash_labels", row, what=f"{n} decision{'s' if n > 1 else ''} before the crash left out of the AdaRIP buffer")
         if self.writer is not None:
             self.writer.append(row)
             if rec.intervention_start and rec.driver in ("person", "fallback"):  # Sirius: the decisions that led to a person driving
@@ -325,6 +374,7 @@ class LiveSession(Listeners, ScenePicks):
             self._restart(seed, task)
             self.mode = "paused"
             self.reason = ""
+            self._adapt_resume = None
             self.notify()
 
     def run(self, rate_hz: float | None = None) -> None:
@@ -333,6 +383,10 @@ class LiveSession(Listeners, ScenePicks):
                 self.cfg.rate_hz = float(rate_hz)
             if self.episode.done:
                 raise SessionError("the episode is over: reset the session first")
+            if self.adapting:  # it runs once the update is done
+                self._adapt_resume = "running"
+                self.notify()
+                return
             self.mode = "running"
             self.reason = ""
             self._wake.set()
@@ -342,7 +396,8 @@ class LiveSession(Listeners, ScenePicks):
         with self.lock:
             if self.mode in ("running", "waiting"):
                 self.mode = "paused"
-            self.reason = reason
+            self._adapt_resume = None  # paused by hand: it stays paused after an update
+            self.reason = reason if reason or not self.adapting else self.reason
             self.notify()
 
     def _loop(self) -> None:
@@ -358,17 +413,17 @@ class LiveSession(Listeners, ScenePicks):
                 continue
             if self.mode == "running" and self.ada is not None and self.ada.waiting:
                 with self.lock:
-                    self.mode = "waiting"
-                    self.reason = self._waiting_reason()
+                    self._wait_for_driver()
                     self.notify()
             if self.mode == "waiting":
                 if self.ada is not None and self.ada.waiting:
                     time.sleep(0.02)
                     continue
                 with self.lock:
-                    if self.mode == "waiting":
-                        self.mode = "running"
-                        self.reason = ""
+                    self._end_wait()
+                    if self.mode != "running":
+                        self.notify()
+                        continue
             try:
                 self.step_decision(only_if_running=True)
             except SessionError as e:
@@ -404,21 +459,23 @@ class LiveSession(Listeners, ScenePicks):
                     expert.person.begin()  # the autopilot is answering a query: the person takes its place
                 expert.person_active = True
             self.ada.take_over()
-            if self.mode == "running":
-                self.mode = "waiting"
-                self.reason = "waiting for the driver's first input"
+            self._control_changed()
+            if self.mode == "running" and self.ada.waiting:
+                self._wait_for_driver()
             self.notify()
 
     def hand_back(self) -> None:
         with self.lock:
             if self.ada is None:
                 raise SessionError("no takeover to end")
+            was = self.ada.intervening
             self.ada.hand_back()
             if self.ada.waiting and self.person is not None:
                 # nobody answered: end the query at the next decision with RIP's plan
-                self.person.set_input(0.0, 0.0)
-            if self.mode == "waiting":
-                self.mode = "running" if self.reason.startswith(("AdaRIP", "waiting")) else "paused"
+                self.person.let_go()
+            if was:
+                self._control_changed()
+            self._end_wait()
             self.notify()
 
     def set_input(self, throttle: Any, steer: Any) -> None:
@@ -437,10 +494,14 @@ class LiveSession(Listeners, ScenePicks):
                 self.person.begin()
                 self.mode = "paused"
                 self.reason = "the driver's connection was lost during a takeover: paused"
+                self._adapt_resume = None
+                self._control_changed()
             self.notify()
 
     def adapt(self, background: bool = True) -> None:
-        """Run AdaRIP's update on the buffer (the model version increments when done)."""
+        """Run AdaRIP's update on the buffer (the model version increments when done). The
+        session holds still meanwhile (a car driven by nobody would roll on) and goes back
+        to running, or waiting, when it is done; ``adapt_run`` says what it fine-tunes."""
         if self.ada is None:
             raise SessionError("no AdaRIP buffer for this agent")
         with self.lock:
@@ -450,6 +511,15 @@ class LiveSession(Listeners, ScenePicks):
                 raise SessionError("the buffer is empty: take over and drive first (each step of a takeover becomes a demonstration after 4 s)")
             self.adapting = True
             self.adapt_error = None
+            self._adapt_resume = {"running": "running", "waiting": self._after_wait}.get(self.mode)
+            if self._adapt_resume == "paused":
+                self._adapt_resume = None
+            if self.mode in ("running", "waiting"):
+                self.mode = "paused"
+            self.reason = ""
+            cfg = self.ada.cfg
+            self.adapt_run = {"since": time.time(), "demonstrations": len(self.ada.buffer), "members": self.num_members, "steps": int(cfg.steps),
+                              "replay": self.ada.replay is not None and cfg.replay_ratio > 0, "version": int(self.ada.model_version) + 1, "resume": self._adapt_resume}
 
         def work() -> None:
             try:
@@ -457,7 +527,14 @@ class LiveSession(Listeners, ScenePicks):
             except Exception as e:
                 self.adapt_error = str(e)
             finally:
-                self.adapting = False
+                with self.lock:
+                    self.adapting = False
+                    self.adapt_run = None
+                    resume, self._adapt_resume = self._adapt_resume, None
+                    if resume and self.mode == "paused" and not self._closed and not self.episode.done:
+                        self.mode = "running"  # the run loop finds a waiting query again by itself
+                        self.reason = ""
+                        self._wake.set()
                 self.notify()
 
         if background:
@@ -564,6 +641,10 @@ class LiveSession(Listeners, ScenePicks):
                 "counters": dict(a.counters) if a else {},
                 "adapting": self.adapting,
                 "adapt_error": self.adapt_error,
+                "adapt_run": None if self.adapt_run is None else {**self.adapt_run, "seconds": round(time.time() - self.adapt_run["since"], 1)},
+                "control_seq": self.control_seq,
+                "keep_crashes": bool(a.cfg.keep_crashes) if a else False,
+                **self._speed_limits(),
                 "operator": self.presence.public(),
                 "viewers": self.presence.viewers,
                 "picked": self.picked,
@@ -581,6 +662,13 @@ class LiveSession(Listeners, ScenePicks):
             if full and plan is not None:  # the shown decision's arrays at full precision (a row rounds them)
                 s["plan"] = plan.to_dict()
             return s
+
+    def _speed_limits(self) -> dict[str, float | None]:
+        """The lane's speed limit where the car is, and the cap a person's throttle obeys."""
+        w = self.episode.world
+        limit = float(w.ego.lane.speed_limit)
+        cap = self.person.speed_cap(w) if self.person is not None else None
+        return {"speed_limit": limit, "speed_cap": None if cap is None else round(cap, 2)}
 
     # -- close --------------------------------------------------------------------------
     def close(self) -> None:
