@@ -626,6 +626,7 @@ class AdaRIPAgent:
             if self.expert is None:
                 raise AdaRIPError("take_over needs an expert")
             if self._mode == "takeover":
+                self._handback_requested = False  # taken again before the hand-back's decision
                 return
             t = float(getattr(self._last_obs, "t", 0.0))
             if self._mode == "query":  # the person takes over a running query: same segment

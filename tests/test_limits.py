@@ -111,6 +111,47 @@ def test_partial_left_by_a_killed_writer_is_consolidated_on_start(tmp_path, star
     live.end_episode()
 
 
+def test_the_list_leaves_partials_alone_while_a_session_writes(tmp_path, start_server):
+    """The recordings list (the page asks every 5 s) consolidates what a crash left only
+    while no session of the server writes: a session ending episodes meanwhile turns its
+    own stream into parquet, and the two never work on one stream at once."""
+    import threading
+
+    httpx = pytest.importorskip("httpx")
+    from rip_core.recording import RecordingWriter
+
+    rec = tmp_path / "recordings"
+    with start_server(rec) as srv, httpx.Client(base_url=srv.url, timeout=60) as c:
+        sid = c.post("/api/sessions", json={"query": "off", "samples_per_member": 1, "name": "busy"}).json()["id"]
+        crashed = RecordingWriter(rec / "crashed")  # a writer of another process that died mid-episode
+        crashed.begin_episode(task="Town-v0", seed=0)
+        crashed.append({"task": "Town-v0", "seed": 0})
+        crashed.current.fh.close()  # its lock is gone, as a dead process's is
+        stop, listed = threading.Event(), []
+
+        def poll() -> None:
+            with httpx.Client(base_url=srv.url, timeout=60) as p:
+                while not stop.is_set():
+                    listed.append(p.get("/api/recordings").status_code)
+
+        t = threading.Thread(target=poll)
+        t.start()
+        try:
+            for _ in range(12):  # episodes end (a reset) while the list is asked for
+                assert c.post(f"/api/sessions/{sid}/step").status_code == 200
+                assert c.post(f"/api/sessions/{sid}/reset").status_code == 200
+        finally:
+            stop.set()
+            t.join()
+        assert listed and set(listed) == {200}
+        assert (rec / "crashed" / "data" / "chunk-000" / "episode_000000.partial.jsonl").exists()  # left for later
+        c.delete(f"/api/sessions/{sid}")
+        by = {x["name"]: x for x in c.get("/api/recordings").json()}  # nobody writes now: recovered
+        assert by["crashed"]["episodes"] == 1 and by["crashed"]["frames"] == 1
+    metas = [json.loads(line) for line in (rec / "busy" / "meta" / "episodes.jsonl").read_text().splitlines()]
+    assert [m["episode_index"] for m in metas] == list(range(13)) and not any("recovered" in m for m in metas)
+
+
 # ------------------------------------------------------------------ AdaRIP buffer cap
 
 

@@ -36,6 +36,17 @@ class LiveSession(Listeners, ScenePicks):
     """A running episode with modes, AdaRIP, recording and scene (``DashboardSession``)."""
 
     kind: SessionKind = "live"
+    # the sessions of this process whose recording writer is open (until close() has ended
+    # its last episode): while any is, nothing here consolidates partial episodes, whose
+    # streams such a writer is about to turn into parquet itself (``recording_writers``)
+    _writers: set[str] = set()
+    _writers_lock = threading.Lock()
+
+    @classmethod
+    def recording_writers(cls) -> int:
+        """How many sessions of this process write a recording now."""
+        with cls._writers_lock:
+            return len(cls._writers)
 
     def __init__(self, cfg: SessionConfig, models: ModelCache, recordings_root: Path, viser_server=None, sid: str | None = None) -> None:
         from rip_core.agents import build_agent
@@ -64,6 +75,7 @@ class LiveSession(Listeners, ScenePicks):
         # +1 at every change of who has the wheel (takeover, hand-back, a query, an answer,
         # an episode's start and end): the page drops its held keys at each one
         self.control_seq = 0
+        self._handing_back = False  # Hand back pressed; RIP drives from the next decision
         self.last_plan = None  # PlanResult of the last decision
         self.picked: dict | None = None
         self.events: list[dict] = []  # queries, takeovers, hand-backs, infractions, episode ends (over episodes)
@@ -89,6 +101,9 @@ class LiveSession(Listeners, ScenePicks):
             from ..scene import SessionScene
 
             self.scene = SessionScene(viser_server, title=f"ripdash · {self.id}", on_pick=self._on_pick)
+        if self.writer is not None:
+            with self._writers_lock:
+                self._writers.add(self.id)
         self._begin_episode()
         self._thread = threading.Thread(target=self._loop, name=f"session-{self.id}", daemon=True)
         self._thread.start()
@@ -112,9 +127,10 @@ class LiveSession(Listeners, ScenePicks):
         return self.ada is not None
 
     def _person_took_over(self) -> bool:
-        """A person has the wheel by a takeover (not an expert answering a query)."""
+        """A person has the wheel by a takeover, or by answering a query with a key (not
+        the autopilot answering one), and has not handed it back."""
         a = self.ada
-        if a is None or a.mode != "takeover":
+        if a is None or a.mode != "takeover" or self._handing_back:
             return False
         return isinstance(a.expert, PersonExpert) or (isinstance(a.expert, PersonOrAutopilot) and a.expert.person_active)
 
@@ -131,8 +147,7 @@ class LiveSession(Listeners, ScenePicks):
         return False
 
     def _control_changed(self) -> None:
-        """Who drives changed: the count the page compares, and no stale input carried over
-        (the person's next answer must be a key pressed from now on)."""
+        """Who drives changed: the count the page compares to drop its held keys."""
         self.control_seq += 1
 
     def _after_episode(self, why: str, who: str) -> None:
@@ -157,6 +172,7 @@ class LiveSession(Listeners, ScenePicks):
         self._crash_labels = self.ada.counters["crash_labels"] if self.ada is not None else 0
         if self.person is not None:
             self.person.begin()  # a key held into the last episode drives nothing in this one
+        self._handing_back = False
         self._control_changed()
         self.picked = None
         self.last_plan = None
@@ -338,6 +354,7 @@ class LiveSession(Listeners, ScenePicks):
         if rec.intervention_end and self.ada is not None and isinstance(self.ada.expert, PersonOrAutopilot):
             self.ada.expert.person_active = False  # the wheel is back: the next query is the autopilot's
         if rec.query or rec.intervention_start or rec.intervention_end:
+            self._handing_back = False
             self._control_changed()
         if self.ada is not None and self.ada.counters["crash_labels"] > self._crash_labels:
             n = self.ada.counters["crash_labels"] - self._crash_labels
@@ -459,6 +476,7 @@ class LiveSession(Listeners, ScenePicks):
                     expert.person.begin()  # the autopilot is answering a query: the person takes its place
                 expert.person_active = True
             self.ada.take_over()
+            self._handing_back = False
             self._control_changed()
             if self.mode == "running" and self.ada.waiting:
                 self._wait_for_driver()
@@ -470,6 +488,7 @@ class LiveSession(Listeners, ScenePicks):
                 raise SessionError("no takeover to end")
             was = self.ada.intervening
             self.ada.hand_back()
+            self._handing_back = was
             if self.ada.waiting and self.person is not None:
                 # nobody answered: end the query at the next decision with RIP's plan
                 self.person.let_go()
@@ -680,6 +699,8 @@ class LiveSession(Listeners, ScenePicks):
             try:
                 self._end_episode(aborted=not self.episode.done, by="closed")
             finally:
+                with self._writers_lock:
+                    self._writers.discard(self.id)
                 self.clear_listeners()
         self._thread.join(timeout=5)
 

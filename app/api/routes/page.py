@@ -33,6 +33,12 @@ def index(request: Request, state: StateDep) -> FileResponse:
     return resp
 
 
+@router.get("/favicon.ico")
+def favicon() -> FileResponse:
+    """The page's icon (an SVG; browsers ask for /favicon.ico by themselves)."""
+    return FileResponse(STATIC / "favicon.svg", media_type="image/svg+xml")
+
+
 @router.get("/viser/")
 def viser_client() -> HTMLResponse:
     """viser's own client page, served from our origin (same-origin iframe). A

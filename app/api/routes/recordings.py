@@ -10,7 +10,7 @@ from fastapi import APIRouter, HTTPException
 from fastapi.responses import FileResponse, Response
 
 from ...schemas import RecordingInfo, RecordingListing
-from ...session import ReplaySession
+from ...session import LiveSession, ReplaySession
 from ...state import AppState
 from ..deps import StateDep, TokenDep
 from ..openapi import WRITE, errors
@@ -42,7 +42,8 @@ def list_recordings(state: StateDep) -> list[dict]:
 
     out = []
     root = state.settings.recordings
-    recover_partials(root)  # what a crashed writer left becomes a normal episode first
+    if not LiveSession.recording_writers():  # no writer of ours can be ending an episode meanwhile
+        recover_partials(root)  # what a crashed writer left becomes a normal episode first
     for d in sorted(root.iterdir()) if root.exists() else []:
         if d.is_symlink() or not (d / "meta" / "info.json").is_file():
             continue
