@@ -44,9 +44,10 @@ let control = "off"; // the input worker's: off | query | on (its messages keep 
 // where a keyup's delay goes
 const inputLog = [];
 const sentLog = [];
+const controlLog = []; // [unix ms, control, why] of the worker's changes of control
 const logWaiters = [];
 // for the browser tests: await ripdashInput.workerSends() -> [[unix ms, throttle, steer], ...]
-window.ripdashInput = { keys: inputLog, sent: sentLog, control: () => control, workerSends: () => new Promise((res) => { logWaiters.push(res); worker.postMessage({ op: "log" }); }) };
+window.ripdashInput = { keys: inputLog, sent: sentLog, changes: controlLog, control: () => control, workerSends: () => new Promise((res) => { logWaiters.push(res); worker.postMessage({ op: "log" }); }) };
 
 function log(msg) {
   const d = document.createElement("div");
@@ -224,6 +225,8 @@ worker.onmessage = (e) => {
     log("connection closed; reconnecting");
     setTimeout(() => { if (sid === id && id) openSession(id); }, 1000);
   } else if (m.op === "control") {
+    controlLog.push([performance.timeOrigin + performance.now(), m.control, m.why]);
+    if (controlLog.length > 100) controlLog.shift();
     control = m.control;
     document.documentElement.dataset.control = control;
     if (control !== "on") { lastSent = ""; $("input").textContent = "—"; }
@@ -289,18 +292,18 @@ function adaptText(a) {
 function renderPrompt(s) {
   const p = $("prompt");
   const live = s && s.kind !== "replay";
-  if (!live) { p.className = "prompt hidden"; return; }
+  if (!live) { p.className = "prompt hidden"; p.textContent = ""; return; }
   const cap = s.speed_cap ? ` Your throttle stops at ${fmt(s.speed_cap, 2)} m/s (this lane's limit ${fmt(s.speed_limit, 2)} + 10 %).` : "";
   const many = recentQueries(s);
   const hint = many >= QUERY_HINT.count ? ` RIP asked ${many} times in the last ${QUERY_HINT.window} s: tau (${fmt(s.tau)}) is a session setting; a higher tau asks less (Session settings → tau, then New session).` : "";
   let text = null, cls = "prompt";
   if (s.adapt_run) { text = adaptText(s.adapt_run); cls = "prompt adapting"; }
   else if (control === "query") text = `RIP is unsure: u = ${fmt(s.u)} > tau = ${fmt(s.tau)}. Press W/A/S/D to take the wheel (it stays yours until Hand back), or Hand back to let RIP drive on.${hint}`;
-  else if (control === "on" && (s.driver === "fallback" || s.waiting)) { text = `You have the wheel: press W/A/S/D to drive (until then the car brakes gently). Hand back returns it to RIP.${cap}`; cls = "prompt driving"; }
+  else if (control === "on" && (s.driver === "fallback" || s.waiting)) { text = `You have the wheel: press W/A/S/D to drive (the session waits for your first key). Hand back returns it to RIP.${cap}`; cls = "prompt driving"; }
   else if (control === "on") { text = `You are driving — W/S throttle/brake, A/D steer. Hand back when done.${cap}${hint}`; cls = "prompt driving"; }
   else if (s.intervening && s.driver === "autopilot") { text = `The autopilot is driving: RIP asked for help (u > tau) and the autopilot answers; its decisions become demonstrations. ${s.you_operate && s.takeover_allowed ? "Take over to drive yourself." : ""}${hint}`; cls = "prompt autopilot"; }
   else if (s.intervening && s.driver === "person") { text = `A person drives${s.operator ? ` (${s.operator.name})` : ""}.`; cls = "prompt driving"; }
-  if (text === null) { p.className = "prompt hidden"; return; }
+  if (text === null) { p.className = "prompt hidden"; p.textContent = ""; return; }
   p.className = cls;
   p.textContent = text;
 }
@@ -325,7 +328,7 @@ function renderButtons(s) {
 
 function render(s) {
   st = s;
-  if (!s) { renderButtons(null); $("prompt").className = "prompt hidden"; $("adapt-line").classList.add("hidden"); return; }
+  if (!s) { renderButtons(null); renderPrompt(null); $("adapt-line").classList.add("hidden"); return; }
   const live = s.kind !== "replay";
   worker.postMessage({ op: "state", live, you: Boolean(s.you_operate), done: Boolean(s.done) || s.mode === "done", took: Boolean(s.person_took_over), waiting: Boolean(s.waiting), seq: s.control_seq ?? -1 });
   if (s.viser_port) setIframe(s.viser_port);

@@ -129,7 +129,7 @@ function onKey(code, down, repeat) {
 function onPad(throttle, steer) {
   M.pad = { throttle, steer };
   if (throttle === 0 && steer === 0) M.padArmed = true;
-  else if (M.control === "query" && M.padArmed) { mine("on"); setControl("on", "answered"); M.pad = { throttle, steer }; }
+  else if (M.control === "query" && M.padArmed) { mine("on"); setControl("on", "answered"); M.padArmed = true; } // the pad's move is the answer: it counts
   if (M.control === "on") changed();
 }
 
