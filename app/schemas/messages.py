@@ -62,8 +62,10 @@ class WsError(BaseModel):
 
 
 class WsControl(BaseModel):
-    """A person's driving input, 20 times a second or more while driving (after 250 ms
-    without one every key counts as released)."""
+    """A person's driving input: every change, and again while a key is held (the page
+    sends it every 100 ms; after 250 ms without one every key counts as released). An
+    all-zero input does not answer a query or a takeover; the throttle drives no faster
+    than the state's ``speed_cap``."""
 
     model_config = ConfigDict(extra="allow")
     type: Literal["control"] = "control"

@@ -273,8 +273,10 @@ function setIframe(port) {
 
 // -- words for who drives -----------------------------------------------------------------
 const DRIVER_TEXT = { rip: "RIP drives", person: "a person drives", autopilot: "the autopilot drives", fallback: "braking: waiting for a driver's key" };
+const DRIVER_PAST = { rip: "RIP", person: "a person", autopilot: "the autopilot", fallback: "nobody yet (fallback)" };
 function driverText(s) {
-  if (s.kind !== "replay" && (s.done || s.mode === "done")) return `episode over (${s.driver === "person" ? "a person" : s.driver} drove last)`;
+  if (s.kind === "replay") return `replay: ${DRIVER_PAST[s.driver] || s.driver} drove this step`;
+  if (s.done || s.mode === "done") return `episode over (${DRIVER_PAST[s.driver] || s.driver} drove last)`;
   if (s.driver === "person" && control === "on") return "you drive";
   return DRIVER_TEXT[s.driver] || `${s.driver} drives`;
 }
@@ -286,7 +288,7 @@ function recentQueries(s) {
 }
 
 function adaptText(a) {
-  return `AdaRIP's update: fine-tuning ${a.members} member${a.members === 1 ? "" : "s"} on ${a.demonstrations} demonstration${a.demonstrations === 1 ? "" : "s"}${a.replay ? " + Town replay" : ""}, ${a.steps} steps, to model v${a.version} · ${a.seconds.toFixed(0)} s so far; the session ${a.resume ? `goes on (${a.resume})` : "stays paused"} when it is done`;
+  return `AdaRIP's update: fine-tuning ${a.members} member${a.members === 1 ? "" : "s"} on ${a.demonstrations} demonstration${a.demonstrations === 1 ? "" : "s"}${a.replay ? " + Town replay" : ""}, ${a.steps} steps, to model v${a.version} · ${a.seconds.toFixed(0)} s so far${a.resume ? `; the session holds still and goes on (${a.resume}) when it is done` : ""}`;
 }
 
 function renderPrompt(s) {
@@ -537,7 +539,6 @@ function drawTimeline(tl, cursorT) {
   g.fillStyle = "#8a94a6"; g.font = "10px system-ui"; g.textAlign = "right";
   for (let e = Math.ceil(G.lo); e <= Math.floor(G.hi); e++) { const y = G.Y(10 ** e); g.fillText(tick(e), TL.pad.l - 4, y + 3); g.fillRect(TL.pad.l, y, G.W - TL.pad.l - TL.pad.r, 0.5); }
   g.textAlign = "left"; g.fillText(`${G.t1.toFixed(0)} s`, G.W - 28, G.plotH + 16);
-  g.fillText("u, tau", 2, TL.pad.t + 8);
   TL.lanes.forEach((k, i) => {
     g.fillStyle = "#2a2f38"; g.fillRect(TL.pad.l, G.laneY(i) - TL.lane / 2 + 1, G.W - TL.pad.l - TL.pad.r, TL.lane - 2);
     g.fillStyle = TL_COLOR[k]; g.font = "9px system-ui"; g.textAlign = "right"; g.fillText(TL_LANE_NAME[k], TL.pad.l - 4, G.laneY(i) + 3);
@@ -585,9 +586,10 @@ $("timeline").addEventListener("click", (ev) => {
 const SCORE_NAME = { u_cand_max: "u max", u_cand_mean: "u mean", member_spread: "spread m", dim_nll: "DIM NLL" };
 const SCORE_MEANING = { u_cand_max: "max over the candidates of Var_k log q_k(y|x)", u_cand_mean: "mean over the candidates of Var_k log q_k(y|x)", member_spread: "metres between the members' own best plans", dim_nll: "-log q(y*|x) under a single DIM model" };
 // the Demo's tour: its stages while it runs; at its end a panel of its own with the result
+let demoEndClosed = null; // the session whose result panel was closed
 function renderDemo(dt) {
   $("demo").classList.toggle("hidden", !dt);
-  $("demo-end").classList.toggle("hidden", !dt || !dt.summary);
+  $("demo-end").classList.toggle("hidden", !dt || !dt.summary || demoEndClosed === sid);
   if (!dt) return;
   const key = JSON.stringify([dt.stage, dt.log.length, dt.summary, dt.adapting]);
   if ($("demo").dataset.key === key) return;
@@ -598,24 +600,25 @@ function renderDemo(dt) {
     const li = document.createElement("li");
     const e = dt.log[i];
     let txt = `${stg.task} (seed ${stg.seed}): ${stg.what}`;
-    if (e) txt += ` — done: ${END_TEXT[e.end] || e.end}`;
+    if (e) txt += ` — median u ${e.u_median === null ? "—" : fmt(e.u_median)}, ${e.queries} ${e.queries === 1 ? "query" : "queries"}, ${END_SHORT[e.end] || e.end}`;
     else if (i === dt.stage) txt += dt.adapting ? " — AdaRIP is adapting the ensemble on the demonstrations…" : " — now";
     li.textContent = txt;
     li.className = e ? "done" : i === dt.stage ? "now" : "";
     ol.appendChild(li);
   });
   const tb = $("demo-table");
-  tb.innerHTML = "<tr><th>stage</th><th>median u (p90)</th><th>queries</th><th>autopilot steps</th><th>end</th></tr>";
-  const STAGE = { town: "Town", ood: "unfamiliar scene", adapted: "same scene, adapted" };
+  tb.innerHTML = "<tr><th>stage</th><th>model</th><th>median u (p90)</th><th>queries</th><th>autopilot drove</th><th>end</th></tr>";
+  const STAGE = { town: "Town", ood: "unfamiliar scene", adapted: "the same scene again" };
   for (const e of dt.log) {
     const tr = document.createElement("tr");
-    const cells = [`${STAGE[e.stage] || e.stage} (${e.task.replace("-v0", "")}, model v${e.model_version})`, `${e.u_median === null ? "—" : fmt(e.u_median)} (${e.u_p90 === null ? "—" : fmt(e.u_p90)})`, String(e.queries), String(e.expert_steps), (END_TEXT[e.end] || e.end) + (e.note ? `; ${e.note}` : "")];
+    const cells = [`${STAGE[e.stage] || e.stage} (${e.task.replace("-v0", "")})`, `v${e.model_version}`, `${e.u_median === null ? "—" : fmt(e.u_median)} (${e.u_p90 === null ? "—" : fmt(e.u_p90)})`, String(e.queries), `${(e.expert_steps / 10).toFixed(1)} s`, (END_SHORT[e.end] || e.end) + (e.note ? `; ${e.note}` : "")];
     for (const c of cells) { const td = document.createElement("td"); td.textContent = c; tr.appendChild(td); }
     tb.appendChild(tr);
   }
   const tau = dt.log.length ? dt.log[dt.log.length - 1].tau : null;
-  $("demo-summary").textContent = dt.summary ? `u is how much the ensemble disagrees about the chosen plan; above tau${tau === null ? "" : ` = ${fmt(tau)}`} RIP asks for help and the autopilot drives. The adapted stage runs after AdaRIP's update on the autopilot's demonstrations.` : "";
+  $("demo-summary").textContent = dt.summary ? `u is how much the ensemble disagrees about the chosen plan; above tau${tau === null ? "" : ` = ${fmt(tau)}`} RIP asks for help and the autopilot drives. The third stage runs after AdaRIP's update on the autopilot's demonstrations (model v1).` : "";
 }
+$("demo-end-close").onclick = () => { demoEndClosed = sid; $("demo-end").classList.add("hidden"); };
 $("btn-demo-again").onclick = async () => {
   const old = sid;
   closeSession();
@@ -626,6 +629,7 @@ $("btn-demo-again").onclick = async () => {
   refreshSessions(s.id);
 };
 
+const END_SHORT = { success: "success", collision: "collision", offroad: "off the road", timeout: "timeout", demo_time: "time up (still driving)" };
 const END_TEXT = { success: "success: the destination reached", collision: "a collision", offroad: "off the road", timeout: "timeout: the time limit passed", demo_time: "the demo's time on this task was up", reset: "reset from the page or the API", closed: "the session was closed" };
 function endText(e) {
   if (!e) return "—";

@@ -1,12 +1,13 @@
-"""One picture per dashboard state, for docs/screenshots/: empty, demo, query,
-takeover, adapt, replay. Real server (127.0.0.1, a free port), real headless Debian
-Chromium (software WebGL), real sessions; nothing is staged in the page.
+"""One picture per dashboard state, for docs/screenshots/: empty, the Demo (running, the
+autopilot answering a query, its result), a query to a person, the person driving, Adapt
+now running and done, a replay, the help. Real server (127.0.0.1, a free port), real
+headless Debian Chromium (software WebGL), real sessions; nothing is staged in the page.
 
     .venv/bin/python tests/e2e/screenshots.py [OUT_DIR]      (default docs/screenshots)
 
 Chromium flags: --headless --no-sandbox --disable-gpu --disable-quic --no-first-run
 --disable-background-networking --disable-component-update --disable-sync; 1400x820.
-Takes a few minutes on a loaded 2-core machine (every wait is on the page's state)."""
+It takes minutes: the whole Demo runs in real time, and every wait is on the page's state."""
 
 from __future__ import annotations
 
@@ -30,12 +31,22 @@ def wait(page, js: str, timeout_s: float = 300.0) -> None:
     page.wait_for_function(js, timeout=timeout_s * 1000, polling=200)
 
 
-def shot(page, out: Path, name: str, what: str) -> None:
+def shot(page, out: Path, name: str, what: str, settle_ms: int = 1500) -> None:
     page.evaluate(HIDE_NOTICE)  # viser's "software WebGL" notice would cover the scene
-    page.wait_for_timeout(1500)  # a frame or two of the scene at 2-5 fps
+    page.wait_for_timeout(settle_ms)  # a frame or two of the scene at a few frames a second
     p = out / f"{name}.png"
     page.screenshot(path=str(p))
     print(f"{p.relative_to(ROOT) if p.is_relative_to(ROOT) else p}: {what}", flush=True)
+
+
+def focus_scene(page) -> None:
+    box = page.locator("#viser").bounding_box()
+    page.mouse.click(box["x"] + box["width"] * 0.5, box["y"] + box["height"] * 0.6)
+
+
+def close_session(page) -> None:
+    sid = page.eval_on_selector("#session-select", "e => e.value")
+    page.evaluate(f"async () => {{ closeSession(); sid = null; await api('DELETE', '/api/sessions/{sid}'); }}")
 
 
 def main(out: Path) -> None:
@@ -50,53 +61,65 @@ def main(out: Path) -> None:
         page = browser.new_page(viewport={"width": 1400, "height": 820})
         page.goto(srv.url + "/")
         wait(page, "document.querySelector('#f-task option') !== null")
-        shot(page, out, "empty", "no session yet: the page says to press Demo or New session")
+        shot(page, out, "empty", "no session yet: the page says to press Demo or New session; the session buttons are off")
 
-        # demo: the tour's first stage (Town), running, with its stage list
+        # the Demo: its first stage (Town), running, with its stage list
         page.dispatch_event("#btn-demo", "click")
         wait(page, "!document.querySelector('#demo').classList.contains('hidden') && parseInt(document.querySelector('#s-step').textContent) >= 30")
         wait(page, BIG_CANVAS)
         shot(page, out, "demo", "the Demo on Town: candidates coloured by the ensemble's disagreement, the chosen plan white, the tour's stages in the sidebar")
-        demo_id = page.eval_on_selector("#session-select", "e => e.value")
-        page.evaluate(f"async () => {{ closeSession(); sid = null; await api('DELETE', '/api/sessions/{demo_id}'); }}")
+        # RIP asks, the autopilot answers: the banner and the header name it (Pause, pressed as
+        # the banner shows, holds the moment for the picture; Run goes on)
+        wait(page, "(() => { if (!document.querySelector('#prompt').textContent.startsWith('The autopilot is driving')) return false; cmd('pause'); return true; })()", 600)
+        wait(page, "document.querySelector('#s-mode').textContent.startsWith('paused')")
+        shot(page, out, "autopilot", "the Demo's autopilot answering RIP's query (paused for the picture): the banner and the header say the autopilot drives")
+        page.dispatch_event("#btn-run", "click")
+        # the tour's end: the result in a panel of its own
+        wait(page, "!document.querySelector('#demo-end').classList.contains('hidden')", 900)
+        shot(page, out, "demo-end", "the Demo's result in its own panel: a row per stage (model version, median and p90 u, queries, the autopilot's time at the wheel, how it ended) and Repeat the demo")
+        close_session(page)
 
-        # query: a human-query session with a low tau, so RIP asks at once and waits
+        # a query to a person: a human-query session with a low tau, so RIP asks at once and waits
         page.click("#new-form summary")
-        page.select_option("#f-task", "AbnormalTurns0-v0")
+        page.select_option("#f-task", "Town-v0")
         page.select_option("#f-query", "human")
-        page.fill("#f-seed", "0")
+        page.fill("#f-seed", "4")  # a straight road ahead: the person's W does not crash
         page.fill("#f-tau", "0.5")
         page.dispatch_event("#btn-new", "click")
         page.click("#new-form summary")  # fold the settings away again
-        wait(page, "document.querySelector('#s-step').textContent.startsWith('0')")
+        wait(page, "document.querySelector('#s-step').textContent.startsWith('0') && !document.querySelector('#btn-run').disabled")
         wait(page, BIG_CANVAS)
         page.dispatch_event("#btn-run", "click")
-        wait(page, "document.querySelector('#s-mode').textContent.startsWith('waiting') && !document.querySelector('#prompt').classList.contains('hidden')")
-        shot(page, out, "query", "RIP is unsure (u > tau): the session waits and the prompt asks a person to take the wheel")
+        wait(page, "window.ripdashInput.control() === 'query' && document.querySelector('#prompt').textContent.startsWith('RIP is unsure')")
+        shot(page, out, "query", "RIP is unsure (u > tau): the session waits and the prompt asks the person to press a drive key")
 
-        # takeover: answer the query by driving (W held in the scene)
-        box = page.locator("#viser").bounding_box()
-        page.mouse.click(box["x"] + box["width"] * 0.5, box["y"] + box["height"] * 0.6)
+        # the person answers by holding W in the scene: the wheel is theirs until Hand back
+        focus_scene(page)
         page.keyboard.down("w")
-        wait(page, "document.querySelector('#s-driver').textContent === 'person'")
+        wait(page, "document.querySelector('#s-driver').textContent === 'person' && document.querySelector('#prompt').textContent.startsWith('You are driving')")
         step = int(page.inner_text("#s-step").split()[0])
-        wait(page, f"parseInt(document.querySelector('#s-step').textContent) >= {step + 8}")
-        page.keyboard.up("w")  # W for about a second, then coast
-        wait(page, f"parseInt(document.querySelector('#s-step').textContent) >= {step + 14}")
-        shot(page, out, "takeover", "a person drives (answering the query with W): driver 'person', the prompt says so, the timeline marks the query")
+        wait(page, f"(() => {{ if (parseInt(document.querySelector('#s-step').textContent) < {step + 30}) return false; cmd('pause'); return true; }})()")
+        wait(page, "document.querySelector('#s-mode').textContent.startsWith('paused')")
+        shot(page, out, "takeover", "the query answered with W (paused for the picture, W still held): the person drives at the speed cap the prompt and the speed row give; the timeline marks the query")
+        page.dispatch_event("#btn-run", "click")
+        page.keyboard.up("w")  # then coast: RIP drives on after Hand back
+        wait(page, f"parseInt(document.querySelector('#s-step').textContent) >= {step + 50}")
         page.dispatch_event("#btn-handback", "click")
-        # RIP drives on; the person's decisions become demonstrations once their 4 s horizon is driven
-        wait(page, "!document.querySelector('#s-buffer').textContent.startsWith('0') || document.querySelector('#s-mode').textContent.startsWith('done')")
-        page.dispatch_event("#btn-pause", "click")
-        wait(page, "/^(paused|done)/.test(document.querySelector('#s-mode').textContent) && !document.querySelector('#btn-adapt').disabled")
+        # the person's decisions become demonstrations once their 4 s horizon is driven
+        wait(page, "!document.querySelector('#s-buffer').textContent.startsWith('0 ') || document.querySelector('#s-mode').textContent.startsWith('done')")
 
-        # adapt: AdaRIP's update on the demonstrations just driven
+        # Adapt now: the session holds still while AdaRIP fine-tunes, then goes on
+        wait(page, "!document.querySelector('#btn-adapt').disabled")
         page.dispatch_event("#btn-adapt", "click")
-        wait(page, "document.querySelector('#s-version').textContent.startsWith('1')", 600)
-        shot(page, out, "adapt", "after Adapt now: the model version is 1 (fine-tuned on the person's demonstrations)")
+        wait(page, "!document.querySelector('#adapt-line').classList.contains('hidden')", 120)
+        shot(page, out, "adapt", "Adapt now running: the session holds still, the progress line says what is fine-tuned and that it goes on when done", settle_ms=300)
+        wait(page, "document.querySelector('#s-version').textContent.startsWith('1') && document.querySelector('#adapt-line').classList.contains('hidden')", 600)
+        if not page.inner_text("#s-mode").startswith("done"):
+            page.dispatch_event("#btn-pause", "click")
+            wait(page, "/^(paused|done)/.test(document.querySelector('#s-mode').textContent)")
+        shot(page, out, "adapted", "after Adapt now: model version 1, the session paused")
         rec = page.inner_text("#s-rec").strip()
-        sid = page.eval_on_selector("#session-select", "e => e.value")
-        page.evaluate(f"async () => {{ closeSession(); sid = null; await api('DELETE', '/api/sessions/{sid}'); }}")
+        close_session(page)
 
         # replay: the recording just made, half way through its first episode
         page.evaluate(f"async () => {{ const s = await api('POST', '/api/recordings/{rec}/replay'); await refreshSessions(s.id); }}")
@@ -105,7 +128,13 @@ def main(out: Path) -> None:
         page.evaluate(f"cmd('seek', {{ frame: {n // 2} }})")
         wait(page, f"Number(document.querySelector('#scrub').value) === {n // 2}")
         wait(page, BIG_CANVAS)
-        shot(page, out, "replay", "a replay: the recorded episode's timeline, its per-episode step counter, live-only controls hidden")
+        page.dispatch_event("#btn-refresh-rec", "click")
+        wait(page, "document.querySelectorAll('a.scene-link').length > 0")
+        page.evaluate("document.querySelector('#recordings').scrollIntoView()")
+        shot(page, out, "replay", "a replay: the recorded episode's timeline with the cursor at the shown step, the per-episode step counter, the recordings with a named 3D link per episode")
+        page.evaluate("document.querySelector('aside').scrollTop = 0")
+        page.keyboard.press("?")
+        shot(page, out, "help", "? : the keys, taking the wheel, the query modes, the speed cap, Adapt now, the scene's symbols and colour scale, every sidebar field", settle_ms=300)
         browser.close()
 
 
