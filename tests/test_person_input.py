@@ -12,6 +12,18 @@ from rip_core.adarip import PersonConfig, PersonExpert
 from rip_core.world.env import World
 
 
+def _drive(p: PersonExpert, w: World, throttle: float, steps: int) -> list[float]:
+    """``steps`` control steps of the real simulator with ``throttle`` held (the input kept
+    fresh, straight on) -> the speed after each."""
+    speeds = []
+    for _ in range(steps):
+        p.set_input(throttle, 0.0)
+        p.step_started()
+        w.step(*p.control(w))
+        speeds.append(w.ego.speed)
+    return speeds
+
+
 def test_released_throttle_slows_the_car_and_silence_releases_the_keys():
     w = World("Town-v0")
     w.reset(4)
@@ -32,12 +44,7 @@ def test_released_throttle_slows_the_car_and_silence_releases_the_keys():
     acc, steer = p.control(w)
     assert acc < 0 and steer == 0.0  # released: the car coasts down
     # a person who lets go explicitly: throttle 0 is sent and kept fresh; speed falls every step
-    speeds = []
-    for _ in range(50):
-        p.set_input(0.0, 0.0)
-        p.step_started()
-        w.step(*p.control(w))
-        speeds.append(w.ego.speed)
+    speeds = _drive(p, w, 0.0, 50)
     assert all(b < a for a, b in zip(speeds, speeds[1:]))
     assert v_top - speeds[-1] > 1.0, (v_top, speeds[-1])  # 5 s of coasting lose more than 1 m/s
     assert p.history[-1][1:] == (0.0, 0.0) and len(p.history) == 66
@@ -52,12 +59,7 @@ def test_the_throttle_obeys_the_lanes_speed_limit():
     p = PersonExpert()
     cap = p.speed_cap(w)
     assert cap == pytest.approx(w.ego.lane.speed_limit * 1.1) and cap == pytest.approx(9.9)
-    speeds = []
-    for _ in range(80):
-        p.set_input(1.0, 0.0)
-        p.step_started()
-        w.step(*p.control(w))
-        speeds.append(w.ego.speed)
+    speeds = _drive(p, w, 1.0, 80)
     assert not w.done
     assert max(speeds) <= cap + 1e-6 and min(speeds[-30:]) > cap - 0.05, speeds[-30:]  # reaches the cap and stays
     assert PersonExpert(PersonConfig(speed_margin=None)).speed_cap(w) is None

@@ -81,7 +81,7 @@ class TourSession(LiveSession):
         if self.tour_i >= len(self.tour):
             self.mode = "done"
             self.tour_summary = self._summary()
-            self.reason = "the Demo is over: its summary is in the Demo panel (Repeat the demo starts it again)"
+            self.reason = "the Demo is over: its result is shown over the scene (Repeat the demo starts it again)"
             return
         nxt = self.tour[self.tour_i]
         self._new_episode(nxt["task"], int(nxt["seed"]))

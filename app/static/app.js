@@ -608,10 +608,11 @@ function renderDemo(dt) {
   });
   const tb = $("demo-table");
   tb.innerHTML = "<tr><th>stage</th><th>model</th><th>median u (p90)</th><th>queries</th><th>autopilot drove</th><th>end</th></tr>";
-  const STAGE = { town: "Town", ood: "unfamiliar scene", adapted: "the same scene again" };
+  const STAGE = { town: () => "Town", ood: (t) => `unfamiliar: ${t}`, adapted: (t) => `${t} again, adapted` };
   for (const e of dt.log) {
     const tr = document.createElement("tr");
-    const cells = [`${STAGE[e.stage] || e.stage} (${e.task.replace("-v0", "")})`, `v${e.model_version}`, `${e.u_median === null ? "—" : fmt(e.u_median)} (${e.u_p90 === null ? "—" : fmt(e.u_p90)})`, String(e.queries), `${(e.expert_steps / 10).toFixed(1)} s`, (END_SHORT[e.end] || e.end) + (e.note ? `; ${e.note}` : "")];
+    const task = e.task.replace("-v0", "");
+    const cells = [(STAGE[e.stage] || (() => e.stage))(task), `v${e.model_version}`, `${e.u_median === null ? "—" : fmt(e.u_median)} (${e.u_p90 === null ? "—" : fmt(e.u_p90)})`, String(e.queries), `${(e.expert_steps / 10).toFixed(1)} s`, (END_SHORT[e.end] || e.end) + (e.note ? `; ${e.note}` : "")];
     for (const c of cells) { const td = document.createElement("td"); td.textContent = c; tr.appendChild(td); }
     tb.appendChild(tr);
   }
