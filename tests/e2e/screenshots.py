@@ -132,6 +132,16 @@ def main(out: Path) -> None:
         wait(page, "document.querySelectorAll('a.scene-link').length > 0")
         page.evaluate("document.querySelector('#recordings').scrollIntoView()")
         shot(page, out, "replay", "a replay: the recorded episode's timeline with the cursor at the shown step, the per-episode step counter, the recordings with a named 3D link per episode")
+        # the first episode's 3D link, as a person opens it: viser's own player, behind the car at the start
+        href = page.eval_on_selector("a.scene-link[data-episode='0']", "a => a.href")
+        player = browser.new_page(viewport={"width": 1400, "height": 820})
+        player.goto(href)
+        wait(player, "[...document.querySelectorAll('canvas')].some(c => c.width > 300 && c.height > 200)")
+        player.wait_for_timeout(6000)  # the recording's download and its first frames
+        p = out / "player.png"
+        player.screenshot(path=str(p))
+        print(f"{p.relative_to(ROOT) if p.is_relative_to(ROOT) else p}: the 'ep 0' link: viser's player from behind the ego at the episode's start", flush=True)
+        player.close()
         page.evaluate("document.querySelector('aside').scrollTop = 0")
         page.keyboard.press("?")
         shot(page, out, "help", "? : the keys, taking the wheel, the query modes, the speed cap, Adapt now, the scene's symbols and colour scale, every sidebar field", settle_ms=300)
