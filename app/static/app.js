@@ -330,7 +330,7 @@ function renderButtons(s) {
 
 function render(s) {
   st = s;
-  if (!s) { renderButtons(null); renderPrompt(null); $("adapt-line").classList.add("hidden"); return; }
+  if (!s) { renderButtons(null); renderPrompt(null); clearShown(); return; }
   const live = s.kind !== "replay";
   worker.postMessage({ op: "state", live, you: Boolean(s.you_operate), done: Boolean(s.done) || s.mode === "done", took: Boolean(s.person_took_over), waiting: Boolean(s.waiting), seq: s.control_seq ?? -1 });
   if (s.viser_port) setIframe(s.viser_port);
@@ -348,7 +348,7 @@ function render(s) {
   $("s-inf").textContent = s.infractions + (s.infractions ? ` (${Object.entries(s.infractions_by_kind || {}).filter(([, n]) => n).map(([k, n]) => `${n} ${k.replace("_", " ")}`).join(", ")})` : "") + (s.kind === "replay" ? " in this episode" : "");
   $("s-end").textContent = endText(s.last_end);
   const crashes = (s.counters && s.counters.crash_labels) || 0;
-  $("s-buffer").textContent = s.kind === "replay" ? "—" : `${s.buffer_size} demonstrations` + (s.buffer_cap ? ` (cap ${s.buffer_cap}, ${s.buffer_policy === "reservoir" ? "a uniform sample past it" : "oldest out past it"})` : "") + (crashes ? `; ${crashes} left out (they drove into a crash)` : "");
+  $("s-buffer").textContent = s.kind === "replay" ? "—" : `${s.buffer_size} demonstration${s.buffer_size === 1 ? "" : "s"}` + (s.buffer_cap ? ` (cap ${s.buffer_cap}, ${s.buffer_policy === "reservoir" ? "a uniform sample past it" : "oldest out past it"})` : "") + (crashes ? `; ${crashes} left out (they drove into a crash)` : "");
   const sc = Object.entries(s.scores || {});
   $("s-unc").textContent = sc.map(([k, v]) => `${SCORE_NAME[k] || k} ${fmt(v)}`).join(" · ") || "—";
   $("s-unc").title = sc.map(([k]) => `${SCORE_NAME[k] || k}: ${SCORE_MEANING[k] || ""}`).join("\n");
@@ -392,6 +392,20 @@ function render(s) {
     sel.value = `episode ${s.episode_index}`;
     sel.classList.toggle("hidden", eps.length < 2);
   }
+}
+
+// no session: nothing of the last one stays on the page (its fields, pill, timeline, events)
+function clearShown() {
+  for (const td of document.querySelectorAll("#state td")) td.textContent = "";
+  $("s-end").textContent = "—";
+  $("lock").textContent = ""; $("lock").className = "lock";
+  $("adapt-line").classList.add("hidden");
+  $("demo").classList.add("hidden"); $("demo-end").classList.add("hidden");
+  $("replay").classList.add("hidden");
+  $("picked").textContent = "";
+  renderEvents([]);
+  const c = $("timeline"); c.getContext("2d").clearRect(0, 0, c.width, c.height); c.dataset.points = 0; tlKey = ""; TL.data = null;
+  $("tl-ep").textContent = "";
 }
 
 // -- driving input: every drive key event goes to the worker, which decides what counts ----
