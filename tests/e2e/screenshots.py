@@ -137,9 +137,12 @@ def main(out: Path) -> None:
         player = browser.new_page(viewport={"width": 1400, "height": 820})
         player.goto(href)
         wait(player, "[...document.querySelectorAll('canvas')].some(c => c.width > 300 && c.height > 200)")
-        player.wait_for_timeout(6000)  # the recording's download and its first frames
+        player.add_style_tag(content=".mantine-Notifications-root{display:none!important}")
+        player.wait_for_timeout(1500)  # the recording's download and its first frame
+        player.mouse.click(22, 800)  # the player's pause button (bottom left): hold the episode's start
+        player.wait_for_timeout(3000)
         p = out / "player.png"
-        player.screenshot(path=str(p))
+        player.screenshot(path=str(p), timeout=180000)  # software WebGL at a few frames a second
         print(f"{p.relative_to(ROOT) if p.is_relative_to(ROOT) else p}: the 'ep 0' link: viser's player from behind the ego at the episode's start", flush=True)
         player.close()
         page.evaluate("document.querySelector('aside').scrollTop = 0")
