@@ -101,10 +101,9 @@ def main(out: Path) -> None:
         wait(page, f"(() => {{ if (parseInt(document.querySelector('#s-step').textContent) < {step + 30}) return false; cmd('pause'); return true; }})()")
         wait(page, "document.querySelector('#s-mode').textContent.startsWith('paused')")
         shot(page, out, "takeover", "the query answered with W (paused for the picture, W still held): the person drives at the speed cap the prompt and the speed row give; the timeline marks the query")
+        page.keyboard.up("w")
+        page.dispatch_event("#btn-handback", "click")  # RIP drives on from the next decision (and with tau 0.5 soon asks again)
         page.dispatch_event("#btn-run", "click")
-        page.keyboard.up("w")  # then coast: RIP drives on after Hand back
-        wait(page, f"parseInt(document.querySelector('#s-step').textContent) >= {step + 50}")
-        page.dispatch_event("#btn-handback", "click")
         # the person's decisions become demonstrations once their 4 s horizon is driven
         wait(page, "!document.querySelector('#s-buffer').textContent.startsWith('0 ') || document.querySelector('#s-mode').textContent.startsWith('done')")
 

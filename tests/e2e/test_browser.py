@@ -371,7 +371,8 @@ def test_a_query_answered_with_s_keeps_the_wheel_until_hand_back(page, server):
     assert sess.ada.driver == "person" and _control(page) == "on"
     page.dispatch_event("#btn-handback", "click")
     _until(lambda: sess.ada.driver == "rip", 60, "RIP driving again")
-    _wait(page, "document.querySelector('#s-driver').textContent === 'rip' && window.ripdashInput.control() !== 'on'", 60, "the page to show RIP")
+    # the page shows RIP, or (u still above tau) RIP already asking again: never the person
+    _wait(page, "['rip', 'fallback'].includes(document.querySelector('#s-driver').textContent) && window.ripdashInput.control() !== 'on'", 60, "the page to show RIP")
     for _ in range(20):  # the mode text follows: running is never captioned with the old question
         shown = page.inner_text("#s-mode")
         assert not (shown.startswith("running") and "asks" in shown), shown
