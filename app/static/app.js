@@ -341,7 +341,8 @@ function render(s) {
   $("s-driver").textContent = s.driver;
   $("s-driver").className = s.driver;
   $("s-task").textContent = `${s.task} · ${s.seed}`;
-  $("s-step").textContent = `${s.step} · ${fmt(s.t, 4)} s`;
+  const shownStep = s.inspecting !== undefined && s.inspecting !== null ? s.inspecting : s.step; // a past decision shown: its step and time
+  $("s-step").textContent = `${shownStep} · ${fmt(s.t, 4)} s` + (shownStep !== s.step ? ` (now ${s.step})` : "");
   $("s-speed").textContent = `${fmt(s.speed)} m/s` + (s.speed_limit ? ` · limit ${fmt(s.speed_limit, 2)}` : "") + (s.speed_cap ? ` · cap ${fmt(s.speed_cap, 2)} for a person` : "");
   $("s-u").textContent = `${fmt(s.u)} / ${fmt(s.tau)}`;
   $("s-n").textContent = `${s.num_candidates ?? "—"} · ${s.num_members ?? "—"}`;

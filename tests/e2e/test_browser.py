@@ -229,7 +229,7 @@ def test_page_takeover_with_keys(page, browser, server):
     assert "controls: tab-" in late.inner_text("#lock") and "person" in late.inner_text("#lock")
     late.keyboard.press("?")
     helped = late.inner_text("#help")
-    for said in ("Space", "the chosen plan", "fallback", "0.032", "other scores", "u max", "step ms", "sim", "query modes", "autopilot", "Adapt now", "hand-back", "speed cap"):
+    for said in ("Space", "the chosen plan", "fallback", "0.032", "other scores", "u max", "step ms", "sim", "query modes", "autopilot", "Adapt now", "hand-back", "speed cap", "magenta line", "last episode end", "model version"):
         assert said in helped, said
     late.close()
     # live: a click on the timeline pauses and shows that decision
@@ -237,6 +237,7 @@ def test_page_takeover_with_keys(page, browser, server):
     page.mouse.click(tl["x"] + tl["width"] * 0.3, tl["y"] + tl["height"] * 0.3)
     _wait(page, "document.querySelector('#s-mode').textContent.includes('showing the decision')", 180)
     assert sess.inspecting is not None and sess.inspecting < sess.episode.step_index
+    assert page.inner_text("#s-step").startswith(f"{sess.inspecting} · "), page.inner_text("#s-step")  # the shown decision's step, not the present's
     page.evaluate(HIDE_NOTICE)  # viser's "software WebGL" notice would cover the view in the picture
     page.wait_for_timeout(800)
     shot = server.recordings.parent / "dashboard.png"
