@@ -137,8 +137,10 @@ def main(out: Path) -> None:
         player.goto(href)
         wait(player, "[...document.querySelectorAll('canvas')].some(c => c.width > 300 && c.height > 200)")
         player.add_style_tag(content=".mantine-Notifications-root{display:none!important}")
-        player.wait_for_timeout(1500)  # the recording's download and its first frame
-        player.mouse.click(22, 800)  # the player's pause button (bottom left): hold the episode's start
+        player.wait_for_timeout(3000)  # the recording's download and its first frames
+        player.mouse.click(22, 800)  # the player's pause button (bottom left)
+        player.wait_for_timeout(500)
+        player.mouse.click(97, 800)  # its slider's start: the episode's first frame (a slow first pass can show a later one at 0.0)
         player.wait_for_timeout(3000)
         p = out / "player.png"
         player.screenshot(path=str(p), timeout=180000)  # software WebGL at a few frames a second
