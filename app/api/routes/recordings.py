@@ -11,7 +11,7 @@ from fastapi import APIRouter, HTTPException, Query
 from fastapi.responses import FileResponse, Response
 
 from ...schemas import RecordingInfo, RecordingListing
-from ...session import ReplaySession
+from ...session import LiveSession, ReplaySession
 from ...state import AppState
 from ..deps import StateDep, TokenDep
 from ..openapi import WRITE, errors
@@ -45,7 +45,8 @@ def list_recordings(state: StateDep) -> list[dict]:
 
     out = []
     root = state.settings.recordings
-    recover_partials(root)  # what a crashed writer left becomes a normal episode first
+    if not LiveSession.recording_writers():  # no writer of ours can be ending an episode meanwhile
+        recover_partials(root)  # what a crashed writer left becomes a normal episode first
     for d in sorted(root.iterdir()) if root.exists() else []:
         if d.is_symlink() or not (d / "meta" / "info.json").is_file():
             continue
