@@ -77,10 +77,11 @@ def cmd_bench(args) -> int:
             make_planner(cfg.planner, **cfg.planner_kwargs)
         except (TypeError, ValueError) as e:
             raise _cli_error(f"--planner {cfg.planner} {cfg.planner_kwargs or ''}: {e}".replace("\n", " ")) from None
-    for flag, path in (("--model", args.model), ("--dim-model", args.dim_model), ("--cil-model", args.cil_model)):
-        if path is not None:  # refused here, in one line, not in every worker's episode
-            from ..learn.checkpoint import CheckpointError, load_checkpoint
+    from ..bench.runner import checkpoint_list
+    from ..learn.checkpoint import CheckpointError, load_checkpoint
 
+    for flag, opt in (("--model", args.model), ("--dim-model", args.dim_model), ("--cil-model", args.cil_model)):
+        for path in checkpoint_list(opt):  # refused here, in one line, not in every worker's episode
             try:
                 load_checkpoint(path)
             except CheckpointError as e:
