@@ -22,6 +22,7 @@ from .monitor import Infraction, Monitor, MonitorConfig
 from .observe import Observer, ObsConfig, num_channels
 from .roads import RoadMap
 from .tasks import TaskSpec, build_task_map, get_task
+from .fleet import Fleet
 from .traffic import DriverParams, EgoVehicle, RouteDriver, RoutePath, TrafficVehicle
 
 
@@ -35,6 +36,9 @@ class WorldConfig:
     time_limit: float | None = None  # seconds; None: from the route length
     town_route: tuple[float, float] = (150.0, 350.0)  # Town route length range [m]
     traffic: bool = True
+    # the traffic step: all cars at once on arrays (``fleet.Fleet``), or False: car by car
+    # (the per-vehicle reference, ``TrafficVehicle.act``/``step``; the same episodes, slower)
+    traffic_arrays: bool = True
 
 
 @dataclass
@@ -77,6 +81,7 @@ class World:
         self.dt = 1.0 / self.config.sim_hz
         self.road: Road | None = None
         self.ego: EgoVehicle | None = None
+        self.fleet: Fleet | None = None  # the road's vehicles as arrays (None: the per-vehicle reference)
         self.t = 0.0
         self.seed = None
 
@@ -92,8 +97,11 @@ class World:
         self.ego = EgoVehicle(self.road, rm, self.route, s0, speed=float(self.rng.uniform(3.0, 6.0)))
         self.road.vehicles.append(self.ego)
         self._uid = 1
+        self.fleet = Fleet(rm) if self.config.traffic_arrays else None
         if self.config.traffic:
             self._spawn_traffic()
+        if self.fleet is not None:
+            self.fleet.sync(self.road.vehicles)
         self.monitor = Monitor(rm, self.config.monitor)
         self.monitor.reset(self.ego.position)
         self.t = 0.0
@@ -226,16 +234,21 @@ class World:
         self._prev_speed = ego.speed
         self._prev_heading = ego.heading
         ego.set_control(acceleration, steering)
-        for v in self.road.vehicles:
-            if v is not ego:
-                v.act()
-        self.road.step(self.dt)
+        if self.fleet is None:
+            for v in self.road.vehicles:
+                if v is not ego:
+                    v.act()
+            self.road.step(self.dt)
+            finished = [v for v in self.road.vehicles if getattr(v, "finished", False)]
+        else:
+            finished = self._step_fleet()
         self.t += self.dt
         # traffic that finished its route leaves; a new car keeps the density
-        finished = [v for v in self.road.vehicles if getattr(v, "finished", False)]
         for v in finished:
             self.road.vehicles.remove(v)
             self._spawn_one(ego_clear=45.0)
+        if self.fleet is not None:
+            self.fleet.sync(self.road.vehicles)
         self._snapshot()
         new = self.monitor.update(ego, self.t)
         at_goal = ego.s >= self.dest_s - 1.0 and np.linalg.norm(ego.position - self.destination) < self.config.success_radius
@@ -245,6 +258,27 @@ class World:
         truncated = (not terminated) and self.t >= self.time_limit - 1e-9
         self.done = terminated or truncated
         return StepInfo(self.t, new, self.success, terminated, truncated, ego.s - s_before)
+
+    def _step_fleet(self) -> list:
+        """``Road.act`` and ``Road.step`` with the traffic on the fleet's arrays: the
+        traffic's actions, every vehicle's kinematics, the collision pass. Returns the
+        cars on the road whose route is done."""
+        fleet, road = self.fleet, self.road
+        fleet.sync(road.vehicles)
+        fleet.act(self.dt)
+        external = fleet.rows[fleet.m :]
+        for v in external:
+            if v is not self.ego:
+                v.act()
+        for v in external:
+            v.step(self.dt)
+        finished = fleet.move(self.dt)  # in the road's order
+        fleet.refresh()
+        fleet.collide(self.dt)
+        for v in road.vehicles:
+            for obj in road.objects:
+                v.handle_collisions(obj, self.dt)
+        return finished
 
     # -- observing ------------------------------------------------------------------------
     def ego_state(self) -> np.ndarray:

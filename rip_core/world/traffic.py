@@ -11,6 +11,7 @@ Gaps are checked analytically, never by copying the simulator.
 
 from __future__ import annotations
 
+import operator
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,6 +47,7 @@ class RoutePath:
             lane_of.extend([i] * len(p))
             s_total += lane.length
         self.points = np.vstack(pts)
+        self.knot_lane = np.array(lane_of)  # [P] the lane (position in ``lanes``) of each point
         seg = np.diff(self.points, axis=0)
         seg_len = np.maximum(np.linalg.norm(seg, axis=1), 1e-9)
         self.seg_dir = seg / seg_len[:, None]
@@ -282,10 +284,6 @@ class RouteDriver:
         acc = idm(v, v0, gap, dv, p)
         for g in list(self.stop_lines(me, others, road_map, dt)) + list(extra_stops):
             acc = min(acc, idm(v, v0, g, v, p))
-        # stop at the end of the route
-        remaining = me.path.length - me.s
-        if remaining < 60.0 and getattr(me, "stop_at_end", False):
-            acc = min(acc, idm(v, v0, max(remaining - 1.0, 0.05), v, p))
         return float(np.clip(acc, -p.acc_max, p.acc_max))
 
     # -- lateral -----------------------------------------------------------------------
@@ -312,15 +310,62 @@ def _next_uid() -> int:
     return _UID[0]
 
 
+class _FleetField:
+    """A vehicle attribute that lives in its fleet's array ``Fleet.<column>[row]`` while the
+    vehicle is on the fleet's road (``vehicle.fleet`` set), and on the vehicle otherwise.
+    Reads and writes go to wherever it lives, so the vehicles stay the road's objects
+    while their hot state is in arrays (``rip_core.world.fleet``)."""
+
+    def __init__(self, column: str, scalar: bool = True):
+        self.get_column = operator.attrgetter(column)
+        self.scalar = scalar
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.local = "_" + name
+
+    def __get__(self, vehicle, owner=None):
+        if vehicle is None:
+            return self
+        fleet = vehicle.fleet
+        if fleet is None:
+            return vehicle.__dict__[self.local]
+        value = self.get_column(fleet)[vehicle.row]
+        return value.item() if self.scalar else value
+
+    def __set__(self, vehicle, value) -> None:
+        fleet = vehicle.__dict__.get("fleet")
+        if fleet is None:
+            vehicle.__dict__[self.local] = value
+        else:
+            self.get_column(fleet)[vehicle.row] = value
+
+
 class TrafficVehicle(IDMVehicle):
     """A highway-env IDM car on a lane-level route, yielding at conflict zones.
 
     Lane changes are off (our roads have one lane per direction, and ring lanes
     are chosen by route). Collisions between traffic cars are not checked: only
     the ego's collisions count, so a rare traffic conflict never blocks a road.
+
+    Two ways to drive it, with the same episodes: ``act``/``step`` per vehicle (the
+    reference: ``RouteDriver`` and highway-env's ``Vehicle.step``), or as one of a
+    ``Fleet``'s rows (the world's default), where ``position``, ``heading``, ``speed``,
+    ``s``, ``target_speed`` and ``crashed`` live in the fleet's arrays and the fleet
+    steps every car at once. On a fleet, the driver's yield state (``driver.wait_time``,
+    ``commit_s``, ``leader_gap``, ``leader_speed``) and ``_dwell`` are the fleet's too,
+    written back to the vehicle when it leaves the road.
     """
 
+    position = _FleetField("position", scalar=False)
+    heading = _FleetField("heading")
+    speed = _FleetField("speed")
+    s = _FleetField("s")
+    target_speed = _FleetField("target_speed")
+    crashed = _FleetField("crashed")
+
     def __init__(self, road, road_map: RoadMap, path: RoutePath, s: float, speed: float, target_speed: float, params: DriverParams | None = None, uid: int | None = None, stops: list[tuple[float, float]] | None = None):
+        self.fleet = None  # the Fleet whose arrays hold this car's state (set by the fleet)
+        self.row = -1
         self.road_map = road_map
         self.path = path
         self.s = float(s)
@@ -332,6 +377,36 @@ class TrafficVehicle(IDMVehicle):
         self.finished = False
         self.stops = list(stops or [])  # (s along path, dwell seconds): stopping traffic
         self._dwell = 0.0
+
+    @property
+    def lane_index(self):
+        return self._lane_index if self.fleet is None else self.path.lanes[self.fleet.lane_pos[self.row]]
+
+    @lane_index.setter
+    def lane_index(self, index) -> None:
+        self._lane_index = index
+
+    @property
+    def lane(self):
+        return self._lane if self.fleet is None else self.road_map.lanes[self.lane_index]
+
+    @lane.setter
+    def lane(self, lane) -> None:
+        self._lane = lane
+
+    @property
+    def action(self) -> dict:
+        if self.fleet is None:
+            return self._action
+        return {"acceleration": self.fleet.acceleration[self.row].item(), "steering": self.fleet.steering[self.row].item()}
+
+    @action.setter
+    def action(self, action: dict) -> None:
+        if self.fleet is None:
+            self._action = action
+        else:
+            self.fleet.acceleration[self.row] = action["acceleration"]
+            self.fleet.steering[self.row] = action["steering"]
 
     def on_state_update(self) -> None:
         if getattr(self, "path", None) is None:

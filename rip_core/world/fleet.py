@@ -1,0 +1,771 @@
+"""The traffic step as array operations over every vehicle at once.
+
+A ``Fleet`` holds the hot state of the vehicles on one road as arrays, one row per
+vehicle: position ``[n, 2]``, heading, speed, route progress ``s``, the drivers' IDM
+parameters and yield state ``[n]``, and every row's route (``RoutePath``) laid out flat
+(knots of all routes end to end, ``base[r]`` where row r's start). Traffic cars
+(``TrafficVehicle``) are attached to it: their ``position``, ``heading``, ``speed``, ...
+read and write the fleet's rows. The ego (and any other vehicle that steps itself) is
+an *external* row, refreshed from its object at every ``sync``.
+
+One control step is ``sync`` (re-lay the rows out if the road's vehicle list changed),
+``act`` (every traffic car's acceleration and steering), the external vehicles' own
+``step``, ``move`` (every traffic car's kinematics and its progress along its route)
+and ``collide`` (the external vehicles against everyone). ``acceleration`` answers
+the same driving question for any rows with any driver parameters: the autopilot asks
+it for the ego.
+
+What each step computes, all rows at once:
+- progress ``s``: the nearest route segment in a window around the last ``s``, one
+  ``[rows, window]`` gather;
+- leaders: the cars within a driver's look-ahead that sit in its route corridor. A map
+  table (``LaneTables.near``: grid cell -> lanes with a knot within the corridor) names
+  the few cars that can be near a row's route window; only those pairs are measured;
+- stop lines: the route's conflict zones ahead (the map's conflicts, per lane) joined
+  with the cars whose routes cross them (``last[row, lane]``: the route's last position
+  of each lane), the right-of-way rule evaluated for every (zone, car) pair;
+- IDM, the curve and speed-limit profile (per-route tables) and pure pursuit.
+
+The rows reproduce the per-vehicle reference (``RouteDriver`` and highway-env's
+``Vehicle.step``, ``traffic.py``) operation for operation, so the episodes are the same
+to the last bit: every array expression is the reference's scalar expression with the
+same IEEE operations in the same order; NumPy's vectorised transcendental loops give
+the same results as its scalar calls; ``np.interp`` and ``searchsorted`` are
+re-implemented per row with numpy's own rules; Python's ``max``/``min`` keep their
+argument order (``_pymax``); ties go to the first car in the road's list, as the
+reference's loops do. One exception to arrays: the IDM ratios' powers go through
+Python's ``pow`` (``_pypow``), which is libm's and differs in the last bit from both
+NumPy's vectorised power and ``x * x`` for about one input in a thousand.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from functools import lru_cache
+
+import numpy as np
+
+from .geometry import wrap
+from .lanes import LaneIndex
+from .roads import RoadMap
+from .traffic import GRAVITY, DriverParams, EgoVehicle, RouteDriver, RoutePath, TrafficVehicle
+
+#: knots per block of the two-level route search
+_BLOCK = 16
+#: highway-env's Vehicle.MAX_SPEED: acceleration is capped above it
+_MAX_SPEED = 40.0
+_PARAMS = tuple(f.name for f in fields(DriverParams))
+
+
+def _pymax(a, b):
+    """Python's ``max(a, b)`` elementwise: ``b`` only where ``b > a``."""
+    return np.where(b > a, b, a)
+
+
+def _pymin(a, b):
+    """Python's ``min(a, b)`` elementwise: ``b`` only where ``b < a``."""
+    return np.where(b < a, b, a)
+
+
+def _pypow(base: np.ndarray, exponent) -> np.ndarray:
+    """``base ** exponent`` with Python's (libm's) ``pow``, elementwise."""
+    e = np.broadcast_to(exponent, np.shape(base))
+    return np.array(list(map(pow, base.tolist(), e.tolist())), dtype=float).reshape(np.shape(base))
+
+
+# ------------------------------------------------------------------------------------------
+# per-map tables
+@dataclass
+class LaneTables:
+    """A map's lanes as integer ids with the tables the fleet reads.
+
+    ``near [G + 1, L]``: grid cell -> the lanes with a knot within ``radius`` of some point
+    of the cell (the last row: outside the grid, no lanes). Conflicts in CSR form over
+    lane ids, each lane's in ``RoadMap.conflicts`` order: lane ``a``'s are entries
+    ``conf_start[a]:conf_start[a + 1]`` of ``conf_s_in``, ``conf_s_out``, ``conf_other``,
+    ``conf_other_in``, ``conf_other_out`` ``[C]``."""
+
+    index: dict[LaneIndex, int]
+    priority: np.ndarray  # [L] int
+    conf_start: np.ndarray  # [L + 1]
+    conf_s_in: np.ndarray  # [C]
+    conf_s_out: np.ndarray
+    conf_other: np.ndarray  # [C] int
+    conf_other_in: np.ndarray
+    conf_other_out: np.ndarray
+    radius: float
+    origin: np.ndarray  # [2]
+    cell: float
+    grid: tuple[int, int]  # cells along x, y
+    near: np.ndarray  # [G + 1, L] bool
+
+    def cells(self, xy: np.ndarray) -> np.ndarray:
+        """Grid cell of points ``[n, 2]`` -> ``[n]`` (``G`` outside the grid)."""
+        ij = np.floor((xy - self.origin) / self.cell).astype(np.int64)
+        gx, gy = self.grid
+        inside = (ij[:, 0] >= 0) & (ij[:, 0] < gx) & (ij[:, 1] >= 0) & (ij[:, 1] < gy)
+        return np.where(inside, ij[:, 0] * gy + ij[:, 1], gx * gy)
+
+
+@lru_cache(maxsize=64)
+def lane_tables(road_map: RoadMap, radius: float = 2.5, cell: float = 2.0) -> LaneTables:
+    """The fleet's tables of a map (built once per map and corridor radius)."""
+    index = {idx: i for i, idx in enumerate(road_map.lanes)}
+    lanes = list(road_map.lanes.values())
+    priority = np.array([ln.priority for ln in lanes], dtype=np.int64)
+    rows = [[(c.s_in, c.s_out, index[c.other], c.other_in, c.other_out) for c in road_map.conflicts.get(idx, ())] for idx in road_map.lanes]
+    conf_start = np.concatenate([[0], np.cumsum([len(r) for r in rows])]).astype(np.int64)
+    flat = np.array([c for r in rows for c in r], dtype=float).reshape(-1, 5)
+    # a point of a cell lies within ``radius`` of a knot only if the cell's centre lies
+    # within ``radius`` + half the cell's diagonal of it
+    reach = radius + cell * np.sqrt(0.5)
+    lo = road_map.bounds(margin=reach + cell)[:2]
+    hi = road_map.bounds(margin=reach + cell)[2:]
+    gx, gy = (int(np.ceil(v)) for v in (hi - lo) / cell)
+    near = np.zeros((gx * gy + 1, len(lanes)), dtype=bool)
+    k = int(np.ceil(reach / cell)) + 1
+    offs = np.stack(np.meshgrid(np.arange(-k, k + 1), np.arange(-k, k + 1), indexing="ij"), axis=-1).reshape(-1, 2)  # [O, 2]
+    for li, lane in enumerate(lanes):
+        home = np.floor((lane.points - lo) / cell).astype(np.int64)  # [P, 2]
+        ij = (home[:, None, :] + offs[None, :, :]).reshape(-1, 2)
+        centre = lo + (ij + 0.5) * cell
+        knot = np.repeat(lane.points, len(offs), axis=0)
+        ok = np.linalg.norm(centre - knot, axis=1) <= reach
+        ok &= (ij[:, 0] >= 0) & (ij[:, 0] < gx) & (ij[:, 1] >= 0) & (ij[:, 1] < gy)
+        near[ij[ok, 0] * gy + ij[ok, 1], li] = True
+    return LaneTables(
+        index,
+        priority,
+        conf_start,
+        flat[:, 0].copy(),
+        flat[:, 1].copy(),
+        flat[:, 2].astype(np.int64),
+        flat[:, 3].copy(),
+        flat[:, 4].copy(),
+        float(radius),
+        lo,
+        float(cell),
+        (gx, gy),
+        near,
+    )
+
+
+# ------------------------------------------------------------------------------------------
+# per-route arrays
+@dataclass
+class _Route:
+    """One route's arrays for the flat layout: per knot ``[P]``, per lane ``[N]``, and
+    ``last [L]`` (the route's last position of each map lane, -1 if not on it)."""
+
+    path: RoutePath
+    s: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    heading: np.ndarray
+    dir_x: np.ndarray  # [P]: segment k's direction from knot k (the last entry unused)
+    dir_y: np.ndarray
+    seg_len: np.ndarray
+    knot_lane: np.ndarray  # [P] the route lane each knot belongs to
+    lane_off: np.ndarray  # [N]
+    lane_id: np.ndarray  # [N]
+    last: np.ndarray  # [L]
+    v_pt2: dict  # lat_acc -> [P] squared speed bound at each knot (curves, limits)
+
+    @classmethod
+    def of(cls, path: RoutePath, tables: LaneTables) -> "_Route":
+        pad = lambda a, v: np.concatenate([a, [v]])  # noqa: E731
+        last = np.full(len(tables.index), -1, dtype=np.int64)
+        for idx, pos in path.lane_pos.items():
+            last[tables.index[idx]] = pos
+        return cls(
+            path,
+            path.s,
+            path.points[:, 0].copy(),
+            path.points[:, 1].copy(),
+            path.heading,
+            pad(path.seg_dir[:, 0], 0.0),
+            pad(path.seg_dir[:, 1], 0.0),
+            pad(path.seg_len, 1.0),
+            path.knot_lane,
+            path.offsets,
+            np.array([tables.index[idx] for idx in path.lanes], dtype=np.int64),
+            last,
+            {},
+        )
+
+    def speed_bound2(self, lat_acc: float) -> np.ndarray:
+        """``v_pt ** 2`` of ``RoutePath.speed_profile_limit`` at every knot -> [P]."""
+        out = self.v_pt2.get(lat_acc)
+        if out is None:
+            p = self.path
+            kk = np.abs(p.curvature)
+            v_curve = np.sqrt(lat_acc / np.maximum(kk, 1e-4))
+            lane_idx = np.clip(np.searchsorted(p.offsets, p.s, side="right") - 1, 0, len(p.lanes) - 1)
+            v_pt = np.minimum(v_curve, p.speed_limits[lane_idx])
+            out = self.v_pt2[lat_acc] = v_pt**2
+        return out
+
+
+# ------------------------------------------------------------------------------------------
+class Fleet:
+    """The vehicles of one road as arrays (see the module docstring).
+
+    Rows: the traffic cars in the road's order (``0:m``), then the external vehicles
+    (``m:n``, the ego). ``order [n]`` is each row's position in ``road.vehicles``: between
+    equal candidates the first in that list wins, as in the reference's loops."""
+
+    #: per-row state arrays, carried over when the rows are laid out again
+    _STATE = ("heading", "speed", "s", "target_speed", "crashed", "acceleration", "steering", "lane_pos", "dwell", "stop_s", "stop_dwell", "wait", "commit", "leader_gap", "leader_speed")
+    _DTYPES = {"crashed": bool, "lane_pos": np.int64}
+
+    def __init__(self, road_map: RoadMap):
+        self.road_map = road_map
+        self.tables = lane_tables(road_map)
+        self.vehicles: list = []  # the road's list as last laid out
+        self.rows: list = []  # the vehicle of each row
+        self.n = self.m = 0  # rows; traffic rows (0:m)
+        self._routes: dict[int, _Route] = {}
+        self._impacts: set[int] = set()  # traffic rows with an impact to apply at their next move
+        self.position = np.zeros((0, 2))
+        for name in self._STATE:
+            setattr(self, name, np.zeros(0, dtype=self._DTYPES.get(name, float)))
+
+    # -- layout ---------------------------------------------------------------------------
+    def sync(self, vehicles: list) -> None:
+        """Make the rows the road's vehicles (a new layout when cars were added or removed)
+        and read the external vehicles' state."""
+        if vehicles != self.vehicles:
+            self._layout(list(vehicles))
+        self.refresh()
+
+    def refresh(self) -> None:
+        """Read the external vehicles' (the ego's) state into their rows."""
+        for r in range(self.m, self.n):
+            v = self.rows[r]
+            self.position[r] = v.position
+            self.heading[r] = v.heading
+            self.speed[r] = v.speed
+            self.s[r] = v.s if self.has_route[r] else np.nan
+
+    def row_of(self, vehicle) -> int:
+        """The row of an external vehicle."""
+        for r in range(self.m, self.n):
+            if self.rows[r] is vehicle:
+                return r
+        raise KeyError("vehicle is not on this fleet's road")
+
+    def _layout(self, vehicles: list) -> None:
+        traffic = [v for v in vehicles if isinstance(v, TrafficVehicle)]
+        external = [v for v in vehicles if not isinstance(v, TrafficVehicle)]
+        kept = {id(v) for v in traffic}
+        for v in self.rows[: self.m]:
+            if id(v) not in kept:
+                self._detach(v)
+        for v in traffic:
+            if v.fleet is not None and v.fleet is not self:
+                v.fleet._detach(v)
+        rows = traffic + external
+        n, m = len(rows), len(traffic)
+        # kept cars' state from the old arrays, new cars' from their objects
+        src = np.array([v.row if v.fleet is self else -1 for v in traffic], dtype=np.int64)
+        take = np.maximum(src, 0)
+        position = np.zeros((n, 2))
+        if m and self.n:
+            position[:m] = self.position[take]
+        self.position = position
+        for name in self._STATE:
+            a = getattr(self, name)
+            new = np.zeros(n, dtype=a.dtype)
+            if m and len(a):
+                new[:m] = a[take]
+            setattr(self, name, new)
+        for r in np.flatnonzero(src < 0):
+            self._attach(int(r), traffic[r])
+        for r, v in enumerate(traffic):
+            v.fleet, v.row = self, r
+        self._impacts = {r for r in range(m) if traffic[r].impact is not None}
+        self.vehicles = vehicles
+        self.rows = rows
+        self.n, self.m = n, m
+        pos = {id(v): i for i, v in enumerate(vehicles)}
+        self.order = np.array([pos[id(v)] for v in rows], dtype=np.int64)
+        self.length_car = np.array([v.LENGTH for v in rows], dtype=float)
+        self.diagonal = np.array([v.diagonal for v in rows], dtype=float)
+        routed = (TrafficVehicle, EgoVehicle)
+        self.has_route = np.array([isinstance(v, routed) for v in rows], dtype=bool)
+        self.uid = np.array([v.uid if isinstance(v, routed) else -1 for v in rows], dtype=np.int64)
+        params = [v.driver.p if isinstance(v, TrafficVehicle) else DriverParams() for v in rows]
+        self.params = {name: np.array([getattr(q, name) for q in params], dtype=float) for name in _PARAMS}
+        self._layout_routes([v.path if isinstance(v, routed) else None for v in rows])
+
+    def _attach(self, r: int, v: TrafficVehicle) -> None:
+        """Row ``r`` takes car ``v``'s state (held on the car until now)."""
+        d = v.__dict__
+        self.position[r] = d["_position"]
+        for name in ("heading", "speed", "s", "target_speed", "crashed"):
+            getattr(self, name)[r] = d["_" + name]
+        self.acceleration[r] = d["_action"]["acceleration"]
+        self.steering[r] = d["_action"]["steering"]
+        self.lane_pos[r] = v.path.lane_at(d["_s"])[0]
+        self.dwell[r] = v._dwell
+        self.stop_s[r], self.stop_dwell[r] = v.stops[0] if v.stops else (np.inf, 0.0)
+        drv = v.driver
+        self.wait[r] = drv.wait_time
+        self.commit[r] = np.nan if drv.commit_s is None else drv.commit_s
+        self.leader_gap[r] = np.nan if drv.leader_gap is None else drv.leader_gap
+        self.leader_speed[r] = drv.leader_speed
+
+    def _detach(self, v: TrafficVehicle) -> None:
+        """Car ``v`` leaves the fleet: its state goes back onto it."""
+        r = v.row
+        d = v.__dict__
+        d["_position"] = self.position[r].copy()
+        for name in ("heading", "speed", "s", "target_speed", "crashed"):
+            d["_" + name] = getattr(self, name)[r].item()
+        d["_action"] = {"acceleration": self.acceleration[r].item(), "steering": self.steering[r].item()}
+        d["_lane_index"] = v.path.lanes[self.lane_pos[r]]
+        d["_lane"] = self.road_map.lanes[d["_lane_index"]]
+        v._dwell = self.dwell[r].item()
+        drv = v.driver
+        drv.wait_time = self.wait[r].item()
+        drv.commit_s = None if np.isnan(self.commit[r]) else self.commit[r].item()
+        drv.leader_gap = None if np.isnan(self.leader_gap[r]) else self.leader_gap[r].item()
+        drv.leader_speed = self.leader_speed[r].item()
+        v.fleet, v.row = None, -1
+
+    def _layout_routes(self, paths: list) -> None:
+        """Every row's route end to end: knot arrays ``k_* [K]`` with ``base [n]`` and
+        ``knots [n]``; route-lane arrays ``l_* `` with ``lane_base [n]``, ``lanes [n]``;
+        ``last [n, L]``; and the coarse knots ``[n, M]`` of the route search."""
+        t = self.tables
+        routes = {}
+        for path in paths:
+            if path is not None and id(path) not in routes:
+                routes[id(path)] = self._routes.get(id(path)) or _Route.of(path, t)
+        self._routes = routes
+        rr = [routes[id(p)] if p is not None else None for p in paths]
+        present = [r for r in rr if r is not None]
+        P = np.array([len(r.s) if r else 0 for r in rr], dtype=np.int64)
+        N = np.array([len(r.lane_off) if r else 0 for r in rr], dtype=np.int64)
+        self.base = (np.cumsum(P) - P).astype(np.int64)
+        self.knots = P
+        self.lane_base = (np.cumsum(N) - N).astype(np.int64)
+        self.lanes = N
+
+        def cat(name, pad, dtype=float):
+            # every route's array end to end, then a block of padding (window gathers may overrun)
+            return np.concatenate([getattr(r, name) for r in present] + [np.full(_BLOCK, pad, dtype=dtype)])
+
+        self.k_s = cat("s", np.inf)
+        self.k_x, self.k_y, self.k_h = cat("x", 0.0), cat("y", 0.0), cat("heading", 0.0)
+        self.k_dx, self.k_dy, self.k_len = cat("dir_x", 0.0), cat("dir_y", 0.0), cat("seg_len", 1.0)
+        self.k_lane = cat("knot_lane", 0, np.int64)
+        self.k_v2 = np.concatenate([r.speed_bound2(q) for r, q in zip(rr, self.params["lat_acc"].tolist()) if r is not None] + [np.zeros(_BLOCK)])
+        self.l_off = cat("lane_off", np.inf)
+        self.l_id = cat("lane_id", -1, np.int64)
+        self.last = np.stack([r.last if r else np.full(len(t.index), -1, dtype=np.int64) for r in rr]) if rr else np.zeros((0, len(t.index)), dtype=np.int64)
+        self.route_length = np.array([r.path.length if r else 0.0 for r in rr])
+        self.end_dir = np.array([r.path.seg_dir[-1] if r else (0.0, 0.0) for r in rr]).reshape(-1, 2)
+        M = int(np.ceil(P.max() / _BLOCK)) if len(P) else 0
+        first = _BLOCK * np.arange(M)[None, :]
+        self.coarse = np.where(first < P[:, None], self.k_s[np.minimum(self.base[:, None] + first, len(self.k_s) - 1)], np.inf)  # [n, M]
+
+    # -- route queries (numpy's searchsorted and interp, per row) ----------------------------
+    def _count(self, rows: slice, x: np.ndarray, strict: bool) -> np.ndarray:
+        """Per row: how many of its route knots lie below ``x [k]`` (``strict``: ``s < x``,
+        searchsorted 'left'; else ``s <= x``, 'right') -> ``[k]``. A coarse pass over every
+        ``_BLOCK``-th knot, then one block."""
+        below = np.less if strict else np.less_equal
+        c = below(self.coarse[rows], x[:, None]).sum(axis=1)
+        start = _BLOCK * np.maximum(c - 1, 0)
+        local = start[:, None] + np.arange(_BLOCK)[None, :]
+        vals = self.k_s[self.base[rows][:, None] + local]
+        return start + (below(vals, x[:, None]) & (local < self.knots[rows][:, None])).sum(axis=1)
+
+    def _interp(self, rows: slice, x: np.ndarray, f: np.ndarray) -> np.ndarray:
+        """``np.interp(x[r], route_s[r], f[r])`` per row, ``f`` a knot array (``k_x`` ...)."""
+        j = self._count(rows, x, strict=False) - 1
+        P = self.knots[rows]
+        base = self.base[rows]
+        jj = base + np.clip(j, 0, P - 2)
+        s0, s1 = self.k_s[jj], self.k_s[jj + 1]
+        f0, f1 = f[jj], f[jj + 1]
+        out = (f1 - f0) / (s1 - s0) * (x - s0) + f0
+        out = np.where(s0 == x, f0, out)
+        out = np.where(j < 0, f[base], out)
+        return np.where(j >= P - 1, f[base + P - 1], out)
+
+    def _position_at(self, rows: slice, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``RoutePath.position_at`` per row -> (x [k], y [k])."""
+        x = self._interp(rows, s, self.k_x)
+        y = self._interp(rows, s, self.k_y)
+        over = np.maximum(s - self.route_length[rows], 0.0)
+        return x + over * self.end_dir[rows, 0], y + over * self.end_dir[rows, 1]
+
+    def _lane_table(self, rows: slice, table: np.ndarray, fill) -> np.ndarray:
+        """A per-route-lane array as ``[k, N_max]`` (``fill`` past each route's lanes)."""
+        N = self.lanes[rows]
+        j = np.arange(int(N.max()) if len(N) else 0)
+        idx = self.lane_base[rows][:, None] + j[None, :]
+        return np.where(j[None, :] < N[:, None], table[np.minimum(idx, len(table) - 1)], fill)
+
+    def _lane_at(self, rows: slice, s: np.ndarray, off: np.ndarray | None = None) -> np.ndarray:
+        """``RoutePath.lane_at(s)[0]`` per row: the route lane that holds ``s``."""
+        off = self._lane_table(rows, self.l_off, np.inf) if off is None else off
+        return np.clip((off <= s[:, None]).sum(axis=1) - 1, 0, self.lanes[rows] - 1)
+
+    # -- driving ----------------------------------------------------------------------------
+    def act(self, dt: float) -> None:
+        """Every traffic car's action (``TrafficVehicle.act``); a crashed car keeps its last."""
+        m = self.m
+        if m == 0:
+            return
+        rows = slice(0, m)
+        p = {k: v[:m] for k, v in self.params.items()}
+        live = ~self.crashed[:m]
+        state = (self.wait[:m], self.commit[:m], self.leader_gap[:m], self.leader_speed[:m])
+        frozen = [a[~live].copy() for a in state]
+        # stopping traffic: dwell at the next stop, or brake for it
+        s, speed = self.s[:m], self.speed[:m]
+        has = np.isfinite(self.stop_s[:m]) & live
+        gap = self.stop_s[:m] - s
+        dwelling = has & (gap < p["distance_wanted"] + 1.5) & (speed < 0.3)
+        braking = has & ~dwelling & (gap > -2.0)
+        self.dwell[:m] = np.where(dwelling, self.dwell[:m] + dt, self.dwell[:m])
+        for r in np.flatnonzero((dwelling & (self.dwell[:m] >= self.stop_dwell[:m])) | (has & ~dwelling & ~braking)):
+            v = self.rows[r]
+            v.stops.pop(0)
+            if dwelling[r]:
+                self.dwell[r] = 0.0
+            self.stop_s[r], self.stop_dwell[r] = v.stops[0] if v.stops else (np.inf, 0.0)
+        stop_row = np.flatnonzero(dwelling | braking)
+        stop_gap = np.where(dwelling, 0.05, _pymax(gap, 0.05))[stop_row]
+        acc = self.accelerations(rows, p, self.target_speed[:m], stop_row, stop_gap, dt, state)
+        acc = acc + (GRAVITY * self._grade(rows) if not self.road_map.flat else 0.0)
+        steer = np.clip(self.steer(rows), -TrafficVehicle.MAX_STEERING_ANGLE, TrafficVehicle.MAX_STEERING_ANGLE)
+        for a, f in zip(state, frozen):
+            a[~live] = f
+        self.acceleration[:m] = np.where(live, acc, self.acceleration[:m])
+        self.steering[:m] = np.where(live, steer, self.steering[:m])
+
+    def drive(self, vehicle, driver: RouteDriver, target_speed: float, stops: tuple, dt: float) -> float:
+        """``driver.acceleration(vehicle, road.vehicles, ...)`` for an external vehicle with a
+        route (the autopilot's ego), against the fleet's rows; updates ``driver``'s state."""
+        r = self.row_of(vehicle)
+        rows = slice(r, r + 1)
+        p = {name: np.array([getattr(driver.p, name)], dtype=float) for name in _PARAMS}
+        state = (
+            np.array([driver.wait_time]),
+            np.array([np.nan if driver.commit_s is None else driver.commit_s]),
+            np.array([np.nan]),
+            np.array([0.0]),
+        )
+        gaps = np.array(stops, dtype=float)
+        acc = self.accelerations(rows, p, np.array([target_speed], dtype=float), np.zeros(len(gaps), dtype=np.int64), gaps, dt, state)
+        wait, commit, gap, speed = (a.item() for a in state)
+        driver.wait_time = wait
+        driver.commit_s = None if np.isnan(commit) else commit
+        driver.leader_gap = None if np.isnan(gap) else gap
+        driver.leader_speed = speed
+        return acc.item()
+
+    def _grade(self, rows: slice) -> np.ndarray:
+        """``RoadMap.grade`` at each row's pose."""
+        h = self.heading[rows]
+        dx, dy = np.cos(h) * 1.0, np.sin(h) * 1.0
+        x, y = self.position[rows, 0], self.position[rows, 1]
+        rm = self.road_map
+        return (rm.elevation(x + dx, y + dy) - rm.elevation(x - dx, y - dy)) / (2 * 1.0)
+
+    def accelerations(self, rows: slice, p: dict, target: np.ndarray, stop_row: np.ndarray, stop_gap: np.ndarray, dt: float, state: tuple) -> np.ndarray:
+        """``RouteDriver.acceleration`` for ``rows``: driver parameters ``p`` (name ->
+        ``[k]``), target speeds ``[k]``, extra stops (row within ``rows``, gap) and the
+        drivers' state ``(wait, commit, leader_gap, leader_speed)``, arrays ``[k]`` updated
+        in place -> ``[k]``."""
+        v = self.speed[rows]
+        horizon = np.where(v * 4 > 25.0, v * 4, 25.0)
+        v0 = _pymin(target, self._speed_limit(rows, p["lat_acc"], horizon))
+        gap, dv = self._leaders(rows, p["look"], p["corridor"])
+        state[2][:] = gap
+        state[3][:] = v - dv
+        free = p["comfort_acc"] * (1 - _pypow(_pymax(v, 0.0) / _pymax(v0, 0.1), p["delta"]))
+        lead = ~np.isnan(gap)
+        acc = free.copy()
+        if lead.any():
+            sub = {name: a[lead] for name, a in p.items()}
+            acc[lead] = free[lead] - self._interaction(v[lead], gap[lead], dv[lead], sub)
+        line_row, line_gap = self._stop_lines(rows, p, dt, state)
+        # every stop (extra stops, stop lines): idm(v, v0, gap, v); the least acceleration wins
+        k = np.concatenate([stop_row, line_row]).astype(np.int64)
+        if len(k):
+            sub = {name: a[k] for name, a in p.items()}
+            a_stop = free[k] - self._interaction(v[k], np.concatenate([stop_gap, line_gap]), v[k], sub)
+            for i, a in zip(k.tolist(), a_stop.tolist()):
+                if a < acc[i]:
+                    acc[i] = a
+        return np.clip(acc, -p["acc_max"], p["acc_max"])
+
+    @staticmethod
+    def _interaction(v, gap, dv, p) -> np.ndarray:
+        """IDM's interaction term ``comfort_acc (d* / gap)^2`` (``traffic.idm``)."""
+        d_star = p["distance_wanted"] + v * p["time_wanted"] + v * dv / (2 * np.sqrt(p["comfort_acc"] * p["comfort_dec"]))
+        return p["comfort_acc"] * _pypow(_pymax(d_star, 0.0) / _pymax(gap, 0.1), 2)
+
+    def _speed_limit(self, rows: slice, lat_acc: np.ndarray, horizon: np.ndarray, decel: float = 2.0) -> np.ndarray:
+        """``RoutePath.speed_profile_limit`` per row."""
+        s = self.s[rows]
+        i0 = self._count(rows, s, strict=True)
+        i1 = np.minimum(self._count(rows, s + horizon, strict=True) + 1, self.knots[rows])
+        width = i1 - i0
+        W = int(width.max()) if len(width) else 0
+        if W <= 0:
+            return np.full(len(s), np.inf)
+        j = np.arange(W)
+        ok = j[None, :] < width[:, None]
+        idx = np.where(ok, self.base[rows][:, None] + i0[:, None] + j[None, :], 0)
+        v2 = self.k_v2[idx]
+        mismatch = np.flatnonzero(self.params["lat_acc"][rows] != lat_acc)
+        for i in mismatch:  # another driver on this row (the autopilot on the ego's): its own bounds
+            r = rows.start + int(i)
+            table = self._routes[id(self.rows[r].path)].speed_bound2(float(lat_acc[i]))
+            v2[i] = table[np.where(ok[i], idx[i] - self.base[r], 0)]
+        val = np.sqrt(v2 + 2 * decel * np.maximum(self.k_s[idx] - s[:, None], 0.0))
+        return np.where(ok, val, np.inf).min(axis=1)
+
+    def _leaders(self, rows: slice, look: np.ndarray, corridor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``RouteDriver.leader`` per row -> (bumper gap ``[k]`` (nan: none), closing speed ``[k]``)."""
+        me = np.arange(*rows.indices(self.n))
+        k = len(me)
+        gap, dv = np.full(k, np.nan), np.zeros(k)
+        s0 = self.s[rows]
+        w0 = np.maximum(self._count(rows, s0, strict=True) - 1, 0)
+        w1 = np.minimum(self._count(rows, s0 + look, strict=True) + 1, self.knots[rows])
+        width = w1 - w0
+        if self.n < 2 or not (width >= 2).any():
+            return gap, dv
+        # candidates: cars in a grid cell near a lane of my route window (the window's knots
+        # are knots of those lanes), within the look-ahead
+        base = self.base[rows]
+        la = self.k_lane[base + w0]
+        lb = self.k_lane[base + np.maximum(w1 - 1, w0)]
+        j = np.arange(int((lb - la).max()) + 1)
+        lane = la[:, None] + j[None, :]
+        lane_id = np.where(lane <= lb[:, None], self.l_id[self.lane_base[rows][:, None] + np.minimum(lane, lb[:, None])], -1)  # [k, J]
+        near = np.zeros((self.n, len(self.tables.index) + 1), dtype=bool)  # the last column: no lane
+        near[:, :-1] = self.tables.near[self.tables.cells(self.position)]
+        cand = near[:, lane_id].any(axis=2).T  # [k, n]
+        rel = self.position[None, :, :] - self.position[me][:, None, :]
+        cand &= ~(np.hypot(rel[..., 0], rel[..., 1]) > (look + 5.0)[:, None])
+        cand[np.arange(k), me] = False
+        cand &= (width >= 2)[:, None]
+        a, o = np.nonzero(cand)
+        if len(a) == 0:
+            return gap, dv
+        # each pair: my window's knot nearest the other car
+        W = int(width[a].max())
+        j = np.arange(W)
+        ok = j[None, :] < width[a][:, None]
+        idx = np.where(ok, base[a][:, None] + w0[a][:, None] + j[None, :], 0)
+        d = np.hypot(self.k_x[idx] - self.position[o, 0][:, None], self.k_y[idx] - self.position[o, 1][:, None])
+        d = np.where(ok, d, np.inf)
+        at = np.arange(len(a))
+        jj = np.argmin(d, axis=1)
+        knot = idx[at, jj]
+        so = self.speed[o]
+        keep = ~(d[at, jj] > corridor[a] + np.where(so < 0.5, 0.3, 0.0))
+        s_o, h_path = self.k_s[knot], self.k_h[knot]
+        keep &= ~((np.abs(wrap(self.heading[o] - h_path)) > 2.3) & (so > 1.0))  # oncoming
+        keep &= ~(s_o <= s0[a] + 0.5)
+        g = s_o - s0[a] - (self.length_car[me[a]] + self.length_car[o]) / 2
+        a, o, g, h_path = a[keep], o[keep], g[keep], h_path[keep]
+        if len(a) == 0:
+            return gap, dv
+        # the least gap; between equal gaps the first car in the road's list
+        G = np.full((k, self.n), np.inf)
+        G[a, self.order[o]] = g
+        pair = np.full((k, self.n), -1, dtype=np.int64)
+        pair[a, self.order[o]] = np.arange(len(a))
+        best = np.argmin(G, axis=1)
+        found = np.flatnonzero(np.isfinite(G[np.arange(k), best]))
+        sel = pair[found, best[found]]
+        oo = o[sel]
+        gap[found] = g[sel]
+        dv[found] = self.speed[me[found]] - self.speed[oo] * np.cos(wrap(self.heading[oo] - h_path[sel]))
+        return gap, dv
+
+    def _stop_lines(self, rows: slice, p: dict, dt: float, state: tuple) -> tuple[np.ndarray, np.ndarray]:
+        """``RouteDriver.stop_lines`` per row: updates the yield state and returns the stop
+        gaps as (row within ``rows`` [g], gap [g])."""
+        wait, commit, leader_gap, leader_speed = state
+        me = np.arange(*rows.indices(self.n))
+        k = len(me)
+        t = self.tables
+        s, speed = self.s[rows], self.speed[rows]
+        v = _pymax(speed, 0.0)
+        commit[:] = np.where(~np.isnan(commit) & (s >= commit), np.nan, commit)
+        # the zones ahead as entries (row, route lane, conflict) in the reference's loop
+        # order: route lanes from the current one while they start within the look-ahead
+        off_tab = self._lane_table(rows, self.l_off, np.inf)
+        i_lane = self._lane_at(rows, s, off_tab)
+        col = np.arange(off_tab.shape[1])[None, :]
+        ahead = (col >= i_lane[:, None]) & ~(off_tab - s[:, None] > p["look"][:, None])
+        ahead &= np.cumprod(ahead | (col < i_lane[:, None]), axis=1).astype(bool)  # up to the first beyond
+        er, ei = np.nonzero(ahead)
+        lid = self.l_id[self.lane_base[rows][er] + ei]
+        c0 = t.conf_start[lid]
+        cnt = t.conf_start[lid + 1] - c0
+        e_r, e_lid, off = np.repeat(er, cnt), np.repeat(lid, cnt), np.repeat(off_tab[er, ei], cnt)
+        e_c = np.repeat(c0 - (np.cumsum(cnt) - cnt), cnt) + np.arange(int(cnt.sum()))
+        L = self.length_car[me[e_r]]
+        d_in = off + t.conf_s_in[e_c] - s[e_r] - L / 2
+        d_out = off + t.conf_s_out[e_c] - s[e_r] + L / 2
+        keep = ~((d_out < 0) | (d_in > p["look"][e_r])) & ~(d_in <= 0.0)  # ahead, not yet inside
+        e_r, e_lid, e_c, off, d_in, d_out = (a[keep] for a in (e_r, e_lid, e_c, off, d_in, d_out))
+        vv = v[e_r]
+        can_stop = d_in > vv * vv / (2 * 6.0) + 0.5
+        # do not block the box: no room beyond the zone behind a stopped leader
+        box = can_stop & ~np.isnan(leader_gap[e_r]) & (leader_gap[e_r] < d_out + p["distance_wanted"][e_r]) & (leader_speed[e_r] < 1.0)
+        gaps_r = [e_r[box]]
+        gaps_g = [_pymax(d_in[box] - p["stop_offset"][e_r[box]], 0.05)]
+        # every other car whose route runs through the zone's other lane (not through mine)
+        q = np.flatnonzero(~box)
+        other = t.conf_other[e_c[q]]
+        cross = (self.last[:, other] >= 0).T & (self.last[:, e_lid[q]] < 0).T & self.has_route[None, :]
+        cross[np.arange(len(q)), me[e_r[q]]] = False
+        qe, o = np.nonzero(cross)
+        e = q[qe]
+        pos = self.last[o, other[qe]]
+        o_off = self.l_off[self.lane_base[o] + pos]
+        Lo = self.length_car[o]
+        o_in = o_off + t.conf_other_in[e_c[e]] - self.s[o] - Lo / 2
+        o_out = o_off + t.conf_other_out[e_c[e]] - self.s[o] + Lo / 2
+        r_e = e_r[e]
+        ok = ~((o_out < 0) | (o_in > p["look"][r_e]))
+        e, r_e, o, o_in = e[ok], r_e[ok], o[ok], o_in[ok]
+        inside = o_in <= 0.0
+        vm = v[r_e]
+        t_me = d_in[e] / _pymax(vm, 1.0)
+        t_o = o_in / _pymax(self.speed[o], 1.0)
+        t_clear = t_me + (d_out[e] - d_in[e]) / _pymax(vm, 2.0) + p["yield_margin"][r_e]
+        my_prio = t.priority[e_lid[e]]
+        other_prio = t.priority[t.conf_other[e_c[e]]]
+        first = (t_o < t_me) | ((t_o == t_me) & (self.uid[o] < self.uid[me[r_e]]))
+        rule = np.where(my_prio > other_prio, False, np.where(my_prio < other_prio, t_o < t_clear, first & (t_o < t_clear)))
+        would = ~inside & can_stop[e] & rule
+        # a driver that ran out of patience (or committed) yields only to cars inside
+        gone = ~np.isnan(commit) | ((wait > p["patience"]) & (speed < 0.5))
+        n_e = len(e_r)
+        yielded = np.zeros(n_e, dtype=bool)
+        yielded[e[inside | (would & ~gone[r_e])]] = True
+        gaps_r.append(e_r[yielded])
+        gaps_g.append(_pymax(d_in[yielded] - p["stop_offset"][e_r[yielded]], 0.05))
+        # it commits past the first zone (loop order) where it would have yielded to a car
+        # before the first car inside (the reference's loop over cars stops at that one)
+        rank = self.order[o]
+        first_inside = np.full(n_e, np.iinfo(np.int64).max)
+        np.minimum.at(first_inside, e[inside], rank[inside])
+        waived = would & gone[r_e] & (rank < first_inside[e])
+        if waived.any():
+            zone = np.full(k, n_e)
+            np.minimum.at(zone, r_e[waived], e[waived])
+            for r in np.flatnonzero((zone < n_e) & np.isnan(commit)):
+                commit[r] = float(off[zone[r]] + t.conf_s_out[e_c[zone[r]]])
+        yielding = np.zeros(k, dtype=bool)
+        yielding[e_r[yielded]] = True
+        wait[:] = np.where(yielding & (speed < 0.5), wait + dt, np.where(yielding, wait, 0.0))
+        return np.concatenate(gaps_r), np.concatenate(gaps_g)
+
+    def steer(self, rows: slice) -> np.ndarray:
+        """``RouteDriver.steering`` per row (pure pursuit on the route)."""
+        speed = self.speed[rows]
+        x = 0.9 * speed + 2.0
+        tx, ty = self._position_at(rows, self.s[rows] + np.where(x > 4.0, x, 4.0))
+        rx, ry = tx - self.position[rows, 0], ty - self.position[rows, 1]
+        alpha = wrap(np.arctan2(ry, rx) - self.heading[rows])
+        h = np.hypot(rx, ry)
+        kappa = 2 * np.sin(alpha) / np.where(1.0 > h, 1.0, h)
+        sin_beta = np.clip(kappa * self.length_car[rows] / 2, -0.99, 0.99)
+        return np.clip(np.arctan(2 * np.tan(np.arcsin(sin_beta))), -np.pi / 3, np.pi / 3)
+
+    # -- kinematics -------------------------------------------------------------------------
+    def move(self, dt: float) -> list:
+        """Every traffic car's ``TrafficVehicle.step``: highway-env's bicycle model, then its
+        progress along its route. Returns the cars that reached their route's end."""
+        m = self.m
+        if m == 0:
+            return []
+        acc = self.acceleration[:m]
+        if not self.road_map.flat:
+            acc = acc - GRAVITY * self._grade(slice(0, m))
+        speed, crashed = self.speed[:m], self.crashed[:m]
+        steer = np.where(crashed, 0.0, self.steering[:m])  # highway-env: a crashed car brakes to a stop
+        acc = np.where(crashed, -1.0 * speed, acc)
+        acc = np.where(speed > _MAX_SPEED, np.minimum(acc, 1.0 * (_MAX_SPEED - speed)), acc)
+        self.acceleration[:m], self.steering[:m] = acc, steer
+        beta = np.arctan(1 / 2 * np.tan(steer))
+        h = self.heading[:m]
+        self.position[:m, 0] += speed * np.cos(h + beta) * dt
+        self.position[:m, 1] += speed * np.sin(h + beta) * dt
+        for r in sorted(self._impacts):
+            v = self.rows[r]
+            self.position[r] += v.impact
+            self.crashed[r] = True
+            v.impact = None
+        self._impacts = set()
+        self.heading[:m] = h + speed * np.sin(beta) / (self.length_car[:m] / 2) * dt
+        self.speed[:m] = speed + acc * dt
+        self._project(slice(0, m))
+        self.speed[:m] = np.where(0.0 > self.speed[:m], 0.0, self.speed[:m])
+        out = [self.rows[r] for r in np.flatnonzero(self.s[:m] >= self.route_length[:m] - 2.0)]
+        for v in out:
+            v.finished = True
+        return out
+
+    def _project(self, rows: slice, back: float = 8.0, ahead: float = 25.0) -> None:
+        """``RoutePath.project`` of each row's position from its last ``s``; its lane."""
+        s = self.s[rows]
+        nseg = self.knots[rows] - 1
+        i0 = np.maximum(self._count(rows, s - back, strict=True) - 1, 0)
+        i1 = np.minimum(self._count(rows, s + ahead, strict=True) + 1, nseg)
+        odd = np.flatnonzero(i1 <= i0)  # the reference then scans the whole route
+        i1 = np.maximum(i1, i0 + 1)
+        width = i1 - i0
+        j = np.arange(int(width.max()))
+        ok = j[None, :] < width[:, None]
+        seg = np.where(ok, i0[:, None] + j[None, :], i0[:, None])
+        idx = self.base[rows][:, None] + seg
+        apx = self.position[rows, 0][:, None] - self.k_x[idx]
+        apy = self.position[rows, 1][:, None] - self.k_y[idx]
+        dx, dy, L = self.k_dx[idx], self.k_dy[idx], self.k_len[idx]
+        tt = apx * dx + apy * dy
+        tc = np.clip(tt, 0.0, L)
+        d2 = np.where(ok, (apx - tc * dx) ** 2 + (apy - tc * dy) ** 2, np.inf)
+        at = np.arange(len(s))
+        jj = np.argmin(d2, axis=1)
+        sj, tj, tcj = seg[at, jj], tt[at, jj], tc[at, jj]
+        beyond = ((sj == 0) & (tj < 0)) | ((sj == nseg - 1) & (tj > L[at, jj]))
+        new = self.k_s[self.base[rows] + sj] + np.where(beyond, tj, tcj)
+        for i in odd:
+            r = rows.start + int(i)
+            new[i] = self.rows[r].path.project(self.position[r], s[i])[0]
+        self.s[rows] = new
+        self.lane_pos[rows] = self._lane_at(rows, new)
+
+    def collide(self, dt: float) -> None:
+        """highway-env's ``Road.step`` collision pass over the pairs with an external vehicle
+        (traffic cars check none): ``handle_collisions`` for the pairs, in the road's order,
+        that pass a looser form of its distance pre-check (the others would do nothing)."""
+        pairs = set()
+        for x in range(self.m, self.n):
+            d = self.position - self.position[x]
+            dist = np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
+            lim = (self.diagonal[x] + self.diagonal) / 2 + np.maximum(abs(self.speed[x]), np.abs(self.speed)) * dt + 1e-6
+            for o in np.flatnonzero(dist <= lim):
+                if o != x:
+                    pairs.add(tuple(sorted((int(self.order[x]), int(self.order[o])))))
+        for i, j in sorted(pairs):
+            a, b = self.vehicles[i], self.vehicles[j]
+            a.handle_collisions(b, dt)
+            for v in (a, b):
+                if isinstance(v, TrafficVehicle) and v.fleet is self and v.impact is not None:
+                    self._impacts.add(v.row)
