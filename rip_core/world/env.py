@@ -351,6 +351,17 @@ class World:
     def traffic(self) -> list[TrafficVehicle]:
         return [v for v in self.road.vehicles if v is not self.ego]
 
+    def traffic_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The other vehicles now, in the road's order: (position [M, 2], heading [M], speed [M])."""
+        fleet = self.fleet
+        if fleet is not None:
+            fleet.sync(self.road.vehicles)
+            rows = fleet.others(self.ego)
+            return fleet.position[rows], fleet.heading[rows], fleet.speed[rows]
+        cars = self.traffic()
+        pos = np.array([v.position for v in cars], dtype=float).reshape(-1, 2)
+        return pos, np.array([v.heading for v in cars], dtype=float), np.array([v.speed for v in cars], dtype=float)
+
     def summary(self) -> dict:
         counts = self.monitor.counts()
         return {

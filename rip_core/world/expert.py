@@ -90,20 +90,22 @@ class Autopilot:
         cfg = self.cfg
         ts = np.arange(0.25, cfg.safety_horizon + 1e-9, 0.25)  # [S]
         my = world.route.position_at(ego.s + np.maximum(ego.speed, 0.5) * ts)  # our own path at our speed
-        worst = None
-        for o in world.traffic():
-            if np.linalg.norm(o.position - ego.position) > 40.0:
-                continue
-            vel = o.speed * np.array([np.cos(o.heading), np.sin(o.heading)])
-            theirs = o.position[None, :] + ts[:, None] * vel[None, :]
-            d = np.linalg.norm(theirs - my, axis=1)
-            hit = np.nonzero(d < cfg.safety_radius)[0]
-            if len(hit):
-                t_hit = ts[hit[0]]
-                # they are (about to be) in front of us: brake to stop before the meeting point
-                gap = max(ego.speed * t_hit - 4.0, 0.05)
-                worst = gap if worst is None else min(worst, gap)
-        return worst
+        pos, heading, speed = world.traffic_state()  # [M, 2], [M], [M]
+        d = pos - ego.position
+        near = ~(np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) > 40.0)
+        pos, heading, speed = pos[near], heading[near], speed[near]
+        if len(pos) == 0:
+            return None
+        vx, vy = speed * np.cos(heading), speed * np.sin(heading)
+        dx = pos[:, None, 0] + ts[None, :] * vx[:, None] - my[None, :, 0]  # [M, S]
+        dy = pos[:, None, 1] + ts[None, :] * vy[:, None] - my[None, :, 1]
+        hit = np.sqrt(dx * dx + dy * dy) < cfg.safety_radius
+        meets = hit.any(axis=1)
+        if not meets.any():
+            return None
+        # they are (about to be) in front of us: brake to stop before the first meeting point
+        gaps = ego.speed * ts[np.argmax(hit[meets], axis=1)] - 4.0
+        return float(np.where(0.05 > gaps, 0.05, gaps).min())
 
     def control(self, world) -> tuple[float, float]:
         ego = world.ego
@@ -113,11 +115,15 @@ class Autopilot:
             stops.append(brake_gap)
         # stop at the destination
         stops.append(max(world.dest_s - ego.s + 4.0, 0.05))
-        acc = self.driver.acceleration(ego, world.road.vehicles, world.road_map, world.dt, self.cfg.cruise, tuple(stops))
+        if world.fleet is None:
+            acc = self.driver.acceleration(ego, world.road.vehicles, world.road_map, world.dt, self.cfg.cruise, tuple(stops))
+            steer = RouteDriver.steering(ego)
+        else:  # the same laws on the traffic's arrays, in the traffic's pass
+            world.fleet.sync(world.road.vehicles)
+            acc, steer = world.fleet.drive(ego, self.driver, self.cfg.cruise, tuple(stops), world.dt)
         # privileged slope compensation (gravity along the grade)
         if not world.road_map.flat:
             acc += GRAVITY * world.road_map.grade(ego.position, ego.heading)
-        steer = RouteDriver.steering(ego)
         cfg = self.cfg
         if cfg.perturb_rate > 0:
             steer += self._perturb(self._steer_pulse, cfg.perturb_rate, cfg.perturb_duration, -1.0, cfg.perturb_steer, world.dt)

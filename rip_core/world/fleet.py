@@ -226,6 +226,9 @@ class Fleet:
         self.n = self.m = 0  # rows; traffic rows (0:m)
         self._routes: dict[int, _Route] = {}
         self._impacts: set[int] = set()  # traffic rows with an impact to apply at their next move
+        self._others: dict[int, np.ndarray] = {}
+        self.version = 0  # counts the changes of state; the traffic acted on state ``_acted``
+        self._acted = -1
         self.position = np.zeros((0, 2))
         for name in self._STATE:
             setattr(self, name, np.zeros(0, dtype=self._DTYPES.get(name, float)))
@@ -236,16 +239,27 @@ class Fleet:
         and read the external vehicles' state."""
         if vehicles != self.vehicles:
             self._layout(list(vehicles))
+            self.version += 1
         self.refresh()
 
     def refresh(self) -> None:
         """Read the external vehicles' (the ego's) state into their rows."""
+        P, H, V, S = self.position, self.heading, self.speed, self.s
         for r in range(self.m, self.n):
             v = self.rows[r]
-            self.position[r] = v.position
-            self.heading[r] = v.heading
-            self.speed[r] = v.speed
-            self.s[r] = v.s if self.has_route[r] else np.nan
+            x, y = v.position
+            s = v.s if self.has_route[r] else np.nan
+            if x != P[r, 0] or y != P[r, 1] or v.heading != H[r] or v.speed != V[r] or not (s == S[r] or s != s):
+                P[r] = x, y
+                H[r], V[r], S[r] = v.heading, v.speed, s
+                self.version += 1
+
+    def others(self, vehicle) -> np.ndarray:
+        """The rows of every vehicle but ``vehicle``, in the road's order -> ``[n - 1]``."""
+        rows = self._others.get(id(vehicle))
+        if rows is None:
+            rows = self._others[id(vehicle)] = np.array([r for r in np.argsort(self.order) if self.rows[r] is not vehicle], dtype=np.int64)
+        return rows
 
     def row_of(self, vehicle) -> int:
         """The row of an external vehicle."""
@@ -289,6 +303,7 @@ class Fleet:
         self.n, self.m = n, m
         pos = {id(v): i for i, v in enumerate(vehicles)}
         self.order = np.array([pos[id(v)] for v in rows], dtype=np.int64)
+        self._others: dict[int, np.ndarray] = {}
         self.length_car = np.array([v.LENGTH for v in rows], dtype=float)
         self.diagonal = np.array([v.diagonal for v in rows], dtype=float)
         routed = (TrafficVehicle, EgoVehicle)
@@ -296,6 +311,7 @@ class Fleet:
         self.uid = np.array([v.uid if isinstance(v, routed) else -1 for v in rows], dtype=np.int64)
         params = [v.driver.p if isinstance(v, TrafficVehicle) else DriverParams() for v in rows]
         self.params = {name: np.array([getattr(q, name) for q in params], dtype=float) for name in _PARAMS}
+        self._v2_lat = self.params["lat_acc"].copy()  # the lat_acc of each row's speed bounds k_v2
         self._layout_routes([v.path if isinstance(v, routed) else None for v in rows])
 
     def _attach(self, r: int, v: TrafficVehicle) -> None:
@@ -416,20 +432,56 @@ class Fleet:
 
     # -- driving ----------------------------------------------------------------------------
     def act(self, dt: float) -> None:
-        """Every traffic car's action (``TrafficVehicle.act``); a crashed car keeps its last."""
+        """Every traffic car's action (``TrafficVehicle.act``), once per state: a crashed car
+        keeps its last."""
+        if self._acted != self.version:
+            self._act(dt)
+
+    def drive(self, vehicle, driver: RouteDriver, target_speed: float, stops: tuple, dt: float) -> tuple[float, float]:
+        """``(driver.acceleration(vehicle, road.vehicles, ...), RouteDriver.steering(vehicle))``
+        for an external vehicle with a route (the autopilot's ego), against the fleet's
+        rows; updates ``driver``'s state. Asked before the traffic acted on this state, it
+        is answered in the same pass as the traffic's actions."""
+        r = self.row_of(vehicle)
+        for name in _PARAMS:
+            self.params[name][r] = getattr(driver.p, name)
+        self.target_speed[r] = target_speed
+        self.wait[r] = driver.wait_time
+        self.commit[r] = np.nan if driver.commit_s is None else driver.commit_s
+        gaps = np.asarray(stops, dtype=float)
+        if self._acted != self.version and r == self.m:
+            acc, steer = self._act(dt, ego_stops=gaps)
+        else:
+            rows = slice(r, r + 1)
+            p = {name: a[rows] for name, a in self.params.items()}
+            state = (self.wait[rows], self.commit[rows], self.leader_gap[rows], self.leader_speed[rows])
+            acc = self.accelerations(rows, p, self.target_speed[rows], np.zeros(len(gaps), dtype=np.int64), gaps, dt, state)[0]
+            steer = self.steer(rows)[0]
+        driver.wait_time = self.wait[r].item()
+        driver.commit_s = None if np.isnan(self.commit[r]) else self.commit[r].item()
+        driver.leader_gap = None if np.isnan(self.leader_gap[r]) else self.leader_gap[r].item()
+        driver.leader_speed = self.leader_speed[r].item()
+        return float(acc), float(steer)
+
+    def _act(self, dt: float, ego_stops: np.ndarray | None = None):
+        """The traffic's actions on the current state; with ``ego_stops``, also the first
+        external row's (``drive``) -> its (acceleration, steering)."""
         m = self.m
-        if m == 0:
-            return
-        rows = slice(0, m)
-        p = {k: v[:m] for k, v in self.params.items()}
-        live = ~self.crashed[:m]
-        state = (self.wait[:m], self.commit[:m], self.leader_gap[:m], self.leader_speed[:m])
+        k = m + (ego_stops is not None)
+        self._acted = self.version
+        if k == 0:
+            return None
+        rows = slice(0, k)
+        p = {name: a[:k] for name, a in self.params.items()}
+        live = np.ones(k, dtype=bool)
+        live[:m] = ~self.crashed[:m]
+        state = (self.wait[:k], self.commit[:k], self.leader_gap[:k], self.leader_speed[:k])
         frozen = [a[~live].copy() for a in state]
         # stopping traffic: dwell at the next stop, or brake for it
         s, speed = self.s[:m], self.speed[:m]
-        has = np.isfinite(self.stop_s[:m]) & live
+        has = np.isfinite(self.stop_s[:m]) & live[:m]
         gap = self.stop_s[:m] - s
-        dwelling = has & (gap < p["distance_wanted"] + 1.5) & (speed < 0.3)
+        dwelling = has & (gap < p["distance_wanted"][:m] + 1.5) & (speed < 0.3)
         braking = has & ~dwelling & (gap > -2.0)
         self.dwell[:m] = np.where(dwelling, self.dwell[:m] + dt, self.dwell[:m])
         for r in np.flatnonzero((dwelling & (self.dwell[:m] >= self.stop_dwell[:m])) | (has & ~dwelling & ~braking)):
@@ -440,34 +492,18 @@ class Fleet:
             self.stop_s[r], self.stop_dwell[r] = v.stops[0] if v.stops else (np.inf, 0.0)
         stop_row = np.flatnonzero(dwelling | braking)
         stop_gap = np.where(dwelling, 0.05, _pymax(gap, 0.05))[stop_row]
-        acc = self.accelerations(rows, p, self.target_speed[:m], stop_row, stop_gap, dt, state)
-        acc = acc + (GRAVITY * self._grade(rows) if not self.road_map.flat else 0.0)
-        steer = np.clip(self.steer(rows), -TrafficVehicle.MAX_STEERING_ANGLE, TrafficVehicle.MAX_STEERING_ANGLE)
+        if ego_stops is not None:
+            stop_row = np.concatenate([stop_row, np.full(len(ego_stops), m, dtype=np.int64)])
+            stop_gap = np.concatenate([stop_gap, ego_stops])
+        acc = self.accelerations(rows, p, self.target_speed[:k], stop_row, stop_gap, dt, state)
+        steer = self.steer(rows)
         for a, f in zip(state, frozen):
             a[~live] = f
-        self.acceleration[:m] = np.where(live, acc, self.acceleration[:m])
-        self.steering[:m] = np.where(live, steer, self.steering[:m])
-
-    def drive(self, vehicle, driver: RouteDriver, target_speed: float, stops: tuple, dt: float) -> float:
-        """``driver.acceleration(vehicle, road.vehicles, ...)`` for an external vehicle with a
-        route (the autopilot's ego), against the fleet's rows; updates ``driver``'s state."""
-        r = self.row_of(vehicle)
-        rows = slice(r, r + 1)
-        p = {name: np.array([getattr(driver.p, name)], dtype=float) for name in _PARAMS}
-        state = (
-            np.array([driver.wait_time]),
-            np.array([np.nan if driver.commit_s is None else driver.commit_s]),
-            np.array([np.nan]),
-            np.array([0.0]),
-        )
-        gaps = np.array(stops, dtype=float)
-        acc = self.accelerations(rows, p, np.array([target_speed], dtype=float), np.zeros(len(gaps), dtype=np.int64), gaps, dt, state)
-        wait, commit, gap, speed = (a.item() for a in state)
-        driver.wait_time = wait
-        driver.commit_s = None if np.isnan(commit) else commit
-        driver.leader_gap = None if np.isnan(gap) else gap
-        driver.leader_speed = speed
-        return acc.item()
+        traffic_acc = acc[:m] + (GRAVITY * self._grade(slice(0, m)) if not self.road_map.flat else 0.0)
+        traffic_steer = np.clip(steer[:m], -TrafficVehicle.MAX_STEERING_ANGLE, TrafficVehicle.MAX_STEERING_ANGLE)
+        self.acceleration[:m] = np.where(live[:m], traffic_acc, self.acceleration[:m])
+        self.steering[:m] = np.where(live[:m], traffic_steer, self.steering[:m])
+        return (acc[m], steer[m]) if ego_stops is not None else None
 
     def _grade(self, rows: slice) -> np.ndarray:
         """``RoadMap.grade`` at each row's pose."""
@@ -524,7 +560,7 @@ class Fleet:
         ok = j[None, :] < width[:, None]
         idx = np.where(ok, self.base[rows][:, None] + i0[:, None] + j[None, :], 0)
         v2 = self.k_v2[idx]
-        mismatch = np.flatnonzero(self.params["lat_acc"][rows] != lat_acc)
+        mismatch = np.flatnonzero(self._v2_lat[rows] != lat_acc)
         for i in mismatch:  # another driver on this row (the autopilot on the ego's): its own bounds
             r = rows.start + int(i)
             table = self._routes[id(self.rows[r].path)].speed_bound2(float(lat_acc[i]))
@@ -716,6 +752,7 @@ class Fleet:
         self.speed[:m] = speed + acc * dt
         self._project(slice(0, m))
         self.speed[:m] = np.where(0.0 > self.speed[:m], 0.0, self.speed[:m])
+        self.version += 1
         out = [self.rows[r] for r in np.flatnonzero(self.s[:m] >= self.route_length[:m] - 2.0)]
         for v in out:
             v.finished = True

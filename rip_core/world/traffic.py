@@ -338,6 +338,7 @@ class _FleetField:
             vehicle.__dict__[self.local] = value
         else:
             self.get_column(fleet)[vehicle.row] = value
+            fleet.version += 1
 
 
 class TrafficVehicle(IDMVehicle):
@@ -466,13 +467,28 @@ class EgoVehicle(Vehicle):
         self.lateral = 0.0
         self.applied_acc = 0.0
 
+    @property
+    def lane_index(self):
+        """highway-env's closest lane to the ego now (looked up when asked: nothing in the
+        step needs it)."""
+        return self.road.network.get_closest_lane_index(self.position, self.heading) if self.road else None
+
+    @lane_index.setter
+    def lane_index(self, index) -> None:
+        pass  # always the closest lane now
+
+    @property
+    def lane(self):
+        return self.road.network.get_lane(self.lane_index) if self.road else None
+
+    @lane.setter
+    def lane(self, lane) -> None:
+        pass
+
     def on_state_update(self) -> None:
         if getattr(self, "path", None) is None:
             return super().on_state_update()
         self.s, self.lateral = self.path.project(self.position, self.s, back=10.0, ahead=30.0)
-        if self.road:
-            self.lane_index = self.road.network.get_closest_lane_index(self.position, self.heading)
-            self.lane = self.road.network.get_lane(self.lane_index)
 
     def set_control(self, acceleration: float, steering: float) -> None:
         acc = float(np.clip(acceleration, *self.ACC_RANGE))
