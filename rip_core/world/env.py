@@ -62,6 +62,23 @@ class StepInfo:
     progress: float  # metres along the route this step
 
 
+@dataclass
+class _Snapshot:
+    """The other cars after one step: the cars (road order), position [M, 2], heading [M], speed [M]."""
+
+    cars: list
+    position: np.ndarray
+    heading: np.ndarray
+    speed: np.ndarray
+    _rows: dict | None = None
+
+    def rows(self) -> dict:
+        """``id(car) -> row``."""
+        if self._rows is None:
+            self._rows = {id(v): r for r, v in enumerate(self.cars)}
+        return self._rows
+
+
 def find_road_lane(road_map: RoadMap, a: str, b: str, k: int = 0):
     """The road lane from node a to node b (lane k)."""
     for idx, lane in road_map.lanes.items():
@@ -303,7 +320,8 @@ class World:
     def _snapshot(self) -> None:
         """Keep every other car's pose of this step (the motion channel's history)."""
         if self._history_steps > 0:
-            self._past.append({id(v): (v, v.position.copy(), float(v.heading), float(v.speed)) for v in self.road.vehicles if v is not self.ego})
+            pos, heading, speed = self.traffic_state()
+            self._past.append(_Snapshot(self.traffic(), pos.copy(), heading.copy(), speed.copy()))
 
     def past_poses(self) -> dict:
         """``id(car) -> (position, heading)`` ``history_s`` ago for the cars on the road
@@ -314,23 +332,31 @@ class World:
         if self._history_steps <= 0:
             return {}
         snaps = list(self._past)  # oldest first; the last one is this step's
-        out = {}
-        for v in self.road.vehicles:
-            if v is self.ego:
-                continue
-            k = id(v)
-            # the oldest pose kept of this car, and how long ago it was; a car not in any
+        cars = self.traffic()
+        if snaps and snaps[0].cars == cars:  # the same cars all along: the oldest holds them all
+            age = np.full(len(cars), len(snaps) - 1)
+            p, h, speed = snaps[0].position, snaps[0].heading, snaps[0].speed
+        else:
+            # the oldest pose kept of each car, and how long ago it was; a car in no
             # snapshot (added since this step's) is seen now
-            age, (p, h, speed) = 0, (v.position, float(v.heading), float(v.speed))
+            now_p, now_h, now_v = self.traffic_state()
+            age = np.zeros(len(cars), dtype=int)
+            p, h, speed = now_p.copy(), now_h.copy(), now_v.copy()
+            todo = set(range(len(cars)))
             for i, snap in enumerate(snaps):
-                if k in snap and snap[k][0] is v:
-                    age, (p, h, speed) = len(snaps) - 1 - i, snap[k][1:]
+                rows = snap.rows()
+                for k in list(todo):
+                    r = rows.get(id(cars[k]))
+                    if r is not None and snap.cars[r] is cars[k]:
+                        age[k] = len(snaps) - 1 - i
+                        p[k], h[k], speed[k] = snap.position[r], snap.heading[r], snap.speed[r]
+                        todo.discard(k)
+                if not todo:
                     break
-            missing = (self._history_steps - age) * self.dt  # seconds before it was first seen
-            if missing > 1e-9:
-                p = p - missing * max(speed, 0.0) * np.array([np.cos(h), np.sin(h)])
-            out[k] = (p, h)
-        return out
+        missing = (self._history_steps - age) * self.dt  # seconds before it was first seen
+        back = (missing * np.where(0.0 > speed, 0.0, speed))[:, None] * np.stack([np.cos(h), np.sin(h)], axis=-1)
+        p = np.where((missing > 1e-9)[:, None], p - back, p)
+        return {id(v): (p[k], h[k]) for k, v in enumerate(cars)}
 
     def observe(self) -> Observation:
         ego = self.ego

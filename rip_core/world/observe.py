@@ -160,34 +160,56 @@ class Observer:
         out[1] = mk
         radius = cfg.size * cfg.res
         past = (past or {}) if out.shape[0] > 4 else None  # None: no motion channel
-        for v in vehicles:
-            if v is ego:
-                continue
-            rel = world_to_ego(v.position, position, heading)
-            if abs(rel[0]) > radius or abs(rel[1]) > radius:
-                continue
-            if not self.road_map.flat and not self.in_sight(position, v):
-                continue
-            self._footprint(out[2], rel, v.heading - heading, v)
+        cars = [v for v in vehicles if v is not ego]
+        if cars:
+            pos = np.array([v.position for v in cars], dtype=float).reshape(-1, 2)
+            rel = world_to_ego(pos, position, heading)  # [K, 2]
+            keep = ~((np.abs(rel[:, 0]) > radius) | (np.abs(rel[:, 1]) > radius))
+            if not self.road_map.flat:
+                keep &= np.array([self.in_sight(position, v) for v in cars])
+            cars = [v for v, k in zip(cars, keep) if k]
+        if cars:
+            size = np.array([(v.LENGTH, v.WIDTH) for v in cars], dtype=float)
+            hd = np.array([v.heading for v in cars], dtype=float)
+            self._footprints(out[2], rel[keep], hd - heading, size)
             if past is not None:
-                p, h = past.get(id(v), (v.position, v.heading))
-                self._footprint(out[4], world_to_ego(np.asarray(p), position, heading), h - heading, v)
+                then = [past.get(id(v), (v.position, v.heading)) for v in cars]
+                p_then = np.array([p for p, _ in then], dtype=float).reshape(-1, 2)
+                h_then = np.array([h for _, h in then], dtype=float)
+                self._footprints(out[4], world_to_ego(p_then, position, heading), h_then - heading, size)
         if not self.road_map.flat:
             z = self.road_map.elevation(world[..., 0], world[..., 1])
             z0 = float(self.road_map.elevation(position[0], position[1]))
             out[ELEVATION] = np.clip((z - z0) / cfg.elev_scale, -1.0, 1.0)
         return out
 
-    def _footprint(self, layer: np.ndarray, rel: np.ndarray, h: float, v) -> None:
-        """Mark vehicle ``v``'s footprint at ego-frame centre ``rel`` and relative heading ``h``."""
-        c, s = np.cos(h), np.sin(h)
-        dx = self.cells[..., 0] - rel[0]
-        dy = self.cells[..., 1] - rel[1]
+    def _footprints(self, layer: np.ndarray, rel: np.ndarray, h: np.ndarray, size: np.ndarray) -> None:
+        """Mark the footprints of cars at ego-frame centres ``rel [K, 2]``, relative headings
+        ``h [K]`` and (length, width) ``size [K, 2]``: a cell is occupied if its centre lies
+        in the footprint grown by a quarter cell. Only the cells of each car's bounding box
+        are tested (all cars at once)."""
+        cfg = self.cfg
+        H = W = cfg.size
+        g = cfg.res / 2
+        half_l = size[:, 0] / 2 + g * 0.5
+        half_w = size[:, 1] / 2 + g * 0.5
+        reach = np.sqrt(half_l**2 + half_w**2) + cfg.res  # [K] the footprint lies within this of its centre
+        B = int(np.ceil(2 * reach.max() / cfg.res)) + 2
+        k = np.arange(B)
+        # rows: x_fwd = (H - back - i - 0.5) res; columns: y_left = (W / 2 - j - 0.5) res
+        i = np.floor(H - cfg.back - 0.5 - (rel[:, 0] + reach) / cfg.res).astype(int)[:, None] + k[None, :]  # [K, B]
+        j = np.floor(W / 2 - 0.5 - (rel[:, 1] + reach) / cfg.res).astype(int)[:, None] + k[None, :]
+        ok = ((i >= 0) & (i < H))[:, :, None] & ((j >= 0) & (j < W))[:, None, :]  # [K, B, B]
+        ii, jj = np.clip(i, 0, H - 1), np.clip(j, 0, W - 1)
+        cell = self.cells[ii[:, :, None], jj[:, None, :]]  # [K, B, B, 2]
+        c, s = np.cos(h)[:, None, None], np.sin(h)[:, None, None]
+        dx = cell[..., 0] - rel[:, 0, None, None]
+        dy = cell[..., 1] - rel[:, 1, None, None]
         lon = c * dx + s * dy
         lat = -s * dx + c * dy
-        # a cell is occupied if its centre lies in the footprint (grown by a quarter cell)
-        g = self.cfg.res / 2
-        layer[(np.abs(lon) <= v.LENGTH / 2 + g * 0.5) & (np.abs(lat) <= v.WIDTH / 2 + g * 0.5)] = 1.0
+        hit = ok & (np.abs(lon) <= half_l[:, None, None]) & (np.abs(lat) <= half_w[:, None, None])
+        kk, bi, bj = np.nonzero(hit)
+        layer[ii[kk, bi], jj[kk, bj]] = 1.0
 
     def in_sight(self, eye_xy: np.ndarray, vehicle, step: float = 0.5) -> bool:
         """True if any of the vehicle's roof points (front, centre, rear) can be seen

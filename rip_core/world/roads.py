@@ -101,6 +101,9 @@ class RoadMap:
         self.junction_polygons: list[np.ndarray] = []  # polygons [P, 2]
         self.islands: list[np.ndarray] = []  # never drivable, even inside a junction polygon
         self.spawn_lanes: list[LaneIndex] = []  # road lanes (not connectors)
+        self._packs: dict[int, _LanePack] = {}  # grid cell's lane list -> its lanes' segments stacked
+        self._last_offsets = None
+        self._corners = None  # every junction polygon's corners [K, 2], each polygon's first at _corner_start
 
     # geometry queries ---------------------------------------------------------------
     def elevation(self, x, y):
@@ -128,11 +131,32 @@ class RoadMap:
         return np.array([bb[:, 0].min() - margin, bb[:, 1].min() - margin, bb[:, 2].max() + margin, bb[:, 3].max() + margin])
 
     def lane_offsets(self, position: np.ndarray):
-        """Yield (index, lane, s, lateral) for the lanes near a position."""
-        for index in self.network.lanes_near(position):
-            lane = self.lanes[index]
-            s, lat = lane.local_coordinates(position)
-            yield index, lane, s, lat
+        """Yield (index, lane, s, lateral) for the lanes near a position (the lanes of its
+        grid cell, ``PolylineLane.local_coordinates`` of all of them at once)."""
+        indices, s, lat = self._offsets(position)
+        for index, si, li in zip(indices, s, lat):
+            yield index, self.lanes[index], si, li
+
+    def _offsets(self, position: np.ndarray) -> tuple[list, list, list]:
+        """(indices, s, lateral) of the lanes near ``position``; the last position's are kept."""
+        p = np.asarray(position, dtype=float)
+        key = (float(p[0]), float(p[1]))
+        if self._last_offsets is not None and self._last_offsets[0] == key:
+            return self._last_offsets[1]
+        indices = self.network.lanes_near(p)
+        out = (indices, [], [])
+        if indices:
+            pack = self._cell_pack(indices)
+            s, lat = pack.local_coordinates(p)
+            out = (indices, s.tolist(), lat.tolist())
+        self._last_offsets = (key, out)
+        return out
+
+    def _cell_pack(self, indices: list) -> "_LanePack":
+        pack = self._packs.get(id(indices))
+        if pack is None or pack.indices is not indices:
+            pack = self._packs[id(indices)] = _LanePack(indices, [self.lanes[i] for i in indices])
+        return pack
 
     def on_road(self, position: np.ndarray, margin: float = 0.5) -> bool:
         """True if ``position`` lies on any lane (within ``margin`` beyond its edge) or
@@ -149,7 +173,15 @@ class RoadMap:
         return not any(_point_in_polygon(position, isl) for isl in self.islands)
 
     def junction_polygons_near(self, position):
-        return [p for p in self.junction_polygons if np.min(np.linalg.norm(p - position, axis=1)) < 40.0]
+        """The junction polygons with a corner within 40 m of ``position``."""
+        if not self.junction_polygons:
+            return []
+        if self._corners is None:
+            self._corners = np.vstack(self.junction_polygons)
+            self._corner_start = np.cumsum([0] + [len(p) for p in self.junction_polygons[:-1]])
+        d = self._corners - np.asarray(position)
+        near = np.minimum.reduceat(np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]), self._corner_start) < 40.0
+        return [p for p, ok in zip(self.junction_polygons, near) if ok]
 
     # routing --------------------------------------------------------------------------
     def shortest_route(self, start: LaneIndex, goal: LaneIndex) -> list[LaneIndex]:
@@ -256,17 +288,46 @@ def _bbox_overlap(a, b, margin):
 
 
 def _point_in_polygon(p, poly) -> bool:
+    """Even-odd rule: the edges (vertex i, vertex i - 1) crossed by a ray from ``p`` to +x."""
     x, y = p
-    inside = False
-    n = len(poly)
-    j = n - 1
-    for i in range(n):
-        xi, yi = poly[i]
-        xj, yj = poly[j]
-        if (yi > y) != (yj > y) and x < (xj - xi) * (y - yi) / (yj - yi + 1e-12) + xi:
-            inside = not inside
-        j = i
-    return inside
+    xi, yi = poly[:, 0], poly[:, 1]
+    xj, yj = np.roll(xi, 1), np.roll(yi, 1)
+    straddle = (yi > y) != (yj > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        crosses = straddle & (x < (xj - xi) * (y - yi) / (yj - yi + 1e-12) + xi)
+    return bool(np.count_nonzero(crosses) % 2)
+
+
+class _LanePack:
+    """The segments of several lanes stacked, to project a point on all of them at once
+    (``PolylineLane.local_coordinates`` per lane, the same arithmetic)."""
+
+    def __init__(self, indices: list, lanes: list):
+        self.indices = indices
+        n = np.array([len(ln.seg_len) for ln in lanes])
+        self.start = np.cumsum(n) - n  # [N] each lane's first segment
+        self.local = np.arange(n.sum()) - np.repeat(self.start, n)  # [S] segment index within its lane
+        self.last = np.repeat(n - 1, n)
+        self.n = n
+        self.a = np.vstack([ln.points[:-1] for ln in lanes])  # [S, 2]
+        self.d = np.vstack([ln.seg_dir for ln in lanes])
+        self.seg_len = np.concatenate([ln.seg_len for ln in lanes])
+        self.s0 = np.concatenate([ln.s0[:-1] for ln in lanes])
+        self.order = np.arange(n.sum())
+
+    def local_coordinates(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(s [N], lateral [N]) of point ``p`` on every lane."""
+        apx, apy = p[0] - self.a[:, 0], p[1] - self.a[:, 1]
+        dx, dy = self.d[:, 0], self.d[:, 1]
+        t = apx * dx + apy * dy
+        tc = np.clip(t, 0.0, self.seg_len)
+        d2 = (p[0] - (self.a[:, 0] + tc * dx)) ** 2 + (p[1] - (self.a[:, 1] + tc * dy)) ** 2
+        best = np.minimum.reduceat(d2, self.start)
+        i = np.minimum.reduceat(np.where(d2 == np.repeat(best, self.n), self.order, len(self.order)), self.start)  # first nearest
+        li, ti = self.local[i], t[i]
+        beyond = ((li == 0) & (ti < 0)) | ((li == self.last[i]) & (ti > self.seg_len[i]))
+        s = self.s0[i] + np.where(beyond, ti, tc[i])
+        return s, dx[i] * apy[i] - dy[i] * apx[i]
 
 
 # ------------------------------------------------------------------------------------
