@@ -331,15 +331,20 @@ class World:
         so an ``id`` is never reused while it is in the history."""
         if self._history_steps <= 0:
             return {}
-        snaps = list(self._past)  # oldest first; the last one is this step's
         cars = self.traffic()
+        p, h = self._past_arrays(cars, *self.traffic_state())
+        return {id(v): (p[k], h[k]) for k, v in enumerate(cars)}
+
+    def _past_arrays(self, cars: list, now_p: np.ndarray, now_h: np.ndarray, now_v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``past_poses`` of ``cars`` (the other cars now, poses ``now_*``) as arrays
+        (position [M, 2], heading [M])."""
+        snaps = list(self._past)  # oldest first; the last one is this step's
         if snaps and snaps[0].cars == cars:  # the same cars all along: the oldest holds them all
             age = np.full(len(cars), len(snaps) - 1)
             p, h, speed = snaps[0].position, snaps[0].heading, snaps[0].speed
         else:
             # the oldest pose kept of each car, and how long ago it was; a car in no
             # snapshot (added since this step's) is seen now
-            now_p, now_h, now_v = self.traffic_state()
             age = np.zeros(len(cars), dtype=int)
             p, h, speed = now_p.copy(), now_h.copy(), now_v.copy()
             todo = set(range(len(cars)))
@@ -355,12 +360,15 @@ class World:
                     break
         missing = (self._history_steps - age) * self.dt  # seconds before it was first seen
         back = (missing * np.where(0.0 > speed, 0.0, speed))[:, None] * np.stack([np.cos(h), np.sin(h)], axis=-1)
-        p = np.where((missing > 1e-9)[:, None], p - back, p)
-        return {id(v): (p[k], h[k]) for k, v in enumerate(cars)}
+        return np.where((missing > 1e-9)[:, None], p - back, p), h
 
     def observe(self) -> Observation:
         ego = self.ego
-        raster = self.observer.raster(ego.position, ego.heading, self.road.vehicles, ego, self.past_poses())
+        cars = self.traffic()
+        pos, hd, speed = self.traffic_state()
+        size = np.array([(v.LENGTH, v.WIDTH) for v in cars], dtype=float).reshape(-1, 2)
+        p_then, h_then = self._past_arrays(cars, pos, hd, speed) if self._history_steps > 0 else (pos, hd)
+        raster = self.observer.raster_arrays(ego.position, ego.heading, pos, hd, size, p_then, h_then, cars)
         goals = self.observer.goals(self.route, ego.s, ego.position, ego.heading)
         return Observation(raster, self.ego_state(), goals, self.command(), self.t)
 

@@ -118,19 +118,19 @@ class MapRaster:
                     dm.line([tuple(p) for p in self._px(line[k : k + 2])], fill=1, width=lw)
         self.drivable = np.asarray(drv, dtype=np.uint8)
         self.markings = np.asarray(mk, dtype=np.uint8)
+        self._both = (self.drivable | (self.markings << 1)).ravel()
 
     def _px(self, pts: np.ndarray) -> np.ndarray:
         """World points [P, 2] -> PIL pixel coordinates (col, row); y grows with row."""
         return (np.asarray(pts) - self.origin) / self.px
 
     def sample(self, world_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Nearest-cell lookup of both layers at world points [..., 2]."""
-        c = np.floor((world_xy[..., 0] - self.origin[0]) / self.px).astype(int)
-        r = np.floor((world_xy[..., 1] - self.origin[1]) / self.px).astype(int)
+        """Nearest-cell lookup of both layers at world points [..., 2] (0 off the raster)."""
+        c = np.floor((world_xy[..., 0] - self.origin[0]) / self.px).astype(np.int64)
+        r = np.floor((world_xy[..., 1] - self.origin[1]) / self.px).astype(np.int64)
         ok = (r >= 0) & (r < self.shape[0]) & (c >= 0) & (c < self.shape[1])
-        r = np.clip(r, 0, self.shape[0] - 1)
-        c = np.clip(c, 0, self.shape[1] - 1)
-        return self.drivable[r, c] * ok, self.markings[r, c] * ok
+        both = self._both[np.where(ok, r * self.shape[1] + c, 0)] * ok  # drivable in bit 0, markings in bit 1
+        return both & 1, both >> 1
 
 
 @lru_cache(maxsize=64)
@@ -151,43 +151,50 @@ class Observer:
         """The ``[C, H, W]`` raster at an ego pose. ``past`` maps ``id(vehicle)`` to its
         ``(position, heading)`` ``history_s`` ago (channel 4; a vehicle missing from it is
         drawn where it is now, i.e. as if parked)."""
+        cars = [v for v in vehicles if v is not ego]
+        pos = np.array([v.position for v in cars], dtype=float).reshape(-1, 2)
+        hd = np.array([v.heading for v in cars], dtype=float)
+        size = np.array([(v.LENGTH, v.WIDTH) for v in cars], dtype=float).reshape(-1, 2)
+        then = [(past or {}).get(id(v), (v.position, v.heading)) for v in cars]
+        p_then = np.array([p for p, _ in then], dtype=float).reshape(-1, 2)
+        h_then = np.array([h for _, h in then], dtype=float)
+        return self.raster_arrays(position, heading, pos, hd, size, p_then, h_then, cars)
+
+    def raster_arrays(self, position: np.ndarray, heading: float, pos: np.ndarray, hd: np.ndarray, size: np.ndarray, past_pos: np.ndarray, past_hd: np.ndarray, cars: list) -> np.ndarray:
+        """``raster`` of other cars given as arrays: positions ``[K, 2]``, headings ``[K]``,
+        (length, width) ``[K, 2]``, their poses ``history_s`` ago ``[K, 2]``, ``[K]``, and
+        the cars themselves (line of sight on hills)."""
         cfg = self.cfg
         H = W = cfg.size
         out = np.zeros((num_channels(cfg), H, W), dtype=np.float32)
         world = ego_to_world(self.cells, position, heading)  # [H, W, 2]
-        drv, mk = self.static.sample(world)
-        out[0] = drv
-        out[1] = mk
+        out[0], out[1] = self.static.sample(world)
         radius = cfg.size * cfg.res
-        past = (past or {}) if out.shape[0] > 4 else None  # None: no motion channel
-        cars = [v for v in vehicles if v is not ego]
-        if cars:
-            pos = np.array([v.position for v in cars], dtype=float).reshape(-1, 2)
+        if len(pos):
             rel = world_to_ego(pos, position, heading)  # [K, 2]
             keep = ~((np.abs(rel[:, 0]) > radius) | (np.abs(rel[:, 1]) > radius))
             if not self.road_map.flat:
-                keep &= np.array([self.in_sight(position, v) for v in cars])
-            cars = [v for v, k in zip(cars, keep) if k]
-        if cars:
-            size = np.array([(v.LENGTH, v.WIDTH) for v in cars], dtype=float)
-            hd = np.array([v.heading for v in cars], dtype=float)
-            self._footprints(out[2], rel[keep], hd - heading, size)
-            if past is not None:
-                then = [past.get(id(v), (v.position, v.heading)) for v in cars]
-                p_then = np.array([p for p, _ in then], dtype=float).reshape(-1, 2)
-                h_then = np.array([h for _, h in then], dtype=float)
-                self._footprints(out[4], world_to_ego(p_then, position, heading), h_then - heading, size)
+                keep &= np.array([self.in_sight(position, v) for v in cars], dtype=bool)
+            if keep.any():
+                rel, h, size = rel[keep], hd[keep] - heading, size[keep]
+                layer = np.full(len(rel), 2)
+                if out.shape[0] > 4:  # the motion channel: the same cars where they were
+                    rel = np.concatenate([rel, world_to_ego(past_pos[keep], position, heading)])
+                    h = np.concatenate([h, past_hd[keep] - heading])
+                    size = np.concatenate([size, size])
+                    layer = np.concatenate([layer, np.full(len(layer), 4)])
+                self._footprints(out, layer, rel, h, size)
         if not self.road_map.flat:
             z = self.road_map.elevation(world[..., 0], world[..., 1])
             z0 = float(self.road_map.elevation(position[0], position[1]))
             out[ELEVATION] = np.clip((z - z0) / cfg.elev_scale, -1.0, 1.0)
         return out
 
-    def _footprints(self, layer: np.ndarray, rel: np.ndarray, h: np.ndarray, size: np.ndarray) -> None:
-        """Mark the footprints of cars at ego-frame centres ``rel [K, 2]``, relative headings
-        ``h [K]`` and (length, width) ``size [K, 2]``: a cell is occupied if its centre lies
-        in the footprint grown by a quarter cell. Only the cells of each car's bounding box
-        are tested (all cars at once)."""
+    def _footprints(self, out: np.ndarray, layer: np.ndarray, rel: np.ndarray, h: np.ndarray, size: np.ndarray) -> None:
+        """Mark car footprints in ``out[layer[k]]``: centres ``rel [K, 2]`` (ego frame),
+        relative headings ``h [K]``, (length, width) ``size [K, 2]``; a cell is occupied if
+        its centre lies in the footprint grown by a quarter cell. Only the cells of each
+        car's bounding box are tested, all cars at once."""
         cfg = self.cfg
         H = W = cfg.size
         g = cfg.res / 2
@@ -209,7 +216,7 @@ class Observer:
         lat = -s * dx + c * dy
         hit = ok & (np.abs(lon) <= half_l[:, None, None]) & (np.abs(lat) <= half_w[:, None, None])
         kk, bi, bj = np.nonzero(hit)
-        layer[ii[kk, bi], jj[kk, bj]] = 1.0
+        out[layer[kk], ii[kk, bi], jj[kk, bj]] = 1.0
 
     def in_sight(self, eye_xy: np.ndarray, vehicle, step: float = 0.5) -> bool:
         """True if any of the vehicle's roof points (front, centre, rear) can be seen
