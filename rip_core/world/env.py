@@ -175,11 +175,11 @@ class World:
         return lanes
 
     def _clear(self, pos: np.ndarray, spacing: float, ego_clear: float) -> bool:
-        for v in self.road.vehicles:
-            lim = ego_clear if v is self.ego else spacing
-            if np.linalg.norm(v.position - pos) < lim:
-                return False
-        return True
+        """No vehicle within ``spacing`` of ``pos`` (the ego: within ``ego_clear``)."""
+        vs = self.road.vehicles
+        d = np.array([v.position for v in vs], dtype=float).reshape(-1, 2) - pos
+        lim = np.array([ego_clear if v is self.ego else spacing for v in vs], dtype=float)
+        return not np.any(np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) < lim)
 
     def _add_traffic(self, lanes, s, speed_factor) -> TrafficVehicle | None:
         rm, rng, spec = self.road_map, self.rng, self.task.traffic

@@ -67,6 +67,12 @@ def _pymin(a, b):
     return np.where(b < a, b, a)
 
 
+def _clip(x, lo, hi):
+    """``np.clip``'s values without its Python wrapper: ``minimum(maximum(x, lo), hi)`` (the
+    two differ only in the sign of a zero at a bound of 0, which no sum here keeps)."""
+    return np.minimum(np.maximum(x, lo), hi)
+
+
 def _pypow(base: np.ndarray, exponent) -> np.ndarray:
     """``base ** exponent`` with Python's (libm's) ``pow``, elementwise."""
     e = np.broadcast_to(exponent, np.shape(base))
@@ -388,22 +394,25 @@ class Fleet:
 
     # -- route queries (numpy's searchsorted and interp, per row) ----------------------------
     def _count(self, rows: slice, x: np.ndarray, strict: bool) -> np.ndarray:
-        """Per row: how many of its route knots lie below ``x [k]`` (``strict``: ``s < x``,
-        searchsorted 'left'; else ``s <= x``, 'right') -> ``[k]``. A coarse pass over every
-        ``_BLOCK``-th knot, then one block."""
+        """Per row: how many of its route knots lie below ``x`` (``strict``: ``s < x``,
+        searchsorted 'left'; else ``s <= x``, 'right'); ``x [k]`` or ``[k, Q]`` (Q queries a
+        row) -> the same shape. A coarse pass over every ``_BLOCK``-th knot, then one block."""
         below = np.less if strict else np.less_equal
-        c = below(self.coarse[rows], x[:, None]).sum(axis=1)
+        xq = x.reshape(len(x), -1)  # [k, Q]
+        c = below(self.coarse[rows][:, None, :], xq[:, :, None]).sum(axis=2)  # [k, Q]
         start = _BLOCK * np.maximum(c - 1, 0)
-        local = start[:, None] + np.arange(_BLOCK)[None, :]
-        vals = self.k_s[self.base[rows][:, None] + local]
-        return start + (below(vals, x[:, None]) & (local < self.knots[rows][:, None])).sum(axis=1)
+        local = start[:, :, None] + np.arange(_BLOCK)  # [k, Q, B]
+        vals = self.k_s[self.base[rows][:, None, None] + local]
+        n = start + (below(vals, xq[:, :, None]) & (local < self.knots[rows][:, None, None])).sum(axis=2)
+        return n.reshape(x.shape)
 
-    def _interp(self, rows: slice, x: np.ndarray, f: np.ndarray) -> np.ndarray:
-        """``np.interp(x[r], route_s[r], f[r])`` per row, ``f`` a knot array (``k_x`` ...)."""
-        j = self._count(rows, x, strict=False) - 1
+    def _interp(self, rows: slice, x: np.ndarray, f: np.ndarray, j: np.ndarray | None = None) -> np.ndarray:
+        """``np.interp(x[r], route_s[r], f[r])`` per row, ``f`` a knot array (``k_x`` ...);
+        ``j``: the knots at most ``x``, less one, if known."""
+        j = self._count(rows, x, strict=False) - 1 if j is None else j
         P = self.knots[rows]
         base = self.base[rows]
-        jj = base + np.clip(j, 0, P - 2)
+        jj = base + _clip(j, 0, P - 2)
         s0, s1 = self.k_s[jj], self.k_s[jj + 1]
         f0, f1 = f[jj], f[jj + 1]
         out = (f1 - f0) / (s1 - s0) * (x - s0) + f0
@@ -413,8 +422,9 @@ class Fleet:
 
     def _position_at(self, rows: slice, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``RoutePath.position_at`` per row -> (x [k], y [k])."""
-        x = self._interp(rows, s, self.k_x)
-        y = self._interp(rows, s, self.k_y)
+        j = self._count(rows, s, strict=False) - 1
+        x = self._interp(rows, s, self.k_x, j)
+        y = self._interp(rows, s, self.k_y, j)
         over = np.maximum(s - self.route_length[rows], 0.0)
         return x + over * self.end_dir[rows, 0], y + over * self.end_dir[rows, 1]
 
@@ -428,7 +438,7 @@ class Fleet:
     def _lane_at(self, rows: slice, s: np.ndarray, off: np.ndarray | None = None) -> np.ndarray:
         """``RoutePath.lane_at(s)[0]`` per row: the route lane that holds ``s``."""
         off = self._lane_table(rows, self.l_off, np.inf) if off is None else off
-        return np.clip((off <= s[:, None]).sum(axis=1) - 1, 0, self.lanes[rows] - 1)
+        return _clip((off <= s[:, None]).sum(axis=1) - 1, 0, self.lanes[rows] - 1)
 
     # -- driving ----------------------------------------------------------------------------
     def act(self, dt: float) -> None:
@@ -500,7 +510,7 @@ class Fleet:
         for a, f in zip(state, frozen):
             a[~live] = f
         traffic_acc = acc[:m] + (GRAVITY * self._grade(slice(0, m)) if not self.road_map.flat else 0.0)
-        traffic_steer = np.clip(steer[:m], -TrafficVehicle.MAX_STEERING_ANGLE, TrafficVehicle.MAX_STEERING_ANGLE)
+        traffic_steer = _clip(steer[:m], -TrafficVehicle.MAX_STEERING_ANGLE, TrafficVehicle.MAX_STEERING_ANGLE)
         self.acceleration[:m] = np.where(live[:m], traffic_acc, self.acceleration[:m])
         self.steering[:m] = np.where(live[:m], traffic_steer, self.steering[:m])
         return (acc[m], steer[m]) if ego_stops is not None else None
@@ -519,9 +529,12 @@ class Fleet:
         drivers' state ``(wait, commit, leader_gap, leader_speed)``, arrays ``[k]`` updated
         in place -> ``[k]``."""
         v = self.speed[rows]
+        s = self.s[rows]
         horizon = np.where(v * 4 > 25.0, v * 4, 25.0)
-        v0 = _pymin(target, self._speed_limit(rows, p["lat_acc"], horizon))
-        gap, dv = self._leaders(rows, p["look"], p["corridor"])
+        # the route windows: knots below s, s + horizon (speed profile), s + look (leaders)
+        at, at_horizon, at_look = self._count(rows, np.array([s, s + horizon, s + p["look"]]).T, strict=True).T
+        v0 = _pymin(target, self._speed_limit(rows, p["lat_acc"], at, at_horizon))
+        gap, dv = self._leaders(rows, p["look"], p["corridor"], at, at_look)
         state[2][:] = gap
         state[3][:] = v - dv
         free = p["comfort_acc"] * (1 - _pypow(_pymax(v, 0.0) / _pymax(v0, 0.1), p["delta"]))
@@ -539,7 +552,7 @@ class Fleet:
             for i, a in zip(k.tolist(), a_stop.tolist()):
                 if a < acc[i]:
                     acc[i] = a
-        return np.clip(acc, -p["acc_max"], p["acc_max"])
+        return _clip(acc, -p["acc_max"], p["acc_max"])
 
     @staticmethod
     def _interaction(v, gap, dv, p) -> np.ndarray:
@@ -547,11 +560,11 @@ class Fleet:
         d_star = p["distance_wanted"] + v * p["time_wanted"] + v * dv / (2 * np.sqrt(p["comfort_acc"] * p["comfort_dec"]))
         return p["comfort_acc"] * _pypow(_pymax(d_star, 0.0) / _pymax(gap, 0.1), 2)
 
-    def _speed_limit(self, rows: slice, lat_acc: np.ndarray, horizon: np.ndarray, decel: float = 2.0) -> np.ndarray:
-        """``RoutePath.speed_profile_limit`` per row."""
+    def _speed_limit(self, rows: slice, lat_acc: np.ndarray, i0: np.ndarray, i1: np.ndarray, decel: float = 2.0) -> np.ndarray:
+        """``RoutePath.speed_profile_limit`` per row, over knots ``i0`` (the first at ``s``
+        or beyond) to ``i1`` (the first at ``s + horizon`` or beyond)."""
         s = self.s[rows]
-        i0 = self._count(rows, s, strict=True)
-        i1 = np.minimum(self._count(rows, s + horizon, strict=True) + 1, self.knots[rows])
+        i1 = np.minimum(i1 + 1, self.knots[rows])
         width = i1 - i0
         W = int(width.max()) if len(width) else 0
         if W <= 0:
@@ -568,14 +581,16 @@ class Fleet:
         val = np.sqrt(v2 + 2 * decel * np.maximum(self.k_s[idx] - s[:, None], 0.0))
         return np.where(ok, val, np.inf).min(axis=1)
 
-    def _leaders(self, rows: slice, look: np.ndarray, corridor: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``RouteDriver.leader`` per row -> (bumper gap ``[k]`` (nan: none), closing speed ``[k]``)."""
+    def _leaders(self, rows: slice, look: np.ndarray, corridor: np.ndarray, i0: np.ndarray, i1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``RouteDriver.leader`` per row, the route window from knot ``i0 - 1`` (``i0``: the
+        first at ``s`` or beyond) to ``i1`` (the first at ``s + look`` or beyond) -> (bumper
+        gap ``[k]`` (nan: none), closing speed ``[k]``)."""
         me = np.arange(*rows.indices(self.n))
         k = len(me)
         gap, dv = np.full(k, np.nan), np.zeros(k)
         s0 = self.s[rows]
-        w0 = np.maximum(self._count(rows, s0, strict=True) - 1, 0)
-        w1 = np.minimum(self._count(rows, s0 + look, strict=True) + 1, self.knots[rows])
+        w0 = np.maximum(i0 - 1, 0)
+        w1 = np.minimum(i1 + 1, self.knots[rows])
         width = w1 - w0
         if self.n < 2 or not (width >= 2).any():
             return gap, dv
@@ -594,7 +609,7 @@ class Fleet:
         cand &= ~(np.hypot(rel[..., 0], rel[..., 1]) > (look + 5.0)[:, None])
         cand[np.arange(k), me] = False
         cand &= (width >= 2)[:, None]
-        a, o = np.nonzero(cand)
+        a, o = cand.nonzero()
         if len(a) == 0:
             return gap, dv
         # each pair: my window's knot nearest the other car
@@ -605,7 +620,7 @@ class Fleet:
         d = np.hypot(self.k_x[idx] - self.position[o, 0][:, None], self.k_y[idx] - self.position[o, 1][:, None])
         d = np.where(ok, d, np.inf)
         at = np.arange(len(a))
-        jj = np.argmin(d, axis=1)
+        jj = d.argmin(axis=1)
         knot = idx[at, jj]
         so = self.speed[o]
         keep = ~(d[at, jj] > corridor[a] + np.where(so < 0.5, 0.3, 0.0))
@@ -621,8 +636,8 @@ class Fleet:
         G[a, self.order[o]] = g
         pair = np.full((k, self.n), -1, dtype=np.int64)
         pair[a, self.order[o]] = np.arange(len(a))
-        best = np.argmin(G, axis=1)
-        found = np.flatnonzero(np.isfinite(G[np.arange(k), best]))
+        best = G.argmin(axis=1)
+        found = np.isfinite(G[np.arange(k), best]).nonzero()[0]
         sel = pair[found, best[found]]
         oo = o[sel]
         gap[found] = g[sel]
@@ -645,17 +660,21 @@ class Fleet:
         i_lane = self._lane_at(rows, s, off_tab)
         col = np.arange(off_tab.shape[1])[None, :]
         ahead = (col >= i_lane[:, None]) & ~(off_tab - s[:, None] > p["look"][:, None])
-        ahead &= np.cumprod(ahead | (col < i_lane[:, None]), axis=1).astype(bool)  # up to the first beyond
-        er, ei = np.nonzero(ahead)
+        ahead &= (ahead | (col < i_lane[:, None])).cumprod(axis=1).astype(bool)  # up to the first beyond
+        er, ei = ahead.nonzero()
         lid = self.l_id[self.lane_base[rows][er] + ei]
+        none = np.zeros(0, dtype=np.int64), np.zeros(0)
         c0 = t.conf_start[lid]
         cnt = t.conf_start[lid + 1] - c0
-        e_r, e_lid, off = np.repeat(er, cnt), np.repeat(lid, cnt), np.repeat(off_tab[er, ei], cnt)
-        e_c = np.repeat(c0 - (np.cumsum(cnt) - cnt), cnt) + np.arange(int(cnt.sum()))
+        e_r, e_lid, off = er.repeat(cnt), lid.repeat(cnt), off_tab[er, ei].repeat(cnt)
+        e_c = (c0 - (cnt.cumsum() - cnt)).repeat(cnt) + np.arange(int(cnt.sum()))
         L = self.length_car[me[e_r]]
         d_in = off + t.conf_s_in[e_c] - s[e_r] - L / 2
         d_out = off + t.conf_s_out[e_c] - s[e_r] + L / 2
         keep = ~((d_out < 0) | (d_in > p["look"][e_r])) & ~(d_in <= 0.0)  # ahead, not yet inside
+        if not keep.any():
+            wait[:] = 0.0  # yielding to nobody
+            return none
         e_r, e_lid, e_c, off, d_in, d_out = (a[keep] for a in (e_r, e_lid, e_c, off, d_in, d_out))
         vv = v[e_r]
         can_stop = d_in > vv * vv / (2 * 6.0) + 0.5
@@ -664,11 +683,14 @@ class Fleet:
         gaps_r = [e_r[box]]
         gaps_g = [_pymax(d_in[box] - p["stop_offset"][e_r[box]], 0.05)]
         # every other car whose route runs through the zone's other lane (not through mine)
-        q = np.flatnonzero(~box)
+        q = (~box).nonzero()[0]
         other = t.conf_other[e_c[q]]
         cross = (self.last[:, other] >= 0).T & (self.last[:, e_lid[q]] < 0).T & self.has_route[None, :]
         cross[np.arange(len(q)), me[e_r[q]]] = False
-        qe, o = np.nonzero(cross)
+        qe, o = cross.nonzero()
+        if len(o) == 0:
+            wait[:] = 0.0
+            return gaps_r[0], gaps_g[0]
         e = q[qe]
         pos = self.last[o, other[qe]]
         o_off = self.l_off[self.lane_base[o] + pos]
@@ -677,6 +699,9 @@ class Fleet:
         o_out = o_off + t.conf_other_out[e_c[e]] - self.s[o] + Lo / 2
         r_e = e_r[e]
         ok = ~((o_out < 0) | (o_in > p["look"][r_e]))
+        if not ok.any():
+            wait[:] = 0.0
+            return gaps_r[0], gaps_g[0]
         e, r_e, o, o_in = e[ok], r_e[ok], o[ok], o_in[ok]
         inside = o_in <= 0.0
         vm = v[r_e]
@@ -720,8 +745,8 @@ class Fleet:
         alpha = wrap(np.arctan2(ry, rx) - self.heading[rows])
         h = np.hypot(rx, ry)
         kappa = 2 * np.sin(alpha) / np.where(1.0 > h, 1.0, h)
-        sin_beta = np.clip(kappa * self.length_car[rows] / 2, -0.99, 0.99)
-        return np.clip(np.arctan(2 * np.tan(np.arcsin(sin_beta))), -np.pi / 3, np.pi / 3)
+        sin_beta = _clip(kappa * self.length_car[rows] / 2, -0.99, 0.99)
+        return _clip(np.arctan(2 * np.tan(np.arcsin(sin_beta))), -np.pi / 3, np.pi / 3)
 
     # -- kinematics -------------------------------------------------------------------------
     def move(self, dt: float) -> list:
@@ -762,8 +787,9 @@ class Fleet:
         """``RoutePath.project`` of each row's position from its last ``s``; its lane."""
         s = self.s[rows]
         nseg = self.knots[rows] - 1
-        i0 = np.maximum(self._count(rows, s - back, strict=True) - 1, 0)
-        i1 = np.minimum(self._count(rows, s + ahead, strict=True) + 1, nseg)
+        lo, hi = self._count(rows, np.array([s - back, s + ahead]).T, strict=True).T
+        i0 = np.maximum(lo - 1, 0)
+        i1 = np.minimum(hi + 1, nseg)
         odd = np.flatnonzero(i1 <= i0)  # the reference then scans the whole route
         i1 = np.maximum(i1, i0 + 1)
         width = i1 - i0
@@ -775,10 +801,10 @@ class Fleet:
         apy = self.position[rows, 1][:, None] - self.k_y[idx]
         dx, dy, L = self.k_dx[idx], self.k_dy[idx], self.k_len[idx]
         tt = apx * dx + apy * dy
-        tc = np.clip(tt, 0.0, L)
+        tc = _clip(tt, 0.0, L)
         d2 = np.where(ok, (apx - tc * dx) ** 2 + (apy - tc * dy) ** 2, np.inf)
         at = np.arange(len(s))
-        jj = np.argmin(d2, axis=1)
+        jj = d2.argmin(axis=1)
         sj, tj, tcj = seg[at, jj], tt[at, jj], tc[at, jj]
         beyond = ((sj == 0) & (tj < 0)) | ((sj == nseg - 1) & (tj > L[at, jj]))
         new = self.k_s[self.base[rows] + sj] + np.where(beyond, tj, tcj)

@@ -207,7 +207,7 @@ class Observer:
         i = np.floor(H - cfg.back - 0.5 - (rel[:, 0] + reach) / cfg.res).astype(int)[:, None] + k[None, :]  # [K, B]
         j = np.floor(W / 2 - 0.5 - (rel[:, 1] + reach) / cfg.res).astype(int)[:, None] + k[None, :]
         ok = ((i >= 0) & (i < H))[:, :, None] & ((j >= 0) & (j < W))[:, None, :]  # [K, B, B]
-        ii, jj = np.clip(i, 0, H - 1), np.clip(j, 0, W - 1)
+        ii, jj = np.minimum(np.maximum(i, 0), H - 1), np.minimum(np.maximum(j, 0), W - 1)
         cell = self.cells[ii[:, :, None], jj[:, None, :]]  # [K, B, B, 2]
         c, s = np.cos(h)[:, None, None], np.sin(h)[:, None, None]
         dx = cell[..., 0] - rel[:, 0, None, None]
@@ -215,7 +215,7 @@ class Observer:
         lon = c * dx + s * dy
         lat = -s * dx + c * dy
         hit = ok & (np.abs(lon) <= half_l[:, None, None]) & (np.abs(lat) <= half_w[:, None, None])
-        kk, bi, bj = np.nonzero(hit)
+        kk, bi, bj = hit.nonzero()
         out[layer[kk], ii[kk, bi], jj[kk, bj]] = 1.0
 
     def in_sight(self, eye_xy: np.ndarray, vehicle, step: float = 0.5) -> bool:

@@ -104,6 +104,7 @@ class RoadMap:
         self._packs: dict[int, _LanePack] = {}  # grid cell's lane list -> its lanes' segments stacked
         self._last_offsets = None
         self._corners = None  # every junction polygon's corners [K, 2], each polygon's first at _corner_start
+        self._polygon_edges: dict[int, tuple] = {}
 
     # geometry queries ---------------------------------------------------------------
     def elevation(self, x, y):
@@ -168,9 +169,17 @@ class RoadMap:
 
     def in_junction(self, position: np.ndarray) -> bool:
         """Inside a junction area (a box, a roundabout ring), not on an island."""
-        if not any(_point_in_polygon(position, poly) for poly in self.junction_polygons_near(position)):
+        if not any(_point_in_polygon(position, self._edges(poly)) for poly in self.junction_polygons_near(position)):
             return False
-        return not any(_point_in_polygon(position, isl) for isl in self.islands)
+        return not any(_point_in_polygon(position, self._edges(isl)) for isl in self.islands)
+
+    def _edges(self, poly: np.ndarray) -> tuple:
+        """A polygon's edges (vertex i, vertex i - 1) as (xi, yi, xj, yj) [P] each (kept)."""
+        e = self._polygon_edges.get(id(poly))
+        if e is None or e[0] is not poly:
+            xi, yi = poly[:, 0].copy(), poly[:, 1].copy()
+            e = self._polygon_edges[id(poly)] = (poly, (xi, yi, np.roll(xi, 1), np.roll(yi, 1)))
+        return e[1]
 
     def junction_polygons_near(self, position):
         """The junction polygons with a corner within 40 m of ``position``."""
@@ -287,11 +296,11 @@ def _bbox_overlap(a, b, margin):
     return not (a[2] + margin < b[0] or b[2] + margin < a[0] or a[3] + margin < b[1] or b[3] + margin < a[1])
 
 
-def _point_in_polygon(p, poly) -> bool:
-    """Even-odd rule: the edges (vertex i, vertex i - 1) crossed by a ray from ``p`` to +x."""
+def _point_in_polygon(p, edges: tuple) -> bool:
+    """Even-odd rule: the polygon's edges (vertex i, vertex i - 1), ``edges`` = (xi, yi,
+    xj, yj) [P] each (``RoadMap._edges``), crossed by a ray from ``p`` towards +x."""
     x, y = p
-    xi, yi = poly[:, 0], poly[:, 1]
-    xj, yj = np.roll(xi, 1), np.roll(yi, 1)
+    xi, yi, xj, yj = edges
     straddle = (yi > y) != (yj > y)
     with np.errstate(divide="ignore", invalid="ignore"):
         crosses = straddle & (x < (xj - xi) * (y - yi) / (yj - yi + 1e-12) + xi)
@@ -320,7 +329,7 @@ class _LanePack:
         apx, apy = p[0] - self.a[:, 0], p[1] - self.a[:, 1]
         dx, dy = self.d[:, 0], self.d[:, 1]
         t = apx * dx + apy * dy
-        tc = np.clip(t, 0.0, self.seg_len)
+        tc = np.minimum(np.maximum(t, 0.0), self.seg_len)  # np.clip without its wrapper
         d2 = (p[0] - (self.a[:, 0] + tc * dx)) ** 2 + (p[1] - (self.a[:, 1] + tc * dy)) ** 2
         best = np.minimum.reduceat(d2, self.start)
         i = np.minimum.reduceat(np.where(d2 == np.repeat(best, self.n), self.order, len(self.order)), self.start)  # first nearest

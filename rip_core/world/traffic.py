@@ -81,7 +81,7 @@ class RoutePath:
         L = self.seg_len[i0:i1]
         ap = position[None, :] - a
         t = np.sum(ap * d, axis=1)
-        tc = np.clip(t, 0.0, L)
+        tc = np.minimum(np.maximum(t, 0.0), L)  # np.clip without its wrapper
         d2 = np.sum((ap - tc[:, None] * d) ** 2, axis=1)
         j = int(np.argmin(d2))
         tj = t[j] if (i0 + j == 0 and t[j] < 0) or (i0 + j == len(self.seg_len) - 1 and t[j] > L[j]) else tc[j]
@@ -96,14 +96,14 @@ class RoutePath:
         over = np.maximum(s - self.length, 0.0)
         x = x + over * self.seg_dir[-1, 0]
         y = y + over * self.seg_dir[-1, 1]
-        return np.stack([x, y], axis=-1)
+        return np.array([x, y]) if x.ndim == 0 else np.stack([x, y], axis=-1)
 
     def heading_at(self, s) -> np.ndarray:
         return np.interp(s, self.s, self.heading)
 
     def lane_at(self, s: float) -> tuple[int, float]:
         """(position in ``lanes``, s within that lane)."""
-        i = int(np.clip(np.searchsorted(self.offsets, s, side="right") - 1, 0, len(self.lanes) - 1))
+        i = min(max(int(np.searchsorted(self.offsets, s, side="right")) - 1, 0), len(self.lanes) - 1)
         return i, float(s - self.offsets[i])
 
     def speed_profile_limit(self, s: float, speed: float, lat_acc: float, decel: float, horizon: float) -> float:
@@ -372,7 +372,11 @@ class TrafficVehicle(IDMVehicle):
         self.s = float(s)
         self.uid = uid if uid is not None else _next_uid()
         pos = path.position_at(s)
-        super().__init__(road, pos, float(path.heading_at(s)), speed, target_speed=target_speed, enable_lane_change=False)
+        # built off the road: highway-env would look up the closest lane; the route names it
+        super().__init__(None, pos, float(path.heading_at(s)), speed, target_speed=target_speed, enable_lane_change=False)
+        self.road = road
+        self.lane_index = self.target_lane_index = path.lanes[path.lane_at(self.s)[0]]
+        self.lane = road_map.lanes[self.lane_index]
         self.driver = RouteDriver(params)
         self.check_collisions = False
         self.finished = False
@@ -462,7 +466,8 @@ class EgoVehicle(Vehicle):
         self.s = float(s)
         self.uid = 0
         pos = path.position_at(s)
-        super().__init__(road, pos, float(path.heading_at(s)), speed)
+        super().__init__(None, pos, float(path.heading_at(s)), speed)  # its lane is looked up when asked
+        self.road = road
         self.check_collisions = True
         self.lateral = 0.0
         self.applied_acc = 0.0
@@ -491,8 +496,9 @@ class EgoVehicle(Vehicle):
         self.s, self.lateral = self.path.project(self.position, self.s, back=10.0, ahead=30.0)
 
     def set_control(self, acceleration: float, steering: float) -> None:
-        acc = float(np.clip(acceleration, *self.ACC_RANGE))
-        steer = float(np.clip(steering, -self.MAX_STEERING, self.MAX_STEERING))
+        lo, hi = self.ACC_RANGE
+        acc = float(min(max(acceleration, lo), hi))
+        steer = float(min(max(steering, -self.MAX_STEERING), self.MAX_STEERING))
         self.action = {"acceleration": acc, "steering": steer}
 
     def act(self, action=None) -> None:
