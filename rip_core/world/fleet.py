@@ -75,8 +75,8 @@ def _clip(x, lo, hi):
 
 def _pypow(base: np.ndarray, exponent) -> np.ndarray:
     """``base ** exponent`` with Python's (libm's) ``pow``, elementwise."""
-    e = np.broadcast_to(exponent, np.shape(base))
-    return np.array(list(map(pow, base.tolist(), e.tolist())), dtype=float).reshape(np.shape(base))
+    e = exponent.tolist() if isinstance(exponent, np.ndarray) else [exponent] * base.size
+    return np.array(list(map(pow, base.tolist(), e)), dtype=float)
 
 
 # ------------------------------------------------------------------------------------------
@@ -85,8 +85,8 @@ def _pypow(base: np.ndarray, exponent) -> np.ndarray:
 class LaneTables:
     """A map's lanes as integer ids with the tables the fleet reads.
 
-    ``near [G + 1, L]``: grid cell -> the lanes with a knot within ``radius`` of some point
-    of the cell (the last row: outside the grid, no lanes). Conflicts in CSR form over
+    ``near [G + 1, L + 1]``: grid cell -> the lanes with a knot within ``radius`` of some
+    point of the cell (the last row: outside the grid; the last column: no lane). Conflicts in CSR form over
     lane ids, each lane's in ``RoadMap.conflicts`` order: lane ``a``'s are entries
     ``conf_start[a]:conf_start[a + 1]`` of ``conf_s_in``, ``conf_s_out``, ``conf_other``,
     ``conf_other_in``, ``conf_other_out`` ``[C]``."""
@@ -103,7 +103,7 @@ class LaneTables:
     origin: np.ndarray  # [2]
     cell: float
     grid: tuple[int, int]  # cells along x, y
-    near: np.ndarray  # [G + 1, L] bool
+    near: np.ndarray  # [G + 1, L + 1] bool
 
     def cells(self, xy: np.ndarray) -> np.ndarray:
         """Grid cell of points ``[n, 2]`` -> ``[n]`` (``G`` outside the grid)."""
@@ -128,7 +128,7 @@ def lane_tables(road_map: RoadMap, radius: float = 2.5, cell: float = 2.0) -> La
     lo = road_map.bounds(margin=reach + cell)[:2]
     hi = road_map.bounds(margin=reach + cell)[2:]
     gx, gy = (int(np.ceil(v)) for v in (hi - lo) / cell)
-    near = np.zeros((gx * gy + 1, len(lanes)), dtype=bool)
+    near = np.zeros((gx * gy + 1, len(lanes) + 1), dtype=bool)
     k = int(np.ceil(reach / cell)) + 1
     offs = np.stack(np.meshgrid(np.arange(-k, k + 1), np.arange(-k, k + 1), indexing="ij"), axis=-1).reshape(-1, 2)  # [O, 2]
     for li, lane in enumerate(lanes):
@@ -233,6 +233,7 @@ class Fleet:
         self._routes: dict[int, _Route] = {}
         self._impacts: set[int] = set()  # traffic rows with an impact to apply at their next move
         self._others: dict[int, np.ndarray] = {}
+        self._external: list = []
         self.version = 0  # counts the changes of state; the traffic acted on state ``_acted``
         self._acted = -1
         self.position = np.zeros((0, 2))
@@ -250,14 +251,14 @@ class Fleet:
 
     def refresh(self) -> None:
         """Read the external vehicles' (the ego's) state into their rows."""
-        P, H, V, S = self.position, self.heading, self.speed, self.s
         for r in range(self.m, self.n):
             v = self.rows[r]
-            x, y = v.position
-            s = v.s if self.has_route[r] else np.nan
-            if x != P[r, 0] or y != P[r, 1] or v.heading != H[r] or v.speed != V[r] or not (s == S[r] or s != s):
-                P[r] = x, y
-                H[r], V[r], S[r] = v.heading, v.speed, s
+            x, y = v.position.tolist()
+            now = (x, y, v.heading, v.speed, v.s if self.has_route[r] else np.nan)
+            if now != self._external[r - self.m]:
+                self._external[r - self.m] = now
+                self.position[r] = x, y
+                self.heading[r], self.speed[r], self.s[r] = now[2:]
                 self.version += 1
 
     def others(self, vehicle) -> np.ndarray:
@@ -310,6 +311,7 @@ class Fleet:
         pos = {id(v): i for i, v in enumerate(vehicles)}
         self.order = np.array([pos[id(v)] for v in rows], dtype=np.int64)
         self._others: dict[int, np.ndarray] = {}
+        self._external: list = [None] * (n - m)  # the external rows' state as last read
         self.length_car = np.array([v.LENGTH for v in rows], dtype=float)
         self.diagonal = np.array([v.diagonal for v in rows], dtype=float)
         routed = (TrafficVehicle, EgoVehicle)
@@ -602,8 +604,7 @@ class Fleet:
         j = np.arange(int((lb - la).max()) + 1)
         lane = la[:, None] + j[None, :]
         lane_id = np.where(lane <= lb[:, None], self.l_id[self.lane_base[rows][:, None] + np.minimum(lane, lb[:, None])], -1)  # [k, J]
-        near = np.zeros((self.n, len(self.tables.index) + 1), dtype=bool)  # the last column: no lane
-        near[:, :-1] = self.tables.near[self.tables.cells(self.position)]
+        near = self.tables.near[self.tables.cells(self.position)]  # [n, L + 1]; lane -1: none
         cand = near[:, lane_id].any(axis=2).T  # [k, n]
         rel = self.position[None, :, :] - self.position[me][:, None, :]
         cand &= ~(np.hypot(rel[..., 0], rel[..., 1]) > (look + 5.0)[:, None])

@@ -101,18 +101,26 @@ def point_segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.nd
 # frames: world (x east, y left of x, headings counter-clockwise) <-> ego (x forward, y left)
 
 
+def _pairs(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``np.stack([x, y], axis=-1)`` (without its Python overhead)."""
+    out = np.empty(np.shape(x) + (2,))
+    out[..., 0] = x
+    out[..., 1] = y
+    return out
+
+
 def ego_to_world(xy: np.ndarray, position: np.ndarray, heading: float) -> np.ndarray:
     """Ego-frame points [..., 2] (x forward, y left) -> world frame."""
     c, s = np.cos(heading), np.sin(heading)
     xy = np.asarray(xy, dtype=float)
-    return np.stack([position[0] + c * xy[..., 0] - s * xy[..., 1], position[1] + s * xy[..., 0] + c * xy[..., 1]], axis=-1)
+    return _pairs(position[0] + c * xy[..., 0] - s * xy[..., 1], position[1] + s * xy[..., 0] + c * xy[..., 1])
 
 
 def world_to_ego(xy: np.ndarray, position: np.ndarray, heading: float) -> np.ndarray:
     """World points [..., 2] -> ego frame (x forward, y left)."""
     c, s = np.cos(heading), np.sin(heading)
     d = np.asarray(xy, dtype=float) - np.asarray(position, dtype=float)
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+    return _pairs(c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1])
 
 
 # ---------------------------------------------------------------------------------------
