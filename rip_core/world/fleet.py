@@ -85,8 +85,8 @@ def _pypow(base: np.ndarray, exponent) -> np.ndarray:
 class LaneTables:
     """A map's lanes as integer ids with the tables the fleet reads.
 
-    ``near [G + 1, L + 1]``: grid cell -> the lanes with a knot within ``radius`` of some
-    point of the cell (the last row: outside the grid; the last column: no lane). Conflicts in CSR form over
+    ``near [G, L + 1]``: grid cell -> the lanes with a knot within ``radius`` of some
+    point of the cell (the last column: no lane, never near). Conflicts in CSR form over
     lane ids, each lane's in ``RoadMap.conflicts`` order: lane ``a``'s are entries
     ``conf_start[a]:conf_start[a + 1]`` of ``conf_s_in``, ``conf_s_out``, ``conf_other``,
     ``conf_other_in``, ``conf_other_out`` ``[C]``."""
@@ -103,14 +103,16 @@ class LaneTables:
     origin: np.ndarray  # [2]
     cell: float
     grid: tuple[int, int]  # cells along x, y
-    near: np.ndarray  # [G + 1, L + 1] bool
+    near: np.ndarray  # [G, L + 1] bool
 
     def cells(self, xy: np.ndarray) -> np.ndarray:
-        """Grid cell of points ``[n, 2]`` -> ``[n]`` (``G`` outside the grid)."""
-        ij = np.floor((xy - self.origin) / self.cell).astype(np.int64)
-        gx, gy = self.grid
-        inside = (ij[:, 0] >= 0) & (ij[:, 0] < gx) & (ij[:, 1] >= 0) & (ij[:, 1] < gy)
-        return np.where(inside, ij[:, 0] * gy + ij[:, 1], gx * gy)
+        """Grid cell of points ``[n, 2]`` -> ``[n]``. A point off the grid takes the nearest
+        border cell: the border cells are farther than ``radius`` from every lane."""
+        ij = np.minimum(np.maximum(((xy - self.origin) * (1.0 / self.cell)).astype(np.int64), 0), self._last_cell)
+        return ij[:, 0] * self.grid[1] + ij[:, 1]
+
+    def __post_init__(self) -> None:
+        self._last_cell = np.array(self.grid) - 1
 
 
 @lru_cache(maxsize=64)
@@ -124,11 +126,11 @@ def lane_tables(road_map: RoadMap, radius: float = 2.5, cell: float = 2.0) -> La
     flat = np.array([c for r in rows for c in r], dtype=float).reshape(-1, 5)
     # a point of a cell lies within ``radius`` of a knot only if the cell's centre lies
     # within ``radius`` + half the cell's diagonal of it
-    reach = radius + cell * np.sqrt(0.5)
+    reach = radius + cell * np.sqrt(0.5) + 1e-6  # (and a hair more than rounding moves a point)
     lo = road_map.bounds(margin=reach + cell)[:2]
     hi = road_map.bounds(margin=reach + cell)[2:]
     gx, gy = (int(np.ceil(v)) for v in (hi - lo) / cell)
-    near = np.zeros((gx * gy + 1, len(lanes) + 1), dtype=bool)
+    near = np.zeros((gx * gy, len(lanes) + 1), dtype=bool)
     k = int(np.ceil(reach / cell)) + 1
     offs = np.stack(np.meshgrid(np.arange(-k, k + 1), np.arange(-k, k + 1), indexing="ij"), axis=-1).reshape(-1, 2)  # [O, 2]
     for li, lane in enumerate(lanes):
@@ -604,7 +606,7 @@ class Fleet:
         j = np.arange(int((lb - la).max()) + 1)
         lane = la[:, None] + j[None, :]
         lane_id = np.where(lane <= lb[:, None], self.l_id[self.lane_base[rows][:, None] + np.minimum(lane, lb[:, None])], -1)  # [k, J]
-        near = self.tables.near[self.tables.cells(self.position)]  # [n, L + 1]; lane -1: none
+        near = self.tables.near.take(self.tables.cells(self.position), axis=0)  # [n, L + 1]; lane -1: none
         cand = near[:, lane_id].any(axis=2).T  # [k, n]
         rel = self.position[None, :, :] - self.position[me][:, None, :]
         cand &= ~(np.hypot(rel[..., 0], rel[..., 1]) > (look + 5.0)[:, None])
