@@ -10,8 +10,11 @@ connected to it (so the bytes are what a browser receives), no browser rendering
 
     .venv/bin/python benchmarks/bench_dashboard.py --decisions 150
 
-Target: >= 10 steps per second with K = 5 and >= 64 candidates (the default:
-planner "sample", 16 samples per member = 80 candidates).
+Targets: >= 10 steps per second with K = 5 and >= 64 candidates (the default:
+planner "sample", 16 samples per member = 80 candidates); simulating (the session's
+``simulate_ms``: the episode's steps less the planner's own time) under 6 ms a step on
+Town. Times are wall clock in the session's thread, which a loaded machine stretches; the
+``CPU ms`` column is that thread's CPU time for the whole step, for comparison.
 """
 
 from __future__ import annotations
@@ -88,15 +91,16 @@ def run(planner: str, decisions: int, task: str, seed: int, samples: int) -> dic
         s.step_decision()
     bc.settle()
     b0 = bc.bytes
-    rows, walls, state_bytes, ncand, K = [], [], [], 0, 0
+    rows, walls, cpus, state_bytes, ncand, K = [], [], [], [], 0, 0
     done_resets = 0
     for i in range(decisions):
         if s.episode.done:
             s.reset(seed=seed + 1000 + done_resets)
             done_resets += 1
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         tm = s.step_decision()
         walls.append((time.perf_counter() - t0) * 1000)
+        cpus.append((time.thread_time() - c0) * 1000)
         rows.append(tm)
         st = s.state()
         state_bytes.append(len(json.dumps(st)))
@@ -116,6 +120,7 @@ def run(planner: str, decisions: int, task: str, seed: int, samples: int) -> dic
         "K": K,
         **{k: float(np.mean(v)) for k, v in a.items()},
         "total_ms": float(np.mean(w)),
+        "cpu_ms": float(np.mean(cpus)),
         "p90_ms": float(np.percentile(w, 90)),
         "steps_per_s": 1000.0 / float(np.mean(w)),
         "bytes_per_frame": total_bytes / decisions,  # includes the new maps of episodes reset on the way
@@ -141,14 +146,20 @@ def main() -> int:
 
     MODELS = ModelCache()
     print(f"task {args.task}, {args.decisions} decisions per planner, torch threads {args.threads}, load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores\n")
-    print("| planner | N | K | simulate ms | plan ms | draw ms | record ms | total ms (mean) | p90 ms | steps/s | viser bytes/frame | state JSON bytes |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("| planner | N | K | simulate ms | plan ms | draw ms | record ms | total ms (mean) | CPU ms | p90 ms | steps/s | viser bytes/frame | state JSON bytes |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    results = []
     base = None
     for planner in args.planners.split(","):
         r = run(planner.strip(), args.decisions, args.task, args.seed, args.samples_per_member)
         base = base or r
-        print(f"| {r['planner']} | {r['N']} | {r['K']} | {r['simulate_ms']:.1f} | {r['plan_ms']:.1f} | {r['draw_ms']:.1f} | {r['record_ms']:.1f} | {r['total_ms']:.1f} | {r['p90_ms']:.1f} | {r['steps_per_s']:.1f} | {r['bytes_per_frame'] / 1024:.1f} KiB | {r['state_bytes'] / 1024:.1f} KiB |", flush=True)
+        results.append(r)
+        print(f"| {r['planner']} | {r['N']} | {r['K']} | {r['simulate_ms']:.1f} | {r['plan_ms']:.1f} | {r['draw_ms']:.1f} | {r['record_ms']:.1f} | {r['total_ms']:.1f} | {r['cpu_ms']:.1f} | {r['p90_ms']:.1f} | {r['steps_per_s']:.1f} | {r['bytes_per_frame'] / 1024:.1f} KiB | {r['state_bytes'] / 1024:.1f} KiB |", flush=True)
     print("\n(episodes that ended were reset on the way; their new map's bytes are included in bytes/frame)")
+    print(f"load average at the end {os.getloadavg()[0]:.1f}")
+    if args.task == "Town-v0":
+        for r in results:
+            print(f"target simulate < 6 ms a step on Town ({r['planner']}): {'met' if r['simulate_ms'] < 6.0 else 'NOT met'} ({r['simulate_ms']:.1f} ms)")
     return 0
 
 

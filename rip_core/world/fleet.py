@@ -367,7 +367,8 @@ class Fleet:
         routes = {}
         for path in paths:
             if path is not None and id(path) not in routes:
-                routes[id(path)] = self._routes.get(id(path)) or _Route.of(path, t)
+                known = self._routes.get(id(path))
+                routes[id(path)] = known if known is not None and known.path is path else _Route.of(path, t)
         self._routes = routes
         rr = [routes[id(p)] if p is not None else None for p in paths]
         present = [r for r in rr if r is not None]
@@ -541,28 +542,28 @@ class Fleet:
         gap, dv = self._leaders(rows, p["look"], p["corridor"], at, at_look)
         state[2][:] = gap
         state[3][:] = v - dv
-        free = p["comfort_acc"] * (1 - _pypow(_pymax(v, 0.0) / _pymax(v0, 0.1), p["delta"]))
-        lead = ~np.isnan(gap)
-        acc = free.copy()
-        if lead.any():
-            sub = {name: a[lead] for name, a in p.items()}
-            acc[lead] = free[lead] - self._interaction(v[lead], gap[lead], dv[lead], sub)
+        # IDM (traffic.idm): the free-road term, less the interaction with the leader
+        ca, s0, tw = p["comfort_acc"], p["distance_wanted"], p["time_wanted"]
+        root = 2 * np.sqrt(ca * p["comfort_dec"])
+        free = ca * (1 - _pypow(_pymax(v, 0.0) / _pymax(v0, 0.1), p["delta"]))
+        acc = np.where(np.isnan(gap), free, free - self._interaction(v, np.where(np.isnan(gap), 1.0, gap), dv, ca, s0, tw, root))
         line_row, line_gap = self._stop_lines(rows, p, dt, state)
         # every stop (extra stops, stop lines): idm(v, v0, gap, v); the least acceleration wins
         k = np.concatenate([stop_row, line_row]).astype(np.int64)
         if len(k):
-            sub = {name: a[k] for name, a in p.items()}
-            a_stop = free[k] - self._interaction(v[k], np.concatenate([stop_gap, line_gap]), v[k], sub)
+            vk = v[k]
+            a_stop = free[k] - self._interaction(vk, np.concatenate([stop_gap, line_gap]), vk, ca[k], s0[k], tw[k], root[k])
             for i, a in zip(k.tolist(), a_stop.tolist()):
                 if a < acc[i]:
                     acc[i] = a
         return _clip(acc, -p["acc_max"], p["acc_max"])
 
     @staticmethod
-    def _interaction(v, gap, dv, p) -> np.ndarray:
-        """IDM's interaction term ``comfort_acc (d* / gap)^2`` (``traffic.idm``)."""
-        d_star = p["distance_wanted"] + v * p["time_wanted"] + v * dv / (2 * np.sqrt(p["comfort_acc"] * p["comfort_dec"]))
-        return p["comfort_acc"] * _pypow(_pymax(d_star, 0.0) / _pymax(gap, 0.1), 2)
+    def _interaction(v, gap, dv, comfort_acc, distance_wanted, time_wanted, root) -> np.ndarray:
+        """IDM's interaction term ``comfort_acc (d* / gap)^2`` (``traffic.idm``; ``root`` is
+        ``2 sqrt(comfort_acc comfort_dec)``)."""
+        d_star = distance_wanted + v * time_wanted + v * dv / root
+        return comfort_acc * _pypow(_pymax(d_star, 0.0) / _pymax(gap, 0.1), 2)
 
     def _speed_limit(self, rows: slice, lat_acc: np.ndarray, i0: np.ndarray, i1: np.ndarray, decel: float = 2.0) -> np.ndarray:
         """``RoutePath.speed_profile_limit`` per row, over knots ``i0`` (the first at ``s``
@@ -606,8 +607,11 @@ class Fleet:
         j = np.arange(int((lb - la).max()) + 1)
         lane = la[:, None] + j[None, :]
         lane_id = np.where(lane <= lb[:, None], self.l_id[self.lane_base[rows][:, None] + np.minimum(lane, lb[:, None])], -1)  # [k, J]
-        near = self.tables.near.take(self.tables.cells(self.position), axis=0)  # [n, L + 1]; lane -1: none
-        cand = near[:, lane_id].any(axis=2).T  # [k, n]
+        if (corridor + 0.3 <= self.tables.radius).all():
+            near = self.tables.near.take(self.tables.cells(self.position), axis=0)  # [n, L + 1]; lane -1: none
+            cand = near[:, lane_id].any(axis=2).T  # [k, n]
+        else:  # a corridor wider than the table's: every car is a candidate
+            cand = np.ones((k, self.n), dtype=bool)
         rel = self.position[None, :, :] - self.position[me][:, None, :]
         cand &= ~(np.hypot(rel[..., 0], rel[..., 1]) > (look + 5.0)[:, None])
         cand[np.arange(k), me] = False
