@@ -13,8 +13,10 @@ connected to it (so the bytes are what a browser receives), no browser rendering
 Targets: >= 10 steps per second with K = 5 and >= 64 candidates (the default:
 planner "sample", 16 samples per member = 80 candidates); simulating (the session's
 ``simulate_ms``: the episode's steps less the planner's own time) under 6 ms a step on
-Town. Times are wall clock in the session's thread, which a loaded machine stretches; the
-``CPU ms`` column is that thread's CPU time for the whole step, for comparison.
+Town. Times are wall clock in the session's thread, which a loaded machine stretches (and
+the viser server's threads share the GIL); ``CPU ms`` is that thread's CPU time for the
+whole step and ``simulate CPU ms`` its CPU time in the episode's steps less the agent's
+planning calls: the simulate share without the machine's other load.
 """
 
 from __future__ import annotations
@@ -77,6 +79,38 @@ class ByteCounter:
         self.ws.close()
 
 
+class CPUSplit:
+    """The session thread's CPU time in an episode's steps and, within them, in the agent's
+    planning (its ``plan`` calls): their difference is the simulate share, as CPU time."""
+
+    def __init__(self) -> None:
+        self.step = self.plan = 0.0
+        self.episode = None
+
+    def watch(self, episode) -> None:
+        """Time ``episode`` (once; a session's reset brings a new one)."""
+        if episode is self.episode:
+            return
+        self.episode = episode
+        step, plan = episode.step, episode.agent.plan
+
+        def timed_step():
+            c0 = time.thread_time()
+            try:
+                return step()
+            finally:
+                self.step += time.thread_time() - c0
+
+        def timed_plan(observation):
+            c0 = time.thread_time()
+            try:
+                return plan(observation)
+            finally:
+                self.plan += time.thread_time() - c0
+
+        episode.step, episode.agent.plan = timed_step, timed_plan
+
+
 def run(planner: str, decisions: int, task: str, seed: int, samples: int) -> dict:
     import viser
 
@@ -93,10 +127,12 @@ def run(planner: str, decisions: int, task: str, seed: int, samples: int) -> dic
     b0 = bc.bytes
     rows, walls, cpus, state_bytes, ncand, K = [], [], [], [], 0, 0
     done_resets = 0
+    split = CPUSplit()
     for i in range(decisions):
         if s.episode.done:
             s.reset(seed=seed + 1000 + done_resets)
             done_resets += 1
+        split.watch(s.episode)
         t0, c0 = time.perf_counter(), time.thread_time()
         tm = s.step_decision()
         walls.append((time.perf_counter() - t0) * 1000)
@@ -121,6 +157,7 @@ def run(planner: str, decisions: int, task: str, seed: int, samples: int) -> dic
         **{k: float(np.mean(v)) for k, v in a.items()},
         "total_ms": float(np.mean(w)),
         "cpu_ms": float(np.mean(cpus)),
+        "simulate_cpu_ms": 1000 * (split.step - split.plan) / decisions,
         "p90_ms": float(np.percentile(w, 90)),
         "steps_per_s": 1000.0 / float(np.mean(w)),
         "bytes_per_frame": total_bytes / decisions,  # includes the new maps of episodes reset on the way
@@ -146,20 +183,21 @@ def main() -> int:
 
     MODELS = ModelCache()
     print(f"task {args.task}, {args.decisions} decisions per planner, torch threads {args.threads}, load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores\n")
-    print("| planner | N | K | simulate ms | plan ms | draw ms | record ms | total ms (mean) | CPU ms | p90 ms | steps/s | viser bytes/frame | state JSON bytes |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("| planner | N | K | simulate ms | simulate CPU ms | plan ms | draw ms | record ms | total ms (mean) | CPU ms | p90 ms | steps/s | viser bytes/frame | state JSON bytes |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     results = []
     base = None
     for planner in args.planners.split(","):
         r = run(planner.strip(), args.decisions, args.task, args.seed, args.samples_per_member)
         base = base or r
         results.append(r)
-        print(f"| {r['planner']} | {r['N']} | {r['K']} | {r['simulate_ms']:.1f} | {r['plan_ms']:.1f} | {r['draw_ms']:.1f} | {r['record_ms']:.1f} | {r['total_ms']:.1f} | {r['cpu_ms']:.1f} | {r['p90_ms']:.1f} | {r['steps_per_s']:.1f} | {r['bytes_per_frame'] / 1024:.1f} KiB | {r['state_bytes'] / 1024:.1f} KiB |", flush=True)
+        print(f"| {r['planner']} | {r['N']} | {r['K']} | {r['simulate_ms']:.1f} | {r['simulate_cpu_ms']:.1f} | {r['plan_ms']:.1f} | {r['draw_ms']:.1f} | {r['record_ms']:.1f} | {r['total_ms']:.1f} | {r['cpu_ms']:.1f} | {r['p90_ms']:.1f} | {r['steps_per_s']:.1f} | {r['bytes_per_frame'] / 1024:.1f} KiB | {r['state_bytes'] / 1024:.1f} KiB |", flush=True)
     print("\n(episodes that ended were reset on the way; their new map's bytes are included in bytes/frame)")
     print(f"load average at the end {os.getloadavg()[0]:.1f}")
     if args.task == "Town-v0":
         for r in results:
-            print(f"target simulate < 6 ms a step on Town ({r['planner']}): {'met' if r['simulate_ms'] < 6.0 else 'NOT met'} ({r['simulate_ms']:.1f} ms)")
+            ok = r["simulate_ms"] < 6.0
+            print(f"target simulate < 6 ms a step on Town ({r['planner']}): {'met' if ok else 'NOT met'} ({r['simulate_ms']:.1f} ms wall, {r['simulate_cpu_ms']:.1f} ms CPU)")
     return 0
 
 

@@ -178,6 +178,7 @@ class _Route:
     lane_id: np.ndarray  # [N]
     last: np.ndarray  # [L]
     v_pt2: dict  # lat_acc -> [P] squared speed bound at each knot (curves, limits)
+    zones: dict  # the conflict zones along the route, see ``_zones``
 
     @classmethod
     def of(cls, path: RoutePath, tables: LaneTables) -> "_Route":
@@ -199,6 +200,7 @@ class _Route:
             np.array([tables.index[idx] for idx in path.lanes], dtype=np.int64),
             last,
             {},
+            _zones(path, tables),
         )
 
     def speed_bound2(self, lat_acc: float) -> np.ndarray:
@@ -212,6 +214,33 @@ class _Route:
             v_pt = np.minimum(v_curve, p.speed_limits[lane_idx])
             out = self.v_pt2[lat_acc] = v_pt**2
         return out
+
+
+def _zones(path: RoutePath, tables: LaneTables) -> dict:
+    """The conflict zones along a route, in ``RouteDriver.stop_lines``' loop order (route
+    lane, then the lane's conflicts) -> arrays ``[Z]``: ``lane`` (its route lane), ``off``
+    (that lane's offset on the route), ``enter``/``leave`` (``off + s_in``, ``off + s_out``:
+    the zone along the route, the reference's first sums), ``lane_id``, ``other`` (the
+    crossing lane's id), ``other_in``/``other_out`` (the zone along the crossing lane)."""
+    lane, conf = [], []
+    for i, idx in enumerate(path.lanes):
+        a = tables.index[idx]
+        c = np.arange(tables.conf_start[a], tables.conf_start[a + 1])
+        lane.append(np.full(len(c), i, dtype=np.int64))
+        conf.append(c)
+    lane, conf = np.concatenate(lane), np.concatenate(conf)
+    off = path.offsets[lane]
+    ids = np.array([tables.index[idx] for idx in path.lanes], dtype=np.int64)
+    return {
+        "lane": lane,
+        "off": off,
+        "enter": off + tables.conf_s_in[conf],
+        "leave": off + tables.conf_s_out[conf],
+        "lane_id": ids[lane],
+        "other": tables.conf_other[conf],
+        "other_in": tables.conf_other_in[conf],
+        "other_out": tables.conf_other_out[conf],
+    }
 
 
 # ------------------------------------------------------------------------------------------
@@ -393,6 +422,10 @@ class Fleet:
         self.last = np.stack([r.last if r else np.full(len(t.index), -1, dtype=np.int64) for r in rr]) if rr else np.zeros((0, len(t.index)), dtype=np.int64)
         self.route_length = np.array([r.path.length if r else 0.0 for r in rr])
         self.end_dir = np.array([r.path.seg_dir[-1] if r else (0.0, 0.0) for r in rr]).reshape(-1, 2)
+        Z = np.array([len(r.zones["lane"]) if r else 0 for r in rr], dtype=np.int64)
+        self.z_start = np.concatenate([[0], np.cumsum(Z)]).astype(np.int64)  # row r's zones: z_start[r]:z_start[r + 1]
+        self.z_row = np.repeat(np.arange(len(rr)), Z)
+        self.zones = {key: np.concatenate([r.zones[key] for r in present]) for key in present[0].zones} if present else {}
         M = int(np.ceil(P.max() / _BLOCK)) if len(P) else 0
         first = _BLOCK * np.arange(M)[None, :]
         self.coarse = np.where(first < P[:, None], self.k_s[np.minimum(self.base[:, None] + first, len(self.k_s) - 1)], np.inf)  # [n, M]
@@ -661,28 +694,26 @@ class Fleet:
         s, speed = self.s[rows], self.speed[rows]
         v = _pymax(speed, 0.0)
         commit[:] = np.where(~np.isnan(commit) & (s >= commit), np.nan, commit)
-        # the zones ahead as entries (row, route lane, conflict) in the reference's loop
-        # order: route lanes from the current one while they start within the look-ahead
-        off_tab = self._lane_table(rows, self.l_off, np.inf)
-        i_lane = self._lane_at(rows, s, off_tab)
-        col = np.arange(off_tab.shape[1])[None, :]
-        ahead = (col >= i_lane[:, None]) & ~(off_tab - s[:, None] > p["look"][:, None])
-        ahead &= (ahead | (col < i_lane[:, None])).cumprod(axis=1).astype(bool)  # up to the first beyond
-        er, ei = ahead.nonzero()
-        lid = self.l_id[self.lane_base[rows][er] + ei]
-        none = np.zeros(0, dtype=np.int64), np.zeros(0)
-        c0 = t.conf_start[lid]
-        cnt = t.conf_start[lid + 1] - c0
-        e_r, e_lid, off = er.repeat(cnt), lid.repeat(cnt), off_tab[er, ei].repeat(cnt)
-        e_c = (c0 - (cnt.cumsum() - cnt)).repeat(cnt) + np.arange(int(cnt.sum()))
+        # the zones along the routes, in the reference's loop order: those on the route
+        # lanes from the current one while a lane starts within the look-ahead (offsets
+        # grow along a route), ahead and not yet entered
+        z0, z1 = self.z_start[rows.start], self.z_start[rows.stop]
+        z = self.zones
+        e_r = self.z_row[z0:z1] - rows.start
+        look = p["look"][e_r]
+        s_e = s[e_r]
         L = self.length_car[me[e_r]]
-        d_in = off + t.conf_s_in[e_c] - s[e_r] - L / 2
-        d_out = off + t.conf_s_out[e_c] - s[e_r] + L / 2
-        keep = ~((d_out < 0) | (d_in > p["look"][e_r])) & ~(d_in <= 0.0)  # ahead, not yet inside
+        d_in = z["enter"][z0:z1] - s_e - L / 2
+        d_out = z["leave"][z0:z1] - s_e + L / 2
+        keep = (z["lane"][z0:z1] >= self._lane_at(rows, s)[e_r]) & ~(z["off"][z0:z1] - s_e > look)
+        keep &= ~((d_out < 0) | (d_in > look)) & ~(d_in <= 0.0)
+        none = np.zeros(0, dtype=np.int64), np.zeros(0)
         if not keep.any():
             wait[:] = 0.0  # yielding to nobody
             return none
-        e_r, e_lid, e_c, off, d_in, d_out = (a[keep] for a in (e_r, e_lid, e_c, off, d_in, d_out))
+        e_z = z0 + keep.nonzero()[0]
+        e_r, d_in, d_out = e_r[keep], d_in[keep], d_out[keep]
+        e_lid = z["lane_id"][e_z]
         vv = v[e_r]
         can_stop = d_in > vv * vv / (2 * 6.0) + 0.5
         # do not block the box: no room beyond the zone behind a stopped leader
@@ -691,7 +722,7 @@ class Fleet:
         gaps_g = [_pymax(d_in[box] - p["stop_offset"][e_r[box]], 0.05)]
         # every other car whose route runs through the zone's other lane (not through mine)
         q = (~box).nonzero()[0]
-        other = t.conf_other[e_c[q]]
+        other = z["other"][e_z[q]]
         cross = (self.last[:, other] >= 0).T & (self.last[:, e_lid[q]] < 0).T & self.has_route[None, :]
         cross[np.arange(len(q)), me[e_r[q]]] = False
         qe, o = cross.nonzero()
@@ -702,8 +733,8 @@ class Fleet:
         pos = self.last[o, other[qe]]
         o_off = self.l_off[self.lane_base[o] + pos]
         Lo = self.length_car[o]
-        o_in = o_off + t.conf_other_in[e_c[e]] - self.s[o] - Lo / 2
-        o_out = o_off + t.conf_other_out[e_c[e]] - self.s[o] + Lo / 2
+        o_in = o_off + z["other_in"][e_z[e]] - self.s[o] - Lo / 2
+        o_out = o_off + z["other_out"][e_z[e]] - self.s[o] + Lo / 2
         r_e = e_r[e]
         ok = ~((o_out < 0) | (o_in > p["look"][r_e]))
         if not ok.any():
@@ -716,7 +747,7 @@ class Fleet:
         t_o = o_in / _pymax(self.speed[o], 1.0)
         t_clear = t_me + (d_out[e] - d_in[e]) / _pymax(vm, 2.0) + p["yield_margin"][r_e]
         my_prio = t.priority[e_lid[e]]
-        other_prio = t.priority[t.conf_other[e_c[e]]]
+        other_prio = t.priority[z["other"][e_z[e]]]
         first = (t_o < t_me) | ((t_o == t_me) & (self.uid[o] < self.uid[me[r_e]]))
         rule = np.where(my_prio > other_prio, False, np.where(my_prio < other_prio, t_o < t_clear, first & (t_o < t_clear)))
         would = ~inside & can_stop[e] & rule
@@ -737,7 +768,7 @@ class Fleet:
             zone = np.full(k, n_e)
             np.minimum.at(zone, r_e[waived], e[waived])
             for r in np.flatnonzero((zone < n_e) & np.isnan(commit)):
-                commit[r] = float(off[zone[r]] + t.conf_s_out[e_c[zone[r]]])
+                commit[r] = float(z["leave"][e_z[zone[r]]])  # off + s_out
         yielding = np.zeros(k, dtype=bool)
         yielding[e_r[yielded]] = True
         wait[:] = np.where(yielding & (speed < 0.5), wait + dt, np.where(yielding, wait, 0.0))
