@@ -672,14 +672,11 @@ class Fleet:
         if len(a) == 0:
             return gap, dv
         # the least gap; between equal gaps the first car in the road's list
-        G = np.full((k, self.n), np.inf)
-        G[a, self.order[o]] = g
-        pair = np.full((k, self.n), -1, dtype=np.int64)
-        pair[a, self.order[o]] = np.arange(len(a))
-        best = G.argmin(axis=1)
-        found = np.isfinite(G[np.arange(k), best]).nonzero()[0]
-        sel = pair[found, best[found]]
-        oo = o[sel]
+        by = np.lexsort((self.order[o], g, a))  # by row, then gap, then road order
+        first = np.ones(len(by), dtype=bool)
+        first[1:] = a[by[1:]] != a[by[:-1]]
+        sel = by[first]
+        found, oo = a[sel], o[sel]
         gap[found] = g[sel]
         dv[found] = self.speed[me[found]] - self.speed[oo] * np.cos(wrap(self.heading[oo] - h_path[sel]))
         return gap, dv

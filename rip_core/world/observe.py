@@ -40,7 +40,7 @@ from functools import lru_cache
 import numpy as np
 from PIL import Image, ImageDraw
 
-from .geometry import ego_to_world, lane_quads, world_to_ego
+from .geometry import lane_quads, world_to_ego
 
 CHANNELS = ("drivable", "markings", "vehicles", "elevation", "vehicles_past")
 #: the raster channel of the relative elevation (the only one that is not a 0/1 mask)
@@ -126,8 +126,12 @@ class MapRaster:
 
     def sample(self, world_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nearest-cell lookup of both layers at world points [..., 2] (0 off the raster)."""
-        c = np.floor((world_xy[..., 0] - self.origin[0]) / self.px).astype(np.int64)
-        r = np.floor((world_xy[..., 1] - self.origin[1]) / self.px).astype(np.int64)
+        return self.sample_xy(world_xy[..., 0], world_xy[..., 1])
+
+    def sample_xy(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``sample`` of the world points (x, y), each [...]."""
+        c = np.floor((x - self.origin[0]) / self.px).astype(np.int64)
+        r = np.floor((y - self.origin[1]) / self.px).astype(np.int64)
         ok = (r >= 0) & (r < self.shape[0]) & (c >= 0) & (c < self.shape[1])
         both = self._both[np.where(ok, r * self.shape[1] + c, 0)] * ok  # drivable in bit 0, markings in bit 1
         return both & 1, both >> 1
@@ -146,6 +150,7 @@ class Observer:
         self.road_map = road_map
         self.static = map_raster(road_map)
         self.cells = self.cfg.cell_centres()  # [H, W, 2]
+        self._cx, self._cy = self.cells[..., 0].copy(), self.cells[..., 1].copy()  # [H, W] each
 
     def raster(self, position: np.ndarray, heading: float, vehicles=(), ego=None, past: dict | None = None) -> np.ndarray:
         """The ``[C, H, W]`` raster at an ego pose. ``past`` maps ``id(vehicle)`` to its
@@ -167,8 +172,11 @@ class Observer:
         cfg = self.cfg
         H = W = cfg.size
         out = np.zeros((num_channels(cfg), H, W), dtype=np.float32)
-        world = ego_to_world(self.cells, position, heading)  # [H, W, 2]
-        out[0], out[1] = self.static.sample(world)
+        # the cell centres in the world (``ego_to_world``'s arithmetic, x and y apart)
+        c, s = np.cos(heading), np.sin(heading)
+        wx = position[0] + c * self._cx - s * self._cy  # [H, W]
+        wy = position[1] + s * self._cx + c * self._cy
+        out[0], out[1] = self.static.sample_xy(wx, wy)
         radius = cfg.size * cfg.res
         if len(pos):
             rel = world_to_ego(pos, position, heading)  # [K, 2]
@@ -185,7 +193,7 @@ class Observer:
                     layer = np.concatenate([layer, np.full(len(layer), 4)])
                 self._footprints(out, layer, rel, h, size)
         if not self.road_map.flat:
-            z = self.road_map.elevation(world[..., 0], world[..., 1])
+            z = self.road_map.elevation(wx, wy)
             z0 = float(self.road_map.elevation(position[0], position[1]))
             out[ELEVATION] = np.clip((z - z0) / cfg.elev_scale, -1.0, 1.0)
         return out
