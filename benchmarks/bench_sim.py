@@ -271,7 +271,8 @@ def time_rip_bench(args: str, workers: int = 2) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=60.0, help="simulated seconds per configuration")
-    ap.add_argument("--chunk", type=float, default=5.0, help="simulated seconds per configuration and round")
+    ap.add_argument("--chunk", type=float, default=5.0, help="simulated seconds per configuration and round (at most --seconds)")
+    ap.add_argument("--repeat", type=int, default=1, help="drive every configuration --repeat x --seconds in all (more rounds)")
     ap.add_argument("--seed", type=int, default=0, help="first episode seed (later episodes: seed+1, ...)")
     ap.add_argument("--tasks", default=",".join(TASKS), help="comma list of our task ids")
     ap.add_argument("--no-stock", action="store_true", help="skip highway-v0")
@@ -295,8 +296,10 @@ def main() -> None:
         ap.error("--history-s takes seconds >= 0, e.g. 1,0")
     if any(n < 2 for n in counts):
         ap.error("--vehicles counts the ego too: each at least 2")
-    if args.chunk <= 0 or args.seconds < args.chunk:
-        ap.error("--chunk takes simulated seconds > 0, at most --seconds")
+    if args.chunk <= 0 or args.seconds <= 0 or args.repeat < 1:
+        ap.error("--seconds and --chunk take simulated seconds > 0, --repeat a count >= 1")
+    args.chunk = min(args.chunk, args.seconds)
+    args.seconds *= args.repeat
 
     import highway_env
 
@@ -363,8 +366,12 @@ def main() -> None:
         print(f"  {task} (raster @ {hz} Hz) >= {rate:g} sim s per CPU s and >= {times:g}x stock: {'met' if ok else 'NOT met'} ({r['rate_cpu']:.1f}, {x:.1f}x)")
     marg = [r["marginal_us"] for r in scan if "marginal_us" in r]
     if len(marg) >= 2:
-        spread = max(marg) / max(min(marg), 1e-9)
-        print(f"  marginal cost per vehicle-step flat within {FLAT}x from {counts[0]} to {counts[-1]} vehicles: {'met' if spread <= FLAT else 'NOT met'} ({spread:.2f}x: {', '.join(f'{m:.1f}' for m in marg)} us)")
+        placed = f"{scan[0]['vehicles']} to {scan[-1]['vehicles']} vehicles placed ({counts[0]} to {counts[-1]} asked)"
+        if min(marg) <= 0:
+            print(f"  marginal cost per vehicle-step flat within {FLAT}x, {placed}: not measurable in so short a run ({', '.join(f'{m:.1f}' for m in marg)} us)")
+        else:
+            spread = max(marg) / min(marg)
+            print(f"  marginal cost per vehicle-step flat within {FLAT}x, {placed}: {'met' if spread <= FLAT else 'NOT met'} ({spread:.2f}x: {', '.join(f'{m:.1f}' for m in marg)} us)")
     town = next((o for o in obs_rows if o["env"] == "Town-v0"), None)
     if town:
         print(f"  one World.observe() on Town < {OBSERVE_MS} ms: {'met' if town['observe_ms'] < OBSERVE_MS else 'NOT met'} ({town['observe_ms']:.2f} ms)")

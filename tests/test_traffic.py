@@ -264,3 +264,22 @@ def test_writing_a_cars_attribute_reaches_the_fleet():
     for _ in range(10):
         w.step(0.0, 0.0)
     assert car.speed < 1.0  # it holds still (it may creep towards its zero target)
+
+
+def test_a_deep_copy_of_a_world_replays_it():
+    """The tracker's tools drive sandbox copies (``copy.deepcopy`` sharing the map): a copy
+    replays the original step for step, autopilot and traffic alike."""
+    import copy
+
+    w = _busy_world("BusyTown3-v0", steps=25)
+    memo = {id(w.road_map): w.road_map, id(w.observer): w.observer}
+    c = copy.deepcopy(w, memo)
+    assert c.fleet.tables is w.fleet.tables  # the static tables are shared, not copied
+    a, b = Autopilot(), Autopilot()
+    a.reset(w)
+    b.reset(c)
+    for _ in range(30):
+        w.step(*a.control(w))
+        c.step(*b.control(c))
+    assert [(v.uid, *v.position, v.heading, v.speed) for v in w.road.vehicles] == [(v.uid, *v.position, v.heading, v.speed) for v in c.road.vehicles]
+    assert np.array_equal(w.observe().raster, c.observe().raster)

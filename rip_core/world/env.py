@@ -73,9 +73,9 @@ class _Snapshot:
     _rows: dict | None = None
 
     def rows(self) -> dict:
-        """``id(car) -> row``."""
+        """``car -> row``."""
         if self._rows is None:
-            self._rows = {id(v): r for r, v in enumerate(self.cars)}
+            self._rows = {v: r for r, v in enumerate(self.cars)}
         return self._rows
 
 
@@ -351,8 +351,8 @@ class World:
             for i, snap in enumerate(snaps):
                 rows = snap.rows()
                 for k in list(todo):
-                    r = rows.get(id(cars[k]))
-                    if r is not None and snap.cars[r] is cars[k]:
+                    r = rows.get(cars[k])
+                    if r is not None:
                         age[k] = len(snaps) - 1 - i
                         p[k], h[k], speed[k] = snap.position[r], snap.heading[r], snap.speed[r]
                         todo.discard(k)

@@ -114,6 +114,9 @@ class LaneTables:
     def __post_init__(self) -> None:
         self._last_cell = np.array(self.grid) - 1
 
+    def __deepcopy__(self, memo) -> "LaneTables":
+        return self  # a map's static tables: a copied world shares them, as it shares the map
+
 
 @lru_cache(maxsize=64)
 def lane_tables(road_map: RoadMap, radius: float = 2.5, cell: float = 2.0) -> LaneTables:
@@ -261,9 +264,9 @@ class Fleet:
         self.vehicles: list = []  # the road's list as last laid out
         self.rows: list = []  # the vehicle of each row
         self.n = self.m = 0  # rows; traffic rows (0:m)
-        self._routes: dict[int, _Route] = {}
+        self._routes: dict[RoutePath, _Route] = {}  # (keyed by the objects: a deep copy keeps them apart)
         self._impacts: set[int] = set()  # traffic rows with an impact to apply at their next move
-        self._others: dict[int, np.ndarray] = {}
+        self._others: dict = {}  # vehicle -> the rows of all others
         self._external: list = []
         self.version = 0  # counts the changes of state; the traffic acted on state ``_acted``
         self._acted = -1
@@ -294,9 +297,9 @@ class Fleet:
 
     def others(self, vehicle) -> np.ndarray:
         """The rows of every vehicle but ``vehicle``, in the road's order -> ``[n - 1]``."""
-        rows = self._others.get(id(vehicle))
+        rows = self._others.get(vehicle)
         if rows is None:
-            rows = self._others[id(vehicle)] = np.array([r for r in np.argsort(self.order) if self.rows[r] is not vehicle], dtype=np.int64)
+            rows = self._others[vehicle] = np.array([r for r in np.argsort(self.order) if self.rows[r] is not vehicle], dtype=np.int64)
         return rows
 
     def row_of(self, vehicle) -> int:
@@ -341,7 +344,7 @@ class Fleet:
         self.n, self.m = n, m
         pos = {id(v): i for i, v in enumerate(vehicles)}
         self.order = np.array([pos[id(v)] for v in rows], dtype=np.int64)
-        self._others: dict[int, np.ndarray] = {}
+        self._others = {}
         self._external: list = [None] * (n - m)  # the external rows' state as last read
         self.length_car = np.array([v.LENGTH for v in rows], dtype=float)
         self.diagonal = np.array([v.diagonal for v in rows], dtype=float)
@@ -395,11 +398,10 @@ class Fleet:
         t = self.tables
         routes = {}
         for path in paths:
-            if path is not None and id(path) not in routes:
-                known = self._routes.get(id(path))
-                routes[id(path)] = known if known is not None and known.path is path else _Route.of(path, t)
+            if path is not None and path not in routes:
+                routes[path] = self._routes.get(path) or _Route.of(path, t)
         self._routes = routes
-        rr = [routes[id(p)] if p is not None else None for p in paths]
+        rr = [routes[p] if p is not None else None for p in paths]
         present = [r for r in rr if r is not None]
         P = np.array([len(r.s) if r else 0 for r in rr], dtype=np.int64)
         N = np.array([len(r.lane_off) if r else 0 for r in rr], dtype=np.int64)
@@ -614,7 +616,7 @@ class Fleet:
         mismatch = np.flatnonzero(self._v2_lat[rows] != lat_acc)
         for i in mismatch:  # another driver on this row (the autopilot on the ego's): its own bounds
             r = rows.start + int(i)
-            table = self._routes[id(self.rows[r].path)].speed_bound2(float(lat_acc[i]))
+            table = self._routes[self.rows[r].path].speed_bound2(float(lat_acc[i]))
             v2[i] = table[np.where(ok[i], idx[i] - self.base[r], 0)]
         val = np.sqrt(v2 + 2 * decel * np.maximum(self.k_s[idx] - s[:, None], 0.0))
         return np.where(ok, val, np.inf).min(axis=1)
