@@ -5,9 +5,14 @@ Evidence, strongest first:
 * the fixture ``fixtures/traffic_reference.npz`` was recorded with the per-vehicle
   traffic code before the array step existed (``traffic_reference.py``): the autopilot on
   all 28 tasks for 60 s, and DIM and RIP-WCM episodes. Ego and traffic must match it to
-  1e-6 m (they match to the bit today);
+  1e-6 m (they match to the bit). Its numbers hold on a machine whose NumPy float64
+  loops (and, for the learned agents, planner loop) are the recording machine's: NumPy's
+  AVX-512 and AVX2 ``sin``/``arctan``/... differ in the last bit, and within a minute
+  such a bit flips a yield decision on two tasks, for the old code as for the new.
+  Elsewhere these tests skip and say why;
 * the per-vehicle reference still runs (``WorldConfig(traffic_arrays=False)``): on seeds
-  the fixture never saw, both give the same trajectories, successes and infractions;
+  the fixture never saw, both give the same trajectories, successes and infractions, on
+  any CPU;
 * the pieces (route search and interpolation, the lane-grid table, the monitor's lane
   projections, the footprint raster) against direct computations.
 
@@ -28,7 +33,9 @@ from rip_core.world.fleet import lane_tables
 from rip_core.world.tasks import FAMILIES, TASKS, get_task, task_ids
 from rip_core.world.traffic import TrafficVehicle
 
-from traffic_reference import AGENT_CASES, FIXTURE, STEPS, record_agent, record_autopilot
+import json
+
+from traffic_reference import AGENT_CASES, FIXTURE, STEPS, machine, record_agent, record_autopilot
 
 TOL = 1e-6  # metres (positions), radians, m/s
 #: one task per family, and one whose traffic runs out of patience: the default suite drives
@@ -37,8 +44,29 @@ MINUTE = ("Town-v0", "AbnormalTurns5-v0", "BusyTown0-v0", "Hills2-v0", "Roundabo
 
 
 @pytest.fixture(scope="module")
-def reference():
-    return np.load(FIXTURE)
+def recorded():
+    """The fixture and whether this machine computes as the recording one did:
+    (arrays, numpy loops the same, planner loop the same)."""
+    ref = np.load(FIXTURE)
+    then, now = json.loads(str(ref["meta/machine"])), machine()
+    same_numpy = all(then[k] == now[k] for k in ("numpy", "numpy_loops"))
+    return ref, same_numpy, same_numpy and all(then[k] == now[k] for k in ("planner_loop", "numba_cpu"))
+
+
+@pytest.fixture
+def reference(recorded):
+    ref, same_numpy, _ = recorded
+    if not same_numpy:
+        pytest.skip("NumPy's float64 loops here are not the recording machine's (fixture meta/machine): its trajectories may part in the last bit; the tests against the reference step hold")
+    return ref
+
+
+@pytest.fixture
+def agent_reference(recorded):
+    ref, _, same = recorded
+    if not same:
+        pytest.skip("NumPy's loops or the planner's loop here are not the recording machine's (fixture meta/machine); test_a_learned_agent_is_the_reference_step holds")
+    return ref
 
 
 def _check_autopilot(ref, task: str, steps: int) -> None:
@@ -73,14 +101,14 @@ def test_the_autopilot_drives_the_recorded_minute_on_every_task(reference, task)
     _check_autopilot(reference, task, STEPS)
 
 
-def test_a_learned_agent_drives_its_recorded_episode(reference, one_thread):
-    _check_agent(reference, AGENT_CASES[3])  # RIP-WCM on a roundabout
+def test_a_learned_agent_drives_its_recorded_episode(agent_reference, one_thread):
+    _check_agent(agent_reference, AGENT_CASES[3])  # RIP-WCM on a roundabout
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("case", AGENT_CASES, ids=lambda c: "-".join(map(str, c)))
-def test_every_recorded_learned_agent_episode(reference, case, one_thread):
-    _check_agent(reference, case)
+def test_every_recorded_learned_agent_episode(agent_reference, case, one_thread):
+    _check_agent(agent_reference, case)
 
 
 def _check_agent(ref, case) -> None:
@@ -113,6 +141,25 @@ def _same_episode(task: str, seed: int, max_steps: int) -> None:
     assert summary == ref_sum
     assert traj.shape == ref_traj.shape
     assert np.abs(traj - ref_traj).max() <= TOL
+
+
+def test_a_learned_agent_is_the_reference_step(one_thread):
+    """DIM drives the same episode over the array traffic as over the per-vehicle one."""
+    from rip_core.agents import AgentSpec, build_agent
+    from rip_core.loop.episode import Episode
+
+    runs = []
+    for arrays in (False, True):
+        agent, tracker = build_agent(AgentSpec("dim", seed=4))
+        ep = Episode("BusyTown3-v0", agent, seed=4, world_config=WorldConfig(traffic_arrays=arrays), tracker=tracker)
+        rows = []
+        while not ep.done and len(rows) < 120:
+            rec = ep.step()
+            rows.append([*rec.position, rec.heading, rec.speed, *rec.traffic.ravel()])
+        runs.append((np.concatenate(rows), ep.summary()))
+    (a, sa), (b, sb) = runs
+    assert sa == sb and a.shape == b.shape
+    assert np.abs(a - b).max() <= TOL
 
 
 @pytest.mark.parametrize("family", FAMILIES)

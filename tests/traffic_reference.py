@@ -16,6 +16,12 @@ every task covers the full minute. It returns arrays:
 ``record_agent(name, task, seed)`` drives a learned agent (``rip_core.agents``) for one
 episode and returns the ego and traffic sums the same way.
 
+``machine()`` names what the numbers depend on beyond the code: the CPU targets NumPy's
+float64 loops dispatch to (its AVX-512 and AVX2 ``sin``/``arctan``/... differ in the last
+bit, and over a minute a last bit can flip a yield decision) and the planner's loop and
+numba target (the learned agents' plans). The fixture stores the recording machine's
+(``meta/machine``); its trajectories are comparable where ``machine()`` is the same.
+
     .venv/bin/python tests/traffic_reference.py  # writes tests/fixtures/traffic_reference.npz
 
 The fixture was written by the per-vehicle traffic code this simulator replaced; the
@@ -24,6 +30,7 @@ array-based traffic must reproduce it (``tests/test_traffic.py``).
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -101,6 +108,22 @@ def record_agent(name: str, task: str, seed: int, steps: int = AGENT_STEPS) -> d
     return {"ego": np.array(ego), "sums": np.array(sums), "summary": np.array([len(ego), s["success"], s["infractions"]], dtype=np.float64)}
 
 
+#: NumPy float64 loops the simulation calls
+UFUNCS = "sin|cos|tan|arctan|arctan2|arcsin|hypot|exp|sqrt|power|remainder|floor"
+
+
+def machine() -> dict:
+    """What the recorded numbers depend on beyond the code (see the module docstring)."""
+    import llvmlite.binding as llvm
+    import numpy as np
+
+    from rip_core.plan.planners import _default_backend
+
+    info = np.lib.introspect.opt_func_info(func_name=UFUNCS, signature="float64")
+    numpy_loops = {name: {sig: d["current"] for sig, d in sigs.items()} for name, sigs in sorted(info.items())}
+    return {"numpy": np.__version__, "numpy_loops": numpy_loops, "planner_loop": _default_backend(), "numba_cpu": llvm.get_host_cpu_name()}
+
+
 def task_list() -> list[str]:
     from rip_core.world.tasks import TASKS
 
@@ -122,6 +145,7 @@ def write(path: Path = FIXTURE) -> None:
         for k, v in r.items():
             out[f"agent/{name}/{task}/{seed}/{k}"] = v
         print(name, task, seed, r["summary"].tolist(), flush=True)
+    out["meta/machine"] = np.array(json.dumps(machine(), sort_keys=True))
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(path, **out)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB)")
