@@ -647,20 +647,26 @@ class Fleet:
             cand = near[:, lane_id].any(axis=2).T  # [k, n]
         else:  # a corridor wider than the table's: every car is a candidate
             cand = np.ones((k, self.n), dtype=bool)
-        rel = self.position[None, :, :] - self.position[me][:, None, :]
-        cand &= ~(np.hypot(rel[..., 0], rel[..., 1]) > (look + 5.0)[:, None])
         cand[np.arange(k), me] = False
         cand &= (width >= 2)[:, None]
         a, o = cand.nonzero()
+        rel = self.position[o] - self.position[me[a]]
+        near = ~(np.hypot(rel[:, 0], rel[:, 1]) > look[a] + 5.0)
+        a, o = a[near], o[near]
         if len(a) == 0:
             return gap, dv
-        # each pair: my window's knot nearest the other car
+        # each pair: my window's knot nearest the other car. Only knots within the widest
+        # corridor (its box) can be it: a nearest knot farther away is refused anyway
         W = int(width[a].max())
         j = np.arange(W)
         ok = j[None, :] < width[a][:, None]
         idx = np.where(ok, base[a][:, None] + w0[a][:, None] + j[None, :], 0)
-        d = np.hypot(self.k_x[idx] - self.position[o, 0][:, None], self.k_y[idx] - self.position[o, 1][:, None])
-        d = np.where(ok, d, np.inf)
+        dx = self.k_x[idx] - self.position[o, 0][:, None]
+        dy = self.k_y[idx] - self.position[o, 1][:, None]
+        box = (corridor[a] + 0.3)[:, None]
+        inside = ok & ~(np.abs(dx) > box) & ~(np.abs(dy) > box)
+        d = np.full(dx.shape, np.inf)
+        d[inside] = np.hypot(dx[inside], dy[inside])
         at = np.arange(len(a))
         jj = d.argmin(axis=1)
         knot = idx[at, jj]
