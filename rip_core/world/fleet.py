@@ -422,6 +422,10 @@ class Fleet:
         self.l_off = cat("lane_off", np.inf)
         self.l_id = cat("lane_id", -1, np.int64)
         self.last = np.stack([r.last if r else np.full(len(t.index), -1, dtype=np.int64) for r in rr]) if rr else np.zeros((0, len(t.index)), dtype=np.int64)
+        # lane id -> the rows whose route runs through it: rows_of_lane[on_lane[a]:on_lane[a + 1]]
+        lanes_of, rows_of = (self.last.T >= 0).nonzero()
+        self.rows_of_lane = rows_of
+        self.on_lane = np.searchsorted(lanes_of, np.arange(len(t.index) + 1))
         self.route_length = np.array([r.path.length if r else 0.0 for r in rr])
         self.end_dir = np.array([r.path.seg_dir[-1] if r else (0.0, 0.0) for r in rr]).reshape(-1, 2)
         Z = np.array([len(r.zones["lane"]) if r else 0 for r in rr], dtype=np.int64)
@@ -728,9 +732,13 @@ class Fleet:
         # every other car whose route runs through the zone's other lane (not through mine)
         q = (~box).nonzero()[0]
         other = z["other"][e_z[q]]
-        cross = (self.last[:, other] >= 0).T & (self.last[:, e_lid[q]] < 0).T & self.has_route[None, :]
-        cross[np.arange(len(q)), me[e_r[q]]] = False
-        qe, o = cross.nonzero()
+        lo = self.on_lane[other]
+        cnt = self.on_lane[other + 1] - lo
+        qe = np.arange(len(q)).repeat(cnt)
+        o = self.rows_of_lane[(lo - (cnt.cumsum() - cnt)).repeat(cnt) + np.arange(int(cnt.sum()))]
+        mine = e_lid[q][qe]
+        cross = (self.last[o, mine] < 0) & (o != me[e_r[q]][qe])
+        qe, o = qe[cross], o[cross]
         if len(o) == 0:
             wait[:] = 0.0
             return gaps_r[0], gaps_g[0]
