@@ -254,6 +254,9 @@ def scan_vehicles(counts: list[int], seconds: float, chunk: float, seed: int, tr
     for a, b in zip(rows, rows[1:]):
         d = np.array(b["_rounds"]) - np.array(a["_rounds"])
         b["marginal_us"] = float(np.median(d)) * 1000 / max(b["vehicles"] - a["vehicles"], 1)
+    for b in rows[1:]:  # per vehicle added to the smallest count: wider differences, steadier
+        d = np.array(b["_rounds"]) - np.array(rows[0]["_rounds"])
+        b["added_us"] = float(np.median(d)) * 1000 / max(b["vehicles"] - rows[0]["vehicles"], 1)
     for r in rows:
         del r["_rounds"]
     return rows
@@ -348,11 +351,12 @@ def main() -> None:
         print()
         print(f"Vehicles on Town's map, {label}, observations off ({sc[0]['sim_s']:.0f} simulated s each, medians over rounds):")
         print()
-        print("| vehicles | control step CPU ms | per vehicle-step us | marginal us per added vehicle-step |")
-        print("|---:|---:|---:|---:|")
+        print(f"| vehicles | control step CPU ms | per vehicle-step us | us per vehicle-step added since the last row | us per vehicle-step added to {sc[0]['vehicles']} |")
+        print("|---:|---:|---:|---:|---:|")
         for r in sc:
             m = f"{r['marginal_us']:.1f}" if "marginal_us" in r else "-"
-            print(f"| {r['vehicles']} | {r['step_ms']:.3f} | {r['per_vehicle_us']:.1f} | {m} |")
+            ad = f"{r['added_us']:.1f}" if "added_us" in r else "-"
+            print(f"| {r['vehicles']} | {r['step_ms']:.3f} | {r['per_vehicle_us']:.1f} | {m} | {ad} |")
     if rip:
         print(f"\n`rip bench {rip['args']} --workers {rip['workers']}`: {rip['wall_s']:.1f} s wall")
 
@@ -364,14 +368,14 @@ def main() -> None:
         x = r.get("x_cpu", float("nan"))
         ok = r["rate_cpu"] >= rate and (not stock or x >= times)
         print(f"  {task} (raster @ {hz} Hz) >= {rate:g} sim s per CPU s and >= {times:g}x stock: {'met' if ok else 'NOT met'} ({r['rate_cpu']:.1f}, {x:.1f}x)")
-    marg = [r["marginal_us"] for r in scan if "marginal_us" in r]
-    if len(marg) >= 2:
+    added = [r["added_us"] for r in scan if "added_us" in r]
+    if len(added) >= 2:
         placed = f"{scan[0]['vehicles']} to {scan[-1]['vehicles']} vehicles placed ({counts[0]} to {counts[-1]} asked)"
-        if min(marg) <= 0:
-            print(f"  marginal cost per vehicle-step flat within {FLAT}x, {placed}: not measurable in so short a run ({', '.join(f'{m:.1f}' for m in marg)} us)")
+        if min(added) <= 0:
+            print(f"  cost per added vehicle-step flat within {FLAT}x, {placed}: not measurable in so short a run ({', '.join(f'{m:.1f}' for m in added)} us)")
         else:
-            spread = max(marg) / min(marg)
-            print(f"  marginal cost per vehicle-step flat within {FLAT}x, {placed}: {'met' if spread <= FLAT else 'NOT met'} ({spread:.2f}x: {', '.join(f'{m:.1f}' for m in marg)} us)")
+            spread = max(added) / min(added)
+            print(f"  cost per added vehicle-step flat within {FLAT}x, {placed}: {'met' if spread <= FLAT else 'NOT met'} ({spread:.2f}x: {', '.join(f'{m:.1f}' for m in added)} us per vehicle added to {scan[0]['vehicles']})")
     town = next((o for o in obs_rows if o["env"] == "Town-v0"), None)
     if town:
         print(f"  one World.observe() on Town < {OBSERVE_MS} ms: {'met' if town['observe_ms'] < OBSERVE_MS else 'NOT met'} ({town['observe_ms']:.2f} ms)")
