@@ -11,9 +11,9 @@ an *external* row, refreshed from its object at every ``sync``.
 One control step is ``sync`` (re-lay the rows out if the road's vehicle list changed),
 ``act`` (every traffic car's acceleration and steering), the external vehicles' own
 ``step``, ``move`` (every traffic car's kinematics and its progress along its route)
-and ``collide`` (the external vehicles against everyone). ``acceleration`` answers
-the same driving question for any rows with any driver parameters: the autopilot asks
-it for the ego.
+and ``collide`` (the external vehicles against everyone). ``drive`` answers the same
+driving question for an external row with its own driver (the autopilot for the ego),
+in the traffic's pass when it comes first on a state (``version`` counts the changes).
 
 What each step computes, all rows at once:
 - progress ``s``: the nearest route segment in a window around the last ``s``, one
@@ -21,9 +21,10 @@ What each step computes, all rows at once:
 - leaders: the cars within a driver's look-ahead that sit in its route corridor. A map
   table (``LaneTables.near``: grid cell -> lanes with a knot within the corridor) names
   the few cars that can be near a row's route window; only those pairs are measured;
-- stop lines: the route's conflict zones ahead (the map's conflicts, per lane) joined
-  with the cars whose routes cross them (``last[row, lane]``: the route's last position
-  of each lane), the right-of-way rule evaluated for every (zone, car) pair;
+- stop lines: each route's conflict zones, tabled when the rows are laid out, filtered
+  to those ahead, joined with the cars whose routes run through the crossing lane
+  (``rows_of_lane``; ``last[row, lane]`` the route's last position of a lane), the
+  right-of-way rule evaluated for every (zone, car) pair;
 - IDM, the curve and speed-limit profile (per-route tables) and pure pursuit.
 
 The rows reproduce the per-vehicle reference (``RouteDriver`` and highway-env's

@@ -7,6 +7,10 @@ must yield at a conflict zone (a junction crossing, a merge, a roundabout
 entry). The expert autopilot uses the same driver (``RouteDriver``) with
 privileged state, so traffic and expert share one set of right-of-way rules.
 Gaps are checked analytically, never by copying the simulator.
+
+The classes here drive car by car (the reference); a ``World`` steps its traffic on
+arrays (``fleet.Fleet``), which hold the cars' state while they are on its road: the
+same law, the same episodes.
 """
 
 from __future__ import annotations
@@ -153,7 +157,9 @@ class RouteDriver:
     """Route following with gap keeping and right-of-way, for any vehicle with a path.
 
     The vehicle needs: ``position``, ``heading``, ``speed``, ``LENGTH``, ``path``
-    (RoutePath), ``s`` (progress along it) and ``uid``.
+    (RoutePath), ``s`` (progress along it) and ``uid``. This is the law car by car, the
+    reference: ``rip_core.world.fleet`` evaluates it for every car at once, operation
+    for operation (a world drives with the fleet unless ``WorldConfig(traffic_arrays=False)``).
     """
 
     def __init__(self, params: DriverParams | None = None):
