@@ -110,23 +110,34 @@ def test_state_has_plan_result_with_shapes(client):
 # ----------------------------------------------------------------------------- takeover
 
 
+def documented(message: dict) -> dict:
+    """A session WebSocket message fits its documented model (app.schemas.messages), and
+    carries no key the model leaves out."""
+    from app.schemas import WsAck, WsError, WsHello, WsLiveState, WsReplayState
+
+    model = {"hello": WsHello, "ack": WsAck, "error": WsError}.get(message["type"]) or (WsReplayState if message.get("kind") == "replay" else WsLiveState)
+    model.model_validate(message)
+    assert set(message) <= set(model.model_fields), (message["type"], set(message) - set(model.model_fields))
+    return message
+
+
 async def _ws_takeover(live, sid: str) -> dict:
     uri = f"{live.ws_url}/ws/sessions/{sid}?role=operator&name=tester"
     async with websockets.connect(uri) as ws:
-        hello = json.loads(await ws.recv())
+        hello = documented(json.loads(await ws.recv()))
         assert hello["type"] == "hello" and hello["role"] == "operator"
 
         async def until(pred, timeout=30.0):
             t0 = time.time()
             while time.time() - t0 < timeout:
-                m = json.loads(await asyncio.wait_for(ws.recv(), timeout))
+                m = documented(json.loads(await asyncio.wait_for(ws.recv(), timeout)))
                 if pred(m):
                     return m
             raise AssertionError("no such message")
 
         # a second operator is refused the lock and sees who holds it
         async with websockets.connect(f"{live.ws_url}/ws/sessions/{sid}?role=operator&name=other") as ws2:
-            h2 = json.loads(await ws2.recv())
+            h2 = documented(json.loads(await ws2.recv()))
             assert h2["role"] == "viewer" and h2["locked"] and h2["operator"]["name"] == "tester"
         await ws.send(json.dumps({"type": "cmd", "action": "takeover"}))
         await until(lambda m: m.get("type") == "ack" and m["action"] == "takeover")
@@ -140,6 +151,10 @@ async def _ws_takeover(live, sid: str) -> dict:
         assert "finite" in err["message"]
         st = await until(lambda m: m.get("type") == "state" and m["step"] >= 82)
         return st
+
+
+def first_person_step(state: dict) -> int:
+    return next(m["step"] for m in state["timeline"]["marks"] if m["driver"] == "person")
 
 
 def test_takeover_over_websocket_drives_and_labels(live, client):
@@ -163,6 +178,13 @@ def test_takeover_over_websocket_drives_and_labels(live, client):
     hb = client.post(f"/api/sessions/{sid}/handback").json()
     assert hb["takeover_allowed"]
     rec = client.delete(f"/api/sessions/{sid}").json()["recording"]
+    # the replay names every event as live did (the takeover included): both read the record's
+    rp = client.post(f"/api/recordings/{rec}/replay").json()
+    end = client.post(f"/api/sessions/{rp['id']}/seek", json={"frame": rp["frames"] - 1}).json()
+    client.delete(f"/api/sessions/{rp['id']}")
+    marks = lambda st: [(m["kind"], m["step"], m["driver"]) for m in st["timeline"]["marks"]]
+    assert marks(end) == marks(hb) and ("takeover", first_person_step(hb), "person") in marks(hb)
+    assert [e for e in end["events"] if e["kind"] != "episode_end"][-5:] == hb["events"][-5:]
     # the recording says who drove, with the person's labels
     from rip_core.recording import read_recording
 
@@ -278,6 +300,16 @@ def test_replay_draws_the_live_frame_from_the_same_rows(live, client):
     # the episode's end, explained: the session was deleted mid-episode, with RIP driving
     assert seek["events"] == [{"kind": "episode_end", "step": 7, "t": pytest.approx(0.8), "driver": "rip", "what": "closed"}]
     assert seek["last_end"]["why"] == "closed" and seek["last_end"]["driver"] == "rip"
+
+    async def streamed() -> dict:  # a replay's WebSocket stream fits its documented messages too
+        async with websockets.connect(f"{live.ws_url}/ws/sessions/{rid}?role=viewer") as ws:
+            assert documented(json.loads(await ws.recv()))["role"] == "viewer"
+            while (m := documented(json.loads(await asyncio.wait_for(ws.recv(), 30))))["type"] != "state":
+                pass
+            return m
+
+    st = asyncio.run(streamed())
+    assert st["kind"] == "replay" and st["frame"] == seek["frame"] and st["timeline"] == seek["timeline"]
     client.delete(f"/api/sessions/{rid}")
 
 
@@ -310,8 +342,7 @@ def test_demo_tour_goes_town_ood_adapted_and_ends_with_a_summary(client):
 
 
 def test_demo_scenes_are_sound_for_the_autopilot(one_thread):
-    """Issue 15: in the old Demo's AbnormalTurns0 scene the autopilot collided at t = 14.3 s
-    in every loop. The tour's scenes are ones the autopilot drives for the demo's time
+    """The tour's scenes are ones the autopilot drives for the demo's time
     without a collision or leaving the road (the whole tour, RIP asking and the autopilot
     answering, is the slow test below)."""
     from app.session import DEMO_SECONDS, DEMO_TOUR
@@ -330,9 +361,9 @@ def test_demo_scenes_are_sound_for_the_autopilot(one_thread):
 def test_demo_adapts_on_the_autopilots_demonstrations(tmp_path, one_thread):
     """The tour's adapted stage runs AdaRIP's update on what the autopilot drove, and the
     same scene is driven again with the new model (small settings: tau low so RIP asks)."""
-    from app.session import ModelCache, Session, SessionConfig
+    from app.session import ModelCache, SessionConfig, TourSession
 
-    s = Session(SessionConfig(demo=True, query="autopilot", demo_seconds=5.0, tau=0.01, samples_per_member=2, adapt_steps=3, record=False), ModelCache(), tmp_path)
+    s = TourSession(SessionConfig(demo=True, query="autopilot", demo_seconds=5.0, tau=0.01, samples_per_member=2, adapt_steps=3, record=False), ModelCache(), tmp_path)
     try:
         for _ in range(200):
             if s.tour_i >= len(s.tour):
@@ -356,9 +387,9 @@ def test_the_shipped_demo_tour_shows_what_rip_is_for(tmp_path, one_thread):
     """The Demo as shipped (default settings, DEMO_SECONDS a stage): the autopilot never
     collides or leaves the road while it answers; u is higher on the OOD scene than on
     Town, and RIP asks for help there. Prints each stage's figures."""
-    from app.session import ModelCache, Session, SessionConfig
+    from app.session import ModelCache, SessionConfig, TourSession
 
-    s = Session(SessionConfig(demo=True, record=False, query="autopilot"), ModelCache(), tmp_path)
+    s = TourSession(SessionConfig(demo=True, record=False, query="autopilot"), ModelCache(), tmp_path)
     try:
         while s.tour_i < len(s.tour):
             while s.adapting:
@@ -420,7 +451,7 @@ def test_token_guards_control(tmp_path, start_server):
         r = c.post("/api/sessions", json={"query": "off", "record": False}, headers={"Authorization": "Bearer s3cret"})
         assert r.status_code == 201
         sid = r.json()["id"]
-        assert c.get(f"/api/sessions/{sid}").status_code == 401  # with a token set, viewing needs it too (issue 14)
+        assert c.get(f"/api/sessions/{sid}").status_code == 401  # with a token set, viewing needs it too
         assert c.get(f"/api/sessions/{sid}", headers={"Authorization": "Bearer s3cret"}).status_code == 200
         assert c.post(f"/api/sessions/{sid}/step").status_code == 401
 
@@ -533,3 +564,29 @@ def test_killed_server_leaves_readable_recordings(tmp_path, free_port, wait_up):
     df = read_recording(rec / "killed")
     assert len(df) >= seen and list(df.columns) == list(COLUMNS)
     assert list(df.frame_index) == list(range(len(df)))
+
+
+# ----------------------------------------------------------------------------- one protocol
+
+
+def test_sessions_are_used_through_their_protocol_only():
+    """The routes, the WebSocket and app.limits hold sessions as
+    ``app.session.DashboardSession``: no hasattr/getattr probing anywhere in app/, and
+    each kind of session has every member of the protocol."""
+    import ast
+    import inspect
+
+    from app.session import DashboardSession, LiveSession, ReplaySession, TourSession
+
+    probes = []
+    for f in sorted((ROOT / "app").rglob("*.py")):
+        for node in ast.walk(ast.parse(f.read_text())):
+            if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in ("hasattr", "getattr"):
+                probes.append(f"{f.relative_to(ROOT)}:{node.lineno}: {ast.unparse(node)}")
+    assert not probes, "\n".join(probes)
+    members = [n for n in DashboardSession.__dict__ if not n.startswith("_")] + list(DashboardSession.__annotations__)
+    assert {"state", "step_decision", "seek", "presence", "close", "release"} <= set(members)
+    for kind in (LiveSession, TourSession, ReplaySession):
+        methods = [n for n in members if callable(getattr(DashboardSession, n, None))]
+        missing = [n for n in methods if not callable(inspect.getattr_static(kind, n, None))]
+        assert not missing, (kind.__name__, missing)
