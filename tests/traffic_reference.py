@@ -117,11 +117,11 @@ def machine() -> dict:
     import llvmlite.binding as llvm
     import numpy as np
 
-    from rip_core.plan.planners import _default_backend
+    from rip_core.plan.planners import planner_loop
 
     info = np.lib.introspect.opt_func_info(func_name=UFUNCS, signature="float64")
     numpy_loops = {name: {sig: d["current"] for sig, d in sigs.items()} for name, sigs in sorted(info.items())}
-    return {"numpy": np.__version__, "numpy_loops": numpy_loops, "planner_loop": _default_backend(), "numba_cpu": llvm.get_host_cpu_name()}
+    return {"numpy": np.__version__, "numpy_loops": numpy_loops, "planner_loop": planner_loop(), "numba_cpu": llvm.get_host_cpu_name()}
 
 
 def task_list() -> list[str]:
