@@ -63,6 +63,24 @@ def _clock():
     return time.perf_counter(), time.process_time()
 
 
+def _drive(n: int, done, reset, step, resets: list) -> tuple[float, float]:
+    """``n`` calls of ``step()``, with ``reset()`` before a step where ``done()`` -> (wall s,
+    CPU s) of the steps alone; each reset's CPU ms is appended to ``resets``."""
+    wall = cpu = 0.0
+    w0, c0 = _clock()
+    for _ in range(n):
+        if done():
+            w1, c1 = _clock()
+            wall += w1 - w0
+            cpu += c1 - c0
+            reset()
+            w0, c0 = _clock()
+            resets.append(1000 * (c0 - c1))
+        step()
+    w1, c1 = _clock()
+    return wall + w1 - w0, cpu + c1 - c0
+
+
 def _world(task, history_s: float = 1.0, traffic_arrays: bool = True):
     """Our World with traffic (the default config), its raster's motion channel looking
     back ``history_s`` seconds (0: the 4-channel raster without it)."""
@@ -98,26 +116,21 @@ class Ours:
         """Drive ``seconds`` simulated seconds -> (simulated s, wall s, CPU s), resets excluded."""
         world, agent = self.world, self.agent
         n = int(round(seconds * self.hz))
-        wall = cpu = 0.0
-        w0, c0 = _clock()
-        for _ in range(n):
-            if world.done:
-                w1, c1 = _clock()
-                wall += w1 - w0
-                cpu += c1 - c0
-                self.seed += 1
-                world.reset(self.seed)
-                agent.reset(world)
-                self.vehicles.append(len(world.road.vehicles))
-                w0, c0 = _clock()
-                self.resets.append(1000 * (c0 - c1))
-                self.k = 0
+
+        def reset():
+            self.seed += 1
+            world.reset(self.seed)
+            agent.reset(world)
+            self.vehicles.append(len(world.road.vehicles))
+            self.k = 0
+
+        def step():
             if self.every and self.k % self.every == 0:
                 world.observe()
             world.step(*agent.control(world))
             self.k += 1
-        w1, c1 = _clock()
-        return n / self.hz, wall + w1 - w0, cpu + c1 - c0
+
+        return (n / self.hz, *_drive(n, lambda: world.done, reset, step, self.resets))
 
 
 class Stock:
@@ -139,21 +152,16 @@ class Stock:
 
     def advance(self, seconds: float) -> tuple[float, float, float]:
         n = int(round(seconds * self.pf))
-        wall = cpu = 0.0
-        w0, c0 = _clock()
-        for _ in range(n):
-            if self.done:
-                w1, c1 = _clock()
-                wall += w1 - w0
-                cpu += c1 - c0
-                self.seed += 1
-                self.env.reset(seed=self.seed)
-                w0, c0 = _clock()
-                self.resets.append(1000 * (c0 - c1))
+
+        def reset():
+            self.seed += 1
+            self.env.reset(seed=self.seed)
+
+        def step():
             _, _, terminated, truncated, _ = self.env.step(self.idle)
             self.done = terminated or truncated
-        w1, c1 = _clock()
-        return n / self.pf, wall + w1 - w0, cpu + c1 - c0
+
+        return (n / self.pf, *_drive(n, lambda: self.done, reset, step, self.resets))
 
     def observe_ms(self) -> float:
         """One Kinematics observation, CPU ms."""
