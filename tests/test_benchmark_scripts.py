@@ -33,7 +33,7 @@ TINY: dict[str, tuple[list[str], str, bool]] = {
     "bench_memory.py": (["--episode-ends", "1", "--episode-steps", "2"], "RSS after episode 1", False),
     "bench_planning.py": (["--decisions", "1", "--warmup", "0", "--scaling-decisions", "0", "--library-seeds", "1", "--no-compile-check"], "default planner (gradient", False),
     "bench_runner.py": (["--tasks", "Roundabouts1-v0", "--methods", "autopilot", "--trials", "1", "--max-seconds", "3", "--workers", "1"], "tables identical across rows: True", False),
-    "bench_sim.py": (["--seconds", "3", "--tasks", "Town-v0", "--repeat", "1"], "highway-v0", False),
+    "bench_sim.py": (["--seconds", "3", "--tasks", "Town-v0", "--repeat", "1", "--vehicles", "10,20", "--reference", "--rip-bench", "--tasks Roundabouts1-v0 --methods autopilot --trials 1 --max-seconds 2"], "a Town reset <", False),
     "bench_tracker.py": (["--seeds", "1", "--ood-seeds", "0", "--closed-seeds", "0", "--every", "20"], "| Town-v0 | 1 |", False),
     "carnovel_he_stats.py": (["--n-boot", "20"], "rip-wcm", False),
     "closed_loop.py": (["--tasks", "Roundabouts1-v0", "--methods", "dim,autopilot", "--trials", "1", "--workers", "1"], "| Roundabouts1-v0 | dim |", False),
