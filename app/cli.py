@@ -52,7 +52,7 @@ def _serve(args, replay: Path | None = None) -> int:
 
     host = args.host
     if not _is_loopback(host) and not args.token:
-        raise _cli_error(f"--host {host} is not a loopback address: pass --token TOKEN so that only you can control sessions")
+        raise _cli_error(f"--host {host} is not a loopback address: pass --token TOKEN so that only you can use the dashboard")
     if args.model and not Path(args.model).is_file():
         raise _cli_error(f"--model {args.model}: no such file")
     if not 0 < args.port < 65536 or not 0 < args.viser_port < 65536:
@@ -65,10 +65,12 @@ def _serve(args, replay: Path | None = None) -> int:
     except OSError as e:
         raise _cli_error(f"--recordings {rec}: {e.strerror}") from None
     if args.model:
-        from rip_core.learn.checkpoint import load_model
+        from rip_core.learn.checkpoint import CheckpointError, load_model
 
         try:
             loaded = load_model(args.model)  # fail here, in one line, not on the first session
+        except CheckpointError as e:  # its message names the file
+            raise _cli_error(f"--model {e}") from None
         except Exception as e:
             raise _cli_error(f"--model {args.model}: {e}") from None
         if loaded.kind not in ("ensemble", "dropout"):
@@ -76,7 +78,7 @@ def _serve(args, replay: Path | None = None) -> int:
     if args.max_sessions < 1:
         raise _cli_error(f"--max-sessions must be >= 1, got {args.max_sessions}")
     limits = _limits(args)
-    settings = Settings(host=host, port=port, viser_port=vport, token=args.token, recordings=rec, model=args.model, replay=replay, max_sessions=args.max_sessions, **limits)
+    settings = Settings(host=host, port=port, viser_port=vport, token=args.token, allowed_hosts=_allowed_hosts(args.allowed_host), recordings=rec, model=args.model, replay=replay, max_sessions=args.max_sessions, **limits)
     app = create_app(settings)
     shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
     url = f"http://{shown}:{port}/" + (f"?token={args.token}" if args.token else "")
@@ -103,6 +105,22 @@ def _serve(args, replay: Path | None = None) -> int:
         pass
     print(f"rip {args.command}: stopped; recordings are in {rec}", file=sys.stderr)
     return 0
+
+
+def _allowed_hosts(names: list[str]) -> tuple[str, ...]:
+    """``--allowed-host`` values: a DNS name or an IP address each (no port, no scheme)."""
+    import re
+
+    out = []
+    for n in names:
+        bare = n.strip().strip("[]")
+        try:
+            ipaddress.ip_address(bare)
+        except ValueError:
+            if not re.fullmatch(r"(?=.{1,253}$)[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?(?:\.[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*\.?", bare):
+                raise _cli_error(f"--allowed-host {n[:100]!r}: give a host name or an IP address, without a port or scheme (e.g. --allowed-host dash.example.org)") from None
+        out.append(bare.lower())
+    return tuple(out)
 
 
 def _limits(args) -> dict:
@@ -151,29 +169,56 @@ def cmd_replay(args) -> int:
 
 
 def cmd_export(args) -> int:
-    """A session's recording (its name under --recordings, or a path) -> one zip file."""
+    """A session's recording (its name under --recordings, or a path) -> a zip of its folder
+    (``--format zip``), or a LeRobotDataset v3.0 folder (``--format lerobot``; a zip of it
+    when --out ends in .zip)."""
+    import shutil
+    import tempfile
+
     from .api.routes.recordings import zip_dir
 
-    from rip_core.recording import RecordingError, read_recording
+    from rip_core.recording import LeRobotExportConfig, RecordingError, export_lerobot, read_recording
 
     src = _find_recording(args.source, Path(args.recordings))
     out = Path(args.out)
-    if out.suffix.lower() != ".zip":
-        raise _cli_error(f"--out must end in .zip, got {out}")
+    zipped = out.suffix.lower() == ".zip"
+    if args.format == "zip" and not zipped:
+        raise _cli_error(f"--out must end in .zip for --format zip, got {out}")
     if out.exists() and not args.force:
         raise _cli_error(f"{out} exists; pass --force to overwrite")
+    if args.top_candidates < 1:
+        raise _cli_error(f"--top-candidates must be >= 1, got {args.top_candidates}")
     try:
-        n = len(read_recording(src))  # readable, partial episodes included
+        if args.format == "zip":
+            n = len(read_recording(src))  # readable and whole, partial episodes included
+            data = zip_dir(src)
+            summary = f"{n} steps from {src}"
+        else:
+            with tempfile.TemporaryDirectory(prefix=".ripdash-export-", dir=out.parent if out.parent.is_dir() else None) as tmp:
+                folder = Path(tmp) / (out.stem if zipped else out.name)
+                s = export_lerobot(src, folder, LeRobotExportConfig(top_candidates=args.top_candidates))
+                summary = f"LeRobotDataset v3.0: {s['episodes']} episodes, {s['frames']} frames, tasks {', '.join(s['tasks'])}{'' if s['observations'] else ' (no observations: recorded before they were stored)'}, from {src}"
+                if zipped:
+                    data = zip_dir(folder)
+                else:
+                    if out.exists():
+                        shutil.rmtree(out) if out.is_dir() else out.unlink()
+                    out.parent.mkdir(parents=True, exist_ok=True)
+                    shutil.move(str(folder), str(out))
+                    print(f"wrote {out}/ ({summary})")
+                    return 0
     except RecordingError as e:
         raise _cli_error(f"{src}: {e}") from None
+    except OSError as e:
+        raise _cli_error(f"--out {out}: cannot write ({e.strerror or e})") from None
     except Exception as e:  # a damaged file the reader did not foresee: still one line
         raise _cli_error(f"{src}: unreadable recording ({type(e).__name__}: {str(e)[:120]})") from None
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_bytes(zip_dir(src))
+        out.write_bytes(data)
     except OSError as e:
         raise _cli_error(f"--out {out}: cannot write ({e.strerror or e})") from None
-    print(f"wrote {out} ({n} steps from {src})")
+    print(f"wrote {out} ({summary})")
     return 0
 
 
@@ -210,7 +255,8 @@ def _server_args(p) -> None:
     p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1; any other needs --token)")
     p.add_argument("--port", type=int, default=8000, help="HTTP port for the page and the API (next free one if busy; default 8000)")
     p.add_argument("--viser-port", type=int, default=8080, help="first port for the sessions' viser servers (default 8080)")
-    p.add_argument("--token", default=None, help="require this token for everything (the page, REST, the session WebSocket, the 3D scene)")
+    p.add_argument("--token", default=None, help="require this token on every request, reads included: the page, the API, the session WebSocket (viewers too) and the 3D scene; sent as 'Authorization: Bearer TOKEN', ?token=TOKEN, or the cookie /?token=TOKEN sets")
+    p.add_argument("--allowed-host", action="append", default=[], metavar="NAME", help="a host name or address the server may be reached by besides 127.0.0.1, localhost and --host (repeatable; with --host 0.0.0.0, the names and addresses other machines use); a request naming another Host is refused (403), which stops DNS rebinding")
     p.add_argument("--recordings", default="recordings", help="folder for session recordings (default ./recordings)")
     p.add_argument("--max-sessions", type=int, default=16, help="sessions open at once; past it a create gets 429 (default 16)")
     p.add_argument("--idle-timeout", type=float, default=1800.0, metavar="SECONDS", help="close a session with no client and no request for this long (default 1800; 0: never)")
@@ -231,9 +277,11 @@ def register(sub) -> None:
     _server_args(p)
     p.set_defaults(func=cmd_replay, model=None)
 
-    p = sub.add_parser("export", help="zip a recording", description="Write a session's recording (directory, or its name under --recordings) to a zip file.")
+    p = sub.add_parser("export", help="zip a recording, or write it as a LeRobot dataset", description="Write a session's recording (directory, its name under --recordings, or its session id) to a zip of its folder, or (--format lerobot) as a LeRobotDataset v3.0 folder: meta/info.json, meta/stats.json, meta/tasks.parquet, meta/episodes/, data/chunk-000/file-000.parquet. A damaged recording is refused.")
     p.add_argument("source", metavar="SESSION_OR_DIR")
-    p.add_argument("--out", required=True, help="output .zip file")
+    p.add_argument("--format", choices=("zip", "lerobot"), default="zip", help="zip: the recording folder as it is (default); lerobot: a LeRobotDataset v3.0 folder (fixed-shape features; the ragged data stays in the recording)")
+    p.add_argument("--out", required=True, help="output: a .zip file, or for --format lerobot a folder (a .zip name zips it)")
+    p.add_argument("--top-candidates", type=int, default=8, metavar="N", help="--format lerobot: candidate plans kept per decision, the chosen one first (default %(default)s)")
     p.add_argument("--recordings", default="recordings", help="where recording names are looked up (default ./recordings)")
     p.add_argument("--force", action="store_true", help="overwrite --out")
     p.set_defaults(func=cmd_export)
