@@ -22,6 +22,7 @@ from .monitor import Infraction, Monitor, MonitorConfig
 from .observe import Observer, ObsConfig, num_channels
 from .roads import RoadMap
 from .tasks import TaskSpec, build_task_map, get_task
+from .fleet import Fleet
 from .traffic import DriverParams, EgoVehicle, RouteDriver, RoutePath, TrafficVehicle
 
 
@@ -35,6 +36,9 @@ class WorldConfig:
     time_limit: float | None = None  # seconds; None: from the route length
     town_route: tuple[float, float] = (150.0, 350.0)  # Town route length range [m]
     traffic: bool = True
+    # the traffic step: all cars at once on arrays (``fleet.Fleet``), or False: car by car
+    # (the per-vehicle reference, ``TrafficVehicle.act``/``step``; the same episodes, slower)
+    traffic_arrays: bool = True
 
 
 @dataclass
@@ -58,6 +62,23 @@ class StepInfo:
     progress: float  # metres along the route this step
 
 
+@dataclass
+class _Snapshot:
+    """The other cars after one step: the cars (road order), position [M, 2], heading [M], speed [M]."""
+
+    cars: list
+    position: np.ndarray
+    heading: np.ndarray
+    speed: np.ndarray
+    _rows: dict | None = None
+
+    def rows(self) -> dict:
+        """``car -> row``."""
+        if self._rows is None:
+            self._rows = {v: r for r, v in enumerate(self.cars)}
+        return self._rows
+
+
 def find_road_lane(road_map: RoadMap, a: str, b: str, k: int = 0):
     """The road lane from node a to node b (lane k)."""
     for idx, lane in road_map.lanes.items():
@@ -77,6 +98,7 @@ class World:
         self.dt = 1.0 / self.config.sim_hz
         self.road: Road | None = None
         self.ego: EgoVehicle | None = None
+        self.fleet: Fleet | None = None  # the road's vehicles as arrays (None: the per-vehicle reference)
         self.t = 0.0
         self.seed = None
 
@@ -92,8 +114,11 @@ class World:
         self.ego = EgoVehicle(self.road, rm, self.route, s0, speed=float(self.rng.uniform(3.0, 6.0)))
         self.road.vehicles.append(self.ego)
         self._uid = 1
+        self.fleet = Fleet(rm) if self.config.traffic_arrays else None
         if self.config.traffic:
             self._spawn_traffic()
+        if self.fleet is not None:
+            self.fleet.sync(self.road.vehicles)
         self.monitor = Monitor(rm, self.config.monitor)
         self.monitor.reset(self.ego.position)
         self.t = 0.0
@@ -150,11 +175,11 @@ class World:
         return lanes
 
     def _clear(self, pos: np.ndarray, spacing: float, ego_clear: float) -> bool:
-        for v in self.road.vehicles:
-            lim = ego_clear if v is self.ego else spacing
-            if np.linalg.norm(v.position - pos) < lim:
-                return False
-        return True
+        """No vehicle within ``spacing`` of ``pos`` (the ego: within ``ego_clear``)."""
+        vs = self.road.vehicles
+        d = np.array([v.position for v in vs], dtype=float).reshape(-1, 2) - pos
+        lim = np.array([ego_clear if v is self.ego else spacing for v in vs], dtype=float)
+        return not np.any(np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1]) < lim)
 
     def _add_traffic(self, lanes, s, speed_factor) -> TrafficVehicle | None:
         rm, rng, spec = self.road_map, self.rng, self.task.traffic
@@ -226,16 +251,21 @@ class World:
         self._prev_speed = ego.speed
         self._prev_heading = ego.heading
         ego.set_control(acceleration, steering)
-        for v in self.road.vehicles:
-            if v is not ego:
-                v.act()
-        self.road.step(self.dt)
+        if self.fleet is None:
+            for v in self.road.vehicles:
+                if v is not ego:
+                    v.act()
+            self.road.step(self.dt)
+            finished = [v for v in self.road.vehicles if getattr(v, "finished", False)]
+        else:
+            finished = self._step_fleet()
         self.t += self.dt
         # traffic that finished its route leaves; a new car keeps the density
-        finished = [v for v in self.road.vehicles if getattr(v, "finished", False)]
         for v in finished:
             self.road.vehicles.remove(v)
             self._spawn_one(ego_clear=45.0)
+        if self.fleet is not None:
+            self.fleet.sync(self.road.vehicles)
         self._snapshot()
         new = self.monitor.update(ego, self.t)
         at_goal = ego.s >= self.dest_s - 1.0 and np.linalg.norm(ego.position - self.destination) < self.config.success_radius
@@ -245,6 +275,27 @@ class World:
         truncated = (not terminated) and self.t >= self.time_limit - 1e-9
         self.done = terminated or truncated
         return StepInfo(self.t, new, self.success, terminated, truncated, ego.s - s_before)
+
+    def _step_fleet(self) -> list:
+        """``Road.act`` and ``Road.step`` with the traffic on the fleet's arrays: the
+        traffic's actions, every vehicle's kinematics, the collision pass. Returns the
+        cars on the road whose route is done."""
+        fleet, road = self.fleet, self.road
+        fleet.sync(road.vehicles)
+        fleet.act(self.dt)
+        external = fleet.rows[fleet.m :]
+        for v in external:
+            if v is not self.ego:
+                v.act()
+        for v in external:
+            v.step(self.dt)
+        finished = fleet.move(self.dt)  # in the road's order
+        fleet.refresh()
+        fleet.collide(self.dt)
+        for v in road.vehicles:
+            for obj in road.objects:
+                v.handle_collisions(obj, self.dt)
+        return finished
 
     # -- observing ------------------------------------------------------------------------
     def ego_state(self) -> np.ndarray:
@@ -269,7 +320,8 @@ class World:
     def _snapshot(self) -> None:
         """Keep every other car's pose of this step (the motion channel's history)."""
         if self._history_steps > 0:
-            self._past.append({id(v): (v, v.position.copy(), float(v.heading), float(v.speed)) for v in self.road.vehicles if v is not self.ego})
+            pos, heading, speed = self.traffic_state()
+            self._past.append(_Snapshot(self.traffic(), pos.copy(), heading.copy(), speed.copy()))
 
     def past_poses(self) -> dict:
         """``id(car) -> (position, heading)`` ``history_s`` ago for the cars on the road
@@ -279,28 +331,44 @@ class World:
         so an ``id`` is never reused while it is in the history."""
         if self._history_steps <= 0:
             return {}
+        cars = self.traffic()
+        p, h = self._past_arrays(cars, *self.traffic_state())
+        return {id(v): (p[k], h[k]) for k, v in enumerate(cars)}
+
+    def _past_arrays(self, cars: list, now_p: np.ndarray, now_h: np.ndarray, now_v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``past_poses`` of ``cars`` (the other cars now, poses ``now_*``) as arrays
+        (position [M, 2], heading [M])."""
         snaps = list(self._past)  # oldest first; the last one is this step's
-        out = {}
-        for v in self.road.vehicles:
-            if v is self.ego:
-                continue
-            k = id(v)
-            # the oldest pose kept of this car, and how long ago it was; a car not in any
+        if snaps and snaps[0].cars == cars:  # the same cars all along: the oldest holds them all
+            age = np.full(len(cars), len(snaps) - 1)
+            p, h, speed = snaps[0].position, snaps[0].heading, snaps[0].speed
+        else:
+            # the oldest pose kept of each car, and how long ago it was; a car in no
             # snapshot (added since this step's) is seen now
-            age, (p, h, speed) = 0, (v.position, float(v.heading), float(v.speed))
+            age = np.zeros(len(cars), dtype=int)
+            p, h, speed = now_p.copy(), now_h.copy(), now_v.copy()
+            todo = set(range(len(cars)))
             for i, snap in enumerate(snaps):
-                if k in snap and snap[k][0] is v:
-                    age, (p, h, speed) = len(snaps) - 1 - i, snap[k][1:]
+                rows = snap.rows()
+                for k in list(todo):
+                    r = rows.get(cars[k])
+                    if r is not None:
+                        age[k] = len(snaps) - 1 - i
+                        p[k], h[k], speed[k] = snap.position[r], snap.heading[r], snap.speed[r]
+                        todo.discard(k)
+                if not todo:
                     break
-            missing = (self._history_steps - age) * self.dt  # seconds before it was first seen
-            if missing > 1e-9:
-                p = p - missing * max(speed, 0.0) * np.array([np.cos(h), np.sin(h)])
-            out[k] = (p, h)
-        return out
+        missing = (self._history_steps - age) * self.dt  # seconds before it was first seen
+        back = (missing * np.where(0.0 > speed, 0.0, speed))[:, None] * np.stack([np.cos(h), np.sin(h)], axis=-1)
+        return np.where((missing > 1e-9)[:, None], p - back, p), h
 
     def observe(self) -> Observation:
         ego = self.ego
-        raster = self.observer.raster(ego.position, ego.heading, self.road.vehicles, ego, self.past_poses())
+        cars = self.traffic()
+        pos, hd, speed = self.traffic_state()
+        size = np.array([(v.LENGTH, v.WIDTH) for v in cars], dtype=float).reshape(-1, 2)
+        p_then, h_then = self._past_arrays(cars, pos, hd, speed) if self._history_steps > 0 else (pos, hd)
+        raster = self.observer.raster_arrays(ego.position, ego.heading, pos, hd, size, p_then, h_then, cars)
         goals = self.observer.goals(self.route, ego.s, ego.position, ego.heading)
         return Observation(raster, self.ego_state(), goals, self.command(), self.t)
 
@@ -316,6 +384,17 @@ class World:
 
     def traffic(self) -> list[TrafficVehicle]:
         return [v for v in self.road.vehicles if v is not self.ego]
+
+    def traffic_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The other vehicles now, in the road's order: (position [M, 2], heading [M], speed [M])."""
+        fleet = self.fleet
+        if fleet is not None:
+            fleet.sync(self.road.vehicles)
+            rows = fleet.others(self.ego)
+            return fleet.position[rows], fleet.heading[rows], fleet.speed[rows]
+        cars = self.traffic()
+        pos = np.array([v.position for v in cars], dtype=float).reshape(-1, 2)
+        return pos, np.array([v.heading for v in cars], dtype=float), np.array([v.speed for v in cars], dtype=float)
 
     def summary(self) -> dict:
         counts = self.monitor.counts()

@@ -40,7 +40,7 @@ from functools import lru_cache
 import numpy as np
 from PIL import Image, ImageDraw
 
-from .geometry import ego_to_world, lane_quads, world_to_ego
+from .geometry import lane_quads, world_to_ego
 
 CHANNELS = ("drivable", "markings", "vehicles", "elevation", "vehicles_past")
 #: the raster channel of the relative elevation (the only one that is not a 0/1 mask)
@@ -118,19 +118,23 @@ class MapRaster:
                     dm.line([tuple(p) for p in self._px(line[k : k + 2])], fill=1, width=lw)
         self.drivable = np.asarray(drv, dtype=np.uint8)
         self.markings = np.asarray(mk, dtype=np.uint8)
+        self._both = (self.drivable | (self.markings << 1)).ravel()
 
     def _px(self, pts: np.ndarray) -> np.ndarray:
         """World points [P, 2] -> PIL pixel coordinates (col, row); y grows with row."""
         return (np.asarray(pts) - self.origin) / self.px
 
     def sample(self, world_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Nearest-cell lookup of both layers at world points [..., 2]."""
-        c = np.floor((world_xy[..., 0] - self.origin[0]) / self.px).astype(int)
-        r = np.floor((world_xy[..., 1] - self.origin[1]) / self.px).astype(int)
+        """Nearest-cell lookup of both layers at world points [..., 2] (0 off the raster)."""
+        return self.sample_xy(world_xy[..., 0], world_xy[..., 1])
+
+    def sample_xy(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``sample`` of the world points (x, y), each [...]."""
+        c = np.floor((x - self.origin[0]) / self.px).astype(np.int64)
+        r = np.floor((y - self.origin[1]) / self.px).astype(np.int64)
         ok = (r >= 0) & (r < self.shape[0]) & (c >= 0) & (c < self.shape[1])
-        r = np.clip(r, 0, self.shape[0] - 1)
-        c = np.clip(c, 0, self.shape[1] - 1)
-        return self.drivable[r, c] * ok, self.markings[r, c] * ok
+        both = self._both[np.where(ok, r * self.shape[1] + c, 0)] * ok  # drivable in bit 0, markings in bit 1
+        return both & 1, both >> 1
 
 
 @lru_cache(maxsize=64)
@@ -146,48 +150,81 @@ class Observer:
         self.road_map = road_map
         self.static = map_raster(road_map)
         self.cells = self.cfg.cell_centres()  # [H, W, 2]
+        self._cx, self._cy = self.cells[..., 0].copy(), self.cells[..., 1].copy()  # [H, W] each
 
     def raster(self, position: np.ndarray, heading: float, vehicles=(), ego=None, past: dict | None = None) -> np.ndarray:
         """The ``[C, H, W]`` raster at an ego pose. ``past`` maps ``id(vehicle)`` to its
         ``(position, heading)`` ``history_s`` ago (channel 4; a vehicle missing from it is
         drawn where it is now, i.e. as if parked)."""
+        cars = [v for v in vehicles if v is not ego]
+        pos = np.array([v.position for v in cars], dtype=float).reshape(-1, 2)
+        hd = np.array([v.heading for v in cars], dtype=float)
+        size = np.array([(v.LENGTH, v.WIDTH) for v in cars], dtype=float).reshape(-1, 2)
+        then = [(past or {}).get(id(v), (v.position, v.heading)) for v in cars]
+        p_then = np.array([p for p, _ in then], dtype=float).reshape(-1, 2)
+        h_then = np.array([h for _, h in then], dtype=float)
+        return self.raster_arrays(position, heading, pos, hd, size, p_then, h_then, cars)
+
+    def raster_arrays(self, position: np.ndarray, heading: float, pos: np.ndarray, hd: np.ndarray, size: np.ndarray, past_pos: np.ndarray, past_hd: np.ndarray, cars: list) -> np.ndarray:
+        """``raster`` of other cars given as arrays: positions ``[K, 2]``, headings ``[K]``,
+        (length, width) ``[K, 2]``, their poses ``history_s`` ago ``[K, 2]``, ``[K]``, and
+        the cars themselves (line of sight on hills)."""
         cfg = self.cfg
         H = W = cfg.size
         out = np.zeros((num_channels(cfg), H, W), dtype=np.float32)
-        world = ego_to_world(self.cells, position, heading)  # [H, W, 2]
-        drv, mk = self.static.sample(world)
-        out[0] = drv
-        out[1] = mk
+        # the cell centres in the world (``ego_to_world``'s arithmetic, x and y apart)
+        c, s = np.cos(heading), np.sin(heading)
+        wx = position[0] + c * self._cx - s * self._cy  # [H, W]
+        wy = position[1] + s * self._cx + c * self._cy
+        out[0], out[1] = self.static.sample_xy(wx, wy)
         radius = cfg.size * cfg.res
-        past = (past or {}) if out.shape[0] > 4 else None  # None: no motion channel
-        for v in vehicles:
-            if v is ego:
-                continue
-            rel = world_to_ego(v.position, position, heading)
-            if abs(rel[0]) > radius or abs(rel[1]) > radius:
-                continue
-            if not self.road_map.flat and not self.in_sight(position, v):
-                continue
-            self._footprint(out[2], rel, v.heading - heading, v)
-            if past is not None:
-                p, h = past.get(id(v), (v.position, v.heading))
-                self._footprint(out[4], world_to_ego(np.asarray(p), position, heading), h - heading, v)
+        if len(pos):
+            rel = world_to_ego(pos, position, heading)  # [K, 2]
+            keep = ~((np.abs(rel[:, 0]) > radius) | (np.abs(rel[:, 1]) > radius))
+            if not self.road_map.flat:
+                keep &= np.array([self.in_sight(position, v) for v in cars], dtype=bool)
+            if keep.any():
+                rel, h, size = rel[keep], hd[keep] - heading, size[keep]
+                layer = np.full(len(rel), 2)
+                if out.shape[0] > 4:  # the motion channel: the same cars where they were
+                    rel = np.concatenate([rel, world_to_ego(past_pos[keep], position, heading)])
+                    h = np.concatenate([h, past_hd[keep] - heading])
+                    size = np.concatenate([size, size])
+                    layer = np.concatenate([layer, np.full(len(layer), 4)])
+                self._footprints(out, layer, rel, h, size)
         if not self.road_map.flat:
-            z = self.road_map.elevation(world[..., 0], world[..., 1])
+            z = self.road_map.elevation(wx, wy)
             z0 = float(self.road_map.elevation(position[0], position[1]))
             out[ELEVATION] = np.clip((z - z0) / cfg.elev_scale, -1.0, 1.0)
         return out
 
-    def _footprint(self, layer: np.ndarray, rel: np.ndarray, h: float, v) -> None:
-        """Mark vehicle ``v``'s footprint at ego-frame centre ``rel`` and relative heading ``h``."""
-        c, s = np.cos(h), np.sin(h)
-        dx = self.cells[..., 0] - rel[0]
-        dy = self.cells[..., 1] - rel[1]
+    def _footprints(self, out: np.ndarray, layer: np.ndarray, rel: np.ndarray, h: np.ndarray, size: np.ndarray) -> None:
+        """Mark car footprints in ``out[layer[k]]``: centres ``rel [K, 2]`` (ego frame),
+        relative headings ``h [K]``, (length, width) ``size [K, 2]``; a cell is occupied if
+        its centre lies in the footprint grown by a quarter cell. Only the cells of each
+        car's bounding box are tested, all cars at once."""
+        cfg = self.cfg
+        H = W = cfg.size
+        g = cfg.res / 2
+        half_l = size[:, 0] / 2 + g * 0.5
+        half_w = size[:, 1] / 2 + g * 0.5
+        reach = np.sqrt(half_l**2 + half_w**2) + cfg.res  # [K] the footprint lies within this of its centre
+        B = int(np.ceil(2 * reach.max() / cfg.res)) + 2
+        k = np.arange(B)
+        # rows: x_fwd = (H - back - i - 0.5) res; columns: y_left = (W / 2 - j - 0.5) res
+        i = np.floor(H - cfg.back - 0.5 - (rel[:, 0] + reach) / cfg.res).astype(int)[:, None] + k[None, :]  # [K, B]
+        j = np.floor(W / 2 - 0.5 - (rel[:, 1] + reach) / cfg.res).astype(int)[:, None] + k[None, :]
+        ok = ((i >= 0) & (i < H))[:, :, None] & ((j >= 0) & (j < W))[:, None, :]  # [K, B, B]
+        ii, jj = np.minimum(np.maximum(i, 0), H - 1), np.minimum(np.maximum(j, 0), W - 1)
+        cell = self.cells[ii[:, :, None], jj[:, None, :]]  # [K, B, B, 2]
+        c, s = np.cos(h)[:, None, None], np.sin(h)[:, None, None]
+        dx = cell[..., 0] - rel[:, 0, None, None]
+        dy = cell[..., 1] - rel[:, 1, None, None]
         lon = c * dx + s * dy
         lat = -s * dx + c * dy
-        # a cell is occupied if its centre lies in the footprint (grown by a quarter cell)
-        g = self.cfg.res / 2
-        layer[(np.abs(lon) <= v.LENGTH / 2 + g * 0.5) & (np.abs(lat) <= v.WIDTH / 2 + g * 0.5)] = 1.0
+        hit = ok & (np.abs(lon) <= half_l[:, None, None]) & (np.abs(lat) <= half_w[:, None, None])
+        kk, bi, bj = hit.nonzero()
+        out[layer[kk], ii[kk, bi], jj[kk, bj]] = 1.0
 
     def in_sight(self, eye_xy: np.ndarray, vehicle, step: float = 0.5) -> bool:
         """True if any of the vehicle's roof points (front, centre, rear) can be seen

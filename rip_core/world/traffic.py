@@ -7,10 +7,15 @@ must yield at a conflict zone (a junction crossing, a merge, a roundabout
 entry). The expert autopilot uses the same driver (``RouteDriver``) with
 privileged state, so traffic and expert share one set of right-of-way rules.
 Gaps are checked analytically, never by copying the simulator.
+
+The classes here drive car by car (the reference); a ``World`` steps its traffic on
+arrays (``fleet.Fleet``), which hold the cars' state while they are on its road: the
+same law, the same episodes.
 """
 
 from __future__ import annotations
 
+import operator
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,6 +51,7 @@ class RoutePath:
             lane_of.extend([i] * len(p))
             s_total += lane.length
         self.points = np.vstack(pts)
+        self.knot_lane = np.array(lane_of)  # [P] the lane (position in ``lanes``) of each point
         seg = np.diff(self.points, axis=0)
         seg_len = np.maximum(np.linalg.norm(seg, axis=1), 1e-9)
         self.seg_dir = seg / seg_len[:, None]
@@ -79,7 +85,7 @@ class RoutePath:
         L = self.seg_len[i0:i1]
         ap = position[None, :] - a
         t = np.sum(ap * d, axis=1)
-        tc = np.clip(t, 0.0, L)
+        tc = np.minimum(np.maximum(t, 0.0), L)  # np.clip without its wrapper
         d2 = np.sum((ap - tc[:, None] * d) ** 2, axis=1)
         j = int(np.argmin(d2))
         tj = t[j] if (i0 + j == 0 and t[j] < 0) or (i0 + j == len(self.seg_len) - 1 and t[j] > L[j]) else tc[j]
@@ -94,14 +100,14 @@ class RoutePath:
         over = np.maximum(s - self.length, 0.0)
         x = x + over * self.seg_dir[-1, 0]
         y = y + over * self.seg_dir[-1, 1]
-        return np.stack([x, y], axis=-1)
+        return np.array([x, y]) if x.ndim == 0 else np.stack([x, y], axis=-1)
 
     def heading_at(self, s) -> np.ndarray:
         return np.interp(s, self.s, self.heading)
 
     def lane_at(self, s: float) -> tuple[int, float]:
         """(position in ``lanes``, s within that lane)."""
-        i = int(np.clip(np.searchsorted(self.offsets, s, side="right") - 1, 0, len(self.lanes) - 1))
+        i = min(max(int(np.searchsorted(self.offsets, s, side="right")) - 1, 0), len(self.lanes) - 1)
         return i, float(s - self.offsets[i])
 
     def speed_profile_limit(self, s: float, speed: float, lat_acc: float, decel: float, horizon: float) -> float:
@@ -151,7 +157,9 @@ class RouteDriver:
     """Route following with gap keeping and right-of-way, for any vehicle with a path.
 
     The vehicle needs: ``position``, ``heading``, ``speed``, ``LENGTH``, ``path``
-    (RoutePath), ``s`` (progress along it) and ``uid``.
+    (RoutePath), ``s`` (progress along it) and ``uid``. This is the law car by car, the
+    reference: ``rip_core.world.fleet`` evaluates it for every car at once, operation
+    for operation (a world drives with the fleet unless ``WorldConfig(traffic_arrays=False)``).
     """
 
     def __init__(self, params: DriverParams | None = None):
@@ -282,10 +290,6 @@ class RouteDriver:
         acc = idm(v, v0, gap, dv, p)
         for g in list(self.stop_lines(me, others, road_map, dt)) + list(extra_stops):
             acc = min(acc, idm(v, v0, g, v, p))
-        # stop at the end of the route
-        remaining = me.path.length - me.s
-        if remaining < 60.0 and getattr(me, "stop_at_end", False):
-            acc = min(acc, idm(v, v0, max(remaining - 1.0, 0.05), v, p))
         return float(np.clip(acc, -p.acc_max, p.acc_max))
 
     # -- lateral -----------------------------------------------------------------------
@@ -312,26 +316,108 @@ def _next_uid() -> int:
     return _UID[0]
 
 
+class _FleetField:
+    """A vehicle attribute that lives in its fleet's array ``Fleet.<column>[row]`` while the
+    vehicle is on the fleet's road (``vehicle.fleet`` set), and on the vehicle otherwise.
+    Reads and writes go to wherever it lives, so the vehicles stay the road's objects
+    while their hot state is in arrays (``rip_core.world.fleet``)."""
+
+    def __init__(self, column: str, scalar: bool = True):
+        self.get_column = operator.attrgetter(column)
+        self.scalar = scalar
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.local = "_" + name
+
+    def __get__(self, vehicle, owner=None):
+        if vehicle is None:
+            return self
+        fleet = vehicle.fleet
+        if fleet is None:
+            return vehicle.__dict__[self.local]
+        value = self.get_column(fleet)[vehicle.row]
+        return value.item() if self.scalar else value
+
+    def __set__(self, vehicle, value) -> None:
+        fleet = vehicle.__dict__.get("fleet")
+        if fleet is None:
+            vehicle.__dict__[self.local] = value
+        else:
+            self.get_column(fleet)[vehicle.row] = value
+            fleet.version += 1
+
+
 class TrafficVehicle(IDMVehicle):
     """A highway-env IDM car on a lane-level route, yielding at conflict zones.
 
     Lane changes are off (our roads have one lane per direction, and ring lanes
     are chosen by route). Collisions between traffic cars are not checked: only
     the ego's collisions count, so a rare traffic conflict never blocks a road.
+
+    Two ways to drive it, with the same episodes: ``act``/``step`` per vehicle (the
+    reference: ``RouteDriver`` and highway-env's ``Vehicle.step``), or as one of a
+    ``Fleet``'s rows (the world's default), where ``position``, ``heading``, ``speed``,
+    ``s``, ``target_speed`` and ``crashed`` live in the fleet's arrays and the fleet
+    steps every car at once. On a fleet, the driver's yield state (``driver.wait_time``,
+    ``commit_s``, ``leader_gap``, ``leader_speed``) and ``_dwell`` are the fleet's too,
+    written back to the vehicle when it leaves the road.
     """
 
+    position = _FleetField("position", scalar=False)
+    heading = _FleetField("heading")
+    speed = _FleetField("speed")
+    s = _FleetField("s")
+    target_speed = _FleetField("target_speed")
+    crashed = _FleetField("crashed")
+
     def __init__(self, road, road_map: RoadMap, path: RoutePath, s: float, speed: float, target_speed: float, params: DriverParams | None = None, uid: int | None = None, stops: list[tuple[float, float]] | None = None):
+        self.fleet = None  # the Fleet whose arrays hold this car's state (set by the fleet)
+        self.row = -1
         self.road_map = road_map
         self.path = path
         self.s = float(s)
         self.uid = uid if uid is not None else _next_uid()
         pos = path.position_at(s)
-        super().__init__(road, pos, float(path.heading_at(s)), speed, target_speed=target_speed, enable_lane_change=False)
+        # built off the road: highway-env would look up the closest lane; the route names it
+        super().__init__(None, pos, float(path.heading_at(s)), speed, target_speed=target_speed, enable_lane_change=False)
+        self.road = road
+        self.lane_index = self.target_lane_index = path.lanes[path.lane_at(self.s)[0]]
+        self.lane = road_map.lanes[self.lane_index]
         self.driver = RouteDriver(params)
         self.check_collisions = False
         self.finished = False
         self.stops = list(stops or [])  # (s along path, dwell seconds): stopping traffic
         self._dwell = 0.0
+
+    @property
+    def lane_index(self):
+        return self._lane_index if self.fleet is None else self.path.lanes[self.fleet.lane_pos[self.row]]
+
+    @lane_index.setter
+    def lane_index(self, index) -> None:
+        self._lane_index = index
+
+    @property
+    def lane(self):
+        return self._lane if self.fleet is None else self.road_map.lanes[self.lane_index]
+
+    @lane.setter
+    def lane(self, lane) -> None:
+        self._lane = lane
+
+    @property
+    def action(self) -> dict:
+        if self.fleet is None:
+            return self._action
+        return {"acceleration": self.fleet.acceleration[self.row].item(), "steering": self.fleet.steering[self.row].item()}
+
+    @action.setter
+    def action(self, action: dict) -> None:
+        if self.fleet is None:
+            self._action = action
+        else:
+            self.fleet.acceleration[self.row] = action["acceleration"]
+            self.fleet.steering[self.row] = action["steering"]
 
     def on_state_update(self) -> None:
         if getattr(self, "path", None) is None:
@@ -386,22 +472,39 @@ class EgoVehicle(Vehicle):
         self.s = float(s)
         self.uid = 0
         pos = path.position_at(s)
-        super().__init__(road, pos, float(path.heading_at(s)), speed)
+        super().__init__(None, pos, float(path.heading_at(s)), speed)  # its lane is looked up when asked
+        self.road = road
         self.check_collisions = True
         self.lateral = 0.0
         self.applied_acc = 0.0
+
+    @property
+    def lane_index(self):
+        """highway-env's closest lane to the ego now (looked up when asked: nothing in the
+        step needs it)."""
+        return self.road.network.get_closest_lane_index(self.position, self.heading) if self.road else None
+
+    @lane_index.setter
+    def lane_index(self, index) -> None:
+        pass  # always the closest lane now
+
+    @property
+    def lane(self):
+        return self.road.network.get_lane(self.lane_index) if self.road else None
+
+    @lane.setter
+    def lane(self, lane) -> None:
+        pass
 
     def on_state_update(self) -> None:
         if getattr(self, "path", None) is None:
             return super().on_state_update()
         self.s, self.lateral = self.path.project(self.position, self.s, back=10.0, ahead=30.0)
-        if self.road:
-            self.lane_index = self.road.network.get_closest_lane_index(self.position, self.heading)
-            self.lane = self.road.network.get_lane(self.lane_index)
 
     def set_control(self, acceleration: float, steering: float) -> None:
-        acc = float(np.clip(acceleration, *self.ACC_RANGE))
-        steer = float(np.clip(steering, -self.MAX_STEERING, self.MAX_STEERING))
+        lo, hi = self.ACC_RANGE
+        acc = float(min(max(acceleration, lo), hi))
+        steer = float(min(max(steering, -self.MAX_STEERING), self.MAX_STEERING))
         self.action = {"acceleration": acc, "steering": steer}
 
     def act(self, action=None) -> None:
