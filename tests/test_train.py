@@ -177,6 +177,100 @@ def test_members_train_on_their_own_bootstrap_samples(unit, demos, monkeypatch):
     assert res.bootstrap["unit"] == unit
 
 
+def test_full_recipe_members_see_all_the_data_in_their_own_order(demos, monkeypatch):
+    """--members-recipe full (deep ensembles): every member trains on every frame once an
+    epoch, in its own order; members differ in initialisation; nothing is resampled."""
+    seen = []
+    real = train_mod._member_batch
+
+    def spy(data, idx):
+        seen.append(idx.clone())
+        return real(data, idx)
+
+    monkeypatch.setattr(train_mod, "_member_batch", spy)
+    n = len(demos[0])
+    res = fit(*demos, cfg(epochs=1, members_recipe="full"), progress=False)
+    used = torch.cat(seen, dim=1).numpy()  # [K, N]
+    assert used.shape == (3, n)
+    for m in range(3):
+        np.testing.assert_array_equal(np.sort(used[m]), np.arange(n))
+    assert not np.array_equal(used[0], used[1]) and not np.array_equal(used[1], used[2])
+    assert res.bootstrap["members_recipe"] == "full" and res.bootstrap["bootstrap"] is False
+    assert res.bootstrap["unique"] == [n, n, n] and len(set(res.bootstrap["sha256"])) == 1
+    P = res.model.params()
+    w = P["encoder.convs.0.weight"]
+    assert not torch.equal(w[0], w[1])  # own initialisation (and so own weights)
+    assert res.summary["members_recipe"] == "full"
+
+
+def test_a_stopped_member_keeps_its_own_best_epoch(demos, monkeypatch):
+    """Early stopping per member, DIM's rule: a member whose validation NLL has not
+    improved for ``patience`` epochs stops, and a later improvement of its (still
+    computed) validation loss does not move its best epoch or its kept weights; the run
+    goes on until every member has stopped."""
+    # scripted validation losses (epoch 0 = untrained): member 0 peaks at epoch 1, stalls
+    # for 2 epochs (patience 2: stopped at 3), then 'improves' at epoch 4 -- ignored;
+    # member 1 improves until epoch 5, then stalls
+    script = {0: [10.0, 11.0], 1: [9.0, 10.0], 2: [9.5, 9.0], 3: [9.6, 8.0], 4: [5.0, 7.0], 5: [4.0, 6.0], 6: [3.0, 6.5], 7: [2.0, 6.6]}
+    snaps = {}
+    calls = []
+
+    def scripted(kind, model, data, batch_size=256):
+        e = len(calls)
+        calls.append(e)
+        snaps[e] = model.params()["h0_fc.weight"][0].detach().clone()  # member 0's weights after epoch e
+        return list(script[e])
+
+    monkeypatch.setattr(train_mod, "evaluate", scripted)
+    res = fit(*demos, cfg(epochs=20, patience=2, members=2, members_recipe="full"), progress=False)
+    s = res.summary
+    assert s["best_epoch_per_member"] == [1, 5]
+    assert s["best_val_per_member"] == [9.0, 6.0]
+    assert s["stopped_epoch_per_member"] == [3, 7]
+    assert s["stopped"] == "early" and s["epochs_run"] == 7
+    assert torch.equal(res.model.params()["h0_fc.weight"][0], snaps[1])  # member 0: epoch 1's weights
+    assert not torch.equal(snaps[1], snaps[4])  # although it kept training
+
+
+def test_join_and_extract_members(demos, tmp_path, capsys):
+    """DIMs of several seeds joined into one ensemble give the same log q_k as each DIM
+    alone; a member extracted from an ensemble is a dim checkpoint with that member's
+    log q; mismatched inputs fail in one line."""
+    from rip_core.learn.train import extract_member, join_members
+
+    paths = []
+    for seed in (0, 1):
+        paths.append(tmp_path / f"dim{seed}.pt")
+        train(demos, paths[-1], cfg(kind="dim", epochs=1, seed=seed), progress=False)
+    joined = tmp_path / "joined.pt"
+    s = join_members(paths, joined)
+    assert s["members"] == 2 and len(s["sources"]) == 2
+    val = demos[1]
+    ens = load_model(joined)
+    assert ens.kind == "ensemble" and ens.num_members == 2 and ens.meta["recipe"] == "joined(dim)"
+    got = ens.loglik(val.raster[0], val.ego[0], val.y[:5])
+    for k, p in enumerate(paths):
+        np.testing.assert_allclose(got[k], load_model(p).loglik(val.raster[0], val.ego[0], val.y[:5])[0], rtol=1e-5, atol=1e-4)
+    one = tmp_path / "member1.pt"
+    extract_member(joined, 1, one)
+    lm = load_model(one)
+    assert lm.kind == "dim" and lm.meta["member_of"]["member"] == 1 and lm.meta["data_hash"] == ens.meta["data_hash"]
+    np.testing.assert_allclose(lm.loglik(val.raster[0], val.ego[0], val.y[:5])[0], got[1], rtol=1e-5, atol=1e-4)
+
+    other = tmp_path / "other.pt"  # other data: another normaliser and data hash
+    train((make_demos(96, seed=9), demos[1]), other, cfg(kind="dim", epochs=1), progress=False)
+    parser = argparse.ArgumentParser(prog="rip train")
+    add_train_arguments(parser)
+    assert run_from_args(parser.parse_args(["--join", str(paths[0]), str(other), "--out", str(tmp_path / "bad.pt")])) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("rip train: error:") and "other.pt" in err and "\n" not in err
+    assert not (tmp_path / "bad.pt").exists()
+    assert run_from_args(parser.parse_args(["--member-of", str(paths[0]), "--out", str(tmp_path / "m.pt")])) == 2  # a dim has no members to extract
+    assert "not an ensemble" in capsys.readouterr().err
+    assert run_from_args(parser.parse_args(["--join", str(paths[0]), str(paths[1]), "--out", str(tmp_path / "j2.pt")])) == 0
+    assert "K=2" in capsys.readouterr().out
+
+
 def test_dim_is_one_model_on_all_the_data(demos, monkeypatch, tmp_path):
     """--kind dim: one imitative model, no bootstrap (every frame once an epoch); it is
     saved as kind 'dim', loads as one member, and only the dim agent accepts it."""

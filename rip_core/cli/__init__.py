@@ -131,25 +131,69 @@ def cmd_drive(args) -> int:
     return 0
 
 
+def _betas(text: str) -> list[float]:
+    try:
+        betas = [float(b) for b in text.split(",") if b.strip()]
+    except ValueError:
+        raise CLIError(f"--beta takes probabilities separated by commas (one per iteration), got {text!r}") from None
+    if not betas or not all(0.0 <= b <= 1.0 for b in betas):
+        raise CLIError(f"--beta values must be probabilities in [0, 1], got {text!r}")
+    return betas
+
+
 def cmd_collect(args) -> int:
-    from ..learn.data import collect
+    from ..learn.data import DataError, LearnerConfig, aggregate, collect, dagger
     from ..world.tasks import task_ids
 
-    if args.episodes < 1:
-        raise CLIError("--episodes must be at least 1")
     if args.workers < 1:
         raise CLIError("--workers must be at least 1")
+    if args.iterations is not None and not args.learner:
+        raise CLIError("--iterations runs DAgger: it needs --learner FILE")
+    if args.aggregate and not args.learner and args.episodes is not None:
+        raise CLIError("--aggregate alone joins existing collections: drop --episodes (or add --learner and --iterations for DAgger)")
+    if args.aggregate and args.learner and args.iterations is None:
+        raise CLIError("--learner with --aggregate runs DAgger: give --iterations N")
     try:
-        tasks = task_ids(args.tasks)
-    except KeyError as e:
-        raise CLIError(str(e).strip("'\"")) from None
-    from ..world.expert import AutopilotConfig
+        if args.aggregate and not args.learner:
+            meta = aggregate(args.out, args.aggregate)
+            print(f"wrote {args.out}: " + ", ".join(f"{k} {v}" for k, v in meta["counts"].items()) + f"; dataset hash {meta['dataset_hash'][:12]}")
+            return 0
+        if args.episodes is None or args.episodes < 1:
+            raise CLIError("--episodes must be given, at least 1")
+        try:
+            tasks = task_ids(args.tasks)
+        except KeyError as e:
+            raise CLIError(str(e).strip("'\"")) from None
+        from ..world.expert import AutopilotConfig
 
-    if args.perturb < 0:
-        raise CLIError("--perturb must be >= 0")
-    if args.perturb_accel < 0:
-        raise CLIError("--perturb-accel must be >= 0")
-    meta = collect(args.out, args.episodes, workers=args.workers, seed=args.seed, tasks=tuple(tasks), val_fraction=args.val_fraction, progress=not args.quiet, autopilot=AutopilotConfig(perturb_rate=args.perturb, perturb_accel_rate=args.perturb_accel))
+        if args.perturb < 0:
+            raise CLIError("--perturb must be >= 0")
+        if args.perturb_accel < 0:
+            raise CLIError("--perturb-accel must be >= 0")
+        if args.episode_offset < 0:
+            raise CLIError("--episode-offset must be >= 0")
+        learner = None
+        if args.learner:
+            if not Path(args.learner).is_file():
+                raise CLIError(f"--learner {args.learner}: no such file")
+            if args.perturb or args.perturb_accel:
+                raise CLIError("--learner collections are labelled by the clean autopilot: drop --perturb/--perturb-accel")
+            if args.label_every < 1:
+                raise CLIError("--label-every must be at least 1")
+            betas = _betas(args.beta)
+            learner = LearnerConfig(args.learner, agent=args.learner_agent, beta=betas[0], label_every=args.label_every)
+        if args.iterations is not None:
+            if args.iterations < 1:
+                raise CLIError("--iterations must be at least 1")
+            if not args.aggregate or len(args.aggregate) != 1:
+                raise CLIError("DAgger (--iterations) needs the base data: --aggregate BASE_DIR (one folder)")
+            rounds = dagger(args.out, args.aggregate[0], learner, args.iterations, args.episodes, betas, seed=args.seed, workers=args.workers, tasks=tuple(tasks), progress=not args.quiet)
+            for r in rounds:
+                print(f"iteration {r['iteration']} (beta {r['beta']}): +{r['new_samples']} samples -> {r['data']} ({r['samples']['train']['samples']} train), hash {r['dataset_hash'][:12]}; {r['model']} best val {r['best_val']:.4f}")
+            return 0
+        meta = collect(args.out, args.episodes, workers=args.workers, seed=args.seed, tasks=tuple(tasks), val_fraction=args.val_fraction, progress=not args.quiet, autopilot=AutopilotConfig(perturb_rate=args.perturb, perturb_accel_rate=args.perturb_accel), learner=learner, episode_offset=args.episode_offset)
+    except (DataError, ValueError) as e:
+        raise CLIError(str(e).splitlines()[0]) from None
     counts = meta.get("counts", {})
     print(f"wrote {args.out}: " + ", ".join(f"{k} {v}" for k, v in counts.items()))
     return 0
@@ -219,8 +263,8 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     s.add_argument("--plot", metavar="FILE", help="draw the driven path over the map to a PNG")
     s.set_defaults(func=cmd_drive)
 
-    s = sub.add_parser("collect", help="record autopilot demonstrations (x, y) as shards")
-    s.add_argument("--episodes", type=int, required=True)
+    s = sub.add_parser("collect", help="record autopilot demonstrations (x, y) as shards; DAgger with --learner")
+    s.add_argument("--episodes", type=int, default=None, help="episodes to drive (per iteration with --iterations)")
     s.add_argument("--workers", type=int, default=1)
     s.add_argument("--out", required=True, help="output folder (resumable: finished shards are skipped)")
     s.add_argument("--seed", type=int, default=0)
@@ -228,6 +272,13 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     s.add_argument("--val-fraction", type=float, default=0.1, help="share of episodes held out for validation")
     s.add_argument("--perturb", type=float, default=0.0, help="steering perturbations per second (DART-style recovery data; samples keep only clean-expert futures; default 0)")
     s.add_argument("--perturb-accel", type=float, default=0.0, metavar="RATE", help="throttle perturbations per second: 1-2.5 s of +1-2 m/s2 on the expert's acceleration, so the car closes in on leaders too fast and the clean expert's braking is recorded (samples keep only clean-expert futures; default 0)")
+    s.add_argument("--episode-offset", type=int, default=0, metavar="N", help="stored episode ids start at N (unique ids for --aggregate; default 0)")
+    s.add_argument("--learner", metavar="FILE", help="DAgger: this dim/ensemble checkpoint drives (mixed with the autopilot by --beta) and the autopilot labels the states it visits with forked clean 4 s futures")
+    s.add_argument("--learner-agent", default="", metavar="NAME", help="the learned agent that drives (default: dim for a dim checkpoint, rip-wcm for an ensemble)")
+    s.add_argument("--beta", default="0.5", metavar="B[,B2...]", help="probability that the autopilot drives each decision interval; one per iteration, the last repeated (default %(default)s)")
+    s.add_argument("--label-every", type=int, default=2, metavar="N", help="label every N-th decision with a forked autopilot future (default %(default)s)")
+    s.add_argument("--iterations", type=int, default=None, metavar="N", help="DAgger rounds: collect with the learner, aggregate with --aggregate BASE and the earlier rounds, retrain the learner (its checkpoint's recipe); OUT/iter-i/{new,data,learner.pt}")
+    s.add_argument("--aggregate", nargs="+", metavar="DIR", help="without --learner: join these complete collections into --out (hashed as one dataset); with --iterations: the base data")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_collect)
 

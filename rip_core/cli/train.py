@@ -16,7 +16,7 @@ from .flags import Flag, add_config_flags, config_values
 
 #: rip train's options, one per TrainConfig field they set
 FLAGS: tuple[Flag, ...] = (
-    Flag("kind", "ensemble: K imitative models on bootstrap resamples (RIP); dim: one imitative model on all the data (DIM); dropout: one model with MC dropout; cil: CIL baseline (default %(default)s)"),
+    Flag("kind", "ensemble: K imitative models (RIP; their data: --members-recipe); dim: one imitative model on all the data (DIM); dropout: one model with MC dropout; cil: CIL baseline (default %(default)s)"),
     Flag("members", "ensemble members K (MC-dropout passes for --kind dropout; default %(default)s)", metavar="K"),
     Flag("epochs", "maximum epochs, one pass of N samples per member (default %(default)s)"),
     Flag("batch_size", "samples per member per step (default %(default)s)"),
@@ -27,6 +27,7 @@ FLAGS: tuple[Flag, ...] = (
     Flag("max_samples", "train on at most N samples (a seeded random subset)", metavar="N"),
     Flag("num_threads", "torch CPU threads (default %(default)s; 0 = torch's choice). On a busy machine run with OMP_WAIT_POLICY=PASSIVE in the environment or use --threads 1: spinning OpenMP threads slow training several-fold there", name="--threads", metavar="THREADS"),
     Flag("dropout", "dropout p for --kind dropout (default %(default)s)"),
+    Flag("members_recipe", "the ensemble members' data: bootstrap (the paper's Alg. 1: each member its own resample of the episodes) or full (every member all the data, differing only in initialisation and batch order: deep ensembles; default %(default)s)", choices=("bootstrap", "full")),
     Flag("bootstrap", "what the ensemble's bootstrap resamples: whole episodes or single frames (default %(default)s)", choices=("episode", "frame")),
     Flag("cil_speed_weight", "weight of the CIL speed-prediction loss (default %(default)s)"),
     Flag("cil_perturb", "share of each CIL batch trained from a shifted and turned ego pose with a plan back to the expert's path (recovery augmentation; default %(default)s; 0 = off)"),
@@ -54,8 +55,11 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     from ..learn.train import TrainConfig
 
     p = parser
-    p.add_argument("--data", required=True, metavar="DIR", help="demonstrations folder written by `rip collect` (train/ and val/ splits)")
+    p.add_argument("--data", metavar="DIR", help="demonstrations folder written by `rip collect` (train/ and val/ splits); required unless --join or --member-of")
     p.add_argument("--out", required=True, metavar="FILE", help="checkpoint to write (e.g. models/ensemble.pt)")
+    p.add_argument("--join", nargs="+", metavar="FILE", help="no training: stack the members of these dim/ensemble checkpoints (same data and normalisation) into one ensemble")
+    p.add_argument("--member-of", metavar="FILE", help="no training: write member --member of this ensemble as a dim checkpoint")
+    p.add_argument("--member", type=int, default=0, metavar="K", help="the member --member-of extracts (default %(default)s)")
     add_config_flags(p, TrainConfig, [dataclasses.replace(f, choices=KINDS) if f.field == "kind" else f for f in FLAGS])
     p.add_argument("--model", action="append", type=_override, default=[], metavar="KEY=VALUE", help="override a model setting, e.g. --model hidden=128 (repeatable)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
@@ -74,20 +78,32 @@ def run_from_args(args: argparse.Namespace) -> int:
     """Run ``rip train`` from parsed arguments -> exit code (0 ok, 2 bad input, one line on stderr)."""
     from ..learn.checkpoint import CheckpointError
     from ..learn.data import DataError
-    from ..learn.train import train
+    from ..learn.train import extract_member, join_members, train
 
     try:
-        config = config_from_args(args)
-        summary = train(args.data, args.out, config, progress=not args.quiet)
+        if args.join and args.member_of:
+            raise ValueError("--join and --member-of are two different commands; give one")
+        if args.join:
+            summary = join_members(args.join, args.out)
+        elif args.member_of:
+            summary = extract_member(args.member_of, args.member, args.out)
+        else:
+            if not args.data:
+                raise ValueError("--data DIR is required (or --join FILES / --member-of FILE)")
+            config = config_from_args(args)
+            summary = train(args.data, args.out, config, progress=not args.quiet)
     except (DataError, CheckpointError, ValueError, TypeError) as e:
         print(f"rip train: error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
         return 2
     if args.json:
         print(json.dumps(summary))
+    elif args.join or args.member_of:
+        vals = ", ".join("-" if v is None else f"{v:.4f}" for v in summary["best_val_per_member"])
+        print(f"wrote {summary['checkpoint']}: {summary['kind']} K={summary['members']} (members' best val {summary['val_metric']}: {vals}), data {str(summary['data_hash'])[:12]}")
     else:
         metric = summary["val_metric"]
         print(
-            f"wrote {summary['checkpoint']}: {summary['kind']} K={summary['members']}, "
+            f"wrote {summary['checkpoint']}: {summary['recipe']} K={summary['members']}, "
             f"best val {metric} {summary['best_val']:.4f} (epoch {summary['best_epoch']}; untrained {summary['initial_val']:.4f}), "
             f"{summary['epochs_run']} epochs ({summary['stopped']}) in {summary['seconds']:.1f} s, "
             f"{summary['n_train']} train / {summary['n_val']} val samples"

@@ -50,6 +50,7 @@ from __future__ import annotations
 from ..errors import RipError
 
 import concurrent.futures as cf
+import copy
 import hashlib
 import json
 import multiprocessing as mp
@@ -58,6 +59,7 @@ import time
 import warnings
 import zipfile
 import zlib
+import dataclasses
 from dataclasses import asdict, dataclass, fields
 from importlib import metadata as importlib_metadata
 from pathlib import Path
@@ -158,6 +160,21 @@ def _encode_episode(ep: Episode, episode_index: int, task: str) -> dict[str, np.
         span = int(round(ep.cfg.horizon_s * ep.world.config.sim_hz))
         ok = [j for j, d in enumerate(keep) if not any(k in noisy for k in range(ep.decision_steps[d], ep.decision_steps[d] + span))]
         keep, y = [keep[j] for j in ok], y[ok]
+    return _encode_samples(ep, keep, y, episode_index, task)
+
+
+def _encode_learner_episode(ep: Episode, episode_index: int, task: str) -> dict[str, np.ndarray]:
+    """DAgger samples: the learner-visited decisions the ``DAggerDriver`` labelled with a
+    clean-expert future forked from that state."""
+    labels = ep.agent.labels  # {decision index: y [T, 2]}
+    keep = sorted(labels)
+    y = np.array([labels[d] for d in keep], dtype=np.float32).reshape(len(keep), ep.cfg.plan_steps, 2)
+    return _encode_samples(ep, keep, y, episode_index, task)
+
+
+def _encode_samples(ep: Episode, keep: list[int], y: np.ndarray, episode_index: int, task: str) -> dict[str, np.ndarray]:
+    """The shard arrays of ``ep``'s decisions ``keep`` (indices into its decision steps)
+    labelled ``y [D, T, 2]``."""
     obs = [ep.observations[d] for d in keep]
     n = len(obs)
     if n:
@@ -303,6 +320,168 @@ def _arrays_to_demos(parts: list[dict[str, np.ndarray]], obs_cfg: dict, horizon:
 
 
 # ---------------------------------------------------------------------------------------
+# DAgger: the learner drives, the autopilot labels
+# ---------------------------------------------------------------------------------------
+#: the fork's label is dropped when its autopilot commits one of these (not a clean future)
+_FORK_FAILURES = ("collision", "offroad")
+
+
+@dataclass
+class LearnerConfig:
+    """The learner of a DAgger collection (Ross et al. 2011): who drives, how the states it
+    visits are labelled.
+
+    Attributes:
+        checkpoint: the learner's model (a ``dim`` or ``ensemble`` checkpoint).
+        agent: the learned agent that drives (``dim``, ``rip-wcm``, ...); "" picks ``dim``
+            for a dim checkpoint and ``rip-wcm`` for an ensemble.
+        beta: probability that the autopilot, not the learner, drives each decision
+            interval (0.2 s): the mixture policy beta pi* + (1 - beta) pi_hat.
+        label_every: label every this-many-th decision. A label forks the world at that
+            state and lets a copy of the autopilot drive the whole horizon (4 s): the
+            label is that clean-expert future (dropped if the copy collides, leaves the
+            road or the episode ends within it).
+        planner: the learner's planner (``rip_core.names.PLANNER_NAMES``).
+    """
+
+    checkpoint: str
+    agent: str = ""
+    beta: float = 0.5
+    label_every: int = 2
+    planner: str = "gradient"
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= float(self.beta) <= 1.0:
+            raise ValueError(f"beta is a probability, in [0, 1]; got {self.beta}")
+        if int(self.label_every) < 1:
+            raise ValueError(f"label_every must be at least 1, got {self.label_every}")
+
+
+def _file_sha256(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+class DAggerDriver:
+    """DAgger's mixture policy as a switching agent (``rip_core.loop.types``).
+
+    At every decision the learner plans; with probability ``beta`` the autopilot drives
+    until the next decision, otherwise the Tracker follows the learner's plan. The
+    autopilot is asked for its action at EVERY control step (its gap keeping and yielding
+    keep their state along the driven trajectory), and that action drives when it is its
+    turn. Every ``label_every``-th decision forks the world (``copy_world``) with a copy
+    of the autopilot, which then drives the horizon alone; its positions, in the frame of
+    the decision, are the label. So every label is a clean-expert future from a state the
+    mixture visited, and the autopilot is the only labeller.
+
+    ``labels``: {decision index: y [T, 2]}; ``stats``: forks, labels, fork seconds, the
+    decisions each driver drove.
+    """
+
+    kind = "switching"
+    name = "dagger"
+
+    def __init__(self, learner: Any, autopilot: Autopilot, beta: float, label_every: int, offsets: Sequence[int]) -> None:
+        self.learner = learner
+        self.autopilot = autopilot
+        self.beta = float(beta)
+        self.label_every = int(label_every)
+        self.offsets = [int(o) for o in offsets]  # control steps from a decision to each label position
+        self.world = None
+        self.tau = None
+        self.model_version = 0
+        self.queried = False
+        self.reset(None)
+
+    def reset(self, world) -> None:
+        self.world = world
+        seed = 0 if world is None or world.seed is None else int(world.seed)
+        self.learner.reset(world, seed=seed)
+        self.autopilot.reset(world)
+        self.rng = np.random.default_rng([seed, 15485863])
+        self.labels: dict[int, np.ndarray] = {}
+        self.stats = {"forks": 0, "labels": 0, "fork_s": 0.0, "learner_decisions": 0, "expert_decisions": 0}
+        self.decision = -1
+        self.follow_plan = True
+        self.driver = "rip"
+        self._next = self.autopilot.control(world) if world is not None else (0.0, 0.0)
+
+    def plan(self, observation):
+        self.decision += 1
+        if self.decision % self.label_every == 0:
+            self._label(self.decision)
+        result = self.learner.plan(observation)
+        self.follow_plan = bool(self.rng.random() >= self.beta)
+        self.driver = "rip" if self.follow_plan else "autopilot"
+        self.stats["learner_decisions" if self.follow_plan else "expert_decisions"] += 1
+        return result
+
+    def control(self, world) -> tuple[float, float]:
+        return self._next
+
+    def observe_step(self, episode, record) -> None:
+        self._next = self.autopilot.control(self.world)  # the expert's action in the state now reached
+
+    def _label(self, decision: int) -> None:
+        from ..bench.tracking import copy_world
+        from ..world.geometry import world_to_ego
+
+        t0 = time.perf_counter()
+        self.stats["forks"] += 1
+        sim = copy_world(self.world)
+        ap = copy.deepcopy(self.autopilot)  # as after its call in this state, whose action is _next
+        p0, h0 = sim.ego.position.copy(), float(sim.ego.heading)
+        want = set(self.offsets)
+        pts = []
+        action = self._next
+        for k in range(1, self.offsets[-1] + 1):
+            if sim.done:
+                break
+            if k > 1:
+                action = ap.control(sim)
+            info = sim.step(*action)
+            if any(i.kind in _FORK_FAILURES for i in info.new_infractions):
+                break
+            if k in want:
+                pts.append(sim.ego.position.copy())
+        self.stats["fork_s"] += time.perf_counter() - t0
+        if len(pts) == len(self.offsets):
+            self.labels[decision] = world_to_ego(np.array(pts), p0, h0).astype(np.float32)
+            self.stats["labels"] += 1
+
+
+def _learner_config_dict(learner: LearnerConfig | None) -> dict | None:
+    if learner is None:
+        return None
+    path = Path(learner.checkpoint)
+    if not path.is_file():
+        raise DataError(f"{path}: no such learner checkpoint")
+    return {**asdict(learner), "checkpoint": str(path), "sha256": _file_sha256(path)}
+
+
+def _learner_driver(job: dict, ep_cfg: EpisodeConfig, world_config: WorldConfig, cache: dict):
+    """The shard's ``DAggerDriver`` and Tracker (the learner loaded once per shard)."""
+    if "driver" not in cache:
+        import torch
+
+        torch.set_num_threads(1)
+        from ..agents import AgentSpec, build_agent
+        from ..learn.checkpoint import load_model
+
+        lc = job["learner"]
+        model = load_model(lc["checkpoint"])
+        name = lc["agent"] or ("dim" if model.kind == "dim" else "rip-wcm")
+        agent, tracker = build_agent(AgentSpec(name, checkpoint=lc["checkpoint"], planner=lc["planner"]), model)
+        spacing = ep_cfg.horizon_s / ep_cfg.plan_steps
+        offsets = np.round(np.arange(1, ep_cfg.plan_steps + 1) * spacing * world_config.sim_hz).astype(int)
+        cache["driver"] = (DAggerDriver(agent, Autopilot(job["autopilot"]), lc["beta"], lc["label_every"], offsets), tracker)
+    return cache["driver"]
+
+
+# ---------------------------------------------------------------------------------------
 # Collection
 # ---------------------------------------------------------------------------------------
 def _resolve_tasks(tasks) -> list[str]:
@@ -346,10 +525,16 @@ def _versions() -> dict:
     return out
 
 
-def _make_config(episodes, seed, tasks, val_fraction, episodes_per_shard, world_config: WorldConfig, episode_config: EpisodeConfig, autopilot: AutopilotConfig) -> dict:
+def _make_config(episodes, seed, tasks, val_fraction, episodes_per_shard, world_config: WorldConfig, episode_config: EpisodeConfig, autopilot: AutopilotConfig, learner: dict | None = None, episode_offset: int = 0) -> dict:
+    extra: dict[str, Any] = {}  # only what is set, so plain autopilot collections keep their config (and hash)
+    if learner is not None:
+        extra["learner"] = learner
+    if episode_offset:
+        extra["episode_offset"] = int(episode_offset)
     return json.loads(
         json.dumps(
             {
+                **extra,
                 "format_version": FORMAT_VERSION,
                 "episodes": int(episodes),
                 "seed": int(seed),
@@ -372,6 +557,7 @@ def _make_config(episodes, seed, tasks, val_fraction, episodes_per_shard, world_
 
 def _plan(config: dict) -> dict[str, list[dict]]:
     n, tasks = config["episodes"], config["tasks"]
+    offset = int(config.get("episode_offset", 0))  # stored episode ids start here (unique in an aggregate)
     seeds = [episode_seed(config["seed"], i) for i in range(n)]
     splits = split_episodes(seeds, config["val_fraction"])
     plan: dict[str, list[dict]] = {}
@@ -382,7 +568,7 @@ def _plan(config: dict) -> dict[str, list[dict]]:
             {
                 "file": f"{split}/shard-{j // k:05d}.npz",
                 "index": j // k,
-                "episodes": idx[j : j + k],
+                "episodes": [offset + i for i in idx[j : j + k]],
                 "seeds": [seeds[i] for i in idx[j : j + k]],
                 "tasks": [tasks[i % len(tasks)] for i in idx[j : j + k]],
             }
@@ -398,13 +584,22 @@ def _collect_shard(job: dict, on_episode: Callable[[], None] | None = None) -> d
     world_config: WorldConfig = job["world_config"]
     ep_cfg = EpisodeConfig(**{**asdict(job["episode_config"]), "record_observations": True})
     parts, summaries = [], []
+    cache: dict = {}
     for i, s, task in zip(job["episodes"], job["seeds"], job["tasks"]):
         t0 = time.perf_counter()
-        ep = Episode(task, Autopilot(job["autopilot"]), seed=s, world_config=world_config, config=ep_cfg)
-        summ = ep.run()
-        arr = _encode_episode(ep, i, task)
+        if job.get("learner"):
+            driver, tracker = _learner_driver(job, ep_cfg, world_config, cache)
+            ep = Episode(task, driver, seed=s, world_config=world_config, config=ep_cfg, tracker=tracker)
+            summ = ep.run()
+            arr = _encode_learner_episode(ep, i, task)
+            extra = {"learner": {k: (round(v, 3) if isinstance(v, float) else v) for k, v in driver.stats.items()}}
+        else:
+            ep = Episode(task, Autopilot(job["autopilot"]), seed=s, world_config=world_config, config=ep_cfg)
+            summ = ep.run()
+            arr = _encode_episode(ep, i, task)
+            extra = {}
         parts.append(arr)
-        summaries.append({"episode": i, "seed": s, "task": task, "split": job["split"], "samples": int(len(arr["y"])), "decisions": len(ep.decision_steps), "success": summ["success"], "infractions": summ["infractions"], "infractions_by_kind": summ["infractions_by_kind"], "duration_s": summ["duration_s"], "progress": summ["progress"], "wall_s": round(time.perf_counter() - t0, 3)})
+        summaries.append({"episode": i, "seed": s, "task": task, "split": job["split"], "samples": int(len(arr["y"])), "decisions": len(ep.decision_steps), "success": summ["success"], "infractions": summ["infractions"], "infractions_by_kind": summ["infractions_by_kind"], "duration_s": summ["duration_s"], "progress": summ["progress"], "wall_s": round(time.perf_counter() - t0, 3), **extra})
         del ep
         if on_episode is not None:
             on_episode()
@@ -436,8 +631,14 @@ def _read_meta(out: Path) -> dict:
         raise DataError(f"{p}: unreadable meta.json ({_one_line(e)})") from None
 
 
-def collect(out_dir, episodes, workers=1, seed=0, tasks=("ripdash/Town-v0",), val_fraction=0.1, episodes_per_shard=4, progress=True, *, world_config: WorldConfig | None = None, episode_config: EpisodeConfig | None = None, autopilot: AutopilotConfig | None = None, mp_context: str | None = None) -> dict:
+def collect(out_dir, episodes, workers=1, seed=0, tasks=("ripdash/Town-v0",), val_fraction=0.1, episodes_per_shard=4, progress=True, *, world_config: WorldConfig | None = None, episode_config: EpisodeConfig | None = None, autopilot: AutopilotConfig | None = None, mp_context: str | None = None, learner: LearnerConfig | None = None, episode_offset: int = 0) -> dict:
     """Let the autopilot drive ``episodes`` episodes and store the demonstrations.
+
+    ``learner`` (DAgger): the learned planner drives instead, mixed with the autopilot
+    by ``learner.beta`` (``DAggerDriver``), and the samples are the visited decisions
+    labelled with forked clean-autopilot futures; the learner's file and sha256 are part
+    of the config. ``episode_offset``: the stored episode ids start there, so that
+    collections can be aggregated (``aggregate``) with unique ids.
 
     ``tasks``: task ids (or a selector string such as "ood"), cycled over episodes.
     ``workers > 1`` collects shards in a process pool, one shard per task; the
@@ -457,7 +658,15 @@ def collect(out_dir, episodes, workers=1, seed=0, tasks=("ripdash/Town-v0",), va
     world_config = world_config or WorldConfig()
     episode_config = episode_config or EpisodeConfig()
     autopilot = autopilot or AutopilotConfig()
-    config = _make_config(episodes, seed, tasks, val_fraction, episodes_per_shard, world_config, episode_config, autopilot)
+    if int(episode_offset) < 0:
+        raise ValueError(f"episode_offset must be >= 0, got {episode_offset}")
+    if learner is not None:
+        if any(get_task(t).ood for t in tasks):
+            raise ValueError("a learner collection trains models: Town tasks only, not OOD tasks")
+        if autopilot.perturb_rate > 0 or autopilot.perturb_accel_rate > 0:
+            raise ValueError("a learner collection labels with the clean autopilot: no perturbations")
+    learner_dict = _learner_config_dict(learner)
+    config = _make_config(episodes, seed, tasks, val_fraction, episodes_per_shard, world_config, episode_config, autopilot, learner_dict, episode_offset)
     chash = _config_hash(config)
     out = Path(out_dir)
     meta_path = out / META_NAME
@@ -505,7 +714,7 @@ def collect(out_dir, episodes, workers=1, seed=0, tasks=("ripdash/Town-v0",), va
                     continue
                 except DataError as e:
                     warnings.warn(f"re-collecting: {e}", stacklevel=2)
-            todo.append({**sh, "split": split, "out_dir": str(out), "config_hash": chash, "world_config": world_config, "episode_config": episode_config, "autopilot": autopilot})
+            todo.append({**sh, "split": split, "out_dir": str(out), "config_hash": chash, "world_config": world_config, "episode_config": episode_config, "autopilot": autopilot, "learner": learner_dict})
 
     from tqdm.auto import tqdm
 
@@ -516,7 +725,8 @@ def collect(out_dir, episodes, workers=1, seed=0, tasks=("ripdash/Town-v0",), va
             for job in todo:
                 headers[job["file"]] = _collect_shard(job, on_episode=lambda: bar.update(1))
         else:
-            ctx = mp.get_context(mp_context or ("fork" if "fork" in mp.get_all_start_methods() else "spawn"))
+            # a learner loads torch in the workers: spawned ones, never forks of a process that may hold torch's threads
+            ctx = mp.get_context(mp_context or ("fork" if "fork" in mp.get_all_start_methods() and learner is None else "spawn"))
             with cf.ProcessPoolExecutor(max_workers=min(int(workers), len(todo)), mp_context=ctx) as pool:
                 futs = {pool.submit(_collect_shard, job): job for job in todo}
                 try:
@@ -565,6 +775,7 @@ def collect(out_dir, episodes, workers=1, seed=0, tasks=("ripdash/Town-v0",), va
                 "samples_per_episode": round(n_all / len(per_episode), 2),
                 "success_rate": round(sum(s["success"] for s in per_episode) / len(per_episode), 4),
                 "wall_s_per_episode": round(sum(s["wall_s"] for s in per_episode) / len(per_episode), 3),
+                **({"learner": _learner_stats(per_episode)} if learner is not None else {}),
             },
             "last_run": {
                 "collected_shards": len(todo),
@@ -577,6 +788,182 @@ def collect(out_dir, episodes, workers=1, seed=0, tasks=("ripdash/Town-v0",), va
     )
     _write_json(meta_path, meta)
     return meta
+
+
+def _learner_stats(per_episode: list[dict]) -> dict:
+    """A learner collection's totals: forks and kept labels, the share of decisions the
+    learner drove, and the labels' cost (fork seconds against the episodes' wall time)."""
+    tot = {k: sum(s["learner"][k] for s in per_episode) for k in ("forks", "labels", "fork_s", "learner_decisions", "expert_decisions")}
+    wall = sum(s["wall_s"] for s in per_episode)
+    dec = tot["learner_decisions"] + tot["expert_decisions"]
+    return {
+        **{k: (round(v, 3) if isinstance(v, float) else v) for k, v in tot.items()},
+        "learner_share": round(tot["learner_decisions"] / max(dec, 1), 4),
+        "labels_kept": round(tot["labels"] / max(tot["forks"], 1), 4),
+        "fork_share_of_wall": round(tot["fork_s"] / max(wall, 1e-9), 4),
+        "learner_success_rate": round(sum(s["success"] for s in per_episode) / len(per_episode), 4),
+    }
+
+
+# ---------------------------------------------------------------------------------------
+# Aggregation (DAgger's D <- D u D_i)
+# ---------------------------------------------------------------------------------------
+#: the config fields every part of an aggregate must share (what the arrays mean)
+_SHAPE_KEYS = ("format_version", "obs", "T", "horizon_s", "spacing_s", "decision_hz")
+
+
+def aggregate(out_dir, sources: Sequence[Any]) -> dict:
+    """D = the union of complete training collections ``sources`` (``rip collect`` outputs or
+    earlier aggregates), written to ``out_dir`` as one demonstrations folder: every shard
+    hard-linked (copied where links fail), train shards then val shards in source order,
+    each keeping the config hash it was collected under. ``dataset_hash`` is computed as for
+    a collection (over the shards' content hashes), so it names the union. The parts must
+    agree on the observation and horizon, hold training (not OOD) data and carry distinct
+    episode ids and seeds (collect the later ones with another seed and an
+    ``episode_offset``). Rerunning with the same sources rebuilds the same folder.
+    Returns the meta (also ``out_dir/meta.json``)."""
+    if len(sources) < 1:
+        raise ValueError("aggregate needs at least one source collection")
+    out = Path(out_dir)
+    metas = []
+    for src in sources:
+        m = load_meta(src)
+        if not m.get("complete"):
+            raise DataError(f"{Path(src) / META_NAME}: collection is incomplete; finish it before aggregating")
+        if m.get("purpose", "train") != "train":
+            raise DataError(f"{Path(src) / META_NAME}: {m.get('purpose')!r} data cannot be aggregated into training data")
+        metas.append(m)
+    first = metas[0]["config"]
+    for src, m in zip(sources, metas):
+        diff = [k for k in _SHAPE_KEYS if m["config"].get(k) != first.get(k)]
+        if diff:
+            raise DataError(f"{Path(src) / META_NAME}: differs from {sources[0]} in {', '.join(diff)}; cannot aggregate")
+    ids: dict[int, str] = {}
+    seeds: dict[int, str] = {}
+    for src, m in zip(sources, metas):
+        for e in m.get("episodes", []):
+            for table, key in ((ids, int(e["episode"])), (seeds, int(e["seed"]))):
+                if key in table:
+                    what = "episode id" if table is ids else "episode seed"
+                    raise DataError(f"{src}: {what} {key} is also in {table[key]}; collect with another --seed and --episode-offset")
+                table[key] = str(src)
+    config = {
+        **{k: first.get(k) for k in _SHAPE_KEYS},
+        "aggregate_of": [{"dir": str(src), "dataset_hash": m.get("dataset_hash"), "config_hash": m.get("config_hash")} for src, m in zip(sources, metas)],
+    }
+    chash = _config_hash(config)
+    if (out / META_NAME).exists():
+        old = _read_meta(out)
+        if old.get("config") != config:
+            raise DataError(f"{out / META_NAME}: holds other data than this aggregate; use another out_dir")
+    shards: dict[str, list[dict]] = {s: [] for s in SPLITS}
+    hashes, counts, episodes = [], {}, []
+    for split in SPLITS:
+        (out / split).mkdir(parents=True, exist_ok=True)
+        n_samples, n_eps = 0, 0
+        for j, (src, m) in enumerate(zip(sources, metas)):
+            for sh in m["shards"][split]:
+                name = f"{split}/part{j:02d}-{Path(sh['file']).name}"
+                target, origin = out / name, Path(src) / sh["file"]
+                if target.exists():
+                    target.unlink()
+                try:
+                    os.link(origin, target)
+                except OSError:
+                    _atomic_write_bytes(target, lambda f, o=origin: f.write(o.read_bytes()))
+                shards[split].append({**sh, "file": name, "config_hash": sh.get("config_hash", m["config_hash"]), "part": j})
+                hashes.append(sh["content_hash"])
+                n_samples += int(sh["samples"])
+                n_eps += len(sh["episodes"])
+        counts[split] = {"episodes": n_eps, "shards": len(shards[split]), "samples": n_samples}
+    for j, m in enumerate(metas):
+        episodes += [{**e, "part": j} for e in m.get("episodes", [])]
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "purpose": "train",
+        "config": config,
+        "config_hash": chash,
+        "versions": _versions(),
+        "complete": True,
+        "shards": shards,
+        "counts": counts,
+        "episodes": sorted(episodes, key=lambda e: e["episode"]),
+        "dataset_hash": hashlib.sha256("".join(hashes).encode()).hexdigest(),
+        "stats": {"samples": sum(c["samples"] for c in counts.values()), "parts": [{"dir": str(src), "samples": sum(c["samples"] for c in m["counts"].values())} for src, m in zip(sources, metas)]},
+    }
+    _write_json(out / META_NAME, meta)
+    return meta
+
+
+def dagger(out_dir, base, learner: LearnerConfig, iterations: int, episodes: int, betas: Sequence[float], seed: int = 1, workers: int = 1, tasks=("ripdash/Town-v0",), progress: bool = True, train_threads: int = 1) -> list[dict]:
+    """DAgger (Ross et al. 2011): ``iterations`` rounds of (1) ``episodes`` episodes driven
+    by the current learner mixed with the autopilot (beta of round i: ``betas[i-1]``, the
+    last one repeated), labelled by forked autopilot futures, collected with seed
+    ``seed + i - 1`` into ``out_dir/iter-i/new`` (all training episodes: the validation
+    split stays the base's expert episodes, so every round's validation NLL is measured
+    on the same held-out data); (2) ``out_dir/iter-i/data`` = ``base`` + every round's
+    new data so far (``aggregate``, hashed); (3) ``out_dir/iter-i/learner.pt``, the
+    learner retrained on it with the training config its first checkpoint recorded.
+    Resumable: finished collections and a learner whose data hash matches are kept.
+    Returns one summary per round (also in ``out_dir/dagger.json``)."""
+    from .checkpoint import load_checkpoint
+    from .train import TrainConfig, train
+
+    if int(iterations) < 1:
+        raise ValueError(f"iterations must be at least 1, got {iterations}")
+    if not betas:
+        raise ValueError("betas: give at least one")
+    out = Path(out_dir)
+    base_meta = load_meta(base)
+    if base_meta.get("purpose", "train") != "train":
+        raise DataError(f"{base}: {base_meta.get('purpose')!r} data cannot be DAgger's base")
+    _, ck_meta = load_checkpoint(learner.checkpoint)
+    train_config = dict(ck_meta.get("train_config") or {})
+    if not train_config:
+        raise DataError(f"{learner.checkpoint}: records no training config to retrain the learner with")
+    train_config["num_threads"] = int(train_threads)
+    offset = 1 + max((int(e["episode"]) for e in base_meta.get("episodes", [])), default=-1)
+    parts, rounds, ck = [Path(base)], [], str(learner.checkpoint)
+    for i in range(1, int(iterations) + 1):
+        beta = float(betas[min(i, len(betas)) - 1])
+        new_dir = out / f"iter-{i}" / "new"
+        lc = dataclasses.replace(learner, checkpoint=ck, beta=beta)
+        m_new = collect(new_dir, episodes, workers=workers, seed=seed + i - 1, tasks=tasks, val_fraction=0.0, progress=progress, learner=lc, episode_offset=offset)
+        offset += int(episodes)
+        parts.append(new_dir)
+        data_dir = out / f"iter-{i}" / "data"
+        m_agg = aggregate(data_dir, parts)
+        ck_next = out / f"iter-{i}" / "learner.pt"
+        summary = None
+        if ck_next.exists():
+            try:
+                _, old = load_checkpoint(ck_next)
+                if old.get("data_hash") == m_agg["dataset_hash"]:
+                    summary = old.get("summary")
+            except RipError:
+                summary = None
+        if summary is None:
+            summary = train(data_dir, ck_next, TrainConfig.from_dict(train_config), progress=progress)
+        rounds.append(
+            {
+                "iteration": i,
+                "beta": beta,
+                "learner": ck,
+                "learner_sha256": m_new["config"]["learner"]["sha256"],
+                "new": str(new_dir),
+                "new_samples": m_new["counts"]["train"]["samples"],
+                "new_stats": m_new["stats"].get("learner"),
+                "data": str(data_dir),
+                "dataset_hash": m_agg["dataset_hash"],
+                "samples": m_agg["counts"],
+                "model": str(ck_next),
+                "best_val": summary.get("best_val"),
+                "best_val_per_member": summary.get("best_val_per_member"),
+            }
+        )
+        _write_json(out / "dagger.json", {"base": str(base), "base_dataset_hash": base_meta.get("dataset_hash"), "first_learner": str(learner.checkpoint), "rounds": rounds})
+        ck = str(ck_next)
+    return rounds
 
 
 # ---------------------------------------------------------------------------------------
@@ -615,7 +1002,8 @@ def _iter_raw(data_dir, split: str, skip_bad: bool) -> Iterator[tuple[Path, dict
         for sh in meta["shards"][s]:
             path = d / sh["file"]
             try:
-                header, arrays = _read_shard(path, {"config_hash": meta["config_hash"], "content_hash": sh.get("content_hash"), "seeds": sh["seeds"]})
+                # an aggregate's shards keep the config hash of the collection they came from
+                header, arrays = _read_shard(path, {"config_hash": sh.get("config_hash", meta["config_hash"]), "content_hash": sh.get("content_hash"), "seeds": sh["seeds"]})
             except DataError as e:
                 if not skip_bad:
                     raise

@@ -5,16 +5,24 @@ Reads top to bottom:
 1. ``TrainConfig``        one config for a training run (kind, K, epochs, optimiser, ...).
 2. Data                   demonstrations -> torch tensors once; ego standardised with the
                           training mean/std (``EgoNormaliser``, stored in the checkpoint).
-3. ``fit``                the loop. Deep ensemble: member k trains on its own bootstrap
-                          resample D_k of D (Alg. 1 line 3; whole EPISODES are resampled,
-                          not frames), ALL K members in one batched forward/backward pass
-                          with one Adam over the stacked parameters, by MLE (Eq. mle,
-                          Alg. 1 line 4). DIM: ONE imitative model on all of D (no
-                          bootstrap; the fused K = 1 ensemble code). MC dropout: one model
-                          with dropout p, by NLL. CIL (``baselines``): command-branched
-                          regression, L1, plus the speed branch.
-                          Validation each epoch; early stopping keeps the best weights
-                          (per member for the ensemble: K separate runs would do the same).
+3. ``fit``                the loop. Deep ensemble, two member recipes
+                          (``members_recipe``): "bootstrap", the paper's Alg. 1 (member k
+                          trains on its own bootstrap resample D_k of D, line 3; whole
+                          EPISODES are resampled, not frames), or "full" (every member on
+                          all of D, members differing only in initialisation and batch
+                          order: deep ensembles, Lakshminarayanan et al. 2017). ALL K
+                          members train in one batched forward/backward pass with one
+                          Adam over the stacked parameters, by MLE (Eq. mle, Alg. 1 line
+                          4). DIM: ONE imitative model on all of D (no bootstrap; the
+                          fused K = 1 ensemble code). MC dropout: one model with dropout
+                          p, by NLL. CIL (``baselines``): command-branched regression,
+                          L1, plus the speed branch.
+                          Validation each epoch; early stopping per member, by DIM's rule:
+                          a member stops once ``patience`` epochs pass without a
+                          validation improvement and keeps the weights of its own best
+                          epoch; the run ends when every member has stopped. K separate
+                          runs would select the same epochs (Adam, the decay and the
+                          losses act per member).
 4. ``train``              data dir (or in-memory (train, val) pair) -> checkpoint + summary,
                           written by ``rip_core.learn.checkpoint.save_checkpoint``.
 
@@ -61,6 +69,9 @@ from .models import (
 Tensor = torch.Tensor
 
 BOOTSTRAP_UNITS = ("episode", "frame")
+#: how the ensemble's members get their data: "bootstrap" (Alg. 1: a resample per member)
+#: or "full" (all of D for every member; deep ensembles)
+MEMBERS_RECIPES = ("bootstrap", "full")
 
 # ---------------------------------------------------------------------------------------
 # 1. Config
@@ -77,6 +88,9 @@ class TrainConfig:
             model with MC dropout) or "cil" (CIL baseline).
         members: K ensemble members; for "dropout" the number of MC passes M used at
             inference (``ModelConfig.mc_samples``); ignored by "dim" and "cil".
+        members_recipe: the ensemble's members' data: "bootstrap" (the paper's Alg. 1: each
+            member its own resample of D, unit ``bootstrap``) or "full" (every member all of
+            D; members differ in initialisation and batch order only). Ensemble kind only.
         bootstrap: the ensemble's resampling unit: "episode" (default: whole episodes with
             replacement, ``bootstrap_episode_indices``) or "frame" (frames, i.i.d.).
         cil_speed_weight: weight of the CIL speed-branch L1 loss (standardised speed).
@@ -88,8 +102,9 @@ class TrainConfig:
         batch_size: samples per member per optimiser step.
         lr: Adam learning rate.
         weight_decay: decoupled (AdamW) weight decay.
-        patience: stop after this many epochs without a val improvement (per member for
-            the ensemble: stop when every member has run out); 0 disables early stopping.
+        patience: a member stops after this many epochs without a val improvement and keeps
+            its best epoch's weights (the run ends when every member has stopped); 0
+            disables early stopping.
         min_delta: an improvement must lower the val loss by more than this.
         grad_clip: clip each member's gradient norm to this (None: no clipping). At the
             default settings NLL gradient norms run at 1e2-1e3, so only a large value is a
@@ -120,6 +135,7 @@ class TrainConfig:
     num_threads: int = 2
     dropout: float = 0.1
     plan_noise: float = 0.1  # m, std of the plan-noise augmentation (0 = off); density kinds only
+    members_recipe: str = "bootstrap"
     bootstrap: str = "episode"
     cil_speed_weight: float = 0.05
     cil_perturb: float = 0.5
@@ -134,6 +150,8 @@ class TrainConfig:
         for name in ("members", "epochs", "batch_size", "val_batch_size"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.members_recipe not in MEMBERS_RECIPES:
+            raise ValueError(f"members_recipe must be one of {', '.join(MEMBERS_RECIPES)}; got {self.members_recipe!r}")
         if self.bootstrap not in BOOTSTRAP_UNITS:
             raise ValueError(f"bootstrap must be one of {', '.join(BOOTSTRAP_UNITS)}; got {self.bootstrap!r}")
         if self.lr < 0 or self.weight_decay < 0 or self.min_delta < 0 or self.cil_speed_weight < 0:
@@ -458,7 +476,10 @@ def _fit(train_demos, val_demos, config: TrainConfig, progress: bool, on_epoch, 
     # included: D itself). The unit is the episode: frames of one episode are nearly
     # copies of each other, so a frame bootstrap gives every member almost the same data.
     unit = None
-    if kind == "ensemble":
+    recipe = config.members_recipe if kind == "ensemble" else None
+    if recipe == "full":  # deep ensembles: all of D for every member, its own order and init
+        rows = torch.arange(N, dtype=torch.int64).unsqueeze(0).expand(K, N).contiguous()
+    elif kind == "ensemble":
         unit = config.bootstrap
         if unit == "episode" and train.episode is None:
             warnings.warn("training data has no episode ids: bootstrapping frames", stacklevel=3)
@@ -471,7 +492,8 @@ def _fit(train_demos, val_demos, config: TrainConfig, progress: bool, on_epoch, 
         rows = torch.arange(N, dtype=torch.int64).unsqueeze(0)
     boot_info = {
         "seed": int(config.seed),
-        "bootstrap": kind == "ensemble",
+        "members_recipe": recipe,
+        "bootstrap": recipe == "bootstrap",
         "unit": unit,
         "n": int(N),
         "sha256": [hashlib.sha256(r.numpy().tobytes()).hexdigest()[:16] for r in rows],
@@ -500,6 +522,7 @@ def _fit(train_demos, val_demos, config: TrainConfig, progress: bool, on_epoch, 
     best_epoch = [0] * K
     best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
     stale = [0] * K
+    stopped_epoch: list[int | None] = [None] * K  # the epoch each member ran out of patience
     stopped = "max_epochs"
 
     for epoch in range(1, config.epochs + 1):
@@ -527,11 +550,15 @@ def _fit(train_demos, val_demos, config: TrainConfig, progress: bool, on_epoch, 
             t_val = time.perf_counter() - t1
             improved = []
             for k in range(K):
+                if stopped_epoch[k] is not None:
+                    continue  # stopped: its best epoch is final, as in a run of its own
                 if math.isfinite(vl[k]) and vl[k] < best_val[k] - config.min_delta:
                     best_val[k], best_epoch[k], stale[k] = vl[k], epoch, 0
                     improved.append(k)
                 else:
                     stale[k] += 1
+                    if config.patience and stale[k] >= config.patience:
+                        stopped_epoch[k] = epoch
             if improved:
                 sd = model.state_dict()
                 for name, v in sd.items():
@@ -546,6 +573,7 @@ def _fit(train_demos, val_demos, config: TrainConfig, progress: bool, on_epoch, 
                 "val": float(np.mean(vl)),
                 "val_per_member": vl,
                 "improved": improved,
+                "stopped": [k for k in range(K) if stopped_epoch[k] == epoch],
                 "seconds": round(t_train, 3),
                 "val_seconds": round(t_val, 3),
             }
@@ -559,7 +587,7 @@ def _fit(train_demos, val_demos, config: TrainConfig, progress: bool, on_epoch, 
             stopped = "diverged"
             warnings.warn(f"training diverged at epoch {epoch} (non-finite loss); keeping the best weights", stacklevel=3)
             break
-        if config.patience and all(s >= config.patience for s in stale):
+        if config.patience and all(e is not None for e in stopped_epoch):
             stopped = "early"
             break
 
@@ -572,6 +600,8 @@ def _fit(train_demos, val_demos, config: TrainConfig, progress: bool, on_epoch, 
         "members": K,
         "best_epoch": max(best_epoch) if K == 1 else int(round(float(np.median(best_epoch)))),
         "best_epoch_per_member": best_epoch,
+        "stopped_epoch_per_member": stopped_epoch,
+        "members_recipe": recipe,
         "best_val": float(np.mean(best_val)),
         "best_val_per_member": [float(v) for v in best_val],
         "initial_val": history[0]["val"],
@@ -594,6 +624,16 @@ def _fit(train_demos, val_demos, config: TrainConfig, progress: bool, on_epoch, 
 # ---------------------------------------------------------------------------------------
 
 
+def recipe_name(config: TrainConfig) -> str:
+    """The training recipe in one line, as recorded in a checkpoint's ``recipe``:
+    ``ensemble/full``, ``ensemble/bootstrap-episode``, ``dim``, ``dropout`` or ``cil``."""
+    if config.kind != "ensemble":
+        return config.kind
+    if config.members_recipe == "full":
+        return "ensemble/full"
+    return f"ensemble/bootstrap-{config.bootstrap}"
+
+
 def train(data, out_path, config: TrainConfig | None = None, progress: bool = True) -> dict[str, Any]:
     """Train on ``data`` (a demonstrations directory, or an in-memory ``(train, val)`` pair)
     and write the checkpoint to ``out_path`` (None: write nothing).
@@ -606,9 +646,10 @@ def train(data, out_path, config: TrainConfig | None = None, progress: bool = Tr
     config = config or TrainConfig()
     train_d, val_d, data_hash, source = load_training_data(data)
     result = fit(train_d, val_d, config, progress=progress)
-    summary = {**result.summary, "data_hash": data_hash, "data": source, "checkpoint": None if out_path is None else str(out_path)}
+    summary = {**result.summary, "recipe": recipe_name(config), "data_hash": data_hash, "data": source, "checkpoint": None if out_path is None else str(out_path)}
     if out_path is not None:
         meta = {
+            "recipe": recipe_name(config),
             "normalisation": result.normaliser.to_dict(),
             "train_config": config.to_dict(),
             "seed": int(config.seed),
@@ -623,7 +664,120 @@ def train(data, out_path, config: TrainConfig | None = None, progress: bool = Tr
     return summary
 
 
+# ---------------------------------------------------------------------------------------
+# 5. Ensembles from single models, single models from ensembles
+# ---------------------------------------------------------------------------------------
+
+
+def _file_sha256(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def join_members(paths: Sequence[Any], out_path) -> dict[str, Any]:
+    """Stack the members of several imitative-model checkpoints (``dim`` or ``ensemble``,
+    e.g. DIMs of several seeds) into one ensemble checkpoint, in the order given
+    (``EnsembleImitativeModel.from_members``). They must share the model config, the ego
+    normalisation (one normaliser serves the whole ensemble) and the data hash. Writes
+    ``out_path``; returns its summary (``members``, ``best_val_per_member``, ``sources``)."""
+    from .checkpoint import CheckpointError, LoadedModel
+    from .models import EnsembleImitativeModel
+
+    if len(paths) < 2:
+        raise ValueError("joining needs at least two checkpoints")
+    loaded = [LoadedModel.from_checkpoint(p) for p in paths]
+    members, best, sources = [], [], []
+    first = loaded[0]
+    for p, m in zip(paths, loaded):
+        if m.kind not in ("dim", "ensemble"):
+            raise CheckpointError(f"{p}: a {m.kind} checkpoint; only dim and ensemble models have members to join")
+        if m.normaliser.to_dict() != first.normaliser.to_dict():
+            raise CheckpointError(f"{p}: its ego normalisation differs from {paths[0]}'s (trained on other data); cannot share one normaliser")
+        if m.meta.get("data_hash") != first.meta.get("data_hash"):
+            raise CheckpointError(f"{p}: trained on data {str(m.meta.get('data_hash'))[:12]}, {paths[0]} on {str(first.meta.get('data_hash'))[:12]}")
+        per = (m.meta.get("summary") or {}).get("best_val_per_member") or [None] * m.num_members
+        for k in range(m.num_members):
+            members.append(m.model.member(k))
+            best.append(per[k] if k < len(per) else None)
+            sources.append({"checkpoint": str(p), "sha256": _file_sha256(p), "member": k, "recipe": m.meta.get("recipe", m.kind)})
+    try:
+        ens = EnsembleImitativeModel.from_members(members)
+    except ValueError as e:
+        raise CheckpointError(f"cannot join {', '.join(map(str, paths))}: {e}") from None
+    ens.eval()
+    recipes = sorted({s["recipe"] for s in sources})
+    finite = [b for b in best if b is not None]
+    summary = {
+        "kind": "ensemble",
+        "members": len(members),
+        "best_val": float(np.mean(finite)) if finite else None,
+        "best_val_per_member": best,
+        "val_metric": (first.meta.get("summary") or {}).get("val_metric", "nll"),
+        "data_hash": first.meta.get("data_hash"),
+        "checkpoint": str(out_path),
+    }
+    meta = {
+        "recipe": "joined(" + ",".join(recipes) + ")",
+        "normalisation": first.normaliser.to_dict(),
+        "train_config": first.meta.get("train_config"),
+        "data_hash": first.meta.get("data_hash"),
+        "data": first.meta.get("data"),
+        "summary": summary,
+        "joined_from": sources,
+        "created_unix": round(time.time(), 3),
+    }
+    save_checkpoint(out_path, ens, meta, kind="ensemble")
+    return {**summary, "sources": sources}
+
+
+def extract_member(path, k: int, out_path) -> dict[str, Any]:
+    """Member ``k`` of an ensemble checkpoint as a ``dim`` checkpoint of its own (one model;
+    the same weights, normalisation and data hash). Writes ``out_path``; returns its summary."""
+    from .checkpoint import CheckpointError, LoadedModel
+    from .models import EnsembleImitativeModel
+
+    m = LoadedModel.from_checkpoint(path)
+    if m.kind != "ensemble":
+        raise CheckpointError(f"{path}: a {m.kind} checkpoint, not an ensemble")
+    if not 0 <= int(k) < m.num_members:
+        raise ValueError(f"member must be in 0..{m.num_members - 1}, got {k}")
+    one = EnsembleImitativeModel.from_members([m.model.member(int(k))])
+    one.eval()
+    s = m.meta.get("summary") or {}
+    per = s.get("best_val_per_member") or []
+    epochs = s.get("best_epoch_per_member") or []
+    summary = {
+        "kind": "dim",
+        "members": 1,
+        "best_val": per[k] if k < len(per) else None,
+        "best_val_per_member": [per[k]] if k < len(per) else [],
+        "best_epoch": epochs[k] if k < len(epochs) else None,
+        "val_metric": s.get("val_metric", "nll"),
+        "data_hash": m.meta.get("data_hash"),
+        "checkpoint": str(out_path),
+    }
+    meta = {
+        "recipe": f"member {int(k)} of {m.meta.get('recipe', 'ensemble')}",
+        "normalisation": m.normaliser.to_dict(),
+        "train_config": m.meta.get("train_config"),
+        "data_hash": m.meta.get("data_hash"),
+        "data": m.meta.get("data"),
+        "summary": summary,
+        "member_of": {"checkpoint": str(path), "sha256": _file_sha256(path), "member": int(k)},
+        "created_unix": round(time.time(), 3),
+    }
+    save_checkpoint(out_path, one, meta, kind="dim")
+    return summary
+
+
 __all__ = [
+    "MEMBERS_RECIPES",
+    "recipe_name",
+    "join_members",
+    "extract_member",
     "TrainConfig",
     "TensorData",
     "FitResult",
