@@ -132,3 +132,23 @@ def test_dagger_rounds_aggregate_retrain_and_resume(parts, tmp_path, capsys):
     again = dagger(out, base, LearnerConfig(str(learner), label_every=3), iterations=2, episodes=1, betas=[0.5, 0.0], seed=11, progress=False)
     assert [r["dataset_hash"] for r in again] == [r["dataset_hash"] for r in rounds]
     assert (out / "iter-2" / "learner.pt").stat().st_mtime_ns == before  # resumed, not retrained
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (("--episodes", "2", "--out", "x", "--iterations", "2"), "--learner"),
+        (("--episodes", "2", "--out", "x", "--learner", "/no/such.pt"), "no such file"),
+        (("--episodes", "2", "--out", "x", "--aggregate", "a", "b"), "--aggregate"),
+        (("--out", "x", "--aggregate", "/no/such/dir"), "no such demonstrations directory"),
+        (("--out", "x"), "--episodes"),
+    ],
+)
+def test_collect_bad_input_one_line_exit_2(args, needle, tmp_path):
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "rip_core.cli", "collect", *args], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert r.returncode == 2
+    err = r.stderr.strip().splitlines()
+    assert len(err) == 1 and needle in err[0], r.stderr

@@ -1,0 +1,152 @@
+"""The selection study's table: per training run (recipe, seed) and method, the Town
+validation NLL, Town closed-loop success on development seeds and OOD success, with the
+rank correlations between them over runs.
+
+    .venv/bin/python benchmarks/ensemble_study.py benchmarks/ensemble-study/runs.json --out benchmarks/ensemble-study
+
+The spec (JSON) names the runs and where their episodes are:
+
+    {"town": ["out/dev-v3"],                       # benchmarks/town_runs.py folders
+     "ood": {"dim-s0": "out/ood/dim-s0", ...},     # rip bench folders, one per run label
+     "runs": [{"label": "dim-s0", "recipe": "dim", "seed": 0, "checkpoint": "models/dim-s0.pt",
+               "methods": ["dim"]}, ...]}
+
+Town success is read from the town_runs rows whose ``run`` is the label; OOD success from
+the bench folder's ``episodes.csv`` (its ``method`` column). Validation NLL is the mean of
+the checkpoint's members' best (one value for DIM). Writes ``study.md`` and ``study.csv``
+to ``--out`` and prints the table. Measure only: the OOD column is never used to choose.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def spearman(a: list[float], b: list[float]) -> float:
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    ok = np.isfinite(a) & np.isfinite(b)
+    if ok.sum() < 3:
+        return float("nan")
+    ra = np.argsort(np.argsort(a[ok])).astype(float)
+    rb = np.argsort(np.argsort(b[ok])).astype(float)
+    if ra.std() == 0 or rb.std() == 0:
+        return float("nan")
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def town_rows(folders: list[str]) -> list[dict]:
+    rows = []
+    for f in folders:
+        p = Path(f) / "episodes.jsonl"
+        if p.exists():
+            rows += [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
+    return rows
+
+
+def ood_rows(folder: str | None) -> list[dict]:
+    if not folder or not (Path(folder) / "episodes.csv").exists():
+        return []
+    with open(Path(folder) / "episodes.csv") as f:
+        return [r for r in csv.DictReader(f) if r.get("status", "ok") == "ok"]
+
+
+def build(spec: dict) -> list[dict]:
+    import torch
+
+    town = town_rows(spec.get("town", []))
+    out = []
+    for run in spec["runs"]:
+        meta = torch.load(run["checkpoint"], map_location="cpu", weights_only=True)
+        summ = meta.get("summary") or {}
+        per = [v for v in (summ.get("best_val_per_member") or [summ.get("best_val")]) if v is not None]
+        ood = ood_rows(spec.get("ood", {}).get(run["label"]))
+        for m in run["methods"]:
+            t = [r for r in town if r["run"] == run["label"] and r["method"] == m]
+            o = [r for r in ood if r["method"] == m]
+            fam = {}
+            for r in o:
+                fam.setdefault(r["family"], []).append(r["success"] == "True")
+            out.append(
+                {
+                    "label": run["label"],
+                    "recipe": run["recipe"],
+                    "seed": run.get("seed"),
+                    "method": m,
+                    "members": len(per),
+                    "val_nll": float(np.mean(per)) if per else float("nan"),
+                    "val_nll_worst_member": float(np.max(per)) if per else float("nan"),
+                    "town_success": sum(r["success"] for r in t),
+                    "town_n": len(t),
+                    "town_collisions": sum(r["infractions_by_kind"].get("collision", 0) for r in t),
+                    "ood_success": sum(r["success"] == "True" for r in o),
+                    "ood_n": len(o),
+                    **{f"ood_{k}": f"{sum(v)}/{len(v)}" for k, v in sorted(fam.items())},
+                    "checkpoint": run["checkpoint"],
+                    "sha256": sha256(run["checkpoint"]),
+                    "data_hash": meta.get("data_hash"),
+                }
+            )
+    return out
+
+
+def markdown(rows: list[dict]) -> str:
+    fams = sorted({k for r in rows for k in r if k.startswith("ood_") and k not in ("ood_success", "ood_n")})
+    head = "| run | recipe | method | val NLL (mean / worst member) | Town dev success | collisions | OOD success | " + " | ".join(f[4:] for f in fams) + " |"
+    lines = [head, "|" + "---|" * (7 + len(fams))]
+    for r in rows:
+        town = f"{r['town_success']}/{r['town_n']}" if r["town_n"] else "-"
+        ood = f"{r['ood_success']}/{r['ood_n']} ({100 * r['ood_success'] / r['ood_n']:.0f} %)" if r["ood_n"] else "-"
+        lines.append(f"| {r['label']} | {r['recipe']} | {r['method']} | {r['val_nll']:.3f} / {r['val_nll_worst_member']:.3f} | {town} | {r['town_collisions']} | {ood} | " + " | ".join(r.get(f, "-") for f in fams) + " |")
+    lines.append("")
+    lines.append("Rank correlation over runs (Spearman), per method with at least 3 runs:")
+    lines.append("")
+    lines.append("| method | runs | val NLL vs Town success | val NLL vs OOD success | Town success vs OOD success |")
+    lines.append("|---|---:|---:|---:|---:|")
+    for m in sorted({r["method"] for r in rows}):
+        v = [r for r in rows if r["method"] == m and r["town_n"] and r["ood_n"]]
+        if len(v) < 3:
+            continue
+        nll = [-r["val_nll"] for r in v]  # higher = better fit
+        ts = [r["town_success"] / r["town_n"] for r in v]
+        os_ = [r["ood_success"] / r["ood_n"] for r in v]
+        lines.append(f"| {m} | {len(v)} | {spearman(nll, ts):+.2f} | {spearman(nll, os_):+.2f} | {spearman(ts, os_):+.2f} |")
+    lines.append("")
+    lines.append("(val NLL is negated for the correlations: a positive value means a better fit goes with more success.)")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("spec", help="the study's JSON spec")
+    ap.add_argument("--out", default=None, help="folder for study.md and study.csv")
+    args = ap.parse_args()
+    rows = build(json.loads(Path(args.spec).read_text()))
+    text = markdown(rows)
+    print(text)
+    if args.out:
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "study.md").write_text(text + "\n")
+        keys = sorted({k for r in rows for k in r}, key=lambda k: (k.startswith("ood_") and k not in ("ood_success", "ood_n"), k))
+        with open(out / "study.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=keys)
+            w.writeheader()
+            w.writerows(rows)
+
+
+if __name__ == "__main__":
+    main()

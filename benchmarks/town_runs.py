@@ -1,0 +1,174 @@
+"""Closed-loop runs of learned agents over explicit episode seeds, one row per episode and
+one per decision: the development-seed measurements of the ensemble study and the
+issue-25 figures (``closed_loop.py``'s episode, plus checkpoints, K and the raw tables).
+
+    .venv/bin/python benchmarks/town_runs.py --tasks Town-v0 --first-seed 5000 --trials 40 \\
+        --run dim-s0=dim:models/dim-s0.pt --run full-s0=rip-wcm,rip-ma:models/full-s0.pt \\
+        --workers 2 --out out/town-dev
+
+``--run LABEL=METHODS:CHECKPOINT[:K]`` (repeatable): the agents ``METHODS`` (comma
+separated: dim, rip-wcm, rip-ma, cil, ...) with that checkpoint, and for an ensemble its
+first K members (default all). Trial i of a task runs on seed FIRST + i for every run, so
+runs are paired per seed. ``--history-s 0`` drives with the 4-channel raster (for
+checkpoints trained before the motion channel). Each episode goes through
+``rip_core.loop.episode.Episode`` with the PID tracker, one torch thread per worker.
+
+Output in ``--out``: ``episodes.jsonl`` (one summary per episode: run, method, task, seed,
+success, infractions by kind, distance, mean / max u(y*)), ``steps.csv`` (one row per
+decision: run, method, task, seed, step, t, speed, u(y*), driver, infractions of the step)
+and ``checkpoints.json`` (each run's checkpoint with its sha256, recipe, data hash and best
+validation NLL). Resumable: episodes already in ``episodes.jsonl`` are skipped. Prints a
+success table per run and method.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import csv
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+
+def sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def parse_run(text: str) -> dict:
+    if "=" not in text or ":" not in text.split("=", 1)[1]:
+        raise SystemExit(f"--run LABEL=METHODS:CHECKPOINT[:K], got {text!r}")
+    label, rest = text.split("=", 1)
+    parts = rest.split(":")
+    methods, ckpt = parts[0].split(","), parts[1]
+    K = int(parts[2]) if len(parts) > 2 and parts[2] else None
+    if not Path(ckpt).is_file():
+        raise SystemExit(f"--run {label}: no such checkpoint {ckpt}")
+    return {"label": label, "methods": methods, "checkpoint": ckpt, "K": K}
+
+
+def job(a: dict) -> dict:
+    import torch
+
+    torch.set_num_threads(1)
+    from rip_core.agents import AgentSpec, build_agent
+    from rip_core.loop.episode import Episode
+    from rip_core.world.env import WorldConfig
+    from rip_core.world.observe import ObsConfig
+
+    spec = AgentSpec(a["method"], seed=a["seed"], checkpoint=a["checkpoint"], K=a["K"] if a["method"] not in ("dim", "cil") else None)
+    agent, tracker = build_agent(spec)
+    wc = None if a["history_s"] is None else WorldConfig(obs=ObsConfig(history_s=a["history_s"]))
+    ep = Episode(a["task"], agent, seed=a["seed"], tracker=tracker, world_config=wc)
+    s = ep.run()
+    steps = []
+    for r in ep.records:
+        if r.decision:
+            u = r.plan.u if r.plan is not None else float("nan")
+            steps.append([r.step, round(r.t, 2), round(r.speed, 3), None if u is None or not np.isfinite(u) else round(float(u), 5), r.driver, "|".join(r.infractions)])
+        elif r.infractions and steps:
+            steps[-1][-1] = "|".join(filter(None, [steps[-1][-1], *r.infractions]))
+    us = [x[3] for x in steps if x[3] is not None]
+    row = {
+        "run": a["label"],
+        "method": a["method"],
+        "task": s["task"],
+        "seed": a["seed"],
+        "success": bool(s["success"]),
+        "infractions": s["infractions"],
+        "infractions_by_kind": s["infractions_by_kind"],
+        "distance_m": s["distance_m"],
+        "route_m": s["route_m"],
+        "duration_s": s["duration_s"],
+        "progress": s.get("progress"),
+        "u_mean": float(np.mean(us)) if us else None,
+        "u_max": float(np.max(us)) if us else None,
+    }
+    return {"row": row, "steps": steps}
+
+
+def table(rows: list[dict]) -> str:
+    by = collections.defaultdict(list)
+    for r in rows:
+        by[(r["run"], r["method"], r["task"])].append(r)
+    out = ["| run | method | task | success | collisions | off-road | infractions/km |", "|---|---|---|---:|---:|---:|---:|"]
+    for k in sorted(by):
+        v = by[k]
+        km = sum(x["distance_m"] for x in v) / 1000
+        kind = lambda n: sum(x["infractions_by_kind"].get(n, 0) for x in v)  # noqa: E731
+        out.append(f"| {k[0]} | {k[1]} | {k[2]} | {sum(x['success'] for x in v)}/{len(v)} | {kind('collision')} | {kind('offroad')} | {sum(x['infractions'] for x in v) / max(km, 1e-9):.1f} |")
+    return "\n".join(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--run", action="append", required=True, type=parse_run, metavar="LABEL=METHODS:CHECKPOINT[:K]")
+    ap.add_argument("--tasks", default="Town-v0", help="comma-separated task ids (default %(default)s)")
+    ap.add_argument("--first-seed", type=int, required=True, help="trial i runs on seed FIRST + i")
+    ap.add_argument("--trials", type=int, required=True)
+    ap.add_argument("--history-s", type=float, default=None, help="the world's motion-channel look back (0: the 4-channel raster; default: the world's)")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", required=True, help="output folder (resumable)")
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    ck_path = out / "checkpoints.json"
+    cks = json.loads(ck_path.read_text()) if ck_path.exists() else {}
+    for r in args.run:
+        import torch
+
+        meta = torch.load(r["checkpoint"], map_location="cpu", weights_only=True)
+        summ = meta.get("summary") or {}
+        info = {"checkpoint": r["checkpoint"], "sha256": sha256(r["checkpoint"]), "K": r["K"], "kind": meta.get("kind"), "recipe": meta.get("recipe"), "data_hash": meta.get("data_hash"), "best_val": summ.get("best_val"), "best_val_per_member": summ.get("best_val_per_member")}
+        if r["label"] in cks and cks[r["label"]]["sha256"] != info["sha256"]:
+            raise SystemExit(f"{ck_path}: run {r['label']!r} was measured with another checkpoint (sha256 {cks[r['label']]['sha256'][:12]}); use another --out or label")
+        cks[r["label"]] = info
+    ck_path.write_text(json.dumps(cks, indent=1) + "\n")
+    ep_path, st_path = out / "episodes.jsonl", out / "steps.csv"
+    done = set()
+    rows = []
+    if ep_path.exists():
+        for line in ep_path.read_text().splitlines():
+            d = json.loads(line)
+            rows.append(d)
+            done.add((d["run"], d["method"], d["task"], d["seed"]))
+    tasks = args.tasks.split(",")
+    jobs = []
+    for t in tasks:
+        tid = t if t.startswith("ripdash/") else "ripdash/" + t
+        for i in range(args.trials):
+            for r in args.run:
+                for m in r["methods"]:
+                    if (r["label"], m, tid, args.first_seed + i) in done:
+                        continue
+                    jobs.append({"label": r["label"], "method": m, "task": t, "seed": args.first_seed + i, "checkpoint": r["checkpoint"], "K": r["K"], "history_s": args.history_s})
+    from tqdm import tqdm
+
+    from rip_core.bench.executors import make_executor
+
+    new_file = not st_path.exists()
+    with open(st_path, "a", newline="") as fs, open(ep_path, "a") as fe:
+        w = csv.writer(fs)
+        if new_file:
+            w.writerow(["run", "method", "task", "seed", "step", "t", "speed", "u", "driver", "infractions"])
+        for res in tqdm(make_executor("process" if args.workers > 1 else "serial", args.workers).run(job, jobs), total=len(jobs), desc="episodes"):
+            row = res["row"]
+            for s in res["steps"]:
+                w.writerow([row["run"], row["method"], row["task"], row["seed"], *s])
+            fe.write(json.dumps(row) + "\n")
+            fe.flush()
+            fs.flush()
+            os.fsync(fe.fileno())
+            rows.append(row)
+    print(table(rows))
+
+
+if __name__ == "__main__":
+    main()
