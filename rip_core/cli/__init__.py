@@ -181,7 +181,9 @@ def cmd_collect(args) -> int:
             if args.label_every < 1:
                 raise CLIError("--label-every must be at least 1")
             betas = _betas(args.beta)
-            learner = LearnerConfig(args.learner, agent=args.learner_agent, beta=betas[0], label_every=args.label_every)
+            if args.focus < 0:
+                raise CLIError("--focus must be >= 0")
+            learner = LearnerConfig(args.learner, agent=args.learner_agent, beta=betas[0], label_every=args.label_every, focus_m=args.focus)
         if args.iterations is not None:
             if args.iterations < 1:
                 raise CLIError("--iterations must be at least 1")
@@ -277,6 +279,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     s.add_argument("--learner-agent", default="", metavar="NAME", help="the learned agent that drives (default: dim for a dim checkpoint, rip-wcm for an ensemble)")
     s.add_argument("--beta", default="0.5", metavar="B[,B2...]", help="probability that the autopilot drives each decision interval; one per iteration, the last repeated (default %(default)s)")
     s.add_argument("--label-every", type=int, default=2, metavar="N", help="label every N-th decision with a forked autopilot future (default %(default)s)")
+    s.add_argument("--focus", type=float, default=0.0, metavar="M", help="also label every decision at which the autopilot sees a leader closer than M metres (the states learned planners crash in; default 0 = off)")
     s.add_argument("--iterations", type=int, default=None, metavar="N", help="DAgger rounds: collect with the learner, aggregate with --aggregate BASE and the earlier rounds, retrain the learner (its checkpoint's recipe); OUT/iter-i/{new,data,learner.pt}")
     s.add_argument("--aggregate", nargs="+", metavar="DIR", help="without --learner: join these complete collections into --out (hashed as one dataset); with --iterations: the base data")
     s.add_argument("--quiet", action="store_true", help="no progress bar")

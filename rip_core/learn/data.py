@@ -342,6 +342,10 @@ class LearnerConfig:
             label is that clean-expert future (dropped if the copy collides, leaves the
             road or the episode ends within it).
         planner: the learner's planner (``rip_core.names.PLANNER_NAMES``).
+        focus_m: also label EVERY decision at which the autopilot sees a leader closer than
+            this (metres along its path; its own gap keeping's reading): the states where
+            the learned planners crash, driving into a slower or stopped car, get all the
+            labels, the rest every ``label_every``-th (0: off).
     """
 
     checkpoint: str
@@ -349,12 +353,15 @@ class LearnerConfig:
     beta: float = 0.5
     label_every: int = 2
     planner: str = "gradient"
+    focus_m: float = 0.0
 
     def __post_init__(self) -> None:
         if not 0.0 <= float(self.beta) <= 1.0:
             raise ValueError(f"beta is a probability, in [0, 1]; got {self.beta}")
         if int(self.label_every) < 1:
             raise ValueError(f"label_every must be at least 1, got {self.label_every}")
+        if not float(self.focus_m) >= 0.0:
+            raise ValueError(f"focus_m must be >= 0, got {self.focus_m}")
 
 
 def _file_sha256(path) -> str:
@@ -384,11 +391,12 @@ class DAggerDriver:
     kind = "switching"
     name = "dagger"
 
-    def __init__(self, learner: Any, autopilot: Autopilot, beta: float, label_every: int, offsets: Sequence[int]) -> None:
+    def __init__(self, learner: Any, autopilot: Autopilot, beta: float, label_every: int, offsets: Sequence[int], focus_m: float = 0.0) -> None:
         self.learner = learner
         self.autopilot = autopilot
         self.beta = float(beta)
         self.label_every = int(label_every)
+        self.focus_m = float(focus_m)
         self.offsets = [int(o) for o in offsets]  # control steps from a decision to each label position
         self.world = None
         self.tau = None
@@ -403,7 +411,7 @@ class DAggerDriver:
         self.autopilot.reset(world)
         self.rng = np.random.default_rng([seed, 15485863])
         self.labels: dict[int, np.ndarray] = {}
-        self.stats = {"forks": 0, "labels": 0, "fork_s": 0.0, "learner_decisions": 0, "expert_decisions": 0}
+        self.stats = {"forks": 0, "labels": 0, "fork_s": 0.0, "learner_decisions": 0, "expert_decisions": 0, "focus_forks": 0}
         self.decision = -1
         self.follow_plan = True
         self.driver = "rip"
@@ -411,7 +419,10 @@ class DAggerDriver:
 
     def plan(self, observation):
         self.decision += 1
-        if self.decision % self.label_every == 0:
+        gap = self.autopilot.driver.leader_gap  # the expert's reading of this state (its last control call)
+        focus = self.focus_m > 0 and gap is not None and gap < self.focus_m
+        if self.decision % self.label_every == 0 or focus:
+            self.stats["focus_forks"] += int(self.decision % self.label_every != 0)
             self._label(self.decision)
         result = self.learner.plan(observation)
         self.follow_plan = bool(self.rng.random() >= self.beta)
@@ -459,7 +470,10 @@ def _learner_config_dict(learner: LearnerConfig | None) -> dict | None:
     path = Path(learner.checkpoint)
     if not path.is_file():
         raise DataError(f"{path}: no such learner checkpoint")
-    return {**asdict(learner), "checkpoint": str(path), "sha256": _file_sha256(path)}
+    d = asdict(learner)
+    if not d["focus_m"]:
+        del d["focus_m"]  # off: the config (and hash) of collections made before the option
+    return {**d, "checkpoint": str(path), "sha256": _file_sha256(path)}
 
 
 def _learner_driver(job: dict, ep_cfg: EpisodeConfig, world_config: WorldConfig, cache: dict):
@@ -477,7 +491,7 @@ def _learner_driver(job: dict, ep_cfg: EpisodeConfig, world_config: WorldConfig,
         agent, tracker = build_agent(AgentSpec(name, checkpoint=lc["checkpoint"], planner=lc["planner"]), model)
         spacing = ep_cfg.horizon_s / ep_cfg.plan_steps
         offsets = np.round(np.arange(1, ep_cfg.plan_steps + 1) * spacing * world_config.sim_hz).astype(int)
-        cache["driver"] = (DAggerDriver(agent, Autopilot(job["autopilot"]), lc["beta"], lc["label_every"], offsets), tracker)
+        cache["driver"] = (DAggerDriver(agent, Autopilot(job["autopilot"]), lc["beta"], lc["label_every"], offsets, lc.get("focus_m", 0.0)), tracker)
     return cache["driver"]
 
 
@@ -793,7 +807,7 @@ def collect(out_dir, episodes, workers=1, seed=0, tasks=("ripdash/Town-v0",), va
 def _learner_stats(per_episode: list[dict]) -> dict:
     """A learner collection's totals: forks and kept labels, the share of decisions the
     learner drove, and the labels' cost (fork seconds against the episodes' wall time)."""
-    tot = {k: sum(s["learner"][k] for s in per_episode) for k in ("forks", "labels", "fork_s", "learner_decisions", "expert_decisions")}
+    tot = {k: sum(s["learner"].get(k, 0) for s in per_episode) for k in ("forks", "labels", "fork_s", "learner_decisions", "expert_decisions", "focus_forks")}
     wall = sum(s["wall_s"] for s in per_episode)
     dec = tot["learner_decisions"] + tot["expert_decisions"]
     return {
