@@ -38,7 +38,8 @@ def test_the_fork_label_is_the_future_the_autopilot_drives():
     the learner drives every interval and the labels are the expert's, not its own."""
     agent, tracker = build_agent(AgentSpec("dim", planner_kwargs={"num_restarts": 2, "steps": 2}))
     cfg = EpisodeConfig(record_observations=True)
-    drv = DAggerDriver(agent, Autopilot(), beta=1.0, label_every=4, offsets=OFFSETS)
+    # focus_m: decisions behind a near leader are labelled too (all of them clean futures)
+    drv = DAggerDriver(agent, Autopilot(), beta=1.0, label_every=4, offsets=OFFSETS, focus_m=25.0)
     ep = Episode("Town-v0", drv, seed=5003, tracker=tracker, config=cfg)
     ep.run(max_steps=100)
     checked = 0
@@ -48,6 +49,7 @@ def test_the_fork_label_is_the_future_the_autopilot_drives():
             np.testing.assert_array_equal(y, driven)
             checked += 1
     assert checked >= 5 and drv.stats["learner_decisions"] == 0
+    assert drv.stats["focus_forks"] > 0 and any(d % 4 for d in drv.labels)
 
     drv = DAggerDriver(agent, Autopilot(), beta=0.0, label_every=4, offsets=OFFSETS)
     ep = Episode("Town-v0", drv, seed=5003, tracker=tracker, config=cfg)

@@ -1,6 +1,6 @@
 """The shipped models: they load and are what their metadata says (the ensemble K = 5
-on an episode bootstrap, DIM one model, CIL; all three on the same data, 20 MB at
-most in all); the per-step std floor does not bind along Town expert plans; and the
+full-data members, each a DIM of its own seed; DIM one model, its member 0; CIL; all three on
+the same episodes, 20 MB at most in all); the per-step std floor does not bind along Town expert plans; and the
 ensemble's variance u = Var_k log q_k(y*|x) of the expert plan is clearly higher on
 OOD observations than on held-out Town ones (the property RIP rests on).
 
@@ -9,6 +9,8 @@ used (collection seeds are ``seed * 100003 + i`` for small i; these are 90000+).
 """
 
 from __future__ import annotations
+
+import hashlib
 
 import numpy as np
 import pytest
@@ -43,16 +45,29 @@ def test_shipped_checkpoint_metadata(model):
     assert model.kind == "ensemble" and model.num_members == 5
     meta = model.meta
     assert meta["data_hash"] and meta["format"] == "ripdash-checkpoint"
-    assert meta["summary"]["best_val"] < meta["summary"]["initial_val"]
-    assert meta["bootstrap"]["unit"] == "episode"
+    # deep-ensemble members: five DIMs (one model on all the data each), differing in seed only
+    assert meta["recipe"] == "joined(dim)" and len(meta["joined_from"]) == 5
+    assert {s["recipe"] for s in meta["joined_from"]} == {"dim"}
+    assert meta["train_config"]["kind"] == "dim" and meta["summary"]["data_hash"] == meta["data_hash"]
+    assert len(meta["summary"]["best_val_per_member"]) == 5
     assert model.config.min_scale * model.config.plan_scale <= 0.05  # the std floor, metres
 
 
 def test_shipped_dim_and_cil_are_their_own_models(model):
     dim, cil = load_model(default_checkpoint("dim")), load_model(default_checkpoint("cil"))
     assert dim.kind == "dim" and dim.num_members == 1 and cil.kind == "cil"
-    assert dim.meta["bootstrap"]["bootstrap"] is False  # all of the training data
-    assert dim.meta["data_hash"] == cil.meta["data_hash"] == model.meta["data_hash"]
+    assert dim.meta["bootstrap"]["bootstrap"] is False and dim.meta["recipe"] == "dim"  # all of the training data
+    # DIM is the ensemble's member 0: the same weights, so RIP - DIM compares the ensemble with one of its members
+    assert model.meta["joined_from"][0]["sha256"] == hashlib.sha256(default_checkpoint("dim").read_bytes()).hexdigest()
+    raster, ego = torch.zeros(5, 64, 64), torch.tensor([6.0, 0.0, 0.0])
+    y = torch.cumsum(torch.tensor([[3.0, 0.0]] * 8), dim=0)[None]
+    assert float(dim.loglik(raster, ego, y)[0, 0]) == pytest.approx(float(model.loglik(raster, ego, y)[0, 0]), rel=1e-5)
+    assert dim.meta["data_hash"] == model.meta["data_hash"]
+    # every checkpoint records its recipe and data hash; CIL was trained on an earlier
+    # build of the same collection (other bytes, the same episodes and sample counts)
+    for m, recipe in ((model, "joined(dim)"), (dim, "dim"), (cil, "cil")):
+        assert m.meta["recipe"] == recipe and len(m.meta["data_hash"]) == 64
+    assert (cil.meta["summary"]["n_train"], cil.meta["summary"]["n_val"]) == (dim.meta["summary"]["n_train"], dim.meta["summary"]["n_val"])
     # no ego input at all (the speed input made it keep its speed: the inertia problem);
     # the speed branch still predicts the ego speed from the raster
     assert cil.config.cil_ego_inputs == ()
