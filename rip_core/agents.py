@@ -9,6 +9,9 @@ PID ``Tracker``, a direct driver none.
     spec = AgentSpec("rip-wcm", planner="sample", seed=3)
     agent, tracker = build_agent(spec)
     Episode("Town-v0", agent, seed=3, tracker=tracker).run()
+
+It imports ``adarip``, ``plan``, ``learn`` and the rooms below them; the benchmark, the
+CLI and the dashboard import it.
 """
 
 from __future__ import annotations
@@ -18,9 +21,9 @@ from typing import Any
 
 from .errors import RipError
 from .loop.types import agent_kind
-from .names import AGENT_NAMES, QUERY_MODES, RIP_AGENT_NAMES
+from .names import AGENT_NAMES, RIP_AGENT_NAMES
 
-__all__ = ["AgentSpec", "AgentError", "build_agent", "load_agent", "AGENT_NAMES", "RIP_AGENT_NAMES", "QUERY_MODES"]
+__all__ = ["AgentSpec", "AgentError", "build_agent", "load_agent"]
 
 
 class AgentError(RipError, ValueError):
@@ -126,10 +129,10 @@ def build_agent(spec: AgentSpec, model: Any = None):
     if spec.adarip is not None:
         if spec.key not in RIP_AGENT_NAMES:
             raise AgentError(f"AdaRIP needs a learned (RIP/DIM) agent, got {spec.name!r}")
-        from .adarip import AdaRIPAgent, AutopilotExpert, OperatorOrAutopilot, PersonExpert
+        from .adarip import AdaRIPAgent, AutopilotExpert, PersonOrAutopilot, PersonExpert
 
         person = PersonExpert()
-        expert = person if spec.adarip.query in ("human", "off") else OperatorOrAutopilot(person, AutopilotExpert())
+        expert = person if spec.adarip.query in ("human", "off") else PersonOrAutopilot(person, AutopilotExpert())
         agent = AdaRIPAgent(agent, expert=expert, config=spec.adarip)
     if agent_kind(agent) == "direct":
         return agent, None

@@ -37,8 +37,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..bench.metrics import ade, auroc, bootstrap_se, fde, r_auc, retention_curve
 from ..plan.aggregate import aggregate, parse_operator
+from .stats import ade, auroc, bootstrap_se, error_r_auc, error_retention_curve, fde
 
 METHODS = {"dim": "single", "rip-bcm": "bcm", "rip-ma": "ma", "rip-wcm": "wcm"}
 
@@ -184,16 +184,16 @@ def summarise(rows: list[dict], methods) -> dict:
     rng = np.random.default_rng(0)
     for m in methods:
         err = np.array([r[f"minade1_{m}"] for r in rows])
-        f, curve = retention_curve(u_all, err)
-        _, oracle = retention_curve(err, err)
-        rand = np.mean([retention_curve(rng.random(len(err)), err)[1] for _ in range(20)], axis=0)
+        f, curve = error_retention_curve(u_all, err)
+        _, oracle = error_retention_curve(err, err)
+        rand = np.mean([error_retention_curve(rng.random(len(err)), err)[1] for _ in range(20)], axis=0)
         out["retention"][m] = {
             "fractions": f.tolist(),
             "by_u": curve.tolist(),
             "oracle": oracle.tolist(),
             "random": rand.tolist(),
-            "r_auc": r_auc(u_all, err),
-            "r_auc_oracle": r_auc(err, err),
+            "r_auc": error_r_auc(u_all, err),
+            "r_auc_oracle": error_r_auc(err, err),
             "r_auc_random": float(np.trapezoid(rand, f) / (f[-1] - f[0])),
         }
     return out
@@ -230,8 +230,8 @@ def format_tables(summary: dict) -> str:
 def eval_offline(model_path, town_data, ood_data=(), out_dir=None, config: OfflineConfig | None = None, progress: bool = True, dim_model=None) -> dict:
     """Run the offline evaluation; returns the summary (and writes CSV/JSON/plots to ``out_dir``).
     ``dim_model``: the DIM baseline's checkpoint (or ``LoadedModel``); None: member 0."""
-    from .data import load_demonstrations
-    from .checkpoint import LoadedModel
+    from ..learn.checkpoint import LoadedModel
+    from ..learn.data import load_demonstrations
 
     cfg = config or OfflineConfig()
     loaded = LoadedModel.from_checkpoint(model_path) if not hasattr(model_path, "model") else model_path
@@ -276,7 +276,7 @@ def eval_offline(model_path, town_data, ood_data=(), out_dir=None, config: Offli
             w.writeheader()
             w.writerows(summary["density"])
         (out / "summary.json").write_text(json.dumps(summary, indent=1))
-        from .plots import plot_offline
+        from .offline_plots import plot_offline
 
         summary["plots"] = [str(p) for p in plot_offline(summary, rows, out)]
     return summary
