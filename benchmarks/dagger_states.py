@@ -5,6 +5,9 @@ the ego faster than 3.5 m/s. Counts per data folder (train split), so expert dat
 DAgger rounds can be compared.
 
     .venv/bin/python benchmarks/dagger_states.py data/town-v3 data/dagger-dim/iter-1/new data/dagger-dim/iter-2/new
+
+``--collect N`` first collects N autopilot Town episodes (seed 0) into each named folder
+(``rip collect``'s defaults; resumed where one exists), then counts.
 """
 
 from __future__ import annotations
@@ -45,12 +48,19 @@ def count(folder: str) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("folders", nargs="+")
+    ap.add_argument("--collect", type=int, default=0, metavar="N", help="collect N autopilot Town episodes into each folder first")
     args = ap.parse_args()
+    if args.collect:
+        from rip_core.learn.data import collect
+
+        for f in args.folders:
+            collect(f, args.collect, seed=0, val_fraction=0.0, progress=False)
     print("| data | samples | car 5-12 m ahead | ... ego > 3.5 m/s | stopped car 5-12 m ahead | ... ego > 3.5 m/s |")
     print("|---|---:|---:|---:|---:|---:|")
     for f in args.folders:
         c = count(f)
         print(f"| {f} | {c['samples']} | {c['car_ahead']} | {c['car_ahead_fast_ego']} | {c['stopped_ahead']} | {c['stopped_ahead_fast_ego']} |")
+    print(f"counted {len(args.folders)} data folder(s)")
 
 
 if __name__ == "__main__":

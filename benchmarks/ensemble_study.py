@@ -13,7 +13,8 @@ The spec (JSON) names the runs and where their episodes are:
 
 Town success is read from the town_runs rows whose ``run`` is the label; OOD success from
 the bench folder's ``episodes.csv`` (its ``method`` column). Validation NLL is the mean of
-the checkpoint's members' best (one value for DIM). Writes ``study.md`` and ``study.csv``
+the checkpoint's members' best (one value for DIM), read from the checkpoint or, where the
+file is absent, from the town folders' ``checkpoints.json``. Writes ``study.md`` and ``study.csv``
 to ``--out`` and prints the table. Measure only: the OOD column is never used to choose.
 """
 
@@ -64,15 +65,43 @@ def ood_rows(folder: str | None) -> list[dict]:
         return [r for r in csv.DictReader(f) if r.get("status", "ok") == "ok"]
 
 
-def build(spec: dict) -> list[dict]:
-    import torch
+def recorded_checkpoints(folders: list[str]) -> dict[str, dict]:
+    """Run label -> what ``town_runs.py`` recorded of its checkpoint (``checkpoints.json``:
+    sha256, recipe, data hash, best validation NLL per member)."""
+    out: dict[str, dict] = {}
+    for f in folders:
+        p = Path(f) / "checkpoints.json"
+        if p.exists():
+            out.update(json.loads(p.read_text()))
+    return out
 
+
+def checkpoint_info(run: dict, recorded: dict[str, dict]) -> dict:
+    """The run's sha256, data hash and per-member best validation NLL: read from its
+    checkpoint file where it exists, else from the town folders' record of it (so the
+    table can be rebuilt from a published folder without the checkpoints)."""
+    path = Path(run["checkpoint"])
+    if path.is_file():
+        import torch
+
+        meta = torch.load(path, map_location="cpu", weights_only=True)
+        summ = meta.get("summary") or {}
+        per = summ.get("best_val_per_member") or [summ.get("best_val")]
+        return {"sha256": sha256(str(path)), "data_hash": meta.get("data_hash"), "per_member": [v for v in per if v is not None]}
+    rec = recorded.get(run["label"])
+    if rec is None or rec.get("sha256") is None:
+        raise SystemExit(f"run {run['label']!r}: no checkpoint {path} and no record of it in the town folders' checkpoints.json")
+    per = rec.get("best_val_per_member") or [rec.get("best_val")]
+    return {"sha256": rec["sha256"], "data_hash": rec.get("data_hash"), "per_member": [v for v in per if v is not None]}
+
+
+def build(spec: dict) -> list[dict]:
     town = town_rows(spec.get("town", []))
+    recorded = recorded_checkpoints(spec.get("town", []))
     out = []
     for run in spec["runs"]:
-        meta = torch.load(run["checkpoint"], map_location="cpu", weights_only=True)
-        summ = meta.get("summary") or {}
-        per = [v for v in (summ.get("best_val_per_member") or [summ.get("best_val")]) if v is not None]
+        info = checkpoint_info(run, recorded)
+        per = info["per_member"]
         ood = ood_rows(spec.get("ood", {}).get(run["label"]))
         for m in run["methods"]:
             t = [r for r in town if r["run"] == run["label"] and r["method"] == m]
@@ -96,8 +125,8 @@ def build(spec: dict) -> list[dict]:
                     "ood_n": len(o),
                     **{f"ood_{k}": f"{sum(v)}/{len(v)}" for k, v in sorted(fam.items())},
                     "checkpoint": run["checkpoint"],
-                    "sha256": sha256(run["checkpoint"]),
-                    "data_hash": meta.get("data_hash"),
+                    "sha256": info["sha256"],
+                    "data_hash": info["data_hash"],
                 }
             )
     return out
@@ -105,27 +134,28 @@ def build(spec: dict) -> list[dict]:
 
 def markdown(rows: list[dict]) -> str:
     fams = sorted({k for r in rows for k in r if k.startswith("ood_") and k not in ("ood_success", "ood_n")})
-    head = "| run | recipe | method | val NLL (mean / worst member) | Town dev success | collisions | OOD success | " + " | ".join(f[4:] for f in fams) + " |"
+    head = "| run | recipe | method | val NLL (mean / worst member) | Town dev success | collisions | OOD success |" + "".join(f" {f[4:]} |" for f in fams)
     lines = [head, "|" + "---|" * (7 + len(fams))]
     for r in rows:
         town = f"{r['town_success']}/{r['town_n']}" if r["town_n"] else "-"
         ood = f"{r['ood_success']}/{r['ood_n']} ({100 * r['ood_success'] / r['ood_n']:.0f} %)" if r["ood_n"] else "-"
-        lines.append(f"| {r['label']} | {r['recipe']} | {r['method']} | {r['val_nll']:.3f} / {r['val_nll_worst_member']:.3f} | {town} | {r['town_collisions']} | {ood} | " + " | ".join(r.get(f, "-") for f in fams) + " |")
+        lines.append(f"| {r['label']} | {r['recipe']} | {r['method']} | {r['val_nll']:.3f} / {r['val_nll_worst_member']:.3f} | {town} | {r['town_collisions']} | {ood} |" + "".join(f" {r.get(f, '-')} |" for f in fams))
     lines.append("")
     lines.append("Rank correlation over runs (Spearman), per method with at least 3 runs:")
     lines.append("")
     lines.append("| method | runs | val NLL vs Town success | val NLL vs OOD success | Town success vs OOD success |")
     lines.append("|---|---:|---:|---:|---:|")
     for m in sorted({r["method"] for r in rows}):
-        v = [r for r in rows if r["method"] == m and r["town_n"] and r["ood_n"]]
+        v = [r for r in rows if r["method"] == m and r["town_n"]]
         if len(v) < 3:
             continue
         nll = [-r["val_nll"] for r in v]  # higher = better fit
         ts = [r["town_success"] / r["town_n"] for r in v]
-        os_ = [r["ood_success"] / r["ood_n"] for r in v]
-        lines.append(f"| {m} | {len(v)} | {spearman(nll, ts):+.2f} | {spearman(nll, os_):+.2f} | {spearman(ts, os_):+.2f} |")
+        os_ = [r["ood_success"] / r["ood_n"] if r["ood_n"] else float("nan") for r in v]
+        fmt = lambda x: "-" if not np.isfinite(x) else f"{x:+.2f}"  # noqa: E731
+        lines.append(f"| {m} | {len(v)} | {fmt(spearman(nll, ts))} | {fmt(spearman(nll, os_))} | {fmt(spearman(ts, os_))} |")
     lines.append("")
-    lines.append("(val NLL is negated for the correlations: a positive value means a better fit goes with more success.)")
+    lines.append("(val NLL is negated for the correlations: a positive value means a better fit goes with more success; - : not measured.)")
     return "\n".join(lines)
 
 

@@ -42,6 +42,12 @@ def sha256(path: str) -> str:
     return h.hexdigest()
 
 
+def task_id(name: str) -> str:
+    """The registry id of a task: ``Town-v0`` and ``ripdash/Town-v0`` are one task (the
+    episode rows store the short name)."""
+    return name if name.startswith("ripdash/") else "ripdash/" + name
+
+
 def parse_run(text: str) -> dict:
     if "=" not in text or ":" not in text.split("=", 1)[1]:
         raise SystemExit(f"--run LABEL=METHODS:CHECKPOINT[:K], got {text!r}")
@@ -67,7 +73,7 @@ def job(a: dict) -> dict:
     agent, tracker = build_agent(spec)
     wc = None if a["history_s"] is None else WorldConfig(obs=ObsConfig(history_s=a["history_s"]))
     ep = Episode(a["task"], agent, seed=a["seed"], tracker=tracker, world_config=wc)
-    s = ep.run()
+    s = ep.run(max_steps=a["max_steps"])
     steps = []
     for r in ep.records:
         if r.decision:
@@ -114,6 +120,7 @@ def main() -> None:
     ap.add_argument("--first-seed", type=int, required=True, help="trial i runs on seed FIRST + i")
     ap.add_argument("--trials", type=int, required=True)
     ap.add_argument("--history-s", type=float, default=None, help="the world's motion-channel look back (0: the 4-channel raster; default: the world's)")
+    ap.add_argument("--max-steps", type=int, default=None, help="cap on world steps per episode (default: the task's own end; a capped episode is a pipeline check, not a figure)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", required=True, help="output folder (resumable)")
     args = ap.parse_args()
@@ -138,17 +145,17 @@ def main() -> None:
         for line in ep_path.read_text().splitlines():
             d = json.loads(line)
             rows.append(d)
-            done.add((d["run"], d["method"], d["task"], d["seed"]))
+            done.add((d["run"], d["method"], task_id(d["task"]), d["seed"]))
     tasks = args.tasks.split(",")
     jobs = []
     for t in tasks:
-        tid = t if t.startswith("ripdash/") else "ripdash/" + t
+        tid = task_id(t)
         for i in range(args.trials):
             for r in args.run:
                 for m in r["methods"]:
                     if (r["label"], m, tid, args.first_seed + i) in done:
                         continue
-                    jobs.append({"label": r["label"], "method": m, "task": t, "seed": args.first_seed + i, "checkpoint": r["checkpoint"], "K": r["K"], "history_s": args.history_s})
+                    jobs.append({"label": r["label"], "method": m, "task": t, "seed": args.first_seed + i, "checkpoint": r["checkpoint"], "K": r["K"], "history_s": args.history_s, "max_steps": args.max_steps})
     from tqdm import tqdm
 
     from rip_core.bench.executors import make_executor

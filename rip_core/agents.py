@@ -23,7 +23,7 @@ from .errors import RipError
 from .loop.types import agent_kind
 from .names import AGENT_NAMES, RIP_AGENT_NAMES
 
-__all__ = ["AgentSpec", "AgentError", "build_agent", "load_agent"]
+__all__ = ["AgentSpec", "AgentError", "build_agent", "learner_agent", "load_agent"]
 
 
 class AgentError(RipError, ValueError):
@@ -139,3 +139,18 @@ def build_agent(spec: AgentSpec, model: Any = None):
     from .world.control import Tracker
 
     return agent, Tracker()
+
+
+def learner_agent(learner: dict):
+    """The learner of a DAgger collection (``rip_core.learn.data.collect``'s
+    ``make_learner``): ``learner`` is its ``LearnerConfig`` as a dict (``checkpoint``,
+    ``agent``: None for ``dim`` on a DIM checkpoint, else ``rip-wcm``; ``planner``)
+    -> ``(agent, tracker)``, on one torch thread (it runs in a collection worker)."""
+    import torch
+
+    from .learn.checkpoint import load_model
+
+    torch.set_num_threads(1)
+    model = load_model(learner["checkpoint"])
+    name = learner["agent"] or ("dim" if model.kind == "dim" else "rip-wcm")
+    return build_agent(AgentSpec(name, checkpoint=learner["checkpoint"], planner=learner["planner"]), model)

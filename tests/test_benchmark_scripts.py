@@ -22,6 +22,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "benchmarks"
 ENSEMBLE = str(ROOT / "rip_core" / "assets" / "ensemble.pt")
+DIM = str(ROOT / "rip_core" / "assets" / "dim.pt")
 
 #: script -> (arguments of its smallest run, a line fragment that run prints, whether
 #: that run is slow). ``{tmp}`` is the test's temporary folder.
@@ -36,10 +37,13 @@ TINY: dict[str, tuple[list[str], str, bool]] = {
     "bench_sim.py": (["--seconds", "3", "--tasks", "Town-v0", "--repeat", "1"], "highway-v0", False),
     "bench_tracker.py": (["--seeds", "1", "--ood-seeds", "0", "--closed-seeds", "0", "--every", "20"], "| Town-v0 | 1 |", False),
     "carnovel_he_stats.py": (["--n-boot", "20"], "rip-wcm", False),
+    "dagger_states.py": (["--collect", "1", "{tmp}/town"], "counted 1 data folder", False),
+    "ensemble_study.py": (["benchmarks/ensemble-study/study.json", "--out", "{tmp}/study"], "| fullj-0 | ensemble/full", False),
     "closed_loop.py": (["--tasks", "Roundabouts1-v0", "--methods", "dim,autopilot", "--trials", "1", "--workers", "1"], "| Roundabouts1-v0 | dim |", False),
     "goal_compare.py": (["--methods", "dim", "--trials", "1", "--workers", "1", "--max-seconds", "4"], "| dim | route |", False),
     "hills_dynamics.py": ([], "Hills3-v0", False),
     "leader_share.py": (["--town-seeds", "1", "--trials", "0", "--workers", "1"], "| Town | 1 |", False),
+    "town_runs.py": (["--first-seed", "5000", "--trials", "1", "--run", "d=dim:" + DIM, "--run", "e=rip-wcm:" + ENSEMBLE + ":2", "--max-steps", "30", "--workers", "1", "--out", "{tmp}/runs"], "| e | rip-wcm | Town-v0 | ", False),
     "objective_shares.py": (["--tasks", "Roundabouts1-v0", "--goals", "route", "--trials", "1", "--max-seconds", "3", "--workers", "1"], "op_disagree", False),
 }
 

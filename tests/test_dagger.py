@@ -9,17 +9,17 @@ import json
 import numpy as np
 import pytest
 
-from rip_core.agents import AgentSpec, build_agent
+from rip_core.agents import AgentSpec, build_agent, learner_agent
 from rip_core.learn.data import (
     DAggerDriver,
     DataError,
     LearnerConfig,
     aggregate,
     collect,
-    dagger,
     load_demonstrations,
     load_meta,
 )
+from rip_core.learn.dagger import dagger
 from rip_core.learn.train import TrainConfig, train
 from rip_core.loop.episode import Episode, EpisodeConfig
 from rip_core.world.env import WorldConfig
@@ -68,7 +68,7 @@ def parts(tmp_path_factory):
     learner = root / "tiny.pt"
     train(base, learner, TrainConfig(kind="dim", epochs=1, num_threads=1, model_overrides=TINY), progress=False)
     new = root / "new"
-    meta = collect(new, 2, seed=8, val_fraction=0.0, learner=LearnerConfig(str(learner), beta=0.5, label_every=3), episode_offset=3, **KW)
+    meta = collect(new, 2, seed=8, val_fraction=0.0, learner=LearnerConfig(str(learner), beta=0.5, label_every=3), make_learner=learner_agent, episode_offset=3, **KW)
     return root, base, learner, new, meta
 
 
@@ -83,7 +83,9 @@ def test_a_learner_collection_records_its_learner_and_the_labels_cost(parts):
     assert len(d) == st["labels"] and set(np.unique(d.episode)) <= {3, 4}
     assert meta["counts"]["val"]["samples"] == 0
     with pytest.raises(ValueError, match="Town tasks only"):
-        collect(root / "x", 1, tasks=("ripdash/Hills0-v0",), learner=LearnerConfig(str(learner)), **KW)
+        collect(root / "x", 1, tasks=("ripdash/Hills0-v0",), learner=LearnerConfig(str(learner)), make_learner=learner_agent, **KW)
+    with pytest.raises(ValueError, match="make_learner"):
+        collect(root / "y", 1, learner=LearnerConfig(str(learner)), **KW)  # nothing to build the learner with
     with pytest.raises(ValueError, match="beta"):
         LearnerConfig(str(learner), beta=1.5)
 
@@ -115,7 +117,7 @@ def test_aggregate_is_the_union_hashed_as_one_dataset(parts, tmp_path):
 def test_dagger_rounds_aggregate_retrain_and_resume(parts, tmp_path, capsys):
     root, base, learner, new, meta = parts
     out = tmp_path / "dg"
-    rounds = dagger(out, base, LearnerConfig(str(learner), label_every=3), iterations=2, episodes=1, betas=[0.5, 0.0], seed=11, progress=False)
+    rounds = dagger(out, base, LearnerConfig(str(learner), label_every=3), iterations=2, episodes=1, betas=[0.5, 0.0], seed=11, progress=False, make_learner=learner_agent)
     assert [r["beta"] for r in rounds] == [0.5, 0.0]
     n_base = load_meta(base)["counts"]["train"]["samples"]
     sizes = [r["samples"]["train"]["samples"] for r in rounds]
@@ -131,7 +133,7 @@ def test_dagger_rounds_aggregate_retrain_and_resume(parts, tmp_path, capsys):
     assert m.meta["data_hash"] == rounds[1]["dataset_hash"] and m.kind == "dim"
     assert json.loads((out / "dagger.json").read_text())["rounds"][1]["dataset_hash"] == rounds[1]["dataset_hash"]
     before = (out / "iter-2" / "learner.pt").stat().st_mtime_ns
-    again = dagger(out, base, LearnerConfig(str(learner), label_every=3), iterations=2, episodes=1, betas=[0.5, 0.0], seed=11, progress=False)
+    again = dagger(out, base, LearnerConfig(str(learner), label_every=3), iterations=2, episodes=1, betas=[0.5, 0.0], seed=11, progress=False, make_learner=learner_agent)
     assert [r["dataset_hash"] for r in again] == [r["dataset_hash"] for r in rounds]
     assert (out / "iter-2" / "learner.pt").stat().st_mtime_ns == before  # resumed, not retrained
 

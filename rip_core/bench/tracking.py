@@ -12,17 +12,8 @@ import numpy as np
 
 from ..loop.types import PlanResult
 from ..world.control import Tracker, TrackerConfig
+from ..world.env import copy_world
 from ..world.geometry import world_to_ego
-
-
-def copy_world(world):
-    """Deep copy of a World that shares its static parts (map, network, observer):
-    replays identically, at a fraction of a full copy's cost."""
-    memo = {id(world.road_map): world.road_map, id(world.observer): world.observer}
-    net = getattr(world.road_map, "network", None)
-    if net is not None:
-        memo[id(net)] = net
-    return copy.deepcopy(world, memo)
 
 
 def _stats(x: np.ndarray) -> dict:

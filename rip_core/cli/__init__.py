@@ -145,7 +145,9 @@ def _betas(text: str) -> list[float]:
 
 
 def cmd_collect(args) -> int:
-    from ..learn.data import DataError, LearnerConfig, aggregate, collect, dagger
+    from ..agents import learner_agent
+    from ..learn.dagger import dagger
+    from ..learn.data import DataError, LearnerConfig, aggregate, collect
     from ..world.tasks import task_ids
 
     if args.workers < 1:
@@ -192,11 +194,11 @@ def cmd_collect(args) -> int:
                 raise CLIError("--iterations must be at least 1")
             if not args.aggregate or len(args.aggregate) != 1:
                 raise CLIError("DAgger (--iterations) needs the base data: --aggregate BASE_DIR (one folder)")
-            rounds = dagger(args.out, args.aggregate[0], learner, args.iterations, args.episodes, betas, seed=args.seed, workers=args.workers, tasks=tuple(tasks), progress=not args.quiet)
+            rounds = dagger(args.out, args.aggregate[0], learner, args.iterations, args.episodes, betas, seed=args.seed, workers=args.workers, tasks=tuple(tasks), progress=not args.quiet, make_learner=learner_agent)
             for r in rounds:
                 print(f"iteration {r['iteration']} (beta {r['beta']}): +{r['new_samples']} samples -> {r['data']} ({r['samples']['train']['samples']} train), hash {r['dataset_hash'][:12]}; {r['model']} best val {r['best_val']:.4f}")
             return 0
-        meta = collect(args.out, args.episodes, workers=args.workers, seed=args.seed, tasks=tuple(tasks), val_fraction=args.val_fraction, progress=not args.quiet, autopilot=AutopilotConfig(perturb_rate=args.perturb, perturb_accel_rate=args.perturb_accel), learner=learner, episode_offset=args.episode_offset)
+        meta = collect(args.out, args.episodes, workers=args.workers, seed=args.seed, tasks=tuple(tasks), val_fraction=args.val_fraction, progress=not args.quiet, autopilot=AutopilotConfig(perturb_rate=args.perturb, perturb_accel_rate=args.perturb_accel), learner=learner, make_learner=learner_agent, episode_offset=args.episode_offset)
     except (DataError, ValueError) as e:
         raise CLIError(str(e).splitlines()[0]) from None
     counts = meta.get("counts", {})

@@ -59,7 +59,6 @@ import time
 import warnings
 import zipfile
 import zlib
-import dataclasses
 from dataclasses import asdict, dataclass, fields
 from importlib import metadata as importlib_metadata
 from pathlib import Path
@@ -240,7 +239,8 @@ def _atomic_write_bytes(path: Path, write: Callable[[Any], None]) -> None:
             tmp.unlink()
 
 
-def _write_json(path: Path, obj: dict) -> None:
+def write_json(path: Path, obj: dict) -> None:
+    """``obj`` as sorted, indented JSON at ``path``, written atomically."""
     data = (json.dumps(obj, indent=1, sort_keys=True) + "\n").encode()
     _atomic_write_bytes(path, lambda f: f.write(data))
 
@@ -437,7 +437,7 @@ class DAggerDriver:
         self._next = self.autopilot.control(self.world)  # the expert's action in the state now reached
 
     def _label(self, decision: int) -> None:
-        from ..bench.tracking import copy_world
+        from ..world.env import copy_world
         from ..world.geometry import world_to_ego
 
         t0 = time.perf_counter()
@@ -479,16 +479,8 @@ def _learner_config_dict(learner: LearnerConfig | None) -> dict | None:
 def _learner_driver(job: dict, ep_cfg: EpisodeConfig, world_config: WorldConfig, cache: dict):
     """The shard's ``DAggerDriver`` and Tracker (the learner loaded once per shard)."""
     if "driver" not in cache:
-        import torch
-
-        torch.set_num_threads(1)
-        from ..agents import AgentSpec, build_agent
-        from ..learn.checkpoint import load_model
-
         lc = job["learner"]
-        model = load_model(lc["checkpoint"])
-        name = lc["agent"] or ("dim" if model.kind == "dim" else "rip-wcm")
-        agent, tracker = build_agent(AgentSpec(name, checkpoint=lc["checkpoint"], planner=lc["planner"]), model)
+        agent, tracker = job["make_learner"](lc)
         spacing = ep_cfg.horizon_s / ep_cfg.plan_steps
         offsets = np.round(np.arange(1, ep_cfg.plan_steps + 1) * spacing * world_config.sim_hz).astype(int)
         cache["driver"] = (DAggerDriver(agent, Autopilot(job["autopilot"]), lc["beta"], lc["label_every"], offsets, lc.get("focus_m", 0.0)), tracker)
@@ -645,14 +637,17 @@ def _read_meta(out: Path) -> dict:
         raise DataError(f"{p}: unreadable meta.json ({_one_line(e)})") from None
 
 
-def collect(out_dir, episodes, workers=1, seed=0, tasks=("ripdash/Town-v0",), val_fraction=0.1, episodes_per_shard=4, progress=True, *, world_config: WorldConfig | None = None, episode_config: EpisodeConfig | None = None, autopilot: AutopilotConfig | None = None, mp_context: str | None = None, learner: LearnerConfig | None = None, episode_offset: int = 0) -> dict:
+def collect(out_dir, episodes, workers=1, seed=0, tasks=("ripdash/Town-v0",), val_fraction=0.1, episodes_per_shard=4, progress=True, *, world_config: WorldConfig | None = None, episode_config: EpisodeConfig | None = None, autopilot: AutopilotConfig | None = None, mp_context: str | None = None, learner: LearnerConfig | None = None, make_learner: Callable[[dict], tuple] | None = None, episode_offset: int = 0) -> dict:
     """Let the autopilot drive ``episodes`` episodes and store the demonstrations.
 
     ``learner`` (DAgger): the learned planner drives instead, mixed with the autopilot
     by ``learner.beta`` (``DAggerDriver``), and the samples are the visited decisions
     labelled with forked clean-autopilot futures; the learner's file and sha256 are part
-    of the config. ``episode_offset``: the stored episode ids start there, so that
-    collections can be aggregated (``aggregate``) with unique ids.
+    of the config. ``make_learner`` (required with ``learner``): ``LearnerConfig`` as a
+    dict -> ``(agent, tracker)``, called once per shard in the worker
+    (``rip_core.agents.learner_agent``: this layer builds no agents). ``episode_offset``:
+    the stored episode ids start there, so that collections can be aggregated
+    (``aggregate``) with unique ids.
 
     ``tasks``: task ids (or a selector string such as "ood"), cycled over episodes.
     ``workers > 1`` collects shards in a process pool, one shard per task; the
@@ -679,6 +674,8 @@ def collect(out_dir, episodes, workers=1, seed=0, tasks=("ripdash/Town-v0",), va
             raise ValueError("a learner collection trains models: Town tasks only, not OOD tasks")
         if autopilot.perturb_rate > 0 or autopilot.perturb_accel_rate > 0:
             raise ValueError("a learner collection labels with the clean autopilot: no perturbations")
+        if make_learner is None:
+            raise ValueError("a learner collection needs make_learner (rip_core.agents.learner_agent) to build the learner")
     learner_dict = _learner_config_dict(learner)
     config = _make_config(episodes, seed, tasks, val_fraction, episodes_per_shard, world_config, episode_config, autopilot, learner_dict, episode_offset)
     chash = _config_hash(config)
@@ -712,7 +709,7 @@ def collect(out_dir, episodes, workers=1, seed=0, tasks=("ripdash/Town-v0",), va
         "shards": plan,
     }
     if not meta_path.exists():
-        _write_json(meta_path, meta)
+        write_json(meta_path, meta)
 
     t_start = time.perf_counter()
     headers: dict[str, dict] = {}
@@ -728,7 +725,7 @@ def collect(out_dir, episodes, workers=1, seed=0, tasks=("ripdash/Town-v0",), va
                     continue
                 except DataError as e:
                     warnings.warn(f"re-collecting: {e}", stacklevel=2)
-            todo.append({**sh, "split": split, "out_dir": str(out), "config_hash": chash, "world_config": world_config, "episode_config": episode_config, "autopilot": autopilot, "learner": learner_dict})
+            todo.append({**sh, "split": split, "out_dir": str(out), "config_hash": chash, "world_config": world_config, "episode_config": episode_config, "autopilot": autopilot, "learner": learner_dict, "make_learner": make_learner})
 
     from tqdm.auto import tqdm
 
@@ -800,7 +797,7 @@ def collect(out_dir, episodes, workers=1, seed=0, tasks=("ripdash/Town-v0",), va
             },
         }
     )
-    _write_json(meta_path, meta)
+    write_json(meta_path, meta)
     return meta
 
 
@@ -905,84 +902,10 @@ def aggregate(out_dir, sources: Sequence[Any]) -> dict:
         "dataset_hash": hashlib.sha256("".join(hashes).encode()).hexdigest(),
         "stats": {"samples": sum(c["samples"] for c in counts.values()), "parts": [{"dir": str(src), "samples": sum(c["samples"] for c in m["counts"].values())} for src, m in zip(sources, metas)]},
     }
-    _write_json(out / META_NAME, meta)
+    write_json(out / META_NAME, meta)
     return meta
 
 
-def dagger(out_dir, base, learner: LearnerConfig, iterations: int, episodes: int, betas: Sequence[float], seed: int = 1, workers: int = 1, tasks=("ripdash/Town-v0",), progress: bool = True, train_threads: int = 1) -> list[dict]:
-    """DAgger (Ross et al. 2011): ``iterations`` rounds of (1) ``episodes`` episodes driven
-    by the current learner mixed with the autopilot (beta of round i: ``betas[i-1]``, the
-    last one repeated), labelled by forked autopilot futures, collected with seed
-    ``seed + i - 1`` into ``out_dir/iter-i/new`` (all training episodes: the validation
-    split stays the base's expert episodes, so every round's validation NLL is measured
-    on the same held-out data); (2) ``out_dir/iter-i/data`` = ``base`` + every round's
-    new data so far (``aggregate``, hashed); (3) ``out_dir/iter-i/learner.pt``, the
-    learner retrained on it with the training config its first checkpoint recorded.
-    Resumable: finished collections and a learner whose data hash matches are kept.
-    Returns one summary per round (also in ``out_dir/dagger.json``)."""
-    from .checkpoint import load_checkpoint
-    from .train import TrainConfig, train
-
-    if int(iterations) < 1:
-        raise ValueError(f"iterations must be at least 1, got {iterations}")
-    if not betas:
-        raise ValueError("betas: give at least one")
-    out = Path(out_dir)
-    base_meta = load_meta(base)
-    if base_meta.get("purpose", "train") != "train":
-        raise DataError(f"{base}: {base_meta.get('purpose')!r} data cannot be DAgger's base")
-    _, ck_meta = load_checkpoint(learner.checkpoint)
-    train_config = dict(ck_meta.get("train_config") or {})
-    if not train_config:
-        raise DataError(f"{learner.checkpoint}: records no training config to retrain the learner with")
-    train_config["num_threads"] = int(train_threads)
-    offset = 1 + max((int(e["episode"]) for e in base_meta.get("episodes", [])), default=-1)
-    parts, rounds, ck = [Path(base)], [], str(learner.checkpoint)
-    for i in range(1, int(iterations) + 1):
-        beta = float(betas[min(i, len(betas)) - 1])
-        new_dir = out / f"iter-{i}" / "new"
-        lc = dataclasses.replace(learner, checkpoint=ck, beta=beta)
-        m_new = collect(new_dir, episodes, workers=workers, seed=seed + i - 1, tasks=tasks, val_fraction=0.0, progress=progress, learner=lc, episode_offset=offset)
-        offset += int(episodes)
-        parts.append(new_dir)
-        data_dir = out / f"iter-{i}" / "data"
-        m_agg = aggregate(data_dir, parts)
-        ck_next = out / f"iter-{i}" / "learner.pt"
-        summary = None
-        if ck_next.exists():
-            try:
-                _, old = load_checkpoint(ck_next)
-                if old.get("data_hash") == m_agg["dataset_hash"]:
-                    summary = old.get("summary")
-            except RipError:
-                summary = None
-        if summary is None:
-            summary = train(data_dir, ck_next, TrainConfig.from_dict(train_config), progress=progress)
-        rounds.append(
-            {
-                "iteration": i,
-                "beta": beta,
-                "learner": ck,
-                "learner_sha256": m_new["config"]["learner"]["sha256"],
-                "new": str(new_dir),
-                "new_samples": m_new["counts"]["train"]["samples"],
-                "new_stats": m_new["stats"].get("learner"),
-                "data": str(data_dir),
-                "dataset_hash": m_agg["dataset_hash"],
-                "samples": m_agg["counts"],
-                "model": str(ck_next),
-                "best_val": summary.get("best_val"),
-                "best_val_per_member": summary.get("best_val_per_member"),
-            }
-        )
-        _write_json(out / "dagger.json", {"base": str(base), "base_dataset_hash": base_meta.get("dataset_hash"), "first_learner": str(learner.checkpoint), "rounds": rounds})
-        ck = str(ck_next)
-    return rounds
-
-
-# ---------------------------------------------------------------------------------------
-# Loading
-# ---------------------------------------------------------------------------------------
 def load_meta(data_dir) -> dict:
     """``data_dir/meta.json`` -> dict; DataError if the dir or the file is missing."""
     d = Path(data_dir)

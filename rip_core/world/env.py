@@ -10,6 +10,7 @@ control step (``sim_hz``, default 10 Hz); agents decide at ``decision_hz``
 from __future__ import annotations
 
 import collections
+import copy
 
 from dataclasses import dataclass, field
 
@@ -332,6 +333,16 @@ class World:
             "duration_s": round(self.t, 2),
             "timeout": bool(self.done and not self.success and not self.monitor.terminal and self.t >= self.time_limit - 1e-9),
         }
+
+
+def copy_world(world):
+    """Deep copy of a World that shares its static parts (map, network, observer):
+    replays identically, at a fraction of a full copy's cost."""
+    memo = {id(world.road_map): world.road_map, id(world.observer): world.observer}
+    net = getattr(world.road_map, "network", None)
+    if net is not None:
+        memo[id(net)] = net
+    return copy.deepcopy(world, memo)
 
 
 class RipDriveEnv(gym.Env):
