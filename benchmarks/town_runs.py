@@ -18,7 +18,8 @@ success, infractions by kind, distance, mean / max u(y*)), ``steps.csv`` (one ro
 decision: run, method, task, seed, step, t, speed, u(y*), driver, infractions of the step)
 and ``checkpoints.json`` (each run's checkpoint with its sha256, recipe, data hash and best
 validation NLL). Resumable: episodes already in ``episodes.jsonl`` are skipped. Prints a
-success table per run and method.
+success table per run and method over every episode in the folder, and with ``--baseline
+RUN/METHOD`` the others' success minus that one's, paired per seed (mean +- SE).
 """
 
 from __future__ import annotations
@@ -113,6 +114,27 @@ def table(rows: list[dict]) -> str:
     return "\n".join(out)
 
 
+def paired(rows: list[dict], baseline: str) -> str:
+    """Success of every other (run, method) minus ``baseline`` ("RUN/METHOD"), paired per
+    (task, seed) on the seeds both drove: mean +- SE over seeds, seeds better / worse."""
+    succ = collections.defaultdict(dict)
+    for r in rows:
+        succ[f"{r['run']}/{r['method']}"][(r["task"], r["seed"])] = float(r["success"])
+    if baseline not in succ:
+        raise SystemExit(f"--baseline {baseline!r}: no such RUN/METHOD among {', '.join(sorted(succ))}")
+    out = [f"| paired on seeds | minus {baseline} | seeds | better | worse |", "|---|---:|---:|---:|---:|"]
+    for k in sorted(succ):
+        if k == baseline:
+            continue
+        keys = sorted(set(succ[k]) & set(succ[baseline]))
+        d = np.array([succ[k][x] - succ[baseline][x] for x in keys])
+        if len(d) == 0:
+            continue
+        se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
+        out.append(f"| {k} | {d.mean():+.3f} +- {se:.3f} | {len(d)} | {int((d > 0).sum())} | {int((d < 0).sum())} |")
+    return "\n".join(out)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--run", action="append", required=True, type=parse_run, metavar="LABEL=METHODS:CHECKPOINT[:K]")
@@ -121,6 +143,7 @@ def main() -> None:
     ap.add_argument("--trials", type=int, required=True)
     ap.add_argument("--history-s", type=float, default=None, help="the world's motion-channel look back (0: the 4-channel raster; default: the world's)")
     ap.add_argument("--max-steps", type=int, default=None, help="cap on world steps per episode (default: the task's own end; a capped episode is a pipeline check, not a figure)")
+    ap.add_argument("--baseline", default=None, metavar="RUN/METHOD", help="also print every other run's success minus this one's, paired per seed")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", required=True, help="output folder (resumable)")
     args = ap.parse_args()
@@ -175,6 +198,9 @@ def main() -> None:
             os.fsync(fe.fileno())
             rows.append(row)
     print(table(rows))
+    if args.baseline:
+        print()
+        print(paired(rows, args.baseline))
 
 
 if __name__ == "__main__":
