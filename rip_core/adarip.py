@@ -85,25 +85,26 @@ __all__ = [
     "query_rate",
 ]
 
-#: Query threshold on u(y*) for the shipped ensemble (rip_core/assets/ensemble.pt, with
-#: the raster's motion channel), agent rip-wcm with the default gradient planner, calibrated as in the paper (a target share of false
-#: negatives): the largest tau such that at most 10 % of the infractions of 10 closed-loop
-#: validation episodes (2 seeds each of Town-v0, AbnormalTurns4, BusyTown2, Hills1,
-#: Roundabouts1; seeds 900000-900001, apart from every reported seed; at most 60 s each)
-#: are not preceded by u > tau within 4 s:
+#: Query threshold on u(y*) for the shipped ensemble (rip_core/assets/ensemble.pt: five
+#: full-data members, with the raster's motion channel), agent rip-wcm with the default
+#: gradient planner, calibrated as in the paper (a target share of false negatives): the
+#: largest tau such that at most 10 % of the infractions of 10 closed-loop validation
+#: episodes (2 seeds each of Town-v0, AbnormalTurns4, BusyTown2, Hills1, Roundabouts1;
+#: seeds 900000-900001, apart from every reported seed; at most 60 s each) are not
+#: preceded by u > tau within 4 s:
 #:   rip calibrate --method miss --miss-rate 0.1 --episodes 2 --max-seconds 60 \
-#:       --save-scores benchmarks/adaptation/calibration_scores_s6.json
-#: -> tau = 23.84: 0 of 7 infractions missed (the lowest of their window maxima); 1.4 % of
-#: the 1538 validation decisions query, 1.3 % of the Town ones. Few infractions: a coarse
+#:       --save-scores benchmarks/adaptation/calibration_scores_full5.json
+#: -> tau = 6.684: 0 of 5 infractions missed (the lowest of their window maxima); 4.7 % of
+#: the 1817 validation decisions query, 4.2 % of the Town ones. Few infractions: a coarse
 #: estimate. A new model needs its own calibration (benchmarks/adaptation/README.md).
-DEFAULT_TAU = 23.84
+DEFAULT_TAU = 6.684
 
 #: Calibrated tau per planner (same agent, model, tasks, seeds and target miss rate as above):
 #:   rip calibrate --planner sample --method miss --miss-rate 0.1 --episodes 2 --max-seconds 60 \
-#:       --save-scores benchmarks/adaptation/calibration_scores_s6_sample.json
-#: -> 21.62: 0 of 6 infractions missed; 5.2 % of the validation decisions query, 4.1 % of
-#: the Town ones.
-DEFAULT_TAUS = {"gradient": DEFAULT_TAU, "sample": 21.62}
+#:       --save-scores benchmarks/adaptation/calibration_scores_full5_sample.json
+#: -> 25.83: 0 of 7 infractions missed; 3.9 % of the 1627 validation decisions query, 3.3 %
+#: of the Town ones.
+DEFAULT_TAUS = {"gradient": DEFAULT_TAU, "sample": 25.83}
 
 
 def default_tau(planner: str = "gradient") -> float:

@@ -436,7 +436,7 @@ def register(sub) -> None:
     s.add_argument("--label-rule", default=LABEL_RULES[0], metavar="{" + ",".join(LABEL_RULES) + "}", help="'expert': a demonstration only from a decision whose whole 4 s horizon the expert drove; 'driven': every expert-driven decision, RIP's driving after a hand-back included (default %(default)s)")
     s.add_argument("--adapt-episodes", type=int, default=20, help="at most this many adaptation episodes per task (default %(default)s)")
     s.add_argument("--max-seconds", type=float, default=None, help="cap on simulated seconds per episode (capped episodes that have not arrived count as failures)")
-    s.add_argument("--tau", type=float, default=None, help="query threshold (default: the planner's calibrated tau, rip_core.adarip.DEFAULT_TAUS: gradient 23.84, sample 21.62)")
+    s.add_argument("--tau", type=float, default=None, help="query threshold (default: the planner's calibrated tau, rip_core.adarip.DEFAULT_TAUS: gradient 6.684, sample 25.83)")
     s.add_argument("--tau-exit", type=float, default=None, help="hand-back threshold (default tau / 2)")
     s.add_argument("--min-handback-s", type=float, default=1.0, help="u must stay below tau-exit this long before RIP drives again (default %(default)s)")
     s.add_argument("--min-query-s", type=float, default=0.0, help="a query lasts at least this long, whatever u does (simulated s; 4 = the label horizon, so that with --label-rule expert every query yields a demonstration unless the episode ends first; default %(default)s)")
