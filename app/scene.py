@@ -29,9 +29,24 @@ import numpy as np
 
 from rip_core.world.geometry import ego_to_world, lane_edges
 
-# fixed colour ranges (legend): log q_k(y|x) in nats, log10 Var_k log q_k
+# the legend's ranges before a session has drawn anything: log q_k(y|x) in nats, log10 Var_k
+# log q_k; from its first candidates on, a session's scale is the range of the values it has
+# drawn (SessionScene.value_range)
 LOGLIK_RANGE = (-30.0, -5.0)
 LOGVAR_RANGE = (-1.5, 1.5)
+
+
+def widen(rng: tuple[float, float] | None, vals: np.ndarray, step: float) -> tuple[float, float]:
+    """The range ``rng`` widened to cover the finite ``vals`` (its ends rounded outward to
+    multiples of ``step``, so the legend changes only when the values leave it)."""
+    v = np.asarray(vals, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if not v.size:
+        return rng if rng is not None else (0.0, step)
+    lo, hi = float(np.floor(v.min() / step) * step), float(np.ceil(v.max() / step) * step)
+    if rng is not None:
+        lo, hi = min(lo, rng[0]), max(hi, rng[1])
+    return (lo, hi if hi > lo else lo + step)
 
 # a perceptual-ish ramp (viridis anchors): low -> high
 _RAMP = np.array([[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]], dtype=np.float64)
@@ -266,6 +281,7 @@ class SessionScene:
         self.picked: dict | None = None
         self.bytes_sent = 0
         self._vehicle_cap = 0
+        self.ranges: dict[str, tuple[float, float]] = {}  # colour-by -> (lo, hi) drawn this session
         s = server.scene
         s.set_up_direction("+z")
         # render cost under software WebGL: no shadow maps (viser's default key
@@ -336,15 +352,24 @@ class SessionScene:
                 pass
             self._apply_layers()
 
+    def value_range(self, color_by: str) -> tuple[float, float]:
+        """The colour range of ``color_by`` in this session: every value drawn so far lies in
+        it (a scale fixed in advance saturates once an update moves u by decades)."""
+        if color_by in self.ranges:
+            return self.ranges[color_by]
+        return candidate_values(np.zeros((2, 1)), color_by)[1]
+
     def _legend_html(self, color_by: str) -> str:
-        _, (lo, hi), label = candidate_values(np.zeros((2, 1)), color_by)
+        _, _, label = candidate_values(np.zeros((2, 1)), color_by)
+        lo, hi = self.value_range(color_by)
         stops = ", ".join(f"rgb({r},{g},{b})" for r, g, b in ramp(np.linspace(0, 1, 5)))
         fmt = (lambda v: f"{10 ** v:.2g}") if color_by == "variance" else (lambda v: f"{v:.0f}")
         label = "Var_k log q_k(y|x) (log scale)" if color_by == "variance" else label
         return (
             f'<div style="font:12px sans-serif;color:#ddd;padding:2px 8px">{label}'
             f'<div id="rip-legend" style="height:12px;border-radius:3px;background:linear-gradient(90deg,{stops})"></div>'
-            f'<div style="display:flex;justify-content:space-between"><span>{fmt(lo)}</span><span>{fmt((lo + hi) / 2)}</span><span>{fmt(hi)}</span></div></div>'
+            f'<div style="display:flex;justify-content:space-between"><span>{fmt(lo)}</span><span>{fmt((lo + hi) / 2)}</span><span>{fmt(hi)}</span></div>'
+            f'<div id="rip-legend-note" style="font-size:11px;color:#aaa">range: every value this session has drawn (it widens as new values arrive)</div></div>'
         )
 
     def _apply_layers(self) -> None:
@@ -394,7 +419,13 @@ class SessionScene:
                 start = np.broadcast_to(p0[None, None, :2], (N, 1, 2))
                 lines2 = np.concatenate([start, world], axis=1)  # [N, T+1, 2]
                 lines = to_scene(lines2, self._z(lines2) + cfg.plan_lift)
-                vals, (lo, hi), _ = candidate_values(f.loglik, self.g_color.value)
+                by = self.g_color.value
+                vals, _, _ = candidate_values(f.loglik, by)
+                rng = widen(self.ranges.get(by), vals, 0.5 if by == "variance" else 5.0)
+                if rng != self.ranges.get(by):
+                    self.ranges[by] = rng
+                    self.g_legend.content = self._legend_html(by)
+                lo, hi = rng
                 rgb = ramp((vals - lo) / (hi - lo))  # [N, 3]
                 segs = polylines_to_segments(lines)
                 cols = np.repeat(rgb, lines.shape[1] - 1, axis=0)[:, None, :].repeat(2, axis=1)

@@ -304,6 +304,8 @@ class PersonOrAutopilot:
 #: rasters; the library's default stays unbounded, as in the paper (``rip adapt`` needs n of them)
 DEFAULT_BUFFER_CAP = 500
 BUFFER_POLICIES = ("oldest", "reservoir")
+#: how the fine-tune's K members see the buffer (``AdaRIPConfig.demos``)
+FINETUNE_DEMOS = ("shared", "bootstrap")
 
 
 @dataclass
@@ -332,6 +334,16 @@ class AdaRIPConfig:
         replay_pool: at most this many replay samples are kept in memory (a seeded subset).
         plan_noise: std (m) of the plan-noise augmentation (the shipped model's training value).
         grad_clip: per-member gradient norm clip (None: off).
+        demos: how the K members see the buffer B: "shared" (every member trains on all of
+            B, the same demonstrations in the same batches, so the members learn the same
+            thing where they were shown and u falls there; the replay stays each member's
+            own bootstrap) or "bootstrap" (the paper's Alg. 1 line 3: member k on its own
+            bootstrap of B; with a few dozen demonstrations the members then see different
+            handfuls of scenes and disagree more on them).
+        l2sp: strength of the pull toward the pre-update weights theta_0 (L2-SP, Li et al.
+            2018): each step's loss adds ``l2sp * sum((theta - theta_0)^2)`` per member; it
+            keeps what the members knew where no replay data is at hand (the dashboard).
+            0 = off.
         fallback_decel: m/s2 of braking while a person has not answered.
         seed: seeds bootstraps, batches and the plan noise of every update.
         buffer_cap: at most this many demonstrations in the buffer B (None, the default: no
@@ -356,6 +368,8 @@ class AdaRIPConfig:
     replay_pool: int = 2048
     plan_noise: float = 0.1
     grad_clip: float | None = None
+    demos: str = "shared"
+    l2sp: float = 0.0
     fallback_decel: float = 3.0
     seed: int = 0
     buffer_cap: int | None = None  # the paper's B is unbounded; the dashboard caps it (DEFAULT_BUFFER_CAP)
@@ -386,6 +400,10 @@ class AdaRIPConfig:
             raise AdaRIPError("steps, batch_size and replay_pool must be >= 1")
         if not self.lr > 0:
             raise AdaRIPError(f"lr must be > 0, got {self.lr}")
+        if self.demos not in FINETUNE_DEMOS:
+            raise AdaRIPError(f"demos must be one of {', '.join(FINETUNE_DEMOS)}; got {self.demos!r}")
+        if not (math.isfinite(self.l2sp) and self.l2sp >= 0):
+            raise AdaRIPError(f"l2sp must be a finite number >= 0, got {self.l2sp}")
         if not 0.0 <= self.replay_ratio < 1.0:
             raise AdaRIPError(f"replay_ratio must be in [0, 1), got {self.replay_ratio}")
 
@@ -801,10 +819,13 @@ def finetune(model, ego_norm, buffer, replay_tensors, config: AdaRIPConfig, seed
 
     ``buffer``: Demonstrations-like (``raster [n,C,H,W]``, raw ``ego [n,E]``, ``y [n,T,2]``);
     ``replay_tensors``: ``TensorData`` of replay samples (already normalised) or None.
-    Member k trains on its own bootstrap of B and its own bootstrap of the replay pool
-    (Alg. 1 line 3); every step draws ``batch_size`` samples per member, ``replay_ratio``
-    of them from its replay bootstrap, and takes one AdamW step on the sum of the K losses
-    (one batched forward/backward; Eq. mle per member). Deterministic given ``seed``.
+    Every step draws ``batch_size`` samples per member, ``replay_ratio`` of them from the
+    member's own bootstrap of the replay pool, the rest from B: with ``config.demos ==
+    "shared"`` the same draw of all of B for every member, with ``"bootstrap"`` (Alg. 1
+    line 3) a draw from member k's own bootstrap of B. One AdamW step on the sum of the K
+    losses (one batched forward/backward; Eq. mle per member), plus ``config.l2sp`` times
+    each member's squared distance to its weights before the update (L2-SP).
+    Deterministic given ``seed``.
     """
     import torch
 
@@ -831,7 +852,8 @@ def finetune(model, ego_norm, buffer, replay_tensors, config: AdaRIPConfig, seed
     b = int(config.batch_size)
     bR = int(round(b * config.replay_ratio)) if nR else 0
     bB = b - bR
-    rows_B = torch.from_numpy(bootstrap_indices(nB, K, seed))  # [K, nB]: D_k^B ~boot B
+    shared = config.demos == "shared"
+    rows_B = torch.from_numpy(bootstrap_indices(nB, K, seed))  # [K, nB]: D_k^B ~boot B (demos="bootstrap")
     rows_R = torch.from_numpy(bootstrap_indices(nR, K, seed + 1)) + nB if nR else None  # [K, nR]: D_k^R ~boot replay
     wd, noise = float(config.weight_decay), float(config.plan_noise)
     gen = torch.Generator().manual_seed(int(seed) * 7919 + 17)
@@ -844,16 +866,24 @@ def finetune(model, ego_norm, buffer, replay_tensors, config: AdaRIPConfig, seed
             torch.manual_seed(int(seed))
             new.train()
             params = [p for p in new.parameters() if p.requires_grad]
+            l2sp = float(config.l2sp)
+            theta0 = [p.detach().clone() for p in params] if l2sp > 0 else None  # [K, ...] each: the weights before the update
             opt = torch.optim.AdamW(params, lr=config.lr, weight_decay=wd)
             for step in range(int(config.steps)):
-                jB = torch.randint(0, nB, (K, bB), generator=gen)
-                idx = torch.gather(rows_B, 1, jB)  # [K, bB]
+                if shared:
+                    idx = torch.randint(0, nB, (1, bB), generator=gen).expand(K, bB)  # [K, bB]: one draw of all of B
+                else:
+                    jB = torch.randint(0, nB, (K, bB), generator=gen)
+                    idx = torch.gather(rows_B, 1, jB)  # [K, bB]
                 if bR:
                     jR = torch.randint(0, nR, (K, bR), generator=gen)
                     idx = torch.cat([idx, torch.gather(rows_R, 1, jR)], 1)  # [K, b]
                 losses = train_loss("ensemble", new, data, idx, noise, gen)  # [K], Eq. mle per member
+                total = losses.sum()
+                if theta0 is not None:  # L2-SP: sum over members of ||theta_k - theta_k,0||^2
+                    total = total + l2sp * sum((p - p0).pow(2).sum() for p, p0 in zip(params, theta0))
                 opt.zero_grad(set_to_none=True)
-                losses.sum().backward()  # members are independent: one backward for all K
+                total.backward()  # members are independent: one backward for all K
                 if config.grad_clip is not None:
                     from .learn.train import clip_per_member
 
@@ -872,6 +902,8 @@ def finetune(model, ego_norm, buffer, replay_tensors, config: AdaRIPConfig, seed
         "steps": int(config.steps),
         "batch": [bB, bR],
         "lr": float(config.lr),
+        "demos": config.demos,
+        "l2sp": float(config.l2sp),
         "seed": int(seed),
         "loss_first": losses_first,
         "loss_last": losses_last,

@@ -109,10 +109,32 @@ class TourStageResult(_Out):
     u_p90: Optional[float]
     queries: int
     expert_steps: int
+    steps: Optional[int] = Field(None, description="control steps of the stage")
+    rip_steps: Optional[int] = Field(None, description="of those, the ones RIP drove")
     autopilot_crashes: int
     model_version: int
     tau: Optional[float]
     note: Optional[str] = None
+
+
+class SceneMeasure(_Out):
+    model_version: int
+    u_median: float = Field(description="median u(y*) over the episode's (or stage's) decisions planned by this version")
+    decisions: int
+    steps: int
+    rip_steps: int = Field(description="of those steps, the ones RIP drove")
+
+
+class AdaptationEffect(_Out):
+    """u on the current scene (task, seed) before and after the last update."""
+
+    task: str
+    seed: int
+    model_version: int = Field(description="the model version now")
+    before: Optional[SceneMeasure] = Field(description="the latest drive of this scene with an earlier version (null: none)")
+    after: Optional[SceneMeasure] = Field(description="this version's drive of the scene: the running episode, else the latest ended one (null: none yet)")
+    ratio: Optional[float] = Field(description="after / before of the median u")
+    line: str = Field(description="one line: whether the update lowered u here and changed who drove")
 
 
 class TourState(_Out):
@@ -178,6 +200,7 @@ class LiveState(_Shown):
     demo: bool
     inspecting: Optional[int] = Field(description="the decision shown instead of the present (a timeline click)")
     demo_tour: Optional[TourState]
+    adaptation: Optional[AdaptationEffect] = Field(description="after an update: u on this scene before and after it (null before the first update)")
     plan: Optional[PlanArrays] = Field(None, description="with ?plan=true (the default) on GET and after step: the shown decision's PlanResult")
 
 

@@ -25,6 +25,7 @@ import numpy as np
 from rip_core.adarip import AdaRIPAgent, PersonOrAutopilot, PersonExpert
 from rip_core.names import INFRACTION_KINDS
 
+from .adaptation import SceneLog, effect, effect_line
 from .rows import Timeline, infractions_of, label_world, row_events, shown
 from .config import ModelCache, SessionConfig, agent_spec
 from .protocol import Listeners, Mode, Presence, ScenePicks, SessionError, SessionKind
@@ -62,6 +63,7 @@ class LiveSession(Listeners, ScenePicks):
         self.picked: dict | None = None
         self.events: list[dict] = []  # queries, takeovers, hand-backs, infractions, episode ends (over episodes)
         self.last_end: dict | None = None  # why the last episode ended, who drove
+        self.scene_log = SceneLog()  # median u per ended episode and model version, per scene
         self.timings: dict[str, float] = {}
         self._closed = False
         self._wake = threading.Event()
@@ -190,6 +192,8 @@ class LiveSession(Listeners, ScenePicks):
                 except Exception as e:  # the parquet is the record; the scene is a bonus
                     log.warning("scene recording of %s failed: %s", self.id, e)
                 self._serializer = None
+        if ep.records:
+            self.scene_log.add_episode(ep.world.task.short_id, ep.seed, ep.records)
         if self.ada is not None and not aborted:
             self.ada.end_episode()
 
@@ -576,11 +580,22 @@ class LiveSession(Listeners, ScenePicks):
                 "inspecting": self.inspecting,
                 "last_end": self.last_end,
                 "demo_tour": self.tour_state(),
+                "adaptation": self.adaptation_effect(),
             }
             plan = self.last_plan if self.inspecting is None else ep.records[self.inspecting].plan
             if full and plan is not None:  # the shown decision's arrays at full precision (a row rounds them)
                 s["plan"] = plan.to_dict()
             return s
+
+    def adaptation_effect(self) -> dict[str, Any] | None:
+        """u on the current scene before and after the last update (``app.session.adaptation``)."""
+        if self.ada is None:
+            return None
+        ep = self.episode
+        e = effect(self.scene_log, ep.world.task.short_id, ep.seed, ep.records, int(self.ada.model_version))
+        if e is not None:
+            e["line"] = effect_line(e)
+        return e
 
     # -- close --------------------------------------------------------------------------
     def close(self) -> None:

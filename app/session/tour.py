@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from .adaptation import effect_line
 from .config import ModelCache, SessionConfig
 from .live import LiveSession
 
@@ -72,6 +73,8 @@ class TourSession(LiveSession):
             "u_p90": None if not len(us) else round(float(np.percentile(us, 90)), 3),
             "queries": int(sum(1 for r in recs if r.query)),
             "expert_steps": int(sum(1 for r in recs if r.driver == "autopilot")),
+            "steps": len(recs),
+            "rip_steps": int(sum(1 for r in recs if r.driver == "rip")),
             # a collision or leaving the road while the autopilot drove (it must not happen)
             "autopilot_crashes": int(sum(1 for r in recs if r.driver == "autopilot" and {"collision", "offroad"} & set(r.infractions))),
             "model_version": int(self.ada.model_version) if self.ada else 0,
@@ -92,7 +95,11 @@ class TourSession(LiveSession):
                 self.tour_log[-1]["note"] = "no demonstrations: RIP never asked for help, nothing to adapt on"
 
     def _summary(self) -> str:
+        by = {e["stage"]: e for e in self.tour_log}
         parts = []
+        if "ood" in by and "adapted" in by and by["ood"]["u_median"] is not None and by["adapted"]["u_median"] is not None:
+            b, a = by["ood"], by["adapted"]
+            parts.append(effect_line({"model_version": a["model_version"], "before": b, "after": a}).capitalize())
         for e in self.tour_log:
             u = "—" if e["u_median"] is None else f"{e['u_median']:.3g}"
             name = {"town": "Town", "ood": e["task"].removesuffix("-v0"), "adapted": f"same scene, model v{e['model_version']}"}.get(e["stage"], e["stage"])
