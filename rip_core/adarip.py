@@ -61,7 +61,7 @@ from typing import Any, Protocol, Sequence, runtime_checkable
 import numpy as np
 
 from .errors import RipError
-from .names import LABEL_RULES, QUERY_MODES
+from .names import FINETUNE_DEMOS, LABEL_RULES, QUERY_MODES
 from .loop.episode import fill_label
 
 __all__ = [
@@ -304,8 +304,6 @@ class PersonOrAutopilot:
 #: rasters; the library's default stays unbounded, as in the paper (``rip adapt`` needs n of them)
 DEFAULT_BUFFER_CAP = 500
 BUFFER_POLICIES = ("oldest", "reservoir")
-#: how the fine-tune's K members see the buffer (``AdaRIPConfig.demos``)
-FINETUNE_DEMOS = ("shared", "bootstrap")
 
 
 @dataclass

@@ -35,6 +35,10 @@ LABEL_RULES: tuple[str, ...] = ("expert", "driven")
 #: when ``rip adapt`` fine-tunes while adapting (``AdaptExperiment.update``): after every
 #: query (Algorithm 2), at every episode's end, or exactly when the buffer first holds n
 ADAPT_UPDATE_MODES: tuple[str, ...] = ("query", "episode", "at-n")
+
+#: how AdaRIP's fine-tune shows the K members the buffer (``AdaRIPConfig.demos``): all of it to
+#: every member, or each member its own bootstrap of it (the paper's Alg. 1 line 3)
+FINETUNE_DEMOS: tuple[str, ...] = ("shared", "bootstrap")
 #: infraction kinds of ``rip_core.world.monitor``
 INFRACTION_KINDS: tuple[str, ...] = ("collision", "offroad", "lane_invasion", "wrong_way")
 #: high-level route commands of an ``Observation`` (``command`` indexes this; CIL's branches)

@@ -27,6 +27,8 @@ ENSEMBLE = str(ROOT / "rip_core" / "assets" / "ensemble.pt")
 #: that run is slow). ``{tmp}`` is the test's temporary folder.
 TINY: dict[str, tuple[list[str], str, bool]] = {
     "ablation_barely_trained.py": (["--barely", ENSEMBLE, "--trials", "1", "--goals", "route", "--max-seconds", "4", "--out", "{tmp}/abl.json"], "paired shipped - barely", False),
+    "adaptation_tour.py": (["--seconds", "3", "--adapt-steps", "2"], "summary:", False),
+    "adaptation_update.py": (["--tasks", "Roundabouts2-v0", "--candidates", "shared:demos=shared", "--steps", "2", "--demo-seconds", "6", "--demos", "5", "--max-seconds", "3"], "| shared |", False),
     "adaptation_curves.py": (["--small", "--workers", "1", "--out", "{tmp}/curves", "--work", "{tmp}/work", "--quiet"], "wrote", True),
     "autopilot_quality.py": (["--tasks", "Roundabouts1-v0", "--trials", "1", "--workers", "1"], "Roundabouts", False),
     "bench_dashboard.py": (["--decisions", "3", "--planners", "sample"], "| sample |", False),

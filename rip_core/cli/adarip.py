@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from ..errors import CLIError
-from ..names import ADAPT_UPDATE_MODES, LABEL_RULES, PLANNER_NAMES, RIP_AGENT_NAMES
+from ..names import ADAPT_UPDATE_MODES, FINETUNE_DEMOS, LABEL_RULES, PLANNER_NAMES, RIP_AGENT_NAMES
 
 DEFAULT_DATA = "data/town"
 #: the Town pool built on first use in DEFAULT_DATA (``ensure_town_pool``): 16 clean
@@ -299,6 +299,7 @@ def cmd_adapt(args) -> int:
             lr=args.ft_lr,
             replay_ratio=args.replay_ratio if args.replay != "none" else 0.0,
             seed=args.seed,
+            **{k: v for k, v in (("demos", args.ft_demos), ("l2sp", args.ft_l2sp)) if v is not None},
         )
         exps = [adaptation.AdaptExperiment(task=t, demos=tuple(demos), trials=args.trials, town_trials=args.town_trials, adapt_episodes=args.adapt_episodes, max_seconds=args.max_seconds, seed=args.seed, update=args.update, town_demos=town_demos) for t in tasks]
     except adarip.AdaRIPError as e:
@@ -443,6 +444,8 @@ def register(sub) -> None:
     s.add_argument("--ft-steps", type=int, default=60, help="fine-tune steps per update (default %(default)s)")
     s.add_argument("--ft-batch", type=int, default=32, help="fine-tune samples per member per step (default %(default)s)")
     s.add_argument("--ft-lr", type=float, default=3e-4, help="fine-tune learning rate (default %(default)s)")
+    s.add_argument("--ft-demos", default=None, choices=FINETUNE_DEMOS, help="'shared': every member on all the demonstrations; 'bootstrap': member k on its own bootstrap of them (the paper's Alg. 1 line 3) (default: rip_core.adarip.AdaRIPConfig's)")
+    s.add_argument("--ft-l2sp", type=float, default=None, help="pull toward the weights before the update, L2-SP (0 = off; default: rip_core.adarip.AdaRIPConfig's)")
     s.add_argument("--replay", default=DEFAULT_DATA, metavar="DIR", help="original demonstrations to replay against forgetting (default %(default)s; 'none' = no replay)")
     s.add_argument("--replay-ratio", type=float, default=0.5, help="share of each fine-tune batch from replay (default %(default)s)")
     s.add_argument("--json", action="store_true", help="print the rows as one JSON line")
