@@ -50,7 +50,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
     settings.recordings = Path(settings.recordings)
     settings.recordings.mkdir(parents=True, exist_ok=True)
-    state = AppState(settings=settings, models=ModelCache(settings.model))
+    state = AppState(settings=settings, models=ModelCache(settings.model, settings.replay_episodes))
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):

@@ -37,6 +37,7 @@ class Settings:
     record_candidates: int | None = None  # candidates stored per recorded step (None: all, 80 by default)
     adarip_buffer: int | None = None  # AdaRIP buffer cap per session (None: rip_core.adarip.DEFAULT_BUFFER_CAP)
     adarip_buffer_policy: str = "oldest"  # past the cap: oldest | reservoir
+    replay_episodes: int | None = None  # Town autopilot episodes AdaRIP's updates replay (None: app.session.config.REPLAY_EPISODES; 0: none)
 
 
 class ViserHub:

@@ -186,7 +186,7 @@ def run(args) -> dict:
 
 def table(runs: list[dict]) -> str:
     """The markdown tables: one row per (task, candidate), then per candidate over tasks."""
-    lines = ["| task | candidate | demos | median u before | median u after | after / before | success before -> after | would query after | Town NLL lost | held-out median u after / before | u at the shown states after / before |", "|---|---|---:|---:|---:|---:|---|---:|---:|---:|---:|"]
+    lines = ["| task | candidate | demos | median u before | median u after | after / before | success before -> after (route progress) | would query after | Town NLL lost | held-out median u after / before | u at the shown states after / before |", "|---|---|---:|---:|---:|---:|---|---:|---:|---:|---:|"]
     per: dict[str, dict[str, list]] = {}
     for r in runs:
         for task, e in r["tasks"].items():
@@ -205,7 +205,7 @@ def table(runs: list[dict]) -> str:
                 d["ho"] += ho
                 if lost is not None:
                     d["lost"].append(lost)
-                lines.append(f"| {task.split('/')[-1]} | {name} | {e['n_demos']} | {b[0]['u_median']:.3g} | {ep[0]['u_median']:.3g} | {ratio:.2f} | {int(b[0]['success'])} -> {int(ep[0]['success'])} | {ep[0]['would_query']:.2f} | {'-' if lost is None else f'{lost:+.2f}'} | {'-' if not ho else f'{np.median(ho):.2f}'} | {shown:.2f} |")
+                lines.append(f"| {task.split('/')[-1]} | {name} | {e['n_demos']} | {b[0]['u_median']:.3g} | {ep[0]['u_median']:.3g} | {ratio:.2f} | {int(b[0]['success'])} -> {int(ep[0]['success'])} ({b[0]['progress']:.2f} -> {ep[0]['progress']:.2f}) | {ep[0]['would_query']:.2f} | {'-' if lost is None else f'{lost:+.2f}'} | {'-' if not ho else f'{np.median(ho):.2f}'} | {shown:.2f} |")
     lines += ["", "| candidate | tasks | median of after / before (adapted scene) | max after / before | successes before -> after | median Town NLL lost | held-out median after / before | u at the shown states, median after / before |", "|---|---:|---:|---:|---|---:|---:|---:|"]
     for name, d in per.items():
         lost = f"{np.median(d['lost']):+.2f}" if d["lost"] else "-"

@@ -360,7 +360,7 @@ class AdaRIPConfig:
     label_rule: str = "expert"
     steps: int = 60
     batch_size: int = 32
-    lr: float = 3e-4
+    lr: float = 1e-4
     weight_decay: float = 1e-6
     replay_ratio: float = 0.5
     replay_pool: int = 2048

@@ -282,6 +282,51 @@ def test_adaptation_lowers_ood_u_and_keeps_town_nll(loaded, tmp_path):
 TOWN_NLL_BOUND = 2.5
 
 
+def test_update_recipes_shared_demonstrations_and_the_l2sp_pull(loaded):
+    """The update's two settings, on the autopilot's drive of an OOD scene: every member
+    on all of B ("shared") agrees more on the shown decisions than members on their own
+    bootstraps of B; the L2-SP pull keeps the weights near those before the update."""
+    from rip_core.learn.train import to_tensors
+    from rip_core.loop.episode import Episode, EpisodeConfig
+    from rip_core.plan.agent import make_agent
+    from rip_core.world.expert import Autopilot
+
+    ep = Episode("AbnormalTurns4-v0", Autopilot(), seed=3, config=EpisodeConfig(record_observations=True))
+    ep.run(max_steps=100)  # 10 s
+    keep, y = ep.driven_plans()
+    assert len(keep) >= 25
+
+    def adapted(**kw):
+        agent = AdaRIPAgent(make_agent("rip-wcm", loaded), config=AdaRIPConfig(update="manual", steps=40, replay_ratio=0.0, seed=0, **kw))
+        for j, d in enumerate(keep):
+            agent.add_demonstration(ep.observations[d], y[j])
+        agent.update()
+        return agent.rip.model, agent.versions[-1]
+
+    shown = SimpleNamespace(raster=np.stack([ep.observations[d].raster for d in keep]), ego=np.stack([ep.observations[d].ego for d in keep]), command=np.zeros(len(keep), np.int64), y=y)
+    td = to_tensors(shown, loaded.normaliser, None)
+
+    def u_shown(model) -> float:
+        with torch.no_grad():
+            ll = model.log_prob(td.raster, td.ego, td.y.unsqueeze(1))[..., 0]  # [K, N]
+        return float(np.median(ll.double().var(0, unbiased=False).numpy()))
+
+    def moved(model) -> float:
+        return max(float((a - b).abs().max()) for a, b in zip(model.parameters(), loaded.model.parameters()))
+
+    boot, info_b = adapted(demos="bootstrap")
+    shared, info_s = adapted(demos="shared")
+    pulled, info_p = adapted(demos="shared", l2sp=1e4)
+    assert (info_b["demos"], info_s["demos"], info_p["l2sp"]) == ("bootstrap", "shared", 1e4)
+    assert u_shown(shared) < u_shown(boot), (u_shown(shared), u_shown(boot))
+    assert u_shown(shared) < u_shown(loaded.model)
+    assert moved(pulled) < 0.5 * moved(shared), (moved(pulled), moved(shared))
+    with pytest.raises(AdaRIPError, match="demos"):
+        AdaRIPConfig(demos="some")
+    with pytest.raises(AdaRIPError, match="l2sp"):
+        AdaRIPConfig(l2sp=-1.0)
+
+
 def test_update_needs_data_and_config_errors():
     agent = AdaRIPAgent(ScriptedRIP([0.0]), config=AdaRIPConfig(update="manual"))
     with pytest.raises(AdaRIPError, match="buffer is empty"):

@@ -52,7 +52,8 @@ def effect(log: SceneLog, task: str, seed: int, records: Sequence, version: int)
     """u on the scene (``task``, ``seed``) before and after the update to ``version``:
     ``after`` is the running episode's measure under ``version`` (else the latest ended
     one), ``before`` the latest measure under an earlier version (the running episode's
-    included, for an update made mid-episode). None before the first update."""
+    included, for an update made mid-episode) in which RIP drove (else the latest). None
+    before the first update."""
     if version < 1:
         return None
     past = log.by_scene.get((task, int(seed)), [])
@@ -60,9 +61,10 @@ def effect(log: SceneLog, task: str, seed: int, records: Sequence, version: int)
     after = next((m for m in reversed(now) if m["model_version"] == version), None)
     if after is None:
         after = next((m for m in reversed(past) if m["model_version"] == version), None)
-    before = next((m for m in reversed(now) if m["model_version"] < version), None)
-    if before is None:
-        before = next((m for m in reversed(past) if m["model_version"] < version), None)
+    earlier = [m for m in past + now if m["model_version"] < version]
+    # RIP's own drive of the scene first: a drive the person or the autopilot made whole
+    # shows RIP's u along their path, not where RIP goes
+    before = next((m for m in reversed(earlier) if m["rip_steps"] > 0), earlier[-1] if earlier else None)
     ratio = None
     if before is not None and after is not None and before["u_median"] > 0:
         ratio = round(after["u_median"] / before["u_median"], 3)

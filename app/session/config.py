@@ -37,13 +37,52 @@ class SessionConfig:
     record_candidates: int | None = None  # candidates kept per recorded step (None: all); `rip serve --record-candidates`
 
 
-class ModelCache:
-    """Loaded checkpoints, one per path (a session deep-copies what it adapts)."""
+#: the Town replay of AdaRIP's updates (sessions share it): autopilot episodes of Town-v0
+#: collected in memory once, with the steering perturbations of the shipped models' data
+#: (DART-style, 0.2 a second), episode seeds ``REPLAY_SEED * 100003 + i`` (apart from the
+#: training collection and AdaRIP's seed blocks). Without replay the update forgets Town
+#: (benchmarks/adaptation/README.md, "The update").
+REPLAY_EPISODES = 4
+REPLAY_SEED = 4
+REPLAY_PERTURB = 0.2
 
-    def __init__(self, default_path: str | None = None) -> None:
+
+class ModelCache:
+    """Loaded checkpoints, one per path (a session deep-copies what it adapts), and the
+    Town replay AdaRIP's updates mix in (``replay()``, collected once on first use;
+    ``replay_episodes=0``: none)."""
+
+    def __init__(self, default_path: str | None = None, replay_episodes: int | None = None) -> None:
         self.default_path = default_path
+        self.replay_episodes = REPLAY_EPISODES if replay_episodes is None else int(replay_episodes)
         self._models: dict[str, Any] = {}
         self._lock = threading.Lock()
+        self._replay_lock = threading.Lock()
+        self._replay: Any = None
+
+    def replay(self):
+        """The Town demonstrations AdaRIP replays (``rip_core.learn.data.Demonstrations``),
+        collected on the first call (the autopilot drives ``replay_episodes`` Town
+        episodes; later calls wait for it, then share it); None with ``replay_episodes=0``."""
+        if self.replay_episodes <= 0:
+            return None
+        with self._replay_lock:
+            if self._replay is None:
+                import tempfile
+
+                from rip_core.bench.adaptation import load_replay
+                from rip_core.learn.data import collect
+                from rip_core.world.expert import AutopilotConfig
+
+                with tempfile.TemporaryDirectory(prefix="ripdash-replay-") as tmp:
+                    collect(tmp, self.replay_episodes, workers=1, seed=REPLAY_SEED, val_fraction=0.0, progress=False, autopilot=AutopilotConfig(perturb_rate=REPLAY_PERTURB))
+                    self._replay = load_replay(tmp, 2048, seed=0)
+            return self._replay
+
+    def prefetch_replay(self) -> None:
+        """Start collecting the replay in the background (a session that may adapt soon)."""
+        if self.replay_episodes > 0 and self._replay is None:
+            threading.Thread(target=self.replay, name="town-replay", daemon=True).start()
 
     def get(self, kind: str = "ensemble"):
         from rip_core.learn.checkpoint import default_checkpoint, load_model

@@ -51,8 +51,10 @@ class LiveSession(Listeners, ScenePicks):
         spec = agent_spec(cfg)
         self.agent, tracker = build_agent(spec, None if spec.model_kind is None else models.get(spec.model_kind))
         self.ada = self.agent if isinstance(self.agent, AdaRIPAgent) else None
+        self.models = models
         self.person = None
         if self.ada is not None:
+            models.prefetch_replay()  # ready by the time a first update needs it
             self.person = self.ada.expert if isinstance(self.ada.expert, PersonExpert) else self.ada.expert.person
         self.episode = Episode(self.task, self.agent, seed=cfg.seed, config=EpisodeConfig(), tracker=tracker)
         self.mode: Mode = "paused"
@@ -457,6 +459,8 @@ class LiveSession(Listeners, ScenePicks):
 
         def work() -> None:
             try:
+                if self.ada.replay is None:  # Town replay against forgetting (collected once per server)
+                    self.ada.replay = self.models.replay()
                 self.ada.update()
             except Exception as e:
                 self.adapt_error = str(e)
