@@ -311,8 +311,9 @@ def test_update_recipes_shared_demonstrations_and_the_l2sp_pull(loaded):
             ll = model.log_prob(td.raster, td.ego, td.y.unsqueeze(1))[..., 0]  # [K, N]
         return float(np.median(ll.double().var(0, unbiased=False).numpy()))
 
-    def moved(model) -> float:
-        return max(float((a - b).abs().max()) for a, b in zip(model.parameters(), loaded.model.parameters()))
+    def moved(model) -> float:  # || theta - theta_0 || over every weight
+        with torch.no_grad():
+            return math.sqrt(sum(float((a - b).pow(2).sum()) for a, b in zip(model.parameters(), loaded.model.parameters())))
 
     boot, info_b = adapted(demos="bootstrap")
     shared, info_s = adapted(demos="shared")

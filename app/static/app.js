@@ -265,6 +265,13 @@ function render(s) {
   $("s-unc").title = sc.map(([k]) => `${SCORE_NAME[k] || k}: ${SCORE_MEANING[k] || ""}`).join("\n");
   $("row-unc").classList.toggle("hidden", !sc.length);
   $("s-version").textContent = s.model_version + (s.adapting ? " (adapting…)" : "");
+  const ad = s.adaptation;  // u on this scene before and after the last update (null before one)
+  $("r-adapted").hidden = !ad;
+  if (ad) {
+    const m = (x) => (x ? `${x.u_median.toPrecision(3)} (v${x.model_version}, ${x.decisions} decisions)` : "not driven yet");
+    $("s-adapted").textContent = `median ${m(ad.before)} → ${m(ad.after)}`;
+    $("s-adapted").title = ad.line;
+  }
   $("s-rec").textContent = s.recording || "—";
   const t = s.timings || {};
   $("s-ms").textContent = t.plan_ms !== undefined ? `sim ${t.simulate_ms.toFixed(1)} · plan ${t.plan_ms.toFixed(1)} · draw ${t.draw_ms.toFixed(1)} · rec ${t.record_ms.toFixed(1)}` : "—";
