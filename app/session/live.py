@@ -25,6 +25,7 @@ import numpy as np
 from rip_core.adarip import AdaRIPAgent, PersonOrAutopilot, PersonExpert
 from rip_core.names import INFRACTION_KINDS
 
+from .adaptation import SceneLog, effect, effect_line
 from .rows import Timeline, infractions_of, label_world, row_events, shown
 from .config import ModelCache, SessionConfig, agent_spec
 from .protocol import Listeners, Mode, Presence, ScenePicks, SessionError, SessionFault, SessionKind
@@ -61,8 +62,10 @@ class LiveSession(Listeners, ScenePicks):
         spec = agent_spec(cfg)
         self.agent, tracker = build_agent(spec, None if spec.model_kind is None else models.get(spec.model_kind))
         self.ada = self.agent if isinstance(self.agent, AdaRIPAgent) else None
+        self.models = models
         self.person = None
         if self.ada is not None:
+            models.prefetch_replay()  # ready by the time a first update needs it
             self.person = self.ada.expert if isinstance(self.ada.expert, PersonExpert) else self.ada.expert.person
         self.episode = Episode(self.task, self.agent, seed=cfg.seed, config=EpisodeConfig(), tracker=tracker)
         self.mode: Mode = "paused"
@@ -80,6 +83,7 @@ class LiveSession(Listeners, ScenePicks):
         self.picked: dict | None = None
         self.events: list[dict] = []  # queries, takeovers, hand-backs, infractions, episode ends (over episodes)
         self.last_end: dict | None = None  # why the last episode ended, who drove
+        self.scene_log = SceneLog()  # median u per ended episode and model version, per scene
         self.timings: dict[str, float] = {}
         self._closed = False
         self._wake = threading.Event()
@@ -222,6 +226,8 @@ class LiveSession(Listeners, ScenePicks):
                 except Exception as e:  # the parquet is the record; the scene is a bonus
                     log.warning("scene recording of %s failed: %s", self.id, e)
                 self._serializer = None
+        if ep.records:
+            self.scene_log.add_episode(ep.world.task.short_id, ep.seed, ep.records)
         if self.ada is not None and not aborted:
             self.ada.end_episode()
 
@@ -564,6 +570,8 @@ class LiveSession(Listeners, ScenePicks):
 
         def work() -> None:
             try:
+                if self.ada.replay is None:  # Town replay against forgetting (collected once per server)
+                    self.ada.replay = self.models.replay()
                 self.ada.update()
             except Exception as e:
                 self.adapt_error = str(e)
@@ -699,6 +707,7 @@ class LiveSession(Listeners, ScenePicks):
                 "inspecting": self.inspecting,
                 "last_end": self.last_end,
                 "demo_tour": self.tour_state(),
+                "adaptation": self.adaptation_effect(),
             }
             plan = self.last_plan if self.inspecting is None else ep.records[self.inspecting].plan
             if full and plan is not None:  # the shown decision's arrays at full precision (a row rounds them)
@@ -712,12 +721,23 @@ class LiveSession(Listeners, ScenePicks):
             return 0
         obs, y = b[-1]
         return len(b) * int(obs.raster.nbytes + obs.ego.nbytes + obs.goals.nbytes + np.asarray(y).nbytes)
+
     def _speed_limits(self) -> dict[str, float | None]:
         """The lane's speed limit where the car is, and the cap a person's throttle obeys."""
         w = self.episode.world
         limit = float(w.ego.lane.speed_limit)
         cap = self.person.speed_cap(w) if self.person is not None else None
         return {"speed_limit": limit, "speed_cap": None if cap is None else round(cap, 2)}
+
+    def adaptation_effect(self) -> dict[str, Any] | None:
+        """u on the current scene before and after the last update (``app.session.adaptation``)."""
+        if self.ada is None:
+            return None
+        ep = self.episode
+        e = effect(self.scene_log, ep.world.task.short_id, ep.seed, ep.records, int(self.ada.model_version))
+        if e is not None:
+            e["line"] = effect_line(e)
+        return e
 
     # -- close --------------------------------------------------------------------------
     def close(self) -> None:
