@@ -162,9 +162,14 @@ def markdown(rows: list[dict]) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("spec", help="the study's JSON spec")
-    ap.add_argument("--out", default=None, help="folder for study.md and study.csv")
+    ap.add_argument("--out", default=None, help="folder for study.md and study.csv; with --publish, also run.json and report/summary.json (a published run of kind 'study')")
+    ap.add_argument("--publish", action="store_true", help="write the published layout into --out: run.json naming every run's checkpoint by sha256 and the raw tables, report/summary.json with the rows")
+    ap.add_argument("--title", default="The selection study: Town validation NLL and Town closed loop on development seeds per training run", help="the published run's title")
     args = ap.parse_args()
-    rows = build(json.loads(Path(args.spec).read_text()))
+    if args.publish and not args.out:
+        raise SystemExit("ensemble_study.py: --publish needs --out FOLDER")
+    spec = json.loads(Path(args.spec).read_text())
+    rows = build(spec)
     text = markdown(rows)
     print(text)
     if args.out:
@@ -176,6 +181,38 @@ def main() -> None:
             w = csv.DictWriter(f, fieldnames=keys)
             w.writeheader()
             w.writerows(rows)
+        if args.publish:
+            publish_study(out, spec, rows, args.spec, args.title)
+
+
+def publish_study(out: Path, spec: dict, rows: list[dict], spec_path: str, title: str) -> None:
+    """run.json (kind 'study') and report/summary.json for the folder ``out``: the
+    tables are the study's CSV and, where they lie inside ``out``, the town folders'
+    episodes.jsonl and steps.csv.gz (the per-episode and per-decision rows)."""
+    from rip_core.bench import publish
+
+    tables = {"study": "study.csv"}
+    for i, f in enumerate(spec.get("town", [])):
+        for name, file in (("episodes", "episodes.jsonl"), ("steps", "steps.csv.gz")):
+            p = Path(f) / file
+            try:
+                rel = p.resolve().relative_to(out.resolve())
+            except ValueError:
+                continue  # a town folder outside the published one: not its table
+            if p.is_file():
+                tables[f"{name}{'' if i == 0 else i}"] = str(rel)
+    seen: dict[str, dict] = {}
+    for r in rows:
+        seen.setdefault(r["label"], {"role": r["label"], "path": r["checkpoint"], "sha256": r["sha256"], "recipe": r["recipe"], "data_hash": r["data_hash"]})
+    rec = publish.run_record(
+        "study", command=publish.command_line(), checkpoints=list(seen.values()), title=title,
+        seeds={"town": "the town folders' seed column (benchmarks/town_runs.py --first-seed); development seeds, apart from every reported seed"},
+        trials=None, wall_s=None, cpu_s=None, spec=spec_path,
+    )  # fmt: skip
+    rec["tables"] = tables
+    publish.write_run(out, rec)
+    (out / "report").mkdir(parents=True, exist_ok=True)
+    publish.write_json(out / "report" / "summary.json", {"rows": rows})
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -360,6 +361,19 @@ def test_published_summaries_recompute_from_the_raw_tables(tmp_path):
                 continue  # a calibration of an ensemble that no longer ships: not the defaults' source
             for r in again["rows"]:
                 assert DEFAULT_TAUS[r["planner"]] == pytest.approx(r["tau"], abs=0.005), r  # the shipped default is this calibration's
+        elif run["kind"] == "study":  # the selection study's rows, rebuilt from its raw tables and spec
+            import importlib.util
+
+            spec = importlib.util.spec_from_file_location("ensemble_study", BENCHMARKS / "ensemble_study.py")
+            mod = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(mod)
+            cwd = os.getcwd()
+            try:
+                os.chdir(ROOT)  # the spec names its folders from the repository root
+                rows = mod.build(json.loads((ROOT / run["spec"]).read_text()))
+            finally:
+                os.chdir(cwd)
+            assert json.loads(json.dumps(rows)) == summary["rows"], folder
 
 
 def test_rip_calibrate_publishes_a_calibration_folder(tmp_path, capsys):

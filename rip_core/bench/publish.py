@@ -51,6 +51,7 @@ KINDS: dict[str, tuple[str, ...]] = {
     "adaptation": ("episodes", "steps"),  # rip adapt, benchmarks/adaptation_curves.py
     "offline": ("scenes",),  # rip eval-offline
     "calibration": (),  # rip calibrate --save-scores: its tables, JSON files, are named in run.json
+    "study": (),  # benchmarks/ensemble_study.py: its tables (CSV, JSON lines, gzipped CSV) named in run.json
 }
 
 #: the packages whose versions can move a figure
