@@ -93,7 +93,7 @@ __all__ = [
 #: seeds 900000-900001, apart from every reported seed; at most 60 s each) are not
 #: preceded by u > tau within 4 s:
 #:   rip calibrate --method miss --miss-rate 0.1 --episodes 2 --max-seconds 60 \
-#:       --save-scores benchmarks/adaptation/calibration_scores_full5.json
+#:       --save-scores benchmarks/adaptation/calibration_scores_gradient.json
 #: -> tau = 6.684: 0 of 5 infractions missed (the lowest of their window maxima); 4.7 % of
 #: the 1817 validation decisions query, 4.2 % of the Town ones. Few infractions: a coarse
 #: estimate. A new model needs its own calibration (benchmarks/adaptation/README.md).
@@ -101,7 +101,7 @@ DEFAULT_TAU = 6.684
 
 #: Calibrated tau per planner (same agent, model, tasks, seeds and target miss rate as above):
 #:   rip calibrate --planner sample --method miss --miss-rate 0.1 --episodes 2 --max-seconds 60 \
-#:       --save-scores benchmarks/adaptation/calibration_scores_full5_sample.json
+#:       --save-scores benchmarks/adaptation/calibration_scores_sample.json
 #: -> 25.83: 0 of 7 infractions missed; 3.9 % of the 1627 validation decisions query, 3.3 %
 #: of the Town ones.
 DEFAULT_TAUS = {"gradient": DEFAULT_TAU, "sample": 25.83}
