@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from rip_core.loop.episode import Episode
-from rip_core.loop.schema import BENCH_COLUMNS, COLUMNS, STEP_TABLE, features, step_row, step_schema
+from rip_core.bench.publish import STEP_COLUMNS
+from rip_core.loop.schema import COLUMNS, STEP_TABLE, features, step_row, step_schema
 from rip_core.loop.types import PlanResult, StepRecord
 from rip_core.world.expert import Autopilot
 
@@ -78,7 +79,7 @@ def test_one_schema_for_the_recorder_and_the_benchmark(autopilot_episode):
     assert set(row) == set(COLUMNS) - {c.name for c in STEP_TABLE if c.recorder}
     # one declaration: the arrow schema, the descriptions and LeRobot's features are the table's
     assert step_schema().names == list(COLUMNS) == list(features()) == [c.name for c in STEP_TABLE]
-    assert set(BENCH_COLUMNS) <= set(row)
+    assert set(STEP_COLUMNS) <= set(row)  # the benchmark's step table is a view of the same row
     assert (row["ego_x"], row["ego_y"]) == r.position and row["frame_index"] == 12 and row["timestamp"] == np.float32(r.timestamp) == np.float32(1.2) and r.timestamp == r.step / 10  # the step's start
     assert row["driver"] == "autopilot" and row["chosen"] == -1 and row["u"] is None and row["tau"] is None
     assert row["infractions"] == r.infractions and not (row["query"] or row["intervention_start"] or row["intervention_end"])

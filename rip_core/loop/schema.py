@@ -4,9 +4,9 @@ meaning), and ``step_row(record)`` fills one row from one ``StepRecord``.
 ``COLUMNS`` (meta/info.json's descriptions), the arrow schema (``step_schema``), the
 LeRobot ``features`` and ``step_row``'s keys all come from the table. The recorder
 (``rip_core.recording``) writes every column; the benchmark's step table
-(``rip_core.bench.runner``) writes ``BENCH_COLUMNS``, the scalar ones (the arrays of
-every candidate would make a 1620-episode run's table hundreds of MB), next to its job
-keys ``method`` and ``trial``. Either way a column has one name, one type and one
+(``rip_core.bench.runner``) writes ``rip_core.bench.publish.STEP_COLUMNS``, the table's
+columns less the candidate arrays, the other cars and the route goals (they would make a
+1620-episode run's table hundreds of MB), next to its job keys ``method`` and ``trial``. Either way a column has one name, one type and one
 meaning. Array columns hold nested lists; ``null`` where a step has no such value (no
 decision at this control step, no label, no uncertainty).
 """
@@ -139,14 +139,6 @@ _EMPTY_ROW: dict[str, Any] = {c.name: c.empty for c in STEP_TABLE if not c.recor
 DIAGNOSTIC_COLUMNS: tuple[str, ...] = (
     "goal_term", "prior_term", "op_single", "op_bcm", "op_ma", "op_wcm", "op_disagree", "goal_argmax_is_choice",
     "u_cand_max", "u_cand_mean", "member_spread", "dim_nll",
-)  # fmt: skip
-
-#: the benchmark's step table: the scalar columns (plus its job keys method, trial)
-BENCH_COLUMNS: tuple[str, ...] = (
-    "task", "frame_index", "timestamp", "ego_x", "ego_y", "ego_heading", "ego_speed", "acceleration", "steering",
-    "ego_s", "driver", "decision", "infractions", "u", "loglik_chosen", "score_chosen", "plan_ms",
-    "tau", "model_version", "query", "intervention_start", "intervention_end",
-    *DIAGNOSTIC_COLUMNS,
 )  # fmt: skip
 
 
