@@ -70,11 +70,11 @@ def test_a_small_run_folder_holds_the_layout(two_dim_run):
     eps = pd.read_parquet(out / "episodes.parquet")
     steps = pd.read_parquet(out / "steps.parquet")
     assert sorted(eps["method"].unique()) == ["dim@0", "dim@1", "rip-wcm"] and len(eps) == 6
-    # the step table: every column of the step schema but the candidate arrays, the other cars, the goals and copies
+    # the step table: every column of the step schema but the candidate arrays, the other cars, the goals, the chosen plan and copies
     assert list(steps.columns) == ["task", "method", "trial", *[c for c in publish.STEP_COLUMNS if c != "task"]]
-    assert not {"candidates", "loglik", "score", "traffic", "goals"} & set(steps.columns) and {"seed", "events", "plan", "proposed_action", "loglik_chosen", "driver"} <= set(steps.columns)
+    assert not {"candidates", "loglik", "score", "traffic", "goals", "plan", "proposed_action"} & set(steps.columns) and {"seed", "events", "loglik_chosen", "driver", "u", "ego_x"} <= set(steps.columns)
     dec = steps[steps["decision"]]
-    assert all(len(p) == 8 for p in dec["plan"]) and steps["seed"].notna().all()
+    assert all(v is not None and len(v) >= 1 for v in dec["loglik_chosen"]) and steps["seed"].notna().all()  # every decision has the members' log q of its plan
     assert len(steps) == eps["steps"].sum()
     # every DIM drives the same per-scene seed as RIP, and the second checkpoint drove
     assert (eps.groupby("task")["seed"].nunique() == 1).all()

@@ -62,8 +62,10 @@ PACKAGES = ("ripdash", "numpy", "torch", "gymnasium", "highway-env", "numba", "p
 #: three times the rest of the table) and the route goals (``goals``: the task's route
 #: seen from the pose), the copies of other columns (``action`` is ``acceleration``,
 #: ``steering``; ``decision_pose`` is the previous step's ego pose), the labels (the
-#: recorder fills them after the fact), the recorder's counters and the wall clock
-LEFT_OUT = ("candidates", "loglik", "score", "traffic", "goals", "action", "decision_pose", "label_plan", "label_valid", "label_frame", "wall_time")
+#: recorder fills them after the fact), the recorder's counters and the wall clock, and the
+#: chosen plan and the tracker's proposed action (``plan``, ``proposed_action``: arrays that
+#: no published figure reads, 40 % of a full run's table; the recorder keeps them)
+LEFT_OUT = ("candidates", "loglik", "score", "traffic", "goals", "action", "decision_pose", "label_plan", "label_valid", "label_frame", "wall_time", "plan", "proposed_action")
 #: the published step table's columns, in the step schema's order
 STEP_COLUMNS: tuple[str, ...] = tuple(c.name for c in STEP_TABLE if not c.recorder and c.name not in LEFT_OUT)
 

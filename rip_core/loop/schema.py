@@ -5,7 +5,7 @@ meaning), and ``step_row(record)`` fills one row from one ``StepRecord``.
 LeRobot ``features`` and ``step_row``'s keys all come from the table. The recorder
 (``rip_core.recording``) writes every column; the benchmark's step table
 (``rip_core.bench.runner``) writes ``rip_core.bench.publish.STEP_COLUMNS``, the table's
-columns less the candidate arrays, the other cars and the route goals (they would make a
+columns less the candidate arrays, the other cars, the route goals and the chosen plan (they would make a
 1620-episode run's table hundreds of MB), next to its job keys ``method`` and ``trial``. Either way a column has one name, one type and one
 meaning. Array columns hold nested lists; ``null`` where a step has no such value (no
 decision at this control step, no label, no uncertainty).
