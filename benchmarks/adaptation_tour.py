@@ -40,12 +40,8 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         s = TourSession(SessionConfig(demo=True, record=False, query="autopilot", **kw), ModelCache(args.model), Path(tmp))
         try:
-            while s.tour_i < len(s.tour):
-                while s.adapting:
-                    time.sleep(0.1)
-                s.step_decision()
-                s.pause()
-            log, summary = s.tour_log, s.tour_summary
+            log = s.drive_to_end()
+            summary = s.tour_summary
             update = s.ada.versions[-1] if s.ada.versions else None
         finally:
             s.close()

@@ -391,12 +391,7 @@ def test_the_shipped_demo_tour_shows_what_rip_is_for(tmp_path, one_thread):
 
     s = TourSession(SessionConfig(demo=True, record=False, query="autopilot"), ModelCache(), tmp_path)
     try:
-        while s.tour_i < len(s.tour):
-            while s.adapting:
-                time.sleep(0.1)
-            s.step_decision()
-            s.pause()
-        for e in s.tour_log:
+        for e in s.drive_to_end():
             print(e)
         assert all(e["autopilot_crashes"] == 0 for e in s.tour_log), s.tour_log
         town, ood, adapted = s.tour_log

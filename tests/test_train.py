@@ -149,11 +149,9 @@ def test_ensemble_training_lowers_val_nll(trained):
     assert trained.model.training is False
 
 
-@pytest.mark.parametrize("unit", ["episode", "frame"])
-def test_members_train_on_their_own_bootstrap_samples(unit, demos, monkeypatch):
-    n, k, seed = len(demos[0]), 3, 5
-    boot = bootstrap_episode_indices(demos[0].episode, k, seed) if unit == "episode" else bootstrap_indices(n, k, seed)
-    assert all(not np.array_equal(boot[i], boot[j]) for i in range(k) for j in range(i + 1, k))
+@pytest.fixture
+def member_batches(monkeypatch):
+    """The sample indices of every batch the members train on ([K, B] each), in order."""
     seen = []
     real = train_mod._member_batch
 
@@ -162,6 +160,15 @@ def test_members_train_on_their_own_bootstrap_samples(unit, demos, monkeypatch):
         return real(data, idx)
 
     monkeypatch.setattr(train_mod, "_member_batch", spy)
+    return seen
+
+
+@pytest.mark.parametrize("unit", ["episode", "frame"])
+def test_members_train_on_their_own_bootstrap_samples(unit, demos, member_batches):
+    seen = member_batches
+    n, k, seed = len(demos[0]), 3, 5
+    boot = bootstrap_episode_indices(demos[0].episode, k, seed) if unit == "episode" else bootstrap_indices(n, k, seed)
+    assert all(not np.array_equal(boot[i], boot[j]) for i in range(k) for j in range(i + 1, k))
     res = fit(*demos, cfg(epochs=1, seed=seed, bootstrap=unit), progress=False)
     used = torch.cat(seen, dim=1).numpy()  # [K, N]: everything each member saw in epoch 1
     assert used.shape == (k, n)
@@ -177,17 +184,10 @@ def test_members_train_on_their_own_bootstrap_samples(unit, demos, monkeypatch):
     assert res.bootstrap["unit"] == unit
 
 
-def test_full_recipe_members_see_all_the_data_in_their_own_order(demos, monkeypatch):
+def test_full_recipe_members_see_all_the_data_in_their_own_order(demos, member_batches):
     """--members-recipe full (deep ensembles): every member trains on every frame once an
     epoch, in its own order; members differ in initialisation; nothing is resampled."""
-    seen = []
-    real = train_mod._member_batch
-
-    def spy(data, idx):
-        seen.append(idx.clone())
-        return real(data, idx)
-
-    monkeypatch.setattr(train_mod, "_member_batch", spy)
+    seen = member_batches
     n = len(demos[0])
     res = fit(*demos, cfg(epochs=1, members_recipe="full"), progress=False)
     used = torch.cat(seen, dim=1).numpy()  # [K, N]
@@ -271,19 +271,12 @@ def test_join_and_extract_members(demos, tmp_path, capsys):
     assert "K=2" in capsys.readouterr().out
 
 
-def test_dim_is_one_model_on_all_the_data(demos, monkeypatch, tmp_path):
+def test_dim_is_one_model_on_all_the_data(demos, member_batches, tmp_path):
     """--kind dim: one imitative model, no bootstrap (every frame once an epoch); it is
     saved as kind 'dim', loads as one member, and only the dim agent accepts it."""
     from rip_core.agents import AgentSpec, load_agent
 
-    seen = []
-    real = train_mod._member_batch
-
-    def spy(data, idx):
-        seen.append(idx.clone())
-        return real(data, idx)
-
-    monkeypatch.setattr(train_mod, "_member_batch", spy)
+    seen = member_batches
     path = tmp_path / "dim.pt"
     s = train(demos, path, cfg(kind="dim", epochs=2, members=5), progress=False)
     used = torch.cat(seen, dim=1).numpy()

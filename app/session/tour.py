@@ -8,6 +8,7 @@ tests/test_app.py drives each with the autopilot alone, and the whole tour (slow
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
@@ -106,6 +107,16 @@ class TourSession(LiveSession):
             p90 = "" if e["u_p90"] is None else f" (p90 {e['u_p90']:.3g})"
             parts.append(f"{name}: median u {u}{p90}, {e['queries']} queries, {e['end'].replace('_', ' ')}")
         return "; ".join(parts) + (f" (tau {self.tour_log[-1]['tau']:.3g})" if self.tour_log and self.tour_log[-1]["tau"] is not None else "")
+
+    def drive_to_end(self) -> list[dict[str, Any]]:
+        """Drive the whole tour on the calling thread, decision by decision, waiting out
+        each AdaRIP update (a headless run: no client, no pacing) -> the stages' log."""
+        while self.tour_i < len(self.tour):
+            while self.adapting:
+                time.sleep(0.1)
+            self.step_decision()
+            self.pause()
+        return self.tour_log
 
     def tour_state(self) -> dict[str, Any] | None:
         return {"stage": self.tour_i, "stages": self.tour, "log": self.tour_log, "summary": self.tour_summary, "adapting": self.adapting}

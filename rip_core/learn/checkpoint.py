@@ -56,6 +56,15 @@ def plain(x: Any) -> Any:
     return str(x)
 
 
+def file_sha256(path: str | os.PathLike) -> str:
+    """The sha256 of a file's bytes (hex): how a checkpoint or data file is named in a
+    provenance record."""
+    import hashlib
+
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
 @dataclass
 class EgoNormaliser:
     """Ego state standardisation with training statistics: ``(ego - mean) / std``."""

@@ -379,14 +379,6 @@ class LearnerConfig:
             raise ValueError(f"focus_m must be >= 0, got {self.focus_m}")
 
 
-def _file_sha256(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 class DAggerDriver:
     """DAgger's mixture policy as a switching agent (``rip_core.loop.types``).
 
@@ -488,7 +480,9 @@ def _learner_config_dict(learner: LearnerConfig | None) -> dict | None:
     d = asdict(learner)
     if not d["focus_m"]:
         del d["focus_m"]  # off: the config (and hash) of collections made before the option
-    return {**d, "checkpoint": str(path), "sha256": _file_sha256(path)}
+    from .checkpoint import file_sha256
+
+    return {**d, "checkpoint": str(path), "sha256": file_sha256(path)}
 
 
 def _learner_driver(job: dict, ep_cfg: EpisodeConfig, world_config: WorldConfig, cache: dict):

@@ -58,7 +58,7 @@ import torch
 import torch.nn as nn
 
 from .baselines import cil_loss, perturb_batch
-from .checkpoint import KINDS, EgoNormaliser, build_model, plain, save_checkpoint
+from .checkpoint import KINDS, EgoNormaliser, build_model, file_sha256, plain, save_checkpoint
 from .models import (
     ModelConfig,
     bootstrap_episode_indices,
@@ -669,14 +669,6 @@ def train(data, out_path, config: TrainConfig | None = None, progress: bool = Tr
 # ---------------------------------------------------------------------------------------
 
 
-def _file_sha256(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def join_members(paths: Sequence[Any], out_path) -> dict[str, Any]:
     """Stack the members of several imitative-model checkpoints (``dim`` or ``ensemble``,
     e.g. DIMs of several seeds) into one ensemble checkpoint, in the order given
@@ -702,7 +694,7 @@ def join_members(paths: Sequence[Any], out_path) -> dict[str, Any]:
         for k in range(m.num_members):
             members.append(m.model.member(k))
             best.append(per[k] if k < len(per) else None)
-            sources.append({"checkpoint": str(p), "sha256": _file_sha256(p), "member": k, "recipe": m.meta.get("recipe", m.kind)})
+            sources.append({"checkpoint": str(p), "sha256": file_sha256(p), "member": k, "recipe": m.meta.get("recipe", m.kind)})
     try:
         ens = EnsembleImitativeModel.from_members(members)
     except ValueError as e:
@@ -766,7 +758,7 @@ def extract_member(path, k: int, out_path) -> dict[str, Any]:
         "data_hash": m.meta.get("data_hash"),
         "data": m.meta.get("data"),
         "summary": summary,
-        "member_of": {"checkpoint": str(path), "sha256": _file_sha256(path), "member": int(k)},
+        "member_of": {"checkpoint": str(path), "sha256": file_sha256(path), "member": int(k)},
         "created_unix": round(time.time(), 3),
     }
     save_checkpoint(out_path, one, meta, kind="dim")
