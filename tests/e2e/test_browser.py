@@ -348,7 +348,7 @@ def test_a_query_answered_with_s_keeps_the_wheel_until_hand_back(page, server):
     """RIP asks (u > tau), the person answers by holding S: the wheel stays theirs while u
     stays below tau_exit for longer than the query's hand-back time, and after S is
     released, until Hand back; then the mode text no longer asks."""
-    sess = _new_session(page, server, query="human", seed=0, tau=8)
+    sess = _new_session(page, server, query="human", seed=0, tau=15)
     page.dispatch_event("#btn-run", "click")
     _wait(page, "window.ripdashInput.control() === 'query' && document.querySelector('#prompt').textContent.startsWith('RIP is unsure')", 180, "the query")
     assert sess.mode == "waiting" and "press a drive key" in page.inner_text("#s-mode")
@@ -357,7 +357,9 @@ def test_a_query_answered_with_s_keeps_the_wheel_until_hand_back(page, server):
     _until(lambda: sess.ada.driver == "person", 60, "the person's answer")
     _wait(page, "document.querySelector('#prompt').textContent.startsWith('You are driving')", 60, "the page to say so")
     start = sess.episode.step_index
-    _until(lambda: sess.episode.step_index >= start + 60 or sess.episode.done, 240, "6 s of the person braking")
+    # 10 s: the shipped ensemble's u at a standstill jumps between about 1 and 12, so a
+    # stretch below tau_exit (7.5) as long as the hand-back time takes a few seconds to come
+    _until(lambda: sess.episode.step_index >= start + 100 or sess.episode.done, 300, "10 s of the person braking")
     page.keyboard.up("s")
     with sess.lock:
         recs = sess.episode.records[start:]
