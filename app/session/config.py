@@ -60,6 +60,7 @@ class ModelCache:
         self._lock = threading.Lock()
         self._replay_lock = threading.Lock()
         self._replay: Any = None
+        self._prefetch: threading.Thread | None = None
 
     def replay(self):
         """The Town demonstrations AdaRIP replays (``rip_core.learn.data.Demonstrations``),
@@ -81,9 +82,13 @@ class ModelCache:
             return self._replay
 
     def prefetch_replay(self) -> None:
-        """Start collecting the replay in the background (a session that may adapt soon)."""
-        if self.replay_episodes > 0 and self._replay is None:
-            threading.Thread(target=self.replay, name="town-replay", daemon=True).start()
+        """Start collecting the replay in the background (a session that may adapt soon);
+        one collecting thread at a time, however many sessions start meanwhile."""
+        with self._lock:
+            if self.replay_episodes <= 0 or self._replay is not None or (self._prefetch is not None and self._prefetch.is_alive()):
+                return
+            self._prefetch = threading.Thread(target=self.replay, name="town-replay", daemon=True)
+            self._prefetch.start()
 
     def get(self, kind: str = "ensemble"):
         from rip_core.learn.checkpoint import default_checkpoint, load_model
