@@ -35,7 +35,7 @@ from rip_core.world.traffic import TrafficVehicle
 
 import json
 
-from traffic_reference import AGENT_CASES, FIXTURE, STEPS, machine, record_agent, record_autopilot
+from traffic_reference import AGENT_CASES, FIXTURE, STEPS, machine, models, record_agent, record_autopilot
 
 TOL = 1e-6  # metres (positions), radians, m/s
 #: one task per family, and one whose traffic runs out of patience: the default suite drives
@@ -66,6 +66,8 @@ def agent_reference(recorded):
     ref, _, same = recorded
     if not same:
         pytest.skip("NumPy's loops or the planner's loop here are not the recording machine's (fixture meta/machine); test_a_learned_agent_is_the_reference_step holds")
+    pinned = json.loads(str(ref["meta/models"])) if "meta/models" in ref.files else None
+    assert pinned == models(), "the shipped models are not the ones the fixture's learned-agent episodes were recorded with: record them again with `python tests/traffic_reference.py --agents` (the per-vehicle reference step)"
     return ref
 
 

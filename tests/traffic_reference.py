@@ -23,6 +23,7 @@ numba target (the learned agents' plans). The fixture stores the recording machi
 (``meta/machine``); its trajectories are comparable where ``machine()`` is the same.
 
     .venv/bin/python tests/traffic_reference.py  # writes tests/fixtures/traffic_reference.npz
+    .venv/bin/python tests/traffic_reference.py --agents  # the learned agents' part again, for new shipped models
 
 The fixture was written by the per-vehicle traffic code this simulator replaced; the
 array-based traffic must reproduce it (``tests/test_traffic.py``).
@@ -92,12 +93,13 @@ def record_autopilot(task: str, seed: int = 0, steps: int = STEPS, every: int = 
     }
 
 
-def record_agent(name: str, task: str, seed: int, steps: int = AGENT_STEPS) -> dict:
+def record_agent(name: str, task: str, seed: int, steps: int = AGENT_STEPS, traffic_arrays: bool = True) -> dict:
     from rip_core.agents import AgentSpec, build_agent
     from rip_core.loop.episode import Episode
+    from rip_core.world.env import WorldConfig
 
     agent, tracker = build_agent(AgentSpec(name, seed=seed))
-    ep = Episode(task, agent, seed=seed, tracker=tracker)
+    ep = Episode(task, agent, seed=seed, tracker=tracker, world_config=WorldConfig(traffic_arrays=traffic_arrays))
     ego, sums = [], []
     while not ep.done and len(ego) < steps:
         ep.step()
@@ -124,28 +126,47 @@ def machine() -> dict:
     return {"numpy": np.__version__, "numpy_loops": numpy_loops, "planner_loop": planner_loop(), "numba_cpu": llvm.get_host_cpu_name()}
 
 
+def models() -> dict:
+    """The sha256 of the shipped checkpoints the learned agents drive with."""
+    from rip_core.bench.publish import sha256
+    from rip_core.learn.checkpoint import default_checkpoint
+
+    return {kind: sha256(default_checkpoint(kind)) for kind in ("ensemble", "dim")}
+
+
 def task_list() -> list[str]:
     from rip_core.world.tasks import TASKS
 
     return [t.split("/", 1)[-1] for t in TASKS]
 
 
-def write(path: Path = FIXTURE) -> None:
+def write(path: Path = FIXTURE, agents_only: bool = False) -> None:
+    """Record the fixture. ``agents_only``: keep the autopilot's trajectories of the
+    fixture at ``path`` (recorded by the per-vehicle code before the array step) and
+    record the learned agents' episodes again, with the per-vehicle reference step
+    (``WorldConfig(traffic_arrays=False)``), for shipped models that changed."""
     import torch
 
     torch.set_num_threads(1)
     out = {}
-    for task in task_list():
-        r = record_autopilot(task)
-        for k, v in r.items():
-            out[f"{task}/{k}"] = v
-        print(task, r["episodes"].tolist(), flush=True)
+    if agents_only:
+        old = np.load(path)
+        if json.loads(str(old["meta/machine"])) != machine():
+            raise SystemExit(f"{path} was recorded on another machine (meta/machine): record the whole fixture here instead")
+        out = {k: old[k] for k in old.files if not k.startswith("agent/") and k != "meta/models"}
+    else:
+        for task in task_list():
+            r = record_autopilot(task)
+            for k, v in r.items():
+                out[f"{task}/{k}"] = v
+            print(task, r["episodes"].tolist(), flush=True)
     for name, task, seed in AGENT_CASES:
-        r = record_agent(name, task, seed)
+        r = record_agent(name, task, seed, traffic_arrays=not agents_only)
         for k, v in r.items():
             out[f"agent/{name}/{task}/{seed}/{k}"] = v
         print(name, task, seed, r["summary"].tolist(), flush=True)
     out["meta/machine"] = np.array(json.dumps(machine(), sort_keys=True))
+    out["meta/models"] = np.array(json.dumps(models(), sort_keys=True))
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(path, **out)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB)")
@@ -153,4 +174,5 @@ def write(path: Path = FIXTURE) -> None:
 
 if __name__ == "__main__":
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-    write(Path(sys.argv[1]) if len(sys.argv) > 1 else FIXTURE)
+    args = [a for a in sys.argv[1:] if a != "--agents"]
+    write(Path(args[0]) if args else FIXTURE, agents_only="--agents" in sys.argv[1:])
