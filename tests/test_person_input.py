@@ -99,7 +99,7 @@ def test_a_query_answered_with_a_key_is_the_persons_until_hand_back(tmp_path):
     longer than min_handback_s), until they hand back."""
     from app.session import LiveSession, ModelCache, SessionConfig
 
-    s = LiveSession(SessionConfig(task="Town-v0", seed=0, samples_per_member=2, query="human", tau=5.0, record=False), ModelCache(), tmp_path)
+    s = LiveSession(SessionConfig(task="Town-v0", seed=0, samples_per_member=2, query="human", tau=15.0, record=False), ModelCache(), tmp_path)
     try:
         while not s.ada.waiting:
             s.step_decision()
@@ -107,7 +107,7 @@ def test_a_query_answered_with_a_key_is_the_persons_until_hand_back(tmp_path):
         seq = s.control_seq
         s.set_input(-1.0, 0.0)  # S: brake
         below = longest = 0
-        for _ in range(15):
+        for _ in range(50):  # 10 s: the shipped ensemble's u at a standstill jumps between about 1 and 12
             s.step_decision()
             s.set_input(-1.0, 0.0)
             assert s.ada.driver == "person" and s.state()["person_took_over"]
