@@ -343,6 +343,16 @@ def _rss_mib() -> float:
     raise RuntimeError("no VmRSS")
 
 
+def _replay_collected() -> None:
+    """Wait for the server's Town replay (collected once, in the background, when the first
+    session starts: memory the model cache keeps) so that it is in the base, not the growth."""
+    import threading
+
+    for t in threading.enumerate():
+        if t.name == "town-replay":
+            t.join(600)
+
+
 def _churn(c, n: int, record: bool):
     made = [c.post("/api/sessions", json={"query": "off", "seed": i, "record": record}).json() for i in range(n)]
     for m in made:
@@ -367,6 +377,7 @@ def test_memory_threads_and_ports_given_back_on_delete(tmp_path, start_server):
     httpx = pytest.importorskip("httpx")
     with start_server(tmp_path / "rec") as srv, httpx.Client(base_url=srv.url, timeout=120) as c:
         _churn(c, 1, record=False)
+        _replay_collected()
         base, threads0 = _rss_mib(), {t.name for t in threading.enumerate()}
         for _ in range(2):
             made, peak = _churn(c, 8, record=False)
@@ -392,6 +403,7 @@ def test_memory_given_back_when_recorded_sessions_are_deleted(tmp_path, start_se
     httpx = pytest.importorskip("httpx")
     with start_server(tmp_path / "rec") as srv, httpx.Client(base_url=srv.url, timeout=120) as c:
         _churn(c, 1, record=True)
+        _replay_collected()
         base = _rss_mib()
         after = []
         for _ in range(2):

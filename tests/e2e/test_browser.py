@@ -111,7 +111,9 @@ def _new_session(page, server, **form):
             page.fill(f"#f-{key}", str(form[key]))
     page.dispatch_event("#btn-new", "click")
     page.click("#new-form summary")  # fold the settings away again
-    _wait(page, "document.querySelector('#s-step').textContent.startsWith('0') && !document.querySelector('#btn-step').disabled", 180, "the new session")
+    # Step and Take over on: the page holds the session's controls (a click on a button still
+    # off, on a loaded machine, would be lost)
+    _wait(page, "document.querySelector('#s-step').textContent.startsWith('0') && !document.querySelector('#btn-step').disabled && !document.querySelector('#btn-takeover').disabled", 180, "the new session")
     _wait(page, BIG_CANVAS, 180, "the 3D view")
     sid = page.eval_on_selector("#session-select", "e => e.value")
     return server.app.state.rip.sessions[sid]
