@@ -41,6 +41,7 @@ TINY: dict[str, tuple[list[str], str, bool]] = {
     "bench_tracker.py": (["--seeds", "1", "--ood-seeds", "0", "--closed-seeds", "0", "--every", "20"], "| Town-v0 | 1 |", False),
     "carnovel_he_stats.py": (["--n-boot", "20"], "rip-wcm", False),
     "dagger_states.py": (["--collect", "1", "{tmp}/town"], "counted 1 data folder", False),
+    "ensemble_size.py": (["benchmarks/carnovel-he", "benchmarks/ensemble-size/k2", "benchmarks/ensemble-size/k3"], "| 2 | rip-wcm |", False),
     "ensemble_study.py": (["benchmarks/ensemble-study/study.json", "--out", "{tmp}/study"], "| fullj-0 | ensemble/full", False),
     "closed_loop.py": (["--tasks", "Roundabouts1-v0", "--methods", "dim,autopilot", "--trials", "1", "--workers", "1"], "| Roundabouts1-v0 | dim |", False),
     "goal_compare.py": (["--methods", "dim", "--trials", "1", "--workers", "1", "--max-seconds", "4"], "| dim | route |", False),

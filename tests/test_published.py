@@ -341,7 +341,7 @@ def test_published_summaries_recompute_from_the_raw_tables(tmp_path):
             pd_ = stats.paired_differences(prep, n_boot=2)
             got = {(r["family"], r["method"], r["reference"]): r["success_diff"] for r in pd_.to_dict("records")}
             want = {(r["family"], r["method"], r["reference"]): r["success_diff"] for r in summary["paired"] if (r["family"], r["method"], r["reference"]) in got}
-            assert want and all(got[k] == pytest.approx(v) for k, v in want.items()), folder
+            assert (want or not got) and all(got[k] == pytest.approx(v) for k, v in want.items()), folder  # a run without a reference method (the ensemble-size runs) has no pairs
             w = stats.window_samples(prep, "u", summary["report"]["horizon_s"])
             for r in summary["detection"]["pooled"]:
                 if r["score"] == "u" and r["method"] != "dim":

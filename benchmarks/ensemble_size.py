@@ -1,0 +1,69 @@
+"""RIP against the number of ensemble members, on the same scenes: success of RIP-MA and
+RIP-WCM with the shipped ensemble's first K members over the OOD tasks, paired per scene
+against the mean of the five DIM seeds (the members driving alone), from published run
+folders alone.
+
+    .venv/bin/python benchmarks/ensemble_size.py benchmarks/carnovel-he benchmarks/ensemble-size/k2 benchmarks/ensemble-size/k3
+
+The first folder is the full run (DIM as dim@0..dim@4, RIP with all K members); the
+others are `rip bench --model ENS_K --methods rip-ma,rip-wcm` runs of a K-member ensemble
+(`rip train --join` of the first K members written as DIMs). Only the trials every folder
+drove are compared (the same per-scene seeds: checked). The full run's ensemble has as
+many members as it has DIM seeds (the shipped one's members are those seeds). K = 1 is
+DIM@0: with one member every operator is the model itself. ± is the SE over tasks of the per-task mean
+difference.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="ensemble_size.py", description=__doc__.split("\n\n")[0])
+    p.add_argument("full", help="the full run's folder (DIM over seeds and RIP with every member)")
+    p.add_argument("runs", nargs="+", help="folders of runs with fewer members (their title names K)")
+    p.add_argument("--k", default=None, help="the runs' K, comma-separated (default: read from each run's title, 'first K members')")
+    args = p.parse_args(argv)
+    full = pd.read_parquet(Path(args.full) / "episodes.parquet")
+    runs = {Path(f): pd.read_parquet(Path(f) / "episodes.parquet") for f in args.runs}
+    trials = min(int(e["trial"].max()) + 1 for e in runs.values())
+    full = full[full["trial"] < trials]
+    dims = full[full["method"].str.startswith("dim@")]
+    if dims.empty:
+        raise SystemExit(f"{args.full}: no dim@k methods (run it with several --dim-model checkpoints)")
+    dim_mean = dims.groupby(["task", "trial"])["success"].mean().rename("dim")
+    scenes = set(zip(dims[dims.method == "dim@0"].task, dims[dims.method == "dim@0"].seed))
+    ks = [int(x) for x in args.k.split(",")] if args.k else [int(json.loads((f / "run.json").read_text())["title"].split("first ")[1].split()[0]) for f in runs]
+    rows = []
+
+    def add(k: int, method: str, eps: pd.DataFrame) -> None:
+        if set(zip(eps.task, eps.seed)) != scenes:
+            raise SystemExit(f"K = {k} {method}: not the full run's scenes (seeds differ)")
+        j = pd.concat([eps.set_index(["task", "trial"])["success"].astype(float).rename("m"), dim_mean], axis=1, join="inner")
+        per_task = (j["m"] - j["dim"]).groupby(level=0).mean()
+        rows.append((k, method, 100 * j["m"].mean(), 100 * per_task.mean(), 100 * per_task.std(ddof=1) / np.sqrt(len(per_task)), (per_task > 0).sum(), (per_task < 0).sum(), (per_task == 0).sum(), len(j)))
+
+    add(1, "DIM@0 (one member)", dims[dims["method"] == "dim@0"])
+    for (f, e), k in sorted(zip(runs.items(), ks), key=lambda x: x[1]):
+        for m in sorted(set(e["method"]) - {"autopilot"}):
+            add(k, m, e[e["method"] == m])
+    k_full = len(set(dims["method"]))
+    for m in ("rip-ma", "rip-wcm"):
+        if m in set(full["method"]):
+            add(k_full, m, full[full["method"] == m])
+    print(f"{len(scenes)} scenes ({trials} trials of {full['task'].nunique()} tasks); DIM (mean) = the mean of {k_full} DIM seeds on each scene")
+    print("| K | method | success | − DIM (mean), pp | tasks +/−/= |")
+    print("|---:|---|---:|---:|---:|")
+    for k, m, s, d, se, up, down, tie, n in rows:
+        print(f"| {k} | {m} | {s:.1f} % | {d:+.1f} ± {se:.1f} | {up}/{down}/{tie} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
