@@ -98,10 +98,11 @@ def _models(run: dict) -> str:
     return "; ".join(parts)
 
 
-def _header(folder: Path, run: dict, rel: str) -> list[str]:
+def _header(folder: Path, run: dict, rel: str, models: str | None = None) -> list[str]:
+    """Title, folder, models (``models``: instead of every checkpoint's hash), commit, command."""
     title = run.get("title") or folder.name
     commit = str(run.get("commit") or "?")[:7] + (" with uncommitted changes" if run.get("dirty") else "")
-    return [f"**{title}** (`{rel}/`; models: {_models(run)}; commit `{commit}`)", "", f"    {run.get('command')}", ""]
+    return [f"**{title}** (`{rel}/`; {models or 'models: ' + _models(run)}; commit `{commit}`)", "", f"    {run.get('command')}", ""]
 
 
 def bench_section(folder: Path, run: dict, rel: str) -> list[str]:
@@ -222,9 +223,7 @@ def study_section(folder: Path, run: dict, rel: str) -> list[str]:
     Town validation NLL, the Town closed loop on development seeds and OOD success where
     measured; the runs' checkpoints are named in the folder's run.json."""
     s = _summary(folder)
-    title = run.get("title") or folder.name
-    commit = str(run.get("commit") or "?")[:7] + (" with uncommitted changes" if run.get("dirty") else "")
-    L = [f"**{title}** (`{rel}/`; {len(run.get('checkpoints') or [])} checkpoints by sha256 in its run.json; commit `{commit}`)", "", f"    {run.get('command')}", ""]
+    L = _header(folder, run, rel, models=f"{len(run.get('checkpoints') or [])} checkpoints by sha256 in its run.json")
     L += ["| run | recipe | method | val NLL (mean / worst member) | Town dev success | collisions | OOD success |", "|---|---|---|---:|---:|---:|---:|"]
     for r in s["rows"]:
         town = f"{r['town_success']}/{r['town_n']}" if r["town_n"] else "-"
