@@ -8,27 +8,31 @@ folders alone.
 The first folder is the full run (DIM as dim@0..dim@4, RIP with all K members); the
 others are `rip bench --model ENS_K --methods rip-ma,rip-wcm` runs of a K-member ensemble
 (`rip train --join` of the first K members written as DIMs). Only the trials every folder
-drove are compared (the same per-scene seeds: checked). The full run's ensemble has as
-many members as it has DIM seeds (the shipped one's members are those seeds). K = 1 is
-DIM@0: with one member every operator is the model itself. ± is the SE over tasks of the per-task mean
+drove are compared (the same per-scene seeds: checked). Each run's K is read from its
+step table. K = 1 is DIM@0: with one member every operator is the model itself. ± is the SE over tasks of the per-task mean
 difference.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 
+def members(folder: Path) -> int:
+    """K of a run's ensemble: how many members scored its RIP decisions (the length of
+    the step table's ``loglik_chosen``, one log q per member)."""
+    col = pd.read_parquet(folder / "steps.parquet", columns=["method", "decision", "loglik_chosen"])
+    return len(col.loc[col["decision"] & col["method"].str.startswith("rip-"), "loglik_chosen"].iloc[0])
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="ensemble_size.py", description=__doc__.split("\n\n")[0])
     p.add_argument("full", help="the full run's folder (DIM over seeds and RIP with every member)")
-    p.add_argument("runs", nargs="+", help="folders of runs with fewer members (their title names K)")
-    p.add_argument("--k", default=None, help="the runs' K, comma-separated (default: read from each run's title, 'first K members')")
+    p.add_argument("runs", nargs="+", help="folders of runs with fewer members")
     args = p.parse_args(argv)
     full = pd.read_parquet(Path(args.full) / "episodes.parquet")
     runs = {Path(f): pd.read_parquet(Path(f) / "episodes.parquet") for f in args.runs}
@@ -39,7 +43,7 @@ def main(argv=None) -> int:
         raise SystemExit(f"{args.full}: no dim@k methods (run it with several --dim-model checkpoints)")
     dim_mean = dims.groupby(["task", "trial"])["success"].mean().rename("dim")
     scenes = set(zip(dims[dims.method == "dim@0"].task, dims[dims.method == "dim@0"].seed))
-    ks = [int(x) for x in args.k.split(",")] if args.k else [int(json.loads((f / "run.json").read_text())["title"].split("first ")[1].split()[0]) for f in runs]
+    ks = [members(f) for f in runs]
     rows = []
 
     def add(k: int, method: str, eps: pd.DataFrame) -> None:
@@ -53,11 +57,11 @@ def main(argv=None) -> int:
     for (f, e), k in sorted(zip(runs.items(), ks), key=lambda x: x[1]):
         for m in sorted(set(e["method"]) - {"autopilot"}):
             add(k, m, e[e["method"] == m])
-    k_full = len(set(dims["method"]))
+    k_full = members(Path(args.full))
     for m in ("rip-ma", "rip-wcm"):
         if m in set(full["method"]):
             add(k_full, m, full[full["method"] == m])
-    print(f"{len(scenes)} scenes ({trials} trials of {full['task'].nunique()} tasks); DIM (mean) = the mean of {k_full} DIM seeds on each scene")
+    print(f"{len(scenes)} scenes ({trials} trials of {full['task'].nunique()} tasks); DIM (mean) = the mean of {dims['method'].nunique()} DIM seeds on each scene")
     print("| K | method | success | − DIM (mean), pp | tasks +/−/= |")
     print("|---:|---|---:|---:|---:|")
     for k, m, s, d, se, up, down, tie, n in rows:
