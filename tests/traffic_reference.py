@@ -56,11 +56,11 @@ def _state(world) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.array([ego.position[0], ego.position[1], ego.heading, ego.speed], dtype=np.float64), sums, rows
 
 
-def record_autopilot(task: str, seed: int = 0, steps: int = STEPS, every: int = EVERY) -> dict:
-    from rip_core.world.env import World
+def record_autopilot(task: str, seed: int = 0, steps: int = STEPS, every: int = EVERY, traffic_arrays: bool = True) -> dict:
+    from rip_core.world.env import World, WorldConfig
     from rip_core.world.expert import Autopilot
 
-    world = World(task)
+    world = World(task, WorldConfig(traffic_arrays=traffic_arrays))
     agent = Autopilot()
     ep_seed = seed
     world.reset(ep_seed)
@@ -141,10 +141,11 @@ def task_list() -> list[str]:
 
 
 def write(path: Path = FIXTURE, agents_only: bool = False) -> None:
-    """Record the fixture. ``agents_only``: keep the autopilot's trajectories of the
-    fixture at ``path`` (recorded by the per-vehicle code before the array step) and
-    record the learned agents' episodes again, with the per-vehicle reference step
-    (``WorldConfig(traffic_arrays=False)``), for shipped models that changed."""
+    """Record the fixture with the per-vehicle reference step
+    (``WorldConfig(traffic_arrays=False)``). ``agents_only``: keep the autopilot's
+    trajectories of the fixture at ``path`` (recorded by the per-vehicle code before the
+    array step) and record only the learned agents' episodes again, for shipped models
+    that changed."""
     import torch
 
     torch.set_num_threads(1)
@@ -156,12 +157,12 @@ def write(path: Path = FIXTURE, agents_only: bool = False) -> None:
         out = {k: old[k] for k in old.files if not k.startswith("agent/") and k != "meta/models"}
     else:
         for task in task_list():
-            r = record_autopilot(task)
+            r = record_autopilot(task, traffic_arrays=False)
             for k, v in r.items():
                 out[f"{task}/{k}"] = v
             print(task, r["episodes"].tolist(), flush=True)
     for name, task, seed in AGENT_CASES:
-        r = record_agent(name, task, seed, traffic_arrays=not agents_only)
+        r = record_agent(name, task, seed, traffic_arrays=False)
         for k, v in r.items():
             out[f"agent/{name}/{task}/{seed}/{k}"] = v
         print(name, task, seed, r["summary"].tolist(), flush=True)
