@@ -206,6 +206,16 @@ def test_the_recorded_minutes_hold_the_patience_rule(task):
 
 
 # ------------------------------------------------------------------ the fleet's pieces
+def _drive_both(a: World, b: World, steps: int) -> None:
+    """Step two worlds side by side, each under its own autopilot (reset on it now)."""
+    pa, pb = Autopilot(), Autopilot()
+    pa.reset(a)
+    pb.reset(b)
+    for _ in range(steps):
+        a.step(*pa.control(a))
+        b.step(*pb.control(b))
+
+
 def _busy_world(task: str = "BusyTown3-v0", seed: int = 0, steps: int = 40) -> World:
     w = World(task)
     a = Autopilot()
@@ -295,12 +305,7 @@ def test_a_car_keeps_its_state_off_the_road_and_back():
     assert car.fleet is None
     assert np.array_equal(car.position, before[0]) and (car.heading, car.speed, car.s, car.driver.wait_time) == before[1:]
     a.road.vehicles.insert(i, car)
-    pa, pb = Autopilot(), Autopilot()
-    pa.reset(a)
-    pb.reset(b)
-    for _ in range(30):
-        a.step(*pa.control(a))
-        b.step(*pb.control(b))
+    _drive_both(a, b, 30)
     assert [(v.uid, *v.position, v.speed) for v in a.road.vehicles] == [(v.uid, *v.position, v.speed) for v in b.road.vehicles]
 
 
@@ -324,11 +329,6 @@ def test_a_deep_copy_of_a_world_replays_it():
     memo = {id(w.road_map): w.road_map, id(w.observer): w.observer}
     c = copy.deepcopy(w, memo)
     assert c.fleet.tables is w.fleet.tables  # the static tables are shared, not copied
-    a, b = Autopilot(), Autopilot()
-    a.reset(w)
-    b.reset(c)
-    for _ in range(30):
-        w.step(*a.control(w))
-        c.step(*b.control(c))
+    _drive_both(w, c, 30)
     assert [(v.uid, *v.position, v.heading, v.speed) for v in w.road.vehicles] == [(v.uid, *v.position, v.heading, v.speed) for v in c.road.vehicles]
     assert np.array_equal(w.observe().raster, c.observe().raster)
