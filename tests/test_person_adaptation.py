@@ -139,9 +139,17 @@ def test_a_persons_takeover_then_adapt_now_lowers_u_on_that_scene(tmp_path, star
         assert drove["buffer_size"] >= 50 and drove["counters"]["takeovers"] == 1  # every decision with 4 s of the person's driving after it
         marks = {m["driver"] for m in drove["timeline"]["marks"]}
         assert "person" in marks
-        # 3. Adapt now, then the same scene again
-        v = client.post(f"/api/sessions/{sid}/adapt", params={"wait": True}).json()
-        assert v["model_version"] == 1 and v["adapt_error"] is None
+        # 3. Adapt now, then the same scene again. The server frees the control lock when it
+        # has seen the WebSocket close, which may come after the client has left: until then
+        # an HTTP write is the lock holder's alone (409)
+        deadline = time.time() + 30
+        while client.get(f"/api/sessions/{sid}", params={"plan": False}).json()["operator"] is not None:
+            assert time.time() < deadline, "the control lock outlived its WebSocket by 30 s"
+            time.sleep(0.05)
+        r = client.post(f"/api/sessions/{sid}/adapt", params={"wait": True})
+        assert r.status_code == 200, r.text
+        v = r.json()
+        assert v["model_version"] == 1 and v["adapt_error"] is None, v
         client.post(f"/api/sessions/{sid}/reset", json={"seed": SEED}).raise_for_status()
         after = decisions_until_done(client, sid)
         u1, end1 = np.median(after["timeline"]["u"]), after["last_end"]
