@@ -44,6 +44,9 @@ CANDIDATES = (
     "shared-lr1e-3:demos=shared,lr=1e-3",
     "shared-lr1e-4:demos=shared,lr=1e-4",
     "shared-replay0.8:demos=shared,replay_ratio=0.8",
+    "decoder:part=decoder",
+    "heads:part=heads",
+    "encoder:part=encoder",
 )
 
 
@@ -76,7 +79,7 @@ def candidates(text: str) -> list[tuple[str, dict]]:
         over = {}
         for item in [x for x in kv.split(",") if x.strip()]:
             k, _, v = item.partition("=")
-            over[k.strip()] = v.strip() if k.strip() == "demos" else float(v)
+            over[k.strip()] = v.strip() if k.strip() in ("demos", "part") else float(v)
         out.append((name.strip(), over))
     return out
 

@@ -61,7 +61,7 @@ from typing import Any, Protocol, Sequence, runtime_checkable
 import numpy as np
 
 from .errors import RipError
-from .names import FINETUNE_DEMOS, LABEL_RULES, QUERY_MODES
+from .names import FINETUNE_DEMOS, FINETUNE_PARTS, LABEL_RULES, QUERY_MODES
 from .loop.episode import fill_label
 
 __all__ = [
@@ -379,6 +379,10 @@ class AdaRIPConfig:
             2018): each step's loss adds ``l2sp * sum((theta - theta_0)^2)`` per member; it
             keeps what the members knew where no replay data is at hand (the dashboard).
             0 = off.
+        part: which weights the fine-tune moves (``rip_core.names.FINETUNE_PARTS``): "all"
+            (the default), "encoder" (the raster and ego encoder), "decoder" (the GRU plan
+            decoder with its initial state and heads) or "heads" (the output heads alone);
+            the rest stays as it was.
         fallback_decel: m/s2 of braking while a person has not answered.
         seed: seeds bootstraps, batches and the plan noise of every update.
         buffer_cap: at most this many demonstrations in the buffer B (None, the default: no
@@ -409,6 +413,7 @@ class AdaRIPConfig:
     grad_clip: float | None = None
     demos: str = "shared"
     l2sp: float = 0.0
+    part: str = "all"
     fallback_decel: float = 3.0
     seed: int = 0
     buffer_cap: int | None = None  # the paper's B is unbounded; the dashboard caps it (DEFAULT_BUFFER_CAP)
@@ -442,6 +447,8 @@ class AdaRIPConfig:
             raise AdaRIPError(f"lr must be > 0, got {self.lr}")
         if self.demos not in FINETUNE_DEMOS:
             raise AdaRIPError(f"demos must be one of {', '.join(FINETUNE_DEMOS)}; got {self.demos!r}")
+        if self.part not in FINETUNE_PARTS:
+            raise AdaRIPError(f"part must be one of {', '.join(FINETUNE_PARTS)}; got {self.part!r}")
         if not (math.isfinite(self.l2sp) and self.l2sp >= 0):
             raise AdaRIPError(f"l2sp must be a finite number >= 0, got {self.l2sp}")
         if not 0.0 <= self.replay_ratio < 1.0:
@@ -913,10 +920,15 @@ def finetune(model, ego_norm, buffer, replay_tensors, config: AdaRIPConfig, seed
     if num_threads:
         torch.set_num_threads(int(num_threads))
     losses_first = losses_last = None
+    frozen: list = []
     try:
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(seed))
             new.train()
+            prefixes = FINETUNE_PARTS[config.part]
+            frozen = [p for n, p in new.named_parameters() if p.requires_grad and not n.startswith(prefixes)]
+            for p in frozen:  # config.part: the rest keeps its weights (and costs no gradient)
+                p.requires_grad_(False)
             params = [p for p in new.parameters() if p.requires_grad]
             l2sp = float(config.l2sp)
             theta0 = [p.detach().clone() for p in params] if l2sp > 0 else None  # [K, ...] each: the weights before the update
@@ -947,6 +959,8 @@ def finetune(model, ego_norm, buffer, replay_tensors, config: AdaRIPConfig, seed
                 losses_last = lv
     finally:
         torch.set_num_threads(old_threads)
+        for p in frozen:
+            p.requires_grad_(True)
         new.eval()
     info = {
         "n_buffer": nB,
@@ -956,6 +970,7 @@ def finetune(model, ego_norm, buffer, replay_tensors, config: AdaRIPConfig, seed
         "lr": float(config.lr),
         "demos": config.demos,
         "l2sp": float(config.l2sp),
+        "part": config.part,
         "seed": int(seed),
         "loss_first": losses_first,
         "loss_last": losses_last,

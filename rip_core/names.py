@@ -39,6 +39,15 @@ ADAPT_UPDATE_MODES: tuple[str, ...] = ("query", "episode", "at-n")
 #: how AdaRIP's fine-tune shows the K members the buffer (``AdaRIPConfig.demos``): all of it to
 #: every member, or each member its own bootstrap of it (the paper's Alg. 1 line 3)
 FINETUNE_DEMOS: tuple[str, ...] = ("shared", "bootstrap")
+#: which weights AdaRIP's fine-tune moves (``AdaRIPConfig.part``), each the parameter-name
+#: prefixes of ``ImitativeModel`` it trains: every weight; the perception (raster and ego
+#: encoder); the plan decoder (its initial state, GRU and output heads); the output heads alone
+FINETUNE_PARTS: dict[str, tuple[str, ...]] = {
+    "all": ("",),
+    "encoder": ("encoder.",),
+    "decoder": ("h0_fc.", "gru.", "mu_head.", "scale_head."),
+    "heads": ("mu_head.", "scale_head."),
+}
 #: infraction kinds of ``rip_core.world.monitor``
 INFRACTION_KINDS: tuple[str, ...] = ("collision", "offroad", "lane_invasion", "wrong_way")
 #: high-level route commands of an ``Observation`` (``command`` indexes this; CIL's branches)

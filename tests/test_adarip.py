@@ -322,6 +322,20 @@ def test_update_recipes_shared_demonstrations_and_the_l2sp_pull(loaded):
     assert u_shown(shared) < u_shown(boot), (u_shown(shared), u_shown(boot))
     assert u_shown(shared) < u_shown(loaded.model)
     assert moved(pulled) < 0.5 * moved(shared), (moved(pulled), moved(shared))
+    # part: the update moves only the weights it names, and the rest keeps its values exactly
+    base = dict(loaded.model.named_parameters())
+    for part, prefixes in (("decoder", ("h0_fc.", "gru.", "mu_head.", "scale_head.")), ("heads", ("mu_head.", "scale_head."))):
+        model, info = adapted(demos="shared", part=part)
+        assert info["part"] == part
+        for name, p in model.named_parameters():
+            assert p.requires_grad, name  # the adapted model's next update may move it
+            if name.startswith(prefixes):
+                assert not torch.equal(p, base[name]), (part, name)
+            else:
+                assert torch.equal(p, base[name]), (part, name)
+        assert u_shown(model) < u_shown(loaded.model), part
+    with pytest.raises(AdaRIPError, match="part"):
+        AdaRIPConfig(part="wheels")
     with pytest.raises(AdaRIPError, match="demos"):
         AdaRIPConfig(demos="some")
     with pytest.raises(AdaRIPError, match="l2sp"):

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from ..errors import CLIError
-from ..names import ADAPT_UPDATE_MODES, FINETUNE_DEMOS, LABEL_RULES, PLANNER_NAMES, RIP_AGENT_NAMES
+from ..names import ADAPT_UPDATE_MODES, FINETUNE_DEMOS, FINETUNE_PARTS, LABEL_RULES, PLANNER_NAMES, RIP_AGENT_NAMES
 
 DEFAULT_DATA = "data/town"
 #: the Town pool built on first use in DEFAULT_DATA (``ensure_town_pool``): 16 clean
@@ -321,7 +321,7 @@ def cmd_adapt(args) -> int:
             lr=args.ft_lr,
             replay_ratio=args.replay_ratio if args.replay != "none" else 0.0,
             seed=args.seed,
-            **{k: v for k, v in (("demos", args.ft_demos), ("l2sp", args.ft_l2sp)) if v is not None},
+            **{k: v for k, v in (("demos", args.ft_demos), ("l2sp", args.ft_l2sp), ("part", args.ft_part)) if v is not None},
         )
         exps = [adaptation.AdaptExperiment(task=t, demos=tuple(demos), trials=args.trials, town_trials=args.town_trials, adapt_episodes=args.adapt_episodes, max_seconds=args.max_seconds, seed=args.seed, update=args.update, town_demos=town_demos) for t in tasks]
     except adarip.AdaRIPError as e:
@@ -539,6 +539,7 @@ def register(sub) -> None:
     s.add_argument("--ft-batch", type=int, default=32, help="fine-tune samples per member per step (default %(default)s)")
     s.add_argument("--ft-lr", type=float, default=3e-4, help="fine-tune learning rate (default %(default)s)")
     s.add_argument("--ft-demos", default=None, choices=FINETUNE_DEMOS, help="'shared': every member on all the demonstrations; 'bootstrap': member k on its own bootstrap of them (the paper's Alg. 1 line 3) (default: rip_core.adarip.AdaRIPConfig's)")
+    s.add_argument("--ft-part", default=None, choices=tuple(FINETUNE_PARTS), help="which weights the update moves: all, encoder (raster and ego encoder), decoder (GRU decoder and heads), heads (output heads only) (default: rip_core.adarip.AdaRIPConfig's)")
     s.add_argument("--ft-l2sp", type=float, default=None, help="pull toward the weights before the update, L2-SP (0 = off; default: rip_core.adarip.AdaRIPConfig's)")
     s.add_argument("--replay", default=DEFAULT_DATA, metavar="DIR", help="original demonstrations to replay against forgetting (default %(default)s; 'none' = no replay)")
     s.add_argument("--replay-ratio", type=float, default=0.5, help="share of each fine-tune batch from replay (default %(default)s)")
