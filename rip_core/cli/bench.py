@@ -141,8 +141,9 @@ def cmd_report(args) -> int:
         from ..bench.offline import report_from_folder
 
         out = args.out or os.path.join(args.dir, "report")
-        report_from_folder(args.dir, out)
-        print(f"wrote {out}: forecasting.csv, separation.csv, density.csv, table.txt, summary.json and the figures, from {args.dir}'s scenes.parquet")
+        s = report_from_folder(args.dir, out)
+        extra = "separation_dim.csv, " if s.get("separation_dim") else ""
+        print(f"wrote {out}: forecasting.csv, separation.csv, density.csv, {extra}table.txt, summary.json and the figures, from {args.dir}'s scenes.parquet")
         return 0
     if kind == "adaptation":
         from ..bench.adaptation import report_from_folder
