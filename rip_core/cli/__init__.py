@@ -214,16 +214,26 @@ def cmd_train(args) -> int:
 
 def cmd_eval_offline(args) -> int:
     from ..bench.offline import OfflineConfig, eval_offline, format_tables
+    from ..bench.runner import checkpoint_list
+    from ..learn.checkpoint import CheckpointError, default_checkpoint, load_checkpoint
 
     if not Path(args.model).exists():
         raise CLIError(f"--model {args.model}: no such file")
-    dim = None if args.dim_model == "member0" else args.dim_model
-    if dim is None and args.dim_model != "member0":
-        from ..learn.checkpoint import default_checkpoint
-
-        dim = default_checkpoint("dim")
-    if dim is not None and not Path(dim).exists():
-        raise CLIError(f"--dim-model {dim}: no such file")
+    paths = checkpoint_list(args.dim_model)
+    if "member0" in paths and len(paths) > 1:
+        raise CLIError("--dim-model member0 (DIM = the ensemble's member 0) goes alone, not with checkpoints")
+    dims = () if paths == ("member0",) else (paths or (str(default_checkpoint("dim")),))
+    for p in dims:  # every path, up front: one line naming the first that is missing
+        if not Path(p).is_file():
+            raise CLIError(f"--dim-model {p}: no such file")
+    if len(set(dims)) != len(dims):
+        raise CLIError("--dim-model names a checkpoint twice")
+    for flag, p in (("--model", args.model), *(("--dim-model", p) for p in dims)):
+        try:
+            load_checkpoint(p)  # refused here, in one line, before any scene is scored
+        except CheckpointError as e:
+            raise CLIError(f"{flag} {e}") from None
+    dim = (dims[0] if len(dims) == 1 else list(dims)) if dims else None
     cfg = OfflineConfig(n_plans=args.plans, max_scenes=args.max_scenes, seed=args.seed)
     try:
         summary = eval_offline(args.model, args.data, [d for d in (args.ood or "").split(",") if d], args.out, cfg, progress=not args.quiet, dim_model=dim)
@@ -231,7 +241,8 @@ def cmd_eval_offline(args) -> int:
         raise CLIError(str(e).splitlines()[0]) from None
     print(format_tables(summary))
     if args.out:
-        print(f"\nwrote {args.out}: run.json, scenes.parquet (and .csv); report/: forecasting.csv, separation.csv, density.csv, table.txt, summary.json, " + ", ".join(Path(p).name for p in summary.get("plots", [])) + f" (rip report {args.out} rebuilds report/)")
+        extra = "separation_dim.csv, " if summary.get("separation_dim") else ""
+        print(f"\nwrote {args.out}: run.json, scenes.parquet (and .csv); report/: forecasting.csv, separation.csv, density.csv, {extra}table.txt, summary.json, " + ", ".join(Path(p).name for p in summary.get("plots", [])) + f" (rip report {args.out} rebuilds report/)")
     return 0
 
 
@@ -302,7 +313,7 @@ def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
     s.add_argument("--data", required=True, help="Town demonstrations folder (its val split is used)")
     s.add_argument("--ood", default="", help="comma-separated folders of OOD demonstrations (`rip collect --tasks ood`)")
     s.add_argument("--out", default=None, help="folder for CSV tables, summary.json and plots")
-    s.add_argument("--dim-model", default=None, help="the DIM baseline's checkpoint (default: the shipped rip_core/assets/dim.pt); 'member0' uses the ensemble's member 0")
+    s.add_argument("--dim-model", action="append", metavar="FILE[,FILE...]", help="the DIM baseline's checkpoint (default: the shipped rip_core/assets/dim.pt); 'member0' uses the ensemble's member 0. Several (comma-separated or repeated; e.g. DIMs trained with other seeds): one method each, dim@0, dim@1, ..., scored on the same scenes with the same planner seeds; the tables give DIM as their mean with the seed SE, then each seed's row (rip report DIR rebuilds them)")
     s.add_argument("--plans", type=int, default=50, help="N plans per scene (default 50, as in the paper)")
     s.add_argument("--max-scenes", type=int, default=300, help="scenes per dataset (Town val, each OOD family)")
     s.add_argument("--seed", type=int, default=0)
