@@ -179,6 +179,72 @@ def test_eval_offline_folder_holds_the_layout_and_report_rebuilds_it(tmp_path):
     assert again == first and again["forecasting"] == s["forecasting"]
 
 
+def test_eval_offline_with_two_dims_reports_their_mean_and_rebuilds_it(tmp_path, capsys, one_thread):
+    """`rip eval-offline --dim-model A,B`: each DIM is its own method on the ensemble's
+    scenes, the tables give DIM as the mean of the two with the seed SE, run.json names
+    both by sha256, `rip report DIR` rebuilds the same tables; a missing second path is
+    refused in one line before anything runs. Tiny real models, trained here."""
+    from test_train import cfg, make_demos, write_data_dir
+
+    from rip_core.learn.train import train
+
+    town, ood = tmp_path / "town", tmp_path / "ood"
+    write_data_dir(town, make_demos(96, seed=1), make_demos(24, seed=2))
+    shifted, extra = make_demos(8, seed=9, flip=True), make_demos(2, seed=10, flip=True)
+    shifted.task, extra.task = np.array(["ripdash/Hills0-v0"] * 8), np.array(["ripdash/Hills0-v0"] * 2)
+    write_data_dir(ood, shifted, extra, purpose="eval")
+    data = (make_demos(96, seed=1), make_demos(24, seed=2))
+    ens = train(data, tmp_path / "ens.pt", cfg(epochs=1), progress=False)["checkpoint"]
+    dims = [train(data, tmp_path / f"dim-{k}.pt", cfg(kind="dim", epochs=1, seed=k), progress=False)["checkpoint"] for k in (1, 2)]
+    out = tmp_path / "out"
+    base = ["eval-offline", "--model", str(ens), "--data", str(town), "--ood", str(ood), "--plans", "3", "--max-scenes", "6", "--quiet"]
+    assert rip_main([*base, "--dim-model", f"{dims[0]},{dims[1]}", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert publish.check_folder(out) == []
+
+    # the scenes table: both DIMs scored on every scene the ensemble was scored on
+    scenes = pd.read_parquet(out / "scenes.parquet")
+    assert len(scenes) == 6 + 6 and "nll_dim" not in scenes  # at most 6 per dataset: held-out Town, Hills
+    for m in ("dim@0", "dim@1", "rip-wcm"):
+        assert scenes[[f"nll_{m}", f"minade1_{m}", f"minfde1_{m}"]].notna().all().all(), m
+    assert (scenes["nll_dim@0"] != scenes["nll_dim@1"]).any()  # two models, not one twice
+    run = json.loads((out / "run.json").read_text())
+    assert run["config"]["methods"] == ["dim@0", "dim@1", "rip-bcm", "rip-ma", "rip-wcm"]
+    assert [(c["methods"], c["sha256"]) for c in run["checkpoints"] if c["role"] == "dim"] == [(["dim@0"], publish.sha256(dims[0])), (["dim@1"], publish.sha256(dims[1]))]
+
+    # the forecasting table: per dataset the mean row first, then each seed, on the same scenes
+    s = json.loads((out / "report" / "summary.json").read_text())
+    for ds in ("Town (held-out)", "Hills"):
+        rows = [r for r in s["forecasting"] if r["dataset"] == ds]
+        assert [r["method"] for r in rows] == ["dim", "dim@0", "dim@1", "rip-bcm", "rip-ma", "rip-wcm"]
+        mean, a, b = rows[:3]
+        assert {r["scenes"] for r in rows} == {6} and mean["seeds"] == 2
+        for metric in ("nll", "minade1", "minade5", "minfde1"):
+            assert mean[metric] == pytest.approx((a[metric] + b[metric]) / 2)
+            assert mean[f"{metric}_se_seed"] == pytest.approx(abs(a[metric] - b[metric]) / 2)  # SD (ddof 1) of two / sqrt 2
+    sep = [r for r in s["separation_dim"] if r["family"] == "Hills"]
+    assert [r["method"] for r in sep] == ["dim", "dim@0", "dim@1"]
+    assert sep[0]["auroc_plan"] == pytest.approx((sep[1]["auroc_plan"] + sep[2]["auroc_plan"]) / 2)
+    table = (out / "report" / "table.txt").read_text()
+    assert "mean over its 2 seeds (dim@0, dim@1)" in table and table.strip() in printed
+
+    # rip report DIR: the same tables from the folder alone
+    first = {f: (out / "report" / f).read_text() for f in ("table.txt", "forecasting.csv", "separation.csv", "separation_dim.csv", "density.csv")}
+    shutil.rmtree(out / "report")
+    assert rip_main(["report", str(out)]) == 0
+    assert {f: (out / "report" / f).read_text() for f in first} == first
+    again = json.loads((out / "report" / "summary.json").read_text())
+    assert again["dim_model"] == [publish.display_path(d) for d in dims] and again["forecasting"] == s["forecasting"]
+
+    # a missing second DIM: one line naming it, exit 2, nothing written
+    capsys.readouterr()
+    missing = tmp_path / "no-such-dim.pt"
+    assert rip_main([*base, "--dim-model", str(dims[0]), "--dim-model", str(missing), "--out", str(tmp_path / "never")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"--dim-model {missing}: no such file" in err[0], err
+    assert not (tmp_path / "never").exists()
+
+
 def test_rip_adapt_folder_holds_the_layout_and_report_rebuilds_its_curve(tmp_path):
     out = tmp_path / "adapt"
     args = ["adapt", "--task", "Roundabouts1-v0", "--demos", "0,2", "--trials", "1", "--town-trials", "0", "--max-seconds", "4", "--adapt-episodes", "1", "--tau", "0.05", "--planner", "sample", "--ft-steps", "3", "--replay", "none", "--out", str(out), "--quiet"]
