@@ -1,13 +1,14 @@
 """RIP against the number of ensemble members, on the same scenes: success of RIP-MA and
-RIP-WCM with the shipped ensemble's first K members over the OOD tasks, paired per scene
-against the mean of the five DIM seeds (the members driving alone), from published run
-folders alone.
+RIP-WCM with K members over the OOD tasks, paired per scene against the mean of the five
+DIM seeds (the shipped members driving alone) and against the best of them, from published
+run folders alone.
 
-    .venv/bin/python benchmarks/ensemble_size.py benchmarks/carnovel-he benchmarks/ensemble-size/k2 benchmarks/ensemble-size/k3
+    .venv/bin/python benchmarks/ensemble_size.py benchmarks/carnovel-he benchmarks/ensemble-size/k2 benchmarks/ensemble-size/k3 benchmarks/ensemble-size/k8
 
 The first folder is the full run (DIM as dim@0..dim@4, RIP with all K members); the
 others are `rip bench --model ENS_K --methods rip-ma,rip-wcm` runs of a K-member ensemble
-(`rip train --join` of the first K members written as DIMs). Only the trials every folder
+(`rip train --join` of DIM checkpoints: the shipped ensemble's first K members, or for
+K = 8 its five and the DIMs of training seeds 5-7). Only the trials every folder
 drove are compared (the same per-scene seeds: checked). Each run's K is read from its
 step table. K = 1 is DIM@0: with one member every operator is the model itself. ± is the SE over tasks of the per-task mean
 difference.
@@ -32,7 +33,7 @@ def members(folder: Path) -> int:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="ensemble_size.py", description=__doc__.split("\n\n")[0])
     p.add_argument("full", help="the full run's folder (DIM over seeds and RIP with every member)")
-    p.add_argument("runs", nargs="+", help="folders of runs with fewer members")
+    p.add_argument("runs", nargs="+", help="folders of runs with other numbers of members")
     args = p.parse_args(argv)
     full = pd.read_parquet(Path(args.full) / "episodes.parquet")
     runs = {Path(f): pd.read_parquet(Path(f) / "episodes.parquet") for f in args.runs}
@@ -42,6 +43,8 @@ def main(argv=None) -> int:
     if dims.empty:
         raise SystemExit(f"{args.full}: no dim@k methods (run it with several --dim-model checkpoints)")
     dim_mean = dims.groupby(["task", "trial"])["success"].mean().rename("dim")
+    best = dims.groupby("method")["success"].mean().idxmax()  # picked on this run: favours DIM
+    dim_best = dims[dims.method == best].set_index(["task", "trial"])["success"].astype(float).rename("best")
     scenes = set(zip(dims[dims.method == "dim@0"].task, dims[dims.method == "dim@0"].seed))
     ks = [members(f) for f in runs]
     rows = []
@@ -49,9 +52,14 @@ def main(argv=None) -> int:
     def add(k: int, method: str, eps: pd.DataFrame) -> None:
         if set(zip(eps.task, eps.seed)) != scenes:
             raise SystemExit(f"K = {k} {method}: not the full run's scenes (seeds differ)")
-        j = pd.concat([eps.set_index(["task", "trial"])["success"].astype(float).rename("m"), dim_mean], axis=1, join="inner")
+        j = pd.concat([eps.set_index(["task", "trial"])["success"].astype(float).rename("m"), dim_mean, dim_best], axis=1, join="inner")
         per_task = (j["m"] - j["dim"]).groupby(level=0).mean()
-        rows.append((k, method, 100 * j["m"].mean(), 100 * per_task.mean(), 100 * per_task.std(ddof=1) / np.sqrt(len(per_task)), (per_task > 0).sum(), (per_task < 0).sum(), (per_task == 0).sum(), len(j)))
+        vs_best = (j["m"] - j["best"]).groupby(level=0).mean()
+
+        def se(x: pd.Series) -> float:
+            return 100 * x.std(ddof=1) / np.sqrt(len(x))
+
+        rows.append((k, method, 100 * j["m"].mean(), 100 * per_task.mean(), se(per_task), (per_task > 0).sum(), (per_task < 0).sum(), (per_task == 0).sum(), 100 * vs_best.mean(), se(vs_best)))
 
     add(1, "DIM@0 (one member)", dims[dims["method"] == "dim@0"])
     for (f, e), k in sorted(zip(runs.items(), ks), key=lambda x: x[1]):
@@ -61,11 +69,12 @@ def main(argv=None) -> int:
     for m in ("rip-ma", "rip-wcm"):
         if m in set(full["method"]):
             add(k_full, m, full[full["method"] == m])
-    print(f"{len(scenes)} scenes ({trials} trials of {full['task'].nunique()} tasks); DIM (mean) = the mean of {dims['method'].nunique()} DIM seeds on each scene")
-    print("| K | method | success | − DIM (mean), pp | tasks +/−/= |")
-    print("|---:|---|---:|---:|---:|")
-    for k, m, s, d, se, up, down, tie, n in rows:
-        print(f"| {k} | {m} | {s:.1f} % | {d:+.1f} ± {se:.1f} | {up}/{down}/{tie} |")
+    rows.sort(key=lambda r: r[0])
+    print(f"{len(scenes)} scenes ({trials} trials of {full['task'].nunique()} tasks); DIM (mean) = the mean of {dims['method'].nunique()} DIM seeds on each scene; best DIM = {best}, the best seed on this run")
+    print("| K | method | success | − DIM (mean), pp | tasks +/−/= | − best DIM, pp |")
+    print("|---:|---|---:|---:|---:|---:|")
+    for k, m, s, d, e, up, down, tie, b, eb in rows:
+        print(f"| {k} | {m} | {s:.1f} % | {d:+.1f} ± {e:.1f} | {up}/{down}/{tie} | {b:+.1f} ± {eb:.1f} |")
     return 0
 
 
