@@ -120,14 +120,21 @@ def build(spec: dict) -> list[dict]:
                     "checkpoint": run["checkpoint"],
                     "sha256": info["sha256"],
                     "data_hash": info["data_hash"],
+                    **({"val_name": run["val"]} if "val" in run else {}),  # what the val column measures, when not the NLL (CIL: "L1")
                 }
             )
     return out
 
 
+def val_header(rows: list[dict]) -> str:
+    """The val column's header: the NLL, or what the spec's runs name (``"val": "L1"``)."""
+    names = sorted({r.get("val_name", "NLL") for r in rows})
+    return f"val {' / '.join(names)} (mean / worst member)"
+
+
 def markdown(rows: list[dict]) -> str:
     fams = sorted({k for r in rows for k in r if k.startswith("ood_") and k not in ("ood_success", "ood_n")})
-    head = "| run | recipe | method | val NLL (mean / worst member) | Town dev success | collisions | OOD success |" + "".join(f" {f[4:]} |" for f in fams)
+    head = f"| run | recipe | method | {val_header(rows)} | Town dev success | collisions | OOD success |" + "".join(f" {f[4:]} |" for f in fams)
     lines = [head, "|" + "---|" * (7 + len(fams))]
     for r in rows:
         town = f"{r['town_success']}/{r['town_n']}" if r["town_n"] else "-"
@@ -136,7 +143,8 @@ def markdown(rows: list[dict]) -> str:
     lines.append("")
     lines.append("Rank correlation over runs (Spearman), per method with at least 3 runs:")
     lines.append("")
-    lines.append("| method | runs | val NLL vs Town success | val NLL vs OOD success | Town success vs OOD success |")
+    val = " / ".join(sorted({r.get("val_name", "NLL") for r in rows}))
+    lines.append(f"| method | runs | val {val} vs Town success | val {val} vs OOD success | Town success vs OOD success |")
     lines.append("|---|---:|---:|---:|---:|")
     for m in sorted({r["method"] for r in rows}):
         v = [r for r in rows if r["method"] == m and r["town_n"]]
@@ -148,7 +156,7 @@ def markdown(rows: list[dict]) -> str:
         fmt = lambda x: "-" if not np.isfinite(x) else f"{x:+.2f}"  # noqa: E731
         lines.append(f"| {m} | {len(v)} | {fmt(spearman(nll, ts))} | {fmt(spearman(nll, os_))} | {fmt(spearman(ts, os_))} |")
     lines.append("")
-    lines.append("(val NLL is negated for the correlations: a positive value means a better fit goes with more success; - : not measured.)")
+    lines.append(f"(val {val} is negated for the correlations: a positive value means a better fit goes with more success; - : not measured.)")
     return "\n".join(lines)
 
 

@@ -30,15 +30,16 @@ ROOT = Path(__file__).resolve().parents[1]
 LAYOUT_FILES = ("run.json", "episodes.parquet", "steps.parquet")
 
 
-def second_dim(path: Path) -> Path:
-    """Another DIM checkpoint: the shipped DIM's weights moved by 2 % of each tensor's
-    spread (seeded). A different model of the same kind, as another training seed gives."""
-    model, meta = load_checkpoint(default_checkpoint("dim"))
+def second_dim(path: Path, kind: str = "dim") -> Path:
+    """Another DIM (or CIL) checkpoint: the shipped one's weights moved by 2 % of each
+    tensor's spread (seeded). A different model of the same kind, as another training
+    seed gives."""
+    model, meta = load_checkpoint(default_checkpoint(kind))
     g = torch.Generator().manual_seed(7)
     with torch.no_grad():
         for p in model.parameters():
-            p.add_(0.02 * p.std().nan_to_num(0.0) * torch.randn(p.shape, generator=g))
-    return save_checkpoint(path, model, dict(meta), kind="dim")
+            p.add_(0.02 * (p.std() if p.numel() > 1 else p.new_zeros(())) * torch.randn(p.shape, generator=g))
+    return save_checkpoint(path, model, dict(meta), kind=kind)
 
 
 @pytest.fixture(scope="module")
@@ -135,6 +136,32 @@ def test_report_gives_dim_as_the_mean_over_its_seeds(two_dim_run):
     assert "| DIM (mean of 2 seeds) |" in md and "(seeds ± " in md and "RIP-WCM − DIM (mean of 2)" in md and f"RIP-WCM − DIM@{best[-1]} (best single)" in md
     table_carnovel = md.split("## Table carnovel", 1)[1].split("## Appendix B", 1)[0]
     assert "DIM@0" not in table_carnovel and "| DIM@0 |" in md  # the seeds in the appendix, their mean in the main table
+
+
+def test_cil_over_seeds_drives_the_same_scenes_and_reports_their_mean(tmp_path):
+    """`rip bench --cil-model A,B`: each CIL is its own method (cil@0, cil@1) on the same
+    per-scene seeds, run.json names both checkpoints, and the report gives CIL as their
+    mean with the seed SE."""
+    cil2 = second_dim(tmp_path / "cil-seed7.pt", kind="cil")
+    out = tmp_path / "run"
+    assert rip_main(["bench", "--profile", "smoke", "--tasks", "Hills1-v0,Roundabouts1-v0", "--methods", "cil", "--max-seconds", "6",
+                     "--cil-model", f"{default_checkpoint('cil')},{cil2}", "--workers", "1", "--out", str(out), "--quiet", "--title", "two CILs"]) == 0  # fmt: skip
+    eps, _ = load_tables(out)
+    assert set(eps["method"]) == {"cil@0", "cil@1"}
+    seeds = {m: sorted(zip(g["task"], g["seed"])) for m, g in eps.groupby("method")}
+    assert seeds["cil@0"] == seeds["cil@1"] and len(seeds["cil@0"]) == 2
+    run = json.loads((out / "run.json").read_text())
+    shas = {c["sha256"] for c in run["checkpoints"] if c["role"].startswith("cil")}
+    assert shas == {publish.sha256(str(default_checkpoint("cil"))), publish.sha256(str(cil2))}
+    assert rip_main(["report", str(out), "--n-boot", "50"]) == 0
+    s = json.loads((out / "report" / "summary.json").read_text())
+    assert s["seed_groups"] == {"cil": ["cil@0", "cil@1"]}
+    fam = {(r["family"], r["method"]): r for r in s["family"]}
+    for f, g in eps.groupby("family"):
+        dist = {m: h["distance_m"].mean() for m, h in g.groupby("method")}
+        r = fam[(f, "cil")]
+        assert r["seeds"] == 2 and r["distance"] == pytest.approx((dist["cil@0"] + dist["cil@1"]) / 2)
+        assert r["distance_se_seed"] == pytest.approx(abs(dist["cil@0"] - dist["cil@1"]) / 2)
 
 
 def test_bad_dim_lists_exit_2(tmp_path, capsys):

@@ -224,7 +224,8 @@ def study_section(folder: Path, run: dict, rel: str) -> list[str]:
     measured; the runs' checkpoints are named in the folder's run.json."""
     s = _summary(folder)
     L = _header(folder, run, rel, models=f"{len(run.get('checkpoints') or [])} checkpoints by sha256 in its run.json")
-    L += ["| run | recipe | method | val NLL (mean / worst member) | Town dev success | collisions | OOD success |", "|---|---|---|---:|---:|---:|---:|"]
+    val = " / ".join(sorted({r.get("val_name", "NLL") for r in s["rows"]}))
+    L += [f"| run | recipe | method | val {val} (mean / worst member) | Town dev success | collisions | OOD success |", "|---|---|---|---:|---:|---:|---:|"]
     for r in s["rows"]:
         town = f"{r['town_success']}/{r['town_n']}" if r["town_n"] else "-"
         ood = f"{r['ood_success']}/{r['ood_n']}" if r["ood_n"] else "-"
