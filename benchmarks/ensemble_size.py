@@ -9,7 +9,9 @@ The first folder is the full run (DIM as dim@0..dim@4, RIP with all K members); 
 others are `rip bench --model ENS_K --methods rip-ma,rip-wcm` runs of a K-member ensemble
 (`rip train --join` of DIM checkpoints: the shipped ensemble's first K members, or for
 K = 8 its five and the DIMs of training seeds 5-7). Only the trials every folder
-drove are compared (the same per-scene seeds: checked). Each run's K is read from its
+drove are compared (the same per-scene seeds: checked). ``--more-dims FOLDER`` adds a
+run of further DIM seeds on the same scenes (for K = 8: training seeds 5-7, so that DIM
+(mean) is over the same eight models the ensemble joins). Each run's K is read from its
 step table. K = 1 is DIM@0: with one member every operator is the model itself. ± is the SE over tasks of the per-task mean
 difference.
 """
@@ -34,8 +36,15 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="ensemble_size.py", description=__doc__.split("\n\n")[0])
     p.add_argument("full", help="the full run's folder (DIM over seeds and RIP with every member)")
     p.add_argument("runs", nargs="+", help="folders of runs with other numbers of members")
+    p.add_argument("--more-dims", default=None, metavar="FOLDER", help="a `rip bench --methods dim --dim-model ...` run of further DIM seeds on the same scenes: DIM (mean) and the best DIM are then taken over the full run's DIMs and these")
     args = p.parse_args(argv)
     full = pd.read_parquet(Path(args.full) / "episodes.parquet")
+    if args.more_dims:
+        more = pd.read_parquet(Path(args.more_dims) / "episodes.parquet")
+        more = more[more["method"].str.startswith("dim")].copy()
+        offset = full.loc[full["method"].str.startswith("dim@"), "method"].nunique()  # the full run's DIMs keep dim@0.., these follow
+        more["method"] = [f"dim@{offset + int(m.split('@')[1])}" if "@" in m else f"dim@{offset}" for m in more["method"]]
+        full = pd.concat([full, more], ignore_index=True)
     runs = {Path(f): pd.read_parquet(Path(f) / "episodes.parquet") for f in args.runs}
     trials = min(int(e["trial"].max()) + 1 for e in runs.values())
     full = full[full["trial"] < trials]
@@ -46,6 +55,9 @@ def main(argv=None) -> int:
     best = dims.groupby("method")["success"].mean().idxmax()  # picked on this run: favours DIM
     dim_best = dims[dims.method == best].set_index(["task", "trial"])["success"].astype(float).rename("best")
     scenes = set(zip(dims[dims.method == "dim@0"].task, dims[dims.method == "dim@0"].seed))
+    for m, g in dims.groupby("method"):
+        if set(zip(g.task, g.seed)) != scenes:
+            raise SystemExit(f"{m}: not the full run's scenes (seeds differ)")
     ks = [members(f) for f in runs]
     rows = []
 
@@ -71,6 +83,7 @@ def main(argv=None) -> int:
             add(k_full, m, full[full["method"] == m])
     rows.sort(key=lambda r: r[0])
     print(f"{len(scenes)} scenes ({trials} trials of {full['task'].nunique()} tasks); DIM (mean) = the mean of {dims['method'].nunique()} DIM seeds on each scene; best DIM = {best}, the best seed on this run")
+    print("DIM seeds: " + ", ".join(f"{m} {100 * g['success'].astype(float).mean():.1f} %" for m, g in sorted(dims.groupby("method"), key=lambda x: int(x[0].split("@")[1]))))
     print("| K | method | success | − DIM (mean), pp | tasks +/−/= | − best DIM, pp |")
     print("|---:|---|---:|---:|---:|---:|")
     for k, m, s, d, e, up, down, tie, b, eb in rows:
