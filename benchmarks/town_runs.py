@@ -6,9 +6,11 @@ issue-25 figures (``closed_loop.py``'s episode, plus checkpoints, K and the raw 
         --run dim-s0=dim:models/dim-s0.pt --run full-s0=rip-wcm,rip-ma:models/full-s0.pt \\
         --workers 2 --out out/town-dev
 
-``--run LABEL=METHODS:CHECKPOINT[:K]`` (repeatable): the agents ``METHODS`` (comma
+``--run LABEL=METHODS:CHECKPOINT[:K[:TRACKER]]`` (repeatable): the agents ``METHODS`` (comma
 separated: dim, rip-wcm, rip-ma, cil, ...) with that checkpoint, and for an ensemble its
-first K members (default all). Trial i of a task runs on seed FIRST + i for every run, so
+first K members (default all); ``TRACKER``: ``rip_core.world.control.TrackerConfig``
+overrides, ``KEY=VALUE,...`` (e.g. ``dim-gate=dim:dim.pt::min_stop_segments=2``), recorded
+in checkpoints.json. Trial i of a task runs on seed FIRST + i for every run, so
 runs are paired per seed. ``--history-s 0`` drives with the 4-channel raster (for
 checkpoints trained before the motion channel). Each episode goes through
 ``rip_core.loop.episode.Episode`` with the PID tracker, one torch thread per worker.
@@ -51,7 +53,19 @@ def parse_run(text: str) -> dict:
     K = int(parts[2]) if len(parts) > 2 and parts[2] else None
     if not Path(ckpt).is_file():
         raise SystemExit(f"--run {label}: no such checkpoint {ckpt}")
-    return {"label": label, "methods": methods, "checkpoint": ckpt, "K": K}
+    tracker = {}
+    if len(parts) > 3 and parts[3]:  # TrackerConfig overrides, e.g. min_stop_segments=2
+        import dataclasses
+
+        from rip_core.world.control import TrackerConfig
+
+        fields = {f.name: f.type for f in dataclasses.fields(TrackerConfig)}
+        for item in parts[3].split(","):
+            k, _, v = item.partition("=")
+            if k not in fields or not v:
+                raise SystemExit(f"--run {label}: {item!r} is not KEY=VALUE of a TrackerConfig field ({', '.join(fields)})")
+            tracker[k] = json.loads(v)
+    return {"label": label, "methods": methods, "checkpoint": ckpt, "K": K, "tracker": tracker}
 
 
 def job(a: dict) -> dict:
@@ -65,6 +79,10 @@ def job(a: dict) -> dict:
 
     spec = AgentSpec(a["method"], seed=a["seed"], checkpoint=a["checkpoint"], K=a["K"] if a["method"] not in ("dim", "cil") else None)
     agent, tracker = build_agent(spec)
+    if tracker is not None and a.get("tracker"):
+        from rip_core.world.control import Tracker, TrackerConfig
+
+        tracker = Tracker(TrackerConfig(**a["tracker"]))
     wc = None if a["history_s"] is None else WorldConfig(obs=ObsConfig(history_s=a["history_s"]))
     ep = Episode(a["task"], agent, seed=a["seed"], tracker=tracker, world_config=wc)
     s = ep.run(max_steps=a["max_steps"])
@@ -130,7 +148,7 @@ def paired(rows: list[dict], baseline: str) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--run", action="append", required=True, type=parse_run, metavar="LABEL=METHODS:CHECKPOINT[:K]")
+    ap.add_argument("--run", action="append", required=True, type=parse_run, metavar="LABEL=METHODS:CHECKPOINT[:K[:TRACKER]]")
     ap.add_argument("--tasks", default="Town-v0", help="comma-separated task ids (default %(default)s)")
     ap.add_argument("--first-seed", type=int, required=True, help="trial i runs on seed FIRST + i")
     ap.add_argument("--trials", type=int, required=True)
@@ -149,7 +167,9 @@ def main() -> None:
 
         meta = torch.load(r["checkpoint"], map_location="cpu", weights_only=True)
         summ = meta.get("summary") or {}
-        info = {"checkpoint": r["checkpoint"], "sha256": sha256(r["checkpoint"]), "K": r["K"], "kind": meta.get("kind"), "recipe": meta.get("recipe"), "data_hash": meta.get("data_hash"), "best_val": summ.get("best_val"), "best_val_per_member": summ.get("best_val_per_member")}
+        info = {"checkpoint": r["checkpoint"], "sha256": sha256(r["checkpoint"]), "K": r["K"], "kind": meta.get("kind"), "recipe": meta.get("recipe"), "data_hash": meta.get("data_hash"), "best_val": summ.get("best_val"), "best_val_per_member": summ.get("best_val_per_member"), **({"tracker": r["tracker"]} if r["tracker"] else {})}
+        if r["label"] in cks and cks[r["label"]].get("tracker", {}) != r["tracker"]:
+            raise SystemExit(f"{ck_path}: run {r['label']!r} was measured with tracker settings {cks[r['label']].get('tracker', {})}; use another --out or label")
         if r["label"] in cks and cks[r["label"]]["sha256"] != info["sha256"]:
             raise SystemExit(f"{ck_path}: run {r['label']!r} was measured with another checkpoint (sha256 {cks[r['label']]['sha256'][:12]}); use another --out or label")
         cks[r["label"]] = info
@@ -171,7 +191,7 @@ def main() -> None:
                 for m in r["methods"]:
                     if (r["label"], m, tid, args.first_seed + i) in done:
                         continue
-                    jobs.append({"label": r["label"], "method": m, "task": t, "seed": args.first_seed + i, "checkpoint": r["checkpoint"], "K": r["K"], "history_s": args.history_s, "max_steps": args.max_steps})
+                    jobs.append({"label": r["label"], "method": m, "task": t, "seed": args.first_seed + i, "checkpoint": r["checkpoint"], "K": r["K"], "tracker": r["tracker"], "history_s": args.history_s, "max_steps": args.max_steps})
     from tqdm import tqdm
 
     from rip_core.bench.executors import make_executor

@@ -131,6 +131,38 @@ def test_stop_plan_stops_and_holds_without_creeping():
     assert abs(path[-1, 0] - 16.0) < 0.2
 
 
+def _replan_from_rest(config: TrackerConfig, plan: np.ndarray, seconds: float = 6.0) -> np.ndarray:
+    """A learned planner's habit: the same gently starting plan at every decision (5 Hz),
+    from rest. -> speeds after every control step."""
+    w = _world()
+    _place(w, 0.0)
+    tr = Tracker(config)
+    spd = []
+    for _ in range(int(round(seconds * 5))):
+        tr.set_plan(plan, w.ego.position.copy(), float(w.ego.heading), w.t)
+        spd.extend(_drive(w, tr, 2)[1])
+    return np.array(spd)
+
+
+def test_a_gentle_start_from_rest_is_followed_with_min_stop_segments_2():
+    s = np.array([0.08, 0.6, 1.5, 2.7, 4.2, 6.0, 8.1, 10.5])  # 0.16 m/s over the first 0.5 s, then ~1 m/s2
+    plan = np.stack([s, np.zeros_like(s)], axis=1)
+    # one slow first segment is a stop: replanned every 0.2 s, it is held at rest for ever
+    held = _replan_from_rest(TrackerConfig(), plan)
+    assert held.max() == 0.0
+    # a stop must last two segments (1 s): the car rolls off at the plan's first speed
+    # (the same plan every 0.2 s asks for no more than that: a model's next plan would)
+    moved = _replan_from_rest(TrackerConfig(min_stop_segments=2), plan)
+    assert moved[-1] > 0.05 and (moved[-10:] > 0.05).all()
+    # a real wait (three slow segments, 1.5 s) is still held before the car goes
+    wait = np.array([0.0, 0.02, 0.04, 0.5, 1.4, 2.6, 4.1, 5.9])
+    w = _world()
+    _place(w, 0.0)
+    _, path, spd = _follow(w, np.stack([wait, np.zeros_like(wait)], axis=1), steps=40, config=TrackerConfig(min_stop_segments=2))
+    assert spd[:12].max() == 0.0 and np.ptp(path[:12, 0]) == 0.0  # at rest through the wait
+    assert spd[-1] > 0.5  # and off afterwards
+
+
 def test_degenerate_plan_at_the_origin_brakes_to_rest():
     w = _world()
     _place(w, 5.0)

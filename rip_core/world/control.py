@@ -63,6 +63,11 @@ class TrackerConfig:
     preview: float = 0.05  # s: speed reference taken this far ahead (Euler step moves with the pre-step speed)
     # stop and hold
     stop_speed: float = 0.2  # m/s: plan segments slower than this are stops
+    # a run of slow segments is a stop only if it lasts this many segments or ends the plan.
+    # 1 (the default): every slow segment is a stop. 2: a single slow segment between moving
+    # ones, e.g. a gentle first 0.5 s from rest, is followed, not held; a learned plan that
+    # keeps starting gently from rest is otherwise held at rest decision after decision
+    min_stop_segments: int = 1
     hold_distance: float = 0.5  # m: this close to (or past) a stop point while the plan waits there: hold
     hold_brake: float = 3.0  # m/s2 of braking while holding
     envelope_decel: float = 4.0  # m/s2: brake at v^2 / 2d once the next stop needs more than this
@@ -78,6 +83,26 @@ class TrackerConfig:
     extrapolate: bool = True  # past the last plan point: keep the final velocity (False: stop there)
     extension: float = 60.0  # m of straight curve added past the last point (projection, lookahead)
     resolution: float = 0.25  # m between samples of the dense curve
+
+
+def _stop_segments(slow: np.ndarray, min_run: int) -> np.ndarray:
+    """The slow plan segments that are stops: those in a run of at least ``min_run``
+    consecutive slow segments, or in the run that ends the plan."""
+    if min_run <= 1:
+        return slow
+    out = np.zeros_like(slow)
+    k, n = 0, len(slow)
+    while k < n:
+        if not slow[k]:
+            k += 1
+            continue
+        j = k
+        while j < n and slow[j]:
+            j += 1
+        if j - k >= min_run or j == n:
+            out[k:j] = True
+        k = j
+    return out
 
 
 def _pchip_slopes(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -246,7 +271,7 @@ class Tracker:
         # stops: plan segments slower than stop_speed (the car must be at rest there);
         # a final stop lasts forever unless extrapolation keeps moving
         seg = np.diff(s)
-        ks = np.nonzero(seg < cfg.stop_speed * cfg.dt_plan)[0]
+        ks = np.nonzero(_stop_segments(seg < cfg.stop_speed * cfg.dt_plan, int(cfg.min_stop_segments)))[0]
         self.stop_t0 = self.plan_times[ks]  # when the plan reaches the stop
         self.stop_t1 = self.plan_times[ks + 1].copy()  # when it leaves
         self.stop_u = s[ks + 1]
