@@ -177,6 +177,10 @@ def offline_section(folder: Path, run: dict, rel: str) -> list[str]:
     if s.get("separation"):
         um = s.get("u_method", "rip-wcm")
         L += ["", f"AUROC of u against held-out Town: on the planner's own y* ({_name(um)}) / on the expert's plan: " + "; ".join(f"{r['family']} {r['auroc_plan']:.2f} / {r['auroc_expert']:.2f}" for r in s["separation"]) + "."]
+    dim = [r for r in s.get("separation_dim") or [] if r["method"] == "dim"]
+    if dim:  # one model has no u: its own NLL is its OOD score (a DIM over seeds: their mean)
+        seeds = f" (mean of {dim[0]['seeds']} seeds)" if dim[0].get("seeds") else ""
+        L += ["", f"The same AUROC for DIM{seeds}, its own NLL as the score, on its own top plan / on the expert's plan: " + "; ".join(f"{r['family']} {r['auroc_plan']:.2f} / {r['auroc_expert']:.2f}" for r in dim) + "."]
     return L + [""]
 
 
