@@ -47,7 +47,7 @@ import numpy as np
 import torch
 
 from ..plan.aggregate import aggregate, parse_operator
-from .stats import SEED_SEP, ade, auroc, base_method, bootstrap_se, error_r_auc, error_retention_curve, fde, seed_groups
+from .stats import SEED_SEP, ade, auroc, base_method, bootstrap_se, error_r_auc, error_retention_curve, fde, seed_groups, seed_se
 
 METHODS = {"dim": "single", "rip-bcm": "bcm", "rip-ma": "ma", "rip-wcm": "wcm"}
 
@@ -183,12 +183,6 @@ def _u_method(rows: list[dict], methods) -> str:
 FORECAST_METRICS = ("nll", "minade1", "minade5", "minfde1")
 
 
-def _seed_se(v) -> float | None:
-    """SD over the seeds' values (ddof 1) / sqrt(seeds); None for fewer than two."""
-    v = np.asarray([x for x in v if x is not None and np.isfinite(x)], dtype=float)
-    return float(np.std(v, ddof=1) / np.sqrt(len(v))) if len(v) > 1 else None
-
-
 def _seed_mean_row(seed_rows: list[dict], keys: dict, se_cols) -> dict:
     """One row of a baseline over seeds: ``keys``, then the mean over ``seed_rows`` of every
     number (an SE column's mean: the seeds' mean SE), ``seeds``, and ``<col>_se_seed`` for
@@ -205,7 +199,7 @@ def _seed_mean_row(seed_rows: list[dict], keys: dict, se_cols) -> dict:
             row[c] = float(np.mean(num)) if num else None
     row["seeds"] = len(seed_rows)
     for c in se_cols:
-        row[f"{c}_se_seed"] = _seed_se([r.get(c) for r in seed_rows])
+        row[f"{c}_se_seed"] = seed_se([r.get(c) for r in seed_rows], None)
     return row
 
 
@@ -238,7 +232,7 @@ def summarise(rows: list[dict], methods) -> dict:
             if m in groups:
                 entry["seeds"] = len(seeds)
                 for metric in FORECAST_METRICS:
-                    entry[f"{metric}_se_seed"] = _seed_se([np.mean([r[f"{metric}_{s}"] for r in rs]) for s in seeds])
+                    entry[f"{metric}_se_seed"] = seed_se([np.mean([r[f"{metric}_{s}"] for r in rs]) for s in seeds], None)
             out["forecasting"].append(entry)
     if groups:
         out["forecasting"] = _with_seed_columns(out["forecasting"], FORECAST_METRICS)
@@ -294,7 +288,7 @@ def summarise(rows: list[dict], methods) -> dict:
         for b, ms in groups.items():
             mean = {k: np.mean([ret[s][k] for s in ms], axis=0).tolist() for k in ("by_u", "oracle", "random")}
             mean |= {k: float(np.mean([ret[s][k] for s in ms])) for k in ("r_auc", "r_auc_oracle", "r_auc_random")}
-            ret[b] = {"fractions": ret[ms[0]]["fractions"], **mean, "seeds": len(ms), "r_auc_se_seed": _seed_se([ret[s]["r_auc"] for s in ms])}
+            ret[b] = {"fractions": ret[ms[0]]["fractions"], **mean, "seeds": len(ms), "r_auc_se_seed": seed_se([ret[s]["r_auc"] for s in ms], None)}
         out["retention"] = {m: ret[m] for m in order}
     return out
 

@@ -100,6 +100,14 @@ def seed_groups(methods: Iterable[str]) -> dict[str, list[str]]:
     return {b: sorted(ms, key=lambda m: int(m.split(SEED_SEP, 1)[1]) if m.split(SEED_SEP, 1)[1].isdigit() else 10**9) for b, ms in out.items()}
 
 
+def seed_se(values, missing=np.nan):
+    """The seed SE of a baseline over seeds: SD over the seeds' finite values (ddof 1) /
+    sqrt(their number); ``missing`` for fewer than two (None values count as missing)."""
+    v = np.asarray([x for x in values if x is not None], dtype=float)
+    v = v[np.isfinite(v)]
+    return float(np.std(v, ddof=1) / np.sqrt(len(v))) if len(v) > 1 else missing
+
+
 @dataclass(frozen=True)
 class Score:
     """A per-decision score: a label for the tables and how to read it from the steps
@@ -1212,9 +1220,7 @@ def add_seed_se(table: pd.DataFrame, groups: dict[str, list[str]], keys: Sequenc
         others = [j for j in others if j is not None]
         t.at[i, "seeds"] = len(others)
         for c in cols:
-            v = pd.to_numeric(t.loc[others, c], errors="coerce").to_numpy(float)
-            v = v[np.isfinite(v)]
-            t.at[i, f"{c}_se_seed"] = float(np.std(v, ddof=1) / np.sqrt(len(v))) if len(v) > 1 else np.nan
+            t.at[i, f"{c}_se_seed"] = seed_se(pd.to_numeric(t.loc[others, c], errors="coerce").to_numpy(float))
     return t
 
 
@@ -1247,9 +1253,7 @@ def seed_mean_rows(table: pd.DataFrame, groups: dict[str, list[str]], keys: Sequ
                     row[c] = vals[0] if len(vals) == 1 else ", ".join(map(str, vals))
             row["seeds"] = len(g)
             for c in se_cols:
-                v = pd.to_numeric(g[c], errors="coerce").to_numpy(float)
-                v = v[np.isfinite(v)]
-                row[f"{c}_se_seed"] = float(np.std(v, ddof=1) / np.sqrt(len(v))) if len(v) > 1 else np.nan
+                row[f"{c}_se_seed"] = seed_se(pd.to_numeric(g[c], errors="coerce").to_numpy(float))
             rows.append(row)
     if not rows:
         return table
