@@ -72,14 +72,26 @@ def parse(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def _defaults() -> dict:
+    """AdaRIPConfig's field defaults: their types say how a candidate's values are read."""
+    import dataclasses
+
+    from rip_core.adarip import AdaRIPConfig
+
+    return {f.name: f.default for f in dataclasses.fields(AdaRIPConfig)}
+
+
 def candidates(text: str) -> list[tuple[str, dict]]:
+    """``name:key=value,...;...`` -> [(name, overrides)]: a value stays text where the
+    AdaRIPConfig field is text (demos, part), else it is a number."""
+    text_fields = {k for k, v in _defaults().items() if isinstance(v, str)}
     out = []
     for part in [c for c in text.split(";") if c.strip()]:
         name, _, kv = part.partition(":")
         over = {}
         for item in [x for x in kv.split(",") if x.strip()]:
             k, _, v = item.partition("=")
-            over[k.strip()] = v.strip() if k.strip() in ("demos", "part") else float(v)
+            over[k.strip()] = v.strip() if k.strip() in text_fields else float(v)
         out.append((name.strip(), over))
     return out
 
@@ -163,9 +175,10 @@ def run(args) -> dict:
         before = [drive(make_rip, loaded.model, task, s, args.max_seconds, tau) for s in scene_seeds]
         entry = {"n_demos": len(y), "before": before, "shown_u_before": shown_u(make_rip, loaded.model, obs), "after": {}}
         print(f"{task}: {len(y)} demonstrations; before: median u {before[0]['u_median']:.3g}, success {before[0]['success']} ({time.time() - t0:.0f} s)", flush=True)
+        defaults = _defaults()
         for name, over in candidates(args.candidates):
             t1 = time.time()
-            cfg_kw = {"update": "manual", "seed": 0, **{k: (int(v) if k == "steps" else v) for k, v in over.items()}}
+            cfg_kw = {"update": "manual", "seed": 0, **{k: (int(v) if type(defaults.get(k)) is int else v) for k, v in over.items()}}  # steps, batch_size: whole numbers
             if args.steps is not None:
                 cfg_kw["steps"] = args.steps
             cfg = AdaRIPConfig(**cfg_kw)
