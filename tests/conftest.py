@@ -108,3 +108,20 @@ def wait_until_up(url: str, proc, timeout_s: float = 60.0) -> None:
 def wait_up():
     """``wait_up(url, proc)``: block until a ``rip serve`` process answers on ``url``."""
     return wait_until_up
+
+
+def state_when_unlocked(client, sid: str, timeout_s: float, params: dict | None = None) -> dict:
+    """Poll a session's state until no WebSocket holds its control lock, or ``timeout_s``
+    passes; -> the last state (its ``operator`` is None unless it timed out). The server
+    frees the lock when it has seen the socket close, which may come after the client
+    has left: until then an HTTP write is the holder's alone (409)."""
+    t0 = time.time()
+    while (st := client.get(f"/api/sessions/{sid}", params=params).json())["operator"] is not None and time.time() - t0 < timeout_s:
+        time.sleep(0.05)
+    return st
+
+
+@pytest.fixture(scope="session")
+def unlocked():
+    """``unlocked(client, sid, timeout_s)``: the session's state once its control lock is free."""
+    return state_when_unlocked

@@ -157,7 +157,7 @@ def first_person_step(state: dict) -> int:
     return next(m["step"] for m in state["timeline"]["marks"] if m["driver"] == "person")
 
 
-def test_takeover_over_websocket_drives_and_labels(live, client):
+def test_takeover_over_websocket_drives_and_labels(live, client, unlocked):
     sid = create(client, seed=4, query="off")["id"]  # seed 4: a straight enough road ahead for 8 s without steering
     before = client.post(f"/api/sessions/{sid}/step", json={"n": 1}).json()
     assert before["driver"] == "rip" and before["buffer_size"] == 0
@@ -167,9 +167,7 @@ def test_takeover_over_websocket_drives_and_labels(live, client):
     assert st["buffer_size"] >= 15  # every decision with a driven 4 s future became (x, y)
     assert st["counters"]["takeovers"] == 1
     # the WebSocket closed during the takeover: the session paused safely
-    t0 = time.time()
-    while (after := client.get(f"/api/sessions/{sid}").json())["operator"] is not None and time.time() - t0 < 5:
-        time.sleep(0.05)
+    after = unlocked(client, sid, 5)
     assert after["mode"] == "paused" and "lost" in after["reason"] and after["operator"] is None
     assert client.post(f"/api/sessions/{sid}/step").status_code == 409  # no stale input drives on
     # "Adapt now": the update runs on the buffer and the model version increments

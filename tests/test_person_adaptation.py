@@ -120,7 +120,7 @@ async def person_drives(live, client, sid: str, person: ScriptedPerson, every: i
             beat.cancel()
 
 
-def test_a_persons_takeover_then_adapt_now_lowers_u_on_that_scene(tmp_path, start_server, one_thread):
+def test_a_persons_takeover_then_adapt_now_lowers_u_on_that_scene(tmp_path, start_server, one_thread, unlocked):
     t0 = time.time()
     with start_server(tmp_path / "recordings") as live, httpx.Client(base_url=live.url, timeout=120) as client:
         r = client.post("/api/sessions", json={"task": TASK, "seed": SEED, "query": "off", "record": False})
@@ -139,13 +139,8 @@ def test_a_persons_takeover_then_adapt_now_lowers_u_on_that_scene(tmp_path, star
         assert drove["buffer_size"] >= 50 and drove["counters"]["takeovers"] == 1  # every decision with 4 s of the person's driving after it
         marks = {m["driver"] for m in drove["timeline"]["marks"]}
         assert "person" in marks
-        # 3. Adapt now, then the same scene again. The server frees the control lock when it
-        # has seen the WebSocket close, which may come after the client has left: until then
-        # an HTTP write is the lock holder's alone (409)
-        deadline = time.time() + 30
-        while client.get(f"/api/sessions/{sid}", params={"plan": False}).json()["operator"] is not None:
-            assert time.time() < deadline, "the control lock outlived its WebSocket by 30 s"
-            time.sleep(0.05)
+        # 3. Adapt now, then the same scene again, once the control lock has left with the WebSocket
+        assert unlocked(client, sid, 30, {"plan": False})["operator"] is None, "the control lock outlived its WebSocket by 30 s"
         r = client.post(f"/api/sessions/{sid}/adapt", params={"wait": True})
         assert r.status_code == 200, r.text
         v = r.json()
