@@ -126,15 +126,15 @@ def build(spec: dict) -> list[dict]:
     return out
 
 
-def val_header(rows: list[dict]) -> str:
-    """The val column's header: the NLL, or what the spec's runs name (``"val": "L1"``)."""
-    names = sorted({r.get("val_name", "NLL") for r in rows})
-    return f"val {' / '.join(names)} (mean / worst member)"
+def val_names(rows: list[dict]) -> str:
+    """What the val column measures: the NLL, or what the spec's runs name (``"val": "L1"``)."""
+    return " / ".join(sorted({r.get("val_name", "NLL") for r in rows}))
 
 
 def markdown(rows: list[dict]) -> str:
     fams = sorted({k for r in rows for k in r if k.startswith("ood_") and k not in ("ood_success", "ood_n")})
-    head = f"| run | recipe | method | {val_header(rows)} | Town dev success | collisions | OOD success |" + "".join(f" {f[4:]} |" for f in fams)
+    val = val_names(rows)
+    head = f"| run | recipe | method | val {val} (mean / worst member) | Town dev success | collisions | OOD success |" + "".join(f" {f[4:]} |" for f in fams)
     lines = [head, "|" + "---|" * (7 + len(fams))]
     for r in rows:
         town = f"{r['town_success']}/{r['town_n']}" if r["town_n"] else "-"
@@ -143,7 +143,6 @@ def markdown(rows: list[dict]) -> str:
     lines.append("")
     lines.append("Rank correlation over runs (Spearman), per method with at least 3 runs:")
     lines.append("")
-    val = " / ".join(sorted({r.get("val_name", "NLL") for r in rows}))
     lines.append(f"| method | runs | val {val} vs Town success | val {val} vs OOD success | Town success vs OOD success |")
     lines.append("|---|---:|---:|---:|---:|")
     for m in sorted({r["method"] for r in rows}):

@@ -46,7 +46,7 @@ def task_id(name: str) -> str:
 
 def parse_run(text: str) -> dict:
     if "=" not in text or ":" not in text.split("=", 1)[1]:
-        raise SystemExit(f"--run LABEL=METHODS:CHECKPOINT[:K], got {text!r}")
+        raise SystemExit(f"--run LABEL=METHODS:CHECKPOINT[:K[:TRACKER]], got {text!r}")
     label, rest = text.split("=", 1)
     parts = rest.split(":")
     methods, ckpt = parts[0].split(","), parts[1]
@@ -59,7 +59,7 @@ def parse_run(text: str) -> dict:
 
         from rip_core.world.control import TrackerConfig
 
-        fields = {f.name: f.type for f in dataclasses.fields(TrackerConfig)}
+        fields = [f.name for f in dataclasses.fields(TrackerConfig)]
         for item in parts[3].split(","):
             k, _, v = item.partition("=")
             if k not in fields or not v:
